@@ -1,0 +1,278 @@
+"""Scene configuration: frozen dataclasses, TOML presets, and their validation.
+
+A preset (``scenes/*.toml``) has one table per section::
+
+    name = "barrel"
+    seed = 0
+    [colon]        # simlab.colon.ColonConfig
+    [material]     # MaterialConfig
+    [light]        # LightConfig
+    [camera]       # simlab.cameras.CameraConfig
+    [trajectory]   # simlab.trajectory.TrajectoryConfig
+    [render]       # RenderConfig
+
+Angles are in degrees in TOML (fields named ``*_deg``), lengths in millimetres. Unknown keys and bad
+values raise :class:`ConfigError` with a one-line message naming ``section.field``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from simlab.cameras import CameraConfig
+from simlab.colon import ColonConfig
+from simlab.trajectory import TrajectoryConfig
+
+LIGHT_PROFILES = ("cos", "exp")
+MATERIAL_MODELS = ("mucus", "diffuse")
+COLOR_ENCODINGS = ("linear", "srgb")
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is wrong; the message names ``section.field``."""
+
+
+def _check(cond: bool, name: str, expected: str, got) -> None:
+    if not cond:
+        raise ValueError(f"{name}: expected {expected}, got {got!r}")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class MaterialConfig:
+    """Colon wall: pink diffuse tissue with vessels under a thin specular mucus layer."""
+
+    model: str = "mucus"
+    """'mucus' (rough dielectric coating over the diffuse tissue) or 'diffuse' (Lambertian only)."""
+    albedo: tuple[float, float, float] = (0.78, 0.42, 0.36)
+    """Linear RGB diffuse albedo of the tissue between vessels."""
+    vessel_albedo: tuple[float, float, float] = (0.55, 0.12, 0.12)
+    """Linear RGB albedo at the centre of a blood vessel."""
+    vessel_density: float = 1.0
+    """Amount of vessel texture (0 = uniform albedo, 1 = typical, up to 3)."""
+    vessel_width_mm: float = 0.35
+    """Half width of the larger vessels in mm."""
+    texel_mm: float = 0.25
+    """Size of one texel of the albedo texture in mm (the texture is at most 2048 texels a side)."""
+    roughness: float = 0.12
+    """GGX roughness (alpha) of the mucus layer."""
+    ior: float = 1.37
+    """Refractive index of the mucus layer (water-like, 1.33-1.4)."""
+
+    def __post_init__(self):
+        _check(self.model in MATERIAL_MODELS, "model", f"one of {MATERIAL_MODELS}", self.model)
+        for name in ("albedo", "vessel_albedo"):
+            v = getattr(self, name)
+            _check(len(v) == 3 and all(_finite(c) and 0 <= c <= 1 for c in v), name, "3 values in [0, 1]", v)
+        _check(_finite(self.vessel_density) and 0 <= self.vessel_density <= 3, "vessel_density", "a value in [0, 3]", self.vessel_density)
+        _check(_finite(self.vessel_width_mm) and self.vessel_width_mm > 0, "vessel_width_mm", "> 0", self.vessel_width_mm)
+        _check(_finite(self.texel_mm) and self.texel_mm > 0, "texel_mm", "> 0", self.texel_mm)
+        _check(_finite(self.roughness) and 0.001 <= self.roughness <= 1, "roughness", "a value in [0.001, 1]", self.roughness)
+        _check(_finite(self.ior) and 1.0 < self.ior < 3.0, "ior", "a value in (1, 3)", self.ior)
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """The spot light at the scope tip, pointing along the optical axis."""
+
+    profile: str = "cos"
+    """Angular profile: 'cos' = cos(theta)^mu (the paper's model), 'exp' = exp(-mu (1 - cos theta))."""
+    mu: float = 2.0
+    """Angular attenuation exponent mu (>= 0)."""
+    intensity: float = 400.0
+    """Radiant intensity on the axis, in image units x mm^2 / sr (a white Lambertian plane at d mm
+    facing the light has radiance intensity / (pi d^2))."""
+    offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Position of the light in the camera frame (OpenCV axes), mm."""
+    cutoff_deg: float = 85.0
+    """No light beyond this angle from the axis (must be < 90: the profile is a texture in tan space)."""
+    texture_size: int = 1025
+    """Resolution of the profile texture (odd, so the axis falls on a texel centre)."""
+
+    def __post_init__(self):
+        _check(self.profile in LIGHT_PROFILES, "profile", f"one of {LIGHT_PROFILES}", self.profile)
+        _check(_finite(self.mu) and self.mu >= 0, "mu", "a finite value >= 0", self.mu)
+        _check(_finite(self.intensity) and self.intensity > 0, "intensity", "> 0", self.intensity)
+        _check(len(self.offset_mm) == 3 and all(_finite(c) for c in self.offset_mm), "offset_mm", "3 finite values", self.offset_mm)
+        _check(_finite(self.cutoff_deg) and 0 < self.cutoff_deg < 90, "cutoff_deg", "0 < cutoff_deg < 90", self.cutoff_deg)
+        _check(isinstance(self.texture_size, int) and self.texture_size >= 17, "texture_size", "an integer >= 17", self.texture_size)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How frames are rendered and written."""
+
+    spp: int = 16
+    """Samples per pixel of the path-traced RGB image."""
+    max_depth: int = 6
+    """Longest light path (Mitsuba's max_depth): 2 = direct light only (no interreflections)."""
+    color_encoding: str = "linear"
+    """'linear' (PNG values proportional to radiance, what the light-field model predicts) or 'srgb'."""
+    specular_threshold: float = 0.15
+    """Ground-truth specular mask: pixels whose direct specular radiance exceeds this (image units)."""
+    occlusion_range_mm: float = 100.0
+    """A pixel is occluding when its ray, continued behind the surface, hits another within this depth."""
+    write_workers: int = 1
+    """Background threads that encode and write finished frames while the next one renders."""
+
+    def __post_init__(self):
+        _check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
+        _check(isinstance(self.max_depth, int) and (self.max_depth >= 2 or self.max_depth == -1), "max_depth", "an integer >= 2 (or -1)", self.max_depth)
+        _check(self.color_encoding in COLOR_ENCODINGS, "color_encoding", f"one of {COLOR_ENCODINGS}", self.color_encoding)
+        _check(_finite(self.specular_threshold) and self.specular_threshold > 0, "specular_threshold", "> 0", self.specular_threshold)
+        _check(_finite(self.occlusion_range_mm) and self.occlusion_range_mm > 0, "occlusion_range_mm", "> 0", self.occlusion_range_mm)
+        _check(isinstance(self.write_workers, int) and self.write_workers >= 0, "write_workers", "an integer >= 0", self.write_workers)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """A whole simulated sequence: colon, material, light, camera, trajectory, rendering."""
+
+    name: str = "custom"
+    """Preset name, recorded in meta.json."""
+    seed: int = 0
+    """Seed of every random choice (colon shape, texture, trajectory jitter)."""
+    colon: ColonConfig = field(default_factory=ColonConfig)
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    light: LightConfig = field(default_factory=LightConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def __post_init__(self):
+        _check(isinstance(self.seed, int) and self.seed >= 0, "seed", "an integer >= 0", self.seed)
+
+
+def _section_types() -> dict[str, type]:
+    hints = typing.get_type_hints(SceneConfig)
+    return {k: t for k, t in hints.items() if dataclasses.is_dataclass(t)}
+
+
+def _coerce(value, hint, where: str):
+    """Turn TOML values into the field's type (lists -> tuples, ints -> floats); reject wrong types."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0])
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], where) for v in value)
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    return value
+
+
+def build_section(cls, values: dict, section: str):
+    """Instantiate a section dataclass from a dict, naming ``section.field`` in every error."""
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls) if f.init]
+    kwargs = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"{section}.{key}: unknown key (known keys: {', '.join(known)})")
+        kwargs[key] = _coerce(value, hints[key], f"{section}.{key}")
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(f"{section}.{e}" if section else str(e)) from None
+
+
+def scene_from_dict(data: dict) -> SceneConfig:
+    """A :class:`SceneConfig` from nested plain data (as read from TOML or meta.json)."""
+    sections = _section_types()
+    top = {}
+    parts = {}
+    for key, value in data.items():
+        if key in sections:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}: expected a table, got {value!r}")
+            parts[key] = build_section(sections[key], value, key)
+        else:
+            top[key] = value
+    hints = typing.get_type_hints(SceneConfig)
+    for key, value in top.items():
+        if key not in hints:
+            known = ", ".join(f.name for f in dataclasses.fields(SceneConfig))
+            raise ConfigError(f"{key}: unknown key (known keys: {known})")
+        top[key] = _coerce(value, hints[key], key)
+    try:
+        return SceneConfig(**top, **parts)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def load_scene(path: str | Path) -> SceneConfig:
+    """Read a TOML preset; errors name the file and the ``section.field``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"scene preset {str(path)!r} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    try:
+        return scene_from_dict(data)
+    except ConfigError as e:
+        raise ConfigError(f"{path.name}: {e}") from None
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested data (tuples as lists) for JSON."""
+    def conv(x):
+        if isinstance(x, tuple):
+            return [conv(v) for v in x]
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return x
+
+    return conv(dataclasses.asdict(cfg))
+
+
+def override(cfg, section: str, **changes):
+    """A copy of ``cfg`` with fields of one section replaced (validated like the TOML)."""
+    current = getattr(cfg, section)
+    merged = {**{f.name: getattr(current, f.name) for f in dataclasses.fields(current) if f.init}, **changes}
+    return dataclasses.replace(cfg, **{section: build_section(type(current), merged, section)})

@@ -1,0 +1,202 @@
+"""Rendering a sequence: one scene, a camera and light that move, ground truth and RGB per frame.
+
+The scene is built once (:func:`simlab.scene.scene_dict`). Each frame only changes the camera pose
+(opaque drjit variables in :class:`SimlabSensor`) and the light's ``to_world`` (through
+``mi.traverse``), so drjit reuses its compiled kernels from the second frame on.
+
+Ground truth comes from one ray per pixel *centre* (exact, no jitter): z-depth, camera-frame
+normals facing the camera, face ids, occlusion (the ray continued behind the surface meets another
+surface within ``occlusion_range_mm`` of depth), and the direct specular radiance of the mucus layer
+(the BSDF's glossy component evaluated towards the light, with a shadow ray), which thresholded
+gives the specular mask. RGB is path traced with the same camera model through the Python sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from simlab.backend import mitsuba
+from simlab.cameras import Camera
+from simlab.config import LightConfig, MaterialConfig, RenderConfig
+from simlab.scene import Surface, light_profile, scene_dict
+
+SENSOR_PLUGIN = "simlab_camera"
+
+
+def _define_sensor(mi):
+    """The ``simlab_camera`` Mitsuba sensor: rays from a :class:`simlab.cameras.Camera`.
+
+    Its pose is the OpenCV ``world_T_cam`` itself (no axis flip: the camera model already works in
+    OpenCV axes); rays outside the camera's field of view get weight 0 (black, as C3VD's corners).
+    """
+    import drjit as dr
+
+    class SimlabSensor(mi.Sensor):
+        def __init__(self, props):
+            super().__init__(props)
+            self.camera = None
+            self.set_pose(np.eye(4))
+
+        def set_pose(self, world_T_cam: np.ndarray) -> None:
+            m = np.asarray(world_T_cam, dtype=np.float64)
+            self.rot = mi.Matrix3f(m[:3, :3].astype(np.float32))
+            self.origin = mi.Point3f(*[float(x) for x in m[:3, 3]])
+            dr.make_opaque(self.rot, self.origin)
+
+        def sample_ray(self, time, wavelength_sample, position_sample, aperture_sample, active=True):
+            size = self.film().size()
+            u = position_sample.x * size.x - 0.5
+            v = position_sample.y * size.y - 0.5
+            x, y, z = self.camera.rays(u, v, xp=dr)
+            d_cam = mi.Vector3f(x, y, z)
+            ray = mi.Ray3f(self.origin, self.rot @ d_cam, time, [])
+            inside = z > (math.cos(self.camera.max_half_angle) if self.camera.model == "omni" else 0.0)
+            return ray, dr.select(inside, mi.Color3f(1.0), mi.Color3f(0.0))
+
+        def sample_ray_differential(self, time, wavelength_sample, position_sample, aperture_sample, active=True):
+            ray, weight = self.sample_ray(time, wavelength_sample, position_sample, aperture_sample, active)
+            return mi.RayDifferential3f(ray), weight
+
+        def to_string(self):
+            return f"SimlabSensor[{self.camera}]"
+
+    mi.register_sensor(SENSOR_PLUGIN, lambda props: SimlabSensor(props))
+
+
+@dataclass
+class GroundTruth:
+    """Per-pixel ground truth of one frame (camera frame, mm)."""
+
+    depth_mm: np.ndarray
+    """(H, W) float32 z-depth; 0 where the ray hits nothing or lies outside the field of view."""
+    normals_cam: np.ndarray
+    """(H, W, 3) float32 unit normals in the OpenCV camera frame, facing the camera; 0 where no hit."""
+    face_id: np.ndarray
+    """(H, W) int32 index of the face hit, -1 where none."""
+    occlusion: np.ndarray
+    """(H, W) bool: the surface seen here hides another surface within the occlusion range."""
+    specular: np.ndarray
+    """(H, W) float32 direct specular radiance of the mucus layer (image units, grey)."""
+    valid: np.ndarray
+    """(H, W) bool: inside the field of view and hitting the surface."""
+
+
+class Renderer:
+    """Renders frames of one surface under a co-located spot light, for any sequence of poses.
+
+    Parameters mirror the config sections; ``camera`` comes from :func:`simlab.cameras.make_camera`.
+    """
+
+    def __init__(self, surface: Surface, camera: Camera, material: MaterialConfig, light: LightConfig,
+                 render: RenderConfig, seed: int = 0):
+        self.mi = mi = mitsuba()
+        _define_sensor(mi)
+        self.camera, self.material, self.light, self.render_cfg = camera, material, light, render
+        self.scene = mi.load_dict(scene_dict(mi, surface, material, light, render, camera.width, camera.height, seed))
+        self.sensor = self.scene.sensors()[0]
+        self.sensor.camera = camera
+        self.params = mi.traverse(self.scene)
+        self.n_faces = len(surface.faces)
+        dirs, inside = camera.pixel_rays()
+        self._dirs_cam = dirs.reshape(-1, 3)
+        self._inside = inside.reshape(-1)
+        self._light_offset = np.asarray(light.offset_mm, dtype=np.float64)
+        self._pose = np.eye(4)
+
+    # -- pose ---------------------------------------------------------------------------------
+
+    def set_pose(self, world_T_cam: np.ndarray) -> None:
+        """Move camera and light (light at ``offset_mm`` in the camera frame, along its +z)."""
+        m = np.asarray(world_T_cam, dtype=np.float64)
+        if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+            raise ValueError(f"world_T_cam: expected a finite 4x4 matrix, got shape {m.shape}")
+        self._pose = m
+        self.sensor.set_pose(m)
+        light = m.copy()
+        light[:3, 3] = m[:3, 3] + m[:3, :3] @ self._light_offset
+        self.params["light.to_world"] = self.mi.Transform4f(light.astype(np.float32))
+        self.params.update()
+
+    def light_position_world(self) -> np.ndarray:
+        return self._pose[:3, 3] + self._pose[:3, :3] @ self._light_offset
+
+    # -- ground truth -------------------------------------------------------------------------
+
+    def ground_truth(self) -> GroundTruth:
+        """Exact per-pixel-centre ground truth at the current pose."""
+        import drjit as dr
+
+        mi = self.mi
+        H, W = self.camera.height, self.camera.width
+        R, t = self._pose[:3, :3], self._pose[:3, 3]
+        d_world = self._dirs_cam @ R.T
+        n = len(d_world)
+        o = np.broadcast_to(t, (n, 3))
+        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k], dtype=np.float32)) for k in range(3)]),
+                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d_world[:, k], dtype=np.float32)) for k in range(3)]))
+        si = self.scene.ray_intersect(ray)
+        hit = si.is_valid()
+
+        # z-depth: distance along the ray times the ray's z component in the camera frame.
+        axis = mi.Vector3f(*[float(c) for c in R[:, 2]])
+        dr.make_opaque(axis)
+        z = dr.select(hit, si.t * dr.dot(ray.d, axis), 0.0)
+
+        # shading normal facing the camera, expressed in the camera frame.
+        nw = si.sh_frame.n
+        nw = dr.select(dr.dot(nw, ray.d) > 0, -nw, nw)
+
+        # occlusion: continue the ray behind the surface.
+        si2 = self.scene.ray_intersect(si.spawn_ray(ray.d), hit)
+        z2 = dr.select(si2.is_valid(), dr.dot(si2.p - ray.o, axis), math.inf)
+        occl = hit & si2.is_valid() & (z2 < self.render_cfg.occlusion_range_mm)
+
+        spec = self._direct_specular(si, hit, ray)
+        face = dr.select(hit, mi.Int32(si.prim_index), -1)
+        dr.eval(z, nw, occl, spec, face)
+
+        inside = self._inside
+        zn = np.array(z)
+        valid = (zn > 0) & inside
+        normals_world = np.stack([np.array(nw.x), np.array(nw.y), np.array(nw.z)], axis=-1)
+        normals_cam = (normals_world @ R) * valid[:, None]
+        return GroundTruth(
+            depth_mm=np.where(valid, zn, 0.0).astype(np.float32).reshape(H, W),
+            normals_cam=normals_cam.astype(np.float32).reshape(H, W, 3),
+            face_id=np.where(valid, np.array(face), -1).astype(np.int32).reshape(H, W),
+            occlusion=(np.array(occl) & valid).reshape(H, W),
+            specular=np.where(valid, np.array(spec), 0.0).astype(np.float32).reshape(H, W),
+            valid=valid.reshape(H, W),
+        )
+
+    def _direct_specular(self, si, hit, ray):
+        """Radiance that reaches the camera directly from the light through the glossy lobe."""
+        import drjit as dr
+
+        mi = self.mi
+        if self.material.model != "mucus":
+            return dr.zeros(mi.Float, dr.width(si.t))
+        p_light = mi.Point3f(*[float(c) for c in self.light_position_world()])
+        light_axis = mi.Vector3f(*[float(c) for c in self._pose[:3, 2]])
+        dr.make_opaque(p_light, light_axis)
+        to_light = p_light - si.p
+        dist2 = dr.squared_norm(to_light)
+        wo = to_light * dr.rsqrt(dist2)
+        ctx = mi.BSDFContext(mi.TransportMode.Radiance, mi.BSDFFlags.All, 0)  # component 0: glossy lobe
+        f = si.bsdf().eval(ctx, si, si.to_local(wo), hit)
+        cos_l = -dr.dot(wo, light_axis)
+        cutoff = math.cos(math.radians(self.light.cutoff_deg))
+        prof = dr.select(cos_l > cutoff, light_profile(cos_l, self.light.profile, self.light.mu, xp=dr), 0.0)
+        visible = hit & ~self.scene.ray_test(si.spawn_ray_to(p_light), hit)
+        radiance = self.light.intensity * prof / dist2 * (f.x + f.y + f.z) / 3.0
+        return dr.select(visible, radiance, 0.0)
+
+    # -- RGB ------------------------------------------------------------------------------------
+
+    def rgb(self, seed: int = 0, spp: int | None = None) -> np.ndarray:
+        """Path-traced linear radiance ``(H, W, 3)`` float32 at the current pose (not clipped)."""
+        img = self.mi.render(self.scene, sensor=self.sensor, seed=seed, spp=spp or self.render_cfg.spp)
+        return np.array(img, dtype=np.float32)[..., :3]
