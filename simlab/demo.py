@@ -1,0 +1,58 @@
+"""``make demo``: a short sequence of every preset at small size, and a picture strip of each.
+
+    python -m simlab.demo --out out/demo [--frames 6] [--scale 0.5]
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from simlab.c3vd import read_frame
+from simlab.cli import apply_overrides
+from simlab.config import load_scene
+from simlab.pictures import write_strip
+from simlab.sequence import render_sequence
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def main(out: Path = Path("out/demo"), frames: int = 6, width: int = 160, spp: int = 8, scenes: Path = SCENES,
+         overwrite: bool = True) -> None:
+    """Render every preset in SCENES small and write OUT/<preset>/ plus OUT/<preset>_strip.png.
+
+    Args:
+        out: Output folder.
+        frames: Frames per preset.
+        width: Image width in pixels (height keeps each preset's aspect ratio).
+        spp: Samples per pixel.
+        scenes: Folder of scene presets.
+        overwrite: Replace earlier demo output.
+    """
+    presets = sorted(Path(scenes).glob("*.toml"))
+    if not presets:
+        raise SystemExit(f"no presets (*.toml) in {scenes}")
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for preset in presets:
+        cfg = load_scene(preset)
+        height = int(round(width * cfg.camera.height / cfg.camera.width))
+        cfg = apply_overrides(cfg, frames=frames, resolution=(width, height), spp=spp)
+        t0 = time.perf_counter()
+        seq = out / cfg.name
+        render_sequence(cfg, seq, overwrite=overwrite)
+        picks = sorted(set(np.linspace(0, frames - 1, min(3, frames)).round().astype(int).tolist()))
+        meta = json.loads((seq / "meta.json").read_text())
+        strip = write_strip(out / f"{cfg.name}_strip.png", [read_frame(seq, i) for i in picks],
+                            [f"#{i} {meta['view_type'][i]}" for i in picks])
+        summary[cfg.name] = round(time.perf_counter() - t0, 1)
+        print(f"{cfg.name}: {frames} frames {width}x{height} in {summary[cfg.name]} s -> {strip}")
+    print("demo done:", ", ".join(f"{k} {v} s" for k, v in summary.items()))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
