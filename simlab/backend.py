@@ -86,10 +86,23 @@ def choose_variant(dr) -> str:
     return "llvm_ad_rgb"
 
 
-def mitsuba():
-    """Import mitsuba with a usable LLVM, set the variant once, and return the module."""
+def select_libllvm() -> None:
+    """Set ``DRJIT_LIBLLVM_PATH`` if drjit is not imported yet (run by ``import simlab``)."""
     if "drjit" not in sys.modules:
         os.environ["DRJIT_LIBLLVM_PATH"] = find_libllvm()
+
+
+def mitsuba():
+    """Import mitsuba with a usable LLVM, set the variant once, and return the module."""
+    if "drjit" in sys.modules:
+        chosen = os.environ.get("DRJIT_LIBLLVM_PATH")
+        if not chosen or (_llvm_major(chosen) or MIN_LLVM_MAJOR) < MIN_LLVM_MAJOR:
+            raise BackendError(
+                "drjit was imported before simlab could choose a libLLVM (it may pick a system LLVM <= 15 and "
+                "crash): import simlab before drjit/mitsuba, or set DRJIT_LIBLLVM_PATH"
+            )
+    else:
+        select_libllvm()
     import drjit as dr
     import mitsuba as mi
 

@@ -55,11 +55,11 @@ class MaterialConfig:
     """'mucus' (rough dielectric coating over the diffuse tissue) or 'diffuse' (Lambertian only)."""
     albedo: tuple[float, float, float] = (0.78, 0.42, 0.36)
     """Linear RGB diffuse albedo of the tissue between vessels."""
-    vessel_albedo: tuple[float, float, float] = (0.55, 0.12, 0.12)
+    vessel_albedo: tuple[float, float, float] = (0.60, 0.16, 0.15)
     """Linear RGB albedo at the centre of a blood vessel."""
     vessel_density: float = 1.0
     """Amount of vessel texture (0 = uniform albedo, 1 = typical, up to 3)."""
-    vessel_width_mm: float = 0.35
+    vessel_width_mm: float = 0.25
     """Half width of the larger vessels in mm."""
     texel_mm: float = 0.25
     """Size of one texel of the albedo texture in mm (the texture is at most 2048 texels a side)."""
@@ -113,7 +113,7 @@ class RenderConfig:
 
     spp: int = 16
     """Samples per pixel of the path-traced RGB image."""
-    max_depth: int = 6
+    max_depth: int = 4
     """Longest light path (Mitsuba's max_depth): 2 = direct light only (no interreflections)."""
     color_encoding: str = "linear"
     """'linear' (PNG values proportional to radiance, what the light-field model predicts) or 'srgb'."""

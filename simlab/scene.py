@@ -96,10 +96,11 @@ def vessel_texture(material: MaterialConfig, uv_scale_mm: tuple[float, float], s
     px_mm = 0.5 * (uv_scale_mm[0] / w + uv_scale_mm[1] / h)
     rng = np.random.default_rng([seed, 0x7E55E1])
     strength = np.zeros((h, w))
-    for scale_mm, width_mm, weight in ((12.0, material.vessel_width_mm, 1.0), (4.0, 0.5 * material.vessel_width_mm, 0.6)):
+    for scale_mm, width_mm, weight in ((14.0, material.vessel_width_mm, 1.0), (5.0, 0.5 * material.vessel_width_mm, 0.5)):
         f = _band_noise(rng, (h, w), scale_mm / px_mm)
         grad = np.hypot(*np.gradient(f)) / px_mm + 1e-6  # distance to the zero set ~ |f| / |grad f|
-        strength = np.maximum(strength, weight * np.exp(-0.5 * (f / grad / width_mm) ** 2))
+        presence = np.clip(_band_noise(rng, (h, w), 3.0 * scale_mm / px_mm) + 0.2, 0.0, 1.0)  # vessels come and go
+        strength = np.maximum(strength, weight * presence * np.exp(-0.5 * (f / grad / width_mm) ** 2))
     strength = np.clip(strength * material.vessel_density, 0.0, 1.0)
     mottle = 1.0 + 0.06 * _band_noise(rng, (h, w), 8.0 / px_mm)
     vessel = np.asarray(material.vessel_albedo, dtype=np.float64)

@@ -58,6 +58,8 @@ class SequenceStats:
 
     frames_rendered: int = 0
     frames_resumed: int = 0
+    frame_s: list = field(default_factory=list)
+    """Wall time of each rendered frame (ground truth + RGB + handing off the write)."""
     times: dict = field(default_factory=lambda: {"setup": 0.0, "ground_truth": 0.0, "rgb": 0.0, "write": 0.0, "total": 0.0})
 
 
@@ -79,6 +81,8 @@ def prepare_output(out: Path, cfg: SceneConfig, overwrite: bool) -> bool:
     if out.exists() and not out.is_dir():
         raise OutputError(f"out: {str(out)!r} exists and is not a folder")
     parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
+    if not parent.is_dir():
+        raise OutputError(f"out: {str(parent)!r} is not a folder")
     if not _writable(parent):
         raise OutputError(f"out: {str(parent)!r} is not writable")
     entries = sorted(p.name for p in out.iterdir()) if out.exists() else []
@@ -194,6 +198,7 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
                     pending.pop(0).result()  # bounded queue; re-raises a failed write at once
                 pending.append(pool.submit(write_frame, *args))
             stats.times["write"] += time.perf_counter() - t2
+            stats.frame_s.append(time.perf_counter() - t0)
             stats.frames_rendered += 1
             bar.update(1)
         t3 = time.perf_counter()

@@ -1,0 +1,124 @@
+"""Simulator speed at 320x256 with camera and light moving every frame (issue: simlab foundation).
+
+Measures, side by side in one run on one scene (the ``barrel`` preset's colon):
+  (a) ground truth only: depth, normals, face ids, occlusion, specular (one ray per pixel centre);
+  (b) RGB, path traced at 16 spp with interreflections (max_depth from the preset);
+  (c) the whole ``simlab render`` (colon, scene, ground truth, RGB, encoding, atomic writes).
+First frame (includes kernel compilation) and steady state (median of the rest) are reported
+separately. Writes ``OUT/render_speed.json`` and ``OUT/render_speed.md``.
+
+    python benchmarks/render_speed.py --out benchmarks/results [--frames 20]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import tyro
+
+from simlab.backend import versions
+from simlab.cameras import make_camera
+from simlab.cli import apply_overrides
+from simlab.colon import build_colon
+from simlab.config import load_scene, to_dict
+from simlab.render import Renderer
+from simlab.scene import Surface
+from simlab.sequence import git_revision, render_sequence
+from simlab.trajectory import make_trajectory
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _timed(fn, poses):
+    times = []
+    for pose in poses:
+        t = time.perf_counter()
+        fn(pose)
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def _summary(times):
+    steady = times[1:] or times
+    return {"first_s": times[0], "steady_median_s": statistics.median(steady), "steady_fps": 1.0 / statistics.median(steady),
+            "n": len(times)}
+
+
+def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path = ROOT / "scenes" / "barrel.toml",
+         width: int = 320, height: int = 256, spp: int = 16) -> None:
+    """Time the three rendering modes and write JSON + Markdown into OUT."""
+    cfg = apply_overrides(load_scene(preset), frames=frames, resolution=(width, height), spp=spp)
+    t0 = time.perf_counter()
+    colon = build_colon(cfg.colon, cfg.seed)
+    t_colon = time.perf_counter() - t0
+    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
+    t1 = time.perf_counter()
+    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    t_scene = time.perf_counter() - t1
+    poses = traj.world_T_cam
+
+    def gt(pose):
+        renderer.set_pose(pose)
+        renderer.ground_truth()
+
+    def rgb(pose):
+        renderer.set_pose(pose)
+        renderer.rgb(seed=1)
+
+    res = {"ground_truth": _summary(_timed(gt, poses)), "rgb": _summary(_timed(rgb, poses))}
+
+    tmp = Path(tempfile.mkdtemp(prefix="simlab-bench-"))
+    try:
+        t2 = time.perf_counter()
+        stats = render_sequence(cfg, tmp / "seq", progress=False)
+        total = time.perf_counter() - t2
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    whole = _summary(stats.frame_s)
+    whole.update({"total_s": total, "setup_s": stats.times["setup"], "ground_truth_s": stats.times["ground_truth"],
+                  "rgb_s": stats.times["rgb"], "write_wait_s": stats.times["write"]})
+    res["simlab_render"] = whole
+    budget = res["ground_truth"]["steady_median_s"] + res["rgb"]["steady_median_s"]
+    res["simlab_render"]["ratio_to_a_plus_b"] = whole["steady_median_s"] / budget
+
+    report = {
+        "benchmark": "render_speed",
+        "settings": {"preset": str(preset.relative_to(ROOT)) if preset.is_relative_to(ROOT) else str(preset),
+                     "width": width, "height": height, "spp": spp, "frames": frames, "max_depth": cfg.render.max_depth,
+                     "faces": int(len(colon.faces))},
+        "setup": {"colon_build_s": t_colon, "scene_build_s": t_scene},
+        "results": res,
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
+        "versions": versions(),
+        "git_revision": git_revision(),
+        "config": to_dict(cfg),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "render_speed.json").write_text(json.dumps(report, indent=2))
+    a, b, c = res["ground_truth"], res["rgb"], res["simlab_render"]
+    md = [
+        f"# Render speed ({width}x{height}, {spp} spp, {len(colon.faces)} faces, {os.cpu_count()} cores, {versions()['variant']})",
+        "",
+        "| mode | first frame (s) | steady median (s) | steady frames/s |",
+        "|---|---|---|---|",
+        f"| (a) ground truth only | {a['first_s']:.3f} | {a['steady_median_s']:.4f} | {a['steady_fps']:.1f} |",
+        f"| (b) RGB {spp} spp, interreflections | {b['first_s']:.3f} | {b['steady_median_s']:.3f} | {b['steady_fps']:.2f} |",
+        f"| (c) whole `simlab render` | {c['first_s']:.3f} | {c['steady_median_s']:.3f} | {c['steady_fps']:.2f} |",
+        "",
+        f"(c) / ((a) + (b)) steady = {c['ratio_to_a_plus_b']:.3f}. Setup: colon mesh {t_colon:.2f} s, scene build {t_scene:.2f} s;"
+        f" whole run {c['total_s']:.1f} s = setup {c['setup_s']:.1f} + ground truth {c['ground_truth_s']:.1f}"
+        f" + RGB {c['rgb_s']:.1f} + waiting for writes {c['write_wait_s']:.2f} (+ coverage and meta).",
+    ]
+    (out / "render_speed.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)

@@ -1,0 +1,917 @@
+"""Procedural colon lumen meshes (pure numpy).
+
+The lumen is a tube around a smooth 3-D centreline ``c(s)``, with ``s`` the arclength in mm. A point
+of the wall is
+
+    W(s, phi) = c(s) + r(s, phi) * (cos(phi) * n(s) + sin(phi) * b(s)),
+
+where ``(t, n, b)`` is a rotation-minimising frame along the centreline (tangent, normal,
+binormal = t x n) and ``r(s, phi)`` is a pure function (:class:`WallModel`) built from
+
+* a slow, smooth change of the radius along ``s`` (``radius_variation``),
+* ``n_taeniae`` longitudinal taeniae, bands where the wall is pulled inward (haustra bulge between them),
+* semilunar haustral folds: at each fold position one crescent per arc between two neighbouring
+  taeniae, fading to zero at the taeniae and slightly staggered along ``s``,
+* sessile polyps, smooth inward bumps of the wall.
+
+Pedunculated polyps (stalk plus round head) are separate closed sub-meshes anchored on the wall and
+merged into the same vertex / face arrays, so a renderer sees one mesh whose face indices are global.
+
+Conventions: millimetres, radians in code (``*_deg`` config fields are degrees). Faces are wound so
+that their normals point into the lumen, towards the centreline (for the polyp sub-meshes: out of
+the polyp, which is also into the lumen). ``build_colon`` is deterministic: the same config and seed
+give bit-identical arrays; independent parts (centreline, radius, taeniae, folds, each polyp kind)
+draw from their own sub-streams of ``np.random.SeedSequence(seed)``, so e.g. changing the polyp count
+does not move the folds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from types import MappingProxyType
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:  # pragma: no cover
+    import trimesh
+
+__all__ = [
+    "SEGMENTS",
+    "ColonConfig",
+    "ColonMesh",
+    "Polyp",
+    "WallModel",
+    "build_colon",
+]
+
+SEGMENTS: tuple[str, ...] = ("ascending", "transverse", "descending")
+"""Colon segments with anatomical defaults."""
+
+# Segment defaults: (lumen radius mm, haustral fold height mm, relative taenia pull).
+# Diameters and fold heights from the anatomy literature (METHOD.md section 4); the transverse colon
+# gets the deepest taenia pull, which together with the crescent folds gives its triangular lumen.
+_SEGMENT_DEFAULTS = MappingProxyType(
+    {
+        "ascending": (23.0, 14.6, 0.05),
+        "transverse": (19.0, 9.5, 0.12),
+        "descending": (14.5, 6.5, 0.05),
+    }
+)
+
+_CRESCENT_EXPONENT = 1.5  # angular profile of a fold crescent: sin(pi x)^1.5 over its arc
+_RADIUS_WAVELENGTH_MM = (80.0, 240.0)  # wavelengths of the slow radius change
+_SELF_CLEARANCE_MM = 5.0  # extra gap kept between far-apart parts of the tube
+_CENTRELINE_ATTEMPTS = 32
+_PLACEMENT_ATTEMPTS = 200
+_PEDUNCULATED_REACH = 0.75  # a pedunculated polyp reaches at most this fraction of the way to the centreline
+_POLYP_STALK_BURY_MM = 1.5  # the stalk starts this far behind the wall, so it never floats
+_CHUNK = 1 << 16  # points per chunk when evaluating the fold sum (bounds temporary memory)
+
+
+# --------------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------------
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value: object) -> bool:
+    return (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and not isinstance(value, (bool, np.bool_))
+        and math.isfinite(float(value))
+    )
+
+
+def _fail(name: str, expected: str, got: object) -> None:
+    raise ValueError(f"{name}: expected {expected}, got {got!r}")
+
+
+@dataclass(frozen=True)
+class ColonConfig:
+    """Shape of a procedural colon segment (lengths in mm, angles in degrees)."""
+
+    length_mm: float = 200.0
+    """Length of the centreline (mm)."""
+    segment: str = "ascending"
+    """Colon segment ("ascending", "transverse" or "descending"); picks the defaults of fields left at None."""
+    radius_mm: float | None = None
+    """Mean lumen radius (mm); None: segment default (ascending 23, transverse 19, descending 14.5)."""
+    radius_variation: float = 0.1
+    """Relative amplitude of a slow, smooth change of the radius along the length, in [0, 0.5)."""
+    bend_radius_mm: float = 60.0
+    """Smallest bend radius of the centreline (mm); must be >= 1.5 x the largest lumen radius."""
+    n_bends: int = 2
+    """Number of smooth bends along the length (each in its own equal share of the length)."""
+    max_bend_angle_deg: float = 80.0
+    """Largest total turning of one bend (degrees, in [0, 180]); limited by the share's length at bend_radius_mm."""
+    fold_spacing_mm: float = 30.0
+    """Mean distance between haustral fold positions (mm); 20-50 anatomically."""
+    fold_spacing_jitter: float = 0.2
+    """Relative jitter of the fold spacing, in [0, 1)."""
+    fold_height_mm: float | None = None
+    """Mean inward height of a fold crescent (mm); None: segment default (14.6 asc, 9.5 transverse, 6.5 desc)."""
+    fold_height_jitter: float = 0.2
+    """Relative jitter of each crescent's height, in [0, 1)."""
+    fold_width_mm: float = 4.0
+    """Axial width of a fold ridge (mm, full width at half height)."""
+    fold_sharpness: float = 2.0
+    """Exponent of the fold cross-section exp(-ln2 |2u/width|^p): 2 = gaussian, larger = flatter top, steeper sides."""
+    fold_stagger_mm: float = 1.0
+    """Largest axial offset of one crescent from its fold's nominal position (mm)."""
+    n_taeniae: int = 3
+    """Number of taeniae coli (0 gives annular folds)."""
+    taenia_width_mm: float = 10.0
+    """Width of a taenia band (mm, full width at half pull)."""
+    taenia_depth: float | None = None
+    """Relative inward pull of the wall at a taenia, in [0, 0.5); None: segment default (asc/desc 0.05, transverse 0.12)."""
+    n_sessile_polyps: int = 0
+    """Number of sessile polyps (smooth inward bumps of the wall)."""
+    n_pedunculated_polyps: int = 0
+    """Number of pedunculated polyps (stalk plus round head, a closed sub-mesh)."""
+    polyp_radius_mm: tuple[float, float] = (2.0, 6.0)
+    """Range of polyp radii (mm): footprint radius of a sessile polyp, head radius of a pedunculated one."""
+    ring_spacing_mm: float = 0.5
+    """Mesh resolution along the centreline (mm); the rings are spread evenly over length_mm."""
+    n_around: int = 160
+    """Vertices per ring (the seam column is stored twice so that uv is continuous)."""
+
+    def __post_init__(self) -> None:
+        if not (_is_real(self.length_mm) and self.length_mm > 0):
+            _fail("length_mm", "a finite number > 0", self.length_mm)
+        if self.segment not in SEGMENTS:
+            _fail("segment", f"one of {SEGMENTS}", self.segment)
+        if self.radius_mm is not None and not (_is_real(self.radius_mm) and self.radius_mm > 0):
+            _fail("radius_mm", "None or a finite number > 0", self.radius_mm)
+        if not (_is_real(self.radius_variation) and 0 <= self.radius_variation < 0.5):
+            _fail("radius_variation", "a number in [0, 0.5)", self.radius_variation)
+        if not _is_real(self.bend_radius_mm):
+            _fail("bend_radius_mm", "a finite number", self.bend_radius_mm)
+        r_max = self.max_radius_mm
+        if self.bend_radius_mm < 1.5 * r_max:
+            _fail("bend_radius_mm", f">= 1.5 x the largest lumen radius ({1.5 * r_max:.6g} mm)", self.bend_radius_mm)
+        if not (_is_int(self.n_bends) and self.n_bends >= 0):
+            _fail("n_bends", "an int >= 0", self.n_bends)
+        if not (_is_real(self.max_bend_angle_deg) and 0 <= self.max_bend_angle_deg <= 180):
+            _fail("max_bend_angle_deg", "a number in [0, 180]", self.max_bend_angle_deg)
+        if not (_is_real(self.fold_width_mm) and self.fold_width_mm > 0):
+            _fail("fold_width_mm", "a finite number > 0", self.fold_width_mm)
+        if not (_is_real(self.fold_spacing_jitter) and 0 <= self.fold_spacing_jitter < 1):
+            _fail("fold_spacing_jitter", "a number in [0, 1)", self.fold_spacing_jitter)
+        if not _is_real(self.fold_spacing_mm) or self.fold_spacing_mm <= 0:
+            _fail("fold_spacing_mm", "a finite number > 0", self.fold_spacing_mm)
+        min_gap = self.fold_spacing_mm * (1 - self.fold_spacing_jitter)
+        if min_gap < self.fold_width_mm:
+            _fail(
+                "fold_spacing_mm",
+                f"fold_spacing_mm * (1 - fold_spacing_jitter) >= fold_width_mm ({self.fold_width_mm:.6g} mm)",
+                self.fold_spacing_mm,
+            )
+        if not (_is_real(self.fold_height_jitter) and 0 <= self.fold_height_jitter < 1):
+            _fail("fold_height_jitter", "a number in [0, 1)", self.fold_height_jitter)
+        if self.fold_height_mm is not None and not (_is_real(self.fold_height_mm) and self.fold_height_mm >= 0):
+            _fail("fold_height_mm", "None or a finite number >= 0", self.fold_height_mm)
+        r_min = self.mean_radius_mm * (1 - self.radius_variation)
+        tallest = self.resolved_fold_height_mm * (1 + self.fold_height_jitter)
+        if tallest >= r_min:
+            _fail(
+                "fold_height_mm",
+                f"fold_height_mm * (1 + fold_height_jitter) < the smallest lumen radius ({r_min:.6g} mm)",
+                self.resolved_fold_height_mm,
+            )
+        if not (_is_real(self.fold_sharpness) and 1 <= self.fold_sharpness <= 20):
+            _fail("fold_sharpness", "a number in [1, 20]", self.fold_sharpness)
+        if not (_is_real(self.fold_stagger_mm) and 0 <= self.fold_stagger_mm <= 0.25 * min_gap):
+            _fail("fold_stagger_mm", f"a number in [0, {0.25 * min_gap:.6g}] (a quarter of the smallest fold gap)", self.fold_stagger_mm)
+        if not (_is_int(self.n_taeniae) and self.n_taeniae >= 0):
+            _fail("n_taeniae", "an int >= 0", self.n_taeniae)
+        arc = 2 * math.pi * self.mean_radius_mm / max(self.n_taeniae, 1)
+        if not (_is_real(self.taenia_width_mm) and 0 < self.taenia_width_mm < 0.5 * arc):
+            _fail("taenia_width_mm", f"a number in (0, {0.5 * arc:.6g}) (half the arc between taeniae)", self.taenia_width_mm)
+        if self.taenia_depth is not None and not (_is_real(self.taenia_depth) and 0 <= self.taenia_depth < 0.5):
+            _fail("taenia_depth", "None or a number in [0, 0.5)", self.taenia_depth)
+        if not (_is_int(self.n_sessile_polyps) and self.n_sessile_polyps >= 0):
+            _fail("n_sessile_polyps", "an int >= 0", self.n_sessile_polyps)
+        if not (_is_int(self.n_pedunculated_polyps) and self.n_pedunculated_polyps >= 0):
+            _fail("n_pedunculated_polyps", "an int >= 0", self.n_pedunculated_polyps)
+        pr = self.polyp_radius_mm
+        if not (
+            isinstance(pr, (tuple, list))
+            and len(pr) == 2
+            and all(_is_real(v) for v in pr)
+            and 0 < pr[0] <= pr[1] <= 0.5 * r_min
+        ):
+            _fail("polyp_radius_mm", f"(lo, hi) with 0 < lo <= hi <= {0.5 * r_min:.6g} (half the smallest lumen radius)", pr)
+        if not (_is_real(self.ring_spacing_mm) and 0 < self.ring_spacing_mm <= self.length_mm / 4):
+            _fail("ring_spacing_mm", f"a number in (0, {self.length_mm / 4:.6g}] (a quarter of length_mm)", self.ring_spacing_mm)
+        if not (_is_int(self.n_around) and self.n_around >= 8):
+            _fail("n_around", "an int >= 8", self.n_around)
+
+    # Resolved values of the fields whose default depends on the segment.
+    @property
+    def mean_radius_mm(self) -> float:
+        """Lumen radius (mm): radius_mm, or the segment default."""
+        return float(self.radius_mm if self.radius_mm is not None else _SEGMENT_DEFAULTS[self.segment][0])
+
+    @property
+    def resolved_fold_height_mm(self) -> float:
+        """Mean fold crescent height (mm): fold_height_mm, or the segment default."""
+        return float(self.fold_height_mm if self.fold_height_mm is not None else _SEGMENT_DEFAULTS[self.segment][1])
+
+    @property
+    def resolved_taenia_depth(self) -> float:
+        """Relative taenia pull: taenia_depth, or the segment default."""
+        return float(self.taenia_depth if self.taenia_depth is not None else _SEGMENT_DEFAULTS[self.segment][2])
+
+    @property
+    def max_radius_mm(self) -> float:
+        """Largest radius the wall reaches anywhere (mm): mean_radius_mm * (1 + radius_variation)."""
+        return self.mean_radius_mm * (1 + self.radius_variation)
+
+    def resolved(self) -> ColonConfig:
+        """This config with every segment-dependent None replaced by its value."""
+        return replace(
+            self,
+            radius_mm=self.mean_radius_mm,
+            fold_height_mm=self.resolved_fold_height_mm,
+            taenia_depth=self.resolved_taenia_depth,
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# The wall radius r(s, phi)
+# --------------------------------------------------------------------------------------------------
+
+
+def _wrap_angle(x: np.ndarray) -> np.ndarray:
+    """Wrap angles to [-pi, pi)."""
+    return np.mod(x + np.pi, 2 * np.pi) - np.pi
+
+
+@dataclass(frozen=True, eq=False)
+class WallModel:
+    """The lumen radius as a pure function of arclength ``s`` (mm) and angle ``phi`` (rad).
+
+    ``radius(s, phi)`` is the wall (slow radius change, taeniae, folds); ``sessile_depth(s, phi)``
+    the inward height of the sessile polyps; the mesh vertices lie at
+    ``radius - sessile_depth``. ``phi`` is measured from the centreline normal towards the binormal.
+    """
+
+    radius_mm: float
+    """Mean lumen radius (mm)."""
+    variation: float
+    """Relative amplitude of the slow radius change."""
+    noise_omega: np.ndarray
+    """(K,) angular wavenumbers of the slow radius change (rad/mm)."""
+    noise_amplitude: np.ndarray
+    """(K,) amplitudes of its terms."""
+    noise_phase: np.ndarray
+    """(K,) phases of its terms (rad)."""
+    noise_offset: float
+    """Mean of the raw sum over [0, length], subtracted so the change averages to zero."""
+    noise_scale: float
+    """Largest |raw sum - offset| over [0, length], so the change stays within +-variation."""
+    n_taeniae: int
+    """Number of taeniae."""
+    taenia_phase: float
+    """Angle of the first taenia (rad); the others follow every 2 pi / n_taeniae."""
+    taenia_depth: float
+    """Relative inward pull at a taenia."""
+    taenia_power: float
+    """Exponent p of the taenia profile ((1 + cos(n (phi - phase))) / 2)^p."""
+    fold_s_mm: np.ndarray
+    """(F, max(n_taeniae, 1)) arclength of each crescent (fold position plus stagger)."""
+    fold_height_mm: np.ndarray
+    """(F, max(n_taeniae, 1)) inward height of each crescent (mm)."""
+    fold_width_mm: float
+    """Full axial width at half height of a fold (mm)."""
+    fold_sharpness: float
+    """Exponent of the fold cross-section."""
+    sessile: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    """(P, 5) sessile polyps: s (mm), phi (rad), footprint radius (mm), height (mm), wall radius at the centre (mm)."""
+
+    def base_radius(self, s: np.ndarray) -> np.ndarray:
+        """Radius of the haustral wall before taeniae and folds (mm), shape of ``s``."""
+        s = np.asarray(s, dtype=np.float64)
+        if self.variation == 0 or self.noise_omega.size == 0:
+            return np.full(s.shape, self.radius_mm)
+        raw = np.sin(s[..., None] * self.noise_omega + self.noise_phase) @ self.noise_amplitude
+        return self.radius_mm * (1 + self.variation * (raw - self.noise_offset) / self.noise_scale)
+
+    def taenia_pull(self, phi: np.ndarray) -> np.ndarray:
+        """Relative inward pull of the taeniae in [0, taenia_depth], shape of ``phi``."""
+        phi = np.asarray(phi, dtype=np.float64)
+        if self.n_taeniae == 0 or self.taenia_depth == 0:
+            return np.zeros(phi.shape)
+        c = 0.5 * (1 + np.cos(self.n_taeniae * (phi - self.taenia_phase)))
+        return self.taenia_depth * c**self.taenia_power
+
+    def fold_depth(self, s: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Inward height of the haustral folds (mm) at (s, phi), broadcast."""
+        s, phi = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
+        out = np.zeros(s.shape)
+        if self.fold_s_mm.shape[0] == 0:
+            return out
+        s_flat, phi_flat = s.ravel(), phi.ravel()
+        if self.n_taeniae == 0:
+            sector = np.zeros(s_flat.shape, dtype=np.int64)
+            arc = np.ones(s_flat.shape)
+        else:
+            x = np.mod(phi_flat - self.taenia_phase, 2 * np.pi) * (self.n_taeniae / (2 * np.pi))
+            sector = np.minimum(np.floor(x).astype(np.int64), self.n_taeniae - 1)
+            arc = np.sin(np.pi * np.clip(x - sector, 0.0, 1.0)) ** _CRESCENT_EXPONENT
+        flat = out.ravel()
+        for lo in range(0, s_flat.size, _CHUNK):
+            hi = min(lo + _CHUNK, s_flat.size)
+            k = sector[lo:hi]
+            u = (s_flat[lo:hi][None, :] - self.fold_s_mm[:, k]) * (2.0 / self.fold_width_mm)
+            profile = np.exp(-math.log(2.0) * np.abs(u) ** self.fold_sharpness)
+            flat[lo:hi] = arc[lo:hi] * np.einsum("fm,fm->m", self.fold_height_mm[:, k], profile)
+        return flat.reshape(s.shape)
+
+    def radius(self, s: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Radial distance of the wall from the centreline (mm), folds and taeniae included, polyps not."""
+        s, phi = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
+        return self.base_radius(s) * (1 - self.taenia_pull(phi)) - self.fold_depth(s, phi)
+
+    def sessile_depth(self, s: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Inward height of the sessile polyps (mm) at (s, phi), broadcast; zero outside their footprints.
+
+        Each polyp is a dome ``h (1 - rho^2)^1.5`` of footprint radius ``a``, with ``rho`` the distance
+        on the (locally unrolled) wall divided by ``a``; it meets the wall with zero slope.
+        """
+        s, phi = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
+        out = np.zeros(s.shape)
+        for s_p, phi_p, a, h, r_p in self.sessile:
+            rho2 = ((s - s_p) ** 2 + (r_p * _wrap_angle(phi - phi_p)) ** 2) / a**2
+            out += h * np.clip(1 - rho2, 0.0, None) ** 1.5
+        return out
+
+    def surface_radius(self, s: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Radial distance of the meshed surface (mm): the wall minus the sessile polyps."""
+        return self.radius(s, phi) - self.sessile_depth(s, phi)
+
+
+# --------------------------------------------------------------------------------------------------
+# Centreline
+# --------------------------------------------------------------------------------------------------
+
+
+def _tukey_cumulative(u: np.ndarray) -> np.ndarray:
+    """Integral over [0, u] of a Tukey window on [0, 1] with cosine tapers of 1/4 at each end.
+
+    The window is the curvature profile of one bend; its full integral is 0.75.
+    """
+    u = np.clip(u, 0.0, 1.0)
+    q = 0.25
+
+    def ramp(x: np.ndarray) -> np.ndarray:
+        return 0.5 * x - q / (2 * np.pi) * np.sin(np.pi * x / q)
+
+    return np.where(u < q, ramp(u), np.where(u <= 1 - q, ramp(q) + (u - q), 0.75 - ramp(1 - u)))
+
+
+def _axis_angle_matrices(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotations about a fixed unit ``axis`` (3,) by ``angle`` (S,) -> (S, 3, 3)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    sin, cos = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + sin * k + (1 - cos) * (k @ k)
+
+
+@dataclass(frozen=True)
+class _Bends:
+    """Planar bends of the centreline: curvature follows a Tukey window over [start, start + width]."""
+
+    start: np.ndarray  # (K,) mm
+    width: np.ndarray  # (K,) mm
+    angle: np.ndarray  # (K,) total turning, rad
+    axis: np.ndarray  # (K, 3) rotation axis in the body frame of the start, perpendicular to +z
+
+    def rotation(self, s: np.ndarray) -> np.ndarray:
+        """Frame rotation (S, 3, 3) at arclengths ``s``: columns are (normal, binormal, tangent).
+
+        Within a bend the frame rotates about a fixed axis perpendicular to the tangent, which
+        carries the normal without twist: the frame is exactly rotation minimising.
+        """
+        rot = np.broadcast_to(np.eye(3), (s.size, 3, 3)).copy()
+        for start, width, angle, axis in zip(self.start, self.width, self.angle, self.axis):
+            theta = angle * _tukey_cumulative((s - start) / width) / 0.75
+            rot = rot @ _axis_angle_matrices(axis, theta)
+        return rot
+
+
+def _draw_bends(cfg: ColonConfig, rng: np.random.Generator) -> _Bends:
+    """Random bends: one per equal share of the length, peak curvature <= 1 / bend_radius_mm."""
+    k = cfg.n_bends
+    share = cfg.length_mm / max(k, 1)
+    width = share * rng.uniform(0.6, 0.95, size=k)
+    start = np.arange(k) * share + rng.uniform(0.0, 1.0, size=k) * (share - width)
+    angle = np.deg2rad(cfg.max_bend_angle_deg) * rng.uniform(0.5, 1.0, size=k)
+    angle = np.minimum(angle, 0.75 * width / cfg.bend_radius_mm)  # peak curvature = angle / (0.75 width)
+    psi = rng.uniform(0.0, 2 * np.pi, size=k)
+    axis = np.stack([np.cos(psi), np.sin(psi), np.zeros(k)], axis=-1)
+    return _Bends(start=start, width=width, angle=angle, axis=axis)
+
+
+def _sample_centreline(bends: _Bends, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Points, tangents, normals, binormals at the sorted, evenly spaced arclengths ``s``."""
+    rot = bends.rotation(s)
+    normal, binormal, tangent = rot[:, :, 0], rot[:, :, 1], rot[:, :, 2]
+    h = np.diff(s)
+    mid_tangent = bends.rotation(s[:-1] + 0.5 * h)[:, :, 2]
+    steps = (h / 6.0)[:, None] * (tangent[:-1] + 4 * mid_tangent + tangent[1:])  # Simpson's rule
+    points = np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)], axis=0)
+    return points, tangent, normal, binormal
+
+
+def _self_approach(points: np.ndarray, s: np.ndarray, cfg: ColonConfig) -> bool:
+    """True if two parts of the centreline far apart in arclength come closer than 2 r_max + margin."""
+    reach = 2 * cfg.max_radius_mm + _SELF_CLEARANCE_MM
+    pairs = cKDTree(points).query_pairs(reach, output_type="ndarray")
+    if pairs.size == 0:
+        return False
+    # Within half a turn of the tightest bend, nearby points are neighbours along the curve.
+    far = np.pi * max(cfg.bend_radius_mm, 0.5 * reach)
+    return bool(np.any(np.abs(s[pairs[:, 0]] - s[pairs[:, 1]]) > far))
+
+
+# --------------------------------------------------------------------------------------------------
+# Frames and tube coordinates on sampled centrelines
+# --------------------------------------------------------------------------------------------------
+
+
+def _normalise(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _interp_frame(
+    s: np.ndarray, arclength: np.ndarray, points: np.ndarray, tangent: np.ndarray, normal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frame at arclengths ``s`` (any shape) by cubic Hermite (points) and normalised lerp (frame).
+
+    Beyond the ends the centreline continues straight along the end tangent.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    shape = s.shape
+    s = s.ravel()
+    i = np.clip(np.searchsorted(arclength, s, side="right") - 1, 0, arclength.size - 2)
+    h = arclength[i + 1] - arclength[i]
+    u = (s - arclength[i]) / h
+    inside = (u >= 0) & (u <= 1)
+    uc = np.clip(u, 0.0, 1.0)[:, None]
+    h00, h10 = 2 * uc**3 - 3 * uc**2 + 1, uc**3 - 2 * uc**2 + uc
+    h01, h11 = -2 * uc**3 + 3 * uc**2, uc**3 - uc**2
+    hh = h[:, None]
+    p = h00 * points[i] + h10 * hh * tangent[i] + h01 * points[i + 1] + h11 * hh * tangent[i + 1]
+    t = _normalise((1 - uc) * tangent[i] + uc * tangent[i + 1])
+    n = (1 - uc) * normal[i] + uc * normal[i + 1]
+    n = _normalise(n - np.sum(n * t, axis=-1, keepdims=True) * t)
+    # Straight extrapolation outside [0, length].
+    end = np.where(u < 0, arclength[i], arclength[i + 1])
+    p = np.where(inside[:, None], p, p + (s - end)[:, None] * t)
+    b = np.cross(t, n)
+    return tuple(x.reshape(shape + (3,)) for x in (p, t, n, b))  # type: ignore[return-value]
+
+
+def _tube_coords(
+    points: np.ndarray, arclength: np.ndarray, centre: np.ndarray, tangent: np.ndarray, normal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, phi, rho) of world points: foot of the perpendicular on the centreline, angle, distance."""
+    p = np.asarray(points, dtype=np.float64)
+    shape = p.shape[:-1]
+    p = p.reshape(-1, 3)
+    _, i = cKDTree(centre).query(p)
+    s = arclength[i] + np.sum((p - centre[i]) * tangent[i], axis=-1)
+    eps = 1e-3
+    for _ in range(10):  # Newton on g(s) = (p - c(s)) . t(s) = 0; g' = -1 + (p - c) . t' < -1/3 inside the lumen
+        c, t, _, _ = _interp_frame(s, arclength, centre, tangent, normal)
+        g = np.sum((p - c) * t, axis=-1)
+        if np.all(np.abs(g) < 1e-11):
+            break
+        dt = (
+            _interp_frame(s + eps, arclength, centre, tangent, normal)[1]
+            - _interp_frame(s - eps, arclength, centre, tangent, normal)[1]
+        ) / (2 * eps)
+        s = s - g / (np.sum((p - c) * dt, axis=-1) - 1.0)
+    c, t, n, b = _interp_frame(s, arclength, centre, tangent, normal)
+    v = p - c
+    x, y = np.sum(v * n, axis=-1), np.sum(v * b, axis=-1)
+    phi = np.mod(np.arctan2(y, x), 2 * np.pi)
+    return s.reshape(shape), phi.reshape(shape), np.hypot(x, y).reshape(shape)
+
+
+# --------------------------------------------------------------------------------------------------
+# Mesh container
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Polyp:
+    """One polyp of a procedural colon."""
+
+    kind: str
+    """"sessile" or "pedunculated"."""
+    s_mm: float
+    """Arclength of its anchor on the wall (mm)."""
+    phi: float
+    """Angle of its anchor around the centreline (rad)."""
+    radius_mm: float
+    """Sessile: footprint radius; pedunculated: head radius (mm)."""
+    height_mm: float
+    """Sessile: inward height of the dome; pedunculated: stalk length (mm)."""
+    tip: np.ndarray
+    """(3,) its most protruding point, world frame (mm)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ColonMesh:
+    """A colon lumen mesh with its centreline, frames and the exact wall radius function.
+
+    Faces are wound so that their normals point into the lumen. Face indices are global ids; the
+    first ``2 (S - 1) n_around`` faces are the wall, followed by the pedunculated polyp sub-meshes.
+    """
+
+    vertices: np.ndarray
+    """(V, 3) float64 vertex positions, world frame (mm)."""
+    faces: np.ndarray
+    """(F, 3) int64 vertex indices, normals pointing into the lumen."""
+    uv: np.ndarray
+    """(V, 2) float64 (phi / 2 pi, s / length) in [0, 1]."""
+    uv_scale_mm: tuple[float, float]
+    """Physical size of the uv unit square (2 pi mean_radius_mm, length) (mm), for isotropic textures."""
+    face_part: np.ndarray
+    """(F,) int8: 0 wall, 1 sessile polyp, 2 pedunculated polyp."""
+    centreline: np.ndarray
+    """(S, 3) centreline points (mm), one per ring."""
+    arclength: np.ndarray
+    """(S,) arclength of each centreline point (mm), evenly spaced from 0 to the length."""
+    tangent: np.ndarray
+    """(S, 3) unit tangents."""
+    normal: np.ndarray
+    """(S, 3) unit normals of the rotation-minimising frame (phi = 0 direction)."""
+    binormal: np.ndarray
+    """(S, 3) unit binormals, tangent x normal (phi = pi / 2 direction)."""
+    fold_positions_mm: np.ndarray
+    """(n_folds,) nominal arclength of each haustral fold (its crescents are staggered around it)."""
+    mean_radius_mm: float
+    """Mean lumen radius of the config (mm), before taeniae and folds."""
+    vertex_normals: np.ndarray
+    """(V, 3) unit area-weighted vertex normals into the lumen (welded across the uv seam)."""
+    wall: WallModel
+    """The pure radius function the wall vertices were made from."""
+    polyps: tuple[Polyp, ...] = ()
+    """All polyps, sessile first."""
+
+    def __repr__(self) -> str:
+        return (
+            f"ColonMesh(vertices={self.vertices.shape[0]}, faces={self.faces.shape[0]}, length_mm={self.length_mm:.6g}, "
+            f"mean_radius_mm={self.mean_radius_mm:.6g}, folds={self.fold_positions_mm.size}, polyps={len(self.polyps)})"
+        )
+
+    @property
+    def length_mm(self) -> float:
+        """Length of the centreline (mm)."""
+        return float(self.arclength[-1])
+
+    def frame_at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Centreline point, tangent, normal and binormal at arclength(s) ``s`` (mm).
+
+        Args:
+            s: scalar or array of any shape.
+
+        Returns:
+            Four arrays of shape ``s.shape + (3,)``. Cubic Hermite interpolation of the points and
+            normalised linear interpolation of the frame (exact at the samples); beyond the ends the
+            centreline continues straight.
+        """
+        return _interp_frame(np.asarray(s, dtype=np.float64), self.arclength, self.centreline, self.tangent, self.normal)
+
+    def wall_radius(self, s: np.ndarray | float, phi: np.ndarray | float) -> np.ndarray:
+        """Radial distance of the wall (mm) at (s, phi), folds and taeniae included, polyps excluded."""
+        return self.wall.radius(s, phi)
+
+    def surface_radius(self, s: np.ndarray | float, phi: np.ndarray | float) -> np.ndarray:
+        """Radial distance of the wall mesh (mm) at (s, phi): wall_radius minus the sessile polyps."""
+        return self.wall.surface_radius(s, phi)
+
+    def wall_point(self, s: np.ndarray | float, phi: np.ndarray | float, polyps: bool = True) -> np.ndarray:
+        """World point (..., 3) of the wall at (s, phi), broadcast; with ``polyps`` the sessile bumps count."""
+        s, phi = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
+        c, _, n, b = self.frame_at(s)
+        r = self.surface_radius(s, phi) if polyps else self.wall_radius(s, phi)
+        return c + r[..., None] * (np.cos(phi)[..., None] * n + np.sin(phi)[..., None] * b)
+
+    def tube_coords(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tube coordinates of world points (..., 3): arclength s (mm), angle phi in [0, 2 pi), distance rho (mm).
+
+        ``s`` is the foot of the perpendicular from the point to the centreline; unique for points
+        inside the lumen because bends are wider than the lumen and the tube never comes back near
+        itself.
+        """
+        return _tube_coords(points, self.arclength, self.centreline, self.tangent, self.normal)
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        """The mesh as a ``trimesh.Trimesh`` (process=False, so vertex and face ids are preserved), uv attached."""
+        import trimesh
+
+        return trimesh.Trimesh(
+            vertices=self.vertices,
+            faces=self.faces,
+            vertex_normals=self.vertex_normals,
+            visual=trimesh.visual.TextureVisuals(uv=self.uv),
+            process=False,
+            validate=False,
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# Building
+# --------------------------------------------------------------------------------------------------
+
+
+def _draw_radius_noise(cfg: ColonConfig, rng: np.random.Generator, s_grid: np.ndarray) -> dict:
+    """Three sinusoids of random wavelength, centred to zero mean and scaled to max |.| = 1 on the grid."""
+    omega = 2 * np.pi / rng.uniform(*_RADIUS_WAVELENGTH_MM, size=3)
+    amplitude = rng.uniform(0.5, 1.0, size=3)
+    phase = rng.uniform(0.0, 2 * np.pi, size=3)
+    raw = np.sin(s_grid[:, None] * omega + phase) @ amplitude
+    offset = float(raw.mean())
+    scale = float(np.max(np.abs(raw - offset)))
+    return dict(noise_omega=omega, noise_amplitude=amplitude, noise_phase=phase, noise_offset=offset, noise_scale=scale)
+
+
+def _draw_folds(cfg: ColonConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nominal fold positions, crescent positions (F, n_sect) and crescent heights (F, n_sect)."""
+    margin = 1.5 * cfg.fold_width_mm + cfg.fold_stagger_mm
+    positions = []
+    s = margin + rng.uniform(0.0, 1.0) * cfg.fold_spacing_mm
+    while True:
+        if s > cfg.length_mm - margin:
+            break
+        positions.append(s)
+        s += cfg.fold_spacing_mm * (1 + cfg.fold_spacing_jitter * rng.uniform(-1.0, 1.0))
+    nominal = np.asarray(positions, dtype=np.float64)
+    n_sect = max(cfg.n_taeniae, 1)
+    stagger = cfg.fold_stagger_mm * rng.uniform(-1.0, 1.0, size=(nominal.size, n_sect))
+    height = cfg.resolved_fold_height_mm * (1 + cfg.fold_height_jitter * rng.uniform(-1.0, 1.0, size=(nominal.size, n_sect)))
+    return nominal, nominal[:, None] + stagger, height
+
+
+def _taenia_power(cfg: ColonConfig) -> float:
+    """Exponent p so that ((1 + cos(n dphi)) / 2)^p has full width at half maximum taenia_width_mm."""
+    half_phase = cfg.n_taeniae * cfg.taenia_width_mm / (4 * cfg.mean_radius_mm)  # n * (w / r) / 4
+    return math.log(0.5) / (2 * math.log(math.cos(half_phase)))
+
+
+def _gaps(fold_positions: np.ndarray, length: float, margin: float) -> np.ndarray:
+    """(G, 2) intervals of s between consecutive folds (or the whole length without two folds)."""
+    if fold_positions.size < 2:
+        return np.array([[margin, length - margin]])
+    return np.stack([fold_positions[:-1], fold_positions[1:]], axis=-1)
+
+
+def _place_polyps(
+    cfg: ColonConfig,
+    rng: np.random.Generator,
+    count: int,
+    pedunculated: bool,
+    wall: WallModel,
+    fold_positions: np.ndarray,
+    taken: list[tuple[float, float, float, float]],
+) -> list[tuple[float, float, float, float]]:
+    """Anchors (s, phi, radius, footprint) between folds, away from taeniae, not overlapping ``taken``."""
+    name = "n_pedunculated_polyps" if pedunculated else "n_sessile_polyps"
+    edge = 2 * cfg.fold_width_mm  # keep this far from a fold's centre
+    gaps = _gaps(fold_positions, cfg.length_mm, edge)
+    n_sect = max(cfg.n_taeniae, 1)
+    out: list[tuple[float, float, float, float]] = []
+    for _ in range(count):
+        for _attempt in range(_PLACEMENT_ATTEMPTS):
+            g0, g1 = gaps[rng.integers(len(gaps))]
+            radius = rng.uniform(*cfg.polyp_radius_mm)
+            half = 0.5 * (g1 - g0) - edge
+            if half < 1.0:
+                continue
+            radius = min(radius, half)
+            centre = 0.5 * (g0 + g1)
+            s = centre if pedunculated else centre + rng.uniform(-1.0, 1.0) * (half - radius)
+            sector = rng.integers(n_sect)
+            phi = wall.taenia_phase + (sector + 0.5 + rng.uniform(-0.25, 0.25)) * (2 * np.pi / n_sect)
+            phi = float(np.mod(phi, 2 * np.pi))
+            r_wall = float(wall.radius(s, phi))
+            footprint = radius * (1.5 if pedunculated else 1.0)
+            ok = True
+            for s2, phi2, _, fp2 in taken + out:
+                gap = math.hypot(s - s2, r_wall * float(_wrap_angle(np.asarray(phi - phi2))))
+                if gap < footprint + fp2 + 2.0:
+                    ok = False
+                    break
+            if ok:
+                out.append((float(s), phi, float(radius), float(footprint)))
+                break
+        else:
+            raise ValueError(
+                f"{name}: expected a count that fits between the folds without overlap, got {count} "
+                f"(no free spot after {_PLACEMENT_ATTEMPTS} tries)"
+            )
+    return out
+
+
+def _revolve(profile_z: np.ndarray, profile_rho: np.ndarray, n_seg: int) -> tuple[np.ndarray, np.ndarray]:
+    """Closed surface of revolution about +z from a profile that starts and ends on the axis.
+
+    Returns local vertices (V, 3) and faces (F, 3) wound outward (counter-clockwise seen from outside).
+    """
+    inner_z, inner_rho = profile_z[1:-1], profile_rho[1:-1]
+    m = inner_z.size
+    alpha = 2 * np.pi * np.arange(n_seg) / n_seg
+    ring = np.stack(
+        [inner_rho[:, None] * np.cos(alpha), inner_rho[:, None] * np.sin(alpha), np.broadcast_to(inner_z[:, None], (m, n_seg))],
+        axis=-1,
+    ).reshape(-1, 3)
+    bottom, top = m * n_seg, m * n_seg + 1
+    vertices = np.concatenate([ring, [[0.0, 0.0, profile_z[0]]], [[0.0, 0.0, profile_z[-1]]]])
+    j = np.arange(n_seg)
+    jn = (j + 1) % n_seg
+    faces = [np.stack([np.full(n_seg, bottom), jn, j], axis=-1)]  # bottom fan, facing -z
+    for i in range(m - 1):
+        a, b = i * n_seg + j, i * n_seg + jn
+        c, d = (i + 1) * n_seg + j, (i + 1) * n_seg + jn
+        faces += [np.stack([a, b, d], axis=-1), np.stack([a, d, c], axis=-1)]
+    last = (m - 1) * n_seg
+    faces.append(np.stack([np.full(n_seg, top), last + j, last + jn], axis=-1))  # top fan, facing +z
+    return vertices, np.concatenate(faces).astype(np.int64)
+
+
+def _pedunculated_mesh(
+    rng: np.random.Generator, base: np.ndarray, inward: np.ndarray, around: np.ndarray, head: float, r_wall: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+    """A stalk plus a spherical head standing on the wall at ``base``, leaning around the lumen.
+
+    Returns world vertices, faces (outward), the head radius and stalk length actually used, the tip.
+    """
+    stalk_rel = rng.uniform(0.5, 1.5)
+    head = min(head, _PEDUNCULATED_REACH * r_wall / (2 + stalk_rel))
+    stalk = stalk_rel * head
+    stalk_radius = head * rng.uniform(0.3, 0.45)
+    lean = np.deg2rad(rng.uniform(-20.0, 20.0))
+    axis = np.cos(lean) * inward + np.sin(lean) * around
+    u1 = _normalise(np.cross(axis, around))
+    u2 = np.cross(axis, u1)
+    bury = _POLYP_STALK_BURY_MM
+    z_centre = stalk + math.sqrt(head**2 - stalk_radius**2)
+    theta_joint = math.pi - math.asin(stalk_radius / head)
+    theta = np.linspace(theta_joint, 0.0, 15)
+    z = np.concatenate([[-bury, -bury], np.linspace(-bury, stalk, 7)[:-1], z_centre + head * np.cos(theta)])
+    rho = np.concatenate([[0.0, 0.5 * stalk_radius], np.full(6, stalk_radius), head * np.sin(theta)])
+    local, faces = _revolve(z, rho, n_seg=32)
+    world = base + local[:, :1] * u1 + local[:, 1:2] * u2 + local[:, 2:3] * axis
+    tip = base + (z_centre + head) * axis
+    return world, faces, float(stalk), float(head), tip
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals; vertices sharing a ``weld`` id get the same normal."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |fn| = 2 area
+    ids = weld[faces].ravel()
+    acc = np.stack([np.bincount(ids, np.repeat(fn[:, k], 3), minlength=vertices.shape[0]) for k in range(3)], axis=-1)
+    acc = acc[weld]
+    norm = np.linalg.norm(acc, axis=-1, keepdims=True)
+    return acc / np.where(norm > 0, norm, 1.0)
+
+
+def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
+    """Build a procedural colon lumen mesh.
+
+    Args:
+        cfg: shape parameters (segment defaults are resolved here).
+        seed: non-negative int; the same (cfg, seed) gives bit-identical arrays.
+
+    Returns:
+        The mesh, its centreline with a rotation-minimising frame, fold positions, polyps and the
+        exact wall radius function.
+
+    Raises:
+        ValueError: bad seed, or no centreline without self-approach / no room for the polyps.
+    """
+    if not (_is_int(seed) and seed >= 0):
+        _fail("seed", "an int >= 0", seed)
+    cfg = cfg.resolved()
+    streams = [np.random.default_rng(child) for child in np.random.SeedSequence(int(seed)).spawn(6)]
+    rng_centre, rng_radius, rng_taenia, rng_folds, rng_sessile, rng_pedunculated = streams
+
+    n_rings = max(int(round(cfg.length_mm / cfg.ring_spacing_mm)) + 1, 2)
+    s_grid = np.linspace(0.0, cfg.length_mm, n_rings)
+
+    # Centreline: redraw (deterministically, from the same stream) until no part comes back near another.
+    for _ in range(_CENTRELINE_ATTEMPTS):
+        bends = _draw_bends(cfg, rng_centre)
+        centre, tangent, normal, binormal = _sample_centreline(bends, s_grid)
+        if not _self_approach(centre, s_grid, cfg):
+            break
+    else:
+        raise ValueError(
+            f"n_bends: expected bends that keep the tube clear of itself, got {cfg.n_bends} bends of up to "
+            f"{cfg.max_bend_angle_deg} deg over {cfg.length_mm} mm that self-approach in {_CENTRELINE_ATTEMPTS} "
+            f"draws (seed {seed})"
+        )
+
+    fold_positions, fold_s, fold_h = _draw_folds(cfg, rng_folds)
+    wall = WallModel(
+        radius_mm=cfg.mean_radius_mm,
+        variation=float(cfg.radius_variation),
+        **_draw_radius_noise(cfg, rng_radius, s_grid),
+        n_taeniae=int(cfg.n_taeniae),
+        taenia_phase=float(rng_taenia.uniform(0.0, 2 * np.pi / max(cfg.n_taeniae, 1))),
+        taenia_depth=cfg.resolved_taenia_depth,
+        taenia_power=_taenia_power(cfg) if cfg.n_taeniae else 1.0,
+        fold_s_mm=fold_s,
+        fold_height_mm=fold_h,
+        fold_width_mm=float(cfg.fold_width_mm),
+        fold_sharpness=float(cfg.fold_sharpness),
+    )
+
+    # Polyps: sessile bumps go into the radius function, pedunculated ones become sub-meshes.
+    sessile_anchors = _place_polyps(cfg, rng_sessile, cfg.n_sessile_polyps, False, wall, fold_positions, [])
+    pedunculated_anchors = _place_polyps(
+        cfg, rng_pedunculated, cfg.n_pedunculated_polyps, True, wall, fold_positions, sessile_anchors
+    )
+    sessile = np.array(
+        [
+            (s, phi, a, a * rng_sessile.uniform(0.4, 0.8), float(wall.radius(s, phi)))
+            for s, phi, a, _ in sessile_anchors
+        ],
+        dtype=np.float64,
+    ).reshape(-1, 5)
+    wall = replace(wall, sessile=sessile)
+
+    # Wall mesh: rings at s_grid, n_around + 1 columns (the seam column duplicated for uv).
+    n = cfg.n_around
+    phi = 2 * np.pi * np.arange(n + 1) / n
+    radius = wall.surface_radius(s_grid[:, None], phi[None, :n])
+    radius = np.concatenate([radius, radius[:, :1]], axis=1)
+    direction = np.cos(phi)[None, :, None] * normal[:, None, :] + np.sin(phi)[None, :, None] * binormal[:, None, :]
+    direction[:, n] = direction[:, 0]
+    vertices = (centre[:, None, :] + radius[..., None] * direction).reshape(-1, 3)
+    uv = np.stack(np.broadcast_arrays(phi[None, :] / (2 * np.pi), s_grid[:, None] / cfg.length_mm), axis=-1).reshape(-1, 2)
+
+    i, j = np.meshgrid(np.arange(n_rings - 1), np.arange(n), indexing="ij")
+    v00 = (i * (n + 1) + j).ravel()
+    v10, v01, v11 = v00 + (n + 1), v00 + 1, v00 + (n + 1) + 1
+    faces = np.concatenate(
+        [np.stack([v00, v10, v01], axis=-1), np.stack([v10, v11, v01], axis=-1)], axis=0
+    ).astype(np.int64)
+    bump = wall.sessile_depth(s_grid[:, None], phi[None, :]).ravel() if sessile.size else np.zeros(vertices.shape[0])
+    face_part = np.where(np.any(bump[faces] > 0, axis=1), 1, 0).astype(np.int8)
+    weld = (np.arange(n_rings)[:, None] * (n + 1) + np.mod(np.arange(n + 1), n)[None, :]).ravel()
+
+    polyps = []
+    for s, ph, a, h, r_p in sessile:
+        c, _, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
+        tip = c + (r_p - h) * (np.cos(ph) * nrm + np.sin(ph) * bin_)
+        polyps.append(Polyp(kind="sessile", s_mm=float(s), phi=float(ph), radius_mm=float(a), height_mm=float(h), tip=tip))
+
+    vertex_blocks, face_blocks, part_blocks, uv_blocks, weld_blocks = [vertices], [faces], [face_part], [uv], [weld]
+    offset = vertices.shape[0]
+    for s, ph, head_radius, _ in pedunculated_anchors:
+        c, t, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
+        e_r = np.cos(ph) * nrm + np.sin(ph) * bin_
+        e_phi = -np.sin(ph) * nrm + np.cos(ph) * bin_
+        r_wall = float(wall.surface_radius(s, ph))
+        base = c + r_wall * e_r
+        pv, pf, stalk, head, tip = _pedunculated_mesh(rng_pedunculated, base, -e_r, e_phi, head_radius, r_wall)
+        ps, pphi, _ = _tube_coords(pv, s_grid, centre, tangent, normal)
+        pu = np.clip((ph + _wrap_angle(pphi - ph)) / (2 * np.pi), 0.0, 1.0)
+        uv_blocks.append(np.stack([pu, np.clip(ps / cfg.length_mm, 0.0, 1.0)], axis=-1))
+        vertex_blocks.append(pv)
+        face_blocks.append(pf + offset)
+        part_blocks.append(np.full(pf.shape[0], 2, dtype=np.int8))
+        weld_blocks.append(np.arange(pv.shape[0]) + offset)
+        offset += pv.shape[0]
+        polyps.append(Polyp(kind="pedunculated", s_mm=float(s), phi=float(ph), radius_mm=head, height_mm=stalk, tip=tip))
+
+    vertices = np.concatenate(vertex_blocks)
+    faces = np.concatenate(face_blocks)
+    return ColonMesh(
+        vertices=vertices,
+        faces=faces,
+        uv=np.concatenate(uv_blocks),
+        uv_scale_mm=(2 * math.pi * cfg.mean_radius_mm, float(cfg.length_mm)),
+        face_part=np.concatenate(part_blocks),
+        centreline=centre,
+        arclength=s_grid,
+        tangent=tangent,
+        normal=normal,
+        binormal=binormal,
+        fold_positions_mm=fold_positions,
+        mean_radius_mm=cfg.mean_radius_mm,
+        vertex_normals=_vertex_normals(vertices, faces, np.concatenate(weld_blocks)),
+        wall=wall,
+        polyps=tuple(polyps),
+    )

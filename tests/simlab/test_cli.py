@@ -1,0 +1,94 @@
+"""Bad input gives a one-line error that names the field, and writes nothing."""
+
+from pathlib import Path
+
+import pytest
+
+from simlab.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+PRESET = ROOT / "scenes" / "barrel.toml"
+
+
+def run_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("simlab: error: ") and "\n" not in err, err
+    return err
+
+
+def preset_with(tmp_path, section, line):
+    text = PRESET.read_text().replace(f"[{section}]\n", f"[{section}]\n{line}\n", 1)
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "section, line, message",
+    [
+        ("colon", "fold_heigth_mm = 3.0", "bad.toml: colon.fold_heigth_mm: unknown key"),
+        ("camera", "fov_deg = 180.0", "camera.fov_deg: expected 0 < fov_deg < 180"),
+        ("light", "mu = -1.0", "light.mu: expected a finite value >= 0, got -1.0"),
+        ("render", "spp = 0", "render.spp: expected an integer >= 1, got 0"),
+        ("light", "profile = 'linear'", "light.profile: expected one of ('cos', 'exp'), got 'linear'"),
+        ("camera", "model = 'kannala'", "camera.model: expected one of ('pinhole', 'omni'), got 'kannala'"),
+    ],
+)
+def test_bad_preset_values(tmp_path, capsys, section, line, message):
+    bad = preset_with(tmp_path, section, line)
+    # the value is also set in the preset itself: TOML forbids duplicate keys, so drop the original
+    text = bad.read_text()
+    key = line.split("=")[0].strip()
+    lines = text.splitlines()
+    first = next(i for i, l in enumerate(lines) if l.startswith(key + " ="))
+    lines = [l for i, l in enumerate(lines) if i == first or not l.startswith(key + " =")]
+    bad.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    err = run_error(["render", str(bad), "--out", str(out)], capsys)
+    assert message in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--mu", "-0.5"], "light.mu: expected a finite value >= 0, got -0.5"),
+        (["--spp", "0"], "render.spp: expected an integer >= 1, got 0"),
+        (["--frames", "0"], "trajectory.n_frames"),
+        (["--resolution", "300", "300", "--camera-model", "omni"], "camera.width: the omni calibration is 1350x1080"),
+    ],
+)
+def test_bad_command_line_values(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    err = run_error(["render", str(PRESET), "--out", str(out), *args], capsys)
+    assert message in err
+    assert not out.exists()
+
+
+def test_unwritable_output(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        import os
+
+        if os.access(locked, os.W_OK):  # root ignores permission bits: use a path under a file instead
+            target = tmp_path / "afile"
+            target.write_text("x")
+            out = target / "seq"
+            err = run_error(["render", str(PRESET), "--out", str(out)], capsys)
+            assert "out:" in err
+        else:
+            err = run_error(["render", str(PRESET), "--out", str(locked / "seq")], capsys)
+            assert "out:" in err and "not writable" in err
+            assert not (locked / "seq").exists()
+    finally:
+        locked.chmod(0o700)
+
+
+def test_missing_preset(tmp_path, capsys):
+    err = run_error(["render", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")], capsys)
+    assert "nope.toml" in err and "does not exist" in err

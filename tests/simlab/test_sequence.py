@@ -1,0 +1,136 @@
+"""`simlab render` end to end: the C3VD layout, ground truth read back, resume, overwrite safety."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+import trimesh
+
+from simlab import c3vd
+from simlab.cli import apply_overrides, main
+from simlab.colon import build_colon
+from simlab.config import load_scene
+from simlab.render import Renderer
+from simlab.scene import Surface
+from simlab.cameras import make_camera
+from simlab.sequence import render_sequence
+from simlab.trajectory import make_trajectory
+
+ROOT = Path(__file__).resolve().parents[2]
+PRESET = ROOT / "scenes" / "barrel.toml"
+
+
+def small(preset=PRESET, frames=4, **kw):
+    return apply_overrides(load_scene(preset), frames=frames, resolution=kw.pop("resolution", (64, 48)), spp=kw.pop("spp", 2), **kw)
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "barrel"
+    cfg = small()
+    stats = render_sequence(cfg, out, progress=False)
+    return cfg, out, stats
+
+
+def test_layout_and_meta(sequence):
+    cfg, out, stats = sequence
+    names = {p.name for p in out.iterdir()}
+    for i in range(4):
+        for kind in c3vd.FRAME_FILES:
+            assert c3vd.frame_name(i, kind) in names
+    assert {"pose.txt", "meta.json", "colon.ply", "coverage_mesh.obj", "face_seen_count.npy"} <= names
+    assert not any(n.endswith(".tmp") for n in names)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["complete"] and meta["n_frames"] == 4 and meta["seed"] == cfg.seed and meta["preset"] == "barrel"
+    assert meta["light"]["mu"] == cfg.light.mu and meta["intrinsics"]["model"] == "pinhole"
+    assert np.allclose(meta["intrinsics"]["K"], make_camera(cfg.camera).K)
+    assert meta["view_type"] == ["barrel"] * 4
+    assert meta["versions"]["mitsuba"].startswith("3.")
+    assert stats.frames_rendered == 4
+
+
+def test_files_decode_to_rendered_ground_truth(sequence):
+    cfg, out, _ = sequence
+    colon = build_colon(cfg.colon, cfg.seed)
+    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
+    poses = c3vd.parse_poses((out / "pose.txt").read_text())
+    assert np.allclose(poses, traj.world_T_cam, atol=1e-6)
+    r = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    r.set_pose(poses[2])
+    gt = r.ground_truth()
+    fr = c3vd.read_frame(out, 2)
+    inrange = gt.valid & (gt.depth_mm < 100)
+    assert inrange.mean() > 0.5
+    assert np.max(np.abs(fr["depth_mm"][inrange] - gt.depth_mm[inrange])) <= 100 / 65535
+    assert np.max(np.abs(fr["normals_cam"][gt.valid] - gt.normals_cam[gt.valid])) <= 1.5 / 65535
+    assert np.array_equal(fr["occlusion"], gt.occlusion)
+    assert tifffile.imread(out / "0002_depth.tiff").dtype == np.uint16
+
+
+def test_coverage_counts_faces_seen(sequence):
+    cfg, out, _ = sequence
+    counts = np.load(out / "face_seen_count.npy")
+    full = trimesh.load(out / "colon.ply", process=False)
+    cover = trimesh.load(out / "coverage_mesh.obj", process=False)
+    assert len(counts) == len(full.faces)
+    assert counts.max() <= 4 and (counts > 0).sum() == len(cover.faces) > 0
+    # every face hit by a pixel of frame 0 within 100 mm is counted at least once
+    colon = build_colon(cfg.colon, cfg.seed)
+    r = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    r.set_pose(c3vd.parse_poses((out / "pose.txt").read_text())[0])
+    gt = r.ground_truth()
+    ids = np.unique(gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < 100)])
+    assert np.all(counts[ids] >= 1)
+
+
+def test_resume_renders_only_missing_frames(tmp_path):
+    cfg = small(frames=3)
+    out = tmp_path / "s"
+    render_sequence(cfg, out, progress=False)
+    before = (out / "0000_color.png").read_bytes()
+    (out / "0001_color.png").unlink()
+    (out / "0002_depth.tiff").unlink()
+    meta = json.loads((out / "meta.json").read_text())
+    meta["complete"] = False  # as an interrupted run leaves it
+    (out / "meta.json").write_text(json.dumps(meta))
+    stats = render_sequence(cfg, out, progress=False)
+    assert stats.frames_rendered == 2 and stats.frames_resumed == 1
+    assert (out / "0000_color.png").read_bytes() == before
+    assert all(c3vd.frame_complete(out, i) for i in range(3))
+    assert json.loads((out / "meta.json").read_text())["complete"]
+
+
+def test_never_overwrites_without_flag(tmp_path, capsys):
+    out = tmp_path / "s"
+    render_sequence(small(frames=2), out, progress=False)
+    other = ["render", str(PRESET), "--out", str(out), "--frames", "2", "--resolution", "64", "48", "--spp", "3", "--no-progress"]
+    with pytest.raises(SystemExit) as e:
+        main(other)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds another sequence" in err and "--overwrite" in err and "\n" not in err
+    main(other + ["--overwrite"])
+    assert json.loads((out / "meta.json").read_text())["config"]["render"]["spp"] == 3
+
+
+def test_overwrite_refuses_folders_with_foreign_files(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.docx").write_text("precious")
+    with pytest.raises(SystemExit):
+        main(["render", str(PRESET), "--out", str(out), "--frames", "2", "--resolution", "64", "48", "--overwrite", "--no-progress"])
+    assert "did not write" in capsys.readouterr().err
+    assert (out / "thesis.docx").read_text() == "precious"
+
+
+def test_omni_sequence_has_black_corners(tmp_path):
+    cfg = small(ROOT / "scenes" / "c3vd_like.toml", frames=1, resolution=(135, 108))
+    render_sequence(cfg, tmp_path / "o", progress=False)
+    fr = c3vd.read_frame(tmp_path / "o", 0)
+    assert fr["rgb"][0, 0].sum() == 0 and fr["depth_mm"][0, 0] == 0
+    assert fr["rgb"][54, 67].sum() > 0
+    meta = json.loads((tmp_path / "o" / "meta.json").read_text())
+    assert meta["intrinsics"]["model"] == "omni" and len(meta["intrinsics"]["poly"]) == 5
