@@ -1,7 +1,8 @@
 """Simulator speed at 320x256 with camera and light moving every frame (issue: simlab foundation).
 
 Measures, side by side in one run on one scene (the ``barrel`` preset's colon):
-  (a) ground truth only: depth, normals, face ids, occlusion, specular (one ray per pixel centre);
+  (a) ground truth only: depth, normals, face ids (one ray per pixel centre), and separately the
+      full ground truth that ``simlab render`` writes (+ occlusion and specular: two more ray casts);
   (b) RGB, path traced at 16 spp with interreflections (max_depth from the preset);
   (c) the whole ``simlab render`` (colon, scene, ground truth, RGB, encoding, atomic writes).
 First frame (includes kernel compilation) and steady state (median of the rest) are reported
@@ -64,15 +65,20 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     t_scene = time.perf_counter() - t1
     poses = traj.world_T_cam
 
-    def gt(pose):
-        renderer.set_pose(pose)
-        renderer.ground_truth()
-
-    def rgb(pose):
-        renderer.set_pose(pose)
-        renderer.rgb(seed=1)
-
-    res = {"ground_truth": _summary(_timed(gt, poses)), "rgb": _summary(_timed(rgb, poses))}
+    # Interleaved per pose, so that load from elsewhere on the machine hits every mode alike.
+    modes = {
+        "ground_truth": lambda: renderer.ground_truth(extras=False),
+        "ground_truth_full": lambda: renderer.ground_truth(extras=True),
+        "rgb": lambda: renderer.rgb(seed=1),
+    }
+    times = {k: [] for k in modes}
+    for pose in poses:
+        for name, fn in modes.items():
+            t = time.perf_counter()
+            renderer.set_pose(pose)
+            fn()
+            times[name].append(time.perf_counter() - t)
+    res = {k: _summary(v) for k, v in times.items()}
 
     tmp = Path(tempfile.mkdtemp(prefix="simlab-bench-"))
     try:
@@ -85,7 +91,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     whole.update({"total_s": total, "setup_s": stats.times["setup"], "ground_truth_s": stats.times["ground_truth"],
                   "rgb_s": stats.times["rgb"], "write_wait_s": stats.times["write"]})
     res["simlab_render"] = whole
-    budget = res["ground_truth"]["steady_median_s"] + res["rgb"]["steady_median_s"]
+    budget = res["ground_truth_full"]["steady_median_s"] + res["rgb"]["steady_median_s"]
     res["simlab_render"]["ratio_to_a_plus_b"] = whole["steady_median_s"] / budget
 
     report = {
@@ -102,17 +108,18 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "render_speed.json").write_text(json.dumps(report, indent=2))
-    a, b, c = res["ground_truth"], res["rgb"], res["simlab_render"]
+    a, af, b, c = res["ground_truth"], res["ground_truth_full"], res["rgb"], res["simlab_render"]
     md = [
         f"# Render speed ({width}x{height}, {spp} spp, {len(colon.faces)} faces, {os.cpu_count()} cores, {versions()['variant']})",
         "",
         "| mode | first frame (s) | steady median (s) | steady frames/s |",
         "|---|---|---|---|",
-        f"| (a) ground truth only | {a['first_s']:.3f} | {a['steady_median_s']:.4f} | {a['steady_fps']:.1f} |",
+        f"| (a) ground truth: depth, normals, face ids | {a['first_s']:.3f} | {a['steady_median_s']:.4f} | {a['steady_fps']:.1f} |",
+        f"| (a') ground truth + occlusion + specular | {af['first_s']:.3f} | {af['steady_median_s']:.4f} | {af['steady_fps']:.1f} |",
         f"| (b) RGB {spp} spp, interreflections | {b['first_s']:.3f} | {b['steady_median_s']:.3f} | {b['steady_fps']:.2f} |",
         f"| (c) whole `simlab render` | {c['first_s']:.3f} | {c['steady_median_s']:.3f} | {c['steady_fps']:.2f} |",
         "",
-        f"(c) / ((a) + (b)) steady = {c['ratio_to_a_plus_b']:.3f}. Setup: colon mesh {t_colon:.2f} s, scene build {t_scene:.2f} s;"
+        f"(c) / ((a') + (b)) steady = {c['ratio_to_a_plus_b']:.3f}. Setup: colon mesh {t_colon:.2f} s, scene build {t_scene:.2f} s;"
         f" whole run {c['total_s']:.1f} s = setup {c['setup_s']:.1f} + ground truth {c['ground_truth_s']:.1f}"
         f" + RGB {c['rgb_s']:.1f} + waiting for writes {c['write_wait_s']:.2f} (+ coverage and meta).",
     ]

@@ -187,12 +187,14 @@ class ColonConfig:
         if not (_is_real(self.fold_sharpness) and 1 <= self.fold_sharpness <= 20):
             _fail("fold_sharpness", "a number in [1, 20]", self.fold_sharpness)
         if not (_is_real(self.fold_stagger_mm) and 0 <= self.fold_stagger_mm <= 0.25 * min_gap):
-            _fail("fold_stagger_mm", f"a number in [0, {0.25 * min_gap:.6g}] (a quarter of the smallest fold gap)", self.fold_stagger_mm)
+            limit = f"[0, {0.25 * min_gap:.6g}] (a quarter of the smallest fold gap)"
+            _fail("fold_stagger_mm", f"a number in {limit}", self.fold_stagger_mm)
         if not (_is_int(self.n_taeniae) and self.n_taeniae >= 0):
             _fail("n_taeniae", "an int >= 0", self.n_taeniae)
         arc = 2 * math.pi * self.mean_radius_mm / max(self.n_taeniae, 1)
         if not (_is_real(self.taenia_width_mm) and 0 < self.taenia_width_mm < 0.5 * arc):
-            _fail("taenia_width_mm", f"a number in (0, {0.5 * arc:.6g}) (half the arc between taeniae)", self.taenia_width_mm)
+            limit = f"(0, {0.5 * arc:.6g}) (half the arc between taeniae)"
+            _fail("taenia_width_mm", f"a number in {limit}", self.taenia_width_mm)
         if self.taenia_depth is not None and not (_is_real(self.taenia_depth) and 0 <= self.taenia_depth < 0.5):
             _fail("taenia_depth", "None or a number in [0, 0.5)", self.taenia_depth)
         if not (_is_int(self.n_sessile_polyps) and self.n_sessile_polyps >= 0):
@@ -634,7 +636,7 @@ class ColonMesh:
 # --------------------------------------------------------------------------------------------------
 
 
-def _draw_radius_noise(cfg: ColonConfig, rng: np.random.Generator, s_grid: np.ndarray) -> dict:
+def _draw_radius_noise(rng: np.random.Generator, s_grid: np.ndarray) -> dict:
     """Three sinusoids of random wavelength, centred to zero mean and scaled to max |.| = 1 on the grid."""
     omega = 2 * np.pi / rng.uniform(*_RADIUS_WAVELENGTH_MM, size=3)
     amplitude = rng.uniform(0.5, 1.0, size=3)
@@ -750,10 +752,12 @@ def _revolve(profile_z: np.ndarray, profile_rho: np.ndarray, n_seg: int) -> tupl
 
 def _pedunculated_mesh(
     rng: np.random.Generator, base: np.ndarray, inward: np.ndarray, around: np.ndarray, head: float, r_wall: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, float, float, np.ndarray]:
     """A stalk plus a spherical head standing on the wall at ``base``, leaning around the lumen.
 
-    Returns world vertices, faces (outward), the head radius and stalk length actually used, the tip.
+    The head is shrunk where needed so that the polyp reaches at most ``_PEDUNCULATED_REACH`` of the
+    way to the centreline. Returns world vertices, faces (outward), the stalk length and head radius
+    actually used, and the tip.
     """
     stalk_rel = rng.uniform(0.5, 1.5)
     head = min(head, _PEDUNCULATED_REACH * r_wall / (2 + stalk_rel))
@@ -826,7 +830,7 @@ def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
     wall = WallModel(
         radius_mm=cfg.mean_radius_mm,
         variation=float(cfg.radius_variation),
-        **_draw_radius_noise(cfg, rng_radius, s_grid),
+        **_draw_radius_noise(rng_radius, s_grid),
         n_taeniae=int(cfg.n_taeniae),
         taenia_phase=float(rng_taenia.uniform(0.0, 2 * np.pi / max(cfg.n_taeniae, 1))),
         taenia_depth=cfg.resolved_taenia_depth,

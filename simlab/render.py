@@ -125,42 +125,48 @@ class Renderer:
 
     # -- ground truth -------------------------------------------------------------------------
 
-    def ground_truth(self) -> GroundTruth:
-        """Exact per-pixel-centre ground truth at the current pose."""
+    def ground_truth(self, extras: bool = True) -> GroundTruth:
+        """Exact per-pixel-centre ground truth at the current pose.
+
+        ``extras=False`` skips the two extra ray casts of occlusion and the specular shadow test
+        (``occlusion`` is then all False and ``specular`` all 0): depth, normals and face ids only.
+        """
         import drjit as dr
 
         mi = self.mi
         H, W = self.camera.height, self.camera.width
         R, t = self._pose[:3, :3], self._pose[:3, 3]
-        d_world = self._dirs_cam @ R.T
-        n = len(d_world)
-        o = np.broadcast_to(t, (n, 3))
-        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o[:, k], dtype=np.float32)) for k in range(3)]),
-                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d_world[:, k], dtype=np.float32)) for k in range(3)]))
-        si = self.scene.ray_intersect(ray)
-        hit = si.is_valid()
+        d_world = (self._dirs_cam @ R.T).astype(np.float32)
+        ray = mi.Ray3f(mi.Point3f(*[float(c) for c in t]), mi.Vector3f(*[mi.Float(np.ascontiguousarray(d_world[:, k])) for k in range(3)]))
+        dr.make_opaque(ray.o)
+        pi = self.scene.ray_intersect_preliminary(ray, coherent=True)
+        hit = pi.is_valid()
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame, hit)
 
         # z-depth: distance along the ray times the ray's z component in the camera frame.
         axis = mi.Vector3f(*[float(c) for c in R[:, 2]])
         dr.make_opaque(axis)
-        z = dr.select(hit, si.t * dr.dot(ray.d, axis), 0.0)
+        cos_axis = dr.dot(ray.d, axis)
+        z = dr.select(hit, pi.t * cos_axis, 0.0)
 
-        # shading normal facing the camera, expressed in the camera frame.
+        # shading normal facing the camera (expressed in the camera frame below, in numpy).
         nw = si.sh_frame.n
         nw = dr.select(dr.dot(nw, ray.d) > 0, -nw, nw)
 
-        # occlusion: continue the ray behind the surface.
-        si2 = self.scene.ray_intersect(si.spawn_ray(ray.d), hit)
-        z2 = dr.select(si2.is_valid(), dr.dot(si2.p - ray.o, axis), math.inf)
-        occl = hit & si2.is_valid() & (z2 < self.render_cfg.occlusion_range_mm)
-
-        spec = self._direct_specular(si, hit, ray)
-        face = dr.select(hit, mi.Int32(si.prim_index), -1)
+        # occlusion: the ray continued behind the surface meets another one before the depth range ends.
+        if extras:
+            behind = si.spawn_ray(ray.d)
+            behind.maxt = dr.maximum((self.render_cfg.occlusion_range_mm - z) / cos_axis, 0.0)
+            occl = hit & (z < self.render_cfg.occlusion_range_mm) & self.scene.ray_test(behind, hit)
+            spec = self._direct_specular(si, hit)
+        else:
+            occl = dr.zeros(mi.Bool, dr.width(z))
+            spec = dr.zeros(mi.Float, dr.width(z))
+        face = dr.select(hit, mi.Int32(pi.prim_index), -1)
         dr.eval(z, nw, occl, spec, face)
 
-        inside = self._inside
         zn = np.array(z)
-        valid = (zn > 0) & inside
+        valid = (zn > 0) & self._inside
         normals_world = np.stack([np.array(nw.x), np.array(nw.y), np.array(nw.z)], axis=-1)
         normals_cam = (normals_world @ R) * valid[:, None]
         return GroundTruth(
@@ -172,7 +178,7 @@ class Renderer:
             valid=valid.reshape(H, W),
         )
 
-    def _direct_specular(self, si, hit, ray):
+    def _direct_specular(self, si, hit):
         """Radiance that reaches the camera directly from the light through the glossy lobe."""
         import drjit as dr
 
@@ -190,8 +196,9 @@ class Renderer:
         cos_l = -dr.dot(wo, light_axis)
         cutoff = math.cos(math.radians(self.light.cutoff_deg))
         prof = dr.select(cos_l > cutoff, light_profile(cos_l, self.light.profile, self.light.mu, xp=dr), 0.0)
-        visible = hit & ~self.scene.ray_test(si.spawn_ray_to(p_light), hit)
         radiance = self.light.intensity * prof / dist2 * (f.x + f.y + f.z) / 3.0
+        lit = hit & (radiance > 1e-4 * self.render_cfg.specular_threshold)
+        visible = lit & ~self.scene.ray_test(si.spawn_ray_to(p_light), lit)
         return dr.select(visible, radiance, 0.0)
 
     # -- RGB ------------------------------------------------------------------------------------

@@ -26,11 +26,16 @@ class Surface:
     """(V, 2) texture coordinates in [0, 1] (u may be periodic across a seam), or None."""
     uv_scale_mm: tuple[float, float] = (100.0, 100.0)
     """Physical size of the unit uv square in mm, so textures have isotropic texels."""
+    normals: np.ndarray | None = None
+    """(V, 3) unit vertex normals for smooth shading, or None to compute area-weighted ones."""
 
     @staticmethod
     def from_mesh(mesh) -> "Surface":
-        """Any object with vertices, faces, uv and uv_scale_mm (e.g. :class:`simlab.colon.ColonMesh`)."""
-        return Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), getattr(mesh, "uv", None), tuple(getattr(mesh, "uv_scale_mm", (100.0, 100.0))))
+        """Any object with vertices, faces, uv, uv_scale_mm and optionally vertex_normals
+        (e.g. :class:`simlab.colon.ColonMesh`)."""
+        normals = getattr(mesh, "vertex_normals", None)
+        return Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), getattr(mesh, "uv", None),
+                       tuple(getattr(mesh, "uv_scale_mm", (100.0, 100.0))), None if normals is None else np.asarray(normals))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -151,7 +156,7 @@ def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface"):
 
     v = np.asarray(surface.vertices, dtype=np.float64)
     f = np.asarray(surface.faces, dtype=np.int64)
-    n = vertex_normals(v, f)
+    n = vertex_normals(v, f) if surface.normals is None else np.asarray(surface.normals, dtype=np.float64)
     uv = surface.uv
     if uv is not None:
         v, f, uv, n = split_uv_seam(v, f, np.asarray(uv, dtype=np.float64), n)

@@ -6,7 +6,8 @@ training, which needs small, coherent inter-frame motion):
 * ``"barrel"`` (down the barrel): the camera travels near the centreline looking down the lumen,
   with a smooth lateral offset, a smooth tilt of the optical axis and a slow roll.
 * ``"enface"``: the camera faces the wall, the optical axis within ``enface_tilt_deg`` of the wall
-  normal and the wall 5-25 mm ahead, gliding slowly around the lumen inside one haustrum.
+  normal and the wall 5-25 mm ahead; the aim point glides around the lumen and sweeps back and forth
+  along it, inside one haustrum (between two folds), so the view never crosses a fold ridge.
 * ``"transition"``: barrel frames, then ``transition_frames`` frames that lerp the position and slerp
   the rotation from the barrel motion to an en face motion, then en face frames.
 
@@ -37,7 +38,10 @@ VIEW_TYPES: tuple[str, ...] = ("barrel", "enface", "transition")
 
 _NOISE_TERMS = 4  # sinusoids per jitter channel
 _DISTANCE_STEP_MM = 0.25  # grid on which the en face camera distance is checked for clearance
-_BISECTION_STEPS = 14
+_BISECTION_STEPS = 14  # pulling a barrel camera in towards the centreline: 2^-14 of its offset
+_MAX_DISTANCE_RATE_MM = 1.0  # en face: largest change of the camera-wall distance per frame, where avoidable
+_AIM_OFFSET_MM = 0.1  # rays from an aim point start this far in front of it, clear of its own facet
+_ENFACE_PHI_TRIES = 12  # angular starts tried for an en face glide
 
 
 def _is_int(value: object) -> bool:
@@ -76,7 +80,7 @@ class TrajectoryConfig:
     start_mm: float = 30.0
     """Arclength of the first frame (mm): barrel camera position, or first en face aim point before snapping."""
     speed_mm_per_frame: float = 1.0
-    """Barrel: advance of the camera along the centreline per frame (mm; negative = withdrawal, still looking towards +s)."""
+    """Barrel: camera advance per frame along the centreline (mm, < 0 withdraws); en face: top speed of the aim's sweep."""
     lateral_jitter_mm: float = 2.0
     """Barrel: largest smooth offset of the camera from the centreline (mm)."""
     tilt_jitter_deg: float = 5.0
@@ -89,8 +93,8 @@ class TrajectoryConfig:
     """En face: largest deviation of the optical axis from the (inverted, inward) wall normal (degrees)."""
     enface_phi_deg_per_frame: float = 1.0
     """En face: glide of the aim point around the lumen (degrees of phi per frame)."""
-    enface_s_drift_mm: float = 4.0
-    """En face: largest smooth drift of the aim point along the centreline (mm), limited to stay between folds."""
+    enface_sweep_mm: float = 6.0
+    """En face: the aim point sweeps back and forth along s by up to this much (mm), kept between folds."""
     enface_between_folds: bool = True
     """En face: move the first aim point to the middle of the haustrum (between two folds) nearest to start_mm."""
     transition_frames: int = 20
@@ -125,8 +129,8 @@ class TrajectoryConfig:
             _fail("enface_tilt_deg", "a number in [0, 60]", self.enface_tilt_deg)
         if not (_is_real(self.enface_phi_deg_per_frame) and abs(self.enface_phi_deg_per_frame) <= 10):
             _fail("enface_phi_deg_per_frame", "a number in [-10, 10]", self.enface_phi_deg_per_frame)
-        if not (_is_real(self.enface_s_drift_mm) and self.enface_s_drift_mm >= 0):
-            _fail("enface_s_drift_mm", "a finite number >= 0", self.enface_s_drift_mm)
+        if not (_is_real(self.enface_sweep_mm) and self.enface_sweep_mm >= 0):
+            _fail("enface_sweep_mm", "a finite number >= 0", self.enface_sweep_mm)
         if not isinstance(self.enface_between_folds, (bool, np.bool_)):
             _fail("enface_between_folds", "a bool", self.enface_between_folds)
         if not (_is_int(self.transition_frames) and self.transition_frames >= 1):
@@ -193,12 +197,13 @@ def _point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.
     return np.where(inside, plane, edges)
 
 
-class _SurfaceDistance:
-    """Exact point-to-mesh distance, capped at ``cap`` (callers only ask "is it at least cap?").
+class _MeshQuery:
+    """Exact point-to-mesh distances (capped) and ray-mesh hits, over a k-d tree of face centroids.
 
-    A triangle closer than ``cap`` to a point has its centroid within ``cap + R`` of it, with ``R`` the
-    largest centroid-to-vertex distance of that triangle, so a k-d tree of the centroids finds every
-    candidate; the exact point-triangle distances of all (point, candidate) pairs are vectorised.
+    A triangle closer than ``cap`` to a point has its centroid within ``cap + R`` of it, with ``R``
+    that triangle's largest centroid-to-vertex distance; likewise a triangle crossed by a ray segment
+    has its centroid within ``R`` of the segment. So the tree finds every candidate, and the exact
+    point-triangle distances / Moller-Trumbore tests run vectorised over the candidates.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, cap: float) -> None:
@@ -209,7 +214,13 @@ class _SurfaceDistance:
         self.reach = self.cap + float(self.spread.max())
         self.tree = cKDTree(self.centroids)
 
-    def __call__(self, points: np.ndarray) -> np.ndarray:
+    def _candidates(self, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        lists = self.tree.query_ball_point(points, radius)
+        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+        face = np.fromiter((f for x in lists for f in x), dtype=np.int64, count=int(counts.sum()))
+        return np.repeat(np.arange(len(lists)), counts), face
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
         """min(distance to the mesh, cap) for points (M, 3) -> (M,)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         out = np.full(points.shape[0], self.cap)
@@ -217,16 +228,32 @@ class _SurfaceDistance:
         near = np.nonzero(np.isfinite(nearest))[0]
         if near.size == 0:
             return out
-        lists = self.tree.query_ball_point(points[near], self.reach)
-        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-        point = np.repeat(near, counts)
-        face = np.fromiter((f for x in lists for f in x), dtype=np.int64, count=int(counts.sum()))
+        point, face = self._candidates(points[near], self.reach)
+        point = near[point]
         keep = np.linalg.norm(points[point] - self.centroids[face], axis=-1) - self.spread[face] < self.cap
         point, face = point[keep], face[keep]
         tri = self.triangles[face]
-        d = _point_triangle_distance(points[point], tri[:, 0], tri[:, 1], tri[:, 2])
-        np.minimum.at(out, point, d)
+        np.minimum.at(out, point, _point_triangle_distance(points[point], tri[:, 0], tri[:, 1], tri[:, 2]))
         return out
+
+    def hits(self, origin: np.ndarray, direction: np.ndarray, t_max: float) -> np.ndarray:
+        """Sorted distances t in (0, t_max] at which the ray origin + t direction (unit) crosses the mesh."""
+        n_samples = max(int(math.ceil(t_max / 1.0)), 1) + 1
+        samples = origin + np.linspace(0.0, t_max, n_samples)[:, None] * direction
+        _, face = self._candidates(samples, 0.5 * t_max / (n_samples - 1) + float(self.spread.max()) + 1e-9)
+        tri = self.triangles[np.unique(face)]
+        e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        pvec = np.cross(direction, e2)
+        det = _dot(e1, pvec)
+        ok = np.abs(det) > 1e-14
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tvec = origin - tri[:, 0]
+        u = _dot(tvec, pvec) * inv
+        qvec = np.cross(tvec, e1)
+        v = (qvec @ direction) * inv
+        t = _dot(e2, qvec) * inv
+        t = np.sort(t[ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t <= t_max)])
+        return t[np.concatenate([[True], np.diff(t) > 1e-7])] if t.size else t  # a ray through an edge hits twice
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, dims: int, periods: tuple[float, float]) -> np.ndarray:
@@ -266,16 +293,16 @@ def _check_path(name: str, s: np.ndarray, colon: ColonMesh, margin: float, what:
 
 
 def _pull_to_centreline(
-    position: np.ndarray, colon: ColonMesh, distance: _SurfaceDistance, clearance: float
+    position: np.ndarray, colon: ColonMesh, mesh: _MeshQuery, clearance: float
 ) -> np.ndarray:
     """Move each camera that lacks clearance towards its centreline point, as little as needed (bisection)."""
     position = position.copy()
-    bad = np.nonzero(distance(position) < clearance)[0]
+    bad = np.nonzero(mesh.distance(position) < clearance)[0]
     if bad.size == 0:
         return position
     s, _, _ = colon.tube_coords(position[bad])
     centre = colon.frame_at(s)[0]
-    free = distance(centre)
+    free = mesh.distance(centre)
     if np.any(free < clearance):
         k = int(np.argmin(free))
         raise ValueError(
@@ -286,7 +313,7 @@ def _pull_to_centreline(
     offset = position[bad] - centre
     for _ in range(_BISECTION_STEPS):
         mid = 0.5 * (lo + hi)
-        ok = distance(centre + mid[:, None] * offset) >= clearance
+        ok = mesh.distance(centre + mid[:, None] * offset) >= clearance
         lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
     position[bad] = centre + lo[:, None] * offset
     return position
@@ -298,7 +325,7 @@ def _pull_to_centreline(
 
 
 def _barrel(
-    cfg: TrajectoryConfig, colon: ColonMesh, rng: np.random.Generator, n: int, distance: _SurfaceDistance
+    cfg: TrajectoryConfig, colon: ColonMesh, rng: np.random.Generator, n: int, mesh: _MeshQuery
 ) -> np.ndarray:
     """(n, 4, 4) down-the-barrel poses starting at cfg.start_mm."""
     k = np.arange(n, dtype=np.float64)
@@ -310,7 +337,7 @@ def _barrel(
     tilt = _smooth_noise(rng, n, 2, cfg.jitter_period_frames) * (math.tan(math.radians(cfg.tilt_jitter_deg)) / math.sqrt(2))
     roll = rng.uniform(0.0, 2 * np.pi) + k * math.radians(cfg.roll_deg_per_frame)
     position = c + offset[:, :1] * nrm + offset[:, 1:] * b
-    position = _pull_to_centreline(position, colon, distance, cfg.clearance_mm)
+    position = _pull_to_centreline(position, colon, mesh, cfg.clearance_mm)
     z = t + tilt[:, :1] * nrm + tilt[:, 1:] * b  # angle to the tangent = atan(|tilt|) <= tilt_jitter_deg
     return _poses(_camera_rotation(z, nrm, roll), position)
 
@@ -327,11 +354,14 @@ def _haustrum_centre(colon: ColonMesh, s: float) -> tuple[float, float]:
 
 
 def _inward_normal(colon: ColonMesh, s: np.ndarray, phi: np.ndarray, step_mm: float = 1.0) -> np.ndarray:
-    """Unit wall normals (N, 3) pointing into the lumen, by central differences over +-step_mm."""
-    r = colon.surface_radius(s, phi)
+    """Unit normals (N, 3) of the wall without polyps, pointing into the lumen (central differences over +-step_mm).
+
+    Polyps are left out so that the view stays steady while a sessile polyp passes under the aim.
+    """
+    r = colon.wall_radius(s, phi)
     dphi = step_mm / np.maximum(r, 1.0)
-    d_s = colon.wall_point(s + step_mm, phi) - colon.wall_point(s - step_mm, phi)
-    d_phi = colon.wall_point(s, phi + dphi) - colon.wall_point(s, phi - dphi)
+    d_s = colon.wall_point(s + step_mm, phi, polyps=False) - colon.wall_point(s - step_mm, phi, polyps=False)
+    d_phi = colon.wall_point(s, phi + dphi, polyps=False) - colon.wall_point(s, phi - dphi, polyps=False)
     n = _normalise(np.cross(d_s, d_phi))  # t x e_phi = -e_r: inward
     towards_axis = colon.frame_at(s)[0] - colon.wall_point(s, phi)
     return np.where((_dot(n, towards_axis) < 0)[:, None], -n, n)
@@ -343,75 +373,141 @@ def _enface(
     rng: np.random.Generator,
     n: int,
     s_start: float,
-    distance: _SurfaceDistance,
-    x_hint: np.ndarray | None = None,
+    mesh: _MeshQuery,
+    match: tuple[int, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """(n, 4, 4) en face poses whose first aim point is near arclength ``s_start``."""
+    """(n, 4, 4) en face poses whose first aim point is near arclength ``s_start``.
+
+    ``match = (j, R)``: choose the roll so that frame j's rotation is as close as possible to R.
+    All random draws happen first; then the angular start of the glide is tried at
+    ``_ENFACE_PHI_TRIES`` evenly spaced offsets, keeping the first whose every frame sees the aim
+    point unoccluded with a bounded-rate distance (a pedunculated polyp in the way spoils a start).
+    """
     k = np.arange(n, dtype=np.float64)
     if cfg.enface_between_folds and colon.fold_positions_mm.size >= 2:
         s0, half = _haustrum_centre(colon, s_start)
         room = max(half - 2.0 * colon.wall.fold_width_mm, 0.0)
     else:
         s0, room = s_start, math.inf
-    drift = min(cfg.enface_s_drift_mm, room)
-    s = s0 + drift * _smooth_noise(rng, n, 1, cfg.jitter_period_frames)[:, 0]
+    # Sweep along s: s0 + A sin(theta0 + k v / A) moves at most v = |speed| per frame and stays within +-A.
+    sweep = min(cfg.enface_sweep_mm, room)
+    theta0 = rng.uniform(0.0, 2 * np.pi)
+    s = np.full(n, s0) if sweep == 0 else s0 + sweep * np.sin(theta0 + k * cfg.speed_mm_per_frame / sweep)
     _check_path("start_mm", s, colon, cfg.end_margin_mm, "the en face aim path")
-    phi = rng.uniform(0.0, 2 * np.pi) + k * math.radians(cfg.enface_phi_deg_per_frame)
+    phi0 = rng.uniform(0.0, 2 * np.pi)
+    tilt = _smooth_noise(rng, n, 2, cfg.jitter_period_frames) * (math.tan(math.radians(cfg.enface_tilt_deg)) / math.sqrt(2))
+    d_lo, d_hi = (float(v) for v in cfg.enface_distance_mm)
+    wanted = d_lo + (d_hi - d_lo) * 0.5 * (1 + _smooth_noise(rng, n, 1, cfg.jitter_period_frames)[:, 0])
+    roll_random = rng.uniform(0.0, 2 * np.pi)
+
+    fallback: np.ndarray | None = None
+    error: ValueError | None = None
+    for i in range(_ENFACE_PHI_TRIES):
+        phi = phi0 + 2 * np.pi * i / _ENFACE_PHI_TRIES + k * math.radians(cfg.enface_phi_deg_per_frame)
+        try:
+            poses, clean = _enface_attempt(cfg, colon, mesh, s, phi, tilt, wanted, roll_random, match)
+        except ValueError as err:
+            error = error or err
+            continue
+        if clean:
+            return poses
+        fallback = poses if fallback is None else fallback
+    if fallback is not None:
+        return fallback
+    assert error is not None
+    raise error
+
+
+def _enface_attempt(
+    cfg: TrajectoryConfig,
+    colon: ColonMesh,
+    mesh: _MeshQuery,
+    s: np.ndarray,
+    phi: np.ndarray,
+    tilt: np.ndarray,
+    wanted: np.ndarray,
+    roll_random: float,
+    match: tuple[int, np.ndarray] | None,
+) -> tuple[np.ndarray, bool]:
+    """En face poses aiming at wall points (s, phi); also whether every frame sees its aim unoccluded."""
+    n = s.size
+    k = np.arange(n, dtype=np.float64)
     aim = colon.wall_point(s, phi)
-    inward = _inward_normal(colon, s, phi)
     _, t, _, _ = colon.frame_at(s)
 
-    # Optical axis: the outward normal, tilted by a smooth jitter of at most enface_tilt_deg.
-    z0 = -inward
+    # Optical axis: the outward wall normal, tilted by a smooth jitter of at most enface_tilt_deg.
+    z0 = -_inward_normal(colon, s, phi)
     e1 = _normalise(t - _dot(t, z0)[:, None] * z0)
     e2 = np.cross(z0, e1)
-    tilt = _smooth_noise(rng, n, 2, cfg.jitter_period_frames) * (math.tan(math.radians(cfg.enface_tilt_deg)) / math.sqrt(2))
     z = _normalise(z0 + tilt[:, :1] * e1 + tilt[:, 1:] * e2)
 
     # Distance to the wall: smooth within the range, limited to the clear stretch of the optical axis
-    # that is connected to the lumen core (the axis point nearest the centreline), so the camera can
-    # never end up behind a fold or inside a polyp.
+    # in front of the aim point. Ray casting from the aim (backwards along the axis) splits the axis
+    # into lumen intervals; the camera goes into the first one that has clear room within the range:
+    # normally the first, so that nothing stands between camera and aim.
     d_lo, d_hi = (float(v) for v in cfg.enface_distance_mm)
-    wanted = d_lo + (d_hi - d_lo) * 0.5 * (1 + _smooth_noise(rng, n, 1, cfg.jitter_period_frames)[:, 0])
-    d_core = _dot(aim - colon.frame_at(s)[0], z)
     step = (d_hi - d_lo) / math.ceil((d_hi - d_lo) / _DISTANCE_STEP_MM) if d_hi > d_lo else _DISTANCE_STEP_MM
-    j_lo = -math.floor((d_lo - 1e-9) / step) + 1  # first grid point > 0
-    j_hi = math.ceil((max(d_hi, float(d_core.max())) - d_lo) / step)
-    grid = d_lo + step * np.arange(j_lo, j_hi + 1)  # contains d_lo and d_hi exactly
+    grid = d_lo + step * np.arange(0, round((d_hi - d_lo) / step) + 1)  # from d_lo to d_hi exactly
     samples = aim[:, None, :] - grid[None, :, None] * z[:, None, :]
-    clear = (distance(samples.reshape(-1, 3)) >= cfg.clearance_mm).reshape(n, grid.size)
+    clear = (mesh.distance(samples.reshape(-1, 3)) >= cfg.clearance_mm).reshape(n, grid.size)
     lo_d, hi_d = np.empty(n), np.empty(n)
+    clean = True
     for f in range(n):
-        core = int(np.clip(np.searchsorted(grid, d_core[f]), 0, grid.size - 1))
-        free = np.nonzero(clear[f])[0]
-        if free.size:
-            core = int(free[np.argmin(np.abs(free - core))])
-            blocked = np.nonzero(~clear[f])[0]
-            below, above = blocked[blocked < core], blocked[blocked > core]
-            lo_d[f] = max(d_lo, grid[below[-1] + 1] if below.size else grid[0])
-            hi_d[f] = min(d_hi, grid[above[0] - 1] if above.size else grid[-1])
-        if not free.size or lo_d[f] > hi_d[f] + 1e-9:
+        crossings = mesh.hits(aim[f] - _AIM_OFFSET_MM * z[f], -z[f], d_hi) + _AIM_OFFSET_MM
+        bounds = np.concatenate([[0.0], crossings, [np.inf] if crossings.size % 2 == 0 else []])
+        for interval, (enter, leave) in enumerate(zip(bounds[0::2], bounds[1::2])):
+            usable = clear[f] & (grid > enter) & (grid < leave)
+            if np.any(usable):
+                first = int(np.argmax(usable))
+                rest = usable[first:]
+                last = first + (rest.size if rest.all() else int(np.argmin(rest))) - 1
+                lo_d[f], hi_d[f] = grid[first], grid[last]
+                clean &= interval == 0
+                break
+        else:
             raise ValueError(
                 f"enface_distance_mm: expected a distance range this colon allows with clearance_mm = "
                 f"{cfg.clearance_mm}, got {cfg.enface_distance_mm} (no clear camera spot at frame {f}, s = {s[f]:.6g} mm)"
             )
-    d = np.clip(wanted, lo_d, hi_d)
+    d, bounded = _rate_limited(wanted, lo_d, hi_d, _MAX_DISTANCE_RATE_MM)
     position = aim - d[:, None] * z
     # Between two clear grid points a camera could still be a hair too close: snap those down the grid.
-    tight = np.nonzero(distance(position) < cfg.clearance_mm)[0]
+    tight = np.nonzero(mesh.distance(position) < cfg.clearance_mm)[0]
     if tight.size:
         snapped = d_lo + step * np.floor((d[tight] - d_lo) / step + 1e-9)
         d[tight] = np.maximum(snapped, lo_d[tight])
         position[tight] = aim[tight] - d[tight, None] * z[tight]
 
-    roll_random = rng.uniform(0.0, 2 * np.pi)
-    if x_hint is None:
+    rate = math.radians(cfg.roll_deg_per_frame)
+    if match is None:
         roll0 = roll_random
-    else:  # start rolled so that the x axis is as close as possible to x_hint
-        x0 = _normalise(e1[0] - _dot(e1[0], z[0]) * z[0])
-        roll0 = math.atan2(float(np.dot(np.cross(z[0], x0), x_hint)), float(np.dot(x0, x_hint)))
-    roll = roll0 + k * math.radians(cfg.roll_deg_per_frame)
-    return _poses(_camera_rotation(z, e1, roll), position)
+    else:
+        # R(roll) = R(0) Rz(roll); the angle of R^T R(0) Rz(g) is smallest where its trace,
+        # (M00 + M11) cos g + (M01 - M10) sin g + M22 with M = R^T R(0), is largest.
+        j, target = match
+        m = target.T @ _camera_rotation(z[j : j + 1], e1[j : j + 1], np.zeros(1))[0]
+        roll0 = math.atan2(m[0, 1] - m[1, 0], m[0, 0] + m[1, 1]) - j * rate
+    return _poses(_camera_rotation(z, e1, roll0 + k * rate), position), bool(clean and bounded)
+
+
+def _rate_limited(wanted: np.ndarray, lo: np.ndarray, hi: np.ndarray, rate: float) -> tuple[np.ndarray, bool]:
+    """Closest to ``wanted`` within [lo, hi] per frame, changing by at most ``rate`` per frame.
+
+    A backward pass tightens the bounds so that a sudden narrowing ahead is approached in time, then
+    a forward pass follows ``wanted``. Where the bounds themselves jump too far (no bounded-rate path
+    exists) the plain per-frame clip is returned, with False.
+    """
+    lo2, hi2 = lo.copy(), hi.copy()
+    for k in range(lo.size - 2, -1, -1):
+        lo2[k] = max(lo2[k], lo2[k + 1] - rate)
+        hi2[k] = min(hi2[k], hi2[k + 1] + rate)
+    if np.any(lo2 > hi2 + 1e-12):
+        return np.clip(wanted, lo, hi), False
+    out = np.empty_like(wanted)
+    out[0] = min(max(wanted[0], lo2[0]), hi2[0])
+    for k in range(1, wanted.size):
+        out[k] = min(max(wanted[k], lo2[k], out[k - 1] - rate), hi2[k], out[k - 1] + rate)
+    return out, True
 
 
 def _blend(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -441,25 +537,27 @@ def make_trajectory(cfg: TrajectoryConfig, colon: ColonMesh, seed: int) -> Traje
         _fail("seed", "an int >= 0", seed)
     rng_barrel, rng_enface = (np.random.default_rng(c) for c in np.random.SeedSequence(int(seed)).spawn(2))
     n = cfg.n_frames
-    distance = _SurfaceDistance(colon.vertices, colon.faces, cfg.clearance_mm)
+    mesh = _MeshQuery(colon.vertices, colon.faces, cfg.clearance_mm)
 
     if cfg.kind == "barrel":
-        poses = _barrel(cfg, colon, rng_barrel, n, distance)
+        poses = _barrel(cfg, colon, rng_barrel, n, mesh)
         labels = ("barrel",) * n
     elif cfg.kind == "enface":
-        poses = _enface(cfg, colon, rng_enface, n, float(cfg.start_mm), distance)
+        poses = _enface(cfg, colon, rng_enface, n, float(cfg.start_mm), mesh)
         labels = ("enface",) * n
     else:
         n_trans = cfg.transition_frames
         n_barrel = (n - n_trans) // 2
         n_enface = n - n_trans - n_barrel
-        barrel = _barrel(cfg, colon, rng_barrel, n_barrel + n_trans, distance)
+        barrel = _barrel(cfg, colon, rng_barrel, n_barrel + n_trans, mesh)
         s_turn, _, _ = colon.tube_coords(barrel[-1, :3, 3])
-        enface = _enface(cfg, colon, rng_enface, n_trans + n_enface, float(s_turn), distance, x_hint=barrel[n_barrel, :3, 0])
+        middle_frame = n_trans // 2
+        enface = _enface(cfg, colon, rng_enface, n_trans + n_enface, float(s_turn), mesh,
+                         match=(middle_frame, barrel[n_barrel + middle_frame, :3, :3]))
         x = (np.arange(n_trans) + 1.0) / (n_trans + 1)
         w = x * x * (3 - 2 * x)  # smoothstep: starts and ends with zero speed
         middle = _blend(barrel[n_barrel:], enface[:n_trans], w)
-        middle[:, :3, 3] = _pull_to_centreline(middle[:, :3, 3], colon, distance, cfg.clearance_mm)
+        middle[:, :3, 3] = _pull_to_centreline(middle[:, :3, 3], colon, mesh, cfg.clearance_mm)
         poses = np.concatenate([barrel[:n_barrel], middle, enface[n_trans:]])
         labels = ("barrel",) * n_barrel + ("transition",) * n_trans + ("enface",) * n_enface
     return Trajectory(world_T_cam=np.ascontiguousarray(poses, dtype=np.float64), view_type=labels)

@@ -19,13 +19,6 @@ def run_error(argv, capsys):
     return err
 
 
-def preset_with(tmp_path, section, line):
-    text = PRESET.read_text().replace(f"[{section}]\n", f"[{section}]\n{line}\n", 1)
-    p = tmp_path / "bad.toml"
-    p.write_text(text)
-    return p
-
-
 @pytest.mark.parametrize(
     "section, line, message",
     [
@@ -33,19 +26,15 @@ def preset_with(tmp_path, section, line):
         ("camera", "fov_deg = 180.0", "camera.fov_deg: expected 0 < fov_deg < 180"),
         ("light", "mu = -1.0", "light.mu: expected a finite value >= 0, got -1.0"),
         ("render", "spp = 0", "render.spp: expected an integer >= 1, got 0"),
+        ("render", "spp = 'many'", "render.spp: expected an integer, got 'many'"),
         ("light", "profile = 'linear'", "light.profile: expected one of ('cos', 'exp'), got 'linear'"),
         ("camera", "model = 'kannala'", "camera.model: expected one of ('pinhole', 'omni'), got 'kannala'"),
+        ("lights", "mu = 1.0", "lights: unknown key"),
     ],
 )
 def test_bad_preset_values(tmp_path, capsys, section, line, message):
-    bad = preset_with(tmp_path, section, line)
-    # the value is also set in the preset itself: TOML forbids duplicate keys, so drop the original
-    text = bad.read_text()
-    key = line.split("=")[0].strip()
-    lines = text.splitlines()
-    first = next(i for i, l in enumerate(lines) if l.startswith(key + " ="))
-    lines = [l for i, l in enumerate(lines) if i == first or not l.startswith(key + " =")]
-    bad.write_text("\n".join(lines) + "\n")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f"name = 'bad'\n[{section}]\n{line}\n")
     out = tmp_path / "out"
     err = run_error(["render", str(bad), "--out", str(out)], capsys)
     assert message in err

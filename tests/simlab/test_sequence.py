@@ -134,3 +134,16 @@ def test_omni_sequence_has_black_corners(tmp_path):
     assert fr["rgb"][54, 67].sum() > 0
     meta = json.loads((tmp_path / "o" / "meta.json").read_text())
     assert meta["intrinsics"]["model"] == "omni" and len(meta["intrinsics"]["poly"]) == 5
+
+
+def test_same_seed_same_files_other_seed_other_colon(sequence, tmp_path):
+    cfg, out, _ = sequence
+    render_sequence(cfg, tmp_path / "again", progress=False)
+    for i in range(4):
+        for kind in c3vd.FRAME_FILES:
+            name = c3vd.frame_name(i, kind)
+            assert (tmp_path / "again" / name).read_bytes() == (out / name).read_bytes(), name
+    assert (tmp_path / "again" / "pose.txt").read_text() == (out / "pose.txt").read_text()
+    other = apply_overrides(cfg, seed=cfg.seed + 1)
+    render_sequence(other, tmp_path / "other", progress=False)
+    assert (tmp_path / "other" / "0000_depth.tiff").read_bytes() != (out / "0000_depth.tiff").read_bytes()
