@@ -28,7 +28,7 @@ from simlab.backend import versions
 from simlab.cameras import make_camera
 from simlab.cli import apply_overrides
 from simlab.colon import build_colon
-from simlab.config import load_scene, to_dict
+from simlab.config import load_scene, override, to_dict
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import git_revision, render_sequence
@@ -53,8 +53,18 @@ def _summary(times):
 
 
 def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path = ROOT / "scenes" / "barrel.toml",
-         width: int = 320, height: int = 256, spp: int = 16) -> None:
-    """Time the three rendering modes and write JSON + Markdown into OUT."""
+         width: int = 320, height: int = 256, spp: int = 16, depth_sweep_frames: int = 6) -> None:
+    """Time the three rendering modes and write JSON + Markdown into OUT.
+
+    Args:
+        out: Folder for render_speed.json and render_speed.md.
+        frames: Frames of the trajectory to time (the first is reported apart).
+        preset: Scene preset.
+        width: Image width.
+        height: Image height.
+        spp: Samples per pixel of the RGB image.
+        depth_sweep_frames: Frames for the max_depth 2/3/4 comparison (0 skips it).
+    """
     cfg = apply_overrides(load_scene(preset), frames=frames, resolution=(width, height), spp=spp)
     t0 = time.perf_counter()
     colon = build_colon(cfg.colon, cfg.seed)
@@ -65,20 +75,39 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     t_scene = time.perf_counter() - t1
     poses = traj.world_T_cam
 
-    # Interleaved per pose, so that load from elsewhere on the machine hits every mode alike.
+    # Each mode runs over all poses as one block (a block right after a path-traced frame pays for
+    # its cache misses); the blocks are repeated twice, A B C A B C, so drifting load from elsewhere
+    # on the machine hits every mode alike. The first frame of the first block is reported apart.
     modes = {
         "ground_truth": lambda: renderer.ground_truth(extras=False),
         "ground_truth_full": lambda: renderer.ground_truth(extras=True),
         "rgb": lambda: renderer.rgb(seed=1),
     }
     times = {k: [] for k in modes}
-    for pose in poses:
+    for _ in range(2):
         for name, fn in modes.items():
-            t = time.perf_counter()
-            renderer.set_pose(pose)
-            fn()
-            times[name].append(time.perf_counter() - t)
+            for pose in poses:
+                t = time.perf_counter()
+                renderer.set_pose(pose)
+                fn()
+                times[name].append(time.perf_counter() - t)
     res = {k: _summary(v) for k, v in times.items()}
+
+    # Where the RGB time goes: the same frames with max_depth 2 (direct light only), 3, 4.
+    depth_sweep = {}
+    if depth_sweep_frames > 0:
+        sweep = {md: Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light,
+                              override(cfg, "render", max_depth=md).render, cfg.seed) for md in (2, 3, 4)}
+        sweep_times = {md: [] for md in sweep}
+        for _ in range(2):
+            for md, rend in sweep.items():
+                for pose in poses[:depth_sweep_frames]:
+                    rend.set_pose(pose)
+                    t = time.perf_counter()
+                    img = rend.rgb(seed=1)
+                    sweep_times[md].append(time.perf_counter() - t)
+                depth_sweep[md] = {"steady_median_s": statistics.median(sweep_times[md][1:]), "mean_radiance": float(img.mean())}
+        del sweep
 
     tmp = Path(tempfile.mkdtemp(prefix="simlab-bench-"))
     try:
@@ -101,6 +130,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
                      "faces": int(len(colon.faces))},
         "setup": {"colon_build_s": t_colon, "scene_build_s": t_scene},
         "results": res,
+        "rgb_by_max_depth": depth_sweep,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
         "versions": versions(),
         "git_revision": git_revision(),
@@ -123,6 +153,12 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         f" whole run {c['total_s']:.1f} s = setup {c['setup_s']:.1f} + ground truth {c['ground_truth_s']:.1f}"
         f" + RGB {c['rgb_s']:.1f} + waiting for writes {c['write_wait_s']:.2f} (+ coverage and meta).",
     ]
+    if depth_sweep:
+        md += ["", "RGB time by path length (same frames, median):", "",
+               "| max_depth | what it includes | median (s) | mean radiance |", "|---|---|---|---|"]
+        what = {2: "direct light only", 3: "+ one interreflection bounce", 4: "+ two bounces"}
+        for k, v in depth_sweep.items():
+            md.append(f"| {k} | {what[k]} | {v['steady_median_s']:.3f} | {v['mean_radiance']:.4f} |")
     (out / "render_speed.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -113,7 +113,7 @@ class RenderConfig:
 
     spp: int = 16
     """Samples per pixel of the path-traced RGB image."""
-    max_depth: int = 4
+    max_depth: int = 3
     """Longest light path (Mitsuba's max_depth): 2 = direct light only (no interreflections)."""
     color_encoding: str = "linear"
     """'linear' (PNG values proportional to radiance, what the light-field model predicts) or 'srgb'."""

@@ -1,6 +1,6 @@
 """``make demo``: a short sequence of every preset at small size, and a picture strip of each.
 
-    python -m simlab.demo --out out/demo [--frames 6] [--scale 0.5]
+    python -m simlab.demo --out out/demo [--frames 8] [--width 270] [--spp 16]
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ import tyro
 
 from simlab.c3vd import read_frame
 from simlab.cli import apply_overrides
-from simlab.config import load_scene
+from simlab.config import load_scene, override
 from simlab.pictures import write_strip
 from simlab.sequence import render_sequence
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
-def main(out: Path = Path("out/demo"), frames: int = 6, width: int = 160, spp: int = 8, scenes: Path = SCENES,
+def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: int = 16, scenes: Path = SCENES,
          overwrite: bool = True) -> None:
     """Render every preset in SCENES small and write OUT/<preset>/ plus OUT/<preset>_strip.png.
 
@@ -41,6 +41,8 @@ def main(out: Path = Path("out/demo"), frames: int = 6, width: int = 160, spp: i
     for preset in presets:
         cfg = load_scene(preset)
         height = int(round(width * cfg.camera.height / cfg.camera.width))
+        if cfg.trajectory.kind == "transition":  # keep the turn inside the short sequence
+            cfg = override(cfg, "trajectory", n_frames=frames, transition_frames=max(1, frames // 3))
         cfg = apply_overrides(cfg, frames=frames, resolution=(width, height), spp=spp)
         t0 = time.perf_counter()
         seq = out / cfg.name
