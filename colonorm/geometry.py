@@ -1,0 +1,153 @@
+"""Projection geometry (pure torch functions, documented shapes).
+
+Conventions: OpenCV camera frame (+x right, +y down, +z forward); pixel centres at integer
+coordinates; depth is z-depth in mm; images ``(B, C, H, W)``; intrinsics ``K`` ``(B, 3, 3)`` in
+pixels of the tensor's own resolution; poses ``world_T_cam`` ``(B, 4, 4)`` (camera to world), and
+the relative pose ``src_T_tgt`` maps target-camera points into the source camera.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+# ----------------------------------------------------------------------------------------------
+
+
+def check_tensor(name: str, x, channels: int | None = None, ndim: int = 4, finite: bool = True) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``x`` is a finite ``(B, channels, H, W)`` tensor."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != ndim:
+        shape = "(B, C, H, W)" if ndim == 4 else f"{ndim} dimensions"
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(x.shape)}")
+    if channels is not None and x.shape[1] != channels:
+        raise ValueError(f"{name}: expected {channels} channels, got shape {tuple(x.shape)}")
+    if finite and not torch.isfinite(x).all():
+        raise ValueError(f"{name}: expected finite values, got {int((~torch.isfinite(x)).sum())} NaN/inf")
+
+
+def check_depth(name: str, depth: torch.Tensor) -> None:
+    """``depth`` must be a finite, strictly positive ``(B, 1, H, W)`` tensor."""
+    check_tensor(name, depth, channels=1)
+    if (depth <= 0).any():
+        raise ValueError(f"{name}: expected positive depth in mm, got min {float(depth.min()):.4g}")
+
+
+def check_intrinsics(K: torch.Tensor, image: torch.Tensor, name: str = "K") -> None:
+    """``K`` must be ``(B, 3, 3)`` with the batch size of ``image`` and a principal point inside it."""
+    check_tensor(name, K, ndim=3)
+    if K.shape[1:] != (3, 3) or K.shape[0] != image.shape[0]:
+        raise ValueError(f"{name}: expected shape ({image.shape[0]}, 3, 3), got {tuple(K.shape)}")
+    H, W = image.shape[-2:]
+    cx, cy = K[:, 0, 2], K[:, 1, 2]
+    if ((cx < -0.5) | (cx > W - 0.5) | (cy < -0.5) | (cy > H - 0.5)).any():
+        raise ValueError(
+            f"{name}: principal point ({float(cx[0]):.1f}, {float(cy[0]):.1f}) lies outside the {W}x{H} image: "
+            "K must be in pixels of the tensor's own resolution"
+        )
+
+
+def check_pose(name: str, T: torch.Tensor, batch: int) -> None:
+    check_tensor(name, T, ndim=3)
+    if T.shape != (batch, 4, 4):
+        raise ValueError(f"{name}: expected shape ({batch}, 4, 4), got {tuple(T.shape)}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Pixels, rays and points
+# ----------------------------------------------------------------------------------------------
+
+
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Homogeneous pixel centres ``(3, H*W)``: rows u (0..W-1), v (0..H-1), 1."""
+    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype), torch.arange(width, device=device, dtype=dtype), indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(height * width, device=device, dtype=dtype)])
+
+
+def rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``K^-1 p`` for every pixel: ``(B, 3, H, W)`` with z = 1 (so ``depth * rays`` is the 3-D point)."""
+    grid = pixel_grid(height, width, K.device, K.dtype)
+    return (torch.linalg.inv(K) @ grid).reshape(K.shape[0], 3, height, width)
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """3-D points ``X = D(p) K^-1 p`` in the camera frame, ``(B, 3, H, W)``, mm."""
+    return depth * rays(K, depth.shape[-2], depth.shape[-1])
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply ``(B, 4, 4)`` rigid transforms to ``(B, 3, H, W)`` points."""
+    B, _, H, W = points.shape
+    p = points.reshape(B, 3, -1)
+    return (T[:, :3, :3] @ p + T[:, :3, 3:]).reshape(B, 3, H, W)
+
+
+def rotate(R: torch.Tensor, vectors: torch.Tensor) -> torch.Tensor:
+    """Rotate ``(B, 3, H, W)`` vectors (e.g. normals) by ``(B, 3, 3)`` rotations."""
+    B, _, H, W = vectors.shape
+    return (R @ vectors.reshape(B, 3, -1)).reshape(B, 3, H, W)
+
+
+def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates ``(B, H, W, 2)`` (u, v) and z-depth ``(B, 1, H, W)`` of camera-frame points."""
+    z = points[:, 2:3]
+    z_safe = torch.where(z.abs() < eps, torch.full_like(z, eps), z)
+    B, _, H, W = points.shape
+    uvw = (K @ points.reshape(B, 3, -1)).reshape(B, 3, H, W)
+    pix = (uvw[:, :2] / z_safe).permute(0, 2, 3, 1)
+    return pix, z
+
+
+def reproject(depth_tgt: torch.Tensor, K: torch.Tensor, src_T_tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 1: ``p_s, d_s^t ~ K src_T_tgt D_t(p_t) K^-1 p_t``.
+
+    Returns the source pixel of every target pixel ``(B, H, W, 2)`` and the target's depth expressed
+    in the source frame ("computed depth") ``(B, 1, H, W)``.
+    """
+    return project(transform_points(src_T_tgt, backproject(depth_tgt, K)), K)
+
+
+def relative_pose(world_T_tgt: torch.Tensor, world_T_src: torch.Tensor) -> torch.Tensor:
+    """``src_T_tgt = (world_T_src)^-1 world_T_tgt`` for rigid ``(B, 4, 4)`` poses."""
+    R, t = world_T_src[:, :3, :3], world_T_src[:, :3, 3:]
+    inv = torch.zeros_like(world_T_src)
+    inv[:, :3, :3] = R.transpose(1, 2)
+    inv[:, :3, 3:] = -R.transpose(1, 2) @ t
+    inv[:, 3, 3] = 1.0
+    return inv @ world_T_tgt
+
+
+def sample(image: torch.Tensor, pix: torch.Tensor, mode: str = "bilinear") -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample ``image`` ``(B, C, H_s, W_s)`` at pixel coordinates ``(B, H, W, 2)``.
+
+    Returns the samples ``(B, C, H, W)`` and a validity mask ``(B, 1, H, W)``: inside the image's
+    pixels, ``[-0.5, W - 0.5)`` (beyond the outermost pixel centres the border value is used).
+    """
+    H, W = image.shape[-2:]
+    grid = torch.stack([2.0 * pix[..., 0] / (W - 1) - 1.0, 2.0 * pix[..., 1] / (H - 1) - 1.0], dim=-1)
+    out = F.grid_sample(image, grid, mode=mode, padding_mode="border", align_corners=True)
+    inside = (pix[..., 0] >= -0.5) & (pix[..., 0] < W - 0.5) & (pix[..., 1] >= -0.5) & (pix[..., 1] < H - 0.5)
+    return out, inside.unsqueeze(1).to(image.dtype)
+
+
+def normals_from_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``(B, 3, H, W)`` from the cross product of central-difference neighbour vectors,
+    facing the camera (``n . X < 0``); borders use one-sided differences."""
+    X = backproject(depth, K)
+    Xp = F.pad(X, (1, 1, 1, 1), mode="replicate")
+    du = Xp[:, :, 1:-1, 2:] - Xp[:, :, 1:-1, :-2]
+    dv = Xp[:, :, 2:, 1:-1] - Xp[:, :, :-2, 1:-1]
+    n = torch.cross(du, dv, dim=1)
+    n = F.normalize(n, dim=1, eps=1e-12)
+    facing = (n * X).sum(1, keepdim=True) > 0
+    return torch.where(facing, -n, n)
+
+
+def resize_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float) -> torch.Tensor:
+    """Intrinsics after resizing by ``(scale_x, scale_y)`` with pixel centres at integers:
+    ``u' = s (u + 0.5) - 0.5``."""
+    S = torch.tensor([[scale_x, 0.0, 0.5 * scale_x - 0.5], [0.0, scale_y, 0.5 * scale_y - 0.5], [0.0, 0.0, 1.0]], dtype=K.dtype, device=K.device)
+    return S @ K

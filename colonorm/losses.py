@@ -1,0 +1,313 @@
+"""Self-supervised losses of NormDepth (Eq. 2-6) and the supervised losses of the refinement stage.
+
+Every loss is a pure function returning a per-pixel map ``(B, 1, H, W)`` (or a scalar where the
+paper's loss is a scalar); :func:`init_loss` weighs and masks them as in Eq. 6. Thin ``nn.Module``
+wrappers hold only the weights. Shapes follow :mod:`colonorm.geometry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import kornia
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from colonorm.geometry import (
+    check_depth,
+    check_intrinsics,
+    check_pose,
+    check_tensor,
+    normals_from_depth,
+    reproject,
+    rotate,
+    rays,
+    sample,
+)
+
+# ----------------------------------------------------------------------------------------------
+# Photometric
+# ----------------------------------------------------------------------------------------------
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Monodepth2's ``alpha (1 - SSIM) / 2 + (1 - alpha) |pred - target|`` averaged over channels.
+
+    SSIM is kornia's 3x3 (Gaussian window, C1 = 0.01^2, C2 = 0.03^2, images in [0, 1]).
+    """
+    check_tensor("pred", pred)
+    check_tensor("target", target, channels=pred.shape[1])
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    ssim = kornia.metrics.ssim(pred, target, 3).mean(1, keepdim=True)
+    return alpha * (1.0 - ssim) / 2.0 + (1.0 - alpha) * l1
+
+
+def min_reprojection(warped_errors: list[torch.Tensor], identity_errors: list[torch.Tensor] | None = None,
+                     margin: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel minimum over source frames, with Monodepth2's auto-masking.
+
+    ``warped_errors``: photometric errors of the warped sources; ``identity_errors``: those of the
+    un-warped sources. Returns the minimum warped error and the auto-mask (1 where warping beats
+    every un-warped source by more than ``margin``, i.e. the pixel is not stationary; ties and
+    float noise count as stationary).
+    """
+    reproj = torch.cat(warped_errors, 1).min(1, keepdim=True).values
+    if identity_errors is None:
+        return reproj, torch.ones_like(reproj)
+    ident = torch.cat(identity_errors, 1).min(1, keepdim=True).values
+    return reproj, (reproj < ident - margin).to(reproj.dtype)
+
+
+def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware smoothness of mean-normalised inverse depth (Monodepth2), a scalar."""
+    check_depth("depth", depth)
+    disp = 1.0 / depth
+    disp = disp / (disp.mean((2, 3), keepdim=True) + 1e-7)
+    return kornia.losses.inverse_depth_smoothness_loss(disp, image)
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometric consistency
+# ----------------------------------------------------------------------------------------------
+
+
+def normal_consistency(normals_src_at_p: torch.Tensor, normals_tgt: torch.Tensor, src_T_tgt: torch.Tensor) -> torch.Tensor:
+    """Eq. 2: ``|| N_s<p_s> - R_{t->s} N_t ||_1`` per pixel, ``(B, 1, H, W)``."""
+    check_tensor("normals_src_at_p", normals_src_at_p, channels=3)
+    check_tensor("normals_tgt", normals_tgt, channels=3)
+    return (normals_src_at_p - rotate(src_T_tgt[:, :3, :3], normals_tgt)).abs().sum(1, keepdim=True)
+
+
+def orthogonality(normals: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Eq. 3-4: ``|N(p) . V(p)|`` with ``V`` the unit vector between the 3-D points of the two
+    diagonal neighbour pairs (top-left/bottom-right and top-right/bottom-left), averaged over both
+    pairs; ``(B, 1, H, W)``, zero on the one-pixel border. **(choice)**: absolute value and unit V,
+    so the loss is scale-free."""
+    check_tensor("normals", normals, channels=3)
+    check_depth("depth", depth)
+    X = depth * rays(K, depth.shape[-2], depth.shape[-1])
+    n = normals[:, :, 1:-1, 1:-1]
+    v1 = F.normalize(X[:, :, :-2, :-2] - X[:, :, 2:, 2:], dim=1, eps=1e-12)
+    v2 = F.normalize(X[:, :, :-2, 2:] - X[:, :, 2:, :-2], dim=1, eps=1e-12)
+    err = 0.5 * ((n * v1).sum(1, keepdim=True).abs() + (n * v2).sum(1, keepdim=True).abs())
+    return F.pad(err, (1, 1, 1, 1))
+
+
+def depth_consistency(depth_src_at_p: torch.Tensor, computed_depth: torch.Tensor) -> torch.Tensor:
+    """Eq. 5 (SC-SfMLearner): ``|D_s<p_s> - d_s^t| / (D_s<p_s> + d_s^t)``, clamped to [0, 1]."""
+    check_tensor("depth_src_at_p", depth_src_at_p, channels=1)
+    check_tensor("computed_depth", computed_depth, channels=1)
+    diff = (depth_src_at_p - computed_depth).abs() / (depth_src_at_p + computed_depth).abs().clamp(min=1e-6)
+    return diff.clamp(0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Masks
+# ----------------------------------------------------------------------------------------------
+
+
+def specular_mask(image: torch.Tensor, threshold: float = 0.98, whiteness: float | None = 0.8, min_brightness: float = 0.5,
+                  dilate: int = 2) -> torch.Tensor:
+    """Pixels of specular highlights, ``(B, 1, H, W)`` float (1 = specular). **(choice)**
+
+    A pixel is specular when it is near saturation (grey value > ``threshold``) or, with
+    ``whiteness`` set, when it is bright (max channel > ``min_brightness``) and nearly colourless
+    (min channel / max channel > ``whiteness``: the mucus reflects the light's white, the tissue is
+    red). The mask is then dilated by ``dilate`` pixels, as highlights have soft rims.
+    """
+    check_tensor("image", image, channels=3)
+    grey = image.mean(1, keepdim=True)
+    mx = image.max(1, keepdim=True).values
+    mn = image.min(1, keepdim=True).values
+    spec = grey > threshold
+    if whiteness is not None:
+        spec = spec | ((mx > min_brightness) & (mn > whiteness * mx))
+    m = spec.to(image.dtype)
+    if dilate > 0:
+        m = F.max_pool2d(m, 2 * dilate + 1, stride=1, padding=dilate)
+    return m
+
+
+def projection_mask(pix: torch.Tensor, computed_depth: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """1 where the projected pixel falls inside the source image (within its pixels' extent,
+    ``[-0.5, W - 0.5)``) and in front of its camera."""
+    inside = (pix[..., 0] >= -0.5) & (pix[..., 0] < width - 0.5) & (pix[..., 1] >= -0.5) & (pix[..., 1] < height - 0.5)
+    return (inside.unsqueeze(1) & (computed_depth > 0)).to(computed_depth.dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 6
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InitLossWeights:
+    """Weights of L_init (Eq. 6). The paper does not publish its values: these are this project's."""
+
+    normal: float = 0.2
+    """lambda_1: normal consistency L_norm (0 gives the 'NormDepth - L_norm' ablation)."""
+    depth: float = 0.5
+    """lambda_2: depth consistency L_depth (SC-SfMLearner's geometry-consistency weight)."""
+    orthogonality: float = 0.1
+    """lambda_3: normal-depth orthogonality L_orth."""
+    smoothness: float = 1e-3
+    """lambda_4: edge-aware smoothness, divided by 2^scale at each scale (Monodepth2)."""
+    automask: bool = True
+    """Mask stationary pixels (Monodepth2's auto-masking)."""
+    specular: bool = True
+    """Mask specular highlights of the target (see :func:`specular_mask`)."""
+    ssim_alpha: float = 0.85
+    """Weight of SSIM in the photometric error."""
+
+
+@dataclass
+class InitLossTerms:
+    """L_init and its parts (scalars, averaged over scales), for logging."""
+
+    total: torch.Tensor
+    photo: torch.Tensor
+    normal: torch.Tensor
+    depth: torch.Tensor
+    orthogonality: torch.Tensor
+    smoothness: torch.Tensor
+    mask_fraction: torch.Tensor
+    extras: dict = field(default_factory=dict)
+
+    def as_floats(self) -> dict[str, float]:
+        return {k: float(v.detach()) for k, v in vars(self).items() if isinstance(v, torch.Tensor)}
+
+
+def init_loss(
+    target: torch.Tensor,
+    sources: list[torch.Tensor],
+    depths_tgt: list[torch.Tensor],
+    src_T_tgt: list[torch.Tensor],
+    K: torch.Tensor,
+    normals_tgt: torch.Tensor | None = None,
+    depths_src: list[torch.Tensor] | None = None,
+    normals_src: list[torch.Tensor] | None = None,
+    weights: InitLossWeights = InitLossWeights(),
+) -> InitLossTerms:
+    """Eq. 6: ``L_init = (L_photo + l1 L_norm + l2 L_depth) (.) M + l3 L_orth + l4 L_sm``.
+
+    Args:
+        target: ``(B, 3, H, W)`` target frame in [0, 1].
+        sources: source frames, each ``(B, 3, H, W)``.
+        depths_tgt: target depth at each scale, already upsampled to ``(B, 1, H, W)`` (Monodepth2).
+        src_T_tgt: relative pose of each source, ``(B, 4, 4)``.
+        K: ``(B, 3, 3)`` intrinsics at full resolution.
+        normals_tgt: predicted target normals ``(B, 3, H, W)`` (needed for L_norm and L_orth).
+        depths_src: full-resolution source depth per source (needed for L_depth).
+        normals_src: source normals per source (needed for L_norm).
+        weights: the lambdas and mask switches.
+
+    The masked terms are averaged over the pixels where ``M`` is 1; M = valid projection (for the
+    source that attains the minimum photometric error) x auto-mask x (1 - specular mask).
+    """
+    check_tensor("target", target, channels=3)
+    check_intrinsics(K, target)
+    if len(sources) != len(src_T_tgt) or not sources:
+        raise ValueError(f"sources: expected one pose per source and at least one source, got {len(sources)} sources and {len(src_T_tgt)} poses")
+    for i, (s, T) in enumerate(zip(sources, src_T_tgt)):
+        check_tensor(f"sources[{i}]", s, channels=3)
+        if s.shape != target.shape:
+            raise ValueError(f"sources[{i}]: expected shape {tuple(target.shape)} like the target, got {tuple(s.shape)}")
+        check_pose(f"src_T_tgt[{i}]", T, target.shape[0])
+    use_norm = weights.normal > 0 and normals_tgt is not None and normals_src is not None
+    use_depth = weights.depth > 0 and depths_src is not None
+    H, W = target.shape[-2:]
+
+    identity = [photometric_error(s, target, weights.ssim_alpha) for s in sources] if weights.automask else None
+    spec = 1.0 - specular_mask(target) if weights.specular else torch.ones_like(target[:, :1])
+    zero = target.new_zeros(())
+    acc = {k: zero for k in ("total", "photo", "normal", "depth", "orthogonality", "smoothness", "mask_fraction")}
+    for scale, depth in enumerate(depths_tgt):
+        check_depth(f"depths_tgt[{scale}]", depth)
+        errors, valids, norm_terms, depth_terms = [], [], [], []
+        for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
+            pix, computed = reproject(depth, K, T)
+            warped, _ = sample(src, pix)
+            errors.append(photometric_error(warped, target, weights.ssim_alpha))
+            valids.append(projection_mask(pix, computed, H, W))
+            if use_norm:
+                n_s, _ = sample(normals_src[i], pix)
+                norm_terms.append(normal_consistency(F.normalize(n_s, dim=1, eps=1e-12), normals_tgt, T))
+            if use_depth:
+                d_s, _ = sample(depths_src[i], pix)
+                depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
+        err = torch.cat(errors, 1)
+        # invalid projections must not win the minimum
+        big = err.detach().max() + 1.0
+        err_valid = torch.where(torch.cat(valids, 1) > 0, err, big)
+        photo, best = err_valid.min(1, keepdim=True)
+        valid = torch.cat(valids, 1).gather(1, best)
+        mask = valid * spec
+        if identity is not None:
+            _, auto = min_reprojection([photo], identity)
+            mask = mask * auto
+        denom = mask.sum().clamp(min=1.0)
+        l_photo = (photo * mask).sum() / denom
+        l_norm = (torch.cat(norm_terms, 1).gather(1, best) * mask).sum() / denom if use_norm else zero
+        l_depth = (torch.cat(depth_terms, 1).gather(1, best) * mask).sum() / denom if use_depth else zero
+        l_orth = orthogonality(normals_tgt, depth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
+        l_sm = smoothness(depth, target)
+        total = l_photo + weights.normal * l_norm + weights.depth * l_depth + weights.orthogonality * l_orth + weights.smoothness / (2**scale) * l_sm
+        for k, v in (("total", total), ("photo", l_photo), ("normal", l_norm), ("depth", l_depth), ("orthogonality", l_orth),
+                     ("smoothness", l_sm), ("mask_fraction", mask.mean().detach())):
+            acc[k] = acc[k] + v / len(depths_tgt)
+    return InitLossTerms(**acc)
+
+
+class InitLoss(nn.Module):
+    """Holds :class:`InitLossWeights`; ``forward`` is :func:`init_loss`."""
+
+    def __init__(self, weights: InitLossWeights = InitLossWeights()):
+        super().__init__()
+        self.weights = weights
+
+    def forward(self, target, sources, depths_tgt, src_T_tgt, K, normals_tgt=None, depths_src=None, normals_src=None) -> InitLossTerms:
+        return init_loss(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, self.weights)
+
+
+# ----------------------------------------------------------------------------------------------
+# Refinement stage
+# ----------------------------------------------------------------------------------------------
+
+
+def median_scale(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``alpha = median(gt) / median(pred)`` per image over the mask, ``(B, 1, 1, 1)``."""
+    B = pred.shape[0]
+    out = []
+    for b in range(B):
+        m = mask[b].bool() if mask is not None else torch.ones_like(gt[b], dtype=torch.bool)
+        out.append(gt[b][m].median() / pred[b][m].median().clamp(min=1e-12))
+    return torch.stack(out).reshape(B, 1, 1, 1)
+
+
+def gt_loss(normals_pred: list[torch.Tensor], depths_pred: list[torch.Tensor], normals_gt: torch.Tensor, depth_gt: torch.Tensor,
+            mask: torch.Tensor | None = None, detach_scale: bool = True) -> torch.Tensor:
+    """``L_gt = sum_i ||N - N_i||_1 + ||D - alpha_i D_i||_1`` (mean over valid pixels; the ground
+    truth is resized to each prediction's resolution by nearest sampling). ``alpha_i`` is treated as
+    a constant unless ``detach_scale=False``."""
+    total = depth_gt.new_zeros(())
+    for n_i, d_i in zip(normals_pred, depths_pred):
+        size = d_i.shape[-2:]
+        n_gt = F.interpolate(normals_gt, size=size, mode="nearest")
+        d_gt = F.interpolate(depth_gt, size=size, mode="nearest")
+        m = F.interpolate(mask.float(), size=size, mode="nearest") if mask is not None else (d_gt > 0).to(d_gt.dtype)
+        alpha = median_scale(d_i.detach() if detach_scale else d_i, d_gt, m)
+        denom = m.sum().clamp(min=1.0)
+        total = total + ((n_gt - n_i).abs().sum(1, keepdim=True) * m).sum() / denom + ((d_gt - alpha * d_i).abs() * m).sum() / denom
+    return total
+
+
+def dfn_loss(depths: list[torch.Tensor], normals: list[torch.Tensor], K_per_scale: list[torch.Tensor],
+             mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``L_dfn = sum_i ||N'_i - N_i||_1`` with ``N'_i`` the normals of the integrated depth ``D_i``."""
+    total = depths[0].new_zeros(())
+    for d_i, n_i, K_i in zip(depths, normals, K_per_scale):
+        n_from_d = normals_from_depth(d_i, K_i)
+        m = F.interpolate(mask.float(), size=d_i.shape[-2:], mode="nearest") if mask is not None else torch.ones_like(d_i)
+        total = total + ((n_from_d - n_i).abs().sum(1, keepdim=True) * m).sum() / m.sum().clamp(min=1.0)
+    return total

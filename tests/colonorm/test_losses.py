@@ -1,0 +1,200 @@
+"""colonorm.losses: reference implementations, hand-computed cases, properties and gradchecks."""
+
+import numpy as np
+import pytest
+import torch
+
+from colonorm.geometry import normals_from_depth, relative_pose
+from colonorm.losses import (
+    InitLossWeights,
+    depth_consistency,
+    dfn_loss,
+    gt_loss,
+    init_loss,
+    min_reprojection,
+    normal_consistency,
+    orthogonality,
+    photometric_error,
+    smoothness,
+    specular_mask,
+)
+
+torch.manual_seed(0)
+D64 = torch.float64
+
+
+def K_of(B=1, H=12, W=16, f=12.0, dtype=D64):
+    return torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=dtype).repeat(B, 1, 1)
+
+
+def unit(x):
+    return torch.nn.functional.normalize(x, dim=1)
+
+
+def slow_ssim(x, y):
+    """Reference SSIM map: 3x3 Gaussian window (sigma 1.5), C1 = 0.01^2, C2 = 0.03^2, reflect padding."""
+    from scipy.ndimage import correlate
+
+    g = np.exp(-0.5 * (np.arange(-1, 2) / 1.5) ** 2)
+    w = np.outer(g, g) / g.sum() ** 2
+    f = lambda z: correlate(z, w, mode="reflect")
+    m1, m2 = f(x), f(y)
+    s11, s22, s12 = f(x * x) - m1**2, f(y * y) - m2**2, f(x * y) - m1 * m2
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * m1 * m2 + c1) * (2 * s12 + c2)) / ((m1**2 + m2**2 + c1) * (s11 + s22 + c2))
+
+
+def test_ssim_term_matches_a_slow_reference():
+    a = torch.rand(1, 3, 20, 24, dtype=D64)
+    b = (a + 0.1 * torch.randn_like(a)).clamp(0, 1)
+    err = photometric_error(a, b, alpha=1.0)  # = (1 - SSIM) / 2 averaged over channels
+    ref = np.mean([(1 - slow_ssim(a[0, c].numpy(), b[0, c].numpy())) / 2 for c in range(3)], axis=0)
+    assert np.allclose(err[0, 0, 1:-1, 1:-1].numpy(), ref[1:-1, 1:-1], atol=1e-8)
+
+
+def test_photometric_error_zero_on_identical_and_l1_part():
+    a = torch.rand(2, 3, 8, 9)
+    assert photometric_error(a, a).abs().max() < 1e-5
+    assert torch.allclose(photometric_error(a, a + 0.1, alpha=0.0), torch.full((2, 1, 8, 9), 0.1), atol=1e-6)
+
+
+def test_automask_hides_a_static_pair_and_keeps_a_moving_one():
+    err_static = torch.rand(1, 1, 5, 5)
+    _, mask = min_reprojection([err_static], [err_static.clone()])
+    assert mask.sum() == 0
+    _, mask = min_reprojection([err_static * 0.5], [err_static + 0.1])
+    assert mask.all()
+
+
+def test_smoothness_zero_for_constant_and_grows_with_noise():
+    img = torch.rand(1, 3, 10, 12)
+    flat = torch.full((1, 1, 10, 12), 30.0)
+    assert smoothness(flat, img) == 0
+    small = smoothness(flat + 0.5 * torch.rand_like(flat), img)
+    big = smoothness(flat + 5.0 * torch.rand_like(flat), img)
+    assert 0 < small < big
+    # scale-free: multiplying depth by a constant changes nothing (mean-normalised inverse depth)
+    d = flat + 5.0 * torch.rand_like(flat)
+    assert torch.allclose(smoothness(d, img), smoothness(3.0 * d, img), rtol=1e-5)
+
+
+def test_normal_consistency_hand_case():
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    T = torch.eye(4, dtype=D64)[None]
+    T[0, :3, :3] = axis_angle_to_rotation_matrix(torch.tensor([[0.0, 0.3, 0.0]], dtype=D64))
+    n_t = unit(torch.randn(1, 3, 4, 5, dtype=D64))
+    n_s = (T[0, :3, :3] @ n_t.reshape(3, -1)).reshape(1, 3, 4, 5)
+    assert normal_consistency(n_s, n_t, T).abs().max() < 1e-12
+    n_other = n_s.clone()
+    n_other[:, 0] += 0.1
+    assert torch.allclose(normal_consistency(n_other, n_t, T), torch.full((1, 1, 4, 5), 0.1, dtype=D64))
+
+
+def test_orthogonality_zero_on_a_tilted_plane_and_sine_when_normals_tilt():
+    K = K_of()
+    from colonorm.geometry import rays
+
+    r = rays(K, 12, 16)
+    n_plane = unit(torch.tensor([0.3, -0.2, -1.0], dtype=D64).view(1, 3, 1, 1))
+    depth = 40.0 / (r * (-n_plane)).sum(1, keepdim=True)  # plane n . X = -40
+    assert orthogonality(n_plane.expand(1, 3, 12, 16), depth, K)[..., 1:-1, 1:-1].max() < 1e-10
+    n_true = normals_from_depth(depth, K)
+    assert torch.allclose(n_true[..., 1:-1, 1:-1], n_plane.expand(1, 3, 10, 14), atol=1e-10)
+    # for a fronto-parallel plane, tilting the normal by t about x gives |sin t| on the vertical pair
+    # component and 0 on the horizontal one: both diagonals see |sin t| / sqrt(2)
+    flat = torch.full((1, 1, 12, 16), 30.0, dtype=D64)
+    t = 0.2
+    n_tilt = torch.tensor([0.0, np.sin(t), -np.cos(t)], dtype=D64).view(1, 3, 1, 1).expand(1, 3, 12, 16)
+    o = orthogonality(n_tilt, flat, K)[..., 1:-1, 1:-1]
+    assert torch.allclose(o, torch.full_like(o, np.sin(t) / np.sqrt(2)), atol=1e-10)
+
+
+def test_depth_consistency_hand_case():
+    a = torch.tensor([[[[10.0, 30.0]]]])
+    b = torch.tensor([[[[10.0, 10.0]]]])
+    assert depth_consistency(a, b).flatten().tolist() == pytest.approx([0.0, 0.5])
+
+
+def test_specular_mask_finds_white_highlights_not_red_tissue():
+    img = torch.zeros(1, 3, 20, 20)
+    img[:, 0] = 0.7
+    img[:, 1] = 0.3
+    img[:, 2] = 0.25
+    img[:, :, 5:8, 5:8] = 0.95  # white highlight, not saturated
+    img[:, :, 12:14, 12:14] = 1.0  # saturated
+    m = specular_mask(img, dilate=0)
+    assert m[0, 0, 5:8, 5:8].all() and m[0, 0, 12:14, 12:14].all()
+    assert m.sum() == 9 + 4
+    assert specular_mask(img, dilate=1).sum() == 25 + 16
+
+
+def test_gt_loss_zero_up_to_scale_and_grows_with_error():
+    d = 20 + 10 * torch.rand(1, 1, 16, 16)
+    n = unit(torch.randn(1, 3, 16, 16))
+    assert gt_loss([n], [d * 0.37], n, d) < 1e-4  # median scaling removes the global scale
+    half = [torch.nn.functional.interpolate(d, size=(8, 8), mode="nearest") * 2.0]
+    assert gt_loss([torch.nn.functional.interpolate(n, size=(8, 8), mode="nearest")], half, n, d) < 1e-4
+    noisy = [gt_loss([unit(n + s * torch.randn_like(n))], [d], n, d).item() for s in (0.05, 0.2, 0.8)]
+    assert noisy[0] < noisy[1] < noisy[2]
+
+
+def test_dfn_loss_zero_for_consistent_normals():
+    K = K_of(dtype=torch.float32)
+    d = 30 + 3 * torch.rand(1, 1, 12, 16)
+    n = normals_from_depth(d, K)
+    assert dfn_loss([d], [n], [K]) < 1e-6
+    assert dfn_loss([d], [unit(n + 0.3)], [K]) > 0.1
+
+
+def scene_pair(B=1, H=12, W=16):
+    """A textured plane seen from two poses: target image and the source rendered by exact warping."""
+    K = K_of(B, H, W)
+    depth = torch.full((B, 1, H, W), 30.0, dtype=D64)
+    world_T_tgt = torch.eye(4, dtype=D64).repeat(B, 1, 1)
+    world_T_src = world_T_tgt.clone()
+    world_T_src[:, 0, 3] = 0.4
+    return K, depth, world_T_tgt, world_T_src
+
+
+def test_gradcheck_losses():
+    K = K_of()
+    img_a = torch.rand(1, 3, 12, 16, dtype=D64, requires_grad=True)
+    img_b = torch.rand(1, 3, 12, 16, dtype=D64)
+    assert torch.autograd.gradcheck(lambda a: photometric_error(a, img_b), (img_a,))
+    depth = (20 + 5 * torch.rand(1, 1, 12, 16, dtype=D64)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda d: smoothness(d, img_b), (depth,))
+    n = unit(torch.randn(1, 3, 12, 16, dtype=D64) + torch.tensor([0, 0, -2.0], dtype=D64).view(1, 3, 1, 1)).requires_grad_()
+    T = torch.eye(4, dtype=D64)[None]
+    # constants must not share storage with gradcheck's inputs, and must stay away from the kinks of
+    # the L1 terms (|a - b| at a = b)
+    n_other = unit(torch.randn(1, 3, 12, 16, dtype=D64) + torch.tensor([0, 0, -2.0], dtype=D64).view(1, 3, 1, 1))
+    d_other = depth.detach().clone() * 1.3
+    assert torch.autograd.gradcheck(lambda a: normal_consistency(a, n_other * 0.9, T), (n,))
+    assert torch.autograd.gradcheck(lambda a, d: orthogonality(a, d, K), (n, depth))
+    assert torch.autograd.gradcheck(lambda d: depth_consistency(d, d_other), (depth,))
+    assert torch.autograd.gradcheck(lambda a, d: gt_loss([a], [d], n_other, d_other + 1, detach_scale=False), (n, depth))
+    assert torch.autograd.gradcheck(lambda a, d: dfn_loss([d], [a], [K]), (n, depth))
+    _, _, wt, ws = scene_pair()
+    rel = relative_pose(wt, ws)
+    w = InitLossWeights(automask=False, specular=False)
+    src = torch.rand(1, 3, 12, 16, dtype=D64)
+    assert torch.autograd.gradcheck(
+        lambda d, a: init_loss(img_b, [src], [d], [rel], K, a, [d_other], [n_other], w).total, (depth, n))
+
+
+def test_init_loss_errors_name_the_argument():
+    K = K_of(dtype=torch.float32)
+    t = torch.rand(1, 3, 12, 16)
+    d = torch.full((1, 1, 12, 16), 10.0)
+    T = torch.eye(4)[None]
+    with pytest.raises(ValueError, match=r"sources\[0\]: expected shape \(1, 3, 12, 16\) like the target"):
+        init_loss(t, [torch.rand(1, 3, 6, 8)], [d], [T], K)
+    with pytest.raises(ValueError, match=r"sources: expected one pose per source"):
+        init_loss(t, [t], [d], [], K)
+    with pytest.raises(ValueError, match=r"depths_tgt\[0\]: expected positive depth"):
+        init_loss(t, [t], [d * 0], [T], K)
+    with pytest.raises(ValueError, match=r"src_T_tgt\[0\]: expected shape \(1, 4, 4\)"):
+        init_loss(t, [t], [d], [torch.eye(3)[None]], K)
+    with pytest.raises(ValueError, match=r"target: expected 3 channels"):
+        init_loss(t[:, :1], [t], [d], [T], K)
