@@ -30,7 +30,7 @@ from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
 
 LIGHT_PROFILES = ("cos", "exp")
-MATERIAL_MODELS = ("mucus", "diffuse")
+MATERIAL_MODELS = ("mucus", "diffuse", "emissive")
 COLOR_ENCODINGS = ("linear", "srgb")
 
 
@@ -52,7 +52,9 @@ class MaterialConfig:
     """Colon wall: pink diffuse tissue with vessels under a thin specular mucus layer."""
 
     model: str = "mucus"
-    """'mucus' (rough dielectric coating over the diffuse tissue) or 'diffuse' (Lambertian only)."""
+    """'mucus' (rough dielectric coating over the diffuse tissue), 'diffuse' (Lambertian only), or
+    'emissive' (the wall glows with its albedo texture and reflects nothing: view- and light-independent,
+    so frames are exactly photo-consistent; for checking geometry and warping)."""
     albedo: tuple[float, float, float] = (0.78, 0.42, 0.36)
     """Linear RGB diffuse albedo of the tissue between vessels."""
     vessel_albedo: tuple[float, float, float] = (0.60, 0.16, 0.15)

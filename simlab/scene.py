@@ -150,8 +150,9 @@ def split_uv_seam(vertices, faces, uv, normals):
     return (np.concatenate([vertices, vertices[old]]), faces, np.concatenate([uv, uv_new]), np.concatenate([normals, normals[old]]))
 
 
-def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface"):
-    """A ``mi.Mesh`` with smooth vertex normals and (seam-split) uvs, using ``bsdf``."""
+def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface", emitter=None):
+    """A ``mi.Mesh`` with smooth vertex normals and (seam-split) uvs, using ``bsdf`` (and an area
+    ``emitter`` if given)."""
     import drjit as dr
 
     v = np.asarray(surface.vertices, dtype=np.float64)
@@ -162,6 +163,8 @@ def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface"):
         v, f, uv, n = split_uv_seam(v, f, np.asarray(uv, dtype=np.float64), n)
     props = mi.Properties()
     props["bsdf"] = bsdf
+    if emitter is not None:
+        props["emitter"] = emitter
     mesh = mi.Mesh(name, len(v), len(f), props=props, has_vertex_normals=True, has_vertex_texcoords=uv is not None)
     params = mi.traverse(mesh)
     params["vertex_positions"] = dr.ravel(mi.Point3f(v.T.astype(np.float32)))
@@ -178,12 +181,19 @@ def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface"):
 # ----------------------------------------------------------------------------------------------
 
 
-def bsdf_dict(mi, material: MaterialConfig, albedo_texture: np.ndarray) -> dict:
-    """Mitsuba BSDF of the wall: ``roughplastic`` (mucus over tissue) or ``diffuse``."""
+def texture_dict(mi, albedo_texture: np.ndarray) -> dict:
+    """A constant ``rgb`` for a uniform texture, else a repeating linear ``bitmap``."""
     if albedo_texture.shape[:2] == (4, 4) and np.ptp(albedo_texture) == 0:
-        reflectance = {"type": "rgb", "value": [float(c) for c in albedo_texture[0, 0]]}
-    else:
-        reflectance = {"type": "bitmap", "bitmap": mi.Bitmap(albedo_texture), "raw": True, "wrap_mode": "repeat"}
+        return {"type": "rgb", "value": [float(c) for c in albedo_texture[0, 0]]}
+    return {"type": "bitmap", "bitmap": mi.Bitmap(albedo_texture), "raw": True, "wrap_mode": "repeat"}
+
+
+def bsdf_dict(mi, material: MaterialConfig, albedo_texture: np.ndarray) -> dict:
+    """Mitsuba BSDF of the wall: ``roughplastic`` (mucus over tissue), ``diffuse``, or black for
+    the ``emissive`` model (whose radiance comes from :func:`emitter_dict`)."""
+    reflectance = texture_dict(mi, albedo_texture)
+    if material.model == "emissive":
+        return {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
     if material.model == "diffuse":
         return {"type": "diffuse", "reflectance": reflectance}
     return {
@@ -208,9 +218,11 @@ def scene_dict(mi, surface: Surface, material: MaterialConfig, light: LightConfi
     albedo = vessel_texture(material, surface.uv_scale_mm, seed) if surface.uv is not None else np.broadcast_to(
         np.asarray(material.albedo, dtype=np.float32), (4, 4, 3)).copy()
     bsdf = mi.load_dict(bsdf_dict(mi, material, albedo))
+    emitter = mi.load_dict({"type": "area", "radiance": texture_dict(mi, albedo)}) if material.model == "emissive" else None
     return {
         "type": "scene",
-        "integrator": {"type": "path", "max_depth": render.max_depth, "hide_emitters": True},
+        # emitters stay hidden from camera rays unless the wall itself is the emitter
+        "integrator": {"type": "path", "max_depth": render.max_depth, "hide_emitters": emitter is None},
         "sensor": {
             "type": "simlab_camera",
             "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
@@ -224,5 +236,5 @@ def scene_dict(mi, surface: Surface, material: MaterialConfig, light: LightConfi
             "texture": {"type": "bitmap", "bitmap": mi.Bitmap(profile_texture(light)), "raw": True,
                         "wrap_mode": "clamp", "filter_type": "bilinear"},
         },
-        "surface": mitsuba_mesh(mi, surface, bsdf),
+        "surface": mitsuba_mesh(mi, surface, bsdf, emitter=emitter),
     }

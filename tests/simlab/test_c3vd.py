@@ -16,7 +16,8 @@ def test_depth_round_trip_within_quantisation(depth):
     raw = c3vd.encode_depth(depth)
     back, valid = c3vd.decode_depth(raw)
     assert raw.dtype == np.uint16
-    assert np.all(np.abs(back - depth) <= 0.5 * 100.0 / 65535 + 1e-6)
+    # half a quantisation step, plus float32 rounding of the decoded value (< 1e-5 mm below 100 mm)
+    assert np.all(np.abs(back - depth) <= 0.5 * 100.0 / 65535 + 1e-5)
     assert valid.all()
 
 

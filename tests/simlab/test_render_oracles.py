@@ -184,3 +184,15 @@ def test_occlusion_marks_surfaces_that_hide_others():
     assert on_sphere.sum() > 50
     assert np.all(gt.occlusion[on_sphere])
     assert not gt.occlusion[gt.valid & ~on_sphere].any()
+
+
+def test_emissive_wall_radiance_is_its_albedo_from_any_view():
+    mat = MaterialConfig(model="emissive", albedo=(0.6, 0.3, 0.2), vessel_density=0.0)
+    r = Renderer(cylinder(15.0), PINHOLE, mat, LightConfig(), RenderConfig(spp=2, max_depth=3))
+    for k, pose in enumerate([np.eye(4), rotation([0, 1, 0], 0.7)]):
+        r.set_pose(pose)
+        gt = r.ground_truth()
+        img = r.rgb(seed=k)
+        inner = gt.valid & (gt.depth_mm < 150)  # away from the open far end, where pixels straddle it
+        assert np.allclose(img[inner], [0.6, 0.3, 0.2], atol=2e-3)
+        assert gt.specular.max() == 0
