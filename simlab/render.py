@@ -46,18 +46,20 @@ def _define_sensor(mi):
             self.origin = mi.Point3f(*[float(x) for x in m[:3, 3]])
             dr.make_opaque(self.rot, self.origin)
 
-        def sample_ray(self, time, wavelength_sample, position_sample, aperture_sample, active=True):
+        # Argument names are Mitsuba's own (sample1 = wavelength, sample2 = film position, sample3 =
+        # aperture): its differentiable integrators (prb, used by simlab.diffrender) pass them by name.
+        def sample_ray(self, time, sample1, sample2, sample3, active=True):
             size = self.film().size()
-            u = position_sample.x * size.x - 0.5
-            v = position_sample.y * size.y - 0.5
+            u = sample2.x * size.x - 0.5
+            v = sample2.y * size.y - 0.5
             x, y, z = self.camera.rays(u, v, xp=dr)
             d_cam = mi.Vector3f(x, y, z)
             ray = mi.Ray3f(self.origin, self.rot @ d_cam, time, [])
             inside = z > (math.cos(self.camera.max_half_angle) if self.camera.model == "omni" else 0.0)
             return ray, dr.select(inside, mi.Color3f(1.0), mi.Color3f(0.0))
 
-        def sample_ray_differential(self, time, wavelength_sample, position_sample, aperture_sample, active=True):
-            ray, weight = self.sample_ray(time, wavelength_sample, position_sample, aperture_sample, active)
+        def sample_ray_differential(self, time, sample1, sample2, sample3, active=True):
+            ray, weight = self.sample_ray(time, sample1, sample2, sample3, active)
             return mi.RayDifferential3f(ray), weight
 
         def to_string(self):
