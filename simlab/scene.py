@@ -57,8 +57,8 @@ def light_profile(cos_theta, profile: str, mu: float, xp=np):
     raise ValueError(f"profile: expected 'cos' or 'exp', got {profile!r}")
 
 
-def profile_texture(light: LightConfig) -> np.ndarray:
-    """The spot light's angular profile as Mitsuba's ``spot`` texture, ``(N, N, 1)`` float32.
+def texel_cos_theta(light: LightConfig) -> np.ndarray:
+    """``cos(theta)`` at the texel centres of the spot light's profile texture, ``(N, N)`` float64.
 
     Mitsuba looks the texture up at ``uv = 0.5 + 0.5 (x/z, y/z) / tan(cutoff)`` of the local light
     direction, so texel ``(i, j)`` holds the profile at ``tan(theta) = |(2 uv - 1)| tan(cutoff)``.
@@ -67,8 +67,13 @@ def profile_texture(light: LightConfig) -> np.ndarray:
     t = (np.arange(n) + 0.5) / n * 2.0 - 1.0  # texel centres in [-1, 1]
     tx, ty = np.meshgrid(t, t)
     tan_theta = np.hypot(tx, ty) * math.tan(math.radians(light.cutoff_deg))
-    cos_theta = 1.0 / np.sqrt(1.0 + tan_theta**2)
-    return light_profile(cos_theta, light.profile, light.mu)[..., None].astype(np.float32)
+    return 1.0 / np.sqrt(1.0 + tan_theta**2)
+
+
+def profile_texture(light: LightConfig) -> np.ndarray:
+    """The spot light's angular profile as Mitsuba's ``spot`` texture, ``(N, N, 1)`` float32
+    (the profile at :func:`texel_cos_theta`)."""
+    return light_profile(texel_cos_theta(light), light.profile, light.mu)[..., None].astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
