@@ -107,22 +107,29 @@ def depth_consistency(depth_src_at_p: torch.Tensor, computed_depth: torch.Tensor
 # ----------------------------------------------------------------------------------------------
 
 
-def specular_mask(image: torch.Tensor, threshold: float = 0.98, whiteness: float | None = 0.8, min_brightness: float = 0.5,
-                  dilate: int = 2) -> torch.Tensor:
+def specular_mask(image: torch.Tensor, threshold: float = 0.98, min_specular: float = 0.1, dilate: int = 1,
+                  valid: torch.Tensor | None = None) -> torch.Tensor:
     """Pixels of specular highlights, ``(B, 1, H, W)`` float (1 = specular). **(choice)**
 
-    A pixel is specular when it is near saturation (grey value > ``threshold``) or, with
-    ``whiteness`` set, when it is bright (max channel > ``min_brightness``) and nearly colourless
-    (min channel / max channel > ``whiteness``: the mucus reflects the light's white, the tissue is
-    red). The mask is then dilated by ``dilate`` pixels, as highlights have soft rims.
+    The mucus reflects the light's white on top of the red tissue: a pixel is ``c rho + s (1, 1, 1)``
+    with tissue colour ``rho``. With ``r0`` the tissue's min/max channel ratio (the image's median
+    ratio over lit pixels: most pixels are tissue), ``s ~ (min - r0 max) / (1 - r0)`` estimates the
+    white (specular) part. A pixel is specular when ``s > min_specular`` or when it is near
+    saturation (grey > ``threshold``); the mask is then dilated by ``dilate`` pixels (soft rims).
+    Darker vessels have a lower ratio than tissue and are not caught. ``valid`` ``(B, 1, H, W)``
+    restricts the pixels that estimate ``r0`` (e.g. the field-of-view mask).
     """
     check_tensor("image", image, channels=3)
     grey = image.mean(1, keepdim=True)
     mx = image.max(1, keepdim=True).values
     mn = image.min(1, keepdim=True).values
-    spec = grey > threshold
-    if whiteness is not None:
-        spec = spec | ((mx > min_brightness) & (mn > whiteness * mx))
+    ratio = mn / mx.clamp(min=1e-6)
+    lit = mx > 0.02
+    if valid is not None:
+        lit = lit & (valid > 0)
+    r0 = torch.stack([r[l].median() if l.any() else r.new_tensor(0.0) for r, l in zip(ratio, lit)]).view(-1, 1, 1, 1)
+    white = (mn - r0 * mx) / (1.0 - r0).clamp(min=1e-3)
+    spec = (grey > threshold) | ((white > min_specular) & lit)
     m = spec.to(image.dtype)
     if dilate > 0:
         m = F.max_pool2d(m, 2 * dilate + 1, stride=1, padding=dilate)

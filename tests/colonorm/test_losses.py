@@ -123,10 +123,16 @@ def test_specular_mask_finds_white_highlights_not_red_tissue():
     img[:, 2] = 0.25
     img[:, :, 5:8, 5:8] = 0.95  # white highlight, not saturated
     img[:, :, 12:14, 12:14] = 1.0  # saturated
+    img[:, :, 2, 15:18] = torch.tensor([0.35, 0.06, 0.05]).view(1, 3, 1)  # a dark red vessel
+    img[:, :, 16, 3] = torch.tensor([0.7 + 0.2, 0.3 + 0.2, 0.25 + 0.2]).view(1, 3)  # tissue + 0.2 white: faint highlight
+    img[:, :, 17, 8] = torch.tensor([0.7 + 0.05, 0.3 + 0.05, 0.25 + 0.05]).view(1, 3)  # + 0.05 white: below min_specular
     m = specular_mask(img, dilate=0)
-    assert m[0, 0, 5:8, 5:8].all() and m[0, 0, 12:14, 12:14].all()
-    assert m.sum() == 9 + 4
-    assert specular_mask(img, dilate=1).sum() == 25 + 16
+    assert m[0, 0, 5:8, 5:8].all() and m[0, 0, 12:14, 12:14].all() and m[0, 0, 16, 3] == 1
+    assert m.sum() == 9 + 4 + 1
+    assert specular_mask(img, dilate=1).sum() == 25 + 16 + 9
+    # the tissue colour is estimated per image: a uniformly white image has no highlight except where saturated
+    grey = torch.full((1, 3, 8, 8), 0.5)
+    assert specular_mask(grey, dilate=0).sum() == 0
 
 
 def test_gt_loss_zero_up_to_scale_and_grows_with_error():
