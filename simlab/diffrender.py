@@ -124,8 +124,9 @@ class DiffRenderer:
     def render_with_gradients(self, mu: float, intensity: float, seed: int = 0, spp: int = 4) -> LightGradients:
         """The image and its per-pixel derivatives in ``mu`` and ``log I0`` (forward mode).
 
-        Both derivative images use the same seed as the image, so they are the derivatives of
-        that very Monte Carlo estimate.
+        All three use ``seed``, but the derivative passes draw their own pixel jitter, so a
+        derivative image is the derivative of another Monte Carlo estimate of the same image
+        (per pixel they differ from the image's by its noise, e.g. along silhouettes).
         """
         _check_light(mu, intensity)
         dr, mi = self.dr, self.mi
