@@ -1,0 +1,413 @@
+"""NR, the normal-depth refinement stage (METHOD.md section 2; Lichy et al.'s FastNFPS layout).
+
+Conventions: as :mod:`colonorm.geometry` (OpenCV camera frame, pixel centres at integers, z-depth in
+mm, unit normals facing the camera, ``(B, C, H, W)`` tensors, ``K`` ``(B, 3, 3)`` in pixels of the
+tensor's own resolution).
+
+One refinement step at a scale with current depth ``D`` (normalised to masked mean 1):
+
+1. ``F, A = light_field(D, K_s, mu)`` (:mod:`colonorm.lightfield`), ``N_in = normals_from_depth(D)``;
+2. :class:`NormalNet` on ``[RGB / masked mean, F, A, N_in, mask]`` (11 channels) predicts a residual;
+   ``N = normalise(N_in + residual)``, reflected to face the camera;
+3. the integrator turns ``N`` into the new depth: :class:`NeuralIntegrator` (a small U-net on the
+   residuals between the normal-implied log-depth gradients and those of ``D``, plus the mask, with
+   a tanh-bounded update ``log D <- log D + max_log_step tanh(.)``), or the analytic least-squares
+   solve :func:`colonorm.integrate.integrate_normals` (phase 1 of training).
+
+Recursion (:func:`refine`): scales from the coarsest (smaller side in [coarsest, 2 coarsest), or
+the full image when it is smaller) to the input size, each twice the previous; ``iterations`` steps
+("n x NR") at every scale **(choice: n refinement passes per scale, FastNFPS-style; the paper does
+not say how iterations and scales interleave)**; between scales depth and normals are upsampled
+bilinearly. The networks are shared across scales and iterations. Start: the "flat init" (constant
+depth, normals (0, 0, -1)) or a given depth and optionally normals (the "ND init": NormDepth's output,
+or any precomputed maps), area-downsampled to the coarsest scale. Depth is scale-free inside (divided
+by the masked mean of the initial depth, and renormalised to masked mean 1 before each step, since
+``A`` depends on scale); the outputs are multiplied back by the initial depth's masked mean (so a
+flat init's outputs have masked mean ``flat_depth``).
+
+``normal_input`` picks ``N_in``: ``'depth'`` (default; METHOD.md, the paper: normals computed from the
+current depth) or ``'previous'`` (the previous step's refined normals, upsampled between scales; the
+given initial normals on the first step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from colonorm.geometry import check_depth, check_intrinsics, check_tensor, normals_from_depth, rays, resize_intrinsics
+from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
+from colonorm.lightfield import PROFILES, light_field
+
+INTEGRATORS = ("neural", "analytic")
+NORMAL_INPUTS = ("depth", "previous")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Hyper-parameters of the NR networks and their multi-scale recursion."""
+
+    iterations: int = 1
+    """n of "n x NR": refinement steps at every scale."""
+    coarsest: int = 64
+    """Smaller image side of the coarsest scale is in [coarsest, 2 coarsest) (whole image if smaller)."""
+    mu: float = 2.0
+    """Angular attenuation exponent of the light field input (the scope's spot light)."""
+    profile: str = "cos"
+    """Angular profile of the light field: 'cos' (cos^mu) or 'exp'."""
+    light_offset: tuple[float, float, float] | None = None
+    """Light position in the camera frame, mm (None: the camera centre)."""
+    integrator: str = "neural"
+    """Depth from the refined normals: 'neural' (the U-net integrator) or 'analytic' (least squares)."""
+    normal_input: str = "depth"
+    """Normal channel and residual base: 'depth' (from the current depth) or 'previous' (last refined normals)."""
+    mask_channel: bool = True
+    """Feed the mask as an 11th input channel (FastNFPS)."""
+    width: int = 32
+    """Channels of the normal net's first level (then 2x and 4x)."""
+    resblocks: int = 2
+    """Residual blocks at each of the normal net's two upper levels (one at the bottom)."""
+    integrator_width: int = 16
+    """Channels of the neural integrator's first level (then 2x and 4x)."""
+    max_log_step: float = 1.0
+    """Bound of one neural log-depth update (tanh times this)."""
+    residual_clip: float = 10.0
+    """Neural integrator inputs: gradient residuals in 1/(image height), clipped to +- this."""
+    flat_depth: float = 1.0
+    """Depth (mm) of the flat init; it sets the scale of the outputs when no initial depth is given."""
+    detach_steps: bool = False
+    """Stop gradients between refinement steps (truncated back-propagation)."""
+
+    def __post_init__(self):
+        for name in ("iterations", "coarsest", "width", "resblocks", "integrator_width"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {self.integrator!r}")
+        if self.normal_input not in NORMAL_INPUTS:
+            raise ValueError(f"normal_input: expected one of {NORMAL_INPUTS}, got {self.normal_input!r}")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile: expected one of {PROFILES}, got {self.profile!r}")
+        if not (math.isfinite(self.mu) and self.mu >= 0):
+            raise ValueError(f"mu: expected a finite angular attenuation >= 0, got {self.mu}")
+        for name in ("max_log_step", "residual_clip", "flat_depth"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive number, got {v}")
+        if self.light_offset is not None and len(self.light_offset) != 3:
+            raise ValueError(f"light_offset: expected (x, y, z) in mm, got {self.light_offset}")
+
+
+@dataclass
+class Refinement:
+    """Outputs of every refinement step, coarsest first (``iterations`` steps per scale).
+
+    ``depths[i]`` ``(B, 1, h, w)`` mm (up to the scale of the initial depth), ``normals[i]``
+    ``(B, 3, h, w)`` the refined normals that produced it, ``K[i]`` and ``masks[i]`` (bool) at that
+    resolution, ``scale[i]`` the scale index (0 = coarsest), ``iteration[i]`` the step at that scale.
+    """
+
+    depths: list[torch.Tensor] = field(default_factory=list)
+    normals: list[torch.Tensor] = field(default_factory=list)
+    K: list[torch.Tensor] = field(default_factory=list)
+    masks: list[torch.Tensor] = field(default_factory=list)
+    scale: list[int] = field(default_factory=list)
+    iteration: list[int] = field(default_factory=list)
+
+    @property
+    def depth(self) -> torch.Tensor:
+        """Final depth at the input resolution, ``(B, 1, H, W)`` mm."""
+        return self.depths[-1]
+
+    @property
+    def normal(self) -> torch.Tensor:
+        """Final refined normals at the input resolution, ``(B, 3, H, W)``."""
+        return self.normals[-1]
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def scale_sizes(height: int, width: int, coarsest: int = 64) -> list[tuple[int, int]]:
+    """Image sizes ``(h, w)`` of the recursion, coarsest first, ending with ``(height, width)``.
+
+    Halves (rounding up) while the smaller side of the next scale stays >= ``coarsest``.
+    """
+    sizes = [(height, width)]
+    while min(sizes[-1]) // 2 >= coarsest:
+        h, w = sizes[-1]
+        sizes.append(((h + 1) // 2, (w + 1) // 2))
+    return sizes[::-1]
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` ``(B, C, H, W)`` over the mask ``(B, 1, H, W)`` and all channels, ``(B, 1, 1, 1)``."""
+    m = mask.to(x.dtype).expand_as(x)
+    return (x * m).sum((1, 2, 3), keepdim=True) / m.sum((1, 2, 3), keepdim=True).clamp(min=1.0)
+
+
+def face_camera(normals: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
+    """Reflect unit normals that face away (``n . r > 0``) across the plane orthogonal to the ray
+    (continuous: identity at ``n . r = 0``; keeps unit length). ``ray_dirs`` ``(B, 3, H, W)``, any length."""
+    r = F.normalize(ray_dirs, dim=1, eps=1e-12)
+    return normals - 2.0 * F.relu((normals * r).sum(1, keepdim=True)) * r
+
+
+def _resize(x: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    if mode == "area":
+        return F.interpolate(x, size=size, mode="area")
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+def _pad_to(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, tuple[int, int]]:
+    H, W = x.shape[-2:]
+    ph, pw = (-H) % multiple, (-W) % multiple
+    if ph or pw:
+        x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+    return x, (H, W)
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+
+
+class ResBlock(nn.Module):
+    """``relu(x + conv3(relu(conv3(x))))``."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.c1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.c2 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(x + self.c2(F.relu(self.c1(x))))
+
+
+class NormalNet(nn.Module):
+    """FastNFPS normal refinement: conv7 -> ResBlocks(w) -> stride 2 -> ResBlocks(2w) -> stride 2 ->
+    ResBlock(4w) -> transposed convs back up (additive skips) -> conv7 to 3 channels.
+
+    ``forward(x, n_in, ray_dirs)``: ``x`` ``(B, in_channels, H, W)``, ``n_in`` ``(B, 3, H, W)``; returns
+    unit normals ``normalise(n_in + residual)`` facing the camera. Any H, W (padded to a multiple of 4).
+    """
+
+    def __init__(self, in_channels: int = 11, width: int = 32, resblocks: int = 2):
+        super().__init__()
+        w = width
+        self.in_channels = in_channels
+        self.head = nn.Conv2d(in_channels, w, 7, padding=3)
+        self.level1 = nn.Sequential(*[ResBlock(w) for _ in range(resblocks)])
+        self.down1 = nn.Conv2d(w, 2 * w, 3, stride=2, padding=1)
+        self.level2 = nn.Sequential(*[ResBlock(2 * w) for _ in range(resblocks)])
+        self.down2 = nn.Conv2d(2 * w, 4 * w, 3, stride=2, padding=1)
+        self.level3 = ResBlock(4 * w)
+        self.up2 = nn.ConvTranspose2d(4 * w, 2 * w, 4, stride=2, padding=1)
+        self.up1 = nn.ConvTranspose2d(2 * w, w, 4, stride=2, padding=1)
+        self.tail = nn.Conv2d(w, 3, 7, padding=3)
+        with torch.no_grad():  # start near the identity (small residuals), but not at zero: every layer learns
+            self.tail.weight.mul_(0.1)
+            self.tail.bias.zero_()
+
+    def forward(self, x: torch.Tensor, n_in: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
+        if x.shape[1] != self.in_channels:
+            raise ValueError(f"x: expected {self.in_channels} input channels, got shape {tuple(x.shape)}")
+        xp, (H, W) = _pad_to(x, 4)
+        f1 = self.level1(F.relu(self.head(xp)))
+        f2 = self.level2(F.relu(self.down1(f1)))
+        f3 = self.level3(F.relu(self.down2(f2)))
+        u2 = F.relu(self.up2(f3)) + f2
+        u1 = F.relu(self.up1(u2)) + f1
+        residual = self.tail(u1)[..., :H, :W]
+        n = F.normalize(n_in + residual, dim=1, eps=1e-12)
+        return face_camera(n, ray_dirs)
+
+
+class NeuralIntegrator(nn.Module):
+    """Small U-net: ``[u - d/dx log D, v - d/dy log D, mask]`` -> ``max_log_step tanh(.)``, the update of ``log D``.
+
+    ``u, v`` are the log-depth gradients the refined normals imply
+    (:func:`colonorm.integrate.log_depth_gradients`), the others those of the current depth; the
+    residuals are expressed per image height (resolution-free) and clipped.
+    ``forward(normals, depth, K, mask)`` returns the new depth ``(B, 1, H, W)``.
+    """
+
+    def __init__(self, width: int = 16, max_log_step: float = 1.0, residual_clip: float = 10.0):
+        super().__init__()
+        w = width
+        self.max_log_step, self.residual_clip = max_log_step, residual_clip
+
+        def block(cin, cout, stride=1):
+            return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.ReLU(),
+                                 nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU())
+
+        self.e1 = block(3, w)
+        self.e2 = block(w, 2 * w, 2)
+        self.e3 = block(2 * w, 4 * w, 2)
+        self.d2 = nn.Sequential(nn.Conv2d(6 * w, 2 * w, 3, padding=1), nn.ReLU())
+        self.d1 = nn.Sequential(nn.Conv2d(3 * w, w, 3, padding=1), nn.ReLU())
+        self.out = nn.Conv2d(w, 1, 3, padding=1)
+        with torch.no_grad():
+            self.out.weight.mul_(0.1)
+            self.out.bias.zero_()
+
+    def features(self, normals: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The 3 input channels ``(B, 3, H, W)``."""
+        u, v = log_depth_gradients(normals, K)
+        gx, gy = depth_log_gradients(depth)
+        H = depth.shape[-2]
+        m = mask.to(depth.dtype)
+        res = torch.cat([u - gx, v - gy], 1) * H
+        res = res.clamp(-self.residual_clip, self.residual_clip) * m
+        return torch.cat([res, m], 1)
+
+    def forward(self, normals: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        x, (H, W) = _pad_to(self.features(normals, depth, K, mask), 4)
+        f1 = self.e1(x)
+        f2 = self.e2(f1)
+        f3 = self.e3(f2)
+        g2 = self.d2(torch.cat([F.interpolate(f3, size=f2.shape[-2:], mode="bilinear", align_corners=False), f2], 1))
+        g1 = self.d1(torch.cat([F.interpolate(g2, size=f1.shape[-2:], mode="bilinear", align_corners=False), f1], 1))
+        step = self.max_log_step * torch.tanh(self.out(g1)[..., :H, :W])
+        return depth * torch.exp(step)
+
+
+# ----------------------------------------------------------------------------------------------
+# Recursion
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_inputs(rgb, K, mask, depth, normals) -> torch.Tensor:
+    check_tensor("rgb", rgb, channels=3)
+    B, _, H, W = rgb.shape
+    if H < 8 or W < 8:
+        raise ValueError(f"rgb: expected an image of at least 8x8 pixels, got {W}x{H}")
+    check_intrinsics(K, rgb)
+    if mask is None:
+        mask = torch.ones(B, 1, H, W, dtype=torch.bool, device=rgb.device)
+    else:
+        if not isinstance(mask, torch.Tensor):
+            raise ValueError(f"mask: expected a torch.Tensor, got {type(mask).__name__}")
+        if mask.shape != (B, 1, H, W):
+            raise ValueError(f"mask: expected shape {(B, 1, H, W)} like rgb, got {tuple(mask.shape)}")
+        mask = mask > 0.5 if mask.dtype != torch.bool else mask
+        if mask.flatten(1).sum(1).min() == 0:
+            raise ValueError("mask: expected at least one masked pixel in every image, got an empty mask")
+    if depth is not None:
+        check_depth("depth", depth)
+        if depth.shape != (B, 1, H, W):
+            raise ValueError(f"depth: expected the initial depth at the image's size {(B, 1, H, W)}, got {tuple(depth.shape)}")
+    if normals is not None:
+        check_tensor("normals", normals, channels=3)
+        if normals.shape != (B, 3, H, W):
+            raise ValueError(f"normals: expected the initial normals at the image's size {(B, 3, H, W)}, got {tuple(normals.shape)}")
+    return mask
+
+
+def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator, cfg: RefineConfig,
+           mask: torch.Tensor | None = None, depth: torch.Tensor | None = None, normals: torch.Tensor | None = None,
+           cache: FactorCache | None = None) -> Refinement:
+    """Run NR (see the module docstring).
+
+    Args:
+        rgb: ``(B, 3, H, W)`` image in [0, 1].
+        K: ``(B, 3, 3)`` pinhole intrinsics at the image's resolution.
+        normal_net: the :class:`NormalNet` (11 input channels with ``cfg.mask_channel``, else 10).
+        integrator: a :class:`NeuralIntegrator`, or ``'analytic'`` for the least-squares solve.
+        cfg: the recursion's hyper-parameters (``cfg.integrator`` is not read here).
+        mask: ``(B, 1, H, W)`` valid pixels (e.g. the field of view); default all.
+        depth: initial depth ``(B, 1, H, W)`` mm ("ND init"); None: the flat init.
+        normals: initial normals ``(B, 3, H, W)`` (used with ``cfg.normal_input == 'previous'``).
+        cache: factorisations for the analytic integrator.
+    """
+    mask = _check_inputs(rgb, K, mask, depth, normals)
+    if not (integrator == "analytic" or isinstance(integrator, nn.Module)):
+        raise ValueError(f"integrator: expected a NeuralIntegrator or 'analytic', got {integrator!r}")
+    B, _, H, W = rgb.shape
+    dtype = rgb.dtype
+    mask_f = mask.to(dtype)
+    sizes = scale_sizes(H, W, cfg.coarsest)
+
+    if depth is None:
+        s0 = torch.full((B, 1, 1, 1), cfg.flat_depth, dtype=dtype, device=rgb.device)
+        D = torch.ones(B, 1, *sizes[0], dtype=dtype, device=rgb.device)
+    else:
+        s0 = masked_mean(depth, mask)
+        D = _resize(depth / s0, sizes[0], "area")
+    N = None
+    if normals is not None and cfg.normal_input == "previous":
+        N = face_camera(F.normalize(_resize(normals, sizes[0], "area"), dim=1, eps=1e-12), rays(resize_intrinsics(K, sizes[0][1] / W, sizes[0][0] / H), *sizes[0]))
+    elif depth is None and cfg.normal_input == "previous":
+        N = torch.zeros(B, 3, *sizes[0], dtype=dtype, device=rgb.device)
+        N[:, 2] = -1.0
+
+    out = Refinement()
+    light_offset = None if cfg.light_offset is None else torch.tensor(cfg.light_offset, dtype=dtype, device=rgb.device)
+    for k, (h, w) in enumerate(sizes):
+        K_s = resize_intrinsics(K, w / W, h / H)
+        r_s = rays(K_s, h, w)
+        m_s = _resize(mask_f, (h, w), "area") > 0.5 if (h, w) != (H, W) else mask
+        if not m_s.flatten(1).any(1).all():
+            m_s = _resize(mask_f, (h, w), "area") > 0  # a thin mask must not vanish at coarse scales
+        rgb_s = _resize(rgb, (h, w), "area")
+        rgb_s = rgb_s / masked_mean(rgb_s, m_s).clamp(min=1e-6)
+        if k > 0:
+            D = _resize(D, (h, w), "bilinear")
+            if N is not None:
+                N = face_camera(F.normalize(_resize(N, (h, w), "bilinear"), dim=1, eps=1e-12), r_s)
+        for it in range(cfg.iterations):
+            D = D / masked_mean(D, m_s)
+            n_depth = normals_from_depth(D, K_s)
+            n_in = N if (cfg.normal_input == "previous" and N is not None) else n_depth
+            Fdir, A = light_field(D, K_s, cfg.mu, light_offset, cfg.profile)
+            parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(dtype)] if cfg.mask_channel else [])
+            N = normal_net(torch.cat(parts, 1), n_in, r_s)
+            if integrator == "analytic":
+                D = integrate_normals(N, K_s, m_s, reference=D, cache=cache)
+            else:
+                D = integrator(N, D, K_s, m_s)
+            out.depths.append(D * s0)
+            out.normals.append(N)
+            out.K.append(K_s)
+            out.masks.append(m_s)
+            out.scale.append(k)
+            out.iteration.append(it)
+            if cfg.detach_steps:
+                D, N = D.detach(), N.detach()
+    return out
+
+
+class NormalDepthRefiner(nn.Module):
+    """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator`, the analytic integrator's
+    factor cache and the :class:`RefineConfig`; ``forward`` is :func:`refine`.
+
+    ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None)``; ``integrator``
+    overrides ``cfg.integrator`` ('neural' or 'analytic').
+    """
+
+    def __init__(self, cfg: RefineConfig = RefineConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.normal_net = NormalNet(11 if cfg.mask_channel else 10, cfg.width, cfg.resblocks)
+        self.integrator = NeuralIntegrator(cfg.integrator_width, cfg.max_log_step, cfg.residual_clip)
+        self.cache = FactorCache(8)
+
+    def forward(self, rgb, K, mask=None, depth=None, normals=None, integrator: str | None = None) -> Refinement:
+        kind = integrator if integrator is not None else self.cfg.integrator
+        if kind not in INTEGRATORS:
+            raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {kind!r}")
+        return refine(rgb, K, self.normal_net, "analytic" if kind == "analytic" else self.integrator, self.cfg,
+                      mask, depth, normals, self.cache)
+
+
+__all__ = ["INTEGRATORS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
+           "face_camera", "masked_mean", "refine", "scale_sizes"]
