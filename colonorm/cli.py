@@ -1,0 +1,86 @@
+"""``colonorm`` command line: ``colonorm folds DATA_ROOT``, ``colonorm inspect DIR``, ...
+
+Each subcommand is a plain function in :data:`COMMANDS` (tyro builds its options from the
+signature and docstring); later stages add theirs there. Bad input prints one line,
+``colonorm: error: ...``, and exits with status 2; ``inspect`` exits with 1 when it found problems.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+
+def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None) -> None:
+    """Write cross-validation folds over the sequences of DATA_ROOT as JSON (the paper: 5 folds x 3 test).
+
+    Sorted sequence names are shuffled with the seed; fold i tests on the i-th block of TEST
+    sequences (disjoint across folds) and trains on all others. With fewer than K x TEST sequences,
+    fewer folds are made, and the output says so.
+
+    Args:
+        data_root: Folder with one sub-folder per sequence (found at any depth by their NNNN_color.png).
+        k: Number of folds.
+        test: Test sequences per fold.
+        seed: Seed of the shuffle.
+        out: Output JSON (default: DATA_ROOT/folds.json).
+    """
+    from colonorm.data.folds import find_sequences, make_folds, write_folds
+
+    names = find_sequences(data_root)
+    if not names:
+        raise ValueError(f"{data_root}: no sequence folders found (folders holding NNNN_color.png frames)")
+    result = make_folds(names, k=k, test=test, seed=seed)
+    out = out if out is not None else data_root / "folds.json"
+    write_folds(out, result, data_root=str(data_root))
+    print(result.summary())
+    print(f"wrote {out}")
+
+
+def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out: Path | None = None, progress: bool = True) -> None:
+    """Validate a sequence folder (C3VD layout) and print a summary and every problem found.
+
+    Args:
+        directory: The sequence folder.
+        decode: Decode every image (finds truncated files and wrong bit depths); --no-decode checks names, poses and meta only.
+        json_out: Also write the report as JSON here.
+        progress: Show a progress bar while decoding.
+    """
+    from colonorm.data.folds import find_sequences, is_sequence_folder
+    from colonorm.data.report import inspect_sequence, write_report
+
+    if not directory.is_dir():
+        raise ValueError(f"{directory}: no such folder" if not directory.exists() else f"{directory}: not a folder")
+    if not is_sequence_folder(directory):
+        try:
+            inner = find_sequences(directory)
+        except ValueError:
+            inner = []
+        if inner:
+            raise ValueError(f"{directory}: holds no frames but {len(inner)} sequence folders ({', '.join(inner[:3])}"
+                             f"{', ...' if len(inner) > 3 else ''}); inspect one of them")
+    report = inspect_sequence(directory, decode=decode, progress=progress and sys.stderr.isatty())
+    print(report.format())
+    if json_out is not None:
+        write_report(json_out, report)
+    if not report.ok:
+        raise SystemExit(1)
+
+
+COMMANDS = {"folds": folds, "inspect": inspect}
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="colonorm", args=argv,
+                                             description="Surface-normal based colonoscopy reconstruction.")
+    except (ValueError, OSError, json.JSONDecodeError) as e:
+        print(f"colonorm: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,185 @@
+"""A torch Dataset of frame tuples (a target and its sources at offsets -k and +k) for self-supervision.
+
+Each item is a dict of tensors in the project's conventions (S = 2 sources, H x W the view's size):
+
+| key | shape, dtype | content |
+|---|---|---|
+| ``rgb`` | (3, H, W) float32 | target colour in [0, 1], not augmented (for the losses) |
+| ``rgb_aug`` | (3, H, W) float32 | target colour after colour augmentation (for the networks) |
+| ``src_rgb``, ``src_rgb_aug`` | (S, 3, H, W) float32 | the sources, same augmentation as the target |
+| ``K`` | (3, 3) float32 | pinhole intrinsics in pixels of this resolution (a batch gives (B, 3, 3)) |
+| ``fov_mask`` | (1, H, W) bool | pixels inside the camera's field of view |
+| ``depth_mm``, ``depth_valid`` | (1, H, W) float32 / bool | target z-depth (0 where invalid or without ground truth) |
+| ``normals_cam``, ``normals_valid`` | (3, H, W) float32 / (1, H, W) bool | target unit normals, camera frame |
+| ``occlusion``, ``specular`` | (1, H, W) bool | target masks (all False where absent) |
+| ``world_T_cam`` | (4, 4) float32 | target pose, camera to world, mm (identity without poses) |
+| ``src_world_T_cam``, ``src_T_tgt`` | (S, 4, 4) float32 | source poses; target-to-source transforms |
+| ``has_gt``, ``has_pose``, ``has_specular`` | () bool | what the ground-truth entries hold |
+| ``view_type``, ``view_type_id`` | str / () int64 | 'barrel', 'enface', 'transition' or 'unknown'; its index in VIEW_TYPES |
+| ``sequence``, ``frame``, ``src_frames`` | str / () int64 / (S,) int64 | where the tuple comes from |
+
+Sources are ``k`` frames away on both sides: near-static neighbours carry no parallax and break
+self-supervision, so ``k`` is configurable. Targets are the frames with both sources present.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from colonorm.data.c3vd import VIEW_TYPES, DataError, Sequence, open_sequence
+from colonorm.data.regrid import View, ViewConfig
+
+
+@dataclass(frozen=True)
+class TupleConfig:
+    """Frame tuples for training and evaluation."""
+
+    k: int = 1
+    """Sources at target offsets -k and +k (frames)."""
+    view: ViewConfig = field(default_factory=ViewConfig)
+    """Crop, undistortion and resizing to the pinhole view the networks see."""
+    ground_truth: bool = True
+    """Load the target's depth, normals and masks (sources: colour only)."""
+    augment: bool = False
+    """Colour augmentation (rgb_aug; rgb stays untouched)."""
+    jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1)
+    """Brightness, contrast, saturation (factors in 1 +- x) and hue (shift in +- x of a turn), as Monodepth2."""
+    jitter_prob: float = 0.5
+    """Probability that a tuple is colour-augmented (when augment is on)."""
+
+    def __post_init__(self):
+        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
+            raise ValueError(f"k: expected an integer >= 1, got {self.k!r}")
+        if len(self.jitter) != 4 or any(not (0 <= j < 1) for j in self.jitter[:3]) or not 0 <= self.jitter[3] <= 0.5:
+            raise ValueError(f"jitter: expected (brightness, contrast, saturation) in [0, 1) and hue in [0, 0.5], got {self.jitter}")
+        if not 0 <= self.jitter_prob <= 1:
+            raise ValueError(f"jitter_prob: expected a probability in [0, 1], got {self.jitter_prob}")
+
+
+def color_jitter(images: torch.Tensor, brightness: float, contrast: float, saturation: float, hue: float) -> torch.Tensor:
+    """Monodepth2's colour augmentation with given factors, the same for all images ``(N, 3, H, W)`` in [0, 1].
+
+    brightness: ``x * b``; contrast: blend with the image's mean grey by ``c``; saturation: blend with
+    the pixel's grey by ``s``; hue: rotation by ``hue`` turns. Each step is clamped to [0, 1].
+    """
+    import kornia
+
+    x = (images * brightness).clamp(0, 1)
+    grey = kornia.color.rgb_to_grayscale(x)
+    x = ((x - grey.mean(dim=(-3, -2, -1), keepdim=True)) * contrast + grey.mean(dim=(-3, -2, -1), keepdim=True)).clamp(0, 1)
+    x = kornia.enhance.adjust_saturation(x, saturation).clamp(0, 1)
+    if hue != 0:
+        x = kornia.enhance.adjust_hue(x, hue * 2 * math.pi).clamp(0, 1)
+    return x
+
+
+def relative_pose(world_T_tgt: np.ndarray, world_T_src: np.ndarray) -> np.ndarray:
+    """``src_T_tgt = inv(world_T_src) @ world_T_tgt`` (maps target-camera points into the source camera), float64."""
+    R, t = world_T_src[:3, :3], world_T_src[:3, 3]
+    inv = np.eye(4)
+    inv[:3, :3], inv[:3, 3] = R.T, -R.T @ t
+    return inv @ world_T_tgt
+
+
+def _as_sources(sources) -> list:
+    if isinstance(sources, (str, Path)) or hasattr(sources, "read_frame"):
+        sources = [sources]
+    out = []
+    for s in sources:
+        out.append(open_sequence(s) if isinstance(s, (str, Path)) else s)
+    return out
+
+
+class FrameTupleDataset(Dataset):
+    """Frame tuples from one or more sequences (paths, :class:`Sequence` or :class:`VideoSequence`).
+
+    Each source needs ``name``, ``camera``, ``view_types``, ``world_T_cam`` (or None), ``__len__``
+    and ``read_frame(index, gt)``. See the module docstring for the items.
+    """
+
+    def __init__(self, sources, cfg: TupleConfig = TupleConfig()):
+        self.cfg = cfg
+        self.sources = _as_sources(sources)
+        if not self.sources:
+            raise DataError("sources: expected at least one sequence, got none")
+        self.views = [View(s.camera, cfg.view) for s in self.sources]
+        self.index = [(j, i) for j, s in enumerate(self.sources) for i in range(cfg.k, len(s) - cfg.k)]
+        if not self.index:
+            lens = ", ".join(f"{s.name}: {len(s)}" for s in self.sources)
+            raise DataError(f"k={cfg.k}: no frame has sources at -{cfg.k} and +{cfg.k} (frames per sequence: {lens})")
+        self.offsets = (-cfg.k, cfg.k)
+
+    @classmethod
+    def from_folds(cls, folds, fold: int, split: str, data_root: str | Path, cfg: TupleConfig = TupleConfig()) -> "FrameTupleDataset":
+        """The ``'train'`` or ``'test'`` sequences of ``fold`` (a :class:`Folds` or the path of its JSON)."""
+        from colonorm.data.folds import load_folds
+
+        folds = load_folds(folds) if isinstance(folds, (str, Path)) else folds
+        return cls([Path(data_root) / name for name in folds.split(fold, split)], cfg)
+
+    @property
+    def cameras(self):
+        """The output pinhole camera of each sequence."""
+        return [v.camera for v in self.views]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, item: int) -> dict:
+        j, i = self.index[item]
+        seq, view, cfg = self.sources[j], self.views[j], self.cfg
+        tgt = view.apply(seq.read_frame(i, gt=cfg.ground_truth))
+        srcs = [view.apply(seq.read_frame(i + o, gt=False)) for o in self.offsets]
+        H, W = tgt.rgb.shape[:2]
+
+        rgb = torch.from_numpy(np.stack([tgt.rgb] + [s.rgb for s in srcs])).permute(0, 3, 1, 2).contiguous()
+        aug = rgb
+        if cfg.augment and float(torch.rand(())) < cfg.jitter_prob:
+            b, c, s, h = cfg.jitter
+            r = torch.rand(4).tolist()
+            aug = color_jitter(rgb, 1 + b * (2 * r[0] - 1), 1 + c * (2 * r[1] - 1), 1 + s * (2 * r[2] - 1), h * (2 * r[3] - 1))
+
+        def mask(x):
+            return torch.from_numpy(np.ascontiguousarray(x))[None] if x is not None else torch.zeros(1, H, W, dtype=torch.bool)
+
+        has_gt = tgt.depth_mm is not None
+        out = {
+            "rgb": rgb[0], "rgb_aug": aug[0], "src_rgb": rgb[1:], "src_rgb_aug": aug[1:],
+            "K": torch.from_numpy(view.camera.K.astype(np.float32)),
+            "fov_mask": mask(tgt.fov_mask),
+            "depth_mm": torch.from_numpy(tgt.depth_mm)[None] if has_gt else torch.zeros(1, H, W),
+            "depth_valid": mask(tgt.depth_valid),
+            "normals_cam": torch.from_numpy(tgt.normals_cam).permute(2, 0, 1).contiguous() if tgt.normals_cam is not None else torch.zeros(3, H, W),
+            "normals_valid": mask(tgt.normals_valid),
+            "occlusion": mask(tgt.occlusion),
+            "specular": mask(tgt.specular),
+            "has_gt": torch.tensor(has_gt),
+            "has_specular": torch.tensor(tgt.specular is not None),
+            "view_type": tgt.view_type if tgt.view_type in VIEW_TYPES else "unknown",
+            "sequence": seq.name,
+            "frame": torch.tensor(i, dtype=torch.int64),
+            "src_frames": torch.tensor([i + o for o in self.offsets], dtype=torch.int64),
+        }
+        out["view_type_id"] = torch.tensor(VIEW_TYPES.index(out["view_type"]), dtype=torch.int64)
+        poses = seq.world_T_cam
+        if poses is not None and len(poses) == len(seq):
+            T_t = poses[i]
+            T_s = [poses[i + o] for o in self.offsets]
+            out["world_T_cam"] = torch.from_numpy(T_t.astype(np.float32))
+            out["src_world_T_cam"] = torch.from_numpy(np.stack(T_s).astype(np.float32))
+            out["src_T_tgt"] = torch.from_numpy(np.stack([relative_pose(T_t, T) for T in T_s]).astype(np.float32))
+            out["has_pose"] = torch.tensor(True)
+        else:
+            eye = torch.eye(4)
+            out["world_T_cam"], out["src_world_T_cam"], out["src_T_tgt"] = eye, eye.repeat(2, 1, 1), eye.repeat(2, 1, 1)
+            out["has_pose"] = torch.tensor(False)
+        return out
+
+
+__all__ = ["FrameTupleDataset", "Sequence", "TupleConfig", "color_jitter", "relative_pose"]
