@@ -66,14 +66,17 @@ def color_jitter(images: torch.Tensor, brightness: float, contrast: float, satur
     """Monodepth2's colour augmentation with given factors, the same for all images ``(N, 3, H, W)`` in [0, 1].
 
     brightness: ``x * b``; contrast: blend with the image's mean grey by ``c``; saturation: blend with
-    the pixel's grey by ``s``; hue: rotation by ``hue`` turns. Each step is clamped to [0, 1].
+    the pixel's grey by ``s``; hue: rotation by ``hue`` turns (HSV). Each step is clamped to [0, 1], as
+    torchvision's ``ColorJitter`` (which Monodepth2 uses) does with these factors.
     """
     import kornia
 
+    brightness, contrast, saturation, hue = (float(f) for f in (brightness, contrast, saturation, hue))
     x = (images * brightness).clamp(0, 1)
     grey = kornia.color.rgb_to_grayscale(x)
     x = ((x - grey.mean(dim=(-3, -2, -1), keepdim=True)) * contrast + grey.mean(dim=(-3, -2, -1), keepdim=True)).clamp(0, 1)
-    x = kornia.enhance.adjust_saturation(x, saturation).clamp(0, 1)
+    grey = kornia.color.rgb_to_grayscale(x)
+    x = (grey + saturation * (x - grey)).clamp(0, 1)  # as torchvision's adjust_saturation (not HSV scaling)
     if hue != 0:
         x = kornia.enhance.adjust_hue(x, hue * 2 * math.pi).clamp(0, 1)
     return x

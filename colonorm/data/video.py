@@ -1,7 +1,7 @@
 """Ground-truth-free frames from clinical video files (no depth, normals or poses).
 
 :func:`read_video` samples frames (every N-th, or N spread evenly), finds the black border from the
-per-pixel maximum over the sampled frames (threshold, holes filled, largest bright region kept, so
+per-pixel maximum of the grey level (luma) over the sampled frames (threshold, holes filled, largest bright region kept, so
 text overlays in the border do not count), crops to its bounding box and optionally resizes. The
 user gives the pinhole intrinsics at the video's own resolution; the crop moves the principal point
 (``cx -> cx - x0``) and resizing scales them with the pixel-centre convention of
@@ -40,7 +40,8 @@ class VideoConfig:
     crop_border: bool = True
     """Detect the black border and crop it away."""
     border_threshold: int = 20
-    """A pixel is content when its brightest channel exceeds this (0-255) in at least one sampled frame."""
+    """A pixel is content when its grey level (luma, 0-255) exceeds this in at least one sampled frame. Luma,
+    not the brightest channel: lossy codecs bleed colour (chroma subsampling) into the black border."""
     resolution: tuple[int, int] | None = None
     """Output (width, height); None keeps the cropped size."""
 
@@ -110,6 +111,18 @@ def _open(path: Path) -> cv2.VideoCapture:
     return cap
 
 
+def _count_frames(path: Path) -> int:
+    """Frames in the file, by grabbing them all (CAP_PROP_FRAME_COUNT is an estimate for many containers)."""
+    cap = _open(path)
+    try:
+        n = 0
+        while cap.grab():
+            n += 1
+        return n
+    finally:
+        cap.release()
+
+
 def _frames(path: Path, keep):
     """Yield (number, BGR frame) for the frames where ``keep(number)``; decodes only those."""
     cap = _open(path)
@@ -159,7 +172,7 @@ def read_video(path: str | Path, cfg: VideoConfig, progress: bool = False) -> Vi
         raise DataError(f"{path.name}: principal point ({cfg.cx}, {cfg.cy}) lies outside the {W}x{H} video "
                         "(intrinsics are in pixels of the original video)")
     if cfg.count is not None:
-        n = sum(1 for _ in _frames(path, lambda i: False))
+        n = _count_frames(path)
         if n == 0:
             raise DataError(f"{path.name}: no frames")
         wanted = set(np.unique(np.round(np.linspace(0, n - 1, min(cfg.count, n))).astype(int)).tolist())
@@ -172,7 +185,7 @@ def read_video(path: str | Path, cfg: VideoConfig, progress: bool = False) -> Vi
     if cfg.crop_border:
         running = None
         for _, img in _frames(path, keep):
-            m = img.max(axis=2)
+            m = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             running = m if running is None else np.maximum(running, m)
         if running is None:
             raise DataError(f"{path.name}: no frames")
