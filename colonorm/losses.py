@@ -31,16 +31,30 @@ from colonorm.geometry import (
 # ----------------------------------------------------------------------------------------------
 
 
-def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
-    """Monodepth2's ``alpha (1 - SSIM) / 2 + (1 - alpha) |pred - target|`` averaged over channels.
+def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
+    """Per-pixel, per-channel SSIM ``(B, C, H, W)`` over 3x3 windows (uniform weights, reflection
+    padding: Monodepth2's form), clamped to [-1, 1]; images in [0, 1].
 
-    SSIM is kornia's 3x3 (Gaussian window, C1 = 0.01^2, C2 = 0.03^2, images in [0, 1]).
+    The five local means come from one 3x3 average pooling of the stacked
+    ``x, y, x^2, y^2, xy``, which is several times faster on the CPU than a separate Gaussian
+    filter per moment.
     """
+    C = x.shape[1]
+    xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mx, my, sxx, syy, sxy = F.avg_pool2d(torch.cat([xp, yp, xp * xp, yp * yp, xp * yp], 1), 3, 1).split(C, 1)
+    var_x, var_y, cov = sxx - mx * mx, syy - my * my, sxy - mx * my
+    num = (2 * mx * my + c1) * (2 * cov + c2)
+    den = (mx * mx + my * my + c1) * (var_x + var_y + c2)
+    return (num / den).clamp(-1.0, 1.0)
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Monodepth2's ``alpha (1 - SSIM) / 2 + (1 - alpha) |pred - target|`` averaged over channels,
+    ``(B, 1, H, W)``; SSIM from :func:`ssim` (3x3, C1 = 0.01^2, C2 = 0.03^2)."""
     check_tensor("pred", pred)
     check_tensor("target", target, channels=pred.shape[1])
     l1 = (pred - target).abs().mean(1, keepdim=True)
-    ssim = kornia.metrics.ssim(pred, target, 3).mean(1, keepdim=True)
-    return alpha * (1.0 - ssim) / 2.0 + (1.0 - alpha) * l1
+    return alpha * (1.0 - ssim(pred, target).mean(1, keepdim=True)) / 2.0 + (1.0 - alpha) * l1
 
 
 def min_reprojection(warped_errors: list[torch.Tensor], identity_errors: list[torch.Tensor] | None = None,
@@ -88,10 +102,13 @@ def orthogonality(normals: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -
     check_depth("depth", depth)
     X = depth * rays(K, depth.shape[-2], depth.shape[-1])
     n = normals[:, :, 1:-1, 1:-1]
-    v1 = F.normalize(X[:, :, :-2, :-2] - X[:, :, 2:, 2:], dim=1, eps=1e-12)
-    v2 = F.normalize(X[:, :, :-2, 2:] - X[:, :, 2:, :-2], dim=1, eps=1e-12)
-    err = 0.5 * ((n * v1).sum(1, keepdim=True).abs() + (n * v2).sum(1, keepdim=True).abs())
-    return F.pad(err, (1, 1, 1, 1))
+    v1 = X[:, :, :-2, :-2] - X[:, :, 2:, 2:]
+    v2 = X[:, :, :-2, 2:] - X[:, :, 2:, :-2]
+
+    def cos(v):  # |n . v| / |v| without materialising the unit vector
+        return (n * v).sum(1, keepdim=True).abs() * torch.rsqrt((v * v).sum(1, keepdim=True).clamp(min=1e-24))
+
+    return F.pad(0.5 * (cos(v1) + cos(v2)), (1, 1, 1, 1))
 
 
 def depth_consistency(depth_src_at_p: torch.Tensor, computed_depth: torch.Tensor) -> torch.Tensor:

@@ -32,12 +32,12 @@ def unit(x):
 
 
 def slow_ssim(x, y):
-    """Reference SSIM map: 3x3 Gaussian window (sigma 1.5), C1 = 0.01^2, C2 = 0.03^2, reflect padding."""
+    """Reference SSIM map: 3x3 uniform window, C1 = 0.01^2, C2 = 0.03^2, reflection padding
+    (scipy's 'mirror' = torch's 'reflect': the edge pixel is not repeated)."""
     from scipy.ndimage import correlate
 
-    g = np.exp(-0.5 * (np.arange(-1, 2) / 1.5) ** 2)
-    w = np.outer(g, g) / g.sum() ** 2
-    f = lambda z: correlate(z, w, mode="reflect")
+    w = np.full((3, 3), 1.0 / 9.0)
+    f = lambda z: correlate(z, w, mode="mirror")
     m1, m2 = f(x), f(y)
     s11, s22, s12 = f(x * x) - m1**2, f(y * y) - m2**2, f(x * y) - m1 * m2
     c1, c2 = 0.01**2, 0.03**2
@@ -49,7 +49,21 @@ def test_ssim_term_matches_a_slow_reference():
     b = (a + 0.1 * torch.randn_like(a)).clamp(0, 1)
     err = photometric_error(a, b, alpha=1.0)  # = (1 - SSIM) / 2 averaged over channels
     ref = np.mean([(1 - slow_ssim(a[0, c].numpy(), b[0, c].numpy())) / 2 for c in range(3)], axis=0)
-    assert np.allclose(err[0, 0, 1:-1, 1:-1].numpy(), ref[1:-1, 1:-1], atol=1e-8)
+    assert np.allclose(err[0, 0].numpy(), ref, atol=1e-8)
+
+
+def test_ssim_matches_scikit_image_inside_the_border():
+    from skimage.metrics import structural_similarity
+
+    from colonorm.losses import ssim
+
+    a = torch.rand(1, 3, 20, 24, dtype=D64)
+    b = (a + 0.2 * torch.randn_like(a)).clamp(0, 1)
+    ref = structural_similarity(a[0].permute(1, 2, 0).numpy(), b[0].permute(1, 2, 0).numpy(), win_size=3, data_range=1.0,
+                                channel_axis=2, gaussian_weights=False, use_sample_covariance=False, full=True)[1]
+    ours = ssim(a, b)[0].permute(1, 2, 0).numpy()
+    assert np.abs(ours - ref)[1:-1, 1:-1].max() < 1e-10
+    assert ours.min() < 0.5  # the noise is strong enough that the comparison means something
 
 
 def test_photometric_error_zero_on_identical_and_l1_part():
