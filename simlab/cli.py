@@ -1,4 +1,5 @@
-"""``simlab`` command line: ``simlab render PRESET --out DIR [options]``.
+"""``simlab`` command line: ``simlab render PRESET --out DIR [options]`` and
+``simlab calibrate SEQUENCE --out DIR [options]`` (recover the light's mu and intensity from frames).
 
 Errors in the preset, the options or the output folder print one line naming the field
 (``simlab: error: light.mu: expected a finite value >= 0, got -1.0``) and exit with status 2
@@ -79,9 +80,69 @@ def render(
           f"{t['total']:.1f} s (setup {t['setup']:.1f}, ground truth {t['ground_truth']:.1f}, rgb {t['rgb']:.1f}, write {t['write']:.1f})")
 
 
+def calibrate(
+    sequence: tyro.conf.Positional[Path],
+    out: Path,
+    frames: tuple[int, ...] = (0,),
+    iterations: int = 150,
+    lr: float = 0.1,
+    lr_final: float = 0.001,
+    init_mu: float = 1.0,
+    init_intensity: float | None = None,
+    spp: int = 4,
+    downscale: int = 1,
+    saturation: float = 0.98,
+    seed: int = 0,
+    plain_adam: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> None:
+    """Recover the spot light's mu and intensity from frames of a simlab sequence folder.
+
+    The scene (colon, material, camera, poses) comes from the folder's meta.json and pose.txt; Adam on
+    (mu, log intensity) through Mitsuba's differentiable renderer matches the frames' colour images,
+    leaving out saturated pixels. Writes OUT/calibration.json and OUT/calibration.png.
+
+    Args:
+        sequence: Sequence folder written by `simlab render` (meta.json, pose.txt, NNNN_color.png).
+        out: Output folder for calibration.json (result, history, provenance) and calibration.png (convergence).
+        frames: Frame indices to fit together.
+        iterations: Adam steps.
+        lr: Initial learning rate.
+        lr_final: Learning rate of the last step (exponential decay).
+        init_mu: Starting mu.
+        init_intensity: Starting intensity (default: least-squares scale at init_mu).
+        spp: Samples per pixel of each differentiable render.
+        downscale: Fit at 1/downscale of the frames' resolution (block means of the frames).
+        saturation: Leave out pixels with a linear channel at or above this value.
+        seed: Seed of the first render.
+        plain_adam: Step on (mu, log intensity) as they are, without decorrelating them first.
+        overwrite: Replace an existing OUT/calibration.json.
+        progress: Show a progress bar.
+    """
+    from simlab.calibrate import CalibrationConfig, calibrate_sequence, check_output, write_outputs
+
+    cfg = CalibrationConfig(iterations=iterations, lr=lr, lr_final=lr_final, init_mu=init_mu, init_intensity=init_intensity,
+                            spp=spp, saturation=saturation, seed=seed, decorrelate=not plain_adam)
+    check_output(out, overwrite)
+    result, seq = calibrate_sequence(sequence, frames, downscale, cfg, progress=progress)
+    light = seq.meta.get("light", {})
+    source = {"sequence": str(sequence), "frames": list(seq.frames), "downscale": downscale,
+              "resolution": [seq.renderer.camera.width, seq.renderer.camera.height]}
+    if "mu" in light and "intensity" in light:
+        source["true_light"] = {"mu": light["mu"], "intensity": light["intensity"], "profile": light.get("profile")}
+    data = write_outputs(out, result, cfg, source, overwrite=overwrite)
+    line = (f"mu = {result.mu:.4f}, intensity = {result.intensity:.5g} (from mu {result.init_mu:g}, intensity {result.init_intensity:.5g}); "
+            f"{iterations} iterations in {result.seconds:.1f} s ({1000 * result.seconds_per_iteration:.0f} ms each)")
+    if "error" in data:
+        line += f"; vs meta.json: mu {data['error']['mu']:+.4f}, intensity {100 * data['error']['intensity_rel']:+.2f} %"
+    print(line)
+    print(f"wrote {out / 'calibration.json'} and {out / 'calibration.png'}")
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
-        tyro.extras.subcommand_cli_from_dict({"render": render}, prog="simlab", args=argv,
+        tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate}, prog="simlab", args=argv,
                                              description="Synthetic colonoscopy sequences with exact ground truth.")
     except (ConfigError, BackendError, ValueError, OSError) as e:
         print(f"simlab: error: {e}", file=sys.stderr)
