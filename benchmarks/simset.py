@@ -1,0 +1,97 @@
+"""A simulated data set for the lab's benchmarks: down-the-barrel, en face and transition sequences
+of several procedural colons, with disjoint training and held-out test colons.
+
+Each sequence is ``ROOT/<preset>_s<seed>`` in the C3VD layout (``simlab render``); ``ROOT/folds.json``
+holds one fold whose test sequences are the held-out seeds (never seen in training), in the format
+of ``colonorm folds``. Rendering resumes: an existing complete sequence of the same config is kept.
+
+    python benchmarks/simset.py --root out/simset [--train-seeds 3 --test-seeds 1 --frames 24]
+"""
+
+from __future__ import annotations
+
+import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from colonorm.data.folds import Folds, write_folds
+from simlab.cli import apply_overrides
+from simlab.config import load_scene, override
+from simlab.sequence import render_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+PRESETS = ("barrel", "enface", "transition")
+
+
+@dataclass(frozen=True)
+class SimSetConfig:
+    """Size of the simulated set (the defaults fit 2 CPU cores; ``--full`` sizes are for a GPU)."""
+
+    train_seeds: int = 3
+    """Training colons per preset."""
+    test_seeds: int = 1
+    """Held-out colons per preset (seeds never used for training)."""
+    frames: int = 24
+    """Frames per sequence."""
+    width: int = 160
+    """Render width (pixels)."""
+    height: int = 128
+    """Render height (pixels)."""
+    spp: int = 8
+    """Samples per pixel."""
+    mu: float | None = None
+    """Override the presets' light attenuation (None: the presets' mu = 2)."""
+    first_seed: int = 100
+    """Seeds are first_seed, first_seed + 1, ...; the last test_seeds of each preset are held out."""
+
+
+def sequence_name(preset: str, seed: int, mu: float | None) -> str:
+    return f"{preset}_s{seed}" + (f"_mu{mu:g}" if mu is not None else "")
+
+
+def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True) -> dict:
+    """Render every sequence of the set into ``root`` (resuming) and write ``root/folds.json``.
+
+    A seed whose trajectory cannot be planned in its colon (simlab refuses it with a clearance
+    error) is replaced by the next seed; the replacements are listed in the result.
+    """
+    root.mkdir(parents=True, exist_ok=True)
+    train, test, skipped = [], [], []
+    for preset in PRESETS:
+        base = load_scene(ROOT / "scenes" / f"{preset}.toml")
+        seed, made = cfg.first_seed, []
+        while len(made) < cfg.train_seeds + cfg.test_seeds:
+            scene = base
+            if preset == "transition":  # keep the change of view a third of the sequence at any length
+                scene = override(scene, "trajectory", n_frames=cfg.frames, transition_frames=max(1, cfg.frames // 3))
+            scene = apply_overrides(scene, frames=cfg.frames, resolution=(cfg.width, cfg.height), spp=cfg.spp, seed=seed, mu=cfg.mu)
+            name = sequence_name(preset, seed, cfg.mu)
+            try:
+                render_sequence(scene, root / name, progress=progress)
+                made.append(name)
+            except ValueError as e:  # a colon the trajectory cannot be planned in
+                skipped.append({"sequence": name, "reason": str(e)})
+            seed += 1
+            if seed > cfg.first_seed + 10 * (cfg.train_seeds + cfg.test_seeds):
+                raise RuntimeError(f"{preset}: could not plan enough trajectories; last errors: {skipped[-3:]}")
+        train += made[: cfg.train_seeds]
+        test += made[cfg.train_seeds:]
+    folds = Folds(seed=cfg.first_seed, test_per_fold=len(test), sequences=tuple(sorted(train + test)), train=(tuple(sorted(train)),),
+                  test=(tuple(sorted(test)),), k_requested=1,
+                  notes=("one fold: the test sequences are held-out colons (seeds never used for training)",))
+    write_folds(root / "folds.json", folds, data_root=str(root))
+    return {"root": str(root), "train": train, "test": test, "skipped": skipped}
+
+
+def main(root: Path = Path("out/simset"), cfg: SimSetConfig = SimSetConfig()) -> None:
+    """Render the simulated benchmark set into ROOT."""
+    info = build(root, cfg)
+    print(json.dumps(info, indent=2))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
