@@ -140,7 +140,7 @@ class _Problem:
 
     def __init__(self, mask: np.ndarray, lam: float):
         H, W = mask.shape
-        self.mask = mask
+        self.mask, self.lam = mask, lam
         self.index = np.full((H, W), -1, dtype=np.int64)
         self.n = int(mask.sum())
         self.index[mask] = np.arange(self.n)
@@ -185,18 +185,26 @@ class FactorCache:
 
 
 class _Solve(torch.autograd.Function):
-    """``z = M^-1 rhs`` with ``M`` symmetric, so the backward is ``M^-1 grad``."""
+    """``z = M^-1 (A^T g + lam z0)`` in float64. ``M`` is symmetric, so the backward is the adjoint
+    solve ``y = M^-1 grad``, then ``grad_g = A y`` and ``grad_z0 = lam y``. Both products with ``A``
+    stay in float64 inside: ``M^-1`` amplifies each region's constant mode by ``1 / lam``, which
+    ``A`` cancels exactly in float64 but not after a round trip through float32."""
 
     @staticmethod
-    def forward(ctx, rhs: torch.Tensor, problem: _Problem) -> torch.Tensor:
+    def forward(ctx, g: torch.Tensor, z0: torch.Tensor, problem: _Problem) -> torch.Tensor:
         ctx.problem = problem
-        z = problem.solve(rhs.detach().cpu().double().numpy())
-        return torch.from_numpy(z).to(device=rhs.device, dtype=rhs.dtype)
+        gd = g.detach().cpu().double().numpy()
+        rhs = np.bincount(problem.q, weights=gd, minlength=problem.n) - np.bincount(problem.p, weights=gd, minlength=problem.n)
+        rhs += problem.lam * z0.detach().cpu().double().numpy()
+        return torch.from_numpy(problem.solve(rhs)).to(device=g.device, dtype=g.dtype)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        g = ctx.problem.solve(grad.detach().cpu().double().numpy())
-        return torch.from_numpy(g).to(device=grad.device, dtype=grad.dtype), None
+        prob = ctx.problem
+        y = prob.solve(grad.detach().cpu().double().numpy())
+        grad_g = torch.from_numpy(y[prob.q] - y[prob.p]).to(device=grad.device, dtype=grad.dtype)
+        grad_z0 = torch.from_numpy(prob.lam * y).to(device=grad.device, dtype=grad.dtype)
+        return grad_g, grad_z0, None
 
 
 def _masked_mean(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -250,12 +258,9 @@ def integrate_normals(normals: torch.Tensor, K: torch.Tensor, mask: torch.Tensor
         prob = cache.get(m_np[b], lam)
         dev = normals.device
         g = torch.cat([gx[b, 0][torch.from_numpy(prob.ex).to(dev)], gy[b, 0][torch.from_numpy(prob.ey).to(dev)]])
-        rhs = torch.zeros(prob.n, dtype=normals.dtype, device=dev)
-        rhs = rhs.index_add(0, torch.from_numpy(prob.q).to(dev), g).index_add(0, torch.from_numpy(prob.p).to(dev), -g)
         m_b = mask_t[b, 0]
-        if reference is not None:
-            rhs = rhs + lam * torch.log(reference[b, 0][m_b])
-        z = _Solve.apply(rhs, prob)
+        z0 = torch.log(reference[b, 0][m_b]) if reference is not None else torch.zeros(prob.n, dtype=normals.dtype, device=dev)
+        z = _Solve.apply(g, z0, prob)
         zfull = torch.zeros(H, W, dtype=normals.dtype, device=dev).masked_scatter(m_b, z)
         out.append(zfull)
     z = torch.stack(out)[:, None]
