@@ -1,0 +1,222 @@
+"""NR networks and recursion (colonorm.models.refine).
+
+Oracles: hand-computed scale pyramids; the identity network (zero residual) with the analytic
+integrator, which must return the flat init unchanged and an ND init up to discretisation; unit,
+camera-facing outputs at every step; gradients reaching every parameter; L_dfn decreasing when only
+the neural integrator trains; checked messages for bad input.
+"""
+
+import re
+
+import pytest
+import torch
+
+from colonorm.geometry import normals_from_depth, rays
+from colonorm.losses import dfn_loss
+from colonorm.models.refine import (
+    NeuralIntegrator,
+    NormalDepthRefiner,
+    NormalNet,
+    RefineConfig,
+    face_camera,
+    masked_mean,
+    refine,
+    scale_sizes,
+)
+
+SMALL = dict(width=8, resblocks=1, integrator_width=4)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Two OpenMP threads on a shared 2-core machine run small convolutions several times slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def camera(h, w, f=None, B=1):
+    f = 0.6 * w if f is None else f
+    return torch.tensor([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]).repeat(B, 1, 1)
+
+
+def sphere_depth(h, w, K, center=(3.0, -2.0, 60.0), radius=80.0):
+    """z-depth of the inside of a big sphere seen from within (every ray hits): a smooth bowl."""
+    c = torch.tensor(center).view(1, 3, 1, 1)
+    r = rays(K, h, w)
+    rn = r / r.norm(dim=1, keepdim=True)
+    b = (rn * c).sum(1, keepdim=True)
+    t = b + (b**2 - (c * c).sum(1, keepdim=True) + radius**2).sqrt()
+    return (t * rn)[:, 2:3]
+
+
+def identity_model(cfg):
+    """A refiner whose normal net adds exactly zero to its input normal."""
+    model = NormalDepthRefiner(cfg)
+    with torch.no_grad():
+        model.normal_net.tail.weight.zero_()
+        model.normal_net.tail.bias.zero_()
+    return model
+
+
+def test_scale_sizes_hand_computed():
+    assert scale_sizes(256, 320) == [(64, 80), (128, 160), (256, 320)]
+    assert scale_sizes(1080, 1350) == [(68, 85), (135, 169), (270, 338), (540, 675), (1080, 1350)]
+    assert scale_sizes(130, 150) == [(65, 75), (130, 150)]
+    assert scale_sizes(80, 96) == [(80, 96)]
+    assert scale_sizes(40, 48, coarsest=16) == [(20, 24), (40, 48)]
+
+
+def test_face_camera_reflects_only_back_facing_normals():
+    r = torch.tensor([0.2, -0.1, 1.0]).view(1, 3, 1, 1)
+    good = torch.nn.functional.normalize(torch.tensor([0.3, 0.2, -1.0]).view(1, 3, 1, 1), dim=1)
+    assert torch.equal(face_camera(good, r), good)
+    bad = -good
+    out = face_camera(bad, r)
+    assert float((out * r).sum()) <= 1e-6 and float(out.norm()) == pytest.approx(1.0, abs=1e-6)
+    # the tangential part is kept (a reflection, not a flip)
+    rn = r / r.norm()
+    tang = lambda n: n - (n * rn).sum(1, keepdim=True) * rn  # noqa: E731
+    assert torch.allclose(tang(out), tang(bad), atol=1e-6)
+
+
+@pytest.mark.parametrize("iterations", [1, 4])
+@pytest.mark.parametrize("size", [(40, 48), (65, 77), (128, 160)])
+def test_nr_runs_at_several_resolutions(size, iterations):
+    h, w = size
+    torch.manual_seed(0)
+    model = NormalDepthRefiner(RefineConfig(iterations=iterations, **SMALL))
+    rgb, K = torch.rand(2, 3, h, w), camera(h, w, B=2)
+    with torch.no_grad():
+        out = model(rgb, K, depth=sphere_depth(h, w, K[:1]).repeat(2, 1, 1, 1))
+    sizes = scale_sizes(h, w)
+    assert len(out.depths) == len(sizes) * iterations
+    assert out.scale == [k for k in range(len(sizes)) for _ in range(iterations)]
+    assert out.iteration == list(range(iterations)) * len(sizes)
+    for d, n, K_i, (hh, ww) in zip(out.depths, out.normals, out.K, [s for s in sizes for _ in range(iterations)]):
+        assert d.shape == (2, 1, hh, ww) and n.shape == (2, 3, hh, ww)
+        assert torch.isfinite(d).all() and (d > 0).all()
+        assert torch.allclose(n.norm(dim=1), torch.ones(2, hh, ww), atol=1e-5)
+        assert float((n * rays(K_i, hh, ww)).sum(1).max()) <= 1e-5  # facing the camera
+    assert out.depth.shape == (2, 1, h, w) and out.normal.shape == (2, 3, h, w)
+
+
+def test_identity_network_keeps_the_flat_init():
+    cfg = RefineConfig(iterations=2, integrator="analytic", flat_depth=20.0, **SMALL)
+    model = identity_model(cfg)
+    h, w = 128, 144
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, h, w), camera(h, w))
+    for d, n in zip(out.depths, out.normals):
+        assert torch.allclose(d, torch.full_like(d, 20.0), rtol=1e-4)
+        assert torch.allclose(n, torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1).expand_as(n), atol=1e-5)
+
+
+def test_identity_network_with_analytic_integrator_returns_the_nd_init():
+    """Zero residual: each step integrates the normals of its own depth, so the ND init comes back
+    (up to the discretisation of normals_from_depth), at the init's scale in mm."""
+    h, w = 128, 160
+    K = camera(h, w)
+    depth = sphere_depth(h, w, K)
+    model = identity_model(RefineConfig(iterations=1, integrator="analytic", **SMALL))
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, h, w), K, depth=depth)
+    rel = ((out.depth - depth).abs() / depth)
+    assert float(rel.median()) < 0.01
+    assert float(masked_mean(out.depth, torch.ones_like(depth))) == pytest.approx(float(depth.mean()), rel=1e-4)
+    # a flat init would be far from it (the test can fail)
+    assert float(((depth.mean() - depth).abs() / depth).median()) > 0.05
+
+
+def test_gradients_reach_every_parameter():
+    torch.manual_seed(0)
+    h, w = 64, 72
+    model = NormalDepthRefiner(RefineConfig(iterations=2, coarsest=32, **SMALL))
+    K = camera(h, w)
+    out = model(torch.rand(1, 3, h, w), K, depth=sphere_depth(h, w, K))
+    target = torch.nn.functional.normalize(torch.randn(1, 3, h, w), dim=1)
+    loss = sum((n - torch.nn.functional.interpolate(target, size=n.shape[-2:])).abs().mean() for n in out.normals)
+    loss = loss + sum(d.log().mean() for d in out.depths) + dfn_loss(out.depths, out.normals, out.K)
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+
+
+def test_neural_integrator_learns_to_lower_l_dfn():
+    """Phase-2 oracle: with the normals fixed, training only the integrator lowers L_dfn."""
+    torch.manual_seed(0)
+    h, w = 48, 56
+    K = camera(h, w)
+    truth = sphere_depth(h, w, K, center=(10.0, -6.0, 40.0), radius=55.0)
+    normals = normals_from_depth(truth, K)
+    integ = NeuralIntegrator(width=8)
+    opt = torch.optim.Adam(integ.parameters(), lr=3e-3)
+    flat = torch.ones(1, 1, h, w)
+    mask = torch.ones(1, 1, h, w, dtype=torch.bool)
+
+    def l_dfn():
+        depths, d = [], flat
+        for _ in range(3):
+            d = integ(normals, d, K, mask)
+            depths.append(d)
+        return dfn_loss(depths, [normals] * 3, [K] * 3)
+
+    with torch.no_grad():
+        before = float(l_dfn())
+    for _ in range(40):
+        loss = l_dfn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(l_dfn())
+    assert after < 0.7 * before, (before, after)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(rgb=torch.rand(1, 4, 40, 48)), "rgb: expected 3 channels"),
+        (dict(rgb=torch.rand(1, 3, 6, 48), K=camera(6, 48)), "at least 8x8 pixels"),
+        (dict(rgb=torch.full((1, 3, 40, 48), float("nan"))), "rgb: expected finite values"),
+        (dict(K=camera(100, 120)), "principal point"),
+        (dict(K=camera(40, 48, B=2)), "K: expected shape (1, 3, 3)"),
+        (dict(mask=torch.ones(1, 1, 40, 47)), "mask: expected shape (1, 1, 40, 48) like rgb"),
+        (dict(mask=torch.zeros(1, 1, 40, 48)), "empty mask"),
+        (dict(depth=torch.zeros(1, 1, 40, 48)), "depth: expected positive depth"),
+        (dict(depth=torch.ones(1, 1, 20, 24)), "depth: expected the initial depth at the image's size"),
+        (dict(normals=torch.ones(1, 3, 20, 24)), "normals: expected the initial normals at the image's size"),
+        (dict(integrator="poisson"), "integrator: expected one of ('neural', 'analytic')"),
+    ],
+)
+def test_bad_input_is_rejected_with_a_message(kwargs, message):
+    model = NormalDepthRefiner(RefineConfig(**SMALL))
+    args = dict(rgb=torch.rand(1, 3, 40, 48), K=camera(40, 48))
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        model(**args)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(iterations=0), "iterations: expected an integer >= 1"),
+        (dict(integrator="lsq"), "integrator: expected one of"),
+        (dict(normal_input="gt"), "normal_input: expected one of"),
+        (dict(mu=-1.0), "mu: expected a finite angular attenuation"),
+        (dict(max_log_step=0.0), "max_log_step: expected a positive number"),
+        (dict(light_offset=(1.0, 2.0)), "light_offset: expected (x, y, z)"),
+    ],
+)
+def test_bad_config_is_rejected_with_a_message(kwargs, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        RefineConfig(**kwargs)
+
+
+def test_refine_checks_the_integrator_and_the_network_width():
+    rgb, K = torch.rand(1, 3, 40, 48), camera(40, 48)
+    with pytest.raises(ValueError, match="integrator: expected a NeuralIntegrator or 'analytic'"):
+        refine(rgb, K, NormalNet(11, 8, 1), "neural", RefineConfig())
+    with pytest.raises(ValueError, match=re.escape("x: expected 10 input channels")):
+        refine(rgb, K, NormalNet(10, 8, 1), "analytic", RefineConfig())
