@@ -79,10 +79,14 @@ def decode_normals(raw: np.ndarray, source: str = "normals") -> tuple[np.ndarray
     """
     if raw.dtype != np.uint16 or raw.ndim != 3 or raw.shape[2] != 3:
         raise DataError(f"{source}: expected a 16-bit (uint16) 3-channel (H, W, 3) normal image, got {_describe(raw)}")
-    n = raw.astype(np.float32) * np.float32(2.0 / 65535.0) - np.float32(1.0)
-    norm = np.sqrt(np.sum(n * n, axis=-1))
+    n = raw.astype(np.float32)
+    n *= np.float32(2.0 / 65535.0)
+    n -= np.float32(1.0)
+    norm = np.sqrt(np.einsum("...i,...i->...", n, n))
     valid = np.abs(norm - 1.0) < 0.05
-    return np.where(valid[..., None], n / np.where(valid, norm, 1.0)[..., None], np.float32(0.0)).astype(np.float32), valid
+    norm[~valid] = np.inf  # -> 0 where invalid
+    n /= norm[..., None]
+    return n, valid
 
 
 def decode_mask(raw: np.ndarray, source: str = "mask") -> np.ndarray:

@@ -135,7 +135,9 @@ class Regrid:
 
     def normals(self, normals: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 3) unit normals + valid mask -> (H', W', 3) bilinear, renormalised; and the valid mask."""
-        lin = cv2.remap(np.ascontiguousarray(normals * valid[..., None], dtype=np.float32), self.map_x, self.map_y,
+        n_in = np.ascontiguousarray(normals, dtype=np.float32)
+        ok_src = valid.all() or not n_in[~valid].any()  # the decoders already store 0 where invalid
+        lin = cv2.remap(n_in if ok_src else n_in * valid[..., None], self.map_x, self.map_y,
                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         nearest = self._gather(normals)
         norm = np.linalg.norm(lin, axis=-1, keepdims=True)

@@ -1,0 +1,162 @@
+"""Loader throughput (issue: data loader): frame tuples per second at 320x256 from a C3VD-like sequence.
+
+A ``c3vd_like`` sequence is rendered once with simlab at C3VD's 1350x1080 omnidirectional camera
+(kept in ``--data`` and resumed/reused on later runs), then read by ``colonorm.data.FrameTupleDataset``
+undistorted to a 320x256 pinhole (horizontal field of view ``--fov-deg``), each tuple a target with
+ground truth (depth, normals, occlusion, specular) and two colour sources at -k, +k. Measured:
+
+  (a) DataLoader with ``--workers`` worker processes, batch ``--batch``, shuffled: tuples per second over
+      one pass of the dataset, repeated ``--runs`` times (median reported; the workers are started before
+      timing, so the figure is steady-state throughput);
+  (b) the same pass in the main process (0 workers), for reference;
+  (c) where one tuple's time goes (main process, median per tuple): decoding the PNG/TIFF files, the
+      re-gridding, and building the tensors.
+
+Writes ``OUT/loader_speed.json`` and ``OUT/loader_speed.md``.
+
+    python benchmarks/loader_speed.py --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import simlab  # noqa: F401  (before any drjit/mitsuba import: chooses libLLVM)
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+import tyro
+from torch.utils.data import DataLoader
+
+from colonorm import __version__ as colonorm_version
+from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, open_sequence
+from simlab.backend import versions
+from simlab.cli import apply_overrides
+from simlab.config import load_scene, to_dict
+from simlab.sequence import git_revision, render_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _pass(loader) -> tuple[float, int]:
+    t = time.perf_counter()
+    n = 0
+    for batch in loader:
+        n += batch["rgb"].shape[0]
+    return time.perf_counter() - t, n
+
+
+def _breakdown(ds: FrameTupleDataset, items: int) -> dict:
+    """Median per-tuple time of each stage, in the main process."""
+    seq, view = ds.sources[0], ds.views[0]
+    stages = {"decode_s": [], "regrid_s": [], "tensors_s": [], "total_s": []}
+    for item in range(min(items, len(ds))):
+        _, i = ds.index[item]
+        t0 = time.perf_counter()
+        frames = [seq.read_frame(i, gt=ds.cfg.ground_truth)] + [seq.read_frame(i + o, gt=False) for o in ds.offsets]
+        t1 = time.perf_counter()
+        [view.apply(f) for f in frames]
+        t2 = time.perf_counter()
+        ds[item]  # the whole item again (decode + regrid + tensors)
+        t3 = time.perf_counter()
+        stages["decode_s"].append(t1 - t0)
+        stages["regrid_s"].append(t2 - t1)
+        stages["total_s"].append(t3 - t2)
+        stages["tensors_s"].append(max(0.0, (t3 - t2) - (t2 - t0)))
+    return {k: statistics.median(v) for k, v in stages.items()}
+
+
+def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "bench" / "loader_c3vd_like",
+         frames: int = 12, spp: int = 1, width: int = 320, height: int = 256, fov_deg: float = 100.0, k: int = 1,
+         workers: int = 2, batch: int = 4, runs: int = 5, breakdown_items: int = 8) -> None:
+    """Render (or reuse) the sequence, time the loader and write JSON + Markdown into OUT.
+
+    Args:
+        out: Folder for loader_speed.json and loader_speed.md.
+        data: Where the rendered 1350x1080 sequence is kept (resumed or reused when it holds the same config).
+        frames: Frames of the rendered sequence.
+        spp: Samples per pixel of its RGB images (the loader's speed hardly depends on it).
+        width: Output width of the pinhole view.
+        height: Output height of the pinhole view.
+        fov_deg: Horizontal field of view of the pinhole view, degrees.
+        k: Sources at -k and +k.
+        workers: DataLoader worker processes for (a).
+        batch: Batch size.
+        runs: Passes over the dataset per mode (median reported).
+        breakdown_items: Tuples timed stage by stage for (c).
+    """
+    cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=frames, spp=spp, resolution=(1350, 1080))
+    t0 = time.perf_counter()
+    render_sequence(cfg, data, progress=True)
+    render_s = time.perf_counter() - t0
+    seq = open_sequence(data)
+    sizes = {kind: os.path.getsize(seq.path(0, kind)) for kind in seq.kinds}
+
+    tcfg = TupleConfig(k=k, view=ViewConfig(resolution=(width, height), fov_deg=fov_deg))
+    t1 = time.perf_counter()
+    ds = FrameTupleDataset(data, tcfg)
+    setup_s = time.perf_counter() - t1
+    item = ds[0]
+    assert tuple(item["rgb"].shape) == (3, height, width)
+
+    results = {}
+    for name, nw in (("workers", workers), ("main_process", 0)):
+        loader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=nw, persistent_workers=nw > 0,
+                            generator=torch.Generator().manual_seed(0))
+        _pass(loader)  # warm-up: starts the workers, fills the page cache
+        times = []
+        for _ in range(runs):
+            dt, n = _pass(loader)
+            times.append(n / dt)
+        results[name] = {"num_workers": nw, "tuples_per_s_median": statistics.median(times),
+                         "tuples_per_s_runs": times, "tuples_per_pass": n}
+        del loader
+    results["per_tuple_main_process"] = _breakdown(ds, breakdown_items)
+
+    report = {
+        "benchmark": "loader_speed",
+        "settings": {"preset": "scenes/c3vd_like.toml", "source_resolution": [1350, 1080], "camera": "omni (C3VD calibration)",
+                     "frames": frames, "spp": spp, "output_resolution": [width, height], "fov_deg": fov_deg, "k": k,
+                     "workers": workers, "batch": batch, "runs": runs, "ground_truth": tcfg.ground_truth,
+                     "depth_mode": tcfg.view.depth_mode, "color_prefilter": ds.views[0].regrid.prefilter,
+                     "file_bytes_frame0": sizes, "data": str(data)},
+        "setup": {"render_or_reuse_s": render_s, "dataset_setup_s": setup_s},
+        "results": results,
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
+                    "torch_threads": torch.get_num_threads()},
+        "versions": {"colonorm": colonorm_version, "torch": torch.__version__, **versions()},
+        "git_revision": git_revision(),
+        "config": to_dict(cfg),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "loader_speed.json").write_text(json.dumps(report, indent=2))
+    a, b, c = results["workers"], results["main_process"], results["per_tuple_main_process"]
+    md = [
+        f"# Loader speed ({width}x{height} pinhole from 1350x1080 omni, {os.cpu_count()} cores)",
+        "",
+        f"`FrameTupleDataset` on a rendered `c3vd_like` sequence ({frames} frames, {len(ds)} tuples of target + "
+        f"sources at -{k}, +{k}), undistorted to a {fov_deg:g}-degree pinhole, target with ground truth; "
+        f"batch {batch}, shuffled, median of {runs} passes.",
+        "",
+        "| mode | tuples/s (median) | runs |",
+        "|---|---|---|",
+        f"| (a) DataLoader, {a['num_workers']} workers | **{a['tuples_per_s_median']:.1f}** | "
+        + ", ".join(f"{x:.1f}" for x in a["tuples_per_s_runs"]) + " |",
+        f"| (b) main process | {b['tuples_per_s_median']:.1f} | " + ", ".join(f"{x:.1f}" for x in b["tuples_per_s_runs"]) + " |",
+        "",
+        f"(c) one tuple in the main process (median): {1000 * c['total_s']:.0f} ms = decoding 3 colour PNGs + depth and "
+        f"normal TIFFs + 2 masks {1000 * c['decode_s']:.0f} ms, re-gridding {1000 * c['regrid_s']:.0f} ms, "
+        f"tensors and the rest {1000 * c['tensors_s']:.0f} ms.",
+        "",
+        "Files of frame 0: " + ", ".join(f"{kind} {v / 1e6:.2f} MB" for kind, v in sizes.items()) + ".",
+    ]
+    (out / "loader_speed.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
