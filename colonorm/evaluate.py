@@ -1,0 +1,620 @@
+"""``colonorm evaluate``: the paper's Table 1 from predicted depth (and poses) against ground truth.
+
+Inputs:
+
+* a data root holding the ground-truth sequences (C3VD layout; simlab or real C3VD),
+* a folds file (:mod:`colonorm.data.folds`): every sequence in a fold's ``test`` list is evaluated,
+* one or more *prediction directories*, one per method: ``PRED/<sequence>/NNNN_depth.tiff`` for every
+  frame of the sequence (C3VD encoding, uint16 ``65535 z / 100 mm``; a float32 TIFF is read as depth in
+  any unit), and optionally ``PRED/<sequence>/pose.txt`` (C3VD pose format, any scale).
+
+Per frame: depth metrics with per-image median scaling (:func:`colonorm.metrics.depth_metrics`). Per
+sequence: the depth is fused into a mesh (:func:`colonorm.recon.fuse`) and compared with the
+sequence's ``coverage_mesh.obj`` by the paper's Chamfer protocol (:func:`colonorm.metrics.align_and_chamfer`);
+with simlab's ``colon.ply`` + ``face_seen_count.npy``, also the coverage / hole metrics; with
+predicted poses, ATE and RPE.
+
+**(choices)** With predicted poses, the predicted trajectory is first aligned to the ground truth by
+the Procrustes similarity on the camera points, the depth scaled by its scale, and the fusion runs in
+the ground-truth frame (so the voxel size is in mm); the 1-D scale search follows. Without predicted
+poses, each depth map is median-scaled to the ground truth (the same factor as its depth metrics) and
+fused with the ground-truth poses. Aggregation: depth metrics are averaged over the frames of a fold,
+then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences
+(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of
+that type and the Chamfer distance uses the sequences whose frames are all of that type.
+
+Outputs in ``out``: ``table1.md``, ``results.json`` (every number, per frame to per fold, plus
+provenance: configuration, git revision, versions), ``meshes/<method>/<sequence>_recon.ply`` (aligned),
+``..._coverage.ply`` (ground-truth mesh coloured by coverage status), ``figures/<method>/...png``.
+Per-sequence results are cached under ``out/cache`` and reused when nothing changed (a rerun resumes).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from colonorm.metrics import (
+    DEPTH_METRICS,
+    STATUS_NAMES,
+    AlignConfig,
+    ChamferConfig,
+    CoverageConfig,
+    DepthMetricConfig,
+    MetricError,
+    Summary,
+    aggregate,
+    align_and_chamfer,
+    align_trajectories,
+    coverage,
+    depth_metrics,
+    pose_metrics,
+    summarize,
+)
+from colonorm.recon import FusionConfig, ReconError, atomic_write_bytes, coloured_coverage_mesh, fuse, write_ply
+
+CACHE_VERSION = 1
+_TABLE_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse_mm": "RMSE (mm)", "log_rmse": "log RMSE"}
+
+
+class EvaluationError(ValueError):
+    """Inputs that cannot be evaluated as asked (missing sequences or frames, mismatched counts); names the path."""
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """Everything that decides the numbers (recorded in results.json; a change invalidates the cache)."""
+
+    depth: DepthMetricConfig = field(default_factory=DepthMetricConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    chamfer: ChamferConfig = field(default_factory=ChamferConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    coverage: CoverageConfig = field(default_factory=CoverageConfig)
+    surfaces: bool = True
+    """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+# ----------------------------------------------------------------------------------------------
+
+
+def decode_prediction(raw: np.ndarray, source: str) -> np.ndarray:
+    """A predicted depth TIFF -> ``(H, W)`` float32 depth (0 = no prediction).
+
+    uint16 in C3VD encoding: ``raw * 100 / 65535`` mm (65535 reads as 100 mm, saturated, not as
+    missing); float32/float64: taken as depth in any unit. NaN/inf are an error.
+    """
+    if raw.ndim != 2:
+        raise EvaluationError(f"{source}: expected a single-channel (H, W) depth image, got shape {raw.shape}")
+    if raw.dtype == np.uint16:
+        return raw.astype(np.float32) * np.float32(100.0 / 65535.0)
+    if raw.dtype in (np.float32, np.float64):
+        d = raw.astype(np.float32)
+        bad = ~np.isfinite(d)
+        if bad.any():
+            raise EvaluationError(f"{source}: expected finite depth, got {int(bad.sum())} NaN/inf pixels")
+        return np.where(d > 0, d, 0).astype(np.float32)
+    raise EvaluationError(f"{source}: expected uint16 (C3VD encoding) or float32 depth, got {raw.dtype}")
+
+
+def _read_tiff(path: Path, source: str) -> np.ndarray:
+    import tifffile
+
+    try:
+        return tifffile.imread(path)
+    except FileNotFoundError:
+        raise EvaluationError(f"{source}: missing") from None
+    except Exception as e:  # tifffile raises many types on corrupt files
+        raise EvaluationError(f"{source}: not a readable TIFF ({type(e).__name__}: {e})") from None
+
+
+def prediction_frames(pred_dir: Path, n: int) -> list[Path]:
+    """The ``NNNN_depth.tiff`` files of a predicted sequence; they must be exactly frames ``0..n-1``."""
+    if not pred_dir.is_dir():
+        raise EvaluationError(f"{pred_dir}: missing prediction folder for this sequence (expected NNNN_depth.tiff "
+                              f"for its {n} frames)")
+    found = {}
+    for p in pred_dir.iterdir():
+        stem = p.name.split("_")[0]
+        if p.name.endswith(("_depth.tiff", "_depth.tif")) and stem.isdigit():
+            found[int(stem)] = p
+    missing = [i for i in range(n) if i not in found]
+    extra = sorted(i for i in found if i >= n)
+    if missing or extra:
+        what = []
+        if missing:
+            what.append(f"missing {', '.join(f'{i:04d}' for i in missing[:5])}{' ...' if len(missing) > 5 else ''}")
+        if extra:
+            what.append(f"extra {', '.join(f'{i:04d}' for i in extra[:5])}{' ...' if len(extra) > 5 else ''}")
+        raise EvaluationError(f"{pred_dir}: mismatched frame counts: {len(found)} predicted depth frames, the ground truth "
+                              f"has {n} ({'; '.join(what)})")
+    return [found[i] for i in range(n)]
+
+
+class _LazyDepth:
+    """Depth maps read on demand (fusion reads each frame twice), each multiplied by its scale."""
+
+    def __init__(self, paths, scales, source):
+        self.paths, self.scales, self.source = list(paths), list(scales), source
+
+    def __len__(self):
+        return len(self.paths)
+
+    def __getitem__(self, i):
+        d = decode_prediction(_read_tiff(self.paths[i], f"{self.source}/{self.paths[i].name}"), self.paths[i].name)
+        return d * np.float32(self.scales[i])
+
+
+def _gt_depth(seq, i):
+    from colonorm.data.c3vd import decode_depth
+
+    return decode_depth(_read_tiff(seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}"),
+                        f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+
+
+def _load_mesh(path: Path):
+    import trimesh
+
+    m = trimesh.load(path, force="mesh", process=False)
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+        raise EvaluationError(f"{path}: empty or not a triangle mesh")
+    return m
+
+
+# ----------------------------------------------------------------------------------------------
+# One sequence
+# ----------------------------------------------------------------------------------------------
+
+
+def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = EvalSettings(), out_mesh: Path | None = None,
+                      fig_dir: Path | None = None, figure_frames: int = 3, progress: bool = False, label: str = "") -> dict:
+    """Metrics of one predicted sequence against its ground truth (see the module docstring). JSON-able dict.
+
+    ``out_mesh``: prefix for ``<prefix>_recon.ply`` / ``<prefix>_coverage.ply``; ``fig_dir``: folder for
+    pictures (None: none). Picture failures are recorded under ``figure_errors``, not raised.
+    """
+    from colonorm.data import open_sequence, parse_poses
+
+    seq = open_sequence(gt_dir)
+    n = len(seq)
+    files = prediction_frames(pred_dir, n)
+    res: dict = {"sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir), "n_frames": n, "notes": [], "figure_errors": []}
+    view_types = list(seq.view_types) if len(seq.view_types) == n else ["unknown"] * n
+
+    frames, scales = [], []
+    fig_idx = set(np.linspace(0, n - 1, min(figure_frames, n)).round().astype(int).tolist()) if fig_dir is not None and figure_frames > 0 else set()
+    for i, p in enumerate(files):
+        gt = _gt_depth(seq, i)
+        pred = decode_prediction(_read_tiff(p, f"{pred_dir.name}/{p.name}"), f"{pred_dir.name}/{p.name}")
+        if pred.shape != gt.shape:
+            raise EvaluationError(f"{pred_dir.name}/{p.name}: {pred.shape[1]}x{pred.shape[0]} pixels, expected "
+                                  f"{gt.shape[1]}x{gt.shape[0]} like the ground truth")
+        try:
+            m = depth_metrics(pred, gt, settings.depth)
+        except MetricError as e:
+            res["notes"].append(f"frame {i}: skipped ({e})")
+            frames.append({"frame": i, "view_type": view_types[i], "depth": None})
+            scales.append(0.0)
+            continue
+        frames.append({"frame": i, "view_type": view_types[i], "depth": m.to_dict()})
+        scales.append(m.scale)
+        if i in fig_idx:
+            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, i, gt, pred, m))
+    res["frames"] = frames
+    used = [f for f in frames if f["depth"] is not None]
+    res["depth"] = {k: summarize(f["depth"][k] for f in used).to_dict() for k in DEPTH_METRICS}
+
+    pose_path = pred_dir / "pose.txt"
+    pred_poses = None
+    if pose_path.is_file():
+        pred_poses = parse_poses(pose_path.read_text(), f"{pred_dir.name}/pose.txt")
+        if len(pred_poses) != n:
+            raise EvaluationError(f"{pose_path}: mismatched frame counts: {len(pred_poses)} predicted poses, the ground "
+                                  f"truth has {n} frames")
+        res["pose"] = pose_metrics(pred_poses, seq.world_T_cam).to_dict()
+
+    if settings.surfaces:
+        _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress)
+    return res
+
+
+def _figure(res, kind, fn):
+    from colonorm.pictures import PictureError
+
+    try:
+        fn()
+    except PictureError as e:
+        res["figure_errors"].append(str(e))
+        print(f"colonorm evaluate: warning: {e}", file=sys.stderr)
+
+
+def _depth_picture(fig_dir, label, seq, i, gt, pred, m):
+    from colonorm.pictures import depth_error_figure
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    rgb = None
+    try:
+        from colonorm.data.c3vd import read_color
+
+        rgb = read_color(seq.path(i, "color"))
+    except Exception:  # noqa: BLE001 - the picture is still useful without the image
+        rgb = None
+    scaled = np.where(pred > 0, pred * m.scale, 0)
+    depth_error_figure(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png", gt, scaled, rgb=rgb,
+                       title=f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm")
+
+
+def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress):
+    gt_T = seq.world_T_cam
+    n = len(files)
+    if getattr(seq.camera, "model", None) != "pinhole":
+        res["notes"].append(f"no Chamfer distance: fusion needs a pinhole camera, this sequence's is {getattr(seq.camera, 'model', '?')!r}")
+        return
+    cover_path = seq.root / "coverage_mesh.obj"
+    if not cover_path.is_file():
+        res["notes"].append("no Chamfer distance: the sequence has no coverage_mesh.obj (ground-truth surface)")
+        return
+    if len(gt_T) != n:
+        res["notes"].append(f"no Chamfer distance: pose.txt has {len(gt_T)} poses for {n} frames")
+        return
+    K = seq.camera.K
+    if pred_poses is not None:
+        try:
+            pre = align_trajectories(pred_poses, gt_T, settings.align)
+        except MetricError as e:
+            res["notes"].append(f"no Chamfer distance: the predicted trajectory cannot be aligned ({e})")
+            return
+        poses = pre.apply_poses(pred_poses)
+        depths = _LazyDepth(files, [pre.scale] * n, res["prediction_dir"])
+        res["pre_alignment"] = pre.to_dict()
+        res["fusion_poses"] = "predicted, Procrustes-aligned to the ground truth"
+    else:
+        keep = [i for i in range(n) if scales[i] > 0]
+        poses = gt_T[keep]
+        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], res["prediction_dir"])
+        res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
+    try:
+        fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
+    except ReconError as e:
+        res["notes"].append(f"no Chamfer distance: fusion failed ({e})")
+        return
+    res["fusion"] = fr.summary()
+    gt_mesh = _load_mesh(cover_path)
+    ac = align_and_chamfer(gt_mesh, fr.mesh, gt_T, None, settings.chamfer, settings.align)
+    res["chamfer"] = ac.to_dict()
+    res["chamfer_mm"] = ac.distance.chamfer_mm
+    recon = fr.mesh.copy()
+    recon.vertices = ac.alignment.apply(recon.vertices)
+    if out_mesh is not None:
+        out_mesh.parent.mkdir(parents=True, exist_ok=True)
+        write_ply(Path(f"{out_mesh}_recon.ply"), recon)
+    colon_path, seen_path = seq.root / "colon.ply", seq.root / "face_seen_count.npy"
+    status_colors = None
+    full = None
+    if colon_path.is_file() and seen_path.is_file():
+        full = _load_mesh(colon_path)
+        try:
+            cov = coverage(full, np.load(seen_path), recon, gt_T, settings.coverage)
+        except MetricError as e:
+            res["notes"].append(f"no coverage: {e}")
+        else:
+            res["coverage"] = cov.to_dict()
+            if out_mesh is not None:
+                write_ply(Path(f"{out_mesh}_coverage.ply"), coloured_coverage_mesh(full, cov.status), colours=True)
+            from colonorm.metrics import STATUS_COLORS
+
+            roi = cov.status > 0
+            full = full.submesh([np.flatnonzero(roi)], append=True) if roi.any() else None
+            status_colors = STATUS_COLORS[cov.status[roi]] if roi.any() else None
+    else:
+        res["notes"].append("no coverage: the sequence has no colon.ply + face_seen_count.npy (simlab only)")
+    if fig_dir is not None:
+        from colonorm.pictures import mesh_pair_picture
+
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        shown = full if full is not None else gt_mesh
+        title = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm"
+        _figure(res, "mesh", lambda: mesh_pair_picture(fig_dir / f"{_safe(seq.name)}_mesh.png", recon, shown, title=title,
+                                                       camera_centres=gt_T[:, :3, 3], face_colors=status_colors))
+
+
+def _safe(name: str) -> str:
+    return name.replace("/", "__")
+
+
+# ----------------------------------------------------------------------------------------------
+# Provenance, cache, tables
+# ----------------------------------------------------------------------------------------------
+
+
+def git_revision() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "colonorm"], cwd=Path(__file__).parent,
+                               capture_output=True, text=True, timeout=5)
+        rev = out.stdout.strip()
+        return (rev + ("+dirty" if dirty.stdout.strip() else "")) or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+
+    from colonorm import __version__
+
+    out = {"colonorm": __version__, "python": platform.python_version()}
+    for pkg in ("numpy", "scipy", "torch", "trimesh", "scikit-image", "tifffile", "matplotlib", "pyvista"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _fingerprint(paths) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        try:
+            st = p.stat()
+            h.update(f"{p.name}:{st.st_size}:{st.st_mtime_ns};".encode())
+        except OSError:
+            h.update(f"{p.name}:missing;".encode())
+    return h.hexdigest()[:16]
+
+
+def _fmt(s: Summary | dict | None, digits: int = 3, std: bool = False) -> str:
+    if s is None:
+        return "-"
+    d = s.to_dict() if isinstance(s, Summary) else s
+    if d.get("n", 0) == 0 or d.get("mean") is None or not math.isfinite(d["mean"]):
+        return "-"
+    return f"{d['mean']:.{digits}f}" + (f" +- {d['std']:.{digits}f}" if std and d.get("std") is not None else "")
+
+
+def _table(rows: list[tuple[str, dict, dict | None]], chamfer_digits: int = 3) -> list[str]:
+    head = "| Method | " + " | ".join(_TABLE_NAMES.values()) + " | Chamfer (mm) |"
+    lines = [head, "|" + "---|" * (len(_TABLE_NAMES) + 2)]
+    for name, depth, ch in rows:
+        lines.append(f"| {name} | " + " | ".join(_fmt(depth.get(k)) for k in _TABLE_NAMES) + f" | {_fmt(ch, chamfer_digits, True)} |")
+    return lines
+
+
+def _fold_means(records: list[dict]) -> dict:
+    """Mean over folds of the per-fold frame means (std over folds)."""
+    per_fold = aggregate(records, by="fold")
+    return {k: summarize(per_fold[f][k].mean for f in per_fold) for k in DEPTH_METRICS}, per_fold
+
+
+# ----------------------------------------------------------------------------------------------
+# The command
+# ----------------------------------------------------------------------------------------------
+
+
+def evaluate(
+    data_root: tyro.conf.Positional[Path],
+    folds: Path,
+    predictions: tuple[Path, ...],
+    out: Path,
+    names: tuple[str, ...] = (),
+    settings: EvalSettings = EvalSettings(),
+    figures: bool = True,
+    figure_frames: int = 3,
+    progress: bool = True,
+) -> dict:
+    """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
+
+    Every test sequence of every fold is evaluated for every method. Writes OUT/table1.md,
+    OUT/results.json (all numbers and provenance), OUT/meshes/ and OUT/figures/. Returns the results.
+
+    Args:
+        data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
+        folds: Folds JSON (``colonorm folds``); each fold's "test" sequences are evaluated.
+        predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
+        out: Output folder.
+        names: Method names, one per prediction folder (default: the folders' names).
+        settings: Metric, fusion, Chamfer and coverage settings.
+        figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
+        figure_frames: Depth/error figures per sequence (evenly spaced frames).
+        progress: Show progress bars.
+    """
+    from tqdm import tqdm
+
+    from colonorm.data.folds import load_folds
+
+    t_start = time.perf_counter()
+    data_root, out = Path(data_root), Path(out)
+    predictions = tuple(Path(p) for p in predictions)
+    if not predictions:
+        raise EvaluationError("predictions: expected at least one prediction folder")
+    names = tuple(names) if names else tuple(p.name for p in predictions)
+    if len(names) != len(predictions):
+        raise EvaluationError(f"names: expected one per prediction folder ({len(predictions)}), got {len(names)}")
+    if len(set(names)) != len(names):
+        raise EvaluationError(f"names: expected distinct method names, got {list(names)} (pass --names)")
+    if not data_root.is_dir():
+        raise EvaluationError(f"{data_root}: data root is not a folder")
+    for p in predictions:
+        if not p.is_dir():
+            raise EvaluationError(f"{p}: prediction folder does not exist")
+    fold_obj = load_folds(folds)
+    tests = [(f, s) for f in range(fold_obj.k) for s in fold_obj.test[f]]
+    if not tests:
+        raise EvaluationError(f"{folds}: no test sequences in any fold")
+    for _, s in tests:
+        if not (data_root / s).is_dir():
+            raise EvaluationError(f"{data_root / s}: test sequence of {Path(folds).name} not found under the data root")
+    out.mkdir(parents=True, exist_ok=True)
+    settings_d = _jsonable(asdict(settings))
+
+    methods = {}
+    bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)
+    for name, pred_root in zip(names, predictions):
+        per_seq = {}
+        for fold, s in tests:
+            gt_dir, pred_dir = data_root / s, pred_root / s
+            cache = out / "cache" / _safe(name) / f"{_safe(s)}.json"
+            key = {"version": CACHE_VERSION, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
+                   "gt": _fingerprint(sorted(gt_dir.iterdir())),
+                   "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
+            r = None
+            if cache.is_file():
+                try:
+                    c = json.loads(cache.read_text())
+                    r = c["result"] if c.get("key") == key else None
+                except (OSError, ValueError, KeyError):
+                    r = None
+            if r is None:
+                r = evaluate_sequence(gt_dir, pred_dir, settings, out_mesh=out / "meshes" / _safe(name) / _safe(s),
+                                      fig_dir=(out / "figures" / _safe(name)) if figures else None,
+                                      figure_frames=figure_frames, progress=False, label=name)
+                r = _jsonable(r)
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(cache, json.dumps({"key": key, "result": r}).encode())
+            r["fold"] = fold
+            per_seq[s] = r
+            bar.update(1)
+        methods[name] = {"prediction_dir": str(pred_root), "sequences": per_seq, **_summaries(per_seq)}
+    bar.close()
+
+    report = {
+        "format": "colonorm-evaluation",
+        "format_version": 1,
+        "data_root": str(data_root),
+        "folds": {"path": str(folds), "sha256": hashlib.sha256(Path(folds).read_bytes()).hexdigest(), "k": fold_obj.k,
+                  "test": [list(t) for t in fold_obj.test]},
+        "methods": methods,
+        "protocol": __doc__.split("**(choices)**")[1].split("Outputs in")[0].strip().replace("\n", " "),
+        "provenance": {"settings": settings_d, "figures": figures, "figure_frames": figure_frames,
+                       "predictions": {n: str(p) for n, p in zip(names, predictions)}, "git_revision": git_revision(),
+                       "versions": versions(), "platform": platform.platform(), "command": sys.argv,
+                       "time_s": None},
+    }
+    report["provenance"]["time_s"] = round(time.perf_counter() - t_start, 2)
+    report = _jsonable(report)
+    atomic_write_bytes(out / "results.json", (json.dumps(report, indent=2) + "\n").encode())
+    atomic_write_bytes(out / "table1.md", ("\n".join(markdown(report)) + "\n").encode())
+    return report
+
+
+def _summaries(per_seq: dict) -> dict:
+    records = []
+    for s, r in per_seq.items():
+        for f in r["frames"]:
+            if f["depth"] is not None:
+                records.append({"sequence": s, "fold": r["fold"], "view_type": f["view_type"], "depth": f["depth"]})
+    if not records:
+        raise EvaluationError("no frame with valid ground truth in any test sequence")
+    overall, per_fold = _fold_means(records)
+    by_view = aggregate(records, by="view_type")
+    by_seq = aggregate(records, by="sequence")
+    ch = {s: r.get("chamfer_mm") for s, r in per_seq.items()}
+    chamfer = summarize(ch.values())
+    ch_view = {}
+    for vt in by_view:
+        pure = [c for s, c in ch.items() if c is not None and {f["view_type"] for f in per_seq[s]["frames"]} == {vt}]
+        ch_view[vt] = summarize(pure)
+    ch_fold = {}
+    for f in per_fold:
+        ch_fold[f] = summarize(c for s, c in ch.items() if per_seq[s]["fold"] == f)
+    pose = {k: summarize(r["pose"][k] for r in per_seq.values() if "pose" in r)
+            for k in ("ate_rmse_mm", "rpe_trans_rmse_mm", "rpe_rot_rmse_rad")}
+    cov = {k: summarize(r["coverage"][k] for r in per_seq.values() if r.get("coverage"))
+           for k in ("hole_recall", "hole_precision", "seen_covered_fraction")}
+    sym = summarize(r["chamfer"]["distance"]["symmetric_mm"] for r in per_seq.values() if "chamfer" in r)
+
+    def d(x):
+        return {k: v.to_dict() for k, v in x.items()}
+
+    return {
+        "overall": {"depth": d(overall), "chamfer_mm": chamfer.to_dict(), "symmetric_chamfer_mm": sym.to_dict(),
+                    "pose": d(pose), "coverage": d(cov), "frames": len(records)},
+        "by_fold": {str(f): {"depth": d(per_fold[f]), "chamfer_mm": ch_fold[f].to_dict()} for f in per_fold},
+        "by_view_type": {vt: {"depth": d(by_view[vt]), "chamfer_mm": ch_view[vt].to_dict(),
+                              "frames": by_view[vt]["abs_rel"].n} for vt in by_view},
+        "by_sequence": {s: {"depth": d(by_seq[s]), "chamfer_mm": ch[s]} for s in by_seq},
+    }
+
+
+def markdown(report: dict) -> list[str]:
+    """The Markdown report (Table 1, by view type, per fold, poses, coverage, provenance)."""
+    methods = report["methods"]
+    k = report["folds"]["k"]
+    n_seq = sum(len(t) for t in report["folds"]["test"])
+    md = [f"# Table 1: depth and reconstruction ({k} fold{'s' if k != 1 else ''}, {n_seq} test sequence{'s' if n_seq != 1 else ''})", "",
+          "Depth: per-image median scaling, valid ground truth in (0, 100) mm; mean over folds of the per-fold frame means. "
+          "Chamfer: ground truth -> reconstruction after Procrustes (camera points) and a 1-D scale search, mm, "
+          "mean +- std over test sequences.", ""]
+    md += _table([(m, v["overall"]["depth"], v["overall"]["chamfer_mm"]) for m, v in methods.items()])
+    vts = sorted({vt for v in methods.values() for vt in v["by_view_type"]})
+    if vts:
+        md += ["", "## By view type", "", "Depth pools the frames of each type; Chamfer uses sequences made only of that type.", ""]
+        for vt in vts:
+            n = max((v["by_view_type"].get(vt, {}).get("frames", 0) for v in methods.values()), default=0)
+            md += [f"### {vt} ({n} frames)", ""]
+            md += _table([(m, v["by_view_type"].get(vt, {}).get("depth", {}), v["by_view_type"].get(vt, {}).get("chamfer_mm"))
+                          for m, v in methods.items()])
+            md.append("")
+    if k > 1:
+        md += ["## Per fold", ""]
+        for f in range(k):
+            md += [f"### fold {f}: {', '.join(report['folds']['test'][f])}", ""]
+            md += _table([(m, v["by_fold"].get(str(f), {}).get("depth", {}), v["by_fold"].get(str(f), {}).get("chamfer_mm"))
+                          for m, v in methods.items()])
+            md.append("")
+    md += ["## Per sequence", "", "| Method | Sequence | Abs Rel | RMSE (mm) | Chamfer (mm) | symmetric (mm) | F@2mm | hole recall | hole precision | notes |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for m, v in methods.items():
+        for s, r in v["sequences"].items():
+            ch = r.get("chamfer", {}).get("distance", {})
+            cov = r.get("coverage") or {}
+            f2 = ch.get("fscore", {}).get("2")
+
+            def num(x, dig=3):
+                return "-" if x is None else f"{x:.{dig}f}"
+
+            md.append(f"| {m} | {s} | {num(r['depth']['abs_rel']['mean'])} | {num(r['depth']['rmse_mm']['mean'], 2)} | "
+                      f"{num(r.get('chamfer_mm'))} | {num(ch.get('symmetric_mm'))} | {num(f2)} | {num(cov.get('hole_recall'))} | "
+                      f"{num(cov.get('hole_precision'))} | {'; '.join(r['notes'][:2]) or ''} |")
+    if any(v["overall"]["pose"]["ate_rmse_mm"]["n"] for v in methods.values()):
+        md += ["", "## Poses (methods with pose.txt)", "", "| Method | ATE RMSE (mm) | RPE trans RMSE (mm) | RPE rot RMSE (deg) |", "|---|---|---|---|"]
+        for m, v in methods.items():
+            p = v["overall"]["pose"]
+            rot = p["rpe_rot_rmse_rad"]
+            rot_deg = {**rot, "mean": None if rot["mean"] is None else math.degrees(rot["mean"]),
+                       "std": None if rot["std"] is None else math.degrees(rot["std"])}
+            md.append(f"| {m} | {_fmt(p['ate_rmse_mm'], 3, True)} | {_fmt(p['rpe_trans_rmse_mm'], 3, True)} | {_fmt(rot_deg, 3, True)} |")
+    md += ["", "## Provenance", "", f"- data root: `{report['data_root']}`; folds: `{report['folds']['path']}` (sha256 {report['folds']['sha256'][:12]})",
+           f"- git revision: {report['provenance']['git_revision']}; versions: " +
+           ", ".join(f"{a} {b}" for a, b in report["provenance"]["versions"].items()),
+           f"- settings: `{json.dumps(report['provenance']['settings'])}`", f"- protocol: {report['protocol']}",
+           f"- coverage status colours in *_coverage.ply: {', '.join(STATUS_NAMES)} = grey, green, red, blue, orange"]
+    return md
+
+
+__all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames"]
