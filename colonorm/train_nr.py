@@ -1,0 +1,407 @@
+"""Supervised training of NR (the normal-depth refinement) in three phases (METHOD.md section 2).
+
+1. the normal net, with the analytic integrator (:func:`colonorm.integrate.integrate_normals`,
+   differentiable, so L_gt on depth also reaches the normal net): ``L_gt + l1 L_norm``;
+2. the normal net frozen, the neural integrator: ``L_dfn``;
+3. both: ``L_gt + l1 L_norm + l2 L_dfn``.
+
+``L_gt`` and ``L_dfn`` are :func:`colonorm.losses.gt_loss` and :func:`colonorm.losses.dfn_loss`,
+summed over every refinement step (scales x iterations). **(choice)** With ``depth_unit='relative'``
+the ground-truth depth is divided by its masked median per image before ``L_gt``, so the depth term
+is in units of the scene depth and does not swamp the normal term (L_gt is median-scaled anyway; in
+mm its gradient is ~30x the normal term's on a 25 mm colon frame); ``'mm'`` keeps the paper's units.
+
+``L_norm`` (Eq. 2 on the refined normals) needs a second frame and its pose: the first source of
+each tuple (offset -k) is refined as well (same init mode), and at every step the target pixels are
+warped into it **with the ground-truth target depth** (training is supervised; the correspondences
+are then exact) to compare ``N_s<p_s>`` with ``R_{t->s} N_t``. It is skipped (0) when ``l1 = 0`` or
+when a tuple of the batch has no pose (``has_pose`` false), which also halves the cost of a step.
+
+Initial depth (``init``): ``'flat'`` (the flat init); ``'precomputed:DIR'`` reads
+``DIR/<sequence>/<frame:04d>.npz`` with ``depth_mm`` ``(H, W)`` and optionally ``normals_cam``
+``(H, W, 3)`` at the network's view resolution (e.g. NormDepth's output written beforehand); or pass
+``init_fn(batch, source: bool) -> (depth (B, 1, H, W) | None, normals (B, 3, H, W) | None)`` to
+:func:`fit_nr`. That callable is the hook for the ND init straight from a NormDepth checkpoint
+(``colonorm.models.normdepth``, built separately): ``'normdepth:CKPT'`` is reserved for it.
+
+Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
+steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
+done in each phase and the optimiser; resumed from when ``resume``, continuing the last phase that
+made progress, so a finished run given more steps in a phase trains on), ``model.pt`` (final weights and config). On resume the data order restarts
+with a new seeded shuffle (the position inside an epoch is not restored).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+from colonorm.geometry import reproject, sample
+from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
+from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
+
+PHASES = (1, 2, 3)
+DEPTH_UNITS = ("relative", "mm")
+InitFn = Callable[[dict, bool], tuple]
+
+
+@dataclass(frozen=True)
+class NRLossWeights:
+    """Weights of the refinement losses. The paper does not publish lambda_1 and lambda_2."""
+
+    normal: float = 0.1
+    """lambda_1: L_norm on the refined normals of the target and its first source (0 skips the source pass)."""
+    dfn: float = 0.5
+    """lambda_2: L_dfn in phase 3 (phase 2 trains on L_dfn alone)."""
+    depth_unit: str = "relative"
+    """Depth term of L_gt: 'relative' (ground truth over its masked median) or 'mm'."""
+
+    def __post_init__(self):
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit: expected one of {DEPTH_UNITS}, got {self.depth_unit!r}")
+        for name in ("normal", "dfn"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a weight >= 0, got {v}")
+
+
+@dataclass(frozen=True)
+class TrainNRConfig:
+    """One NR training run (three phases)."""
+
+    data: tuple[Path, ...] = ()
+    """Sequence folders (C3VD layout) to train on; or use folds + data_root."""
+    folds: Path | None = None
+    """Folds JSON (colonorm folds); with data_root, trains on the 'train' split of fold."""
+    fold: int = 0
+    """Fold index (with folds)."""
+    data_root: Path | None = None
+    """Folder holding the sequences named in folds."""
+    out: Path = Path("runs/nr")
+    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt."""
+    model: RefineConfig = field(default_factory=RefineConfig)
+    """NR networks and recursion."""
+    tuples: TupleConfig = field(default_factory=TupleConfig)
+    """Frame tuples and the view the networks see (resolution, crop, undistortion)."""
+    weights: NRLossWeights = field(default_factory=NRLossWeights)
+    """Loss weights."""
+    steps: tuple[int, int, int] = (2000, 1000, 1000)
+    """Optimiser steps of phases 1, 2 and 3 (0 skips a phase)."""
+    batch_size: int = 4
+    """Tuples per step."""
+    lr: float = 1e-4
+    """Adam learning rate (a new optimiser per phase)."""
+    init: str = "flat"
+    """Initial depth: 'flat' or 'precomputed:DIR' (see the module docstring)."""
+    seed: int = 0
+    """Seed of the weights and the data order."""
+    num_workers: int = 0
+    """DataLoader workers."""
+    device: str = "cpu"
+    """Torch device of the networks (the analytic integrator always solves on the CPU)."""
+    log_every: int = 10
+    """Steps between log lines."""
+    checkpoint_every: int = 200
+    """Steps between checkpoints (and one at each phase end)."""
+    resume: bool = True
+    """Continue from out/checkpoint.pt when it exists."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+    def __post_init__(self):
+        if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
+            raise ValueError(f"steps: expected three step counts >= 0 (phases 1, 2, 3), got {self.steps}")
+        for name in ("batch_size", "log_every", "checkpoint_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr: expected a positive learning rate, got {self.lr}")
+        if not (self.init == "flat" or self.init.startswith("precomputed:") or self.init.startswith("normdepth:")):
+            raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {self.init!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Initialisation
+# ----------------------------------------------------------------------------------------------
+
+
+def make_init(spec: str) -> InitFn:
+    """The init callable of a config's ``init`` string (see the module docstring)."""
+    if spec == "flat":
+        return lambda batch, source: (None, None)
+    if spec.startswith("precomputed:"):
+        root = Path(spec.split(":", 1)[1])
+        if not root.is_dir():
+            raise ValueError(f"init: precomputed folder {str(root)!r} does not exist")
+
+        def load(batch: dict, source: bool):
+            frames = batch["src_frames"][:, 0] if source else batch["frame"]
+            depths, normals = [], []
+            for seq, fr in zip(batch["sequence"], frames.tolist()):
+                path = root / seq / f"{fr:04d}.npz"
+                if not path.is_file():
+                    raise ValueError(f"init: {str(path)!r} is missing (precomputed depth for sequence {seq!r}, frame {fr})")
+                with np.load(path) as z:
+                    depths.append(torch.from_numpy(np.asarray(z["depth_mm"], np.float32))[None])
+                    normals.append(torch.from_numpy(np.asarray(z["normals_cam"], np.float32)).permute(2, 0, 1) if "normals_cam" in z else None)
+            n = torch.stack(normals) if all(x is not None for x in normals) else None
+            return torch.stack(depths), n
+
+        return load
+    if spec.startswith("normdepth:"):
+        raise NotImplementedError(
+            "init 'normdepth:CKPT' is the hook for NormDepth (colonorm.models.normdepth), which NR does not load itself yet: "
+            "pass init_fn=(batch, source) -> (depth, normals) to colonorm.train_nr.fit_nr, or write its maps and use "
+            "'precomputed:DIR'")
+    raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {spec!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses of one step
+# ----------------------------------------------------------------------------------------------
+
+
+def _bool(x: torch.Tensor) -> torch.Tensor:
+    return x if x.dtype == torch.bool else x > 0.5
+
+
+def refined_normal_consistency(tgt: Refinement, src: Refinement, depth_gt: torch.Tensor, depth_valid: torch.Tensor,
+                               src_T_tgt: torch.Tensor) -> torch.Tensor:
+    """L_norm summed over refinement steps: ``|N_s<p_s> - R_{t->s} N_t|_1`` averaged over target pixels
+    with ground-truth depth whose warp (by that depth) lands inside the source image."""
+    total = depth_gt.new_zeros(())
+    for n_t, n_s, K_i in zip(tgt.normals, src.normals, tgt.K):
+        size = n_t.shape[-2:]
+        d = F.interpolate(depth_gt, size=size, mode="nearest")
+        valid = F.interpolate(depth_valid.float(), size=size, mode="nearest") * (d > 0).float()
+        d = torch.where(valid > 0, d, torch.ones_like(d))
+        pix, computed = reproject(d, K_i, src_T_tgt)
+        n_at, _ = sample(n_s, pix)
+        m = valid * projection_mask(pix, computed, size[0], size[1])
+        err = normal_consistency(F.normalize(n_at, dim=1, eps=1e-12), n_t, src_T_tgt)
+        total = total + (err * m).sum() / m.sum().clamp(min=1.0)
+    return total
+
+
+def _to_device(batch: dict, device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def set_phase(model: NormalDepthRefiner, phase: int) -> list[torch.nn.Parameter]:
+    """Freeze what ``phase`` does not train; returns the parameters it trains."""
+    if phase not in PHASES:
+        raise ValueError(f"phase: expected one of {PHASES}, got {phase!r}")
+    model.normal_net.requires_grad_(phase in (1, 3))
+    model.integrator.requires_grad_(phase in (2, 3))
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NRLossWeights, init_fn: InitFn) -> dict:
+    """The loss of ``phase`` on one batch (tensors already on the model's device) and its parts."""
+    kind = "analytic" if phase == 1 else "neural"
+    rgb, K = batch["rgb"], batch["K"]
+    mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
+    gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
+    if mask is not None:
+        gt_mask = gt_mask & mask
+        if not mask.flatten(1).any(1).all():
+            mask = None
+    depth0, normals0 = init_fn(batch, False)
+    dev = rgb.device
+    depth0 = depth0.to(dev) if depth0 is not None else None
+    normals0 = normals0.to(dev) if normals0 is not None else None
+    out = model(rgb, K, mask, depth0, normals0, integrator=kind)
+    zero = rgb.new_zeros(())
+    parts = {"gt": zero, "norm": zero, "dfn": zero}
+
+    depth_gt = batch["depth_mm"]
+    if phase in (1, 3):
+        if weights.depth_unit == "relative":
+            med = torch.stack([depth_gt[b][gt_mask[b]].median() if gt_mask[b].any() else depth_gt.new_ones(())
+                               for b in range(depth_gt.shape[0])]).reshape(-1, 1, 1, 1)
+            depth_ref = depth_gt / med.clamp(min=1e-6)
+        else:
+            depth_ref = depth_gt
+        parts["gt"] = gt_loss(out.normals, out.depths, batch["normals_cam"], depth_ref, gt_mask)
+        has_pose = bool(batch["has_pose"].all()) if "has_pose" in batch else False
+        if weights.normal > 0 and has_pose:
+            d_s, n_s = init_fn(batch, True)
+            src = model(batch["src_rgb"][:, 0], K, mask, d_s.to(dev) if d_s is not None else None,
+                        n_s.to(dev) if n_s is not None else None, integrator=kind)
+            parts["norm"] = refined_normal_consistency(out, src, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
+    if phase in (2, 3):
+        fov = mask if mask is not None else None
+        parts["dfn"] = dfn_loss(out.depths, out.normals, out.K, fov)
+    if phase == 1:
+        total = parts["gt"] + weights.normal * parts["norm"]
+    elif phase == 2:
+        total = parts["dfn"]
+    else:
+        total = parts["gt"] + weights.normal * parts["norm"] + weights.dfn * parts["dfn"]
+    with torch.no_grad():
+        m = gt_mask & (depth_gt > 0)
+        if m.any():
+            alpha = median_scale(out.depth, depth_gt, m)
+            abs_rel = float(((alpha * out.depth - depth_gt).abs() / depth_gt.clamp(min=1e-6))[m].mean())
+            cos = (out.normal * batch["normals_cam"]).sum(1, keepdim=True).clamp(-1, 1)
+            angle = float(torch.rad2deg(torch.acos(cos))[gt_mask].mean())
+        else:
+            abs_rel = angle = float("nan")
+    return {"total": total, **parts, "abs_rel": abs_rel, "normal_deg": angle}
+
+
+def train_step(model: NormalDepthRefiner, optimizer: torch.optim.Optimizer, batch: dict, phase: int,
+               weights: NRLossWeights, init_fn: InitFn) -> dict[str, float]:
+    """One optimiser step of ``phase`` (call :func:`set_phase` first); returns the losses as floats."""
+    res = phase_losses(model, batch, phase, weights, init_fn)
+    optimizer.zero_grad(set_to_none=True)
+    res["total"].backward()
+    optimizer.step()
+    return {k: float(v.detach()) if isinstance(v, torch.Tensor) else v for k, v in res.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# The run
+# ----------------------------------------------------------------------------------------------
+
+
+def _jsonable(x):
+    if dataclasses.is_dataclass(x):
+        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _dataset(cfg: TrainNRConfig) -> Dataset:
+    if cfg.folds is not None:
+        if cfg.data_root is None:
+            raise ValueError("data_root: expected the folder of the sequences named in folds, got None")
+        return FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "train", cfg.data_root, cfg.tuples)
+    if not cfg.data:
+        raise ValueError("data: expected at least one sequence folder (or folds + data_root), got none")
+    return FrameTupleDataset(list(cfg.data), cfg.tuples)
+
+
+def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn | None = None) -> dict:
+    """Train NR as ``cfg`` says; ``dataset`` (items as :class:`FrameTupleDataset`'s) and ``init_fn``
+    override ``cfg.data`` and ``cfg.init``. Returns a summary (steps done, last losses, paths)."""
+    from tqdm import tqdm
+
+    dataset = dataset if dataset is not None else _dataset(cfg)
+    if len(dataset) == 0:
+        raise ValueError("dataset: expected at least one frame tuple, got none")
+    init_fn = init_fn if init_fn is not None else make_init(cfg.init)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = _jsonable(cfg)
+    _atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
+
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    model = NormalDepthRefiner(cfg.model).to(device)
+    ckpt_path = out / "checkpoint.pt"
+    done, global_step, opt_state, phase_idx = [0, 0, 0], 0, None, 0
+    if cfg.resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if ckpt["config"]["model"] != resolved["model"]:
+            raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
+        model.load_state_dict(ckpt["model"])
+        done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
+        # continue in the last phase that made progress (it may have been given more steps), then the later ones
+        phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
+
+    def save(optimizer) -> None:
+        _atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
+                      "done": list(done), "phase_index": phase_idx, "global_step": global_step, "config": resolved}, ckpt_path)
+
+    bar = tqdm(total=sum(cfg.steps), initial=min(global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr", dynamic_ncols=True)
+    last: dict = {}
+    log = (out / "log.jsonl").open("a")
+    t0 = time.perf_counter()
+    try:
+        while phase_idx < 3:
+            phase, n_steps = PHASES[phase_idx], cfg.steps[phase_idx]
+            if done[phase_idx] >= n_steps:
+                phase_idx, opt_state = phase_idx + 1, None
+                continue
+            params = set_phase(model, phase)
+            optimizer = torch.optim.Adam(params, lr=cfg.lr)
+            if opt_state is not None:
+                optimizer.load_state_dict(opt_state)
+                opt_state = None
+            while done[phase_idx] < n_steps:
+                gen = torch.Generator().manual_seed(cfg.seed * 1000003 + phase * 7919 + done[phase_idx])
+                loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, generator=gen,
+                                    num_workers=cfg.num_workers, drop_last=len(dataset) >= cfg.batch_size)
+                for batch in loader:
+                    model.train()
+                    last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn)
+                    done[phase_idx] += 1
+                    global_step += 1
+                    bar.update(1)
+                    bar.set_postfix(phase=phase, loss=f"{last['total']:.4f}")
+                    step = done[phase_idx]
+                    if step % cfg.log_every == 0 or step == n_steps:
+                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step,
+                                              "time_s": time.perf_counter() - t0, **last}) + "\n")
+                        log.flush()
+                    if step == n_steps or global_step % cfg.checkpoint_every == 0:
+                        save(optimizer)
+                    if step == n_steps:
+                        break
+            phase_idx += 1
+    finally:
+        log.close()
+        bar.close()
+    set_phase(model, 3)
+    _atomic_save({"model": model.state_dict(), "config": resolved}, out / "model.pt")
+    return {"global_step": global_step, "last": last, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
+
+
+def train_nr(cfg: TrainNRConfig) -> None:
+    """Train NR (normal-depth refinement) in three phases on sequences with ground truth, and write
+    config.json, log.jsonl, checkpoint.pt and model.pt into the output folder."""
+    summary = fit_nr(cfg)
+    print(json.dumps(summary, indent=2))
+
+
+def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
+    """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`."""
+    ckpt = torch.load(Path(path), map_location=device, weights_only=False)
+    mcfg = ckpt["config"]["model"]
+    mcfg = {k: tuple(v) if isinstance(v, list) else v for k, v in mcfg.items()}
+    model = NormalDepthRefiner(RefineConfig(**mcfg)).to(device)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+__all__ = ["NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",
+           "refined_normal_consistency", "set_phase", "train_nr", "train_step"]
