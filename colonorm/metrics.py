@@ -581,8 +581,10 @@ def align_and_chamfer(gt_mesh, recon_mesh, gt_world_T_cam, recon_world_T_cam=Non
         proc = align_trajectories(rec_T, gt_T, align)
     centre = gt_T[:, :3, 3].mean(0)
     g = sample_surface(gt_mesh, cfg.gt_points, cfg.seed) - centre
-    rec_pts, spacing = target_points(recon_mesh, cfg)
-    rec_c = proc.apply(rec_pts) - centre
+    aligned = recon_mesh.copy()
+    aligned.vertices = proc.apply(recon_mesh.vertices)  # sampled in mm of the ground truth
+    rec_pts, spacing = target_points(aligned, cfg)
+    rec_c = rec_pts - centre
     tree = cKDTree(rec_c)
 
     def chamfer_at(log_a):
@@ -600,9 +602,9 @@ def align_and_chamfer(gt_mesh, recon_mesh, gt_world_T_cam, recon_world_T_cam=Non
     # distances at the final alignment, both directions
     d_gt = factor * tree.query(g / factor, workers=cfg.workers)[0]
     gt_pts, spacing_g = target_points(gt_mesh, cfg, seed_offset=7)
-    r = final.apply(sample_surface(recon_mesh, cfg.gt_points, cfg.seed + 3))
+    r = centre + factor * (sample_surface(aligned, cfg.gt_points, cfg.seed + 3) - centre)
     d_rec = cKDTree(gt_pts).query(r, workers=cfg.workers)[0]
-    dist = _distance_result(d_gt, d_rec, cfg, max(spacing * proc.scale * factor, spacing_g))
+    dist = _distance_result(d_gt, d_rec, cfg, max(spacing * factor, spacing_g))
     return AlignedChamfer(distance=dist, procrustes_chamfer_mm=c0, alignment=final, procrustes=proc,
                           scale_factor=factor, scale_centre=centre)
 

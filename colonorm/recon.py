@@ -234,7 +234,7 @@ class TSDFVolume:
                 for dz in (0, 1):
                     cube &= obs[dx:dx + obs.shape[0] - 1, dy:dy + obs.shape[1] - 1, dz:dz + obs.shape[2] - 1]
         mask = np.zeros_like(obs)
-        mask[:-1, :-1, :-1] = cube
+        mask[1:, 1:, 1:] = cube  # scikit-image's mask[x, y, z] enables the cube whose *upper* corner is (x, y, z)
         vals = tsdf[mask]
         if not mask.any() or vals.min() > 0 or vals.max() < 0:
             raise ReconError(f"no surface in the volume: {int(obs.sum()):,} voxels observed in {self.frames} frame(s), "
