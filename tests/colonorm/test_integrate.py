@@ -5,7 +5,8 @@ project's pinhole camera (OpenCV frame, integer pixel centres); finite differenc
 log depth; torch.autograd.gradcheck of the sparse solve; hand-computed scale conventions.
 """
 
-import math
+
+import re
 
 import pytest
 import torch
@@ -186,5 +187,5 @@ def test_batches_are_independent():
 def test_bad_input_is_rejected_with_a_message(kwargs, message):
     args = dict(normals=torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1).expand(1, 3, H, W).clone(), K=camera(dtype=torch.float32))
     args.update(kwargs)
-    with pytest.raises(ValueError, match=__import__("re").escape(message)):
+    with pytest.raises(ValueError, match=re.escape(message)):
         integrate_normals(**args)
