@@ -8,7 +8,7 @@ ground truth (depth, normals, occlusion, specular) and two colour sources at -k,
   (a) DataLoader with ``--workers`` worker processes, batch ``--batch``, shuffled: tuples per second over
       one pass of the dataset, repeated ``--runs`` times (median reported; the workers are started before
       timing, so the figure is steady-state throughput);
-  (b) the same pass in the main process (0 workers), for reference;
+  (b) the same pass in the main process (0 workers), for reference; (a) and (b) alternate pass by pass;
   (c) where one tuple's time goes (main process, median per tuple): decoding the PNG/TIFF files, the
       re-gridding, and building the tensors.
 
@@ -37,7 +37,7 @@ from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, open_seque
 from simlab.backend import versions
 from simlab.cli import apply_overrides
 from simlab.config import load_scene, to_dict
-from simlab.sequence import git_revision, render_sequence
+from simlab.sequence import OutputError, git_revision, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -50,29 +50,30 @@ def _pass(loader) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
-def _breakdown(ds: FrameTupleDataset, items: int) -> dict:
-    """Median per-tuple time of each stage, in the main process."""
+def _breakdown(ds: FrameTupleDataset, items: int, repeats: int = 2) -> dict:
+    """Median per-tuple time of each stage, in the main process (``other`` = whole item - decode - regrid, per tuple)."""
     seq, view = ds.sources[0], ds.views[0]
-    stages = {"decode_s": [], "regrid_s": [], "tensors_s": [], "total_s": []}
-    for item in range(min(items, len(ds))):
-        _, i = ds.index[item]
-        t0 = time.perf_counter()
-        frames = [seq.read_frame(i, gt=ds.cfg.ground_truth)] + [seq.read_frame(i + o, gt=False) for o in ds.offsets]
-        t1 = time.perf_counter()
-        [view.apply(f) for f in frames]
-        t2 = time.perf_counter()
-        ds[item]  # the whole item again (decode + regrid + tensors)
-        t3 = time.perf_counter()
-        stages["decode_s"].append(t1 - t0)
-        stages["regrid_s"].append(t2 - t1)
-        stages["total_s"].append(t3 - t2)
-        stages["tensors_s"].append(max(0.0, (t3 - t2) - (t2 - t0)))
+    stages = {"decode_s": [], "regrid_s": [], "other_s": [], "total_s": []}
+    for _ in range(repeats):
+        for item in range(min(items, len(ds))):
+            _, i = ds.index[item]
+            t0 = time.perf_counter()
+            frames = [seq.read_frame(i, gt=ds.cfg.ground_truth)] + [seq.read_frame(i + o, gt=False) for o in ds.offsets]
+            t1 = time.perf_counter()
+            [view.apply(f) for f in frames]
+            t2 = time.perf_counter()
+            ds[item]  # the whole item (decode + regrid + tensors)
+            t3 = time.perf_counter()
+            stages["decode_s"].append(t1 - t0)
+            stages["regrid_s"].append(t2 - t1)
+            stages["total_s"].append(t3 - t2)
+            stages["other_s"].append((t3 - t2) - (t2 - t0))
     return {k: statistics.median(v) for k, v in stages.items()}
 
 
 def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "bench" / "loader_c3vd_like",
-         frames: int = 12, spp: int = 1, width: int = 320, height: int = 256, fov_deg: float = 100.0, k: int = 1,
-         workers: int = 2, batch: int = 4, runs: int = 5, breakdown_items: int = 8) -> None:
+         frames: int = 24, spp: int = 1, width: int = 320, height: int = 256, fov_deg: float = 100.0, k: int = 1,
+         workers: int = 2, batch: int = 4, runs: int = 7, breakdown_items: int = 10) -> None:
     """Render (or reuse) the sequence, time the loader and write JSON + Markdown into OUT.
 
     Args:
@@ -91,7 +92,12 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
     """
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=frames, spp=spp, resolution=(1350, 1080))
     t0 = time.perf_counter()
-    render_sequence(cfg, data, progress=True)
+    try:
+        render_sequence(cfg, data, progress=True)  # resumes or reuses the same sequence
+    except OutputError:
+        if not (data / "meta.json").is_file():
+            raise
+        render_sequence(cfg, data, overwrite=True, progress=True)  # our cache of another config: replace it
     render_s = time.perf_counter() - t0
     seq = open_sequence(data)
     sizes = {kind: os.path.getsize(seq.path(0, kind)) for kind in seq.kinds}
@@ -103,18 +109,20 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
     item = ds[0]
     assert tuple(item["rgb"].shape) == (3, height, width)
 
-    results = {}
-    for name, nw in (("workers", workers), ("main_process", 0)):
-        loader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=nw, persistent_workers=nw > 0,
-                            generator=torch.Generator().manual_seed(0))
+    # The modes alternate, A B A B ..., so drifting load from elsewhere on the machine hits both alike.
+    modes = {"workers": workers, "main_process": 0}
+    loaders = {name: DataLoader(ds, batch_size=batch, shuffle=True, num_workers=nw, persistent_workers=nw > 0,
+                                generator=torch.Generator().manual_seed(0)) for name, nw in modes.items()}
+    for loader in loaders.values():
         _pass(loader)  # warm-up: starts the workers, fills the page cache
-        times = []
-        for _ in range(runs):
+    rates = {name: [] for name in modes}
+    for _ in range(runs):
+        for name, loader in loaders.items():
             dt, n = _pass(loader)
-            times.append(n / dt)
-        results[name] = {"num_workers": nw, "tuples_per_s_median": statistics.median(times),
-                         "tuples_per_s_runs": times, "tuples_per_pass": n}
-        del loader
+            rates[name].append(n / dt)
+    results = {name: {"num_workers": modes[name], "tuples_per_s_median": statistics.median(r), "tuples_per_s_runs": r,
+                      "tuples_per_pass": len(ds)} for name, r in rates.items()}
+    del loaders
     results["per_tuple_main_process"] = _breakdown(ds, breakdown_items)
 
     report = {
@@ -127,7 +135,8 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         "setup": {"render_or_reuse_s": render_s, "dataset_setup_s": setup_s},
         "results": results,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor(),
-                    "torch_threads": torch.get_num_threads()},
+                    "torch_threads": torch.get_num_threads(),
+                    "load_average_1_5_15_min_at_end": list(os.getloadavg())},
         "versions": {"colonorm": colonorm_version, "torch": torch.__version__, **versions()},
         "git_revision": git_revision(),
         "config": to_dict(cfg),
@@ -148,9 +157,9 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         + ", ".join(f"{x:.1f}" for x in a["tuples_per_s_runs"]) + " |",
         f"| (b) main process | {b['tuples_per_s_median']:.1f} | " + ", ".join(f"{x:.1f}" for x in b["tuples_per_s_runs"]) + " |",
         "",
-        f"(c) one tuple in the main process (median): {1000 * c['total_s']:.0f} ms = decoding 3 colour PNGs + depth and "
-        f"normal TIFFs + 2 masks {1000 * c['decode_s']:.0f} ms, re-gridding {1000 * c['regrid_s']:.0f} ms, "
-        f"tensors and the rest {1000 * c['tensors_s']:.0f} ms.",
+        f"(c) one tuple in the main process, medians: whole item {1000 * c['total_s']:.0f} ms; of it, decoding "
+        f"(3 colour PNGs, depth and normal TIFFs, 2 masks) {1000 * c['decode_s']:.0f} ms, re-gridding the 3 frames "
+        f"{1000 * c['regrid_s']:.0f} ms, tensors and the rest {1000 * c['other_s']:.0f} ms.",
         "",
         "Files of frame 0: " + ", ".join(f"{kind} {v / 1e6:.2f} MB" for kind, v in sizes.items()) + ".",
     ]
