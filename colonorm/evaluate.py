@@ -166,7 +166,10 @@ def _gt_depth(seq, i):
 def _load_mesh(path: Path):
     import trimesh
 
-    m = trimesh.load(path, force="mesh", process=False)
+    try:
+        m = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
+        raise EvaluationError(f"{path}: not a readable mesh ({type(e).__name__}: {e})") from None
     if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
         raise EvaluationError(f"{path}: empty or not a triangle mesh")
     return m
@@ -222,7 +225,10 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
         if len(pred_poses) != n:
             raise EvaluationError(f"{pose_path}: mismatched frame counts: {len(pred_poses)} predicted poses, the ground "
                                   f"truth has {n} frames")
-        res["pose"] = pose_metrics(pred_poses, seq.world_T_cam).to_dict()
+        try:
+            res["pose"] = pose_metrics(pred_poses, seq.world_T_cam).to_dict()
+        except MetricError as e:
+            res["notes"].append(f"no pose metrics: {e}")
 
     if settings.surfaces:
         _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress)
@@ -290,7 +296,11 @@ def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, 
         res["notes"].append(f"no Chamfer distance: fusion failed ({e})")
         return
     res["fusion"] = fr.summary()
-    gt_mesh = _load_mesh(cover_path)
+    try:
+        gt_mesh = _load_mesh(cover_path)
+    except EvaluationError as e:
+        res["notes"].append(f"no Chamfer distance: {e}")
+        return
     ac = align_and_chamfer(gt_mesh, fr.mesh, gt_T, None, settings.chamfer, settings.align)
     res["chamfer"] = ac.to_dict()
     res["chamfer_mm"] = ac.distance.chamfer_mm
@@ -600,7 +610,7 @@ def markdown(report: dict) -> list[str]:
 
             md.append(f"| {m} | {s} | {num(r['depth']['abs_rel']['mean'])} | {num(r['depth']['rmse_mm']['mean'], 2)} | "
                       f"{num(r.get('chamfer_mm'))} | {num(ch.get('symmetric_mm'))} | {num(f2)} | {num(cov.get('hole_recall'))} | "
-                      f"{num(cov.get('hole_precision'))} | {'; '.join(r['notes'][:2]) or ''} |")
+                      f"{num(cov.get('hole_precision'))} | {'; '.join(r['notes'][:2]).replace('|', '/')} |")
     if any(v["overall"]["pose"]["ate_rmse_mm"]["n"] for v in methods.values()):
         md += ["", "## Poses (methods with pose.txt)", "", "| Method | ATE RMSE (mm) | RPE trans RMSE (mm) | RPE rot RMSE (deg) |", "|---|---|---|---|"]
         for m, v in methods.items():

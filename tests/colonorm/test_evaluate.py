@@ -1,0 +1,155 @@
+"""colonorm.evaluate on a hand-written C3VD-layout sequence (a plane seen by a sliding camera): numbers,
+clear errors for bad predictions, and picture failures reported instead of aborting."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+import trimesh
+
+from colonorm.data import encode_depth, encode_normals, format_poses
+from colonorm.evaluate import EvalSettings, EvaluationError, decode_prediction, evaluate
+from colonorm.metrics import ChamferConfig
+from colonorm.pictures import PictureError, depth_error_figure, mesh_pair_picture
+from colonorm.recon import FusionConfig
+
+H, W, N = 24, 32, 4
+K = np.array([[20.0, 0.0, (W - 1) / 2], [0.0, 20.0, (H - 1) / 2], [0.0, 0.0, 1.0]])
+Z = 40.0
+SETTINGS = EvalSettings(fusion=FusionConfig(voxel_mm=1.0, trunc_mm=3.0, cpu_threads=1), chamfer=ChamferConfig(gt_points=5000))
+
+
+def poses():
+    T = np.tile(np.eye(4), (N, 1, 1))
+    T[:, 0, 3] = np.arange(N) * 3.0
+    T[:, 1, 3] = [0.0, 1.0, -1.0, 0.5]
+    return T
+
+
+def write_sequence(d):
+    """A camera sliding over the plane z = 40 mm, in the C3VD layout with a simlab-like meta.json."""
+    d.mkdir(parents=True)
+    depth = np.full((H, W), Z, np.float32)
+    normals = np.zeros((H, W, 3), np.float32)
+    normals[..., 2] = -1.0
+    for i in range(N):
+        cv2.imwrite(str(d / f"{i:04d}_color.png"), np.full((H, W, 3), 120, np.uint8))
+        tifffile.imwrite(d / f"{i:04d}_depth.tiff", encode_depth(depth))
+        tifffile.imwrite(d / f"{i:04d}_normals.tiff", encode_normals(normals))
+        cv2.imwrite(str(d / f"{i:04d}_occlusion.png"), np.zeros((H, W), np.uint8))
+    (d / "pose.txt").write_text(format_poses(poses()))
+    (d / "meta.json").write_text(json.dumps({"format": "simlab-c3vd", "intrinsics": {"model": "pinhole", "width": W, "height": H, "K": K.tolist()},
+                                             "view_type": ["enface"] * N, "color_encoding": "linear"}))
+    plane = trimesh.creation.box((60.0, 40.0, 1e-3))
+    top = plane.submesh([np.flatnonzero(plane.face_normals[:, 2] < -0.5)], append=True)  # the face looking at the cameras
+    top.apply_translation([4.5, 0.0, Z - top.vertices[:, 2].mean()])
+    # keep the part every camera sees fully (inside all frusta), so the fused plane covers it
+    xs = [(-(W - 1) / 2 / 20 * Z + 3 * i, (W - 1) / 2 / 20 * Z + 3 * i) for i in range(N)]
+    lo, hi = max(a for a, _ in xs) + 1, min(b for _, b in xs) - 1
+    grid = trimesh.creation.box((hi - lo, 2 * ((H - 1) / 2 / 20 * Z - 2), 1e-3))
+    grid = grid.submesh([np.flatnonzero(grid.face_normals[:, 2] < -0.5)], append=True)
+    grid = grid.subdivide().subdivide().subdivide()
+    grid.apply_translation([(lo + hi) / 2, 0.0, Z - grid.vertices[:, 2].mean()])
+    (d / "coverage_mesh.obj").write_text(grid.export(file_type="obj"))
+
+
+@pytest.fixture()
+def root(tmp_path):
+    write_sequence(tmp_path / "data" / "plane")
+    pred = tmp_path / "pred" / "plane"
+    pred.mkdir(parents=True)
+    for i in range(N):
+        tifffile.imwrite(pred / f"{i:04d}_depth.tiff", encode_depth(np.full((H, W), Z / 3, np.float32)))  # any scale
+    folds = {"format": "colonorm-folds", "seed": 0, "test_per_fold": 1, "sequences": ["plane"],
+             "folds": [{"fold": 0, "train": [], "test": ["plane"]}]}
+    (tmp_path / "folds.json").write_text(json.dumps(folds))
+    return tmp_path
+
+
+def run(root, preds=None, **kw):
+    kw.setdefault("figures", False)
+    return evaluate(root / "data", root / "folds.json", preds or (root / "pred",), root / "out", settings=SETTINGS, progress=False, **kw)
+
+
+def test_plane_prediction_is_exact_after_median_scaling(root):
+    rep = run(root)
+    m = rep["methods"]["pred"]
+    assert m["overall"]["depth"]["abs_rel"]["mean"] < 1e-4
+    seq = m["sequences"]["plane"]
+    assert all(f["depth"]["scale"] == pytest.approx(3.0, rel=1e-3) for f in seq["frames"])
+    assert seq["chamfer_mm"] < 0.3 and seq["fusion_poses"].startswith("ground truth")
+    assert any("no coverage" in n for n in seq["notes"])  # no colon.ply / face_seen_count.npy here
+    assert "| pred | 0.000 | 0.000 | 0.000 | 0.000 |" in (root / "out" / "table1.md").read_text()
+    assert list(m["by_view_type"]) == ["enface"]
+
+
+def test_missing_or_mismatched_predictions_give_clear_errors(root):
+    pred = root / "pred" / "plane"
+    (pred / "0002_depth.tiff").unlink()
+    with pytest.raises(EvaluationError, match=r"mismatched frame counts: 3 predicted depth frames, the ground truth has 4 \(missing 0002\)"):
+        run(root)
+    tifffile.imwrite(pred / "0002_depth.tiff", encode_depth(np.full((H + 1, W), Z, np.float32)))
+    with pytest.raises(EvaluationError, match=rf"0002_depth.tiff: {W}x{H + 1} pixels, expected {W}x{H} like the ground truth"):
+        run(root)
+    nan = np.full((H, W), Z, np.float32)
+    nan[3, 4] = np.nan
+    tifffile.imwrite(pred / "0002_depth.tiff", nan)
+    with pytest.raises(EvaluationError, match="0002_depth.tiff: expected finite depth, got 1 NaN/inf pixels"):
+        run(root)
+    tifffile.imwrite(pred / "0002_depth.tiff", encode_depth(np.full((H, W), Z, np.float32)))
+    (pred / "pose.txt").write_text(format_poses(poses()[:3]))
+    with pytest.raises(EvaluationError, match="pose.txt: mismatched frame counts: 3 predicted poses, the ground truth has 4 frames"):
+        run(root)
+    with pytest.raises(EvaluationError, match="missing prediction folder for this sequence"):
+        (root / "empty").mkdir()
+        run(root, preds=(root / "empty",))  # a method folder without <sequence>/ inside
+    with pytest.raises(EvaluationError, match=r"names: expected one per prediction folder \(1\), got 2"):
+        run(root, names=("a", "b"))
+    folds = json.loads((root / "folds.json").read_text())
+    folds["folds"][0]["test"] = ["nowhere"]
+    (root / "folds.json").write_text(json.dumps(folds))
+    with pytest.raises(EvaluationError, match="nowhere: test sequence of folds.json not found under the data root"):
+        run(root)
+
+
+def test_decode_prediction_reads_c3vd_and_float():
+    raw = np.array([[0, 65535], [32768, 1]], np.uint16)
+    d = decode_prediction(raw, "x")
+    assert d[0, 0] == 0 and d[0, 1] == pytest.approx(100.0) and d[1, 0] == pytest.approx(32768 * 100 / 65535)
+    assert np.array_equal(decode_prediction(np.array([[1.5, -2.0]], np.float32), "x"), np.array([[1.5, 0.0]], np.float32))
+    with pytest.raises(EvaluationError, match="x: expected uint16 \\(C3VD encoding\\) or float32 depth, got int32"):
+        decode_prediction(raw.astype(np.int32), "x")
+
+
+def test_picture_failure_is_a_clear_error_and_evaluate_carries_on(root, monkeypatch):
+    import pyvista
+
+    def broken(*a, **k):
+        raise RuntimeError("no OpenGL context")
+
+    monkeypatch.setattr(pyvista, "Plotter", broken)
+    box = trimesh.creation.box()
+    with pytest.raises(PictureError, match=r"m.png: could not render the mesh picture with pyvista off-screen \(RuntimeError: no OpenGL context\)"):
+        mesh_pair_picture(root / "m.png", box, box)
+    rep = run(root, figures=True, figure_frames=1)
+    seq = rep["methods"]["pred"]["sequences"]["plane"]
+    assert any("no OpenGL context" in e for e in seq["figure_errors"])
+    assert (root / "out" / "figures" / "pred" / "plane_0000_depth.png").is_file()  # matplotlib pictures still drawn
+
+
+def test_depth_error_figure_and_mesh_picture_draw_something(tmp_path):
+    gt = np.full((H, W), 30.0)
+    pred = gt * (1 + 0.1 * np.arange(W) / W)
+    p = depth_error_figure(tmp_path / "d.png", gt, pred, title="t")
+    img = cv2.imread(str(p))
+    assert img is not None and img.shape[1] > 2 * img.shape[0] and img.std() > 10
+    with pytest.raises(PictureError, match=r"d2.png: could not draw the depth/error figure \(ValueError: gt_mm and pred_mm"):
+        depth_error_figure(tmp_path / "d2.png", gt, pred.T)
+    box = trimesh.creation.box((10, 20, 30))
+    q = mesh_pair_picture(tmp_path / "m.png", box, box, size=(400, 200))
+    img = cv2.imread(str(q))
+    assert img.shape == (200, 400, 3)
+    left, right = img[:, :200].astype(float), img[:, 200:].astype(float)
+    assert left.std() > 5 and right.std() > 5  # both views show the mesh, not a blank canvas
