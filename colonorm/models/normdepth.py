@@ -9,7 +9,7 @@ camera), translation in mm.
 * Depth decoder: Monodepth2's layout (decoder channels 16, 32, 64, 128, 256, ELU, reflection
   padding, nearest x2 upsampling, skip connections), a sigmoid at scales 0..3 mapped to depth by
   ``depth = 1 / (1/max_d + (1/min_d - 1/max_d) * sigmoid)``. Scale ``s`` has size ``H/2^s x W/2^s``.
-* Normal decoder: the same layout ending in 3 channels, L2-normalised, then reflected about the
+* Normal decoder: the same layout ending in 3 channels (at ``normal_scales`` scales, default 1), L2-normalised, then reflected about the
   plane orthogonal to the pixel's viewing ray where it faces away (``n - 2 max(0, n . r) r`` with
   ``r`` the unit ray): continuous, unit-preserving, and guaranteed to face the camera.
 * Pose network: a separate ResNet-18 on two frames stacked to 6 channels; squeeze 1x1 to 256, two
@@ -44,7 +44,10 @@ class ModelConfig:
     normals: bool = True
     """Build the normal decoder (False: the Monodepth2 baseline)."""
     num_scales: int = 4
-    """Output scales 0..num_scales-1 (scale s at 1/2^s of the input size)."""
+    """Depth output scales 0..num_scales-1 (scale s at 1/2^s of the input size)."""
+    normal_scales: int = 1
+    """Normal output scales 0..normal_scales-1. L_init uses full-resolution normals only (colonorm.losses), so
+    coarser normal heads would stay untrained (and DistributedDataParallel would find unused parameters)."""
     pose_translation_mm: float = 1.0
     """mm of translation per unit of the pose head's (x0.01) output; 1.0 mirrors Monodepth2 with mm for its metres."""
 
@@ -53,6 +56,8 @@ class ModelConfig:
             raise ValueError(f"min_depth_mm, max_depth_mm: expected 0 < min < max, got {self.min_depth_mm}, {self.max_depth_mm}")
         if not 1 <= self.num_scales <= 5:
             raise ValueError(f"num_scales: expected 1..5, got {self.num_scales}")
+        if not 1 <= self.normal_scales <= 5:
+            raise ValueError(f"normal_scales: expected 1..5, got {self.normal_scales}")
         if not self.pose_translation_mm > 0:
             raise ValueError(f"pose_translation_mm: expected > 0, got {self.pose_translation_mm}")
 
@@ -186,7 +191,7 @@ class NormDepthOutput:
     depth_mm: list[torch.Tensor]
     """Target depth per scale, ``(B, 1, H/2^s, W/2^s)``, mm."""
     normals_cam: list[torch.Tensor] | None
-    """Target unit normals per scale, ``(B, 3, H/2^s, W/2^s)``, facing the camera (None without the normal decoder)."""
+    """Target unit normals per scale (``normal_scales`` of them), ``(B, 3, H/2^s, W/2^s)``, facing the camera (None without the normal decoder)."""
     src_T_tgt: list[torch.Tensor] | None = None
     """Per source, ``(B, 4, 4)`` target-to-source transform, mm (None without sources)."""
     axisangle: torch.Tensor | None = None
@@ -212,7 +217,7 @@ class NormDepth(nn.Module):
         self.cfg = cfg
         self.encoder = ResNet18Encoder(1)
         self.depth_decoder = Decoder(1, cfg.num_scales)
-        self.normal_decoder = Decoder(3, cfg.num_scales) if cfg.normals else None
+        self.normal_decoder = Decoder(3, cfg.normal_scales) if cfg.normals else None
         self.pose_encoder = ResNet18Encoder(2)
         self.pose_decoder = PoseDecoder(NUM_CH_ENC[-1])
 

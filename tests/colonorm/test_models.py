@@ -18,7 +18,7 @@ from colonorm.models import (
 )
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="module")
 def one_thread():
     n = torch.get_num_threads()
     torch.set_num_threads(1)  # the machine is shared: oversubscribed threads are many times slower
@@ -34,7 +34,7 @@ def intrinsics(B, H, W, f=None):
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    return NormDepth(ModelConfig(min_depth_mm=2.0, max_depth_mm=80.0)).eval()
+    return NormDepth(ModelConfig(min_depth_mm=2.0, max_depth_mm=80.0, normal_scales=4)).eval()
 
 
 @pytest.mark.parametrize("H,W", [(64, 64), (64, 96), (128, 96)])
@@ -57,6 +57,12 @@ def test_forward_shapes_and_ranges(model, H, W):
         R = T[:, :3, :3]
         assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(B, 3, 3), atol=1e-5)
         assert torch.equal(T[:, 3], torch.tensor([0.0, 0, 0, 1]).expand(B, 4))
+
+
+def test_default_normals_at_full_resolution_only():
+    with torch.no_grad():
+        depth, normals = NormDepth().eval().predict_depth(torch.rand(1, 3, 64, 64), intrinsics(1, 64, 64))
+    assert len(depth) == 4 and len(normals) == 1 and normals[0].shape == (1, 3, 64, 64)
 
 
 def test_monodepth2_has_no_normal_decoder():

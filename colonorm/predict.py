@@ -1,0 +1,160 @@
+"""Depth, normals and camera trajectory of a sequence or a video from a trained NormDepth / Monodepth2 checkpoint.
+
+Writes, in the C3VD encodings (:mod:`colonorm.data.c3vd`), at the network's resolution:
+``NNNN_depth.tiff`` (uint16, ``65535 z / 100 mm``), ``NNNN_normals.tiff`` (uint16 x3, camera frame,
+facing the camera; a Monodepth2 checkpoint has no normal decoder, its normals are then those of the
+predicted depth), ``pose.txt`` (``world_T_cam`` column-major, the first camera is the world frame,
+later ones chain the predicted relative poses of consecutive frames), ``strip.png`` (colour, depth,
+normals of a few frames) and ``predict.json`` (intrinsics of the output, checkpoint, frame list).
+Depth is in mm up to the scale ambiguity of self-supervision. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import tifffile
+import torch
+
+from colonorm.geometry import normals_from_depth
+from colonorm.train import atomic_write_bytes, load_checkpoint, pick_device
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".wmv", ".m4v")
+
+
+@dataclass
+class PredictResult:
+    """What :func:`predict` wrote."""
+
+    out: Path
+    frames: int
+    width: int
+    height: int
+    K: list
+    """Intrinsics of the written images (pixels)."""
+    world_T_cam: np.ndarray
+    """``(N, 4, 4)`` chained poses (mm)."""
+
+
+def _write_tiff(path: Path, array: np.ndarray) -> None:
+    import io
+
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, array)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _open_input(inputs: Path, fx, fy, cx, cy, every: int, count: int | None):
+    from colonorm.data.c3vd import DataError, open_sequence
+
+    inputs = Path(inputs)
+    if inputs.is_dir():
+        return open_sequence(inputs)
+    if inputs.is_file() and inputs.suffix.lower() in VIDEO_SUFFIXES:
+        if None in (fx, fy, cx, cy):
+            raise ValueError(f"{inputs}: a video needs the intrinsics of its frames: pass --fx, --fy, --cx and --cy (pixels)")
+        from colonorm.data.video import VideoConfig, read_video
+
+        return read_video(inputs, VideoConfig(fx=fx, fy=fy, cx=cx, cy=cy, every=every, count=count))
+    if not inputs.exists():
+        raise DataError(f"{inputs}: missing (expected a sequence folder with NNNN_color.png frames or a video file)")
+    raise DataError(f"{inputs}: expected a sequence folder or a video ({', '.join(VIDEO_SUFFIXES)}), got a {inputs.suffix or 'suffix-less'} file")
+
+
+def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: list[np.ndarray]) -> np.ndarray:
+    """uint8 RGB picture: one column per frame; rows colour, depth (turbo, near = red, shared range), normals ((n + 1) / 2)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["turbo"]
+    lo = min(float(np.percentile(d, 2)) for d in depth_mm)
+    hi = max(float(np.percentile(d, 98)) for d in depth_mm)
+    cols = []
+    for c, d, n in zip(rgb, depth_mm, normals):
+        dv = cmap(1.0 - np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1))[..., :3]
+        cols.append(np.concatenate([c, dv, (n + 1) / 2], 0))
+    return (np.clip(np.concatenate(cols, 1), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+@torch.no_grad()
+def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, fy: float | None = None, cx: float | None = None,
+            cy: float | None = None, every: int = 1, count: int | None = None, batch_size: int = 8, device: str = "auto",
+            strip_frames: int = 6) -> PredictResult:
+    """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
+
+    Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
+    omnidirectional C3VD camera is undistorted as in training).
+
+    Args:
+        checkpoint: OUT/checkpoint.pt of colonorm train-nd.
+        inputs: A sequence folder (C3VD layout; only NNNN_color.png is needed with meta.json) or a video file.
+        out: Output folder (created).
+        fx: Video only: focal length x of the video's pixels.
+        fy: Video only: focal length y.
+        cx: Video only: principal point x.
+        cy: Video only: principal point y.
+        every: Video only: keep every N-th frame.
+        count: Video only: keep this many frames spread over the video instead.
+        batch_size: Frames per network pass.
+        device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
+        strip_frames: Frames shown in strip.png.
+    """
+    from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
+    from colonorm.data.regrid import View, ViewConfig
+
+    dev = pick_device(device)
+    model, cfg, step = load_checkpoint(checkpoint, dev)
+    seq = _open_input(inputs, fx, fy, cx, cy, every, count)
+    view = View(seq.camera, ViewConfig(resolution=(cfg.width, cfg.height)))
+    K1 = torch.from_numpy(view.camera.K.astype(np.float32))[None].to(dev)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = len(seq)
+    if n < 1:
+        raise ValueError(f"{inputs}: no frames")
+
+    def frame(i):
+        return torch.from_numpy(np.ascontiguousarray(view.apply(seq.read_frame(i, gt=False)).rgb)).permute(2, 0, 1)
+
+    shown = set(np.linspace(0, n - 1, min(n, strip_frames)).round().astype(int).tolist())
+    pics = {"rgb": [], "depth": [], "normals": []}
+    world_T_cam = [np.eye(4)]
+    prev = None
+    for start in range(0, n, batch_size):
+        idx = list(range(start, min(n, start + batch_size)))
+        imgs = torch.stack([frame(i) for i in idx]).to(dev)
+        K = K1.repeat(len(idx), 1, 1)
+        depth, normals = model.predict_depth(imgs, K)
+        d0 = depth[0]
+        n0 = normals[0] if normals is not None else normals_from_depth(d0, K)
+        # poses of consecutive pairs (i-1, i): src_T_tgt with the earlier frame as source = prev_T_cur
+        seq_imgs = torch.cat([prev[None], imgs]) if prev is not None else imgs
+        if len(seq_imgs) > 1:
+            prev_T_cur = model.predict_pose(seq_imgs[1:], seq_imgs[:-1], -1).double().cpu().numpy()
+            for T in prev_T_cur:
+                world_T_cam.append(world_T_cam[-1] @ T)
+        prev = imgs[-1]
+        for j, i in enumerate(idx):
+            d = d0[j, 0].float().cpu().numpy()
+            nn_ = n0[j].permute(1, 2, 0).float().cpu().numpy()
+            _write_tiff(out / frame_name(i, "depth"), encode_depth(d))
+            _write_tiff(out / frame_name(i, "normals"), encode_normals(nn_))
+            if i in shown:
+                pics["rgb"].append(imgs[j].permute(1, 2, 0).cpu().numpy())
+                pics["depth"].append(d)
+                pics["normals"].append(nn_)
+    poses = np.stack(world_T_cam)
+    atomic_write_bytes(out / "pose.txt", format_poses(poses).encode())
+    strip = picture_strip(pics["rgb"], pics["depth"], pics["normals"])
+    ok, png = cv2.imencode(".png", cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+    atomic_write_bytes(out / "strip.png", png.tobytes())
+    K_list = view.camera.K.tolist()
+    info = {"checkpoint": str(checkpoint), "checkpoint_step": step, "preset": cfg.preset, "inputs": str(inputs), "frames": n,
+            "intrinsics": {"model": "pinhole", "width": cfg.width, "height": cfg.height, "K": K_list},
+            "normals": "predicted" if model.normal_decoder is not None else "from predicted depth",
+            "units": "mm; OpenCV camera frame; z-depth; pose.txt world_T_cam column-major, world = first camera"}
+    atomic_write_bytes(out / "predict.json", (json.dumps(info, indent=2) + "\n").encode())
+    return PredictResult(out=out, frames=n, width=cfg.width, height=cfg.height, K=K_list, world_T_cam=poses)

@@ -1,0 +1,652 @@
+"""Self-supervised training of NormDepth (Eq. 6), its "- L_norm" ablation and the Monodepth2 baseline.
+
+    python -m colonorm.train --data SEQ_DIR [SEQ_DIR ...] --out runs/nd [--preset normdepth] [--resume]
+    torchrun --nproc_per_node 2 -m colonorm.train --data ... --out ...      # DistributedDataParallel
+
+Presets (:data:`PRESETS`): ``normdepth`` (the full L_init), ``normdepth-no-lnorm`` (lambda_1 = 0),
+``monodepth2`` (photometric + smoothness, no normal decoder). A preset sets the normal decoder and
+the lambdas that define it; every other hyper-parameter is a field of :class:`TrainConfig`.
+
+Outputs in ``--out``: ``config.json`` (the resolved config, world size, device, versions, git
+revision), ``checkpoint.pt`` (model, optimizer, scheduler, RNG states, step; written atomically
+every ``checkpoint_every`` steps and at the end), ``log.jsonl`` (one record per ``log_every`` steps,
+and the validation records), ``loss_curves.png``.
+
+Determinism: the data order of every epoch is a permutation seeded by ``(seed, epoch)``, split
+over the processes; each tuple's colour augmentation is seeded by ``(seed, epoch, index)``. A run
+resumed from its checkpoint therefore continues bit-for-bit (on CPU) where the uninterrupted run
+would have been (given the same hardware, torch version and thread count: float reductions depend
+on them). Units and frames: see :mod:`colonorm.geometry` (mm, OpenCV camera, z-depth).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import platform
+import random
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+import tyro
+from torch.utils.data import DataLoader, Dataset
+
+from colonorm.losses import InitLossWeights, init_loss
+from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
+
+PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 1
+# fields that may differ between a run and its resumption
+_RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
+                      "val_data", "val_tuples", "stop_after")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """NormDepth training; the resolved config is saved as ``config.json`` beside the checkpoint."""
+
+    data: tuple[Path, ...] = ()
+    """Sequence folders (C3VD layout, simulated or real); with --folds, the one data root holding them."""
+    out: Path = Path("runs/normdepth")
+    """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
+    preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
+    """normdepth: full L_init; normdepth-no-lnorm: lambda_1 = 0; monodepth2: photometric + smoothness, no normal decoder."""
+    folds: Path | None = None
+    """Fold file (``colonorm folds``): train on the fold's training split of the data root, validate on its test split."""
+    fold: int = 0
+    """Which fold of --folds."""
+    val_data: tuple[Path, ...] = ()
+    """Validation sequences with ground truth (default: the fold's test split, or none)."""
+    width: int = 320
+    """Network input width (a multiple of 32, >= 64)."""
+    height: int = 256
+    """Network input height (a multiple of 32, >= 64)."""
+    k: int = 1
+    """Sources at target offsets -k and +k (frames)."""
+    batch_size: int = 8
+    """Tuples per step and process."""
+    steps: int = 20000
+    """Optimisation steps in total."""
+    lr: float = 1e-4
+    """Adam learning rate (Monodepth2)."""
+    lr_decay_at: float = 0.75
+    """Fraction of the steps after which the learning rate is multiplied by lr_gamma (Monodepth2: 15 of 20 epochs)."""
+    lr_gamma: float = 0.1
+    """Learning-rate decay factor."""
+    weight_decay: float = 0.0
+    """Adam weight decay."""
+    augment: bool = True
+    """Colour augmentation of the network inputs (the losses see the original colours)."""
+    model: ModelConfig = ModelConfig()
+    """Networks (the preset sets model.normals)."""
+    weights: InitLossWeights = InitLossWeights()
+    """Loss weights (the preset sets lambda_1, and for monodepth2 lambda_2 and lambda_3 to 0)."""
+    encoder_weights: Path | None = None
+    """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
+    seed: int = 0
+    """Seed of the initialisation, the data order and the augmentation."""
+    device: str = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    amp: bool = True
+    """Mixed precision (bfloat16 autocast of the networks; the losses stay float32); CUDA only."""
+    num_workers: int = 2
+    """DataLoader worker processes per training process."""
+    log_every: int = 10
+    """Steps between log.jsonl records."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (a killed run loses at most this many)."""
+    val_every: int = 1000
+    """Steps between validations (and one at the end); 0 validates only at the end."""
+    val_tuples: int = 64
+    """At most this many validation targets (spread evenly)."""
+    progress: bool = True
+    """Show a progress bar (main process only)."""
+    resume: bool = False
+    """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
+    stop_after: int | None = None
+    """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {PRESETS}, got {self.preset!r}")
+        if self.width % 32 or self.height % 32 or self.width < 64 or self.height < 64:
+            raise ValueError(f"width, height: expected multiples of 32 and at least 64, got {self.width}x{self.height}")
+        for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not (0.0 < self.lr_decay_at <= 1.0):
+            raise ValueError(f"lr_decay_at: expected a fraction in (0, 1], got {self.lr_decay_at}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda', got {self.device!r}")
+        if self.stop_after is not None and self.stop_after < 1:
+            raise ValueError(f"stop_after: expected an integer >= 1 or None, got {self.stop_after}")
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """The config with its preset applied (normal decoder and the lambdas the preset defines)."""
+    w, m = cfg.weights, cfg.model
+    if cfg.preset == "normdepth":
+        m = dataclasses.replace(m, normals=True)
+    elif cfg.preset == "normdepth-no-lnorm":
+        m, w = dataclasses.replace(m, normals=True), dataclasses.replace(w, normal=0.0)
+    else:
+        m, w = dataclasses.replace(m, normals=False), dataclasses.replace(w, normal=0.0, depth=0.0, orthogonality=0.0)
+    return dataclasses.replace(cfg, model=m, weights=w)
+
+
+def config_to_dict(cfg) -> dict:
+    """JSON-ready dict of a (nested) config dataclass (paths as strings)."""
+
+    def conv(x):
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, (tuple, list)):
+            return [conv(v) for v in x]
+        if isinstance(x, Path):
+            return str(x)
+        return x
+
+    return conv(cfg)
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of :func:`config_to_dict`."""
+    d = dict(d)
+    d["model"] = ModelConfig(**d["model"])
+    d["weights"] = InitLossWeights(**d["weights"])
+    for k in ("data", "val_data"):
+        d[k] = tuple(Path(p) for p in d[k])
+    for k in ("out", "folds", "encoder_weights"):
+        d[k] = Path(d[k]) if d[k] is not None else None
+    return TrainConfig(**d)
+
+
+# ----------------------------------------------------------------------------------------------
+# Small helpers
+# ----------------------------------------------------------------------------------------------
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temporary name beside ``path``, then rename it into place."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def git_revision() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict:
+    import kornia
+
+    return {"python": platform.python_version(), "torch": torch.__version__, "kornia": kornia.__version__, "numpy": np.__version__}
+
+
+def pick_device(pref: str, local_rank: int = 0) -> torch.device:
+    """'auto' -> CUDA (this process's local rank) when available, else CPU."""
+    if pref == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device: 'cuda' asked for, but torch sees no CUDA device")
+    if pref in ("auto", "cuda") and torch.cuda.is_available():
+        return torch.device("cuda", local_rank % torch.cuda.device_count())
+    return torch.device("cpu")
+
+
+def item_seed(seed: int, epoch: int, index: int) -> int:
+    """Seed of one tuple's augmentation in one epoch."""
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> torch.Tensor:
+    """The permutation of the ``n`` tuples in ``epoch``."""
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+
+
+class SeededItems(Dataset):
+    """A dataset whose items draw their random augmentation from a seed of ``(seed, epoch, index)``
+    (the caller's RNG is left untouched), so augmentation does not depend on workers or resumption."""
+
+    def __init__(self, dataset: Dataset, seed: int, epoch: int):
+        self.dataset, self.seed, self.epoch = dataset, seed, epoch
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, i):
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(item_seed(self.seed, self.epoch, int(i)))
+            return self.dataset[int(i)]
+
+
+def rng_state() -> dict:
+    np_state = np.random.get_state()
+    out = {"torch": torch.get_rng_state(), "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                                                     "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
+           "python": random.getstate()}
+    if torch.cuda.is_available():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Depth to ``size`` by bilinear upsampling of its inverse (Monodepth2 upsamples disparity)."""
+    if tuple(depth.shape[-2:]) == tuple(size):
+        return depth
+    return 1.0 / F.interpolate(1.0 / depth, size=size, mode="bilinear", align_corners=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# Data
+# ----------------------------------------------------------------------------------------------
+
+
+def build_datasets(cfg: TrainConfig):
+    """(training tuples, validation tuples or None) as :class:`FrameTupleDataset`."""
+    from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+    from colonorm.data.regrid import ViewConfig
+
+    if not cfg.data:
+        raise ValueError("data: expected at least one sequence folder (or, with --folds, the data root), got none")
+    view = ViewConfig(resolution=(cfg.width, cfg.height))
+    train_t = TupleConfig(k=cfg.k, view=view, ground_truth=False, augment=cfg.augment)
+    val_t = TupleConfig(k=cfg.k, view=view, ground_truth=True, augment=False)
+    if cfg.folds is not None:
+        if len(cfg.data) != 1:
+            raise ValueError(f"data: with --folds, expected the one data root, got {len(cfg.data)} paths")
+        train = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "train", cfg.data[0], train_t)
+        val = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "test", cfg.data[0], val_t) if not cfg.val_data else None
+    else:
+        train, val = FrameTupleDataset(list(cfg.data), train_t), None
+    if cfg.val_data:
+        val = FrameTupleDataset(list(cfg.val_data), val_t)
+    return train, val
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss of one batch
+# ----------------------------------------------------------------------------------------------
+
+
+def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], use_amp: bool = False):
+    """L_init of a collated :class:`FrameTupleDataset` batch: (terms, network output).
+
+    The networks see the augmented colours (under bfloat16 autocast when ``use_amp``); the losses
+    the original ones, in float32, with every scale's depth upsampled to full resolution.
+    """
+    normals = getattr(model, "module", model).normal_decoder is not None
+    need_src = (weights.depth > 0) or (normals and weights.normal > 0)
+    K = batch["K"]
+    dev_type = K.device.type
+    with torch.autocast(device_type=dev_type, dtype=torch.bfloat16, enabled=use_amp):
+        out = model(batch["rgb_aug"], K, batch["src_rgb_aug"], offsets, source_geometry=need_src)
+    target, src = batch["rgb"], batch["src_rgb"]
+    size = tuple(target.shape[-2:])
+    depths = [upsample_depth(d, size) for d in out.depth_mm]
+    terms = init_loss(target, [src[:, i] for i in range(src.shape[1])], depths, out.src_T_tgt, K,
+                      normals_tgt=out.normals_cam[0] if out.normals_cam is not None else None,
+                      depths_src=out.source_depth_mm if weights.depth > 0 else None,
+                      normals_src=out.source_normals_cam if weights.normal > 0 else None, weights=weights)
+    return terms, out
+
+
+VAL_METRICS = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
+
+
+@torch.no_grad()
+def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, batch_size: int = 4) -> dict:
+    """Depth metrics of the scale-0 depth against the ground truth (:func:`colonorm.metrics.depth_metrics`:
+    per-image median scaling, valid = ground truth in (0, 100) mm), the mean over at most ``max_tuples`` targets."""
+    from colonorm.metrics import MetricError, depth_metrics
+
+    was_training = model.training
+    model.eval()
+    n = len(dataset)
+    idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
+    errs = []
+    try:
+        for start in range(0, len(idx), batch_size):
+            items = [dataset[i] for i in idx[start:start + batch_size]]
+            items = [it for it in items if bool(it["has_gt"])]
+            if not items:
+                continue
+            rgb = torch.stack([it["rgb"] for it in items]).to(device)
+            K = torch.stack([it["K"] for it in items]).to(device)
+            depth, _ = model.predict_depth(rgb, K)
+            gt = torch.stack([it["depth_mm"] for it in items]).to(device)
+            valid = torch.stack([it["depth_valid"] for it in items]).to(device)
+            for p, g, v in zip(depth[0].float().cpu().numpy(), gt.cpu().numpy(), valid.cpu().numpy()):
+                try:
+                    errs.append(depth_metrics(p[0], g[0], mask=v[0]).to_dict())
+                except MetricError:  # a target without usable ground truth
+                    continue
+    finally:
+        model.train(was_training)
+    if not errs:
+        return {"n_images": 0}
+    return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in VAL_METRICS}}
+
+
+# ----------------------------------------------------------------------------------------------
+# Logs and pictures
+# ----------------------------------------------------------------------------------------------
+
+
+def read_log(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot_loss_curves(records: list[dict], path: Path) -> None:
+    """PNG of every logged loss term (and validation Abs Rel) against the step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [r for r in records if "loss" in r]
+    val = [r for r in records if "val" in r and "abs_rel" in r["val"]]
+    keys = ["total", "photo", "normal", "depth", "orthogonality", "smoothness"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k in keys:
+        ys = [r["loss"].get(k, 0.0) for r in train]
+        if any(y > 0 for y in ys):
+            axes[0].plot([r["step"] for r in train], ys, label=k)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training loss terms (unweighted, mean over scales)")
+    axes[0].legend(fontsize=8)
+    if val:
+        axes[1].plot([r["step"] for r in val], [r["val"]["abs_rel"] for r in val], "o-", label="Abs Rel")
+        axes[1].set_xlabel("step")
+        axes[1].set_title("validation (median-scaled)")
+        axes[1].legend(fontsize=8)
+    else:
+        axes[1].set_axis_off()
+        axes[1].text(0.5, 0.5, "no validation data with ground truth", ha="center", va="center")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """What a call of :func:`train_nd` did."""
+
+    out: Path
+    step: int
+    """Steps done in total (including resumed ones)."""
+    resumed_from: int
+    """Step of the checkpoint this call started from (0 for a fresh run)."""
+    losses: list[float] = field(default_factory=list)
+    """L_init of every step of this call (this process's batch)."""
+    val: dict | None = None
+    """The last validation metrics (None without validation data)."""
+    seconds: float = 0.0
+
+
+class _Dist:
+    """This process's place in a ``torchrun`` job (or a single process)."""
+
+    def __init__(self, device_pref: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.device = pick_device(device_pref, self.local_rank)
+        self.owned = False
+        if self.world > 1 and not dist.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+            dist.init_process_group(backend)
+            self.owned = True
+        self.main = self.rank == 0
+
+    def mean(self, values: dict[str, float]) -> dict[str, float]:
+        if self.world == 1:
+            return values
+        keys = sorted(values)
+        t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=self.device)
+        dist.all_reduce(t)
+        return {k: float(v) / self.world for k, v in zip(keys, t.tolist())}
+
+    def barrier(self):
+        if self.world > 1:
+            dist.barrier()
+
+    def close(self):
+        if self.owned:
+            dist.destroy_process_group()
+
+
+def _check_resume(saved: dict, cfg: TrainConfig) -> None:
+    now = config_to_dict(cfg)
+    diff = [k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k]]
+    if diff:
+        details = "; ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff[:4])
+        raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same settings")
+
+
+def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
+    """Train NormDepth, its "- L_norm" ablation or Monodepth2 self-supervised on frame tuples.
+
+    Run it under ``torchrun --nproc_per_node N -m colonorm.train ...`` for DistributedDataParallel
+    (gloo on CPU, nccl on CUDA); --batch-size is per process.
+
+    Args:
+        cfg: The training configuration (see each option).
+    """
+    t_start = time.perf_counter()
+    cfg = resolve(cfg)
+    ctx = _Dist(cfg.device)
+    try:
+        return _train(cfg, ctx, t_start)
+    finally:
+        ctx.close()
+
+
+def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    ckpt_path = out / CHECKPOINT
+    if ckpt_path.exists() and not cfg.resume:
+        raise ValueError(f"out: {ckpt_path} exists; pass --resume to continue that run or choose another --out")
+    if ctx.main:
+        out.mkdir(parents=True, exist_ok=True)
+    ctx.barrier()
+
+    train_set, val_set = build_datasets(cfg)
+    offsets = tuple(train_set.offsets)
+    global_batch = cfg.batch_size * ctx.world
+    steps_per_epoch = len(train_set) // global_batch
+    if steps_per_epoch < 1:
+        raise ValueError(f"batch_size: {len(train_set)} training tuples cannot fill one batch of {cfg.batch_size} x {ctx.world} "
+                         "process(es); lower --batch-size or add data")
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    random.seed(cfg.seed)
+    model = NormDepth(cfg.model)
+    if cfg.encoder_weights is not None:
+        load_torchvision_weights(model.encoder, cfg.encoder_weights)
+        load_torchvision_weights(model.pose_encoder, cfg.encoder_weights)
+    model.to(ctx.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, [max(1, int(cfg.lr_decay_at * cfg.steps))], gamma=cfg.lr_gamma)
+
+    start = 0
+    log_path = out / "log.jsonl"
+    if cfg.resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=ctx.device, weights_only=True)
+        if ck.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"resume: {ckpt_path} has checkpoint version {ck.get('version')}, expected {CHECKPOINT_VERSION}")
+        _check_resume(json.loads(ck["config"]), cfg)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        set_rng_state(ck["rng"])
+        start = int(ck["step"])
+        if ctx.main and ck.get("threads") not in (None, torch.get_num_threads()):
+            print(f"resume: the checkpoint was written with {ck['threads']} torch threads, this process has "
+                  f"{torch.get_num_threads()}: the continuation is not bit-for-bit", file=sys.stderr)
+        if ctx.main:  # drop log records written after the checkpoint (the steps are redone)
+            kept = [r for r in read_log(log_path) if r["step"] <= start]
+            atomic_write_bytes(log_path, "".join(json.dumps(r) + "\n" for r in kept).encode())
+    elif ctx.main and log_path.exists():
+        log_path.unlink()
+
+    if ctx.main:
+        info = {"config": config_to_dict(cfg), "world_size": ctx.world, "device": str(ctx.device), "versions": versions(),
+                "git_revision": git_revision(), "train_tuples": len(train_set), "val_tuples": len(val_set) if val_set else 0,
+                "units": "mm, radians; OpenCV camera frame; z-depth"}
+        atomic_write_bytes(out / "config.json", (json.dumps(info, indent=2) + "\n").encode())
+
+    net = model
+    if ctx.world > 1:
+        unused = cfg.model.normals and cfg.model.normal_scales > 1  # coarse normal heads get no gradient from L_init
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                                                        find_unused_parameters=unused)
+    use_amp = cfg.amp and ctx.device.type == "cuda"
+    model.train()
+
+    def save(step_done: int):
+        if ctx.main:
+            atomic_torch_save({"version": CHECKPOINT_VERSION, "step": step_done, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                               "scheduler": sched.state_dict(), "rng": rng_state(), "config": json.dumps(config_to_dict(cfg)),
+                               "threads": torch.get_num_threads(), "world_size": ctx.world}, ckpt_path)
+            plot_loss_curves(read_log(log_path), out / "loss_curves.png")
+        ctx.barrier()
+
+    def log(record: dict):
+        if ctx.main:
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
+    result = TrainResult(out=out, step=start, resumed_from=start)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
+    step, t_log, n_log = start, time.perf_counter(), 0
+    sums: dict[str, float] = {}
+    while step < end:
+        epoch, offset = divmod(step, steps_per_epoch)
+        perm = epoch_order(len(train_set), cfg.seed, epoch)
+        batches = []
+        for j in range(offset, steps_per_epoch):
+            g = perm[j * global_batch:(j + 1) * global_batch]
+            batches.append(g[ctx.rank * cfg.batch_size:(ctx.rank + 1) * cfg.batch_size].tolist())
+        batches = batches[:end - step]
+        loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
+                            pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
+                            persistent_workers=False)
+        for batch in loader:
+            batch = to_device(batch, ctx.device)
+            terms, _ = batch_loss(net, batch, cfg.weights, offsets, use_amp)
+            if not torch.isfinite(terms.total):
+                raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
+            opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            vals = terms.as_floats()
+            result.losses.append(vals["total"])
+            for k, v in vals.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n_log += 1
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == end:
+                now = time.perf_counter()
+                rate = n_log / max(now - t_log, 1e-9)
+                mean = ctx.mean({k: v / n_log for k, v in sums.items()})
+                log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "loss": mean})
+                bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
+                                 "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
+                sums, n_log, t_log = {}, 0, now
+            if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
+                result.val = validate(model, val_set, ctx.device, cfg.val_tuples)
+                log({"step": step, "val": result.val})
+            if step % cfg.checkpoint_every == 0 or step == end:
+                save(step)
+    bar.close()
+    if step == start:  # nothing to do (already finished): keep the checkpoint as it is
+        pass
+    result.step = step
+    result.seconds = time.perf_counter() - t_start
+    if ctx.main:
+        print(f"{cfg.preset}: step {step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
+    return result
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:
+    """(model in eval mode, its resolved training config, step) from a ``checkpoint.pt`` of :func:`train_nd`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint: {path} does not exist (expected OUT/{CHECKPOINT} of colonorm train-nd)")
+    ck = torch.load(path, map_location=device, weights_only=True)
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise ValueError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model' and 'config' entries)")
+    cfg = config_from_dict(json.loads(ck["config"]))
+    model = NormDepth(cfg.model)
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg, int(ck["step"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m colonorm.train`` (also under ``torchrun``)."""
+    try:
+        tyro.cli(train_nd, args=argv, prog="colonorm.train")
+    except (ValueError, OSError) as e:
+        print(f"colonorm.train: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()

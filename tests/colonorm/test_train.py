@@ -1,0 +1,262 @@
+"""train_nd: presets, resolved config, bit-for-bit resume after a kill, DDP with 2 gloo processes, validation, predict.
+
+The data is a textured plane seen by a translating pinhole camera, written in the C3VD layout by
+the test itself (colonorm's tests do not import the simulator).
+"""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+import torch
+
+import colonorm.train as train_mod
+from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name, parse_poses, read_depth, read_normals
+from colonorm.losses import InitLossWeights
+from colonorm.predict import predict
+from colonorm.train import TrainConfig, load_checkpoint, read_log, resolve, train_nd
+
+ROOT = Path(__file__).resolve().parents[2]
+W = H = 64
+F_PX = 40.0
+PLANE_Z = 40.0
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the machine is shared: oversubscribed threads are many times slower
+    yield
+    torch.set_num_threads(n)
+
+
+def write_plane_sequence(root: Path, n_frames: int = 6, step_mm=(1.0, 0.3, 1.0)) -> Path:
+    """A textured plane z_world = 40 mm; camera i at i * step_mm, axes aligned with the world."""
+    root.mkdir(parents=True)
+    K = np.array([[F_PX, 0, (W - 1) / 2], [0, F_PX, (H - 1) / 2], [0, 0, 1.0]])
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ray = np.stack([(u - K[0, 2]) / F_PX, (v - K[1, 2]) / F_PX, np.ones_like(u)], -1)
+    poses = []
+    for i in range(n_frames):
+        c = np.asarray(step_mm) * i
+        T = np.eye(4)
+        T[:3, 3] = c
+        poses.append(T)
+        z = PLANE_Z - c[2]
+        X = c + z * ray
+        x, y = X[..., 0], X[..., 1]
+        rgb = np.stack([0.5 + 0.3 * np.sin(0.9 * x) * np.cos(0.7 * y), 0.4 + 0.25 * np.sin(0.5 * x + 1.3 * y),
+                        0.45 + 0.3 * np.cos(1.1 * y - 0.4 * x)], -1).clip(0, 1)
+        cv2.imwrite(str(root / frame_name(i, "color")), cv2.cvtColor((rgb * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        tifffile.imwrite(root / frame_name(i, "depth"), encode_depth(np.full((H, W), z)))
+        tifffile.imwrite(root / frame_name(i, "normals"), encode_normals(np.broadcast_to([0.0, 0.0, -1.0], (H, W, 3))))
+        cv2.imwrite(str(root / frame_name(i, "occlusion")), np.zeros((H, W), np.uint8))
+    (root / "pose.txt").write_text(format_poses(np.stack(poses)))
+    meta = {"intrinsics": {"model": "pinhole", "width": W, "height": H, "K": K.tolist()}, "view_type": ["enface"] * n_frames}
+    (root / "meta.json").write_text(json.dumps(meta))
+    return root
+
+
+@pytest.fixture(scope="module")
+def plane(tmp_path_factory):
+    return write_plane_sequence(tmp_path_factory.mktemp("data") / "plane")
+
+
+def config(plane, out, **kw):
+    base = dict(data=(plane,), out=out, width=W, height=H, batch_size=2, steps=5, lr=1e-4, num_workers=0, progress=False,
+                log_every=1, checkpoint_every=3, val_every=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def params(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def test_presets_set_their_lambdas():
+    w = InitLossWeights()
+    nd = resolve(TrainConfig(preset="normdepth"))
+    assert nd.model.normals and nd.weights == w
+    ab = resolve(TrainConfig(preset="normdepth-no-lnorm"))
+    assert ab.model.normals and ab.weights.normal == 0 and ab.weights.depth == w.depth and ab.weights.orthogonality == w.orthogonality
+    md = resolve(TrainConfig(preset="monodepth2"))
+    assert not md.model.normals and (md.weights.normal, md.weights.depth, md.weights.orthogonality) == (0, 0, 0)
+    assert md.weights.smoothness == w.smoothness
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="width, height: expected multiples of 32 and at least 64, got 80x64"):
+        TrainConfig(width=80, height=64)
+    with pytest.raises(ValueError, match="preset: expected one of"):
+        TrainConfig(preset="monodepth3")
+    with pytest.raises(ValueError, match="batch_size: expected an integer >= 1"):
+        TrainConfig(batch_size=0)
+
+
+@pytest.fixture(scope="module")
+def full_run(plane, tmp_path_factory):
+    """Five uninterrupted steps (two epochs and a half of 2 batches), with augmentation."""
+    out = tmp_path_factory.mktemp("full")
+    cfg = config(plane, out, augment=True, val_data=(plane,), val_every=5)
+    res = train_nd(cfg)
+    return cfg, res
+
+
+def test_run_outputs(full_run):
+    cfg, res = full_run
+    out = cfg.out
+    assert res.step == 5 and len(res.losses) == 5 and all(np.isfinite(res.losses))
+    info = json.loads((out / "config.json").read_text())
+    assert info["config"]["preset"] == "normdepth" and info["config"]["weights"]["normal"] == InitLossWeights().normal
+    assert info["world_size"] == 1 and info["device"] == "cpu" and info["train_tuples"] == 4
+    log = read_log(out / "log.jsonl")
+    train_recs = [r for r in log if "loss" in r]
+    assert [r["step"] for r in train_recs] == [1, 2, 3, 4, 5]
+    assert np.allclose([r["loss"]["total"] for r in train_recs], res.losses, rtol=1e-6)
+    assert all(r["steps_per_s"] > 0 and {"photo", "normal", "depth", "orthogonality", "smoothness"} <= set(r["loss"]) for r in train_recs)
+    val = [r["val"] for r in log if "val" in r]
+    assert len(val) == 1 and val[0]["n_images"] == 4 and 0 <= val[0]["abs_rel"] < 1 and val[0] == res.val
+    png = cv2.imread(str(out / "loss_curves.png"))
+    assert png is not None and png.shape[0] > 100
+    _, saved_cfg, step = load_checkpoint(out / "checkpoint.pt")
+    assert step == 5 and saved_cfg == resolve(cfg)
+
+
+def test_validation_is_median_scaled(full_run, plane):
+    """On the plane (constant ground truth), a constant prediction of any scale is perfect after median scaling."""
+    from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+    from colonorm.data.regrid import ViewConfig
+
+    class Constant(torch.nn.Module):
+        training = False
+
+        def predict_depth(self, images, K):
+            return [torch.full_like(images[:, :1], 3.0)], None
+
+    ds = FrameTupleDataset([plane], TupleConfig(view=ViewConfig(resolution=(W, H))))
+    val = train_mod.validate(Constant(), ds, torch.device("cpu"), 8)
+    assert val["n_images"] == 4 and val["abs_rel"] < 1e-3 and val["rmse_mm"] < 0.05
+
+
+def test_resume_after_kill_is_bit_for_bit(full_run, plane, tmp_path, monkeypatch):
+    cfg_full, _ = full_run
+    full_model, _, _ = load_checkpoint(cfg_full.out / "checkpoint.pt")
+    out = tmp_path / "killed"
+    cfg = dataclasses.replace(cfg_full, out=out, val_data=(), val_every=0)
+    calls = {"n": 0}
+    real = train_mod.batch_loss
+
+    def dies_in_step_5(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt("killed")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "batch_loss", dies_in_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        train_nd(cfg)
+    monkeypatch.setattr(train_mod, "batch_loss", real)
+    _, _, step = load_checkpoint(out / "checkpoint.pt")
+    assert step == 3  # checkpoint_every = 3: steps 4 is lost, no more than one interval
+    with pytest.raises(ValueError, match="exists; pass --resume"):
+        train_nd(cfg)
+    with pytest.raises(ValueError, match=r"resume: the checkpoint was trained with another config \(lr: 0.0001 -> 0.001\)"):
+        train_nd(dataclasses.replace(cfg, resume=True, lr=1e-3))
+    res = train_nd(dataclasses.replace(cfg, resume=True))
+    assert res.resumed_from == 3 and res.step == 5 and len(res.losses) == 2
+    resumed, _, _ = load_checkpoint(out / "checkpoint.pt")
+    a, b = params(full_model), params(resumed)
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, different[:5]
+    steps = [r["step"] for r in read_log(out / "log.jsonl") if "loss" in r]
+    assert steps == [1, 2, 3, 4, 5]  # the log was cut back to the checkpoint, then continued
+
+
+def test_monodepth2_preset_trains_without_normals(plane, tmp_path):
+    res = train_nd(config(plane, tmp_path / "md2", preset="monodepth2", steps=1))
+    model, cfg, _ = load_checkpoint(res.out / "checkpoint.pt")
+    assert model.normal_decoder is None and not cfg.model.normals
+    rec = [r for r in read_log(res.out / "log.jsonl") if "loss" in r][0]["loss"]
+    assert rec["normal"] == 0 and rec["depth"] == 0 and rec["orthogonality"] == 0 and rec["photo"] > 0
+
+
+def test_encoder_weights_option(plane, tmp_path):
+    with pytest.raises(FileNotFoundError, match="encoder weights: .*missing.pth does not exist"):
+        train_nd(config(plane, tmp_path / "w", steps=1, encoder_weights=tmp_path / "missing.pth"))
+
+
+def test_ddp_two_gloo_processes(plane, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "colonorm.train",
+           "--data", str(plane), "--out", str(out), "--width", str(W), "--height", str(H), "--batch-size", "1", "--steps", "2",
+           "--num-workers", "0", "--no-progress", "--log-every", "1", "--device", "cpu"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # torchrun and its workers
+        proc.communicate()
+        raise
+    assert proc.returncode == 0, stderr[-3000:]
+    info = json.loads((out / "config.json").read_text())
+    assert info["world_size"] == 2
+    _, _, step = load_checkpoint(out / "checkpoint.pt")
+    assert step == 2
+    recs = [r for r in read_log(out / "log.jsonl") if "loss" in r]
+    assert [r["step"] for r in recs] == [1, 2]  # one record per step: rank 0 writes, the loss is the mean over ranks
+
+
+def test_predict_writes_c3vd_outputs(full_run, plane, tmp_path):
+    cfg, _ = full_run
+    out = tmp_path / "pred"
+    res = predict(cfg.out / "checkpoint.pt", plane, out, batch_size=4, strip_frames=3)
+    assert res.frames == 6
+    model, _, _ = load_checkpoint(cfg.out / "checkpoint.pt")
+    K = torch.tensor(res.K, dtype=torch.float32)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    ray = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1).numpy()
+    for i in range(6):
+        depth, valid = read_depth(out / frame_name(i, "depth"))
+        assert depth.shape == (H, W) and valid.all()
+        assert depth.min() >= model.cfg.min_depth_mm - 0.01 and depth.max() <= model.cfg.max_depth_mm
+        n, nvalid = read_normals(out / frame_name(i, "normals"))
+        assert nvalid.all() and np.allclose(np.linalg.norm(n, axis=-1), 1, atol=1e-4)
+        assert (np.sum(n * ray, -1) <= 1e-3).all()  # facing the camera (up to the 16-bit quantisation)
+    poses = parse_poses((out / "pose.txt").read_text())
+    assert poses.shape == (6, 4, 4) and np.allclose(poses[0], np.eye(4))
+    # chaining: world_T_cam[i] = world_T_cam[i-1] @ prev_T_cur, prev_T_cur from the pose network
+    from colonorm.data.c3vd import open_sequence
+    from colonorm.data.regrid import View, ViewConfig
+
+    seq = open_sequence(plane)
+    view = View(seq.camera, ViewConfig(resolution=(W, H)))
+    imgs = [torch.from_numpy(view.apply(seq.read_frame(i, gt=False)).rgb).permute(2, 0, 1)[None] for i in (2, 3)]
+    with torch.no_grad():
+        prev_T_cur = model.predict_pose(imgs[1], imgs[0], -1)[0].double().numpy()
+    assert np.allclose(poses[3], poses[2] @ prev_T_cur, atol=1e-5)
+    strip = cv2.imread(str(out / "strip.png"))
+    assert strip.shape == (3 * H, 3 * W, 3)
+    info = json.loads((out / "predict.json").read_text())
+    assert info["frames"] == 6 and info["normals"] == "predicted"
+
+
+def test_predict_errors(full_run, tmp_path):
+    cfg, _ = full_run
+    with pytest.raises(FileNotFoundError, match="checkpoint: .*nope.pt does not exist"):
+        predict(tmp_path / "nope.pt", tmp_path, tmp_path / "o")
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"")
+    with pytest.raises(ValueError, match="a video needs the intrinsics"):
+        predict(cfg.out / "checkpoint.pt", video, tmp_path / "o")
+    with pytest.raises(ValueError, match="missing"):
+        predict(cfg.out / "checkpoint.pt", tmp_path / "absent", tmp_path / "o")
