@@ -49,7 +49,7 @@ CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 1
 # fields that may differ between a run and its resumption
 _RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
-                      "val_data", "val_tuples", "stop_after")
+                      "val_data", "val_tuples", "stop_after", "threads")
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,8 @@ class TrainConfig:
     """Seed of the initialisation, the data order and the augmentation."""
     device: str = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    threads: int | None = None
+    """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
     amp: bool = True
     """Mixed precision (bfloat16 autocast of the networks; the losses stay float32); CUDA only."""
     num_workers: int = 2
@@ -130,6 +132,8 @@ class TrainConfig:
             raise ValueError(f"lr_decay_at: expected a fraction in (0, 1], got {self.lr_decay_at}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda', got {self.device!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads: expected an integer >= 1 or None, got {self.threads}")
         if self.stop_after is not None and self.stop_after < 1:
             raise ValueError(f"stop_after: expected an integer >= 1 or None, got {self.stop_after}")
 
@@ -485,6 +489,8 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult
     """
     t_start = time.perf_counter()
     cfg = resolve(cfg)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     ctx = _Dist(cfg.device)
     try:
         return _train(cfg, ctx, t_start)
@@ -499,11 +505,10 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
     ckpt_path = out / CHECKPOINT
     if ckpt_path.exists() and not cfg.resume:
         raise ValueError(f"out: {ckpt_path} exists; pass --resume to continue that run or choose another --out")
+    train_set, val_set = build_datasets(cfg)
     if ctx.main:
         out.mkdir(parents=True, exist_ok=True)
     ctx.barrier()
-
-    train_set, val_set = build_datasets(cfg)
     offsets = tuple(train_set.offsets)
     global_batch = cfg.batch_size * ctx.world
     steps_per_epoch = len(train_set) // global_batch

@@ -236,9 +236,11 @@ class NormDepth(nn.Module):
         if self.normal_decoder is None:
             return depth, None
         normals = []
-        for s, n in enumerate(self.normal_decoder(feats)):
-            K_s = resize_intrinsics(K.float(), 2.0**-s, 2.0**-s)
-            normals.append(face_camera(F.normalize(n.float(), dim=1, eps=1e-6), K_s))
+        raw = self.normal_decoder(feats)
+        with torch.autocast(images.device.type, enabled=False):  # rays need float32 (pixel coordinates up to ~1000)
+            for s, n in enumerate(raw):
+                K_s = resize_intrinsics(K.float(), 2.0**-s, 2.0**-s)
+                normals.append(face_camera(F.normalize(n.float(), dim=1, eps=1e-6), K_s))
         return depth, normals
 
     # -- pose ---------------------------------------------------------------------------------
@@ -256,9 +258,10 @@ class NormDepth(nn.Module):
         """``src_T_tgt`` ``(B, 4, 4)`` for a source ``offset`` frames from the target (negative: before it)."""
         if offset == 0:
             raise ValueError("offset: expected a non-zero frame offset of the source, got 0")
-        if offset < 0:
-            return invert_pose(pose_from_params(*self.pair_pose(source, target)))
-        return pose_from_params(*self.pair_pose(target, source))
+        aa, t = self.pair_pose(source, target) if offset < 0 else self.pair_pose(target, source)
+        with torch.autocast(target.device.type, enabled=False):
+            T = pose_from_params(aa, t)
+            return invert_pose(T) if offset < 0 else T
 
     # -- training ----------------------------------------------------------------------------
 
@@ -300,7 +303,8 @@ class NormDepth(nn.Module):
         out.axisangle = aa.reshape(S, B, 3).transpose(0, 1)
         out.translation_mm = t.reshape(S, B, 3).transpose(0, 1)
         out.src_T_tgt = []
-        for i, o in enumerate(offsets):
-            T = pose_from_params(out.axisangle[:, i], out.translation_mm[:, i])
-            out.src_T_tgt.append(invert_pose(T) if o < 0 else T)
+        with torch.autocast(target.device.type, enabled=False):  # rigid transforms in float32
+            for i, o in enumerate(offsets):
+                T = pose_from_params(out.axisangle[:, i], out.translation_mm[:, i])
+                out.src_T_tgt.append(invert_pose(T) if o < 0 else T)
         return out

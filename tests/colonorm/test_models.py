@@ -245,3 +245,19 @@ def test_input_errors(model):
         model.predict_pose(torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32), 0)
     with pytest.raises(ValueError, match="min_depth_mm, max_depth_mm"):
         ModelConfig(min_depth_mm=5.0, max_depth_mm=1.0)
+
+
+def test_bfloat16_autocast_keeps_geometry_in_float32(model):
+    """Mixed precision (as train_nd on CUDA; bfloat16 autocast works on CPU too): the networks run in
+    bfloat16, but rays and rigid transforms stay float32, so normals still face the camera and poses are rigid."""
+    B, H, W = 1, 64, 96
+    K = intrinsics(B, H, W, f=30.0)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(torch.rand(B, 3, H, W), K, torch.rand(B, 2, 3, H, W), (-1, 1))
+    n = out.normals_cam[0]
+    assert n.dtype == torch.float32 and out.depth_mm[0].dtype == torch.float32
+    assert torch.allclose(n.norm(dim=1), torch.ones(()), atol=1e-5)
+    assert (n * rays(K, H, W)).sum(1).max() <= 1e-6
+    for T in out.src_T_tgt:
+        assert T.dtype == torch.float32
+        assert torch.allclose(T[:, :3, :3] @ T[:, :3, :3].transpose(1, 2), torch.eye(3)[None], atol=1e-6)

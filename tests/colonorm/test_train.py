@@ -99,6 +99,8 @@ def test_config_errors():
         TrainConfig(preset="monodepth3")
     with pytest.raises(ValueError, match="batch_size: expected an integer >= 1"):
         TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="data: expected at least one sequence folder"):
+        train_nd(TrainConfig(data=(), out=Path("/nonexistent/never-written")))
 
 
 @pytest.fixture(scope="module")
@@ -260,3 +262,18 @@ def test_predict_errors(full_run, tmp_path):
         predict(cfg.out / "checkpoint.pt", video, tmp_path / "o")
     with pytest.raises(ValueError, match="missing"):
         predict(cfg.out / "checkpoint.pt", tmp_path / "absent", tmp_path / "o")
+
+
+def test_predict_video(full_run, plane, tmp_path):
+    """A clinical-video input (no ground truth, intrinsics given): one depth map per kept frame, chained poses."""
+    cfg, _ = full_run
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    for i in range(6):
+        writer.write(cv2.imread(str(plane / frame_name(i, "color"))))
+    writer.release()
+    out = tmp_path / "pred_video"
+    res = predict(cfg.out / "checkpoint.pt", video, out, fx=F_PX, fy=F_PX, cx=(W - 1) / 2, cy=(H - 1) / 2, every=2)
+    assert res.frames == 3
+    assert sorted(p.name for p in out.glob("*_depth.tiff")) == [frame_name(i, "depth") for i in range(3)]
+    assert parse_poses((out / "pose.txt").read_text()).shape == (3, 4, 4)
