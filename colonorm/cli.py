@@ -1,6 +1,6 @@
 """``colonorm`` command line: ``colonorm folds DATA_ROOT``, ``colonorm inspect DIR``, ...
 
-Each subcommand is a plain function in :data:`COMMANDS` (tyro builds its options from the
+Each subcommand is a plain function listed by :func:`commands` (tyro builds its options from the
 signature and docstring); later stages add theirs there. Bad input prints one line,
 ``colonorm: error: ...``, and exits with status 2; ``inspect`` exits with 1 when it found problems.
 """
@@ -70,12 +70,20 @@ def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out
         raise SystemExit(1)
 
 
-COMMANDS = {"folds": folds, "inspect": inspect}
+def commands() -> dict:
+    """Every subcommand: the data tools here, and the training, prediction and evaluation entry points."""
+    from colonorm.evaluate import evaluate
+    from colonorm.predict import predict
+    from colonorm.train import train_nd
+    from colonorm.train_nr import train_nr
+
+    return {"folds": folds, "inspect": inspect, "train-nd": train_nd, "train-nr": train_nr, "predict": predict,
+            "evaluate": evaluate}
 
 
 def main(argv: list[str] | None = None) -> None:
     try:
-        tyro.extras.subcommand_cli_from_dict(COMMANDS, prog="colonorm", args=argv,
+        tyro.extras.subcommand_cli_from_dict(commands(), prog="colonorm", args=argv,
                                              description="Surface-normal based colonoscopy reconstruction.")
     except (ValueError, OSError, json.JSONDecodeError) as e:
         print(f"colonorm: error: {e}", file=sys.stderr)

@@ -21,8 +21,8 @@ Initial depth (``init``): ``'flat'`` (the flat init); ``'precomputed:DIR'`` read
 ``DIR/<sequence>/<frame:04d>.npz`` with ``depth_mm`` ``(H, W)`` and optionally ``normals_cam``
 ``(H, W, 3)`` at the network's view resolution (e.g. NormDepth's output written beforehand); or pass
 ``init_fn(batch, source: bool) -> (depth (B, 1, H, W) | None, normals (B, 3, H, W) | None)`` to
-:func:`fit_nr`. That callable is the hook for the ND init straight from a NormDepth checkpoint
-(``colonorm.models.normdepth``, built separately): ``'normdepth:CKPT'`` is reserved for it.
+:func:`fit_nr`; ``'normdepth:CKPT'`` (the ND init) runs a ``colonorm train-nd`` checkpoint on each
+frame (:func:`normdepth_init`).
 
 Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
 steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
@@ -40,11 +40,12 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Annotated, Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+import tyro
 from torch.utils.data import DataLoader, Dataset
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig
@@ -104,7 +105,7 @@ class TrainNRConfig:
     lr: float = 1e-4
     """Adam learning rate (a new optimiser per phase)."""
     init: str = "flat"
-    """Initial depth: 'flat' or 'precomputed:DIR' (see the module docstring)."""
+    """Initial depth: 'flat', 'precomputed:DIR' or 'normdepth:CKPT' (see the module docstring)."""
     seed: int = 0
     """Seed of the weights and the data order."""
     num_workers: int = 0
@@ -138,6 +139,24 @@ class TrainNRConfig:
 # ----------------------------------------------------------------------------------------------
 
 
+def normdepth_init(checkpoint: Path, device: str = "cpu") -> InitFn:
+    """"ND init": a ``colonorm train-nd`` checkpoint predicts the initial depth (and normals, when it
+    has a normal decoder) of each frame at the tuple's own resolution (frozen, no gradients)."""
+    from colonorm.train import load_checkpoint
+
+    model, _, _ = load_checkpoint(checkpoint, device)
+    model.eval()
+
+    @torch.no_grad()
+    def predict(batch: dict, source: bool):
+        rgb = batch["src_rgb"][:, 0] if source else batch["rgb"]
+        dev = next(model.parameters()).device
+        depths, normals = model.predict_depth(rgb.to(dev), batch["K"].to(dev))
+        return depths[0].cpu(), (normals[0].cpu() if normals else None)
+
+    return predict
+
+
 def make_init(spec: str) -> InitFn:
     """The init callable of a config's ``init`` string (see the module docstring)."""
     if spec == "flat":
@@ -162,10 +181,7 @@ def make_init(spec: str) -> InitFn:
 
         return load
     if spec.startswith("normdepth:"):
-        raise NotImplementedError(
-            "init 'normdepth:CKPT' is the hook for NormDepth (colonorm.models.normdepth), which NR does not load itself yet: "
-            "pass init_fn=(batch, source) -> (depth, normals) to colonorm.train_nr.fit_nr, or write its maps and use "
-            "'precomputed:DIR'")
+        return normdepth_init(Path(spec.split(":", 1)[1]))
     raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {spec!r}")
 
 
@@ -386,7 +402,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     return {"global_step": global_step, "last": last, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
 
 
-def train_nr(cfg: TrainNRConfig) -> None:
+def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
     """Train NR (normal-depth refinement) in three phases on sequences with ground truth, and write
     config.json, log.jsonl, checkpoint.pt and model.pt into the output folder."""
     summary = fit_nr(cfg)

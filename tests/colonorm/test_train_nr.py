@@ -184,8 +184,31 @@ def test_precomputed_init_is_read_and_missing_files_are_named(tmp_path):
         init(batch_of(item()), True)
     with pytest.raises(ValueError, match="does not exist"):
         make_init(f"precomputed:{tmp_path / 'nope'}")
-    with pytest.raises(NotImplementedError, match="init_fn"):
+    with pytest.raises(FileNotFoundError, match="some.ckpt does not exist"):
         make_init("normdepth:some.ckpt")
+
+
+def test_normdepth_init_runs_the_checkpoint_on_each_frame(tmp_path):
+    """ND init: the depth and normals are exactly the NormDepth network's for the target and the source."""
+    import json as _json
+
+    from colonorm.models import ModelConfig, NormDepth
+    from colonorm.train import TrainConfig, atomic_torch_save, config_to_dict
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(width=64, height=64, model=ModelConfig())
+    model = NormDepth(cfg.model).eval()
+    atomic_torch_save({"model": model.state_dict(), "config": _json.dumps(config_to_dict(cfg)), "step": 0}, tmp_path / "checkpoint.pt")
+    init = make_init(f"normdepth:{tmp_path / 'checkpoint.pt'}")
+    K64 = torch.tensor([[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]])
+    batch = {"rgb": torch.rand(2, 3, 64, 64), "src_rgb": torch.rand(2, 2, 3, 64, 64), "K": K64.expand(2, 3, 3)}
+    for source in (False, True):
+        depth, normals = init(batch, source)
+        rgb = batch["src_rgb"][:, 0] if source else batch["rgb"]
+        with torch.no_grad():
+            want_d, want_n = model.predict_depth(rgb, batch["K"])
+        assert depth.shape == (2, 1, 64, 64) and normals.shape == (2, 3, 64, 64)
+        assert torch.equal(depth, want_d[0]) and torch.equal(normals, want_n[0])
 
 
 def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
