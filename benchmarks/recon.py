@@ -103,7 +103,11 @@ def main(out: Path = Path("benchmarks/results"), presets: tuple[str, ...] = ("ba
             timing = {}
             for key, rs in runs.items():
                 frames_s = [t for r, _ in rs for t in r.integrate_s[1:]]
-                timing[key] = {"threads": default_threads if key == "default" else int(key), "first_frame_s": rs[0][0].integrate_s[0],
+                ns_vox = [1e9 * t / b for r, _ in rs for t, b in zip(r.integrate_s[1:], r.box_voxels[1:]) if b > 0]
+                timing[key] = {"min_frame_s": min(frames_s or rs[0][0].integrate_s),
+                               "ns_per_voxel_best": min(ns_vox) if ns_vox else None,
+                               "ns_per_voxel_median": statistics.median(ns_vox) if ns_vox else None,
+                               "box_voxels_median": int(statistics.median(rs[0][0].box_voxels)),"threads": default_threads if key == "default" else int(key), "first_frame_s": rs[0][0].integrate_s[0],
                                "median_frame_s": statistics.median(frames_s or rs[0][0].integrate_s),
                                "marching_cubes_s": statistics.median(r.extract_s for r, _ in rs),
                                "total_s": statistics.median(t for _, t in rs), "repeats": len(rs)}
@@ -144,17 +148,23 @@ def main(out: Path = Path("benchmarks/results"), presets: tuple[str, ...] = ("ba
     md = [f"# Reconstruction: TSDF fusion speed and the ground-truth-fusion floor ({width}x{height}, {frames} frames, {where})", "",
           "Exact ground-truth depth (through the uint16 encoding) and true poses, fused by `colonorm.recon.fuse` "
           f"(truncation {trunc_voxels:g} voxels); Chamfer = mean distance from the surface seen within 100 mm to the fused mesh.", "",
-          "| preset | voxel (mm) | volume | ms / frame (default threads) | ms / frame (1 thread) | marching cubes (s) | "
+          "| preset | voxel (mm) | volume | voxels / frame | ms / frame, median (default threads) | ms / frame, median (1 thread) | "
+          "ms / frame, best (1 thread) | ns / voxel, best | marching cubes (s) | "
           "Chamfer (mm) | after protocol (mm) | symmetric (mm) | F@1mm | F@2mm | hole recall | hole precision |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         t = r["timing"]
         one = t.get("1", t["default"])
-        md.append(f"| {r['preset']} | {r['voxel_mm']:g} | {'x'.join(map(str, r['volume_shape']))} | "
-                  f"{1000 * t['default']['median_frame_s']:.1f} | {1000 * one['median_frame_s']:.1f} | {t['default']['marching_cubes_s']:.2f} | "
+        best = one["ns_per_voxel_best"]
+        md.append(f"| {r['preset']} | {r['voxel_mm']:g} | {'x'.join(map(str, r['volume_shape']))} | {one['box_voxels_median'] / 1e3:,.0f} k | "
+                  f"{1000 * t['default']['median_frame_s']:.1f} | {1000 * one['median_frame_s']:.1f} | {1000 * one['min_frame_s']:.1f} | "
+                  f"{'-' if best is None else f'{best:.1f}'} | {t['default']['marching_cubes_s']:.2f} | "
                   f"{r['chamfer_mm']:.3f} | {r['chamfer_protocol_mm']:.3f} | {r['symmetric_mm']:.3f} | {r['fscore_1mm']:.3f} | "
                   f"{r['fscore_2mm']:.3f} | {r['hole_recall']:.3f} | {r['hole_precision']:.3f} |")
     md += ["", f"Default torch threads here: {default_threads}; device {rows[0]['device'] if rows else device}. "
+           "Each frame visits only the box around its back-projected points (voxels / frame). On this shared machine "
+           "the frame times are noisy (scheduler stalls of ~40 ms appear in many frames); the best frame and ns / voxel are the "
+           "least disturbed estimates. "
            "Distances are between point samples (spacing ~0.25 mm: they read about 0.1 mm high). Hole recall/precision: "
            "area-weighted, holes = faces within 50 mm of a camera that no pixel saw (dilated by 1 mm), detected = "
            "not within 2 mm of the fused mesh."]

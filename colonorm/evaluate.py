@@ -82,6 +82,9 @@ class EvalSettings:
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     surfaces: bool = True
     """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
+    resize_predictions: bool = False
+    """Resize predicted depth of another size to the ground truth's (nearest neighbour, like Monodepth2's
+    evaluation resizes); valid only when the prediction's view is a plain resize of the ground-truth image."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -142,18 +145,31 @@ def prediction_frames(pred_dir: Path, n: int) -> list[Path]:
     return [found[i] for i in range(n)]
 
 
+def read_prediction(path: Path, shape: tuple[int, int], resize: bool = False) -> np.ndarray:
+    """A predicted depth file as ``(H, W)`` float32 of the ground truth's ``shape`` (resized if asked, else an error)."""
+    source = f"{path.parent.name}/{path.name}"
+    d = decode_prediction(_read_tiff(path, source), source)
+    if d.shape != tuple(shape):
+        if not resize:
+            raise EvaluationError(f"{source}: {d.shape[1]}x{d.shape[0]} pixels, expected {shape[1]}x{shape[0]} like the ground "
+                                  "truth (settings.resize_predictions resizes a prediction whose view is a plain resize)")
+        import cv2
+
+        d = cv2.resize(d, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return d
+
+
 class _LazyDepth:
     """Depth maps read on demand (fusion reads each frame twice), each multiplied by its scale."""
 
-    def __init__(self, paths, scales, source):
-        self.paths, self.scales, self.source = list(paths), list(scales), source
+    def __init__(self, paths, scales, shape, resize):
+        self.paths, self.scales, self.shape, self.resize = list(paths), list(scales), shape, resize
 
     def __len__(self):
         return len(self.paths)
 
     def __getitem__(self, i):
-        d = decode_prediction(_read_tiff(self.paths[i], f"{self.source}/{self.paths[i].name}"), self.paths[i].name)
-        return d * np.float32(self.scales[i])
+        return read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
 
 
 def _gt_depth(seq, i):
@@ -199,10 +215,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     fig_idx = set(np.linspace(0, n - 1, min(figure_frames, n)).round().astype(int).tolist()) if fig_dir is not None and figure_frames > 0 else set()
     for i, p in enumerate(files):
         gt = _gt_depth(seq, i)
-        pred = decode_prediction(_read_tiff(p, f"{pred_dir.name}/{p.name}"), f"{pred_dir.name}/{p.name}")
-        if pred.shape != gt.shape:
-            raise EvaluationError(f"{pred_dir.name}/{p.name}: {pred.shape[1]}x{pred.shape[0]} pixels, expected "
-                                  f"{gt.shape[1]}x{gt.shape[0]} like the ground truth")
+        pred = read_prediction(p, gt.shape, settings.resize_predictions)
         try:
             m = depth_metrics(pred, gt, settings.depth)
         except MetricError as e:
@@ -282,13 +295,13 @@ def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, 
             res["notes"].append(f"no Chamfer distance: the predicted trajectory cannot be aligned ({e})")
             return
         poses = pre.apply_poses(pred_poses)
-        depths = _LazyDepth(files, [pre.scale] * n, res["prediction_dir"])
+        depths = _LazyDepth(files, [pre.scale] * n, (seq.size[1], seq.size[0]), settings.resize_predictions)
         res["pre_alignment"] = pre.to_dict()
         res["fusion_poses"] = "predicted, Procrustes-aligned to the ground truth"
     else:
         keep = [i for i in range(n) if scales[i] > 0]
         poses = gt_T[keep]
-        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], res["prediction_dir"])
+        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], (seq.size[1], seq.size[0]), settings.resize_predictions)
         res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
     try:
         fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
@@ -627,4 +640,5 @@ def markdown(report: dict) -> list[str]:
     return md
 
 
-__all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames"]
+__all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",
+           "read_prediction"]

@@ -164,6 +164,8 @@ class TSDFVolume:
         self.tsdf = torch.ones(self.shape, dtype=torch.float32, device=self.device)
         self.weight = torch.zeros(self.shape, dtype=torch.float32, device=self.device)
         self.frames = 0
+        self.last_box_voxels = 0
+        """Voxels the last :meth:`integrate` visited (the box around its points)."""
 
     @classmethod
     def from_bounds(cls, lo, hi, cfg: FusionConfig = FusionConfig()) -> "TSDFVolume":
@@ -185,6 +187,7 @@ class TSDFVolume:
         pts = _backproject(d, k, T, cfg.max_depth_mm)
         self.frames += 1
         if len(pts) == 0:
+            self.last_box_voxels = 0
             return 0
         v = cfg.voxel_mm
         lo = np.floor((pts.min(0) - cfg.trunc_mm - self.origin) / v).astype(np.int64)
@@ -192,7 +195,9 @@ class TSDFVolume:
         lo = np.clip(lo, 0, self.shape)
         hi = np.clip(hi, 0, self.shape)
         if np.any(hi <= lo):
+            self.last_box_voxels = 0
             return 0
+        self.last_box_voxels = int(np.prod(hi - lo))
         dev = self.device
         ax = [torch.arange(int(lo[a]), int(hi[a]), device=dev, dtype=torch.float32) * v + float(self.origin[a] - T[a, 3])
               for a in range(3)]
@@ -264,6 +269,8 @@ class FusionResult:
     """Frames integrated."""
     integrate_s: list
     """Wall time of each frame's integration."""
+    box_voxels: list
+    """Voxels each frame's integration visited (the box around its back-projected points)."""
     extract_s: float
     """Wall time of marching cubes."""
     device: str
@@ -272,6 +279,7 @@ class FusionResult:
     def summary(self) -> dict:
         return {"vertices": int(len(self.mesh.vertices)), "faces": int(len(self.mesh.faces)), "origin": self.origin.tolist(),
                 "shape": list(self.shape), "frames": self.frames, "integrate_s_total": float(sum(self.integrate_s)),
+                "box_voxels_median": int(np.median(self.box_voxels)) if self.box_voxels else 0,
                 "extract_s": self.extract_s, "device": self.device, "config": self.config}
 
 
@@ -319,10 +327,10 @@ def fuse(depths, world_T_cam, K, cfg: FusionConfig = FusionConfig(), bounds=None
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
     vol = TSDFVolume.from_bounds(lo, hi, cfg)
     with _threads(cfg if vol.device.type == "cpu" else None):
-        times = _integrate_all(vol, depths, Ks, poses, progress, desc)
+        times, boxes = _integrate_all(vol, depths, Ks, poses, progress, desc)
     t0 = time.perf_counter()
     mesh = vol.extract_mesh()
-    return FusionResult(mesh=mesh, origin=vol.origin, shape=vol.shape, frames=n, integrate_s=times,
+    return FusionResult(mesh=mesh, origin=vol.origin, shape=vol.shape, frames=n, integrate_s=times, box_voxels=boxes,
                         extract_s=time.perf_counter() - t0, device=str(vol.device), config=asdict(cfg))
 
 
@@ -346,7 +354,7 @@ def _integrate_all(vol, depths, Ks, poses, progress, desc) -> list:
     from tqdm import tqdm
 
     n = len(poses)
-    times = []
+    times, boxes = [], []
     for i in tqdm(range(n), desc=desc, unit="frame", disable=not progress, dynamic_ncols=True):
         t0 = time.perf_counter()
         try:
@@ -356,7 +364,8 @@ def _integrate_all(vol, depths, Ks, poses, progress, desc) -> list:
         if vol.device.type == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
-    return times
+        boxes.append(vol.last_box_voxels)
+    return times, boxes
 
 
 def coloured_coverage_mesh(gt_mesh, status, colors=None):

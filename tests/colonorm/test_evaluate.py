@@ -93,6 +93,10 @@ def test_missing_or_mismatched_predictions_give_clear_errors(root):
     tifffile.imwrite(pred / "0002_depth.tiff", encode_depth(np.full((H + 1, W), Z, np.float32)))
     with pytest.raises(EvaluationError, match=rf"0002_depth.tiff: {W}x{H + 1} pixels, expected {W}x{H} like the ground truth"):
         run(root)
+    tifffile.imwrite(pred / "0002_depth.tiff", encode_depth(np.full((2 * H, 2 * W), Z, np.float32)))  # twice the size
+    rep = evaluate(root / "data", root / "folds.json", (root / "pred",), root / "out_resized", progress=False, figures=False,
+                   settings=EvalSettings(fusion=SETTINGS.fusion, chamfer=SETTINGS.chamfer, resize_predictions=True))
+    assert rep["methods"]["pred"]["sequences"]["plane"]["frames"][2]["depth"]["abs_rel"] < 1e-4
     nan = np.full((H, W), Z, np.float32)
     nan[3, 4] = np.nan
     tifffile.imwrite(pred / "0002_depth.tiff", nan)
