@@ -429,6 +429,9 @@ class ChamferConfig:
     """The 1-D scale search looks for a factor in [1/scale_range, scale_range] after the Procrustes scale."""
     scale_tol: float = 1e-4
     """Tolerance of the 1-D scale search (on the log of the factor, i.e. relative)."""
+    search_points: int = 20_000
+    """Ground-truth samples (a random subset of ``gt_points``) the scale search evaluates; the reported
+    distances use all ``gt_points``. Keeps the search fast when a poor reconstruction is large."""
     workers: int = 1
     """Threads of the nearest-neighbour queries (-1: all cores; 1 avoids contention on a small shared machine)."""
     seed: int = 0
@@ -441,6 +444,8 @@ class ChamferConfig:
             raise MetricError(f"density_per_mm2: expected > 0, got {self.density_per_mm2}")
         if not all(math.isfinite(t) and t > 0 for t in self.thresholds_mm):
             raise MetricError(f"thresholds_mm: expected positive distances, got {self.thresholds_mm}")
+        if self.search_points < 1:
+            raise MetricError(f"search_points: expected >= 1, got {self.search_points}")
         if not (math.isfinite(self.scale_range) and self.scale_range >= 1):
             raise MetricError(f"scale_range: expected >= 1, got {self.scale_range}")
 
@@ -587,16 +592,19 @@ def align_and_chamfer(gt_mesh, recon_mesh, gt_world_T_cam, recon_world_T_cam=Non
     rec_c = rec_pts - centre
     tree = cKDTree(rec_c)
 
+    rng = np.random.default_rng(cfg.seed + 11)
+    g_search = g[rng.choice(len(g), cfg.search_points, replace=False)] if cfg.search_points < len(g) else g
+
     def chamfer_at(log_a):
         a = math.exp(log_a)
-        return a * float(tree.query(g / a, workers=cfg.workers)[0].mean())
+        return a * float(tree.query(g_search / a, workers=cfg.workers)[0].mean())
 
-    c0 = chamfer_at(0.0)
+    c0 = float(tree.query(g, workers=cfg.workers)[0].mean())
     factor = 1.0
     if optimise_scale and cfg.scale_range > 1:
         lim = math.log(cfg.scale_range)
         res = minimize_scalar(chamfer_at, bounds=(-lim, lim), method="bounded", options={"xatol": cfg.scale_tol})
-        if res.fun < c0:
+        if res.fun < chamfer_at(0.0):
             factor = math.exp(res.x)
     final = proc.compose_scale(factor, centre)
     # distances at the final alignment, both directions

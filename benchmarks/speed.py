@@ -1,0 +1,148 @@
+"""Every stage's speed at 256x320, side by side in one run: what share of a 30 frames/s budget each takes.
+
+Stages (each timed per frame, batch 1, after a warm-up):
+  render GT  simlab ground truth only (depth, normals, face ids), camera moving every frame;
+  render RGB simlab path tracing, 16 spp, max_depth 3;
+  Monodepth2 / NormDepth  depth (+ normal) network inference (untrained weights: the cost is the same);
+  1xNR / 4xNR  the refinement from an ND-init depth (neural integrator);
+  TSDF       fusion of one 256x320 depth map into a 1 mm volume (per frame of a 20-frame fusion);
+  loader     one frame tuple (target + 2 sources, with ground truth) from a rendered 320x256 sequence.
+The stages run in interleaved rounds (A B C ... A B C ...), so a change of load on the shared machine
+hits all alike; medians over rounds are reported, with the ratios NormDepth / Monodepth2 and
+NR / NormDepth. Writes OUT/speed.{json,md}.
+
+    python benchmarks/speed.py --out benchmarks/results [--rounds 3 --per-round 5 --threads 2]
+"""
+
+from __future__ import annotations
+
+import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
+
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+from colonorm.data import FrameTupleDataset, TupleConfig
+from colonorm.data.regrid import ViewConfig
+from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineConfig
+from colonorm.recon import FusionConfig, fuse
+from simlab.backend import versions
+from simlab.cameras import make_camera
+from simlab.cli import apply_overrides
+from simlab.colon import build_colon
+from simlab.config import load_scene
+from simlab.render import Renderer
+from simlab.scene import Surface
+from simlab.sequence import git_revision, render_sequence
+from simlab.trajectory import make_trajectory
+
+ROOT = Path(__file__).resolve().parent.parent
+W, H = 320, 256
+BUDGET_S = 1.0 / 30.0
+
+
+def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int = 5, threads: int = 2) -> None:
+    """Time every stage and write OUT/speed.json and OUT/speed.md.
+
+    Args:
+        out: Output folder.
+        rounds: Interleaved rounds over all stages.
+        per_round: Frames timed per stage per round.
+        threads: torch CPU threads.
+    """
+    torch.set_num_threads(threads)
+    cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=per_round * rounds + 2, resolution=(W, H), spp=16)
+    colon = build_colon(cfg.colon, cfg.seed)
+    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
+    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    poses = traj.world_T_cam
+
+    tmp = Path(tempfile.mkdtemp(prefix="colonorm_speed_"))
+    seq_cfg = apply_overrides(cfg, frames=12, spp=2)
+    render_sequence(seq_cfg, tmp / "seq", progress=False)
+    loader = FrameTupleDataset([tmp / "seq"], TupleConfig(k=1, view=ViewConfig(resolution=(W, H)), ground_truth=True))
+    K = torch.from_numpy(loader.cameras[0].K.astype(np.float32))[None]
+
+    md2 = NormDepth(ModelConfig(normals=False)).eval()
+    nd = NormDepth(ModelConfig()).eval()
+    nr = NormalDepthRefiner(RefineConfig()).eval()
+    nr4 = dataclasses.replace(nr.cfg, iterations=4)
+    image = loader[0]["rgb"][None]
+    with torch.no_grad():
+        d0, n0 = nd.predict_depth(image, K)
+    gt_depths, gt_poses = [], []
+    for p in poses[:20]:
+        renderer.set_pose(p)
+        gt_depths.append(renderer.ground_truth(extras=False).depth_mm)
+        gt_poses.append(p)
+    fusion_cfg = FusionConfig(voxel_mm=1.0)
+
+    from colonorm.models.refine import refine
+
+    state = {"k": 0}
+
+    def next_pose():
+        state["k"] = (state["k"] + 1) % len(poses)
+        return poses[state["k"]]
+
+    @torch.no_grad()
+    def run_nr(cfg_nr):
+        refine(image, K, nr.normal_net, nr.integrator, cfg_nr, depth=d0[0], normals=n0[0])
+
+    stages = {
+        "render GT": lambda: (renderer.set_pose(next_pose()), renderer.ground_truth(extras=False)),
+        "render RGB": lambda: (renderer.set_pose(next_pose()), renderer.rgb(seed=state["k"])),
+        "Monodepth2": lambda: torch.no_grad()(md2.predict_depth)(image, K),
+        "NormDepth": lambda: torch.no_grad()(nd.predict_depth)(image, K),
+        "1xNR": lambda: run_nr(nr.cfg),
+        "4xNR": lambda: run_nr(nr4),
+        "TSDF (per frame)": None,
+        "loader": lambda: loader[state["k"] % len(loader)],
+    }
+    times = {k: [] for k in stages}
+    for name, fn in stages.items():  # warm-up (kernel compilation, allocator)
+        if fn is not None:
+            fn()
+    for _ in range(rounds):
+        for name, fn in stages.items():
+            for _ in range(per_round):
+                if fn is None:
+                    t = time.perf_counter()
+                    fuse(gt_depths, np.stack(gt_poses), renderer.camera.K, fusion_cfg, progress=False)
+                    times[name].append((time.perf_counter() - t) / len(gt_depths))
+                    break
+                t = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    ratios = {"NormDepth / Monodepth2": med["NormDepth"] / med["Monodepth2"], "1xNR / NormDepth": med["1xNR"] / med["NormDepth"],
+              "4xNR / NormDepth": med["4xNR"] / med["NormDepth"]}
+    result = {"median_s": med, "samples_s": times, "ratios": ratios, "budget_s": BUDGET_S, "size": [W, H], "threads": threads,
+              "rounds": rounds, "per_round": per_round,
+              "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
+              "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "speed.json").write_text(json.dumps(result, indent=2))
+    lines = ["# Speed of every stage (320x256, batch 1)", "",
+             f"Machine: {os.cpu_count()} CPUs, {platform.platform()}, CUDA {torch.cuda.is_available()}; torch {torch.__version__}, "
+             f"{threads} threads; git {result['git']}. {rounds} interleaved rounds x {per_round} frames, medians. "
+             f"Command: `python benchmarks/speed.py --out {out}`.", "",
+             "| stage | median (ms) | share of a 30 frames/s budget (33 ms) |", "|---|---|---|"]
+    for k, v in med.items():
+        lines.append(f"| {k} | {1000 * v:.1f} | {v / BUDGET_S:.2f}x |")
+    lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.2f} |" for k, v in ratios.items()] + [""]
+    (out / "speed.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
