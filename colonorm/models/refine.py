@@ -352,6 +352,7 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
 
     out = Refinement()
     light_offset = None if cfg.light_offset is None else torch.tensor(cfg.light_offset, dtype=dtype, device=rgb.device)
+    unit = s0.detach().clone()
     for k, (h, w) in enumerate(sizes):
         K_s = resize_intrinsics(K, w / W, h / H)
         r_s = rays(K_s, h, w)
@@ -365,10 +366,14 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
             if N is not None:
                 N = face_camera(F.normalize(_resize(N, (h, w), "bilinear"), dim=1, eps=1e-12), r_s)
         for it in range(cfg.iterations):
-            D = D / masked_mean(D, m_s)
+            mean = masked_mean(D, m_s)
+            D = D / mean
+            unit = unit * mean  # mm per unit of D (up to the initial depth's own scale)
             n_depth = normals_from_depth(D, K_s)
             n_in = N if (cfg.normal_input == "previous" and N is not None) else n_depth
-            Fdir, A = light_field(D, K_s, cfg.mu, light_offset, cfg.profile)
+            # the offset is in mm; D is scale-normalised, so the offset is expressed in D's unit
+            offset = None if light_offset is None else light_offset.view(1, 3) / unit.view(-1, 1)
+            Fdir, A = light_field(D, K_s, cfg.mu, offset, cfg.profile)
             parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(dtype)] if cfg.mask_channel else [])
             N = normal_net(torch.cat(parts, 1), n_in, r_s)
             if integrator == "analytic":

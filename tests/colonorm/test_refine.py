@@ -220,3 +220,32 @@ def test_refine_checks_the_integrator_and_the_network_width():
         refine(rgb, K, NormalNet(11, 8, 1), "neural", RefineConfig())
     with pytest.raises(ValueError, match=re.escape("x: expected 10 input channels")):
         refine(rgb, K, NormalNet(10, 8, 1), "analytic", RefineConfig())
+
+
+def test_offset_light_field_seen_by_the_normal_net_is_the_one_in_mm():
+    """With an offset light (mm), the F and A channels the normal net sees equal the light field of
+    the initial depth in mm (F exactly; A up to the depth normalisation's scale squared)."""
+    from colonorm.lightfield import light_field
+
+    h, w = 64, 80
+    K = camera(h, w)
+    depth = sphere_depth(h, w, K)
+    offset = (3.5, -1.0, 0.5)
+    seen = []
+
+    class Spy(torch.nn.Module):
+        def forward(self, x, n_in, r):
+            seen.append(x.detach().clone())
+            return n_in
+
+    cfg = RefineConfig(iterations=1, integrator="analytic", light_offset=offset, mu=2.0, **SMALL)
+    with torch.no_grad():
+        refine(torch.rand(1, 3, h, w), K, Spy(), "analytic", cfg, depth=depth)
+    F_mm, A_mm = light_field(depth, K, 2.0, light_offset=offset)
+    F_net, A_net = seen[0][:, 3:6], seen[0][:, 6:7]
+    assert torch.allclose(F_net, F_mm, atol=1e-5)
+    ratio = A_net / A_mm
+    assert float(ratio.std() / ratio.mean()) < 1e-4  # one global factor
+    # ignoring the offset's scale (mm given to unit-mean depth) would give another direction field
+    F_wrong, _ = light_field(depth / depth.mean(), K, 2.0, light_offset=offset)
+    assert (F_wrong - F_mm).abs().max() > 0.05
