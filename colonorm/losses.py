@@ -242,6 +242,25 @@ def init_loss(
     use_depth = weights.depth > 0 and depths_src is not None
     H, W = target.shape[-2:]
 
+    def same_size(name, x, channels):
+        check_tensor(name, x, channels=channels)
+        if x.shape[0] != target.shape[0] or x.shape[-2:] != target.shape[-2:]:
+            raise ValueError(f"{name}: expected batch {target.shape[0]} at the target's {H}x{W} (upsample coarser scales "
+                             f"first), got shape {tuple(x.shape)}")
+
+    if not depths_tgt:
+        raise ValueError("depths_tgt: expected the target depth at one or more scales, got none")
+    for s_, d in enumerate(depths_tgt):
+        same_size(f"depths_tgt[{s_}]", d, 1)
+    if normals_tgt is not None:
+        same_size("normals_tgt", normals_tgt, 3)
+    for name, maps, c in (("depths_src", depths_src, 1), ("normals_src", normals_src, 3)):
+        if maps is not None:
+            if len(maps) != len(sources):
+                raise ValueError(f"{name}: expected one map per source ({len(sources)}), got {len(maps)}")
+            for i, m in enumerate(maps):
+                same_size(f"{name}[{i}]", m, c)
+
     identity = [photometric_error(s, target, weights.ssim_alpha) for s in sources] if weights.automask else None
     spec = 1.0 - specular_mask(target) if weights.specular else torch.ones_like(target[:, :1])
     zero = target.new_zeros(())
@@ -294,6 +313,45 @@ class InitLoss(nn.Module):
         return init_loss(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, self.weights)
 
 
+class PhotometricLoss(nn.Module):
+    """Holds ``alpha``; ``forward`` is :func:`photometric_error`."""
+
+    def __init__(self, alpha: float = 0.85):
+        super().__init__()
+        self.alpha = alpha
+
+    def forward(self, pred, target):
+        return photometric_error(pred, target, self.alpha)
+
+
+class SmoothnessLoss(nn.Module):
+    """``forward`` is :func:`smoothness`."""
+
+    def forward(self, depth, image):
+        return smoothness(depth, image)
+
+
+class NormalConsistencyLoss(nn.Module):
+    """``forward`` is :func:`normal_consistency` (Eq. 2)."""
+
+    def forward(self, normals_src_at_p, normals_tgt, src_T_tgt):
+        return normal_consistency(normals_src_at_p, normals_tgt, src_T_tgt)
+
+
+class OrthogonalityLoss(nn.Module):
+    """``forward`` is :func:`orthogonality` (Eq. 3-4)."""
+
+    def forward(self, normals, depth, K):
+        return orthogonality(normals, depth, K)
+
+
+class DepthConsistencyLoss(nn.Module):
+    """``forward`` is :func:`depth_consistency` (Eq. 5)."""
+
+    def forward(self, depth_src_at_p, computed_depth):
+        return depth_consistency(depth_src_at_p, computed_depth)
+
+
 # ----------------------------------------------------------------------------------------------
 # Refinement stage
 # ----------------------------------------------------------------------------------------------
@@ -335,3 +393,21 @@ def dfn_loss(depths: list[torch.Tensor], normals: list[torch.Tensor], K_per_scal
         m = F.interpolate(mask.float(), size=d_i.shape[-2:], mode="nearest") if mask is not None else torch.ones_like(d_i)
         total = total + ((n_from_d - n_i).abs().sum(1, keepdim=True) * m).sum() / m.sum().clamp(min=1.0)
     return total
+
+
+class GTLoss(nn.Module):
+    """Holds ``detach_scale``; ``forward`` is :func:`gt_loss`."""
+
+    def __init__(self, detach_scale: bool = True):
+        super().__init__()
+        self.detach_scale = detach_scale
+
+    def forward(self, normals_pred, depths_pred, normals_gt, depth_gt, mask=None):
+        return gt_loss(normals_pred, depths_pred, normals_gt, depth_gt, mask, self.detach_scale)
+
+
+class DFNLoss(nn.Module):
+    """``forward`` is :func:`dfn_loss`."""
+
+    def forward(self, depths, normals, K_per_scale, mask=None):
+        return dfn_loss(depths, normals, K_per_scale, mask)
