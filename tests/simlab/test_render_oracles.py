@@ -70,11 +70,14 @@ def test_lambertian_plane_radiance_matches_spot_model(mu, profile):
     dirs, _ = PINHOLE.pixel_rays()
     cos_t = dirs[..., 2]
     dist = d / cos_t
-    expected = intensity * rho / np.pi * light_profile(cos_t, profile, mu) * cos_t / dist**2
+    # the profile written out (METHOD.md), not simlab's own light_profile
+    prof = (lambda c, m: c**m) if profile == "cos" else (lambda c, m: np.exp(-m * (1.0 - c)))
+    expected = intensity * rho / np.pi * prof(cos_t, mu) * cos_t / dist**2
     rel = np.abs(img[..., 1] - expected) / expected
     assert np.median(rel) < 0.01
+    assert np.allclose(light_profile(cos_t, profile, mu), prof(cos_t, mu))
     # the other profile (or another mu) is clearly wrong: the test can tell the difference
-    other = intensity * rho / np.pi * light_profile(cos_t, profile, mu + 1.0) * cos_t / dist**2
+    other = intensity * rho / np.pi * prof(cos_t, mu + 1.0) * cos_t / dist**2
     assert np.median(np.abs(img[..., 1] - other) / other) > 0.05
 
 
