@@ -108,7 +108,10 @@ def test_evaluate_end_to_end(eval_root):
     seq = rep["methods"]["perturbed"]["sequences"]["seqA"]
     assert seq["pre_alignment"]["scale"] == pytest.approx(2.0, rel=1e-6)  # poses at half scale, aligned back
     assert seq["pose"]["ate_rmse_mm"] < 1e-6
-    assert 0 <= seq["coverage"]["hole_recall"] <= 1
+    # fusing what the camera saw covers the seen surface and leaves most never-seen area open
+    cov = rep["methods"]["gt"]["sequences"]["seqA"]["coverage"]
+    assert cov["seen_covered_fraction"] > 0.99 and cov["hole_precision"] > 0.99 and cov["hole_recall"] > 0.8
+    assert cov["status_area_mm2"]["seen_missed"] < 0.01 * cov["seen_area_mm2"]
     views = rep["methods"]["gt"]["by_view_type"]
     assert {k: v["frames"] for k, v in views.items()} == {"barrel": 6, "enface": 6, "transition": 6}
     assert views["barrel"]["chamfer_mm"]["n"] == 0  # no sequence is all barrel
