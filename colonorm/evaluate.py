@@ -439,11 +439,35 @@ def _fold_means(records: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
+def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, out: Path, progress: bool) -> Path:
+    """Predict every test sequence of ``folds`` with a train-nd checkpoint into OUT/predictions/<name>/
+    (skipping sequences already predicted by the same checkpoint); returns that folder."""
+    from colonorm.data.folds import load_folds
+    from colonorm.predict import predict
+
+    fold_obj = load_folds(folds)
+    root = out / "predictions" / _safe(name)
+    stamp = {"checkpoint": str(checkpoint), "fingerprint": _fingerprint([checkpoint])}
+    for s in sorted({s for f in range(fold_obj.k) for s in fold_obj.test[f]}):
+        seq_out = root / s
+        done = seq_out / "predict.json"
+        if done.is_file() and json.loads(done.read_text()).get("source_checkpoint") == stamp:
+            continue
+        if progress:
+            print(f"evaluate: predicting {s} with {checkpoint}", file=sys.stderr)
+        predict(checkpoint, data_root / s, seq_out)
+        info = json.loads(done.read_text())
+        info["source_checkpoint"] = stamp
+        done.write_text(json.dumps(info, indent=2) + "\n")
+    return root
+
+
 def evaluate(
     data_root: tyro.conf.Positional[Path],
     folds: Path,
-    predictions: tuple[Path, ...],
-    out: Path,
+    predictions: tuple[Path, ...] = (),
+    out: Path = Path("eval"),
+    checkpoints: tuple[Path, ...] = (),
     names: tuple[str, ...] = (),
     settings: EvalSettings = EvalSettings(),
     figures: bool = True,
@@ -460,7 +484,10 @@ def evaluate(
         folds: Folds JSON (``colonorm folds``); each fold's "test" sequences are evaluated.
         predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
         out: Output folder.
-        names: Method names, one per prediction folder (default: the folders' names).
+        checkpoints: ``colonorm train-nd`` checkpoints; each predicts depth and poses of every test sequence
+            (``colonorm predict``, into OUT/predictions/<name>/) and is evaluated as one more method.
+        names: Method names, one per prediction folder then per checkpoint (default: the folder names;
+            for a checkpoint, the name of its run folder).
         settings: Metric, fusion, Chamfer and coverage settings.
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
@@ -473,11 +500,16 @@ def evaluate(
     t_start = time.perf_counter()
     data_root, out = Path(data_root), Path(out)
     predictions = tuple(Path(p) for p in predictions)
-    if not predictions:
-        raise EvaluationError("predictions: expected at least one prediction folder")
-    names = tuple(names) if names else tuple(p.name for p in predictions)
-    if len(names) != len(predictions):
-        raise EvaluationError(f"names: expected one per prediction folder ({len(predictions)}), got {len(names)}")
+    checkpoints = tuple(Path(c) for c in checkpoints)
+    if not predictions and not checkpoints:
+        raise EvaluationError("predictions, checkpoints: expected at least one prediction folder or checkpoint")
+    for c in checkpoints:
+        if not c.is_file():
+            raise EvaluationError(f"{c}: checkpoint does not exist (expected OUT/checkpoint.pt of colonorm train-nd)")
+    names = tuple(names) if names else tuple(p.name for p in predictions) + tuple(c.parent.name for c in checkpoints)
+    if len(names) != len(predictions) + len(checkpoints):
+        raise EvaluationError(f"names: expected one per prediction folder and checkpoint ({len(predictions) + len(checkpoints)}), "
+                              f"got {len(names)}")
     if len(set(names)) != len(names):
         raise EvaluationError(f"names: expected distinct method names, got {list(names)} (pass --names)")
     if not data_root.is_dir():
@@ -494,6 +526,12 @@ def evaluate(
             raise EvaluationError(f"{data_root / s}: test sequence of {Path(folds).name} not found under the data root")
     out.mkdir(parents=True, exist_ok=True)
     settings_d = _jsonable(asdict(settings))
+    run_configs = {}
+    for c, n in zip(checkpoints, names[len(predictions):]):
+        cfg_file = c.parent / "config.json"
+        run_configs[n] = {"checkpoint": str(c), "config": json.loads(cfg_file.read_text()) if cfg_file.is_file() else None}
+    predictions = predictions + tuple(_predict_checkpoint(c, n, data_root, folds, out, progress)
+                                      for c, n in zip(checkpoints, names[len(predictions):]))
 
     methods = {}
     bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)
@@ -533,7 +571,7 @@ def evaluate(
                   "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
         "protocol": __doc__.split("**(choices)**")[1].split("Outputs in")[0].strip().replace("\n", " "),
-        "provenance": {"settings": settings_d, "figures": figures, "figure_frames": figure_frames,
+        "provenance": {"checkpoints": run_configs, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
                        "predictions": {n: str(p) for n, p in zip(names, predictions)}, "git_revision": git_revision(),
                        "versions": versions(), "platform": platform.platform(), "command": sys.argv,
                        "time_s": None},

@@ -109,7 +109,7 @@ def test_missing_or_mismatched_predictions_give_clear_errors(root):
     with pytest.raises(EvaluationError, match="missing prediction folder for this sequence"):
         (root / "empty").mkdir()
         run(root, preds=(root / "empty",))  # a method folder without <sequence>/ inside
-    with pytest.raises(EvaluationError, match=r"names: expected one per prediction folder \(1\), got 2"):
+    with pytest.raises(EvaluationError, match=r"names: expected one per prediction folder and checkpoint \(1\), got 2"):
         run(root, names=("a", "b"))
     folds = json.loads((root / "folds.json").read_text())
     folds["folds"][0]["test"] = ["nowhere"]
@@ -157,3 +157,34 @@ def test_depth_error_figure_and_mesh_picture_draw_something(tmp_path):
     assert img.shape == (200, 400, 3)
     left, right = img[:, :200].astype(float), img[:, 200:].astype(float)
     assert left.std() > 5 and right.std() > 5  # both views show the mesh, not a blank canvas
+
+
+def test_checkpoints_are_predicted_then_evaluated_like_prediction_folders(root):
+    """A train-nd checkpoint is run on every test sequence (colonorm predict) and scored exactly as
+    its prediction folder would be; its training config goes into the provenance."""
+    import dataclasses
+
+    import torch
+
+    from colonorm.models import ModelConfig, NormDepth
+    from colonorm.train import TrainConfig, atomic_torch_save, config_to_dict
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(width=64, height=64, model=ModelConfig())
+    run_dir = root / "runs" / "tiny"
+    run_dir.mkdir(parents=True)
+    atomic_torch_save({"model": NormDepth(cfg.model).state_dict(), "config": json.dumps(config_to_dict(cfg)), "step": 0},
+                      run_dir / "checkpoint.pt")
+    (run_dir / "config.json").write_text(json.dumps(config_to_dict(cfg)))
+    settings = dataclasses.replace(SETTINGS, resize_predictions=True, surfaces=False)
+    rep = evaluate(root / "data", root / "folds.json", (), root / "out_ck", checkpoints=(run_dir / "checkpoint.pt",),
+                   settings=settings, progress=False, figures=False)
+    assert set(rep["methods"]) == {"tiny"}
+    assert (root / "out_ck" / "predictions" / "tiny" / "plane" / "0000_depth.tiff").is_file()
+    assert rep["provenance"]["checkpoints"]["tiny"]["config"]["width"] == 64
+    same = evaluate(root / "data", root / "folds.json", (root / "out_ck" / "predictions" / "tiny",), root / "out_dir",
+                    names=("tiny",), settings=settings, progress=False, figures=False)
+    a, b = rep["methods"]["tiny"]["overall"]["depth"], same["methods"]["tiny"]["overall"]["depth"]
+    assert a["abs_rel"]["mean"] == pytest.approx(b["abs_rel"]["mean"], rel=1e-12) and a["abs_rel"]["mean"] > 0
+    with pytest.raises(EvaluationError, match="nope.pt: checkpoint does not exist"):
+        evaluate(root / "data", root / "folds.json", (), root / "out_x", checkpoints=(root / "nope.pt",), progress=False)
