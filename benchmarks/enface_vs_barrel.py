@@ -39,6 +39,7 @@ import tyro
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report_io import write_atomic  # noqa: E402
 from simset import SimSetConfig, build  # noqa: E402
 
 from colonorm.data import open_sequence  # noqa: E402
@@ -181,7 +182,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
             "evaluation": str(work / "eval" / "results.json")}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "enface_vs_barrel.json").write_text(json.dumps({**info, "results": res}, indent=2, default=str))
+    write_atomic(out / "enface_vs_barrel.json", json.dumps({**info, "results": res}, indent=2, default=str))
     s = size
     md = ["# En face vs down-the-barrel (simulated, held-out colons)", "",
           f"Command: `python benchmarks/enface_vs_barrel.py --out {out}{' --full' if full else ''}`. Machine: {os.cpu_count()} CPUs, "
@@ -191,7 +192,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
           f"{s.sim.width}x{s.sim.height}, {s.sim.spp} spp; test colons never seen in training). NormDepth / Monodepth2: "
           f"{s.nd_steps} steps, batch {s.batch_size}, lr {s.lr}, ResNet-18 from scratch. NR: phases {list(s.nr_steps)} steps, ND init. "
           "Every method's depth is fused with the ground-truth poses.", "", table]
-    (out / "enface_vs_barrel.md").write_text("\n".join(md) + "\n")
+    write_atomic(out / "enface_vs_barrel.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

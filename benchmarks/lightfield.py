@@ -31,6 +31,8 @@ import numpy as np
 import torch
 import tyro
 
+from report_io import write_atomic
+
 from colonorm.lightfield import lambertian_shading, light_field
 from colonorm.losses import InitLossWeights, init_loss, specular_mask
 from simlab.backend import versions
@@ -137,9 +139,30 @@ def loss_timing(batch: int, height: int, width: int, scales: int, repeats: int) 
         Fdir, A = light_field(d, K, 2.0)
         (Fdir.sum() + A.sum()).backward()
 
+    from colonorm.geometry import reproject, sample
+    from colonorm.losses import orthogonality, photometric_error, smoothness
+
+    def part(fn):
+        def run():
+            d = base.clone().requires_grad_(True)
+            n = normals.clone().requires_grad_(True)
+            fn(d, n).sum().backward()
+        return _median_time(run, repeats)
+
+    def warp(d, n):
+        pix, computed = reproject(d, K, T)
+        return sample(sources[0], pix)[0].sum() + computed.sum()
+
+    # where the time goes: one call of each piece (forward + backward); L_init makes 2 identity +
+    # scales x 2 photometric calls, scales x 2 warps, scales x (orthogonality + smoothness)
+    parts = {"photometric (SSIM + L1), one call": part(lambda d, n: photometric_error(sources[0] * d.mean() / d.mean().detach(), target)),
+             "warp (reproject + bilinear sample), one call": part(warp),
+             "orthogonality, one call": part(lambda d, n: orthogonality(n, d, K)),
+             "smoothness, one call": part(lambda d, n: smoothness(d, target)),
+             "specular mask, one call": part(lambda d, n: specular_mask(target) * d.mean())}
     return {"batch": batch, "height": height, "width": width, "sources": 2, "scales": scales, "repeats": repeats,
             "torch_threads": torch.get_num_threads(), "light_field_fwd_bwd_s": _median_time(run_field, repeats),
-            "init_loss_fwd_bwd_s": _median_time(run_loss, repeats)}
+            "init_loss_fwd_bwd_s": _median_time(run_loss, repeats), "parts_s": parts}
 
 
 def _plot(sweep: dict, path: Path) -> None:
@@ -186,7 +209,7 @@ def main(out: Path = Path("benchmarks/results"), width: int = 160, height: int =
     result = {"shading": sweep, "specular": spec, "timing": timing, "elapsed_s": time.perf_counter() - t0,
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
               "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}
-    (out / "lightfield.json").write_text(json.dumps(result, indent=2))
+    write_atomic(out / "lightfield.json", json.dumps(result, indent=2))
     _plot(sweep, out / "lightfield_mu_mismatch.png")
 
     lines = ["# Light field and losses", "",
@@ -210,8 +233,9 @@ def main(out: Path = Path("benchmarks/results"), width: int = 160, height: int =
     lines += ["", f"## Timing (256x320, B={timing['batch']}, 2 sources, 4 scales, median of {repeats})", "",
               "| forward + backward | ms |", "|---|---|",
               f"| light field (F, A) | {1000 * timing['light_field_fwd_bwd_s']:.1f} |",
-              f"| L_init (all terms, masks) | {1000 * timing['init_loss_fwd_bwd_s']:.1f} |", ""]
-    (out / "lightfield.md").write_text("\n".join(lines))
+              f"| L_init (all terms, masks) | {1000 * timing['init_loss_fwd_bwd_s']:.1f} |"]
+    lines += [f"| {k} | {1000 * v:.1f} |" for k, v in timing["parts_s"].items()] + [""]
+    write_atomic(out / "lightfield.md", "\n".join(lines))
     print("\n".join(lines))
 
 

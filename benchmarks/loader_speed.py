@@ -30,6 +30,8 @@ from pathlib import Path
 
 import torch
 import tyro
+
+from report_io import write_atomic
 from torch.utils.data import DataLoader
 
 from colonorm import __version__ as colonorm_version
@@ -142,7 +144,7 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         "config": to_dict(cfg),
     }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "loader_speed.json").write_text(json.dumps(report, indent=2))
+    write_atomic(out / "loader_speed.json", json.dumps(report, indent=2))
     a, b, c = results["workers"], results["main_process"], results["per_tuple_main_process"]
     md = [
         f"# Loader speed ({width}x{height} pinhole from 1350x1080 omni, {os.cpu_count()} cores)",
@@ -163,7 +165,7 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         "",
         "Files of frame 0: " + ", ".join(f"{kind} {v / 1e6:.2f} MB" for kind, v in sizes.items()) + ".",
     ]
-    (out / "loader_speed.md").write_text("\n".join(md) + "\n")
+    write_atomic(out / "loader_speed.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 
