@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from colonorm.data.regrid import ViewConfig
 from colonorm.metrics import (
     DEPTH_METRICS,
     STATUS_NAMES,
@@ -82,6 +83,11 @@ class EvalSettings:
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     surfaces: bool = True
     """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
+    view: ViewConfig | None = None
+    """Compare in this pinhole view: the ground truth (depth, colour) is re-gridded to it as the networks
+    see the frames (:class:`colonorm.data.View`; an omnidirectional camera is undistorted), and fusion
+    uses its intrinsics. Needed for omnidirectional sequences such as real C3VD, whose predictions are
+    made in an undistorted view. None: the sequence's own camera (pinhole for the Chamfer distance)."""
     resize_predictions: bool = False
     """Resize predicted depth of another size to the ground truth's (nearest neighbour, like Monodepth2's
     evaluation resizes); valid only when the prediction's view is a plain resize of the ground-truth image."""
@@ -172,11 +178,33 @@ class _LazyDepth:
         return read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
 
 
-def _gt_depth(seq, i):
-    from colonorm.data.c3vd import decode_depth
+class _GroundTruth:
+    """The sequence's ground truth in the evaluation's view: its own camera, or ``settings.view``."""
 
-    return decode_depth(_read_tiff(seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}"),
-                        f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+    def __init__(self, seq, view_cfg):
+        from colonorm.data.regrid import View
+
+        self.seq = seq
+        self.view = View(seq.camera, view_cfg) if view_cfg is not None else None
+        self.camera = self.view.camera if self.view is not None else seq.camera
+        self.shape = (self.camera.height, self.camera.width)
+
+    def depth(self, i):
+        from colonorm.data.c3vd import decode_depth
+
+        seq = self.seq
+        if self.view is not None:
+            f = self.view.apply(seq.read_frame(i, gt=True))
+            return np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
+        name = f"{seq.name}/{seq.path(i, 'depth').name}"
+        return decode_depth(_read_tiff(seq.path(i, "depth"), name), name)[0]
+
+    def rgb(self, i):
+        if self.view is not None:
+            return self.view.apply(self.seq.read_frame(i, gt=False)).rgb
+        from colonorm.data.c3vd import read_color
+
+        return read_color(self.seq.path(i, "color"))
 
 
 def _load_mesh(path: Path):
@@ -206,6 +234,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     from colonorm.data import open_sequence, parse_poses
 
     seq = open_sequence(gt_dir)
+    gtv = _GroundTruth(seq, settings.view)
     n = len(seq)
     files = prediction_frames(pred_dir, n)
     res: dict = {"sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir), "n_frames": n, "notes": [], "figure_errors": []}
@@ -214,7 +243,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     frames, scales = [], []
     fig_idx = set(np.linspace(0, n - 1, min(figure_frames, n)).round().astype(int).tolist()) if fig_dir is not None and figure_frames > 0 else set()
     for i, p in enumerate(files):
-        gt = _gt_depth(seq, i)
+        gt = gtv.depth(i)
         pred = read_prediction(p, gt.shape, settings.resize_predictions)
         try:
             m = depth_metrics(pred, gt, settings.depth)
@@ -226,7 +255,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
         frames.append({"frame": i, "view_type": view_types[i], "depth": m.to_dict()})
         scales.append(m.scale)
         if i in fig_idx:
-            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, i, gt, pred, m))
+            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m))
     res["frames"] = frames
     used = [f for f in frames if f["depth"] is not None]
     res["depth"] = {k: summarize(f["depth"][k] for f in used).to_dict() for k in DEPTH_METRICS}
@@ -244,7 +273,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
             res["notes"].append(f"no pose metrics: {e}")
 
     if settings.surfaces:
-        _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress)
+        _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress)
     return res
 
 
@@ -258,15 +287,13 @@ def _figure(res, kind, fn):
         print(f"colonorm evaluate: warning: {e}", file=sys.stderr)
 
 
-def _depth_picture(fig_dir, label, seq, i, gt, pred, m):
+def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m):
     from colonorm.pictures import depth_error_figure
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     rgb = None
     try:
-        from colonorm.data.c3vd import read_color
-
-        rgb = read_color(seq.path(i, "color"))
+        rgb = gtv.rgb(i)
     except Exception:  # noqa: BLE001 - the picture is still useful without the image
         rgb = None
     scaled = np.where(pred > 0, pred * m.scale, 0)
@@ -274,11 +301,12 @@ def _depth_picture(fig_dir, label, seq, i, gt, pred, m):
                        title=f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm")
 
 
-def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress):
+def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress):
     gt_T = seq.world_T_cam
     n = len(files)
-    if getattr(seq.camera, "model", None) != "pinhole":
-        res["notes"].append(f"no Chamfer distance: fusion needs a pinhole camera, this sequence's is {getattr(seq.camera, 'model', '?')!r}")
+    if getattr(gtv.camera, "model", None) != "pinhole":
+        res["notes"].append(f"no Chamfer distance: fusion needs a pinhole camera, this sequence's is {getattr(gtv.camera, 'model', '?')!r} "
+                            "(settings.view evaluates in an undistorted pinhole view)")
         return
     cover_path = seq.root / "coverage_mesh.obj"
     if not cover_path.is_file():
@@ -287,7 +315,7 @@ def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, 
     if len(gt_T) != n:
         res["notes"].append(f"no Chamfer distance: pose.txt has {len(gt_T)} poses for {n} frames")
         return
-    K = seq.camera.K
+    K = gtv.camera.K
     if pred_poses is not None:
         try:
             pre = align_trajectories(pred_poses, gt_T, settings.align)
@@ -295,13 +323,13 @@ def _surfaces(res, seq, files, scales, pred_poses, settings, out_mesh, fig_dir, 
             res["notes"].append(f"no Chamfer distance: the predicted trajectory cannot be aligned ({e})")
             return
         poses = pre.apply_poses(pred_poses)
-        depths = _LazyDepth(files, [pre.scale] * n, (seq.size[1], seq.size[0]), settings.resize_predictions)
+        depths = _LazyDepth(files, [pre.scale] * n, gtv.shape, settings.resize_predictions)
         res["pre_alignment"] = pre.to_dict()
         res["fusion_poses"] = "predicted, Procrustes-aligned to the ground truth"
     else:
         keep = [i for i in range(n) if scales[i] > 0]
         poses = gt_T[keep]
-        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], (seq.size[1], seq.size[0]), settings.resize_predictions)
+        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], gtv.shape, settings.resize_predictions)
         res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
     try:
         fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
