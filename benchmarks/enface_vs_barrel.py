@@ -146,6 +146,28 @@ def predict_all(work: Path, data: Path, ckpts: dict[str, Path]) -> dict[str, Pat
     return dirs
 
 
+def copy_headline_pictures(figures: Path, out: Path) -> dict[str, str]:
+    """The first depth/error figure of NormDepth per view type and the mesh pictures of NormDepth and of
+    ground-truth fusion (coverage-coloured) on the barrel test colon, copied to OUT."""
+    import shutil
+
+    picks = {}
+    for preset in ("barrel", "enface"):
+        found = sorted((figures / "NormDepth").glob(f"{preset}_*_depth.png"))
+        if found:
+            picks[f"NormDepth depth and error, {preset}"] = found[len(found) // 2]
+    for method in ("NormDepth", "ground truth"):
+        found = sorted((figures / method).glob("barrel_*_mesh.png"))
+        if found:
+            picks[f"{method} fused mesh beside the coverage-coloured ground truth"] = found[0]
+    copied = {}
+    for k, src in picks.items():
+        dst = out / ("enface_vs_barrel_" + src.parent.name.replace(" ", "_") + "_" + src.name)
+        shutil.copyfile(src, dst)
+        copied[k] = str(dst)
+    return copied
+
+
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), full: bool = False,
          size: Size = SMALL, threads: int = 2) -> None:
     """Render, train, predict and evaluate; write OUT/enface_vs_barrel.{md,json}.
@@ -177,6 +199,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     times["evaluate_s"] = time.perf_counter() - t1
     times["total_s"] = time.perf_counter() - t0
     table = (work / "eval" / "table1.md").read_text()
+    pictures = copy_headline_pictures(work / "eval" / "figures", out)
     info = {"size": dataclasses.asdict(size), "full": full, "threads": threads, "simset": sim_info, "times": times,
             "checkpoints": {k: str(v) for k, v in ckpts.items()},
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
@@ -191,7 +214,8 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
           f"Data: {len(sim_info['train'])} training and {len(sim_info['test'])} test sequences ({s.sim.frames} frames, "
           f"{s.sim.width}x{s.sim.height}, {s.sim.spp} spp; test colons never seen in training). NormDepth / Monodepth2: "
           f"{s.nd_steps} steps, batch {s.batch_size}, lr {s.lr}, ResNet-18 from scratch. NR: phases {list(s.nr_steps)} steps, ND init. "
-          "Every method's depth is fused with the ground-truth poses.", "", table]
+          "Every method's depth is fused with the ground-truth poses.", ""]
+    md += [f"![{k}]({Path(v).name})" for k, v in pictures.items()] + ["", table]
     write_atomic(out / "enface_vs_barrel.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
