@@ -490,12 +490,81 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
     return root
 
 
+def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, out: Path, progress: bool) -> Path:
+    """Predict every test sequence with a ``colonorm train-nr`` model (``iterations`` x NR, initialised
+    as it was trained: from its NormDepth checkpoint, or flat) into OUT/predictions/<name>/ as float32
+    depth TIFFs in the NR training's view; returns that folder."""
+    import dataclasses
+
+    import tifffile
+    import torch
+
+    from colonorm.data import open_sequence
+    from colonorm.data.folds import load_folds
+    from colonorm.data.regrid import View, ViewConfig
+    from colonorm.models.refine import refine
+    from colonorm.train import load_checkpoint
+    from colonorm.train_nr import load_refiner
+
+    ck = torch.load(model_path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or "config" not in ck or "model" not in ck.get("config", {}):
+        raise EvaluationError(f"{model_path}: not a colonorm train-nr model (expected model.pt of colonorm train-nr)")
+    run = ck["config"]
+    refiner = load_refiner(model_path).eval()
+    cfg = dataclasses.replace(refiner.cfg, iterations=iterations)
+    init = str(run.get("init", "flat"))
+    nd = None
+    if init.startswith("normdepth:"):
+        nd_path = Path(init.split(":", 1)[1])
+        if not nd_path.is_file():
+            raise EvaluationError(f"{model_path}: its ND init checkpoint {nd_path} does not exist")
+        nd = load_checkpoint(nd_path)[0]
+    elif init != "flat":
+        raise EvaluationError(f"{model_path}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
+    v = dict(run["tuples"]["view"])
+    view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
+                          crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
+    fold_obj = load_folds(folds)
+    root = out / "predictions" / _safe(name)
+    stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path])}
+    for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
+        seq_out = root / sname
+        done = seq_out / "predict.json"
+        if done.is_file() and json.loads(done.read_text()).get("source_refiner") == stamp:
+            continue
+        seq_out.mkdir(parents=True, exist_ok=True)
+        seq = open_sequence(data_root / sname)
+        view = View(seq.camera, view_cfg)
+        K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
+        if progress:
+            print(f"evaluate: refining {sname} with {model_path} ({iterations}xNR, {init.split(':')[0]} init)", file=sys.stderr)
+        for i in range(len(seq)):
+            f = view.apply(seq.read_frame(i, gt=False))
+            rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
+            mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
+            d0 = n0 = None
+            with torch.no_grad():
+                if nd is not None:
+                    d, n = nd.predict_depth(rgb, K)
+                    d0, n0 = d[0], (n[0] if n else None)
+                depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0).depth
+            tmp = seq_out / f".{i:04d}_depth.tiff.tmp"
+            tifffile.imwrite(tmp, depth[0, 0].numpy().astype(np.float32))
+            tmp.replace(seq_out / f"{i:04d}_depth.tiff")
+        info = {"source_refiner": stamp, "init": init, "intrinsics": {"model": "pinhole", "width": view.camera.width,
+                                                                      "height": view.camera.height, "K": view.camera.K.tolist()}}
+        atomic_write_bytes(done, (json.dumps(info, indent=2) + "\n").encode())
+    return root
+
+
 def evaluate(
     data_root: tyro.conf.Positional[Path],
     folds: Path,
     predictions: tuple[Path, ...] = (),
     out: Path = Path("eval"),
     checkpoints: tuple[Path, ...] = (),
+    refiners: tuple[Path, ...] = (),
+    refiner_iterations: tuple[int, ...] = (1,),
     names: tuple[str, ...] = (),
     settings: EvalSettings = EvalSettings(),
     figures: bool = True,
@@ -514,8 +583,13 @@ def evaluate(
         out: Output folder.
         checkpoints: ``colonorm train-nd`` checkpoints; each predicts depth and poses of every test sequence
             (``colonorm predict``, into OUT/predictions/<name>/) and is evaluated as one more method.
-        names: Method names, one per prediction folder then per checkpoint (default: the folder names;
-            for a checkpoint, the name of its run folder).
+        refiners: ``colonorm train-nr`` models (OUT/model.pt); each is run with every count of
+            ``refiner_iterations`` (initialised as it was trained: from its NormDepth checkpoint, or flat),
+            in its training view, into OUT/predictions/<name>/, and evaluated as one method per count.
+        refiner_iterations: NR iterations per refiner row ("n x NR").
+        names: Method names, one per prediction folder, then per checkpoint, then per refiner and
+            iteration count (default: the folder names; for a checkpoint, its run folder's name; for a
+            refiner, "<run folder> <n>xNR").
         settings: Metric, fusion, Chamfer and coverage settings.
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
@@ -529,15 +603,23 @@ def evaluate(
     data_root, out = Path(data_root), Path(out)
     predictions = tuple(Path(p) for p in predictions)
     checkpoints = tuple(Path(c) for c in checkpoints)
-    if not predictions and not checkpoints:
-        raise EvaluationError("predictions, checkpoints: expected at least one prediction folder or checkpoint")
     for c in checkpoints:
         if not c.is_file():
             raise EvaluationError(f"{c}: checkpoint does not exist (expected OUT/checkpoint.pt of colonorm train-nd)")
-    names = tuple(names) if names else tuple(p.name for p in predictions) + tuple(c.parent.name for c in checkpoints)
-    if len(names) != len(predictions) + len(checkpoints):
-        raise EvaluationError(f"names: expected one per prediction folder and checkpoint ({len(predictions) + len(checkpoints)}), "
-                              f"got {len(names)}")
+    refiners = tuple(Path(r) for r in refiners)
+    for r in refiners:
+        if not r.is_file():
+            raise EvaluationError(f"{r}: refiner model does not exist (expected OUT/model.pt of colonorm train-nr)")
+    if refiners and (not refiner_iterations or any(int(n) < 1 for n in refiner_iterations)):
+        raise EvaluationError(f"refiner_iterations: expected counts >= 1, got {list(refiner_iterations)}")
+    nr_rows = [(r, int(n)) for r in refiners for n in refiner_iterations]
+    if not predictions and not checkpoints and not nr_rows:
+        raise EvaluationError("predictions, checkpoints, refiners: expected at least one method to evaluate")
+    n_methods = len(predictions) + len(checkpoints) + len(nr_rows)
+    names = tuple(names) if names else (tuple(p.name for p in predictions) + tuple(c.parent.name for c in checkpoints)
+                                        + tuple(f"{r.parent.name} {n}xNR" for r, n in nr_rows))
+    if len(names) != n_methods:
+        raise EvaluationError(f"names: expected one per prediction folder, checkpoint and refiner row ({n_methods}), got {len(names)}")
     if len(set(names)) != len(names):
         raise EvaluationError(f"names: expected distinct method names, got {list(names)} (pass --names)")
     if not data_root.is_dir():
@@ -558,8 +640,13 @@ def evaluate(
     for c, n in zip(checkpoints, names[len(predictions):]):
         cfg_file = c.parent / "config.json"
         run_configs[n] = {"checkpoint": str(c), "config": json.loads(cfg_file.read_text()) if cfg_file.is_file() else None}
-    predictions = predictions + tuple(_predict_checkpoint(c, n, data_root, folds, out, progress)
-                                      for c, n in zip(checkpoints, names[len(predictions):]))
+    nr_names = names[len(predictions) + len(checkpoints):]
+    for (r, n), nm in zip(nr_rows, nr_names):
+        run_configs[nm] = {"refiner": str(r), "iterations": n,
+                           "config": json.loads((r.parent / "config.json").read_text()) if (r.parent / "config.json").is_file() else None}
+    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, out, progress)
+                                       for c, n in zip(checkpoints, names[len(predictions):len(predictions) + len(checkpoints)]))
+                   + tuple(_predict_refiner(r, n, nm, data_root, folds, out, progress) for (r, n), nm in zip(nr_rows, nr_names)))
 
     methods = {}
     bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)

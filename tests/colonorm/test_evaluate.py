@@ -109,7 +109,7 @@ def test_missing_or_mismatched_predictions_give_clear_errors(root):
     with pytest.raises(EvaluationError, match="missing prediction folder for this sequence"):
         (root / "empty").mkdir()
         run(root, preds=(root / "empty",))  # a method folder without <sequence>/ inside
-    with pytest.raises(EvaluationError, match=r"names: expected one per prediction folder and checkpoint \(1\), got 2"):
+    with pytest.raises(EvaluationError, match=r"names: expected one per prediction folder, checkpoint and refiner row \(1\), got 2"):
         run(root, names=("a", "b"))
     folds = json.loads((root / "folds.json").read_text())
     folds["folds"][0]["test"] = ["nowhere"]
@@ -188,3 +188,34 @@ def test_checkpoints_are_predicted_then_evaluated_like_prediction_folders(root):
     assert a["abs_rel"]["mean"] == pytest.approx(b["abs_rel"]["mean"], rel=1e-12) and a["abs_rel"]["mean"] > 0
     with pytest.raises(EvaluationError, match="nope.pt: checkpoint does not exist"):
         evaluate(root / "data", root / "folds.json", (), root / "out_x", checkpoints=(root / "nope.pt",), progress=False)
+
+
+def test_refiners_are_run_as_trained_and_evaluated_per_iteration_count(root):
+    """A train-nr model (flat init here) predicts every test sequence for each iteration count; the
+    rows are named '<run> <n>xNR' and score exactly as their prediction folders."""
+    import dataclasses
+
+    import torch
+
+    from colonorm.models.refine import NormalDepthRefiner, RefineConfig
+
+    torch.manual_seed(0)
+    model = NormalDepthRefiner(RefineConfig(width=8, resblocks=1, integrator_width=4))
+    run_dir = root / "runs" / "nr"
+    run_dir.mkdir(parents=True)
+    config = {"model": dataclasses.asdict(model.cfg), "init": "flat",
+              "tuples": {"view": {"resolution": [64, 64], "fov_deg": 100.0, "crop": None, "depth_mode": "tangent"}}}
+    torch.save({"model": model.state_dict(), "config": config}, run_dir / "model.pt")
+    settings = dataclasses.replace(SETTINGS, resize_predictions=True, surfaces=False)
+    rep = evaluate(root / "data", root / "folds.json", (), root / "out_nr", refiners=(run_dir / "model.pt",),
+                   refiner_iterations=(1, 2), settings=settings, progress=False, figures=False)
+    assert set(rep["methods"]) == {"nr 1xNR", "nr 2xNR"}
+    assert rep["provenance"]["checkpoints"]["nr 2xNR"]["iterations"] == 2
+    one = root / "out_nr" / "predictions" / "nr 1xNR"
+    assert (one / "plane" / "0000_depth.tiff").is_file()
+    same = evaluate(root / "data", root / "folds.json", (one,), root / "out_nr_dir", names=("x",), settings=settings,
+                    progress=False, figures=False)
+    assert rep["methods"]["nr 1xNR"]["overall"]["depth"]["abs_rel"]["mean"] == pytest.approx(
+        same["methods"]["x"]["overall"]["depth"]["abs_rel"]["mean"], rel=1e-12)
+    with pytest.raises(EvaluationError, match="refiner model does not exist"):
+        evaluate(root / "data", root / "folds.json", (), root / "out_y", refiners=(root / "nope.pt",), progress=False)
