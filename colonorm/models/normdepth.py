@@ -48,8 +48,11 @@ class ModelConfig:
     normal_scales: int = 1
     """Normal output scales 0..normal_scales-1. L_init uses full-resolution normals only (colonorm.losses), so
     coarser normal heads would stay untrained (and DistributedDataParallel would find unused parameters)."""
-    pose_translation_mm: float = 1.0
-    """mm of translation per unit of the pose head's (x0.01) output; 1.0 mirrors Monodepth2 with mm for its metres."""
+    pose_translation_mm: float = 30.0
+    """mm of translation per unit of the pose head's (x0.01) output. **(choice)** 30, not Monodepth2's 1 (its
+    metres read as mm): with 1 the initial translations (~1e-3 mm) give the depth network almost no gradient
+    (~100x less than the pose network's), rotation alone explains the flow, and smoothness collapses the
+    depth to a constant; 30 avoided that on simulated colons (benchmarks/enface_vs_barrel.py)."""
 
     def __post_init__(self):
         if not (0 < self.min_depth_mm < self.max_depth_mm):
