@@ -33,15 +33,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tifffile
 import torch
 import tyro
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report_io import write_atomic  # noqa: E402
 from simset import SimSetConfig, build  # noqa: E402
 
+from colonorm.files import atomic_write_text, atomic_write_tiff  # noqa: E402
 from colonorm.data import open_sequence  # noqa: E402
 from colonorm.data.folds import load_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
@@ -75,13 +74,6 @@ class Size:
 SMALL = Size()
 FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320, height=256, spp=32),
             nd_steps=20000, nr_steps=(4000, 2000, 2000), batch_size=8, lr=1e-4)
-
-
-def _write_depth(path: Path, depth: np.ndarray) -> None:
-    """float32 depth TIFF (any unit: evaluation median-scales it), atomically."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tifffile.imwrite(tmp, np.ascontiguousarray(depth, dtype=np.float32))
-    os.replace(tmp, path)
 
 
 def train_all(work: Path, data: Path, size: Size, threads: int) -> dict[str, Path]:
@@ -142,7 +134,7 @@ def predict_all(work: Path, data: Path, ckpts: dict[str, Path]) -> dict[str, Pat
                            mask=mask, depth=d0, normals=n0)
                 out[row] = r.depth[0, 0].numpy()
             for row, d in out.items():
-                _write_depth(dirs[row] / seq_name / name, d)
+                atomic_write_tiff(dirs[row] / seq_name / name, np.ascontiguousarray(d, dtype=np.float32))  # any unit
     return dirs
 
 
@@ -205,7 +197,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
             "evaluation": str(work / "eval" / "results.json")}
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "enface_vs_barrel.json", json.dumps({**info, "results": res}, indent=2, default=str))
+    atomic_write_text(out / "enface_vs_barrel.json", json.dumps({**info, "results": res}, indent=2, default=str))
     s = size
     md = ["# En face vs down-the-barrel (simulated, held-out colons)", "",
           f"Command: `python benchmarks/enface_vs_barrel.py --out {out}{' --full' if full else ''}`. Machine: {os.cpu_count()} CPUs, "
@@ -216,7 +208,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
           f"{s.nd_steps} steps, batch {s.batch_size}, lr {s.lr}, ResNet-18 from scratch. NR: phases {list(s.nr_steps)} steps, ND init. "
           "Every method's depth is fused with the ground-truth poses.", ""]
     md += [f"![{k}]({Path(v).name})" for k, v in pictures.items()] + ["", table]
-    write_atomic(out / "enface_vs_barrel.md", "\n".join(md) + "\n")
+    atomic_write_text(out / "enface_vs_barrel.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

@@ -31,8 +31,7 @@ import numpy as np
 import torch
 import tyro
 
-from report_io import write_atomic
-
+from colonorm.files import atomic_write_text
 from colonorm.lightfield import lambertian_shading, light_field
 from colonorm.losses import InitLossWeights, init_loss, specular_mask
 from simlab.backend import versions
@@ -209,7 +208,7 @@ def main(out: Path = Path("benchmarks/results"), width: int = 160, height: int =
     result = {"shading": sweep, "specular": spec, "timing": timing, "elapsed_s": time.perf_counter() - t0,
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
               "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}
-    write_atomic(out / "lightfield.json", json.dumps(result, indent=2))
+    atomic_write_text(out / "lightfield.json", json.dumps(result, indent=2))
     _plot(sweep, out / "lightfield_mu_mismatch.png")
 
     lines = ["# Light field and losses", "",
@@ -235,7 +234,7 @@ def main(out: Path = Path("benchmarks/results"), width: int = 160, height: int =
               f"| light field (F, A) | {1000 * timing['light_field_fwd_bwd_s']:.1f} |",
               f"| L_init (all terms, masks) | {1000 * timing['init_loss_fwd_bwd_s']:.1f} |"]
     lines += [f"| {k} | {1000 * v:.1f} |" for k, v in timing["parts_s"].items()] + [""]
-    write_atomic(out / "lightfield.md", "\n".join(lines))
+    atomic_write_text(out / "lightfield.md", "\n".join(lines))
     print("\n".join(lines))
 
 

@@ -31,9 +31,9 @@ from pathlib import Path
 import torch
 import tyro
 
-from report_io import write_atomic
 from torch.utils.data import DataLoader
 
+from colonorm.files import atomic_write_text
 from colonorm import __version__ as colonorm_version
 from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, open_sequence
 from simlab.backend import versions
@@ -144,7 +144,7 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         "config": to_dict(cfg),
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "loader_speed.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "loader_speed.json", json.dumps(report, indent=2))
     a, b, c = results["workers"], results["main_process"], results["per_tuple_main_process"]
     md = [
         f"# Loader speed ({width}x{height} pinhole from 1350x1080 omni, {os.cpu_count()} cores)",
@@ -165,7 +165,7 @@ def main(out: Path = Path("benchmarks/results"), data: Path = ROOT / "out" / "be
         "",
         "Files of frame 0: " + ", ".join(f"{kind} {v / 1e6:.2f} MB" for kind, v in sizes.items()) + ".",
     ]
-    write_atomic(out / "loader_speed.md", "\n".join(md) + "\n")
+    atomic_write_text(out / "loader_speed.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

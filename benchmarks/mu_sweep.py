@@ -21,7 +21,6 @@ import dataclasses
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -31,10 +30,10 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report_io import write_atomic  # noqa: E402
 from enface_vs_barrel import SMALL, Size, train_all  # noqa: E402
 from lightfield import shading_sweep  # noqa: E402
 
+from colonorm.files import atomic_write_text  # noqa: E402
 from colonorm.data import open_sequence  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
@@ -151,7 +150,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
               "elapsed_s": time.perf_counter() - t0, "size": dataclasses.asdict(size), "git": git_revision(),
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()}}
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "mu_sweep.json", json.dumps(result, indent=2))
+    atomic_write_text(out / "mu_sweep.json", json.dumps(result, indent=2))
     _plot(shading, refine_rows, calib, out / "mu_sweep.png")
     assumed = list(next(iter(shading["median_rel_error_intensity_refit"].values())))
     lines = ["# The mu sweep", "",
@@ -172,7 +171,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         lines.append(f"| {r['mu']:g} | {r['recovered_mu']:.3f} | {r['mu_error']:+.3f} | {100 * r['intensity_rel_error']:+.2f} % | "
                      f"{r['seconds']:.0f} |")
     lines += ["", "![mu sweep](mu_sweep.png)", ""]
-    write_atomic(out / "mu_sweep.md", "\n".join(lines))
+    atomic_write_text(out / "mu_sweep.md", "\n".join(lines))
     print("\n".join(lines))
 
 

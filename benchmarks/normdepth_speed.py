@@ -27,8 +27,7 @@ from pathlib import Path
 import torch
 import tyro
 
-from report_io import write_atomic
-
+from colonorm.files import atomic_write_text
 from colonorm.models import NormDepth
 from colonorm.train import TrainConfig, batch_loss, git_revision, pick_device, resolve, versions
 
@@ -130,7 +129,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, train_steps: 
         "git_revision": git_revision(),
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "normdepth_speed.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "normdepth_speed.json", json.dumps(report, indent=2) + "\n")
     a, b = res_inf["normdepth"], res_inf["monodepth2"]
     c, d = res_train["normdepth"], res_train["monodepth2"]
     dev_text = report["machine"]["cuda"] or f"CPU, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads"
@@ -153,7 +152,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, train_steps: 
         f"{', '.join(f'{x:.1f}' for x in report['machine']['load_average'] or [])}.",
         "",
     ]
-    write_atomic(out / "normdepth_speed.md", "\n".join(md))
+    atomic_write_text(out / "normdepth_speed.md", "\n".join(md))
     print("\n".join(md))
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 import tyro
 
+from colonorm.files import atomic_write_text
 from colonorm.geometry import normals_from_depth, rays
 from colonorm.integrate import FactorCache, integrate_normals
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, scale_sizes
@@ -111,9 +112,7 @@ def main(out: Path = Path("benchmarks/results"), width: int = 320, height: int =
         "git_revision": _git_revision(),
     }
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "nr_speed.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out / "nr_speed.json")
+    atomic_write_text(out / "nr_speed.json", json.dumps(report, indent=2))
     dev_name = report["machine"]["cuda_device"] or f"CPU, {torch.get_num_threads()} threads of {os.cpu_count()} cores"
     md = [
         f"# NR speed ({width}x{height}, {dev_name}, torch {torch.__version__})",
@@ -129,9 +128,7 @@ def main(out: Path = Path("benchmarks/results"), width: int = 320, height: int =
     md += ["", f"First uncached integration call: {results['analytic_integration_uncached']['first_s']:.4f} s. "
            f"Parameters: normal net {report['parameters']['normal_net']}, integrator {report['parameters']['integrator']}.",
            "", f"git {report['git_revision'][:12]}, {platform.platform()}", ""]
-    tmp = out / "nr_speed.md.tmp"
-    tmp.write_text("\n".join(md))
-    os.replace(tmp, out / "nr_speed.md")
+    atomic_write_text(out / "nr_speed.md", "\n".join(md))
     print("\n".join(md))
 
 

@@ -32,8 +32,7 @@ import numpy as np
 import torch
 import tyro
 
-from report_io import write_atomic
-
+from colonorm.files import atomic_write_text
 from simlab.backend import versions as simlab_versions
 from simlab.cameras import make_camera
 from simlab.cli import apply_overrides
@@ -145,7 +144,7 @@ def main(out: Path = Path("benchmarks/results"), presets: tuple[str, ...] = ("ba
                    for p in presets},
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "recon.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "recon.json", json.dumps(report, indent=2))
     where = gpu or f"{os.cpu_count()} CPU cores"
     md = [f"# Reconstruction: TSDF fusion speed and the ground-truth-fusion floor ({width}x{height}, {frames} frames, {where})", "",
           "Exact ground-truth depth (through the uint16 encoding) and true poses, fused by `colonorm.recon.fuse` "
@@ -170,7 +169,7 @@ def main(out: Path = Path("benchmarks/results"), presets: tuple[str, ...] = ("ba
            "Distances are between point samples (spacing ~0.25 mm: they read about 0.1 mm high). Hole recall/precision: "
            "area-weighted, holes = faces within 50 mm of a camera that no pixel saw (dilated by 1 mm), detected = "
            "not within 2 mm of the fused mesh."]
-    write_atomic(out / "recon.md", "\n".join(md) + "\n")
+    atomic_write_text(out / "recon.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import tyro
 
-from report_io import write_atomic
-
+from colonorm.files import atomic_write_text
 from simlab.backend import versions
 from simlab.cameras import make_camera
 from simlab.cli import apply_overrides
@@ -139,7 +138,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         "config": to_dict(cfg),
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "render_speed.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "render_speed.json", json.dumps(report, indent=2))
     a, af, b, c = res["ground_truth"], res["ground_truth_full"], res["rgb"], res["simlab_render"]
     md = [
         f"# Render speed ({width}x{height}, {spp} spp, {len(colon.faces)} faces, {os.cpu_count()} cores, {versions()['variant']})",
@@ -161,7 +160,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         what = {2: "direct light only", 3: "+ one interreflection bounce", 4: "+ two bounces"}
         for k, v in depth_sweep.items():
             md.append(f"| {k} | {what[k]} | {v['steady_median_s']:.3f} | {v['mean_radiance']:.4f} |")
-    write_atomic(out / "render_speed.md", "\n".join(md) + "\n")
+    atomic_write_text(out / "render_speed.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

@@ -31,8 +31,7 @@ import numpy as np
 import torch
 import tyro
 
-from report_io import write_atomic
-
+from colonorm.files import atomic_write_text
 from colonorm.data import FrameTupleDataset, TupleConfig
 from colonorm.data.regrid import ViewConfig
 from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineConfig
@@ -133,7 +132,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
               "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "speed.json", json.dumps(result, indent=2))
+    atomic_write_text(out / "speed.json", json.dumps(result, indent=2))
     lines = ["# Speed of every stage (320x256, batch 1)", "",
              f"Machine: {os.cpu_count()} CPUs, {platform.platform()}, CUDA {torch.cuda.is_available()}; torch {torch.__version__}, "
              f"{threads} threads; git {result['git']}. {rounds} interleaved rounds x {per_round} frames, medians. "
@@ -142,7 +141,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     for k, v in med.items():
         lines.append(f"| {k} | {1000 * v:.1f} | {v / BUDGET_S:.2f}x |")
     lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.2f} |" for k, v in ratios.items()] + [""]
-    write_atomic(out / "speed.md", "\n".join(lines))
+    atomic_write_text(out / "speed.md", "\n".join(lines))
     print("\n".join(lines))
 
 

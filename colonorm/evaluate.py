@@ -35,7 +35,6 @@ import hashlib
 import json
 import math
 import platform
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -45,6 +44,7 @@ import numpy as np
 import tyro
 
 from colonorm.data.regrid import ViewConfig
+from colonorm.files import atomic_write_bytes, atomic_write_tiff, git_revision, versions
 from colonorm.metrics import (
     DEPTH_METRICS,
     STATUS_NAMES,
@@ -62,7 +62,7 @@ from colonorm.metrics import (
     pose_metrics,
     summarize,
 )
-from colonorm.recon import FusionConfig, ReconError, atomic_write_bytes, coloured_coverage_mesh, fuse, write_ply
+from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
 
 CACHE_VERSION = 1
 _TABLE_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse_mm": "RMSE (mm)", "log_rmse": "log RMSE"}
@@ -389,31 +389,6 @@ def _safe(name: str) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-def git_revision() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "colonorm"], cwd=Path(__file__).parent,
-                               capture_output=True, text=True, timeout=5)
-        rev = out.stdout.strip()
-        return (rev + ("+dirty" if dirty.stdout.strip() else "")) or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def versions() -> dict:
-    import importlib.metadata as md
-
-    from colonorm import __version__
-
-    out = {"colonorm": __version__, "python": platform.python_version()}
-    for pkg in ("numpy", "scipy", "torch", "trimesh", "scikit-image", "tifffile", "matplotlib", "pyvista"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
-
-
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -496,7 +471,6 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     depth TIFFs in the NR training's view; returns that folder."""
     import dataclasses
 
-    import tifffile
     import torch
 
     from colonorm.data import open_sequence
@@ -548,9 +522,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
                     d, n = nd.predict_depth(rgb, K)
                     d0, n0 = d[0], (n[0] if n else None)
                 depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0).depth
-            tmp = seq_out / f".{i:04d}_depth.tiff.tmp"
-            tifffile.imwrite(tmp, depth[0, 0].numpy().astype(np.float32))
-            tmp.replace(seq_out / f"{i:04d}_depth.tiff")
+            atomic_write_tiff(seq_out / f"{i:04d}_depth.tiff", depth[0, 0].numpy().astype(np.float32))
         info = {"source_refiner": stamp, "init": init, "intrinsics": {"model": "pinhole", "width": view.camera.width,
                                                                       "height": view.camera.height, "K": view.camera.K.tolist()}}
         atomic_write_bytes(done, (json.dumps(info, indent=2) + "\n").encode())

@@ -31,7 +31,7 @@ are area-weighted.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.optimize import minimize_scalar

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonorm.recon import atomic_write_bytes
+from colonorm.files import atomic_write_bytes
 
 
 class PictureError(RuntimeError):

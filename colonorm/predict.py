@@ -17,11 +17,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import tifffile
 import torch
 
 from colonorm.geometry import normals_from_depth
-from colonorm.train import atomic_write_bytes, load_checkpoint, pick_device
+from colonorm.files import atomic_write_bytes, atomic_write_tiff
+from colonorm.train import load_checkpoint, pick_device
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".wmv", ".m4v")
 
@@ -38,14 +38,6 @@ class PredictResult:
     """Intrinsics of the written images (pixels)."""
     world_T_cam: np.ndarray
     """``(N, 4, 4)`` chained poses (mm)."""
-
-
-def _write_tiff(path: Path, array: np.ndarray) -> None:
-    import io
-
-    buf = io.BytesIO()
-    tifffile.imwrite(buf, array)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def _open_input(inputs: Path, fx, fy, cx, cy, every: int, count: int | None):
@@ -140,8 +132,8 @@ def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, 
         for j, i in enumerate(idx):
             d = d0[j, 0].float().cpu().numpy()
             nn_ = n0[j].permute(1, 2, 0).float().cpu().numpy()
-            _write_tiff(out / frame_name(i, "depth"), encode_depth(d))
-            _write_tiff(out / frame_name(i, "normals"), encode_normals(nn_))
+            atomic_write_tiff(out / frame_name(i, "depth"), encode_depth(d))
+            atomic_write_tiff(out / frame_name(i, "normals"), encode_normals(nn_))
             if i in shown:
                 pics["rgb"].append(imgs[j].permute(1, 2, 0).cpu().numpy())
                 pics["depth"].append(d)

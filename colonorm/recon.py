@@ -22,6 +22,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from colonorm.files import atomic_write_bytes
+
 
 class ReconError(ValueError):
     """Input fusion cannot use (shapes, NaN, frame counts, empty depth, volume too large); the message says which."""
@@ -407,24 +409,6 @@ def ply_bytes(mesh) -> bytes:
               f"element face {len(f)}\nproperty list uchar int vertex_indices\n"
               "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\nend_header\n")
     return header.encode() + vd.tobytes() + fd.tobytes()
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
-    import os
-    import tempfile
-    from pathlib import Path
-
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_ply(path, mesh, colours: bool = False) -> None:

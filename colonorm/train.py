@@ -25,9 +25,7 @@ import dataclasses
 import io
 import json
 import os
-import platform
 import random
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,6 +39,7 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.data import DataLoader, Dataset
 
+from colonorm.files import atomic_torch_save, atomic_write_bytes, git_revision, versions
 from colonorm.losses import InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 
@@ -180,37 +179,6 @@ def config_from_dict(d: dict) -> TrainConfig:
 # ----------------------------------------------------------------------------------------------
 # Small helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name beside ``path``, then rename it into place."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def git_revision() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def versions() -> dict:
-    import kornia
-
-    return {"python": platform.python_version(), "torch": torch.__version__, "kornia": kornia.__version__, "numpy": np.__version__}
 
 
 def pick_device(pref: str, local_rank: int = 0) -> torch.device:

@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ import tyro
 from torch.utils.data import DataLoader, Dataset
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+from colonorm.files import atomic_torch_save, atomic_write_text
 from colonorm.geometry import reproject, sample
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
@@ -304,18 +304,6 @@ def _jsonable(x):
     return x
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def _dataset(cfg: TrainNRConfig) -> Dataset:
     if cfg.folds is not None:
         if cfg.data_root is None:
@@ -338,7 +326,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     resolved = _jsonable(cfg)
-    _atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
+    atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
 
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
@@ -355,7 +343,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
 
     def save(optimizer) -> None:
-        _atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
                       "done": list(done), "phase_index": phase_idx, "global_step": global_step, "config": resolved}, ckpt_path)
 
     bar = tqdm(total=sum(cfg.steps), initial=min(global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr", dynamic_ncols=True)
@@ -398,7 +386,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         log.close()
         bar.close()
     set_phase(model, 3)
-    _atomic_save({"model": model.state_dict(), "config": resolved}, out / "model.pt")
+    atomic_torch_save({"model": model.state_dict(), "config": resolved}, out / "model.pt")
     return {"global_step": global_step, "last": last, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
 
 

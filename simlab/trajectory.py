@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from simlab.colon import ColonMesh
+from simlab.colon import ColonMesh, _fail, _is_int, _is_real
 
 __all__ = ["KINDS", "VIEW_TYPES", "Trajectory", "TrajectoryConfig", "make_trajectory"]
 
@@ -42,22 +42,6 @@ _BISECTION_STEPS = 14  # pulling a barrel camera in towards the centreline: 2^-1
 _MAX_DISTANCE_RATE_MM = 1.0  # en face: largest change of the camera-wall distance per frame, where avoidable
 _AIM_OFFSET_MM = 0.1  # rays from an aim point start this far in front of it, clear of its own facet
 _ENFACE_PHI_TRIES = 12  # angular starts tried for an en face glide
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-
-
-def _is_real(value: object) -> bool:
-    return (
-        isinstance(value, (int, float, np.integer, np.floating))
-        and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(float(value))
-    )
-
-
-def _fail(name: str, expected: str, got: object) -> None:
-    raise ValueError(f"{name}: expected {expected}, got {got!r}")
 
 
 def _is_range(value: object, lo: float = 0.0) -> bool:

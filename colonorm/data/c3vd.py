@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import tifffile
 
+from colonorm.files import atomic_write_bytes
 from colonorm.cameras import C3VD_SIZE, Camera, CameraError, c3vd_camera, camera_from_meta
 
 DEPTH_RANGE_MM = 100.0
@@ -527,21 +528,6 @@ class Sequence:
         return Frame(**out)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _png(image: np.ndarray) -> bytes:
     img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     ok, buf = cv2.imencode(".png", img)
@@ -590,14 +576,14 @@ def write_sequence(root: str | Path, rgb, world_T_cam, depth_mm=None, normals_ca
         if specular is not None:
             files["specular"] = _png(np.where(np.asarray(specular[i], dtype=bool), 255, 0).astype(np.uint8))
         for kind in [k for k in files if k != "color"] + ["color"]:  # colour last: it marks a complete frame
-            _atomic_write(root / frame_name(i, kind), files[kind])
-    _atomic_write(root / "pose.txt", format_poses(poses).encode())
+            atomic_write_bytes(root / frame_name(i, kind), files[kind])
+    atomic_write_bytes(root / "pose.txt", format_poses(poses).encode())
     if camera is not None:
         meta = {"format": "colonorm-c3vd", "n_frames": n, "intrinsics": camera.to_meta(), "color_encoding": color_encoding,
                 "units": {"length": "mm", "depth": "z-depth, mm"}}
         if view_types is not None:
             meta["view_type"] = list(view_types)
-        _atomic_write(root / "meta.json", json.dumps(meta, indent=2).encode())
+        atomic_write_bytes(root / "meta.json", json.dumps(meta, indent=2).encode())
     return root
 
 

@@ -202,7 +202,7 @@ def _decode_all(scan, rep: SequenceReport, progress: bool) -> None:
 
 def write_report(path: str | Path, report: SequenceReport) -> None:
     """The report as JSON, written atomically."""
-    from colonorm.data.folds import atomic_write_text
+    from colonorm.files import atomic_write_text
 
     atomic_write_text(path, json.dumps(report.to_dict(), indent=2, default=_json_default))
 

@@ -9,7 +9,6 @@ or simlab's encoders), so the reader is checked against an independent writer.
 from __future__ import annotations
 
 import json
-import math
 import shutil
 from pathlib import Path
 

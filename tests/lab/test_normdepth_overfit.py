@@ -11,7 +11,6 @@ from pathlib import Path
 
 import simlab  # noqa: F401  (chooses libLLVM before drjit is imported)
 
-import dataclasses
 
 import pytest
 import torch

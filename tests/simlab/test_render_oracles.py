@@ -1,6 +1,5 @@
 """Renders checked against closed-form geometry and radiometry (plane, cylinder, sphere)."""
 
-import math
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """`simlab render` end to end: the C3VD layout, ground truth read back, resume, overwrite safety."""
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
