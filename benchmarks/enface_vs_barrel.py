@@ -59,11 +59,11 @@ ROWS = ("Monodepth2", "NormDepth - L_norm", "NormDepth", "ND init + 1xNR", "ND i
 class Size:
     """How big the experiment is."""
 
-    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=128, height=96, spp=8)
+    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=2, frames=24, width=160, height=128, spp=8)
     """The simulated set (the networks see it at its render resolution)."""
-    nd_steps: int = 300
+    nd_steps: int = 1000
     """Training steps of each NormDepth / Monodepth2 run."""
-    nr_steps: tuple[int, int, int] = (150, 75, 75)
+    nr_steps: tuple[int, int, int] = (300, 150, 150)
     """Steps of the three NR phases."""
     batch_size: int = 4
     """Tuples per step."""
@@ -82,7 +82,7 @@ def train_all(work: Path, data: Path, size: Size, threads: int) -> dict[str, Pat
     for preset in ND_PRESETS:
         out = work / "train" / preset
         cfg = TrainConfig(data=(data,), folds=folds, out=out, preset=preset, width=size.sim.width, height=size.sim.height,
-                          batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0, val_every=max(size.nd_steps // 3, 1),
+                          batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0, val_every=max(size.nd_steps // 4, 1),
                           val_tuples=16, checkpoint_every=100, threads=threads, resume=(out / "checkpoint.pt").is_file())
         t = time.perf_counter()
         train_nd(cfg)

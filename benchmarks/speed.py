@@ -12,6 +12,7 @@ hits all alike; medians over rounds are reported, with the ratios NormDepth / Mo
 NR / NormDepth. Writes OUT/speed.{json,md}.
 
     python benchmarks/speed.py --out benchmarks/results [--rounds 3 --per-round 5 --threads 2]
+    python benchmarks/speed.py --full    # GPU size: networks and fusion on CUDA, 10 rounds x 20 frames
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ W, H = 320, 256
 BUDGET_S = 1.0 / 30.0
 
 
-def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int = 5, threads: int = 2) -> None:
+def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int = 5, threads: int = 2, full: bool = False,
+         device: str = "auto") -> None:
     """Time every stage and write OUT/speed.json and OUT/speed.md.
 
     Args:
@@ -59,7 +61,12 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         rounds: Interleaved rounds over all stages.
         per_round: Frames timed per stage per round.
         threads: torch CPU threads.
+        full: The GPU size: 10 rounds x 20 frames (overrides rounds and per_round).
+        device: Device of the networks and the fusion: 'auto' (CUDA when present), 'cpu' or 'cuda'.
     """
+    if full:
+        rounds, per_round = 10, 20
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
     torch.set_num_threads(threads)
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=per_round * rounds + 2, resolution=(W, H), spp=16)
     colon = build_colon(cfg.colon, cfg.seed)
@@ -71,13 +78,13 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     seq_cfg = apply_overrides(cfg, frames=12, spp=2)
     render_sequence(seq_cfg, tmp / "seq", progress=False)
     loader = FrameTupleDataset([tmp / "seq"], TupleConfig(k=1, view=ViewConfig(resolution=(W, H)), ground_truth=True))
-    K = torch.from_numpy(loader.cameras[0].K.astype(np.float32))[None]
+    K = torch.from_numpy(loader.cameras[0].K.astype(np.float32))[None].to(dev)
 
-    md2 = NormDepth(ModelConfig(normals=False)).eval()
-    nd = NormDepth(ModelConfig()).eval()
-    nr = NormalDepthRefiner(RefineConfig()).eval()
+    md2 = NormDepth(ModelConfig(normals=False)).eval().to(dev)
+    nd = NormDepth(ModelConfig()).eval().to(dev)
+    nr = NormalDepthRefiner(RefineConfig()).eval().to(dev)
     nr4 = dataclasses.replace(nr.cfg, iterations=4)
-    image = loader[0]["rgb"][None]
+    image = loader[0]["rgb"][None].to(dev)
     with torch.no_grad():
         d0, n0 = nd.predict_depth(image, K)
     gt_depths, gt_poses = [], []
@@ -85,7 +92,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         renderer.set_pose(p)
         gt_depths.append(renderer.ground_truth(extras=False).depth_mm)
         gt_poses.append(p)
-    fusion_cfg = FusionConfig(voxel_mm=1.0)
+    fusion_cfg = FusionConfig(voxel_mm=1.0, device=dev.type)
 
     from colonorm.models.refine import refine
 
@@ -109,6 +116,10 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         "TSDF (per frame)": None,
         "loader": lambda: loader[state["k"] % len(loader)],
     }
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
     times = {k: [] for k in stages}
     for name, fn in stages.items():  # warm-up (kernel compilation, allocator)
         if fn is not None:
@@ -117,17 +128,21 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         for name, fn in stages.items():
             for _ in range(per_round):
                 if fn is None:
+                    sync()
                     t = time.perf_counter()
                     fuse(gt_depths, np.stack(gt_poses), renderer.camera.K, fusion_cfg, progress=False)
+                    sync()
                     times[name].append((time.perf_counter() - t) / len(gt_depths))
                     break
+                sync()
                 t = time.perf_counter()
                 fn()
+                sync()
                 times[name].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
     ratios = {"NormDepth / Monodepth2": med["NormDepth"] / med["Monodepth2"], "1xNR / NormDepth": med["1xNR"] / med["NormDepth"],
               "4xNR / NormDepth": med["4xNR"] / med["NormDepth"]}
-    result = {"median_s": med, "samples_s": times, "ratios": ratios, "budget_s": BUDGET_S, "size": [W, H], "threads": threads,
+    result = {"median_s": med, "samples_s": times, "ratios": ratios, "budget_s": BUDGET_S, "size": [W, H], "threads": threads, "device": str(dev),
               "rounds": rounds, "per_round": per_round,
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
               "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}
@@ -135,7 +150,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     atomic_write_text(out / "speed.json", json.dumps(result, indent=2))
     lines = ["# Speed of every stage (320x256, batch 1)", "",
              f"Machine: {os.cpu_count()} CPUs, {platform.platform()}, CUDA {torch.cuda.is_available()}; torch {torch.__version__}, "
-             f"{threads} threads; git {result['git']}. {rounds} interleaved rounds x {per_round} frames, medians. "
+             f"{threads} threads, networks and fusion on {dev}; git {result['git']}. {rounds} interleaved rounds x {per_round} frames, medians. "
              f"Command: `python benchmarks/speed.py --out {out}`.", "",
              "| stage | median (ms) | share of a 30 frames/s budget (33 ms) |", "|---|---|---|"]
     for k, v in med.items():

@@ -183,6 +183,14 @@ class InitLossWeights:
     """Mask specular highlights of the target (see :func:`specular_mask`)."""
     ssim_alpha: float = 0.85
     """Weight of SSIM in the photometric error."""
+    orthogonality_to_depth: bool = False
+    """Let L_orth's gradient reach the depth. **(choice)** False: only the normals learn from it; with
+    True, NormDepth trained from scratch flattens its depth to a plane facing the camera
+    (``benchmarks/normdepth_coupling.py``)."""
+    consistency_to_pose: bool = False
+    """Let L_norm's and L_depth's gradients reach the pose. **(choice)** False: the pose learns from
+    L_photo only; with True the pose network shrinks its translations (both terms vanish without
+    motion), the depth shrinks with them to the minimum depth and the network stops learning."""
 
 
 @dataclass
@@ -273,9 +281,12 @@ def init_loss(
             warped, _ = sample(src, pix)
             errors.append(photometric_error(warped, target, weights.ssim_alpha))
             valids.append(projection_mask(pix, computed, H, W))
+            if (use_norm or use_depth) and not weights.consistency_to_pose:
+                pix, computed = reproject(depth, K, T.detach())
             if use_norm:
                 n_s, _ = sample(normals_src[i], pix)
-                norm_terms.append(normal_consistency(F.normalize(n_s, dim=1, eps=1e-12), normals_tgt, T))
+                norm_terms.append(normal_consistency(F.normalize(n_s, dim=1, eps=1e-12), normals_tgt,
+                                                     T if weights.consistency_to_pose else T.detach()))
             if use_depth:
                 d_s, _ = sample(depths_src[i], pix)
                 depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
@@ -293,7 +304,8 @@ def init_loss(
         l_photo = (photo * mask).sum() / denom
         l_norm = (torch.cat(norm_terms, 1).gather(1, best) * mask).sum() / denom if use_norm else zero
         l_depth = (torch.cat(depth_terms, 1).gather(1, best) * mask).sum() / denom if use_depth else zero
-        l_orth = orthogonality(normals_tgt, depth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
+        d_orth = depth if weights.orthogonality_to_depth else depth.detach()
+        l_orth = orthogonality(normals_tgt, d_orth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
         l_sm = smoothness(depth, target)
         total = l_photo + weights.normal * l_norm + weights.depth * l_depth + weights.orthogonality * l_orth + weights.smoothness / (2**scale) * l_sm
         for k, v in (("total", total), ("photo", l_photo), ("normal", l_norm), ("depth", l_depth), ("orthogonality", l_orth),

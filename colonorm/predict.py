@@ -19,12 +19,10 @@ import cv2
 import numpy as np
 import torch
 
+from colonorm.data.video import open_frames
 from colonorm.geometry import normals_from_depth
 from colonorm.files import atomic_write_bytes, atomic_write_tiff
 from colonorm.train import load_checkpoint, pick_device
-
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".wmv", ".m4v")
-
 
 @dataclass
 class PredictResult:
@@ -38,23 +36,6 @@ class PredictResult:
     """Intrinsics of the written images (pixels)."""
     world_T_cam: np.ndarray
     """``(N, 4, 4)`` chained poses (mm)."""
-
-
-def _open_input(inputs: Path, fx, fy, cx, cy, every: int, count: int | None):
-    from colonorm.data.c3vd import DataError, open_sequence
-
-    inputs = Path(inputs)
-    if inputs.is_dir():
-        return open_sequence(inputs)
-    if inputs.is_file() and inputs.suffix.lower() in VIDEO_SUFFIXES:
-        if None in (fx, fy, cx, cy):
-            raise ValueError(f"{inputs}: a video needs the intrinsics of its frames: pass --fx, --fy, --cx and --cy (pixels)")
-        from colonorm.data.video import VideoConfig, read_video
-
-        return read_video(inputs, VideoConfig(fx=fx, fy=fy, cx=cx, cy=cy, every=every, count=count))
-    if not inputs.exists():
-        raise DataError(f"{inputs}: missing (expected a sequence folder with NNNN_color.png frames or a video file)")
-    raise DataError(f"{inputs}: expected a sequence folder or a video ({', '.join(VIDEO_SUFFIXES)}), got a {inputs.suffix or 'suffix-less'} file")
 
 
 def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: list[np.ndarray]) -> np.ndarray:
@@ -99,7 +80,7 @@ def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, 
 
     dev = pick_device(device)
     model, cfg, step = load_checkpoint(checkpoint, dev)
-    seq = _open_input(inputs, fx, fy, cx, cy, every, count)
+    seq = open_frames(inputs, (fx, fy, cx, cy) if None not in (fx, fy, cx, cy) else None, every, count)
     view = View(seq.camera, ViewConfig(resolution=(cfg.width, cfg.height)))
     K1 = torch.from_numpy(view.camera.K.astype(np.float32))[None].to(dev)
     out = Path(out)

@@ -67,6 +67,10 @@ class TrainConfig:
     """Which fold of --folds."""
     val_data: tuple[Path, ...] = ()
     """Validation sequences with ground truth (default: the fold's test split, or none)."""
+    video_intrinsics: tuple[float, float, float, float] | None = None
+    """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
+    video_every: int = 1
+    """Keep every N-th frame of each video."""
     width: int = 320
     """Network input width (a multiple of 32, >= 64)."""
     height: int = 256
@@ -123,7 +127,7 @@ class TrainConfig:
             raise ValueError(f"preset: expected one of {PRESETS}, got {self.preset!r}")
         if self.width % 32 or self.height % 32 or self.width < 64 or self.height < 64:
             raise ValueError(f"width, height: expected multiples of 32 and at least 64, got {self.width}x{self.height}")
-        for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples"):
+        for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples", "video_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
@@ -173,6 +177,8 @@ def config_from_dict(d: dict) -> TrainConfig:
         d[k] = tuple(Path(p) for p in d[k])
     for k in ("out", "folds", "encoder_weights"):
         d[k] = Path(d[k]) if d[k] is not None else None
+    if d.get("video_intrinsics") is not None:
+        d["video_intrinsics"] = tuple(d["video_intrinsics"])
     return TrainConfig(**d)
 
 
@@ -268,7 +274,11 @@ def build_datasets(cfg: TrainConfig):
         train = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "train", cfg.data[0], train_t)
         val = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "test", cfg.data[0], val_t) if not cfg.val_data else None
     else:
-        train, val = FrameTupleDataset(list(cfg.data), train_t), None
+        from colonorm.data.video import VIDEO_SUFFIXES, open_frames
+
+        sources = [open_frames(p, cfg.video_intrinsics, cfg.video_every) if Path(p).suffix.lower() in VIDEO_SUFFIXES else p
+                   for p in cfg.data]
+        train, val = FrameTupleDataset(sources, train_t), None
     if cfg.val_data:
         val = FrameTupleDataset(list(cfg.val_data), val_t)
     return train, val

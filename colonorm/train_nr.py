@@ -27,8 +27,11 @@ frame (:func:`normdepth_init`).
 Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
 steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
 done in each phase and the optimiser; resumed from when ``resume``, continuing the last phase that
-made progress, so a finished run given more steps in a phase trains on), ``model.pt`` (final weights and config). On resume the data order restarts
-with a new seeded shuffle (the position inside an epoch is not restored).
+made progress, so a finished run given more steps in a phase trains on), ``model.pt`` (final weights and config), ``loss_curves.png``
+(every logged term against the step, and the validation metrics). The data order of each phase is a
+seeded function of (seed, phase, epoch), and the RNG state is checkpointed, so a resumed run continues
+bit-for-bit where it stopped. Validation (at every phase end, on ``val_data`` or the fold's test split
+when it has ground truth): Abs Rel of the refined depth (median-scaled) and the mean normal angle.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ import tyro
 from torch.utils.data import DataLoader, Dataset
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig
-from colonorm.files import atomic_torch_save, atomic_write_text
+from colonorm.files import atomic_torch_save, atomic_write_bytes, atomic_write_text
 from colonorm.geometry import reproject, sample
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
@@ -118,13 +121,17 @@ class TrainNRConfig:
     """Steps between checkpoints (and one at each phase end)."""
     resume: bool = True
     """Continue from out/checkpoint.pt when it exists."""
+    val_data: tuple[Path, ...] = ()
+    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
+    val_tuples: int = 32
+    """At most this many validation targets (spread evenly)."""
     progress: bool = True
     """Show a tqdm progress bar."""
 
     def __post_init__(self):
         if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
             raise ValueError(f"steps: expected three step counts >= 0 (phases 1, 2, 3), got {self.steps}")
-        for name in ("batch_size", "log_every", "checkpoint_every"):
+        for name in ("batch_size", "log_every", "checkpoint_every", "val_tuples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
@@ -314,12 +321,107 @@ def _dataset(cfg: TrainNRConfig) -> Dataset:
     return FrameTupleDataset(list(cfg.data), cfg.tuples)
 
 
-def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn | None = None) -> dict:
+def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
+    if cfg.val_data:
+        return FrameTupleDataset(list(cfg.val_data), cfg.tuples)
+    if cfg.folds is not None and cfg.data_root is not None:
+        ds = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "test", cfg.data_root, cfg.tuples)
+        return ds if len(ds) else None
+    return None
+
+
+@torch.no_grad()
+def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, integrator: str, max_tuples: int,
+                batch_size: int = 4, device: str | torch.device = "cpu") -> dict:
+    """Mean depth metrics (:func:`colonorm.metrics.depth_metrics`, median-scaled) of the refined depth and
+    the mean angle (degrees) of the refined normals against the ground truth, over at most ``max_tuples`` targets."""
+    from torch.utils.data import default_collate
+
+    from colonorm.metrics import MetricError, depth_metrics
+
+    was_training = model.training
+    model.eval()
+    n = len(dataset)
+    idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
+    errs, angles = [], []
+    try:
+        for start in range(0, len(idx), batch_size):
+            items = [dataset[i] for i in idx[start:start + batch_size]]
+            items = [it for it in items if bool(it.get("has_gt", True))]
+            if not items:
+                continue
+            batch = _to_device(default_collate(items), device)
+            mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
+            if mask is not None and not mask.flatten(1).any(1).all():
+                mask = None
+            d0, n0 = init_fn(batch, False)
+            out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
+                        n0.to(device) if n0 is not None else None, integrator=integrator)
+            gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
+            cos = (out.normal * batch["normals_cam"]).sum(1, keepdim=True).clamp(-1, 1)
+            ang = torch.rad2deg(torch.acos(cos))
+            for b in range(len(items)):
+                try:
+                    errs.append(depth_metrics(out.depth[b, 0].cpu().numpy(), batch["depth_mm"][b, 0].cpu().numpy(),
+                                              mask=gt_mask[b, 0].cpu().numpy()).to_dict())
+                except MetricError:  # a target without usable ground truth
+                    continue
+                angles.append(float(ang[b][gt_mask[b]].mean()))
+    finally:
+        model.train(was_training)
+    if not errs:
+        return {"n_images": 0}
+    keys = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
+    return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in keys}, "normal_deg": float(np.mean(angles))}
+
+
+def plot_nr_curves(records: list[dict], path: Path) -> None:
+    """PNG of the logged NR losses (per phase) and the training / validation Abs Rel against the global step."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [r for r in records if "total" in r]
+    val = [r for r in records if "val" in r and "abs_rel" in r["val"]]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k in ("total", "gt", "norm", "dfn"):
+        pts = [(r["global_step"], r[k]) for r in train if r.get(k, 0.0) > 0]
+        if pts:
+            axes[0].plot(*zip(*pts), ".-", ms=3, label=k)
+    for r in train:
+        if r["step"] == 1 or r is train[0]:
+            axes[0].axvline(r["global_step"], color="0.8", lw=0.8)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step (all phases)")
+    axes[0].set_title("NR training losses (grey lines: phase starts)")
+    axes[0].legend(fontsize=8)
+    axes[1].plot([r["global_step"] for r in train], [r["abs_rel"] for r in train], ".", ms=3, label="train Abs Rel (batch)")
+    if val:
+        axes[1].plot([r["global_step"] for r in val], [r["val"]["abs_rel"] for r in val], "o-", label="validation Abs Rel")
+    axes[1].set_xlabel("step (all phases)")
+    axes[1].set_title("refined depth, median-scaled")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn | None = None,
+           val_dataset: Dataset | None = None) -> dict:
     """Train NR as ``cfg`` says; ``dataset`` (items as :class:`FrameTupleDataset`'s) and ``init_fn``
-    override ``cfg.data`` and ``cfg.init``. Returns a summary (steps done, last losses, paths)."""
+    override ``cfg.data`` and ``cfg.init`` (``val_dataset`` the validation set). Returns a summary (steps
+    done, last losses, the last validation, paths)."""
     from tqdm import tqdm
 
+    from colonorm.train import epoch_order, read_log, rng_state, set_rng_state
+
     dataset = dataset if dataset is not None else _dataset(cfg)
+    val_dataset = val_dataset if val_dataset is not None else _val_dataset(cfg)
     if len(dataset) == 0:
         raise ValueError("dataset: expected at least one frame tuple, got none")
     init_fn = init_fn if init_fn is not None else make_init(cfg.init)
@@ -333,22 +435,38 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     model = NormalDepthRefiner(cfg.model).to(device)
     ckpt_path = out / "checkpoint.pt"
     done, global_step, opt_state, phase_idx = [0, 0, 0], 0, None, 0
+    last_val: dict = {}
     if cfg.resume and ckpt_path.is_file():
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ckpt["config"]["model"] != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
         model.load_state_dict(ckpt["model"])
         done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
         # continue in the last phase that made progress (it may have been given more steps), then the later ones
         phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
 
     def save(optimizer) -> None:
         atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
-                      "done": list(done), "phase_index": phase_idx, "global_step": global_step, "config": resolved}, ckpt_path)
+                           "done": list(done), "phase_index": phase_idx, "global_step": global_step, "rng": rng_state(),
+                           "config": resolved}, ckpt_path)
+
+    n = len(dataset)
+    drop_last = n >= cfg.batch_size
+    steps_per_epoch = n // cfg.batch_size if drop_last else 1
+
+    def batches_from(phase: int, step: int, n_steps: int) -> list[list[int]]:
+        """Index batches of ``phase`` from its step ``step`` to the end of that step's epoch (or ``n_steps``)."""
+        epoch, offset = divmod(step, steps_per_epoch)
+        perm = epoch_order(n, cfg.seed * 7919 + phase, epoch).tolist()
+        out_ = [perm[j * cfg.batch_size:(j + 1) * cfg.batch_size] for j in range(offset, steps_per_epoch)]
+        return out_[:n_steps - step]
 
     bar = tqdm(total=sum(cfg.steps), initial=min(global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr", dynamic_ncols=True)
     last: dict = {}
-    log = (out / "log.jsonl").open("a")
+    log_path = out / "log.jsonl"
+    log = log_path.open("a")
     t0 = time.perf_counter()
     try:
         while phase_idx < 3:
@@ -362,32 +480,34 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
                 optimizer.load_state_dict(opt_state)
                 opt_state = None
             while done[phase_idx] < n_steps:
-                gen = torch.Generator().manual_seed(cfg.seed * 1000003 + phase * 7919 + done[phase_idx])
-                loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                                    num_workers=cfg.num_workers, drop_last=len(dataset) >= cfg.batch_size)
+                loader = DataLoader(dataset, batch_sampler=batches_from(phase, done[phase_idx], n_steps), num_workers=cfg.num_workers)
                 for batch in loader:
                     model.train()
                     last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn)
                     done[phase_idx] += 1
                     global_step += 1
                     bar.update(1)
-                    bar.set_postfix(phase=phase, loss=f"{last['total']:.4f}")
+                    bar.set_postfix(phase=phase, loss=f"{last['total']:.4f}", abs_rel=f"{last['abs_rel']:.3f}")
                     step = done[phase_idx]
                     if step % cfg.log_every == 0 or step == n_steps:
                         log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step,
                                               "time_s": time.perf_counter() - t0, **last}) + "\n")
                         log.flush()
+                    if step == n_steps and val_dataset is not None:
+                        last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
+                                               cfg.val_tuples, cfg.batch_size, device)
+                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step, "val": last_val}) + "\n")
+                        log.flush()
                     if step == n_steps or global_step % cfg.checkpoint_every == 0:
                         save(optimizer)
-                    if step == n_steps:
-                        break
             phase_idx += 1
     finally:
         log.close()
         bar.close()
+    plot_nr_curves(read_log(log_path), out / "loss_curves.png")
     set_phase(model, 3)
     atomic_torch_save({"model": model.state_dict(), "config": resolved}, out / "model.pt")
-    return {"global_step": global_step, "last": last, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
+    return {"global_step": global_step, "last": last, "val": last_val, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
 
 
 def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
@@ -407,5 +527,5 @@ def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
     return model
 
 
-__all__ = ["NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",
+__all__ = ["NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses", "plot_nr_curves", "validate_nr",
            "refined_normal_consistency", "set_phase", "train_nr", "train_step"]

@@ -18,7 +18,10 @@ import cv2
 import numpy as np
 
 from colonorm.cameras import PinholeCamera
-from colonorm.data.c3vd import DataError, Frame
+from colonorm.data.c3vd import DataError, Frame, open_sequence
+
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".wmv", ".m4v")
 
 
 @dataclass(frozen=True)
@@ -207,3 +210,20 @@ def read_video(path: str | Path, cfg: VideoConfig, progress: bool = False) -> Vi
     if not frames:
         raise DataError(f"{path.name}: no frames")
     return VideoSequence(path.stem, frames, camera, crop, fov, numbers, fps)
+
+
+def open_frames(path: str | Path, intrinsics: tuple[float, float, float, float] | None = None, every: int = 1,
+                count: int | None = None):
+    """A sequence folder (:func:`colonorm.data.open_sequence`) or a video file (:func:`read_video`, which
+    needs ``intrinsics`` = (fx, fy, cx, cy) in pixels of the video; ``every`` and ``count`` sample it)."""
+    path = Path(path)
+    if path.is_dir():
+        return open_sequence(path)
+    if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
+        if intrinsics is None:
+            raise ValueError(f"{path}: a video needs the intrinsics of its frames: pass --fx, --fy, --cx and --cy (pixels)")
+        fx, fy, cx, cy = intrinsics
+        return read_video(path, VideoConfig(fx=fx, fy=fy, cx=cx, cy=cy, every=every, count=count))
+    if not path.exists():
+        raise DataError(f"{path}: missing (expected a sequence folder with NNNN_color.png frames or a video file)")
+    raise DataError(f"{path}: expected a sequence folder or a video ({', '.join(VIDEO_SUFFIXES)}), got a {path.suffix or 'suffix-less'} file")

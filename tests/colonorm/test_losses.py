@@ -1,5 +1,6 @@
 """colonorm.losses: reference implementations, hand-computed cases, properties and gradchecks."""
 
+import dataclasses
 import numpy as np
 import pytest
 import torch
@@ -197,10 +198,41 @@ def test_gradcheck_losses():
     assert torch.autograd.gradcheck(lambda a, d: dfn_loss([d], [a], [K]), (n, depth))
     _, _, wt, ws = scene_pair()
     rel = relative_pose(wt, ws)
-    w = InitLossWeights(automask=False, specular=False)
+    # every gradient path open: the derivative of the loss as written
+    w = InitLossWeights(automask=False, specular=False, orthogonality_to_depth=True, consistency_to_pose=True)
     src = torch.rand(1, 3, 12, 16, dtype=D64)
     assert torch.autograd.gradcheck(
         lambda d, a: init_loss(img_b, [src], [d], [rel], K, a, [d_other], [n_other], w).total, (depth, n))
+
+
+@pytest.mark.parametrize("flag, zeroed, blocked", [("orthogonality_to_depth", ("orthogonality",), "depth"),
+                                                   ("consistency_to_pose", ("normal", "depth"), "pose")])
+def test_gradient_routing_flags(flag, zeroed, blocked):
+    """Oracle: with a flag off, the blocked input's gradient equals the one of the loss without the
+    routed terms (lambda = 0), and every other input's gradient equals the fully open loss's."""
+    _, _, wt, ws = scene_pair()
+    K = K_of()
+    torch.manual_seed(3)
+    tgt, src = torch.rand(1, 3, 12, 16, dtype=D64), torch.rand(1, 3, 12, 16, dtype=D64)
+    n_t = unit(torch.randn(1, 3, 12, 16, dtype=D64) + torch.tensor([0, 0, -2.0], dtype=D64).view(1, 3, 1, 1))
+    n_s = unit(torch.randn(1, 3, 12, 16, dtype=D64) + torch.tensor([0, 0, -2.0], dtype=D64).view(1, 3, 1, 1))
+    d_t = 20 + 5 * torch.rand(1, 1, 12, 16, dtype=D64)
+    d_s = 20 + 5 * torch.rand(1, 1, 12, 16, dtype=D64)
+    rel = relative_pose(wt, ws)
+    open_w = InitLossWeights(automask=False, specular=False, orthogonality_to_depth=True, consistency_to_pose=True)
+
+    def grads(w):
+        x = {"depth": d_t.clone().requires_grad_(), "normals": n_t.clone().requires_grad_(), "pose": rel.clone().requires_grad_()}
+        init_loss(tgt, [src], [x["depth"]], [x["pose"]], K, x["normals"], [d_s], [n_s], w).total.backward()
+        return {k: v.grad for k, v in x.items()}
+
+    off = grads(dataclasses.replace(open_w, **{flag: False}))
+    full = grads(open_w)
+    without = grads(dataclasses.replace(open_w, **{z: 0.0 for z in zeroed}))
+    assert torch.allclose(off[blocked], without[blocked], rtol=1e-10, atol=1e-14)
+    assert not torch.allclose(off[blocked], full[blocked])
+    for k in {"depth", "normals", "pose"} - {blocked}:
+        assert torch.allclose(off[k], full[k], rtol=1e-10, atol=1e-14)
 
 
 def test_init_loss_errors_name_the_argument():

@@ -277,3 +277,21 @@ def test_predict_video(full_run, plane, tmp_path):
     assert res.frames == 3
     assert sorted(p.name for p in out.glob("*_depth.tiff")) == [frame_name(i, "depth") for i in range(3)]
     assert parse_poses((out / "pose.txt").read_text()).shape == (3, 4, 4)
+
+
+def test_train_on_clinical_video(plane, tmp_path):
+    """A video without ground truth trains (the intrinsics given); without them the error says what to pass."""
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    for i in range(6):
+        writer.write(cv2.imread(str(plane / frame_name(i, "color"))))
+    writer.release()
+    with pytest.raises(ValueError, match="a video needs the intrinsics"):
+        train_nd(config(video, tmp_path / "no_k", steps=1))
+    cfg = config(video, tmp_path / "run", steps=2, video_intrinsics=(F_PX, F_PX, (W - 1) / 2, (H - 1) / 2))
+    res = train_nd(cfg)
+    assert res.step == 2 and all(np.isfinite(res.losses))
+    saved = json.loads((cfg.out / "config.json").read_text())
+    assert saved["config"]["video_intrinsics"] == [F_PX, F_PX, (W - 1) / 2, (H - 1) / 2]
+    _, again, _ = load_checkpoint(cfg.out / "checkpoint.pt")
+    assert again.video_intrinsics == cfg.video_intrinsics

@@ -257,3 +257,41 @@ def test_missing_data_is_reported(tmp_path):
         fit_nr(TrainNRConfig(out=tmp_path, progress=False))
     with pytest.raises(ValueError, match="depth_unit: expected one of"):
         NRLossWeights(depth_unit="cm")
+
+
+def test_killed_run_resumes_bit_for_bit(tmp_path):
+    """Oracle: a run killed mid-phase and resumed ends with exactly the weights of an uninterrupted run
+    (data order, optimiser and RNG restored), and writes its loss curves and validation records."""
+    data = [item(frame=5), item(src_offset=(-1.0, 2.0, 2.0), frame=6), item(src_offset=(1.5, -1.0, 1.0), frame=7)]
+    base = dict(model=SMALL, steps=(3, 2, 3), batch_size=1, log_every=1, checkpoint_every=1, progress=False,
+                weights=NRLossWeights(normal=0.1))
+    whole = fit_nr(TrainNRConfig(out=tmp_path / "whole", **base), dataset=data, val_dataset=data[:2])
+
+    class Dying(torch.utils.data.Dataset):
+        """The training data, failing on its 7th item: phase 3's second step (L_norm sees each item's own source)."""
+
+        def __init__(self):
+            self.n = 0
+
+        def __len__(self):
+            return len(data)
+
+        def __getitem__(self, i):
+            self.n += 1
+            if self.n == 7:
+                raise KeyboardInterrupt
+            return data[i]
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=Dying(), val_dataset=data[:2])
+    assert torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)["global_step"] == 6
+    resumed = fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=data, val_dataset=data[:2])
+    assert resumed["global_step"] == whole["global_step"] == 8
+    a = load_refiner(tmp_path / "whole" / "model.pt").state_dict()
+    b = load_refiner(tmp_path / "killed" / "model.pt").state_dict()
+    assert all(torch.equal(v, b[k]) for k, v in a.items())
+    assert resumed["val"]["abs_rel"] == whole["val"]["abs_rel"] and resumed["val"]["n_images"] == 2
+    vals = [json.loads(x) for x in (tmp_path / "whole" / "log.jsonl").read_text().splitlines() if '"val"' in x]
+    assert [v["phase"] for v in vals] == [1, 2, 3] and all(0 < v["val"]["normal_deg"] < 90 for v in vals)
+    png = (tmp_path / "whole" / "loss_curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000

@@ -1,0 +1,171 @@
+"""Why NormDepth collapses when every loss term moves every network, and what keeps it learning.
+
+Trains the same NormDepth (and Monodepth2 for reference) on the same small simulated set, changing
+only where the gradients of the normal terms go (``InitLossWeights.consistency_to_pose`` and
+``InitLossWeights.orthogonality_to_depth``):
+
+  Monodepth2                       photometric + smoothness, no normal decoder;
+  coupled                          every term reaches every network (the paper's L_init read literally);
+  pose from L_photo                L_norm and L_depth do not move the pose network;
+  pose from L_photo, L_orth -> N   as above, and L_orth trains only the normals (this project's default).
+
+Reports the validation Abs Rel (held-out colons, median-scaled) during training, beside the score of a
+constant depth (what a collapsed network gets), and the spread of the predicted depth. Writes
+OUT/normdepth_coupling.{md,json} and a plot.
+
+    python benchmarks/normdepth_coupling.py --out benchmarks/results [--steps 300]
+"""
+
+from __future__ import annotations
+
+import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
+
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import SimSetConfig, build  # noqa: E402
+
+from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
+from colonorm.data.regrid import ViewConfig  # noqa: E402
+from colonorm.files import atomic_write_bytes, atomic_write_text, git_revision  # noqa: E402
+from colonorm.losses import InitLossWeights  # noqa: E402
+from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
+from colonorm.train import TrainConfig, load_checkpoint, read_log, train_nd  # noqa: E402
+
+VARIANTS = {
+    "Monodepth2": ("monodepth2", {}),
+    "coupled": ("normdepth", {"consistency_to_pose": True, "orthogonality_to_depth": True}),
+    "pose from L_photo": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": True}),
+    "pose from L_photo, L_orth -> N": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": False}),
+}
+
+
+@dataclass(frozen=True)
+class Size:
+    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=128, height=96, spp=8)
+    steps: int = 300
+    batch_size: int = 4
+    lr: float = 2e-4
+
+
+@torch.no_grad()
+def depth_spread(ckpt: Path, val: FrameTupleDataset, n: int = 16) -> tuple[float, float]:
+    """(mean over targets of the predicted depth's p95 / p5, the same for the ground truth)."""
+    model, _, _ = load_checkpoint(ckpt)
+    idx = np.linspace(0, len(val) - 1, min(n, len(val))).round().astype(int)
+    pred, gt = [], []
+    for i in idx:
+        it = val[int(i)]
+        d, _ = model.predict_depth(it["rgb"][None], it["K"][None])
+        m = it["depth_valid"][0].numpy() & (it["depth_mm"][0].numpy() > 0)
+        p, g = d[0][0, 0].numpy()[m], it["depth_mm"][0].numpy()[m]
+        pred.append(np.percentile(p, 95) / np.percentile(p, 5))
+        gt.append(np.percentile(g, 95) / np.percentile(g, 5))
+    return float(np.mean(pred)), float(np.mean(gt))
+
+
+def constant_score(val: FrameTupleDataset, n: int = 16) -> float:
+    """Mean Abs Rel of a constant depth (after median scaling) over the validation targets."""
+    idx = np.linspace(0, len(val) - 1, min(n, len(val))).round().astype(int)
+    scores = []
+    for i in idx:
+        it = val[int(i)]
+        g, m = it["depth_mm"][0].numpy(), it["depth_valid"][0].numpy()
+        try:
+            scores.append(depth_metrics(np.ones_like(g), g, mask=m).abs_rel)
+        except MetricError:
+            continue
+    return float(np.mean(scores))
+
+
+def plot(rows: dict, const: float, path: Path) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name, r in rows.items():
+        ax.plot([v[0] for v in r["val"]], [v[1] for v in r["val"]], "o-", label=name)
+    ax.axhline(const, color="k", ls=":", label="constant depth")
+    ax.set(xlabel="training step", ylabel="validation Abs Rel (held-out colons)", title="NormDepth: where the normal terms' gradients go")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdepth_coupling"), steps: int = 300, threads: int = 2) -> None:
+    """Train every variant (resumable) and write OUT/normdepth_coupling.{md,json,png}.
+
+    Args:
+        out: Folder for the report.
+        work: Folder for the data and the runs.
+        steps: Training steps of every variant.
+        threads: torch CPU threads.
+    """
+    size = Size(steps=steps)
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    data = work / "data"
+    build(data, size.sim, progress=True)
+    folds = data / "folds.json"
+    view = ViewConfig(resolution=(size.sim.width, size.sim.height))
+    val = FrameTupleDataset.from_folds(folds, 0, "test", data, TupleConfig(k=1, view=view, ground_truth=True, augment=False))
+    const = constant_score(val)
+    rows = {}
+    for name, (preset, flags) in VARIANTS.items():
+        run = work / name.replace(" ", "_").replace(",", "").replace(">", "")
+        cfg = TrainConfig(data=(data,), folds=folds, out=run, preset=preset, width=size.sim.width, height=size.sim.height,
+                          batch_size=size.batch_size, steps=size.steps, lr=size.lr, num_workers=0, val_every=max(size.steps // 6, 1),
+                          val_tuples=16, checkpoint_every=100, threads=threads, weights=InitLossWeights(**flags),
+                          resume=(run / "checkpoint.pt").is_file())
+        t = time.perf_counter()
+        train_nd(cfg)
+        log = read_log(run / "log.jsonl")
+        last = [r for r in log if "loss" in r][-1]["loss"]
+        spread, gt_spread = depth_spread(run / "checkpoint.pt", val)
+        rows[name] = {"preset": preset, "flags": flags, "val": [(r["step"], r["val"]["abs_rel"]) for r in log if "val" in r],
+                      "final_loss": last, "depth_p95_over_p5": spread, "gt_p95_over_p5": gt_spread, "seconds": time.perf_counter() - t}
+        print(f"{name}: {rows[name]['val'][-1]}, spread {spread:.2f}", file=sys.stderr)
+    result = {"rows": rows, "constant_depth_abs_rel": const, "size": {"steps": steps, "sim": vars(size.sim), "batch": size.batch_size,
+              "lr": size.lr}, "threads": threads, "total_s": time.perf_counter() - t0, "git": git_revision(),
+              "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()}}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "normdepth_coupling.json", json.dumps(result, indent=2))
+    plot(rows, const, out / "normdepth_coupling.png")
+    gt_spread = next(iter(rows.values()))["gt_p95_over_p5"]
+    lines = ["# NormDepth: where the normal terms' gradients go", "",
+             f"Command: `python benchmarks/normdepth_coupling.py --out {out} --steps {steps}`. Machine: {os.cpu_count()} CPUs, "
+             f"{platform.platform()}, torch {threads} threads; {result['total_s'] / 60:.1f} min; git {result['git']}. "
+             f"{size.sim.train_seeds} training colons per view type, {size.sim.test_seeds} held out, {size.sim.frames} frames at "
+             f"{size.sim.width}x{size.sim.height}; {steps} steps of batch {size.batch_size}, lr {size.lr}, ResNet-18 from scratch.", "",
+             f"A constant depth scores Abs Rel {const:.3f}; the ground truth's depth spread (p95 / p5, mean over frames) is {gt_spread:.2f}.", "",
+             "| variant | L_norm, L_depth move the pose | L_orth moves the depth | val Abs Rel (last) | best | depth p95 / p5 | final L_orth |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        f = r["flags"]
+        yn = lambda k: ("-" if not f else ("yes" if f[k] else "no"))  # noqa: E731
+        lines.append(f"| {name} | {yn('consistency_to_pose')} | {yn('orthogonality_to_depth')} | {r['val'][-1][1]:.3f} | "
+                     f"{min(v for _, v in r['val']):.3f} | {r['depth_p95_over_p5']:.2f} | {r['final_loss']['orthogonality']:.4f} |")
+    lines += ["", "![validation Abs Rel during training](normdepth_coupling.png)", ""]
+    atomic_write_text(out / "normdepth_coupling.md", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    tyro.cli(main)
