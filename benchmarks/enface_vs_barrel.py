@@ -13,8 +13,8 @@ One command, each stage resumable (rerunning skips what is done):
      after Procrustes + scale), overall and per view type.
 Depth is fused with the ground-truth poses for every method **(choice)**, so the Chamfer distance
 measures depth, not pose drift. Writes OUT/enface_vs_barrel.{md,json} and the evaluation under
-OUT/eval/ (meshes, figures). The default size fits 2 CPU cores (about half an hour); ``--full`` is
-the size for a GPU.
+OUT/eval/ (meshes, figures). The default size fits 2 CPU cores (about 1.3 hours: ~25 minutes per
+NormDepth network, ~12 for Monodepth2); ``--full`` is the size for a GPU.
 
     python benchmarks/enface_vs_barrel.py --out benchmarks/results [--work out/enface_vs_barrel] [--full]
 """

@@ -10,7 +10,8 @@ only where the gradients of the normal terms go (``InitLossWeights.consistency_t
   pose from L_photo, L_orth -> N   as above, and L_orth trains only the normals (this project's default).
 
 Reports the validation Abs Rel (held-out colons, median-scaled) during training, beside the score of a
-constant depth (what a collapsed network gets), and the spread of the predicted depth. Writes
+constant depth (what a collapsed network gets), the spread of the predicted depth and how far the
+predicted camera moves relative to the truth. Writes
 OUT/normdepth_coupling.{md,json} and a plot.
 
     python benchmarks/normdepth_coupling.py --out benchmarks/results [--steps 300]
@@ -59,19 +60,28 @@ class Size:
 
 
 @torch.no_grad()
-def depth_spread(ckpt: Path, val: FrameTupleDataset, n: int = 16) -> tuple[float, float]:
-    """(mean over targets of the predicted depth's p95 / p5, the same for the ground truth)."""
+def shape_and_motion(ckpt: Path, val: FrameTupleDataset, n: int = 16) -> dict:
+    """Over ``n`` validation targets: the predicted depth's spread (p95 / p5) beside the ground truth's, and
+    the scale-free motion ratio ``(|t| / median depth)_pred / (|t| / median depth)_gt`` of the pose to the
+    previous frame (1: consistent with the truth; near 0: the pose network stopped moving the camera)."""
     model, _, _ = load_checkpoint(ckpt)
     idx = np.linspace(0, len(val) - 1, min(n, len(val))).round().astype(int)
-    pred, gt = [], []
+    spread, gt_spread, motion = [], [], []
     for i in idx:
         it = val[int(i)]
-        d, _ = model.predict_depth(it["rgb"][None], it["K"][None])
         m = it["depth_valid"][0].numpy() & (it["depth_mm"][0].numpy() > 0)
-        p, g = d[0][0, 0].numpy()[m], it["depth_mm"][0].numpy()[m]
-        pred.append(np.percentile(p, 95) / np.percentile(p, 5))
-        gt.append(np.percentile(g, 95) / np.percentile(g, 5))
-    return float(np.mean(pred)), float(np.mean(gt))
+        if m.sum() < 10:
+            continue
+        out = model(it["rgb"][None], it["K"][None], it["src_rgb"][None], val.offsets, source_geometry=False)
+        p, g = out.depth_mm[0][0, 0].numpy()[m], it["depth_mm"][0].numpy()[m]
+        spread.append(np.percentile(p, 95) / np.percentile(p, 5))
+        gt_spread.append(np.percentile(g, 95) / np.percentile(g, 5))
+        t_gt = float(it["src_T_tgt"][0][:3, 3].norm())
+        if t_gt > 1e-6:
+            t_pred = float(out.src_T_tgt[0][0, :3, 3].norm())
+            motion.append((t_pred / np.median(p)) / (t_gt / np.median(g)))
+    return {"depth_p95_over_p5": float(np.mean(spread)), "gt_p95_over_p5": float(np.mean(gt_spread)),
+            "motion_ratio": float(np.median(motion)) if motion else float("nan")}
 
 
 def constant_score(val: FrameTupleDataset, n: int = 16) -> float:
@@ -138,10 +148,13 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
         train_nd(cfg)
         log = read_log(run / "log.jsonl")
         last = [r for r in log if "loss" in r][-1]["loss"]
-        spread, gt_spread = depth_spread(run / "checkpoint.pt", val)
-        rows[name] = {"preset": preset, "flags": flags, "val": [(r["step"], r["val"]["abs_rel"]) for r in log if "val" in r],
-                      "final_loss": last, "depth_p95_over_p5": spread, "gt_p95_over_p5": gt_spread, "seconds": time.perf_counter() - t}
-        print(f"{name}: {rows[name]['val'][-1]}, spread {spread:.2f}", file=sys.stderr)
+        rows[name] = {"preset": preset, "flags": flags, "final_loss": last, "seconds": time.perf_counter() - t,
+                      "val": [(r["step"], r["val"]["abs_rel"]) for r in log if "abs_rel" in r.get("val", {})],
+                      **shape_and_motion(run / "checkpoint.pt", val)}
+        if not rows[name]["val"]:
+            raise RuntimeError(f"{name}: no validation record with ground truth in {run / 'log.jsonl'}")
+        print(f"{name}: {rows[name]['val'][-1]}, spread {rows[name]['depth_p95_over_p5']:.2f}, motion {rows[name]['motion_ratio']:.2f}",
+              file=sys.stderr)
     result = {"rows": rows, "constant_depth_abs_rel": const, "size": {"steps": steps, "sim": vars(size.sim), "batch": size.batch_size,
               "lr": size.lr}, "threads": threads, "total_s": time.perf_counter() - t0, "git": git_revision(),
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()}}
@@ -155,13 +168,16 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
              f"{size.sim.train_seeds} training colons per view type, {size.sim.test_seeds} held out, {size.sim.frames} frames at "
              f"{size.sim.width}x{size.sim.height}; {steps} steps of batch {size.batch_size}, lr {size.lr}, ResNet-18 from scratch.", "",
              f"A constant depth scores Abs Rel {const:.3f}; the ground truth's depth spread (p95 / p5, mean over frames) is {gt_spread:.2f}.", "",
-             "| variant | L_norm, L_depth move the pose | L_orth moves the depth | val Abs Rel (last) | best | depth p95 / p5 | final L_orth |",
-             "|---|---|---|---|---|---|---|"]
+             "Motion ratio: the predicted translation over the predicted median depth, divided by the same for the truth "
+             "(median over frames; 1 is consistent, near 0 the pose network has stopped moving the camera).", "",
+             "| variant | L_norm, L_depth move the pose | L_orth moves the depth | val Abs Rel (last) | best | depth p95 / p5 | motion ratio | final L_orth |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         f = r["flags"]
         yn = lambda k: ("-" if not f else ("yes" if f[k] else "no"))  # noqa: E731
         lines.append(f"| {name} | {yn('consistency_to_pose')} | {yn('orthogonality_to_depth')} | {r['val'][-1][1]:.3f} | "
-                     f"{min(v for _, v in r['val']):.3f} | {r['depth_p95_over_p5']:.2f} | {r['final_loss']['orthogonality']:.4f} |")
+                     f"{min(v for _, v in r['val']):.3f} | {r['depth_p95_over_p5']:.2f} | {r['motion_ratio']:.2f} | "
+                     f"{r['final_loss']['orthogonality']:.4f} |")
     lines += ["", "![validation Abs Rel during training](normdepth_coupling.png)", ""]
     atomic_write_text(out / "normdepth_coupling.md", "\n".join(lines))
     print("\n".join(lines))

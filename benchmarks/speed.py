@@ -12,7 +12,7 @@ hits all alike; medians over rounds are reported, with the ratios NormDepth / Mo
 NR / NormDepth. Writes OUT/speed.{json,md}.
 
     python benchmarks/speed.py --out benchmarks/results [--rounds 3 --per-round 5 --threads 2]
-    python benchmarks/speed.py --full    # GPU size: networks and fusion on CUDA, 10 rounds x 20 frames
+    python benchmarks/speed.py --full    # GPU size: 10 rounds x 20 frames; networks and fusion on CUDA when present
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         renderer.set_pose(p)
         gt_depths.append(renderer.ground_truth(extras=False).depth_mm)
         gt_poses.append(p)
-    fusion_cfg = FusionConfig(voxel_mm=1.0, device=dev.type)
+    fusion_cfg = FusionConfig(voxel_mm=1.0, device=str(dev))
 
     from colonorm.models.refine import refine
 
@@ -124,6 +124,8 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     for name, fn in stages.items():  # warm-up (kernel compilation, allocator)
         if fn is not None:
             fn()
+        else:
+            fuse(gt_depths[:2], np.stack(gt_poses[:2]), renderer.camera.K, fusion_cfg, progress=False)
     for _ in range(rounds):
         for name, fn in stages.items():
             for _ in range(per_round):
@@ -151,7 +153,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     lines = ["# Speed of every stage (320x256, batch 1)", "",
              f"Machine: {os.cpu_count()} CPUs, {platform.platform()}, CUDA {torch.cuda.is_available()}; torch {torch.__version__}, "
              f"{threads} threads, networks and fusion on {dev}; git {result['git']}. {rounds} interleaved rounds x {per_round} frames, medians. "
-             f"Command: `python benchmarks/speed.py --out {out}`.", "",
+             f"Command: `python benchmarks/speed.py --out {out} --rounds {rounds} --per-round {per_round} --threads {threads} --device {device}`.", "",
              "| stage | median (ms) | share of a 30 frames/s budget (33 ms) |", "|---|---|---|"]
     for k, v in med.items():
         lines.append(f"| {k} | {1000 * v:.1f} | {v / BUDGET_S:.2f}x |")

@@ -56,7 +56,8 @@ class TrainConfig:
     """NormDepth training; the resolved config is saved as ``config.json`` beside the checkpoint."""
 
     data: tuple[Path, ...] = ()
-    """Sequence folders (C3VD layout, simulated or real); with --folds, the one data root holding them."""
+    """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
+    --folds, the one data root holding the sequences."""
     out: Path = Path("runs/normdepth")
     """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
@@ -168,9 +169,21 @@ def config_to_dict(cfg) -> dict:
     return conv(cfg)
 
 
+# fields added after the first checkpoints were written, with the behaviour those checkpoints had
+_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1}
+_LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True}
+
+
+def upgrade_config_dict(d: dict) -> dict:
+    """A saved config dict with the fields it predates filled in as that run behaved."""
+    d = {**_LEGACY_DEFAULTS, **d}
+    d["weights"] = {**_LEGACY_WEIGHTS, **d.get("weights", {})}
+    return d
+
+
 def config_from_dict(d: dict) -> TrainConfig:
-    """Inverse of :func:`config_to_dict`."""
-    d = dict(d)
+    """Inverse of :func:`config_to_dict` (also reads configs saved before newer fields existed)."""
+    d = upgrade_config_dict(d)
     d["model"] = ModelConfig(**d["model"])
     d["weights"] = InitLossWeights(**d["weights"])
     for k in ("data", "val_data"):
@@ -233,13 +246,14 @@ def rng_state() -> dict:
 
 
 def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
+    """Restore :func:`rng_state` (its tensors may have been loaded onto another device)."""
+    torch.set_rng_state(state["torch"].cpu())
     n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    np.random.set_state(("MT19937", n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([c.cpu() for c in state["cuda"]])
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -276,8 +290,9 @@ def build_datasets(cfg: TrainConfig):
     else:
         from colonorm.data.video import VIDEO_SUFFIXES, open_frames
 
-        sources = [open_frames(p, cfg.video_intrinsics, cfg.video_every) if Path(p).suffix.lower() in VIDEO_SUFFIXES else p
-                   for p in cfg.data]
+        # videos are held in memory: read them at the networks' size
+        sources = [open_frames(p, cfg.video_intrinsics, cfg.video_every, resolution=(cfg.width, cfg.height))
+                   if Path(p).suffix.lower() in VIDEO_SUFFIXES else p for p in cfg.data]
         train, val = FrameTupleDataset(sources, train_t), None
     if cfg.val_data:
         val = FrameTupleDataset(list(cfg.val_data), val_t)
@@ -449,7 +464,7 @@ class _Dist:
 
 
 def _check_resume(saved: dict, cfg: TrainConfig) -> None:
-    now = config_to_dict(cfg)
+    saved, now = upgrade_config_dict(saved), config_to_dict(cfg)
     diff = [k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k]]
     if diff:
         details = "; ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff[:4])

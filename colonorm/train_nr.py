@@ -27,7 +27,8 @@ frame (:func:`normdepth_init`).
 Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
 steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
 done in each phase and the optimiser; resumed from when ``resume``, continuing the last phase that
-made progress, so a finished run given more steps in a phase trains on), ``model.pt`` (final weights and config), ``loss_curves.png``
+made progress, so a finished run given more steps in its last phase trains on; earlier phases are not
+extended), ``model.pt`` (final weights and config), ``loss_curves.png``
 (every logged term against the step, and the validation metrics). The data order of each phase is a
 seeded function of (seed, phase, epoch), and the RNG state is checkpointed, so a resumed run continues
 bit-for-bit where it stopped. Validation (at every phase end, on ``val_data`` or the fold's test split
@@ -321,6 +322,10 @@ def _dataset(cfg: TrainNRConfig) -> Dataset:
     return FrameTupleDataset(list(cfg.data), cfg.tuples)
 
 
+# config fields a resumed run may change
+_RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out"}
+
+
 def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
     if cfg.val_data:
         return FrameTupleDataset(list(cfg.val_data), cfg.tuples)
@@ -358,6 +363,8 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
             out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
                         n0.to(device) if n0 is not None else None, integrator=integrator)
             gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
+            if "fov_mask" in batch:
+                gt_mask = gt_mask & _bool(batch["fov_mask"])
             cos = (out.normal * batch["normals_cam"]).sum(1, keepdim=True).clamp(-1, 1)
             ang = torch.rad2deg(torch.acos(cos))
             for b in range(len(items)):
@@ -391,9 +398,9 @@ def plot_nr_curves(records: list[dict], path: Path) -> None:
         pts = [(r["global_step"], r[k]) for r in train if r.get(k, 0.0) > 0]
         if pts:
             axes[0].plot(*zip(*pts), ".-", ms=3, label=k)
-    for r in train:
-        if r["step"] == 1 or r is train[0]:
-            axes[0].axvline(r["global_step"], color="0.8", lw=0.8)
+    for prev, r in zip([None] + train[:-1], train):
+        if prev is None or prev["phase"] != r["phase"]:
+            axes[0].axvline(r["global_step"] - r["step"], color="0.8", lw=0.8)
     axes[0].set_yscale("log")
     axes[0].set_xlabel("step (all phases)")
     axes[0].set_title("NR training losses (grey lines: phase starts)")
@@ -428,7 +435,6 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     resolved = _jsonable(cfg)
-    atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
 
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
@@ -440,12 +446,18 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ckpt["config"]["model"] != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
+        diff = [k for k in resolved if k not in _RESUMABLE_CHANGES and ckpt["config"].get(k) != resolved[k]]
+        if diff:
+            details = "; ".join(f"{k}: {ckpt['config'].get(k)!r} -> {resolved[k]!r}" for k in diff[:4])
+            raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
         model.load_state_dict(ckpt["model"])
         done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
         # continue in the last phase that made progress (it may have been given more steps), then the later ones
         phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
+
+    atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
 
     def save(optimizer) -> None:
         atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
@@ -466,6 +478,11 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     bar = tqdm(total=sum(cfg.steps), initial=min(global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr", dynamic_ncols=True)
     last: dict = {}
     log_path = out / "log.jsonl"
+    if global_step > 0:  # drop records written after the checkpoint (those steps are redone)
+        kept = [r for r in read_log(log_path) if r["global_step"] <= global_step]
+        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
+    elif log_path.exists():
+        log_path.unlink()
     log = log_path.open("a")
     t0 = time.perf_counter()
     try:
@@ -480,7 +497,8 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
                 optimizer.load_state_dict(opt_state)
                 opt_state = None
             while done[phase_idx] < n_steps:
-                loader = DataLoader(dataset, batch_sampler=batches_from(phase, done[phase_idx], n_steps), num_workers=cfg.num_workers)
+                loader = DataLoader(dataset, batch_sampler=batches_from(phase, done[phase_idx], n_steps), num_workers=cfg.num_workers,
+                                    generator=torch.Generator().manual_seed(cfg.seed))
                 for batch in loader:
                     model.train()
                     last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn)
@@ -493,13 +511,14 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
                         log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step,
                                               "time_s": time.perf_counter() - t0, **last}) + "\n")
                         log.flush()
-                    if step == n_steps and val_dataset is not None:
-                        last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
-                                               cfg.val_tuples, cfg.batch_size, device)
-                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step, "val": last_val}) + "\n")
-                        log.flush()
                     if step == n_steps or global_step % cfg.checkpoint_every == 0:
                         save(optimizer)
+                    if step == n_steps and val_dataset is not None:
+                        with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
+                            last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
+                                                   cfg.val_tuples, cfg.batch_size, device)
+                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step, "val": last_val}) + "\n")
+                        log.flush()
             phase_idx += 1
     finally:
         log.close()

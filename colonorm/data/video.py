@@ -213,17 +213,19 @@ def read_video(path: str | Path, cfg: VideoConfig, progress: bool = False) -> Vi
 
 
 def open_frames(path: str | Path, intrinsics: tuple[float, float, float, float] | None = None, every: int = 1,
-                count: int | None = None):
+                count: int | None = None, resolution: tuple[int, int] | None = None):
     """A sequence folder (:func:`colonorm.data.open_sequence`) or a video file (:func:`read_video`, which
-    needs ``intrinsics`` = (fx, fy, cx, cy) in pixels of the video; ``every`` and ``count`` sample it)."""
+    needs ``intrinsics`` = (fx, fy, cx, cy) in pixels of the video; ``every`` and ``count`` sample it,
+    ``resolution`` resizes the cropped frames)."""
     path = Path(path)
     if path.is_dir():
         return open_sequence(path)
     if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
         if intrinsics is None:
-            raise ValueError(f"{path}: a video needs the intrinsics of its frames: pass --fx, --fy, --cx and --cy (pixels)")
+            raise ValueError(f"{path}: a video needs the intrinsics of its frames (fx, fy, cx, cy in pixels of the video): "
+                             "pass --fx --fy --cx --cy to predict, --video-intrinsics FX FY CX CY to train-nd")
         fx, fy, cx, cy = intrinsics
-        return read_video(path, VideoConfig(fx=fx, fy=fy, cx=cx, cy=cy, every=every, count=count))
+        return read_video(path, VideoConfig(fx=fx, fy=fy, cx=cx, cy=cy, every=every, count=count, resolution=resolution))
     if not path.exists():
         raise DataError(f"{path}: missing (expected a sequence folder with NNNN_color.png frames or a video file)")
     raise DataError(f"{path}: expected a sequence folder or a video ({', '.join(VIDEO_SUFFIXES)}), got a {path.suffix or 'suffix-less'} file")

@@ -230,6 +230,7 @@ def test_gradient_routing_flags(flag, zeroed, blocked):
     full = grads(open_w)
     without = grads(dataclasses.replace(open_w, **{z: 0.0 for z in zeroed}))
     assert torch.allclose(off[blocked], without[blocked], rtol=1e-10, atol=1e-14)
+    assert off["pose"].abs().max() > 0 and off["depth"].abs().max() > 0  # L_photo still moves both
     assert not torch.allclose(off[blocked], full[blocked])
     for k in {"depth", "normals", "pose"} - {blocked}:
         assert torch.allclose(off[k], full[k], rtol=1e-10, atol=1e-14)

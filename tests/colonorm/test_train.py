@@ -295,3 +295,19 @@ def test_train_on_clinical_video(plane, tmp_path):
     assert saved["config"]["video_intrinsics"] == [F_PX, F_PX, (W - 1) / 2, (H - 1) / 2]
     _, again, _ = load_checkpoint(cfg.out / "checkpoint.pt")
     assert again.video_intrinsics == cfg.video_intrinsics
+
+
+def test_configs_saved_before_newer_fields_load_as_they_ran():
+    """A config dict without the gradient-routing flags and video fields (written before they existed) loads
+    with the behaviour it was trained with: every gradient path open, no video."""
+    from colonorm.train import config_from_dict, config_to_dict
+
+    d = config_to_dict(TrainConfig())
+    for k in ("video_intrinsics", "video_every"):
+        del d[k]
+    for k in ("orthogonality_to_depth", "consistency_to_pose"):
+        del d["weights"][k]
+    cfg = config_from_dict(d)
+    assert cfg.weights.orthogonality_to_depth and cfg.weights.consistency_to_pose
+    assert cfg.video_intrinsics is None and cfg.video_every == 1
+    assert not TrainConfig().weights.orthogonality_to_depth and not TrainConfig().weights.consistency_to_pose

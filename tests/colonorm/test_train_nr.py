@@ -267,31 +267,40 @@ def test_killed_run_resumes_bit_for_bit(tmp_path):
                 weights=NRLossWeights(normal=0.1))
     whole = fit_nr(TrainNRConfig(out=tmp_path / "whole", **base), dataset=data, val_dataset=data[:2])
 
-    class Dying(torch.utils.data.Dataset):
-        """The training data, failing on its 7th item: phase 3's second step (L_norm sees each item's own source)."""
+    class Counting(torch.utils.data.Dataset):
+        """The training data, counting the items served and failing on item ``fail_at`` (phase 3's second step
+        for 7: L_norm sees each item's own source, so the data order matters)."""
 
-        def __init__(self):
-            self.n = 0
+        def __init__(self, fail_at=None):
+            self.n, self.fail_at = 0, fail_at
 
         def __len__(self):
             return len(data)
 
         def __getitem__(self, i):
             self.n += 1
-            if self.n == 7:
+            if self.n == self.fail_at:
                 raise KeyboardInterrupt
             return data[i]
 
     with pytest.raises(KeyboardInterrupt):
-        fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=Dying(), val_dataset=data[:2])
+        fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=Counting(fail_at=7), val_dataset=data[:2])
     assert torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)["global_step"] == 6
-    resumed = fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=data, val_dataset=data[:2])
+    rest = Counting()
+    resumed = fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=rest, val_dataset=data[:2])
+    assert rest.n == 2  # only the two missing steps ran
     assert resumed["global_step"] == whole["global_step"] == 8
     a = load_refiner(tmp_path / "whole" / "model.pt").state_dict()
     b = load_refiner(tmp_path / "killed" / "model.pt").state_dict()
     assert all(torch.equal(v, b[k]) for k, v in a.items())
     assert resumed["val"]["abs_rel"] == whole["val"]["abs_rel"] and resumed["val"]["n_images"] == 2
+    log = [json.loads(x) for x in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()]
+    steps = [(r["phase"], r["step"]) for r in log if "val" not in r]
+    assert steps == [(1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (3, 1), (3, 2), (3, 3)]  # no step logged twice
     vals = [json.loads(x) for x in (tmp_path / "whole" / "log.jsonl").read_text().splitlines() if '"val"' in x]
     assert [v["phase"] for v in vals] == [1, 2, 3] and all(0 < v["val"]["normal_deg"] < 90 for v in vals)
     png = (tmp_path / "whole" / "loss_curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    # a resume with another experiment's settings is refused
+    with pytest.raises(ValueError, match="trained with another config .*batch_size: 1 -> 2"):
+        fit_nr(TrainNRConfig(out=tmp_path / "killed", **{**base, "batch_size": 2}), dataset=data)
