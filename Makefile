@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/speed.py --out benchmarks/results
 	$(PY) benchmarks/enface_vs_barrel.py --out benchmarks/results
 	$(PY) benchmarks/mu_sweep.py --out benchmarks/results
+	$(PY) benchmarks/normdepth_coupling.py --out benchmarks/results
 
 clean:
 	rm -rf $(VENV) out
