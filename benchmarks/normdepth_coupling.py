@@ -7,6 +7,7 @@ only where the gradients of the normal terms go (``InitLossWeights.consistency_t
   Monodepth2                       photometric + smoothness, no normal decoder;
   coupled                          every term reaches every network (the paper's L_init read literally);
   pose from L_photo                L_norm and L_depth do not move the pose network;
+  L_orth -> N                      L_orth trains only the normals (and the shared encoder);
   pose from L_photo, L_orth -> N   as above, and L_orth trains only the normals (this project's default).
 
 Reports the validation Abs Rel (held-out colons, median-scaled) during training, beside the score of a
@@ -47,6 +48,7 @@ VARIANTS = {
     "Monodepth2": ("monodepth2", {}),
     "coupled": ("normdepth", {"consistency_to_pose": True, "orthogonality_to_depth": True}),
     "pose from L_photo": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": True}),
+    "L_orth -> N": ("normdepth", {"consistency_to_pose": True, "orthogonality_to_depth": False}),
     "pose from L_photo, L_orth -> N": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": False}),
 }
 
