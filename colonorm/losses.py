@@ -184,9 +184,9 @@ class InitLossWeights:
     ssim_alpha: float = 0.85
     """Weight of SSIM in the photometric error."""
     orthogonality_to_depth: bool = False
-    """Let L_orth's gradient reach the depth. **(choice)** False: only the normals learn from it; with
-    True, NormDepth trained from scratch flattens its depth to a plane facing the camera
-    (``benchmarks/normdepth_coupling.py``)."""
+    """Let L_orth's gradient reach the depth. **(choice)** False: only the normal decoder (and the encoder
+    it shares with the depth) learns from it; with True, NormDepth trained from scratch flattens its
+    depth to a plane facing the camera (``benchmarks/normdepth_coupling.py``)."""
     consistency_to_pose: bool = False
     """Let L_norm's and L_depth's gradients reach the pose. **(choice)** False: the pose learns from
     L_photo only; with True the pose network shrinks its translations (both terms vanish without
