@@ -463,11 +463,16 @@ class _Dist:
             dist.destroy_process_group()
 
 
+def config_changes(saved: dict, now: dict, allowed) -> str:
+    """The fields (at most 4) of ``now`` outside ``allowed`` that differ from ``saved``, as
+    ``'k: old -> new; ...'``; empty when a resume may go on."""
+    diff = [k for k in now if k not in allowed and saved.get(k) != now[k]]
+    return "; ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff[:4])
+
+
 def _check_resume(saved: dict, cfg: TrainConfig) -> None:
-    saved, now = upgrade_config_dict(saved), config_to_dict(cfg)
-    diff = [k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k]]
-    if diff:
-        details = "; ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff[:4])
+    details = config_changes(upgrade_config_dict(saved), config_to_dict(cfg), _RESUMABLE_CHANGES)
+    if details:
         raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same settings")
 
 

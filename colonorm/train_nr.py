@@ -425,7 +425,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     done, last losses, the last validation, paths)."""
     from tqdm import tqdm
 
-    from colonorm.train import epoch_order, read_log, rng_state, set_rng_state
+    from colonorm.train import config_changes, epoch_order, read_log, rng_state, set_rng_state
 
     dataset = dataset if dataset is not None else _dataset(cfg)
     val_dataset = val_dataset if val_dataset is not None else _val_dataset(cfg)
@@ -446,9 +446,8 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ckpt["config"]["model"] != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
-        diff = [k for k in resolved if k not in _RESUMABLE_CHANGES and ckpt["config"].get(k) != resolved[k]]
-        if diff:
-            details = "; ".join(f"{k}: {ckpt['config'].get(k)!r} -> {resolved[k]!r}" for k in diff[:4])
+        details = config_changes(ckpt["config"], resolved, _RESUMABLE_CHANGES)
+        if details:
             raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
         model.load_state_dict(ckpt["model"])
         done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
