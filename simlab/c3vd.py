@@ -138,15 +138,29 @@ def format_poses(world_T_cam: np.ndarray) -> str:
 
 
 def parse_poses(text: str, source: str = "pose.txt") -> np.ndarray:
-    """Inverse of :func:`format_poses`: ``(N, 4, 4)`` float64 ``world_T_cam``."""
+    """Inverse of :func:`format_poses`: ``(N, 4, 4)`` float64 ``world_T_cam``.
+
+    Blank lines are skipped; a line with other than 16 values, a value that is not a number, or
+    NaN/inf raises ``ValueError`` naming ``source`` and the line (numbered from 1).
+    """
     rows = []
     for i, line in enumerate(text.splitlines()):
         if not line.strip():
             continue
-        vals = line.replace(" ", "").split(",")
+        vals = [v.strip() for v in line.split(",")]
         if len(vals) != 16:
             raise ValueError(f"{source}: line {i + 1} has {len(vals)} values, expected 16")
-        rows.append(np.array([float(v) for v in vals]).reshape(4, 4).T)
+        nums = []
+        for v in vals:
+            try:
+                nums.append(float(v))
+            except ValueError:
+                shown = v if len(v) <= 20 else v[:17] + "..."
+                raise ValueError(f"{source}: line {i + 1}: {shown!r} is not a number") from None
+        m = np.array(nums)
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"{source}: line {i + 1} has NaN/inf values")
+        rows.append(m.reshape(4, 4).T)
     return np.stack(rows) if rows else np.zeros((0, 4, 4))
 
 

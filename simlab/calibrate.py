@@ -287,20 +287,42 @@ class SequenceTargets:
     meta: dict
 
 
-def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturation: float = 0.98) -> SequenceTargets:
-    """Read frames of a simlab sequence folder and build the Renderer of its scene.
+@dataclass
+class SequenceFiles:
+    """What :func:`read_sequence_folder` read from a simlab sequence folder (no scene built yet)."""
 
-    The scene is rebuilt from the config in ``meta.json`` (the colon is deterministic in its config
-    and seed; ``colon.ply``, if present, must have the same number of faces).
+    meta: dict
+    """meta.json."""
+    config: object
+    """The :class:`simlab.config.SceneConfig` in meta.json."""
+    poses_all: np.ndarray
+    """(N, 4, 4) ``world_T_cam`` of every line of pose.txt."""
+    targets: np.ndarray
+    """(F, H, W, 3) linear radiance of the chosen frames at the calibration resolution."""
+    saturated: np.ndarray
+    """(F, H, W) bool: some full-resolution pixel of the block is saturated."""
+    frames: tuple
+
+
+def _read_text(path: Path) -> str:
+    """A small text file of the sequence; errors name it."""
+    try:
+        return path.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise CalibrationError(f"{path}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise CalibrationError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
+def read_sequence_folder(folder: str | Path, frames=(0,), downscale: int = 1, saturation: float = 0.98) -> SequenceFiles:
+    """Read ``meta.json``, ``pose.txt`` and the chosen ``NNNN_color.png`` of a simlab sequence folder.
+
+    Every error is a :class:`CalibrationError` naming the file (or the option) and the problem.
     """
     import cv2
 
     from simlab.c3vd import parse_poses
-    from simlab.cameras import make_camera
-    from simlab.colon import build_colon
     from simlab.config import ConfigError, scene_from_dict
-    from simlab.render import Renderer
-    from simlab.scene import Surface
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -308,15 +330,18 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
     meta_path = folder / "meta.json"
     if not meta_path.is_file():
         raise CalibrationError(f"sequence: {str(folder)!r} has no meta.json (expected a folder written by `simlab render`)")
+    text = _read_text(meta_path)
     try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CalibrationError(f"{meta_path}: not readable JSON: {e}") from None
+        meta = json.loads(text)
+    except (ValueError, RecursionError) as e:
+        raise CalibrationError(f"{meta_path}: not readable JSON: {' '.join(str(e).split()) or 'nested too deeply'}") from None
     if not isinstance(meta, dict) or "config" not in meta:
         raise CalibrationError(f"{meta_path}: no 'config' entry (expected meta.json of `simlab render`)")
+    if not isinstance(meta["config"], dict):
+        raise CalibrationError(f"{meta_path}: config: expected an object (the scene config), got {type(meta['config']).__name__}")
     try:
         cfg = scene_from_dict(meta["config"])
-    except ConfigError as e:
+    except (ConfigError, TypeError, ValueError) as e:
         raise CalibrationError(f"{meta_path}: config: {e}") from None
     if not (isinstance(downscale, int) and downscale >= 1):
         raise CalibrationError(f"downscale: expected an integer >= 1, got {downscale!r}")
@@ -326,7 +351,11 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
     pose_path = folder / "pose.txt"
     if not pose_path.is_file():
         raise CalibrationError(f"sequence: {str(folder)!r} has no pose.txt")
-    poses_all = parse_poses(pose_path.read_text(), str(pose_path))
+    text = _read_text(pose_path)
+    try:
+        poses_all = parse_poses(text, str(pose_path))
+    except ValueError as e:
+        raise CalibrationError(str(e)) from None
     for i in frames:
         if not (isinstance(i, int) and 0 <= i < len(poses_all)):
             raise CalibrationError(f"frames: expected indices in [0, {len(poses_all) - 1}] (pose.txt has {len(poses_all)} lines), got {i!r}")
@@ -334,12 +363,18 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
             raise CalibrationError(f"frames: {FRAME_COLOR.format(i)} is missing in {str(folder)!r}")
 
     encoding = meta.get("color_encoding", cfg.render.color_encoding)
+    if encoding not in ("linear", "srgb"):
+        raise CalibrationError(f"{meta_path}: color_encoding: expected 'linear' or 'srgb', got {encoding!r}")
     targets, saturated = [], []
     for i in frames:
         path = folder / FRAME_COLOR.format(i)
-        raw = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if raw is None:
-            raise CalibrationError(f"{path}: not a readable PNG")
+        try:
+            data = np.fromfile(path, dtype=np.uint8)
+        except OSError as e:
+            raise CalibrationError(f"{path}: cannot read ({e.strerror or e})") from None
+        raw = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        if raw is None or raw.ndim != 3 or raw.size == 0:
+            raise CalibrationError(f"{path}: not a readable PNG (truncated or corrupt, {data.size} bytes)")
         raw = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
         if raw.shape[:2] != (cfg.camera.height, cfg.camera.width):
             raise CalibrationError(f"{path}: expected {cfg.camera.width}x{cfg.camera.height} (meta.json), got {raw.shape[1]}x{raw.shape[0]}")
@@ -347,7 +382,23 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
         sat = np.any(lin >= saturation, axis=-1)
         targets.append(_block_mean(lin, downscale))
         saturated.append(_block_mean(sat.astype(np.float32), downscale) > 0)
+    return SequenceFiles(meta, cfg, poses_all, np.stack(targets), np.stack(saturated), frames)
 
+
+def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturation: float = 0.98) -> SequenceTargets:
+    """Read frames of a simlab sequence folder (:func:`read_sequence_folder`) and build the Renderer of its scene.
+
+    The scene is rebuilt from the config in ``meta.json`` (the colon is deterministic in its config
+    and seed; ``colon.ply``, if present, must have the same number of faces).
+    """
+    from simlab.cameras import make_camera
+    from simlab.colon import build_colon
+    from simlab.render import Renderer
+    from simlab.scene import Surface
+
+    folder = Path(folder)
+    files = read_sequence_folder(folder, frames, downscale, saturation)
+    cfg = files.config
     colon = build_colon(cfg.colon, cfg.seed)
     ply = folder / "colon.ply"
     if ply.is_file():
@@ -356,7 +407,8 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
             raise CalibrationError(f"{ply}: has {n_ply} faces, but the config in meta.json builds {len(colon.faces)}")
     camera = make_camera(scaled_camera_config(cfg.camera, downscale))
     renderer = Renderer(Surface.from_mesh(colon), camera, cfg.material, cfg.light, cfg.render, cfg.seed)
-    return SequenceTargets(renderer, poses_all[list(frames)], np.stack(targets), np.stack(saturated), frames, meta)
+    return SequenceTargets(renderer, files.poses_all[list(files.frames)], files.targets, files.saturated, files.frames,
+                           files.meta)
 
 
 def calibrate_sequence(folder: str | Path, frames=(0,), downscale: int = 1, config: CalibrationConfig = CalibrationConfig(),

@@ -249,12 +249,24 @@ def scene_from_dict(data: dict) -> SceneConfig:
 def load_scene(path: str | Path) -> SceneConfig:
     """Read a TOML preset; errors name the file and the ``section.field``."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError(f"scene preset {str(path)!r} does not exist")
+    if not path.is_file():
+        raise ConfigError(f"scene preset {str(path)!r} is not a file")
     try:
-        data = tomllib.loads(path.read_text())
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a TOML preset (not UTF-8 text: {e.reason} at byte {e.start})") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML: {e}") from None
+        raise ConfigError(f"{path}: invalid TOML: {' '.join(str(e).split())}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: nested too deeply") from None
     try:
         return scene_from_dict(data)
     except ConfigError as e:

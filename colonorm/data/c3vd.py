@@ -20,9 +20,11 @@ is not unit). Every error names the file and says what was expected and what cam
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,10 +147,11 @@ def _pose_line_problems(m: np.ndarray, where: str, rigid_tol: float) -> list[str
             if abs(m[3, 3] - 1.0) < 1e-6 else ""
         out.append(f"{where}: bottom row {np.round(m[3], 6).tolist()}, expected [0, 0, 0, 1]{hint}")
     R = m[:3, :3]
-    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if err > rigid_tol or np.linalg.det(R) <= 0:
-        out.append(f"{where}: the rotation is not orthonormal with det +1 (max |R^T R - I| = {err:.3g}, "
-                   f"det {np.linalg.det(R):.4g})")
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries overflow R^T R to inf/NaN: not rigid
+        err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        det = float(np.linalg.det(R))
+    if not (err <= rigid_tol and det > 0):  # "not <=" so that NaN fails too
+        out.append(f"{where}: the rotation is not orthonormal with det +1 (max |R^T R - I| = {err:.3g}, det {det:.4g})")
     return out
 
 
@@ -200,13 +203,33 @@ def parse_poses(text: str, source: str = "pose.txt") -> np.ndarray:
 
 
 def png_size(path: Path) -> tuple[int, int, int, int]:
-    """(width, height, bit depth, colour type) from a PNG's header, without decoding it."""
+    """(width, height, bit depth, colour type) from a PNG's header, without decoding it.
+
+    The IHDR chunk's CRC is checked, so a damaged header is a :class:`DataError`, not a wrong size.
+    """
+    path = Path(path)
     with open(path, "rb") as f:
-        head = f.read(29)
-    if len(head) < 29 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        head = f.read(33)
+    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[8:16] != b"\0\0\0\x0dIHDR":
         raise DataError(f"{path.name}: not a PNG file (bad signature or header, {len(head)} bytes read)")
+    if zlib.crc32(head[12:29]) != struct.unpack(">I", head[29:33])[0]:
+        raise DataError(f"{path.name}: not a readable PNG (the header's checksum is wrong: truncated or corrupt)")
     w, h, depth, ctype = struct.unpack(">IIBB", head[16:26])
+    if not (1 <= w < 2**31 and 1 <= h < 2**31):
+        raise DataError(f"{path.name}: not a readable PNG (header says {w}x{h} pixels)")
     return w, h, depth, ctype
+
+
+def _one_line(e: BaseException) -> str:
+    """An exception's message on one line (library messages may span several)."""
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _check_decoded(img, source: str, kind: str, nbytes: int) -> np.ndarray:
+    if not isinstance(img, np.ndarray) or img.ndim < 2 or img.size == 0:
+        shape = getattr(img, "shape", None)
+        raise DataError(f"{source}: not a readable {kind} (no image in it: decoded shape {shape}, {nbytes} bytes)")
+    return img
 
 
 def read_png(path: Path, source: str | None = None) -> np.ndarray:
@@ -223,6 +246,7 @@ def read_png(path: Path, source: str | None = None) -> np.ndarray:
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DataError(f"{source}: not a readable PNG (truncated or corrupt, {data.size} bytes)")
+    img = _check_decoded(img, source, "PNG", data.size)
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.ndim == 3 and img.shape[2] == 4:
@@ -238,17 +262,24 @@ def read_tiff(path: Path, source: str | None = None) -> np.ndarray:
     """
     source = source or Path(path).name
     try:
-        return tifffile.imread(path)
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise DataError(f"{source}: missing") from None
-    except Exception as e:  # tifffile raises several types (ValueError, TiffFileError, struct.error, KeyError)
+    except OSError as e:
+        raise DataError(f"{source}: cannot read ({e.strerror or e})") from None
+    if not data:
+        raise DataError(f"{source}: empty file")
+    try:
+        img = tifffile.imread(io.BytesIO(data))
+    except Exception as e:  # tifffile raises several types (ValueError, TiffFileError, struct.error, KeyError, ...)
         if "imagecodecs" in str(e):
-            img = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-            if img is not None:
+            img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+            if img is not None and img.ndim >= 2 and img.size:
                 return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if img.ndim == 3 and img.shape[2] == 3 else img
-            raise DataError(f"{source}: compressed TIFF that neither tifffile (without imagecodecs: {e}) nor OpenCV "
-                            "could decode (truncated or corrupt?)") from None
-        raise DataError(f"{source}: not a readable TIFF (truncated or corrupt: {e})") from None
+            raise DataError(f"{source}: compressed TIFF that neither tifffile (without imagecodecs: {_one_line(e)}) nor "
+                            "OpenCV could decode (truncated or corrupt?)") from None
+        raise DataError(f"{source}: not a readable TIFF (truncated or corrupt: {_one_line(e)})") from None
+    return _check_decoded(img, source, "TIFF", len(data))
 
 
 def read_color(path: Path, source: str | None = None) -> np.ndarray:
@@ -354,11 +385,17 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
     meta_path = root / "meta.json"
     if meta_path.is_file():
         try:
-            s.meta = json.loads(meta_path.read_text())
+            s.meta = json.loads(meta_path.read_bytes().decode("utf-8"))
             if not isinstance(s.meta, dict):
                 raise ValueError(f"expected a JSON object, got {type(s.meta).__name__}")
-        except (OSError, ValueError) as e:
-            s.problems.append(f"meta.json: not readable JSON ({e})")
+        except OSError as e:
+            s.problems.append(f"meta.json: cannot read ({e.strerror or e})")
+            s.meta = None
+        except UnicodeDecodeError as e:
+            s.problems.append(f"meta.json: not UTF-8 text ({e.reason} at byte {e.start})")
+            s.meta = None
+        except (ValueError, RecursionError) as e:
+            s.problems.append(f"meta.json: not readable JSON ({_one_line(e) if str(e) else 'nested too deeply'})")
             s.meta = None
 
     # pose.txt
@@ -366,7 +403,7 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
     n_pose_lines = None
     if pose_path.is_file():
         try:
-            s.poses, pose_problems = read_pose_lines(pose_path.read_text(errors="replace"))
+            s.poses, pose_problems = read_pose_lines(pose_path.read_bytes().decode("utf-8", errors="replace"))
             s.problems += pose_problems
             n_pose_lines = len(s.poses)
         except OSError as e:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,14 @@ from colonorm.files import atomic_write_text
 from colonorm.data.c3vd import DataError
 
 FOLDS_FORMAT = "colonorm-folds"
+
+
+class FoldRangeError(DataError, IndexError):
+    """A fold number outside ``0..k-1``; the message names the folds file and the valid range.
+
+    A :class:`DataError` (so the CLIs print it as one ``error:`` line and exit 2) and, for callers that
+    index folds, an ``IndexError``.
+    """
 
 
 @dataclass(frozen=True)
@@ -47,6 +55,8 @@ class Folds:
     """What was done beyond the plain rule (fewer folds, sequences never tested)."""
     test_requested: int | None = None
     """The test sequences per fold asked for (``test_per_fold`` may be smaller, see ``notes``)."""
+    source: str | None = field(default=None, compare=False, repr=False)
+    """The file the folds were read from (named in errors); None for folds made in memory."""
 
     @property
     def k(self) -> int:
@@ -58,11 +68,18 @@ class Folds:
         return tuple(s for s in self.sequences if s not in tested)
 
     def split(self, fold: int, which: str) -> tuple[str, ...]:
-        """The ``'train'`` or ``'test'`` sequences of fold ``fold``."""
+        """The ``'train'`` or ``'test'`` sequences of fold ``fold``.
+
+        A fold outside ``0..k-1`` raises :class:`FoldRangeError` naming the folds file and the range.
+        """
+        where = self.source or "folds"
+        if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)):
+            raise DataError(f"{where}: fold: expected an integer in 0..{self.k - 1}, got {fold!r}")
         if not 0 <= fold < self.k:
-            raise IndexError(f"fold: expected 0..{self.k - 1}, got {fold}")
+            held = f" (the file holds {self.k} fold{'s' if self.k != 1 else ''})" if self.source else ""
+            raise FoldRangeError(f"{where}: fold: expected 0..{self.k - 1}, got {fold}{held}")
         if which not in ("train", "test"):
-            raise ValueError(f"which: expected 'train' or 'test', got {which!r}")
+            raise DataError(f"which: expected 'train' or 'test', got {which!r}")
         return (self.train if which == "train" else self.test)[fold]
 
     def to_dict(self) -> dict:
@@ -83,16 +100,39 @@ class Folds:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "folds") -> "Folds":
+        """The folds of a :meth:`to_dict` dict; :class:`DataError` naming ``source`` and the field otherwise."""
+
+        def names(value, where):
+            if not isinstance(value, list) or not all(isinstance(s, str) for s in value):
+                raise ValueError(f"{where}: expected a list of sequence names, got {_short(value)}")
+            return tuple(value)
+
+        def integer(value, where):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{where}: expected an integer, got {_short(value)}")
+            return value
+
         try:
+            if not isinstance(d, dict):
+                raise ValueError(f"expected a JSON object, got {type(d).__name__}")
             if d.get("format") != FOLDS_FORMAT:
-                raise ValueError(f"format: expected {FOLDS_FORMAT!r}, got {d.get('format')!r}")
+                raise ValueError(f"format: expected {FOLDS_FORMAT!r}, got {_short(d.get('format'))}")
             folds = d["folds"]
-            return cls(int(d["seed"]), int(d["test_per_fold"]), tuple(d["sequences"]),
-                       tuple(tuple(f["train"]) for f in folds), tuple(tuple(f["test"]) for f in folds),
-                       int(d.get("k_requested", len(folds))), tuple(d.get("notes", ())),
-                       int(d.get("test_requested", d["test_per_fold"])))
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise DataError(f"{source}: not a colonorm folds file ({type(e).__name__}: {e})") from None
+            if not isinstance(folds, list) or not folds or not all(isinstance(f, dict) for f in folds):
+                raise ValueError(f"folds: expected a non-empty list of {{'train': [...], 'test': [...]}}, got {_short(folds)}")
+            sequences = names(d["sequences"], "sequences")
+            train = tuple(names(f["train"], f"folds[{i}].train") for i, f in enumerate(folds))
+            test = tuple(names(f["test"], f"folds[{i}].test") for i, f in enumerate(folds))
+            notes = d.get("notes", [])
+            if not isinstance(notes, list) or not all(isinstance(n, str) for n in notes):
+                raise ValueError(f"notes: expected a list of strings, got {_short(notes)}")
+            return cls(integer(d["seed"], "seed"), integer(d["test_per_fold"], "test_per_fold"), sequences, train, test,
+                       integer(d.get("k_requested", len(folds)), "k_requested"), tuple(notes),
+                       integer(d.get("test_requested", d["test_per_fold"]), "test_requested"), source=source)
+        except KeyError as e:
+            raise DataError(f"{source}: not a colonorm folds file (no {e} entry)") from None
+        except (TypeError, ValueError, AttributeError) as e:
+            raise DataError(f"{source}: not a colonorm folds file ({e})") from None
 
     def summary(self) -> str:
         n = len(self.sequences)
@@ -101,6 +141,12 @@ class Folds:
         lines += [f"  fold {i}: test {', '.join(te)}" for i, te in enumerate(self.test)]
         lines += [f"  note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+def _short(value, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters (for one-line messages)."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
 def make_folds(sequences, k: int = 5, test: int = 3, seed: int = 0) -> Folds:
@@ -181,14 +227,21 @@ def write_folds(path: str | Path, folds: Folds, data_root: str | None = None) ->
 
 
 def load_folds(path: str | Path) -> Folds:
-    """Read a folds JSON written by :func:`write_folds`."""
+    """Read a folds JSON written by :func:`write_folds`; :class:`DataError` naming the file otherwise.
+
+    The folds remember the file (``source``), so an out-of-range fold names it too.
+    """
     path = Path(path)
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise DataError(f"{path}: missing") from None
-    except (OSError, ValueError) as e:
-        raise DataError(f"{path.name}: not readable JSON ({e})") from None
+    except OSError as e:
+        raise DataError(f"{path}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path.name}: not a folds file (not UTF-8 text: {e.reason} at byte {e.start})") from None
+    except (ValueError, RecursionError) as e:
+        raise DataError(f"{path.name}: not readable JSON ({e or 'nested too deeply'})") from None
     if not isinstance(d, dict):
-        raise DataError(f"{path.name}: expected a JSON object")
+        raise DataError(f"{path.name}: expected a JSON object, got {type(d).__name__}")
     return Folds.from_dict(d, path.name)
