@@ -2,7 +2,8 @@
 
 Each subcommand is a plain function listed by :func:`commands` (tyro builds its options from the
 signature and docstring); later stages add theirs there. Bad input prints one line,
-``colonorm: error: ...``, and exits with status 2; ``inspect`` exits with 1 when it found problems.
+``colonorm: error: ...``, and exits with status 2; ``inspect`` exits with 1 when it found problems;
+Ctrl-C stops at the next clean boundary (a checkpoint) and exits with 130.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import sys
 from pathlib import Path
 
 import tyro
+
+from colonorm.files import Interrupted
 
 
 def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None) -> None:
@@ -88,6 +91,12 @@ def main(argv: list[str] | None = None) -> None:
     except (ValueError, OSError, json.JSONDecodeError) as e:
         print(f"colonorm: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    except Interrupted as e:
+        print(f"colonorm: interrupted: {e}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except KeyboardInterrupt:
+        print("colonorm: interrupted (files written so far are complete)", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ import numpy as np
 import tyro
 
 from colonorm.data.regrid import ViewConfig
-from colonorm.files import atomic_write_bytes, atomic_write_tiff, git_revision, versions
+from colonorm.files import OwnedFolder, git_revision, tiff_bytes, versions
 from colonorm.metrics import (
     DEPTH_METRICS,
     STATUS_NAMES,
@@ -64,7 +64,8 @@ from colonorm.metrics import (
 )
 from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+TOOL = "colonorm evaluate"
 _TABLE_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse_mm": "RMSE (mm)", "log_rmse": "log RMSE"}
 
 
@@ -225,12 +226,18 @@ def _load_mesh(path: Path):
 
 
 def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = EvalSettings(), out_mesh: Path | None = None,
-                      fig_dir: Path | None = None, figure_frames: int = 3, progress: bool = False, label: str = "") -> dict:
+                      fig_dir: Path | None = None, figure_frames: int = 3, progress: bool = False, label: str = "",
+                      claim=None) -> dict:
     """Metrics of one predicted sequence against its ground truth (see the module docstring). JSON-able dict.
 
     ``out_mesh``: prefix for ``<prefix>_recon.ply`` / ``<prefix>_coverage.ply``; ``fig_dir``: folder for
-    pictures (None: none). Picture failures are recorded under ``figure_errors``, not raised.
+    pictures (None: none). Picture failures are recorded under ``figure_errors``, not raised. ``claim``:
+    called with each output path before it is written (:meth:`colonorm.files.OwnedFolder.claim`).
+
+    A frame whose ground truth is usable but whose prediction is not (all zero, say) is a *failed*
+    frame of the method: ``frames[i]["failed"]`` and a note; it is counted in the summaries' ``failed_frames``.
     """
+    claim = claim if claim is not None else (lambda p: Path(p))
     from colonorm.data import open_sequence, parse_poses
 
     seq = open_sequence(gt_dir)
@@ -248,14 +255,15 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
         try:
             m = depth_metrics(pred, gt, settings.depth)
         except MetricError as e:
-            res["notes"].append(f"frame {i}: skipped ({e})")
-            frames.append({"frame": i, "view_type": view_types[i], "depth": None})
+            gt_ok = int(((gt > 0) & (gt < 100)).sum()) >= settings.depth.min_valid_pixels
+            res["notes"].append(f"frame {i}: {'FAILED, no usable prediction' if gt_ok else 'skipped, no usable ground truth'} ({e})")
+            frames.append({"frame": i, "view_type": view_types[i], "depth": None, "failed": gt_ok})
             scales.append(0.0)
             continue
         frames.append({"frame": i, "view_type": view_types[i], "depth": m.to_dict()})
         scales.append(m.scale)
         if i in fig_idx:
-            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m))
+            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim))
     res["frames"] = frames
     used = [f for f in frames if f["depth"] is not None]
     res["depth"] = {k: summarize(f["depth"][k] for f in used).to_dict() for k in DEPTH_METRICS}
@@ -273,7 +281,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
             res["notes"].append(f"no pose metrics: {e}")
 
     if settings.surfaces:
-        _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress)
+        _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim)
     return res
 
 
@@ -287,21 +295,20 @@ def _figure(res, kind, fn):
         print(f"colonorm evaluate: warning: {e}", file=sys.stderr)
 
 
-def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m):
+def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim):
     from colonorm.pictures import depth_error_figure
 
-    fig_dir.mkdir(parents=True, exist_ok=True)
     rgb = None
     try:
         rgb = gtv.rgb(i)
     except Exception:  # noqa: BLE001 - the picture is still useful without the image
         rgb = None
     scaled = np.where(pred > 0, pred * m.scale, 0)
-    depth_error_figure(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png", gt, scaled, rgb=rgb,
+    depth_error_figure(claim(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png"), gt, scaled, rgb=rgb,
                        title=f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm")
 
 
-def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress):
+def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim):
     gt_T = seq.world_T_cam
     n = len(files)
     if getattr(gtv.camera, "model", None) != "pinhole":
@@ -348,8 +355,7 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
     recon = fr.mesh.copy()
     recon.vertices = ac.alignment.apply(recon.vertices)
     if out_mesh is not None:
-        out_mesh.parent.mkdir(parents=True, exist_ok=True)
-        write_ply(Path(f"{out_mesh}_recon.ply"), recon)
+        write_ply(claim(Path(f"{out_mesh}_recon.ply")), recon)
     colon_path, seen_path = seq.root / "colon.ply", seq.root / "face_seen_count.npy"
     status_colors = None
     full = None
@@ -362,7 +368,7 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         else:
             res["coverage"] = cov.to_dict()
             if out_mesh is not None:
-                write_ply(Path(f"{out_mesh}_coverage.ply"), coloured_coverage_mesh(full, cov.status), colours=True)
+                write_ply(claim(Path(f"{out_mesh}_coverage.ply")), coloured_coverage_mesh(full, cov.status), colours=True)
             from colonorm.metrics import STATUS_COLORS
 
             roi = cov.status > 0
@@ -373,10 +379,9 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
     if fig_dir is not None:
         from colonorm.pictures import mesh_pair_picture
 
-        fig_dir.mkdir(parents=True, exist_ok=True)
         shown = full if full is not None else gt_mesh
         title = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm"
-        _figure(res, "mesh", lambda: mesh_pair_picture(fig_dir / f"{_safe(seq.name)}_mesh.png", recon, shown, title=title,
+        _figure(res, "mesh", lambda: mesh_pair_picture(claim(fig_dir / f"{_safe(seq.name)}_mesh.png"), recon, shown, title=title,
                                                        camera_centres=gt_T[:, :3, 3], face_colors=status_colors))
 
 
@@ -423,11 +428,13 @@ def _fmt(s: Summary | dict | None, digits: int = 3, std: bool = False) -> str:
     return f"{d['mean']:.{digits}f}" + (f" +- {d['std']:.{digits}f}" if std and d.get("std") is not None else "")
 
 
-def _table(rows: list[tuple[str, dict, dict | None]], chamfer_digits: int = 3) -> list[str]:
-    head = "| Method | " + " | ".join(_TABLE_NAMES.values()) + " | Chamfer (mm) |"
-    lines = [head, "|" + "---|" * (len(_TABLE_NAMES) + 2)]
-    for name, depth, ch in rows:
-        lines.append(f"| {name} | " + " | ".join(_fmt(depth.get(k)) for k in _TABLE_NAMES) + f" | {_fmt(ch, chamfer_digits, True)} |")
+def _table(rows: list[tuple[str, dict, dict | None, int]], chamfer_digits: int = 3) -> list[str]:
+    """Markdown rows ``(method, depth summaries, Chamfer summary, failed frames)``."""
+    head = "| Method | " + " | ".join(_TABLE_NAMES.values()) + " | Chamfer (mm) | failed frames |"
+    lines = [head, "|" + "---|" * (len(_TABLE_NAMES) + 3)]
+    for name, depth, ch, failed in rows:
+        lines.append(f"| {name} | " + " | ".join(_fmt(depth.get(k)) for k in _TABLE_NAMES) + f" | {_fmt(ch, chamfer_digits, True)} | "
+                     + (f"**{failed}**" if failed else "0") + " |")
     return lines
 
 
@@ -442,30 +449,37 @@ def _fold_means(records: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, out: Path, progress: bool) -> Path:
+def _stamp_matches(folder, name: str, stamp: dict) -> bool:
+    """Whether the evaluate-owned stamp file ``name`` records ``stamp`` (a prediction made by the same model)."""
+    if not folder.verified(name):
+        return False
+    try:
+        return json.loads((folder.path / name).read_text()) == stamp
+    except (OSError, ValueError):
+        return False
+
+
+def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool) -> Path:
     """Predict every test sequence of ``folds`` with a train-nd checkpoint into OUT/predictions/<name>/
     (skipping sequences already predicted by the same checkpoint); returns that folder."""
     from colonorm.data.folds import load_folds
-    from colonorm.predict import predict
+    from colonorm.predict import TOOL as PREDICT_TOOL, predict
 
     fold_obj = load_folds(folds)
-    root = out / "predictions" / _safe(name)
+    root = folder.path / "predictions" / _safe(name)
     stamp = {"checkpoint": str(checkpoint), "fingerprint": _fingerprint([checkpoint])}
     for s in sorted({s for f in range(fold_obj.k) for s in fold_obj.test[f]}):
-        seq_out = root / s
-        done = seq_out / "predict.json"
-        if done.is_file() and json.loads(done.read_text()).get("source_checkpoint") == stamp:
+        rel = f"predictions/{_safe(name)}/{s}"
+        if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
         if progress:
             print(f"evaluate: predicting {s} with {checkpoint}", file=sys.stderr)
-        predict(checkpoint, data_root / s, seq_out)
-        info = json.loads(done.read_text())
-        info["source_checkpoint"] = stamp
-        done.write_text(json.dumps(info, indent=2) + "\n")
+        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True)
+        folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
 
-def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, out: Path, progress: bool) -> Path:
+def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool) -> Path:
     """Predict every test sequence with a ``colonorm train-nr`` model (``iterations`` x NR, initialised
     as it was trained: from its NormDepth checkpoint, or flat) into OUT/predictions/<name>/ as float32
     depth TIFFs in the NR training's view; returns that folder."""
@@ -478,12 +492,9 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     from colonorm.data.regrid import View, ViewConfig
     from colonorm.models.refine import refine
     from colonorm.train import load_checkpoint
-    from colonorm.train_nr import load_refiner
+    from colonorm.train_nr import load_refiner, load_refiner_file
 
-    ck = torch.load(model_path, map_location="cpu", weights_only=False)
-    if not isinstance(ck, dict) or "config" not in ck or "model" not in ck.get("config", {}):
-        raise EvaluationError(f"{model_path}: not a colonorm train-nr model (expected model.pt of colonorm train-nr)")
-    run = ck["config"]
+    run = load_refiner_file(model_path)["config"]
     refiner = load_refiner(model_path).eval()
     cfg = dataclasses.replace(refiner.cfg, iterations=iterations)
     init = str(run.get("init", "flat"))
@@ -499,14 +510,12 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
                           crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
     fold_obj = load_folds(folds)
-    root = out / "predictions" / _safe(name)
+    root = folder.path / "predictions" / _safe(name)
     stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path])}
     for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
-        seq_out = root / sname
-        done = seq_out / "predict.json"
-        if done.is_file() and json.loads(done.read_text()).get("source_refiner") == stamp:
+        rel = f"predictions/{_safe(name)}/{sname}"
+        if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
-        seq_out.mkdir(parents=True, exist_ok=True)
         seq = open_sequence(data_root / sname)
         view = View(seq.camera, view_cfg)
         K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
@@ -522,10 +531,11 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
                     d, n = nd.predict_depth(rgb, K)
                     d0, n0 = d[0], (n[0] if n else None)
                 depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0).depth
-            atomic_write_tiff(seq_out / f"{i:04d}_depth.tiff", depth[0, 0].numpy().astype(np.float32))
+            folder.write_bytes(f"{rel}/{i:04d}_depth.tiff", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
         info = {"source_refiner": stamp, "init": init, "intrinsics": {"model": "pinhole", "width": view.camera.width,
                                                                       "height": view.camera.height, "K": view.camera.K.tolist()}}
-        atomic_write_bytes(done, (json.dumps(info, indent=2) + "\n").encode())
+        folder.write_text(f"{rel}/predict.json", json.dumps(info, indent=2) + "\n")
+        folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
 
@@ -582,6 +592,13 @@ def evaluate(
     for r in refiners:
         if not r.is_file():
             raise EvaluationError(f"{r}: refiner model does not exist (expected OUT/model.pt of colonorm train-nr)")
+    from colonorm.train import load_checkpoint
+    from colonorm.train_nr import load_refiner
+
+    for c in checkpoints:  # a corrupt or code-carrying file stops the run here, before anything is written
+        load_checkpoint(c)
+    for r in refiners:
+        load_refiner(r)
     if refiners and (not refiner_iterations or any(int(n) < 1 for n in refiner_iterations)):
         raise EvaluationError(f"refiner_iterations: expected counts >= 1, got {list(refiner_iterations)}")
     nr_rows = [(r, int(n)) for r in refiners for n in refiner_iterations]
@@ -606,7 +623,19 @@ def evaluate(
     for _, s in tests:
         if not (data_root / s).is_dir():
             raise EvaluationError(f"{data_root / s}: test sequence of {Path(folds).name} not found under the data root")
-    out.mkdir(parents=True, exist_ok=True)
+    with OwnedFolder(out, TOOL) as folder:
+        folder.refuse_foreign("evaluate writes only into an empty folder or one it wrote itself")
+        if folder.manifest_tool not in (None, TOOL):
+            raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
+        return _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings,
+                              figures, figure_frames, progress, t_start)
+
+
+def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings, figures,
+                   figure_frames, progress, t_start) -> dict:
+    from tqdm import tqdm
+
+    out = folder.path
     settings_d = _jsonable(asdict(settings))
     run_configs = {}
     for c, n in zip(checkpoints, names[len(predictions):]):
@@ -616,9 +645,9 @@ def evaluate(
     for (r, n), nm in zip(nr_rows, nr_names):
         run_configs[nm] = {"refiner": str(r), "iterations": n,
                            "config": json.loads((r.parent / "config.json").read_text()) if (r.parent / "config.json").is_file() else None}
-    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, out, progress)
+    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, folder, progress)
                                        for c, n in zip(checkpoints, names[len(predictions):len(predictions) + len(checkpoints)]))
-                   + tuple(_predict_refiner(r, n, nm, data_root, folds, out, progress) for (r, n), nm in zip(nr_rows, nr_names)))
+                   + tuple(_predict_refiner(r, n, nm, data_root, folds, folder, progress) for (r, n), nm in zip(nr_rows, nr_names)))
 
     methods = {}
     bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)
@@ -626,12 +655,13 @@ def evaluate(
         per_seq = {}
         for fold, s in tests:
             gt_dir, pred_dir = data_root / s, pred_root / s
-            cache = out / "cache" / _safe(name) / f"{_safe(s)}.json"
+            cache_name = f"cache/{_safe(name)}/{_safe(s)}.json"
+            cache = out / cache_name
             key = {"version": CACHE_VERSION, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
                    "gt": _fingerprint(sorted(gt_dir.iterdir())),
                    "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
             r = None
-            if cache.is_file():
+            if folder.verified(cache_name):
                 try:
                     c = json.loads(cache.read_text())
                     r = c["result"] if c.get("key") == key else None
@@ -640,10 +670,9 @@ def evaluate(
             if r is None:
                 r = evaluate_sequence(gt_dir, pred_dir, settings, out_mesh=out / "meshes" / _safe(name) / _safe(s),
                                       fig_dir=(out / "figures" / _safe(name)) if figures else None,
-                                      figure_frames=figure_frames, progress=False, label=name)
+                                      figure_frames=figure_frames, progress=False, label=name, claim=folder.claim)
                 r = _jsonable(r)
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes(cache, json.dumps({"key": key, "result": r}).encode())
+                folder.write_text(cache_name, json.dumps({"key": key, "result": r}))
             r["fold"] = fold
             per_seq[s] = r
             bar.update(1)
@@ -665,17 +694,22 @@ def evaluate(
     }
     report["provenance"]["time_s"] = round(time.perf_counter() - t_start, 2)
     report = _jsonable(report)
-    atomic_write_bytes(out / "results.json", (json.dumps(report, indent=2) + "\n").encode())
-    atomic_write_bytes(out / "table1.md", ("\n".join(markdown(report)) + "\n").encode())
+    folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
+    folder.write_text("table1.md", "\n".join(markdown(report)) + "\n")
     return report
 
 
 def _summaries(per_seq: dict) -> dict:
     records = []
+    failed: dict[str, int] = {}
+    failed_fold: dict[int, int] = {}
     for s, r in per_seq.items():
         for f in r["frames"]:
             if f["depth"] is not None:
                 records.append({"sequence": s, "fold": r["fold"], "view_type": f["view_type"], "depth": f["depth"]})
+            elif f.get("failed"):
+                failed[f["view_type"]] = failed.get(f["view_type"], 0) + 1
+                failed_fold[r["fold"]] = failed_fold.get(r["fold"], 0) + 1
     if not records:
         raise EvaluationError("no frame with valid ground truth in any test sequence")
     overall, per_fold = _fold_means(records)
@@ -701,10 +735,11 @@ def _summaries(per_seq: dict) -> dict:
 
     return {
         "overall": {"depth": d(overall), "chamfer_mm": chamfer.to_dict(), "symmetric_chamfer_mm": sym.to_dict(),
-                    "pose": d(pose), "coverage": d(cov), "frames": len(records)},
-        "by_fold": {str(f): {"depth": d(per_fold[f]), "chamfer_mm": ch_fold[f].to_dict()} for f in per_fold},
+                    "pose": d(pose), "coverage": d(cov), "frames": len(records), "failed_frames": sum(failed.values())},
+        "by_fold": {str(f): {"depth": d(per_fold[f]), "chamfer_mm": ch_fold[f].to_dict(), "failed_frames": failed_fold.get(f, 0)}
+                    for f in per_fold},
         "by_view_type": {vt: {"depth": d(by_view[vt]), "chamfer_mm": ch_view[vt].to_dict(),
-                              "frames": by_view[vt]["abs_rel"].n} for vt in by_view},
+                              "frames": by_view[vt]["abs_rel"].n, "failed_frames": failed.get(vt, 0)} for vt in by_view},
         "by_sequence": {s: {"depth": d(by_seq[s]), "chamfer_mm": ch[s]} for s in by_seq},
     }
 
@@ -718,21 +753,28 @@ def markdown(report: dict) -> list[str]:
           "Depth: per-image median scaling, valid ground truth in (0, 100) mm; mean over folds of the per-fold frame means. "
           "Chamfer: ground truth -> reconstruction after Procrustes (camera points) and a 1-D scale search, mm, "
           "mean +- std over test sequences.", ""]
-    md += _table([(m, v["overall"]["depth"], v["overall"]["chamfer_mm"]) for m, v in methods.items()])
+    md += _table([(m, v["overall"]["depth"], v["overall"]["chamfer_mm"], v["overall"].get("failed_frames", 0))
+                  for m, v in methods.items()])
+    for m, v in methods.items():
+        nf = v["overall"].get("failed_frames", 0)
+        if nf:
+            md += ["", f"**{m}: {nf} of {nf + v['overall']['frames']} frames FAILED** (usable ground truth, no usable prediction, "
+                   "e.g. all-zero depth); they are not in its depth means above, which therefore flatter it. See the per-sequence notes."]
     vts = sorted({vt for v in methods.values() for vt in v["by_view_type"]})
     if vts:
         md += ["", "## By view type", "", "Depth pools the frames of each type; Chamfer uses sequences made only of that type.", ""]
         for vt in vts:
             n = max((v["by_view_type"].get(vt, {}).get("frames", 0) for v in methods.values()), default=0)
             md += [f"### {vt} ({n} frames)", ""]
-            md += _table([(m, v["by_view_type"].get(vt, {}).get("depth", {}), v["by_view_type"].get(vt, {}).get("chamfer_mm"))
-                          for m, v in methods.items()])
+            md += _table([(m, v["by_view_type"].get(vt, {}).get("depth", {}), v["by_view_type"].get(vt, {}).get("chamfer_mm"),
+                           v["by_view_type"].get(vt, {}).get("failed_frames", 0)) for m, v in methods.items()])
             md.append("")
     if k > 1:
         md += ["## Per fold", ""]
         for f in range(k):
             md += [f"### fold {f}: {', '.join(report['folds']['test'][f])}", ""]
-            md += _table([(m, v["by_fold"].get(str(f), {}).get("depth", {}), v["by_fold"].get(str(f), {}).get("chamfer_mm"))
+            md += _table([(m, v["by_fold"].get(str(f), {}).get("depth", {}), v["by_fold"].get(str(f), {}).get("chamfer_mm"),
+                           v["by_fold"].get(str(f), {}).get("failed_frames", 0))
                           for m, v in methods.items()])
             md.append("")
     md += ["## Per sequence", "", "| Method | Sequence | Abs Rel | RMSE (mm) | Chamfer (mm) | symmetric (mm) | F@2mm | hole recall | hole precision | notes |",

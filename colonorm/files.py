@@ -1,31 +1,95 @@
-"""Atomic writes and provenance shared by colonorm's writers (checkpoints, reports, predictions).
+"""Safe writing shared by every command that writes files (simlab and colonorm alike).
 
-Every write goes to a temporary file beside its target, is flushed to disk, and is renamed into place,
-so a killed run leaves either the old file or the new one (DESIGN.md, style rule 8).
+* **Atomic writes.** Every file goes to a temporary name beside its target, is flushed to disk, and
+  is renamed into place, so a killed run leaves either the old file or the new one (DESIGN.md, style
+  rule 8). The file gets the permissions a plain ``open()`` would give (``0666 & ~umask``).
+* **Owned folders** (:class:`OwnedFolder`). A command that writes into a folder locks it for its
+  lifetime (an advisory ``flock`` on ``.colonorm.lock``; the kernel drops it when the process dies, so
+  a stale lock never blocks) and records every file it writes, before writing it, in the folder's
+  ``manifest.jsonl`` (path, size, SHA-256). Only files listed there are ever replaced or removed; a
+  folder holding anything else is refused.
+* **Interrupts** (:class:`Interruptible`): Ctrl-C asks a long loop to stop at its next clean
+  boundary (a checkpoint, a frame) instead of raising in the middle of a write.
+
+Torch-free and Mitsuba-free: simlab imports this module as well (``torch`` only inside
+:func:`atomic_torch_save` and :func:`load_torch_file`).
 """
 
 from __future__ import annotations
 
+import datetime
+import errno
+import hashlib
+import json
 import os
 import platform
+import re
+import signal
 import subprocess
+import sys
 import tempfile
+import threading
 from pathlib import Path
+
+MANIFEST = "manifest.jsonl"
+LOCK = ".colonorm.lock"
+MANIFEST_FORMAT = "colonorm-lab manifest"
+MANIFEST_VERSION = 1
+_TMP = re.compile(r"^\.(?P<target>.+)\.[A-Za-z0-9_]{6,}\.tmp$")
+
+
+class FolderError(ValueError):
+    """An output folder cannot be used as asked (in use, holds files the command did not write, is an input)."""
+
+
+class Interrupted(Exception):
+    """Ctrl-C stopped a long command at a clean boundary (its outputs are consistent; a rerun resumes)."""
+
+
+def file_mode() -> int:
+    """The permission bits a plain ``open(path, 'w')`` gives a new file: ``0o666 & ~umask``."""
+    try:  # Linux: read the umask without changing it (os.umask would race with other threads)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _os_error(path: Path, e: OSError) -> OSError:
+    """``e`` with a message that names ``path`` (disk full, read-only folder, ...)."""
+    reason = e.strerror or str(e)
+    if e.errno == errno.ENOSPC:
+        reason = "no space left on the device"
+    return type(e)(e.errno, f"{path}: cannot write ({reason})") if e.errno is not None else OSError(f"{path}: cannot write ({reason})")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
+    """Write ``data`` to a temporary file beside ``path``, flush it to disk, then rename it into place.
+
+    Raises OSError naming ``path`` (a folder in its place, disk full, no permission)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"{path}: is a folder, expected a file name")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise _os_error(path, e) from None
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), file_mode())
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise _os_error(path, e) from None
         raise
 
 
@@ -34,26 +98,459 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def atomic_torch_save(obj, path: str | Path) -> None:
-    """``torch.save`` to memory, then :func:`atomic_write_bytes`."""
+def torch_bytes(obj) -> bytes:
+    """``torch.save`` of ``obj`` into memory."""
     import io
 
     import torch
 
     buf = io.BytesIO()
     torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
-def atomic_write_tiff(path: str | Path, array) -> None:
-    """A TIFF (``tifffile``, any dtype tifffile writes) encoded in memory, then :func:`atomic_write_bytes`."""
+def atomic_torch_save(obj, path: str | Path) -> None:
+    """``torch.save`` to memory, then :func:`atomic_write_bytes`."""
+    atomic_write_bytes(path, torch_bytes(obj))
+
+
+def tiff_bytes(array) -> bytes:
+    """A TIFF of ``array`` (any dtype tifffile writes), encoded in memory."""
     import io
 
     import tifffile
 
     buf = io.BytesIO()
     tifffile.imwrite(buf, array)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def atomic_write_tiff(path: str | Path, array) -> None:
+    """:func:`tiff_bytes`, then :func:`atomic_write_bytes`."""
+    atomic_write_bytes(path, tiff_bytes(array))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint or model file cannot be read (missing, truncated, not a torch file, or carrying code)."""
+
+
+def load_torch_file(path: str | Path, what: str = "checkpoint", map_location="cpu"):
+    """``torch.load(path, weights_only=True)``: plain tensors, numbers, strings, lists and dicts only.
+
+    A file that carries pickled code (a callable, a class) is refused, never run. Every failure is a
+    :class:`CheckpointError` naming the file."""
+    import pickle
+
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what}: {path} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"{what}: {path} is not a file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{what}: {path} is empty")
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch warns about pickle protocols of foreign files; the error below says more
+            return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        text = str(e)
+        m = re.search(r"(unsupported GLOBAL \S+|Unsupported global: \S+ \S+)", text)
+        if m:
+            raise CheckpointError(f"{what}: {path} holds pickled objects other than tensors and plain data ({m.group(1)}); "
+                                  "refusing to load it: unpickling it could run code") from None
+        reason = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("Unsupported")), "not a torch file")
+        raise CheckpointError(f"{what}: {path} is not a readable torch file ({reason[:160]})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"{what}: {path} is not a readable torch file (truncated or corrupt: {first[:160]})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Owned output folders
+# ----------------------------------------------------------------------------------------------
+
+
+def sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class OwnedFolder:
+    """An output folder written by one command at a time, which replaces or removes only what it wrote.
+
+    ``with OwnedFolder(path, "simlab render") as folder:`` creates the folder if needed, takes its lock
+    (:class:`FolderError` naming the holder's PID when another run has it), reads ``manifest.jsonl``
+    and removes the temporaries of interrupted atomic writes of files it lists. Writes go through
+    :meth:`write_bytes` / :meth:`write_many` / :meth:`append_text`, which record the file (path, size,
+    SHA-256; an appended log is recorded without a hash) in the manifest *before* writing it, so a
+    crash between the two leaves a listed file, never an unlisted one. Nested paths (``a/b.png``) are
+    allowed; a sub-folder that another command owns is recorded with :meth:`own_subfolder`.
+
+    A folder that this command created and in which it wrote nothing is removed again on exit (a
+    failed run leaves no empty folder).
+    """
+
+    def __init__(self, path: str | Path, tool: str):
+        self.path = Path(path)
+        self.tool = tool
+        self.entries: dict[str, dict] = {}
+        self._fd: int | None = None
+        self._created = False
+        self._wrote = False
+        self._mutex = threading.Lock()
+        self._manifest_tool: str | None = None
+
+    # -- opening and closing -------------------------------------------------------------------------
+
+    def __enter__(self) -> "OwnedFolder":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> "OwnedFolder":
+        """Create (if needed) and lock the folder, read its manifest; a no-op when already open."""
+        if self._fd is not None:
+            return self
+        if self.path.exists() and not self.path.is_dir():
+            raise FolderError(f"out: {self.path} exists and is not a folder")
+        if not self.path.exists():
+            parent = next((p for p in self.path.parents if p.exists()), Path("."))
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise FolderError(f"out: cannot create {self.path} ({parent} is not writable)")
+            try:
+                self.path.mkdir(parents=True)
+                self._created = True
+            except FileExistsError:
+                pass
+            except OSError as e:
+                raise FolderError(f"out: cannot create {self.path} ({e.strerror or e})") from None
+        if not os.access(self.path, os.W_OK | os.X_OK):
+            raise FolderError(f"out: {self.path} is not writable")
+        self._lock()
+        try:
+            self._read_manifest()
+            self._remove_stale_temporaries()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _lock(self) -> None:
+        import fcntl
+
+        lock_path = self.path / LOCK
+        for _ in range(10):
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, file_mode())
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = ""
+                try:
+                    holder = os.read(fd, 512).decode(errors="replace").strip()
+                except OSError:
+                    pass
+                os.close(fd)
+                raise FolderError(f"out: {self.path} is in use by another run ({holder or 'a process holding ' + LOCK}); "
+                                  "wait for it to finish or choose another folder") from None
+            try:  # the lock file may have been removed (and made anew) by its last holder meanwhile
+                same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        else:
+            raise FolderError(f"out: cannot lock {self.path} (its lock file keeps changing)")
+        stamp = (f"pid {os.getpid()} on {platform.node()}, {self.tool}, since "
+                 f"{datetime.datetime.now().isoformat(timespec='seconds')}")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, stamp.encode(), 0)
+        self._fd = fd
+
+    def close(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            if self._created and not self._wrote:
+                for name in (MANIFEST, LOCK):
+                    try:
+                        (self.path / name).unlink()
+                    except FileNotFoundError:
+                        pass
+                try:
+                    self.path.rmdir()
+                except OSError:
+                    pass
+            else:
+                try:
+                    (self.path / LOCK).unlink()
+                except FileNotFoundError:
+                    pass
+        finally:
+            os.close(self._fd)  # releases the lock
+            self._fd = None
+
+    def _require_open(self) -> None:
+        if self._fd is None:
+            raise RuntimeError(f"{self.path}: OwnedFolder used outside its 'with' block")
+
+    # -- the manifest --------------------------------------------------------------------------------
+
+    def _read_manifest(self) -> None:
+        path = self.path / MANIFEST
+        self.entries = {}
+        if not path.exists():
+            return
+        try:
+            lines = path.read_bytes().decode().splitlines()
+            head = json.loads(lines[0]) if lines else None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise FolderError(f"out: {path} is not a readable manifest ({type(e).__name__}); this folder's files cannot be "
+                              "told apart from a user's: choose another folder") from None
+        if not isinstance(head, dict) or head.get("format") != MANIFEST_FORMAT:
+            raise FolderError(f"out: {path} is not a colonorm-lab manifest; choose another folder")
+        self._manifest_tool = head.get("tool")
+        for k, line in enumerate(lines[1:]):
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                if k == len(lines) - 2:
+                    break  # the last record was cut short by a crash: its file was never written
+                raise FolderError(f"out: {path}: line {k + 2} is not JSON; choose another folder") from None
+            if not isinstance(rec, dict) or not isinstance(rec.get("path"), str):
+                raise FolderError(f"out: {path}: line {k + 2} is not a manifest record")
+            if rec.get("removed"):
+                self.entries.pop(rec["path"], None)
+            else:
+                self.entries[rec["path"]] = {k2: v for k2, v in rec.items() if k2 != "path"}
+
+    @property
+    def manifest_tool(self) -> str | None:
+        """The command that started this folder's manifest (None: no manifest yet)."""
+        return self._manifest_tool
+
+    def _append_records(self, records: list[dict]) -> None:
+        path = self.path / MANIFEST
+        new = not path.exists()
+        if new:
+            self._manifest_tool = self.tool
+            head = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "tool": self.tool,
+                    "note": "files written by colonorm-lab commands into this folder; only these are ever replaced or removed"}
+            records = [head] + records
+        text = "".join(json.dumps(r) + "\n" for r in records)
+        try:
+            with open(path, "a") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:
+            raise _os_error(path, e) from None
+        self._wrote = True
+
+    def _register(self, items: dict[str, dict]) -> None:
+        for name in items:
+            if Path(name).is_absolute() or ".." in Path(name).parts or name in (MANIFEST, LOCK):
+                raise ValueError(f"{self.path}: cannot record {name!r} (expected a relative path inside the folder)")
+        self._append_records([{"path": n, **e} for n, e in items.items()])
+        self.entries.update(items)
+
+    # -- writing -------------------------------------------------------------------------------------
+
+    def _check_writable(self, name: str) -> Path:
+        target = self.path / name
+        if target.exists() and name not in self.entries:
+            raise FolderError(f"out: {target} exists and was not written by {self.tool}; refusing to replace it")
+        return target
+
+    def write_many(self, files: dict[str, bytes]) -> None:
+        """Record, then atomically write, each ``name -> bytes`` (names relative to the folder)."""
+        self._require_open()
+        with self._mutex:
+            targets = {n: self._check_writable(n) for n in files}
+            self._register({n: {"size": len(d), "sha256": sha256(d)} for n, d in files.items()})
+        for n, d in files.items():
+            targets[n].parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(targets[n], d)
+
+    def write_bytes(self, name: str, data: bytes) -> None:
+        self.write_many({name: data})
+
+    def write_text(self, name: str, text: str) -> None:
+        self.write_many({name: text.encode()})
+
+    def append_text(self, name: str, text: str) -> None:
+        """Append to a log file (recorded without a hash: its content grows)."""
+        self._require_open()
+        with self._mutex:
+            target = self._check_writable(name)
+            if self.entries.get(name) != {"log": True}:
+                self._register({name: {"log": True}})
+        try:
+            with open(target, "a") as f:
+                f.write(text)
+        except OSError as e:
+            raise _os_error(target, e) from None
+
+    def claim(self, path: str | Path) -> Path:
+        """Record a file that a helper will write itself (by its own atomic write) at ``path`` (absolute
+        inside the folder, or relative to it); returns the absolute path. Recorded without a hash."""
+        self._require_open()
+        p = Path(path)
+        name = (p.relative_to(self.path) if p.is_absolute() else p).as_posix()
+        with self._mutex:
+            target = self._check_writable(name)
+            if name not in self.entries:
+                self._register({name: {"claimed": True}})
+        target.parent.mkdir(parents=True, exist_ok=True)
+        return target
+
+    def own_subfolder(self, name: str, tool: str) -> Path:
+        """Record ``name`` as a sub-folder written by ``tool`` (which keeps its own manifest there)."""
+        self._require_open()
+        with self._mutex:
+            if (self.path / name).exists() and name not in self.entries:
+                raise FolderError(f"out: {self.path / name} exists and was not written by {self.tool}; refusing to use it")
+            if self.entries.get(name) != {"folder": tool}:
+                self._register({name: {"folder": tool}})
+        return self.path / name
+
+    # -- checking and removing -----------------------------------------------------------------------
+
+    def owns(self, name: str) -> bool:
+        return name in self.entries
+
+    def verified(self, name: str) -> bool:
+        """True when ``name`` exists with the size and SHA-256 the manifest recorded for it."""
+        e = self.entries.get(name)
+        p = self.path / name
+        if not e or "sha256" not in e or not p.is_file():
+            return False
+        try:
+            return p.stat().st_size == e["size"] and file_sha256(p) == e["sha256"]
+        except OSError:
+            return False
+
+    def foreign(self) -> list[str]:
+        """Paths in the folder (recursively) that the manifest does not list, sorted."""
+        owned_dirs = {n for n, e in self.entries.items() if "folder" in e}
+        out = []
+        for root, dirs, files in os.walk(self.path):
+            rel_root = Path(root).relative_to(self.path)
+            keep = []
+            for d in sorted(dirs):
+                rel = (rel_root / d).as_posix()
+                if rel in owned_dirs:
+                    continue
+                if not any(n.startswith(rel + "/") for n in self.entries):
+                    out.append(rel + "/")
+                    continue
+                keep.append(d)
+            dirs[:] = keep
+            for f in files:
+                rel = (rel_root / f).as_posix()
+                if rel in (MANIFEST, LOCK) and rel_root == Path("."):
+                    continue
+                if rel not in self.entries:
+                    out.append(rel)
+        return sorted(out)
+
+    def refuse_foreign(self, hint: str = "choose an empty folder") -> None:
+        """:class:`FolderError` when the folder holds anything this command's manifest does not list."""
+        foreign = self.foreign()
+        if foreign:
+            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+            why = "" if (self.path / MANIFEST).exists() else f" (no {MANIFEST})"
+            raise FolderError(f"out: {self.path} holds files {self.tool} did not write{why}: {shown}; {hint}")
+
+    def remove_owned(self, keep: tuple[str, ...] = ()) -> int:
+        """Remove every file the manifest lists (and owned sub-folders' own files), except ``keep``;
+        returns how many were removed. Files not listed are never touched."""
+        self._require_open()
+        removed = 0
+        with self._mutex:
+            for name, e in sorted(self.entries.items(), key=lambda kv: -len(kv[0])):
+                if name in keep:
+                    continue
+                p = self.path / name
+                if "folder" in e:
+                    if p.is_dir():
+                        with OwnedFolder(p, e["folder"]) as sub:
+                            removed += sub.remove_owned()
+                            sub._wrote = False
+                            sub._created = True  # now empty of our files: remove it if nothing else is left
+                elif p.is_file():
+                    p.unlink()
+                    removed += 1
+            gone = [n for n in self.entries if n not in keep]
+            if gone:
+                self._append_records([{"path": n, "removed": True} for n in gone])
+            for n in gone:
+                self.entries.pop(n)
+            for d in sorted({str(Path(n).parent) for n in gone if "/" in n}, key=len, reverse=True):
+                try:
+                    (self.path / d).rmdir()
+                except OSError:
+                    pass
+        return removed
+
+    def _remove_stale_temporaries(self) -> None:
+        """Remove ``.NAME.XXXXXX.tmp`` files left by killed atomic writes of files the manifest lists."""
+        for root, _, files in os.walk(self.path):
+            rel_root = Path(root).relative_to(self.path)
+            for f in files:
+                m = _TMP.match(f)
+                if not m:
+                    continue
+                target = (rel_root / m["target"]).as_posix()
+                if target in self.entries or (rel_root == Path(".") and m["target"] == MANIFEST):
+                    try:
+                        os.unlink(Path(root) / f)
+                    except FileNotFoundError:
+                        pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Ctrl-C at clean boundaries
+# ----------------------------------------------------------------------------------------------
+
+
+class Interruptible:
+    """``with Interruptible() as stop:`` a first Ctrl-C (SIGINT) sets ``stop.requested`` for the loop to
+    check at its next clean boundary; a second one interrupts at once. Outside the main thread it does
+    nothing (Python delivers signals only there)."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ninterrupt: stopping at the next clean boundary (Ctrl-C again to stop at once)", file=sys.stderr)
+
+    def __enter__(self) -> "Interruptible":
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
 
 
 def git_revision() -> str | None:

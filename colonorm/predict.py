@@ -7,6 +7,12 @@ predicted depth), ``pose.txt`` (``world_T_cam`` column-major, the first camera i
 later ones chain the predicted relative poses of consecutive frames), ``strip.png`` (colour, depth,
 normals of a few frames) and ``predict.json`` (intrinsics of the output, checkpoint, frame list).
 Depth is in mm up to the scale ambiguity of self-supervision. Every file is written atomically.
+
+Safety: the output folder is locked while predict writes it, and every file is first recorded in its
+``manifest.jsonl`` (:class:`colonorm.files.OwnedFolder`). An output folder that is the input, or that
+holds any file predict did not write (a sequence's ground truth, a user's pose.txt), is refused before
+anything is written; one that holds an earlier prediction needs ``--overwrite``, which removes only
+what predict wrote there.
 """
 
 from __future__ import annotations
@@ -18,11 +24,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import tyro
 
 from colonorm.data.video import open_frames
 from colonorm.geometry import normals_from_depth
-from colonorm.files import atomic_write_bytes, atomic_write_tiff
+from colonorm.files import FolderError, OwnedFolder, tiff_bytes
 from colonorm.train import load_checkpoint, pick_device
+
+TOOL = "colonorm predict"
 
 @dataclass
 class PredictResult:
@@ -52,10 +61,32 @@ def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: li
     return (np.clip(np.concatenate(cols, 1), 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
+def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
+    """The locked output folder of a prediction, checked and (with ``overwrite``) cleared of an earlier
+    prediction; :class:`colonorm.files.FolderError` when it is the input or holds files predict did not write."""
+    out, inputs = Path(out), Path(inputs)
+    if out.exists() and inputs.exists() and out.resolve() == inputs.resolve():
+        raise FolderError(f"out: {out} is the input folder; predict never writes into its input (choose another --out)")
+    folder = OwnedFolder(out, TOOL).open()
+    try:
+        folder.refuse_foreign("predict writes only into an empty folder or one holding its own earlier prediction")
+        if folder.manifest_tool not in (None, TOOL):
+            raise FolderError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
+        if folder.entries:
+            if not overwrite:
+                raise FolderError(f"out: {out} holds an earlier prediction; pass --overwrite to replace it (only files predict "
+                                  "wrote are removed)")
+            folder.remove_owned()
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
 @torch.no_grad()
-def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, fy: float | None = None, cx: float | None = None,
-            cy: float | None = None, every: int = 1, count: int | None = None, batch_size: int = 8, device: str = "auto",
-            strip_frames: int = 6) -> PredictResult:
+def predict(checkpoint: tyro.conf.Positional[Path], inputs: tyro.conf.Positional[Path], out: Path, fx: float | None = None,
+            fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
+            batch_size: int = 8, device: str = "auto", strip_frames: int = 6, overwrite: bool = False) -> PredictResult:
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
     Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
@@ -74,6 +105,7 @@ def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, 
         batch_size: Frames per network pass.
         device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
         strip_frames: Frames shown in strip.png.
+        overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
     """
     from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
     from colonorm.data.regrid import View, ViewConfig
@@ -84,10 +116,17 @@ def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, 
     view = View(seq.camera, ViewConfig(resolution=(cfg.width, cfg.height)))
     K1 = torch.from_numpy(view.camera.K.astype(np.float32))[None].to(dev)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     n = len(seq)
     if n < 1:
         raise ValueError(f"{inputs}: no frames")
+    with open_output(out, inputs, overwrite) as folder:
+        return _predict_into(folder, model, cfg, step, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames)
+
+
+def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames):
+    from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
+
+    out, n = folder.path, len(seq)
 
     def frame(i):
         return torch.from_numpy(np.ascontiguousarray(view.apply(seq.read_frame(i, gt=False)).rgb)).permute(2, 0, 1)
@@ -113,21 +152,21 @@ def predict(checkpoint: Path, inputs: Path, out: Path, fx: float | None = None, 
         for j, i in enumerate(idx):
             d = d0[j, 0].float().cpu().numpy()
             nn_ = n0[j].permute(1, 2, 0).float().cpu().numpy()
-            atomic_write_tiff(out / frame_name(i, "depth"), encode_depth(d))
-            atomic_write_tiff(out / frame_name(i, "normals"), encode_normals(nn_))
+            folder.write_many({frame_name(i, "depth"): tiff_bytes(encode_depth(d)),
+                               frame_name(i, "normals"): tiff_bytes(encode_normals(nn_))})
             if i in shown:
                 pics["rgb"].append(imgs[j].permute(1, 2, 0).cpu().numpy())
                 pics["depth"].append(d)
                 pics["normals"].append(nn_)
     poses = np.stack(world_T_cam)
-    atomic_write_bytes(out / "pose.txt", format_poses(poses).encode())
+    folder.write_text("pose.txt", format_poses(poses))
     strip = picture_strip(pics["rgb"], pics["depth"], pics["normals"])
     ok, png = cv2.imencode(".png", cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
-    atomic_write_bytes(out / "strip.png", png.tobytes())
+    folder.write_bytes("strip.png", png.tobytes())
     K_list = view.camera.K.tolist()
     info = {"checkpoint": str(checkpoint), "checkpoint_step": step, "preset": cfg.preset, "inputs": str(inputs), "frames": n,
             "intrinsics": {"model": "pinhole", "width": cfg.width, "height": cfg.height, "K": K_list},
             "normals": "predicted" if model.normal_decoder is not None else "from predicted depth",
             "units": "mm; OpenCV camera frame; z-depth; pose.txt world_T_cam column-major, world = first camera"}
-    atomic_write_bytes(out / "predict.json", (json.dumps(info, indent=2) + "\n").encode())
+    folder.write_text("predict.json", json.dumps(info, indent=2) + "\n")
     return PredictResult(out=out, frames=n, width=cfg.width, height=cfg.height, K=K_list, world_T_cam=poses)

@@ -39,11 +39,24 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.data import DataLoader, Dataset
 
-from colonorm.files import atomic_torch_save, atomic_write_bytes, git_revision, versions
+from colonorm.files import (
+    CheckpointError,
+    FolderError,
+    Interrupted,
+    Interruptible,
+    OwnedFolder,
+    atomic_write_bytes,
+    file_sha256,
+    git_revision,
+    load_torch_file,
+    torch_bytes,
+    versions,
+)
 from colonorm.losses import InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 
 PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
+TOOL = "colonorm train-nd"
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 1
 # fields that may differ between a run and its resumption
@@ -374,8 +387,9 @@ def read_log(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def plot_loss_curves(records: list[dict], path: Path) -> None:
-    """PNG of every logged loss term (and validation Abs Rel) against the step."""
+def plot_loss_curves(records: list[dict], path: Path | None = None) -> bytes:
+    """PNG of every logged loss term (and validation Abs Rel) against the step; written to ``path``
+    when given, returned as bytes."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -405,7 +419,9 @@ def plot_loss_curves(records: list[dict], path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    if path is not None:
+        atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,6 +479,37 @@ class _Dist:
             dist.destroy_process_group()
 
 
+def data_record(train_set, val_set, folds: Path | None) -> dict:
+    """What a run trains and validates on: each sequence's name and frame count, and the SHA-256 of
+    the folds file (a resume whose record differs is refused: it would train on other data)."""
+
+    def names(ds):
+        if ds is None:
+            return []
+        if not hasattr(ds, "sources"):  # a dataset given in code: described by its type and length only
+            return [[f"<{type(ds).__name__}>", len(ds)]]
+        return [[s.name, len(s)] for s in ds.sources]
+
+    return {"train": names(train_set), "val": names(val_set),
+            "folds_sha256": file_sha256(Path(folds)) if folds is not None else None}
+
+
+def data_changes(saved: dict, now: dict) -> str:
+    """How two :func:`data_record` s differ, as a short phrase (empty when equal)."""
+    out = []
+    for split in ("train", "val"):
+        a = {tuple(x) for x in saved.get(split, [])}
+        b = {tuple(x) for x in now.get(split, [])}
+        if a != b:
+            gone = sorted(n for n, _ in a - b)
+            new = sorted(n for n, _ in b - a)
+            out.append(f"{split} sequences: {len(a)} -> {len(b)}" + (f", no longer {', '.join(gone[:3])}" if gone else "")
+                       + (f", now also {', '.join(new[:3])}" if new else ""))
+    if saved.get("folds_sha256") != now.get("folds_sha256"):
+        out.append("the folds file's content changed")
+    return "; ".join(out)
+
+
 def config_changes(saved: dict, now: dict, allowed) -> str:
     """The fields (at most 4) of ``now`` outside ``allowed`` that differ from ``saved``, as
     ``'k: old -> new; ...'``; empty when a resume may go on."""
@@ -496,16 +543,54 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult
         ctx.close()
 
 
+def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
+    """The locked run folder of a training: empty, or written by ``tool`` before. Without ``resume``,
+    a folder holding a checkpoint is refused; one holding only the outputs of a run that never
+    checkpointed is cleared of them. A folder holding any file ``tool`` did not write is refused."""
+    folder = OwnedFolder(out, tool).open()
+    try:
+        folder.refuse_foreign("training writes only into an empty folder or its own run folder")
+        if folder.manifest_tool not in (None, tool):
+            raise FolderError(f"out: {out} was written by {folder.manifest_tool}, not {tool}; choose another --out")
+        if (out / CHECKPOINT).exists() and not resume:
+            raise FolderError(f"out: {out / CHECKPOINT} exists; pass --resume to continue that run or choose another --out")
+        if not (out / CHECKPOINT).exists() and folder.entries:
+            folder.remove_owned()  # the outputs of a run that stopped before its first checkpoint
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+def load_train_checkpoint(path: Path, device) -> dict:
+    """A train-nd ``checkpoint.pt`` as a dict (weights only; :class:`CheckpointError` naming the file)."""
+    ck = load_torch_file(path, "checkpoint", map_location=device)
+    need = ("version", "step", "model", "optimizer", "scheduler", "rng", "config")
+    if not isinstance(ck, dict) or any(k not in ck for k in need):
+        raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected the entries {', '.join(need)})")
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"checkpoint: {path} has checkpoint version {ck.get('version')}, expected {CHECKPOINT_VERSION}")
+    return ck
+
+
 def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
+    out = Path(cfg.out)
+    train_set, val_set = build_datasets(cfg)
+    folder = open_run_folder(out, TOOL, cfg.resume) if ctx.main else None
+    try:
+        with Interruptible() as stop:
+            return _train_in(cfg, ctx, t_start, train_set, val_set, folder, stop)
+    finally:
+        if folder is not None:
+            folder.close()
+
+
+def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, folder: OwnedFolder | None,
+              stop: Interruptible) -> TrainResult:
     from tqdm import tqdm
 
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT
-    if ckpt_path.exists() and not cfg.resume:
-        raise ValueError(f"out: {ckpt_path} exists; pass --resume to continue that run or choose another --out")
-    train_set, val_set = build_datasets(cfg)
-    if ctx.main:
-        out.mkdir(parents=True, exist_ok=True)
     ctx.barrier()
     offsets = tuple(train_set.offsets)
     global_batch = cfg.batch_size * ctx.world
@@ -527,11 +612,17 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 
     start = 0
     log_path = out / "log.jsonl"
+    data = data_record(train_set, val_set, cfg.folds)
     if cfg.resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=ctx.device, weights_only=True)
-        if ck.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"resume: {ckpt_path} has checkpoint version {ck.get('version')}, expected {CHECKPOINT_VERSION}")
+        ck = load_train_checkpoint(ckpt_path, ctx.device)
         _check_resume(json.loads(ck["config"]), cfg)
+        if "data" in ck:
+            changed = data_changes(json.loads(ck["data"]), data)
+            if changed:
+                raise ValueError(f"resume: {ckpt_path} was trained on other data ({changed}); resume with the same data or "
+                                 "choose another --out")
+        elif ctx.main:
+            print(f"resume: {ckpt_path} predates data records: cannot check that the data are the same", file=sys.stderr)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -540,17 +631,22 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
         if ctx.main and ck.get("threads") not in (None, torch.get_num_threads()):
             print(f"resume: the checkpoint was written with {ck['threads']} torch threads, this process has "
                   f"{torch.get_num_threads()}: the continuation is not bit-for-bit", file=sys.stderr)
-        if ctx.main:  # drop log records written after the checkpoint (the steps are redone)
-            kept = [r for r in read_log(log_path) if r["step"] <= start]
-            atomic_write_bytes(log_path, "".join(json.dumps(r) + "\n" for r in kept).encode())
-    elif ctx.main and log_path.exists():
-        log_path.unlink()
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
+    result = TrainResult(out=out, step=start, resumed_from=start)
+    if start >= end:  # nothing to do: the run is as its checkpoint left it
+        if ctx.main:
+            print(f"{cfg.preset}: nothing to do, {ckpt_path} is at step {start} of {cfg.steps}", file=sys.stderr)
+        result.seconds = time.perf_counter() - t_start
+        return result
+    if ctx.main and start > 0:  # drop log records written after the checkpoint (the steps are redone)
+        kept = [r for r in read_log(log_path) if r["step"] <= start]
+        folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
 
     if ctx.main:
         info = {"config": config_to_dict(cfg), "world_size": ctx.world, "device": str(ctx.device), "versions": versions(),
                 "git_revision": git_revision(), "train_tuples": len(train_set), "val_tuples": len(val_set) if val_set else 0,
-                "units": "mm, radians; OpenCV camera frame; z-depth"}
-        atomic_write_bytes(out / "config.json", (json.dumps(info, indent=2) + "\n").encode())
+                "data": data, "resumed_from_step": start, "units": "mm, radians; OpenCV camera frame; z-depth"}
+        folder.write_text("config.json", json.dumps(info, indent=2) + "\n")
 
     net = model
     if ctx.world > 1:
@@ -562,19 +658,17 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 
     def save(step_done: int):
         if ctx.main:
-            atomic_torch_save({"version": CHECKPOINT_VERSION, "step": step_done, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                               "scheduler": sched.state_dict(), "rng": rng_state(), "config": json.dumps(config_to_dict(cfg)),
-                               "threads": torch.get_num_threads(), "world_size": ctx.world}, ckpt_path)
-            plot_loss_curves(read_log(log_path), out / "loss_curves.png")
+            folder.write_bytes(CHECKPOINT, torch_bytes({
+                "version": CHECKPOINT_VERSION, "step": step_done, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(), "rng": rng_state(), "config": json.dumps(config_to_dict(cfg)),
+                "data": json.dumps(data), "threads": torch.get_num_threads(), "world_size": ctx.world}))
+            folder.write_bytes("loss_curves.png", plot_loss_curves(read_log(log_path)))
         ctx.barrier()
 
     def log(record: dict):
         if ctx.main:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
+            folder.append_text("log.jsonl", json.dumps(record) + "\n")
 
-    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
-    result = TrainResult(out=out, step=start, resumed_from=start)
     bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
     step, t_log, n_log = start, time.perf_counter(), 0
     sums: dict[str, float] = {}
@@ -616,11 +710,13 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
             if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
                 result.val = validate(model, val_set, ctx.device, cfg.val_tuples)
                 log({"step": step, "val": result.val})
-            if step % cfg.checkpoint_every == 0 or step == end:
+            interrupted = _stop_requested(stop, ctx)
+            if step % cfg.checkpoint_every == 0 or step == end or interrupted:
                 save(step)
+            if interrupted:
+                bar.close()
+                raise Interrupted(f"{out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
     bar.close()
-    if step == start:  # nothing to do (already finished): keep the checkpoint as it is
-        pass
     result.step = step
     result.seconds = time.perf_counter() - t_start
     if ctx.main:
@@ -629,17 +725,33 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:
-    """(model in eval mode, its resolved training config, step) from a ``checkpoint.pt`` of :func:`train_nd`."""
+    """(model in eval mode, its resolved training config, step) from a ``checkpoint.pt`` of :func:`train_nd`.
+
+    Loaded with ``weights_only=True``; a missing, corrupt or foreign file is a :class:`CheckpointError` naming it."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"checkpoint: {path} does not exist (expected OUT/{CHECKPOINT} of colonorm train-nd)")
-    ck = torch.load(path, map_location=device, weights_only=True)
-    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
-        raise ValueError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model' and 'config' entries)")
-    cfg = config_from_dict(json.loads(ck["config"]))
-    model = NormDepth(cfg.model)
-    model.load_state_dict(ck["model"])
-    return model.to(device).eval(), cfg, int(ck["step"])
+    ck = load_torch_file(path, "checkpoint", map_location=device)
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck or "step" not in ck:
+        raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model', 'config' and 'step' entries)")
+    try:
+        cfg = config_from_dict(json.loads(ck["config"]))
+        model = NormDepth(cfg.model)
+        model.load_state_dict(ck["model"])
+        step = int(ck["step"])
+    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"checkpoint: {path} does not hold a usable train-nd model ({first[:160]})") from None
+    return model.to(device).eval(), cfg, step
+
+
+def _stop_requested(stop: Interruptible, ctx: "_Dist") -> bool:
+    """Whether any process of the job was interrupted (all of them stop at the same step)."""
+    if ctx.world == 1:
+        return stop.requested
+    flag = torch.tensor([1.0 if stop.requested else 0.0], device=ctx.device)
+    dist.all_reduce(flag)
+    return bool(flag.item() > 0)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -649,6 +761,9 @@ def main(argv: list[str] | None = None) -> None:
     except (ValueError, OSError) as e:
         print(f"colonorm.train: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    except (Interrupted, KeyboardInterrupt) as e:
+        print(f"colonorm.train: interrupted{': ' + str(e) if str(e) else ''}", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,12 +53,23 @@ import tyro
 from torch.utils.data import DataLoader, Dataset
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig
-from colonorm.files import atomic_torch_save, atomic_write_bytes, atomic_write_text
+from colonorm.files import (
+    CheckpointError,
+    Interruptible,
+    Interrupted,
+    atomic_write_bytes,
+    git_revision,
+    load_torch_file,
+    torch_bytes,
+    versions,
+)
 from colonorm.geometry import reproject, sample
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
 
 PHASES = (1, 2, 3)
+TOOL = "colonorm train-nr"
+CHECKPOINT_VERSION = 1
 DEPTH_UNITS = ("relative", "mm")
 InitFn = Callable[[dict, bool], tuple]
 
@@ -382,8 +394,9 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
     return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in keys}, "normal_deg": float(np.mean(angles))}
 
 
-def plot_nr_curves(records: list[dict], path: Path) -> None:
-    """PNG of the logged NR losses (per phase) and the training / validation Abs Rel against the global step."""
+def plot_nr_curves(records: list[dict], path: Path | None = None) -> bytes:
+    """PNG of the logged NR losses (per phase) and the training / validation Abs Rel against the global step
+    (written to ``path`` when given; returned as bytes)."""
     import io
 
     import matplotlib
@@ -415,17 +428,21 @@ def plot_nr_curves(records: list[dict], path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    if path is not None:
+        atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn | None = None,
            val_dataset: Dataset | None = None) -> dict:
     """Train NR as ``cfg`` says; ``dataset`` (items as :class:`FrameTupleDataset`'s) and ``init_fn``
     override ``cfg.data`` and ``cfg.init`` (``val_dataset`` the validation set). Returns a summary (steps
-    done, last losses, the last validation, paths)."""
-    from tqdm import tqdm
+    done, last losses, the last validation, paths).
 
-    from colonorm.train import config_changes, epoch_order, read_log, rng_state, set_rng_state
+    The run folder is locked while training and holds only files train-nr wrote (its manifest); an
+    existing checkpoint is continued only with ``resume`` and only on the same data (sequence names,
+    frame counts, folds file hash). Ctrl-C checkpoints at the next step and raises :class:`Interrupted`."""
+    from colonorm.train import data_record, open_run_folder
 
     dataset = dataset if dataset is not None else _dataset(cfg)
     val_dataset = val_dataset if val_dataset is not None else _val_dataset(cfg)
@@ -433,8 +450,18 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         raise ValueError("dataset: expected at least one frame tuple, got none")
     init_fn = init_fn if init_fn is not None else make_init(cfg.init)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     resolved = _jsonable(cfg)
+    data = data_record(dataset, val_dataset, cfg.folds)
+    with open_run_folder(out, TOOL, cfg.resume) as folder, Interruptible() as stop:
+        return _fit_in(cfg, folder, stop, dataset, val_dataset, init_fn, resolved, data)
+
+
+def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, resolved: dict, data: dict) -> dict:
+    from tqdm import tqdm
+
+    from colonorm.train import config_changes, data_changes, epoch_order, read_log, rng_state, set_rng_state
+
+    out = folder.path
 
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
@@ -443,12 +470,21 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     done, global_step, opt_state, phase_idx = [0, 0, 0], 0, None, 0
     last_val: dict = {}
     if cfg.resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ckpt["config"]["model"] != resolved["model"]:
+        ckpt = load_torch_file(ckpt_path, "checkpoint", map_location=device)
+        if not isinstance(ckpt, dict) or any(k not in ckpt for k in ("model", "optimizer", "done", "global_step", "config")):
+            raise CheckpointError(f"checkpoint: {ckpt_path} is not a colonorm train-nr checkpoint")
+        if ckpt["config"].get("model") != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
         details = config_changes(ckpt["config"], resolved, _RESUMABLE_CHANGES)
         if details:
             raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
+        if "data" in ckpt:
+            changed = data_changes(ckpt["data"], data)
+            if changed:
+                raise ValueError(f"resume: {ckpt_path} was trained on other data ({changed}); resume with the same data or "
+                                 "choose another out")
+        else:
+            print(f"resume: {ckpt_path} predates data records: cannot check that the data are the same", file=sys.stderr)
         model.load_state_dict(ckpt["model"])
         done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
         if "rng" in ckpt:
@@ -456,12 +492,18 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         # continue in the last phase that made progress (it may have been given more steps), then the later ones
         phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
 
-    atomic_write_text(out / "config.json", json.dumps(resolved, indent=2))
+    if all(done[i] >= cfg.steps[i] for i in range(3)) and (out / "model.pt").is_file():
+        print(f"nr: nothing to do, {ckpt_path} has done {done} of {list(cfg.steps)} steps", file=sys.stderr)
+        return {"global_step": global_step, "last": {}, "val": {}, "out": str(out), "checkpoint": str(ckpt_path),
+                "model": str(out / "model.pt")}
+    folder.write_text("config.json", json.dumps({**resolved, "data": data, "resumed_from_step": global_step,
+                                                 "provenance": {"versions": versions(), "git_revision": git_revision()}}, indent=2))
 
     def save(optimizer) -> None:
-        atomic_torch_save({"model": model.state_dict(), "optimizer": optimizer.state_dict() if optimizer is not None else None,
-                           "done": list(done), "phase_index": phase_idx, "global_step": global_step, "rng": rng_state(),
-                           "config": resolved}, ckpt_path)
+        folder.write_bytes("checkpoint.pt", torch_bytes({
+            "version": CHECKPOINT_VERSION, "model": model.state_dict(),
+            "optimizer": optimizer.state_dict() if optimizer is not None else None, "done": list(done), "phase_index": phase_idx,
+            "global_step": global_step, "rng": rng_state(), "config": resolved, "data": data}))
 
     n = len(dataset)
     drop_last = n >= cfg.batch_size
@@ -479,10 +521,11 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     log_path = out / "log.jsonl"
     if global_step > 0:  # drop records written after the checkpoint (those steps are redone)
         kept = [r for r in read_log(log_path) if r["global_step"] <= global_step]
-        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in kept))
-    elif log_path.exists():
-        log_path.unlink()
-    log = log_path.open("a")
+        folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+
+    def log_write(record: dict) -> None:
+        folder.append_text("log.jsonl", json.dumps(record) + "\n")
+
     t0 = time.perf_counter()
     try:
         while phase_idx < 3:
@@ -507,24 +550,25 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
                     bar.set_postfix(phase=phase, loss=f"{last['total']:.4f}", abs_rel=f"{last['abs_rel']:.3f}")
                     step = done[phase_idx]
                     if step % cfg.log_every == 0 or step == n_steps:
-                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step,
-                                              "time_s": time.perf_counter() - t0, **last}) + "\n")
-                        log.flush()
-                    if step == n_steps or global_step % cfg.checkpoint_every == 0:
+                        log_write({"phase": phase, "step": step, "global_step": global_step, "time_s": time.perf_counter() - t0,
+                                   **last})
+                    if step == n_steps or global_step % cfg.checkpoint_every == 0 or stop.requested:
                         save(optimizer)
+                    if stop.requested:
+                        raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "
+                                          "it, a rerun with resume continues")
                     if step == n_steps and val_dataset is not None:
                         with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
                             last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
                                                    cfg.val_tuples, cfg.batch_size, device)
-                        log.write(json.dumps({"phase": phase, "step": step, "global_step": global_step, "val": last_val}) + "\n")
-                        log.flush()
+                        log_write({"phase": phase, "step": step, "global_step": global_step, "val": last_val})
             phase_idx += 1
     finally:
-        log.close()
         bar.close()
-    plot_nr_curves(read_log(log_path), out / "loss_curves.png")
+    folder.write_bytes("loss_curves.png", plot_nr_curves(read_log(log_path)))
     set_phase(model, 3)
-    atomic_torch_save({"model": model.state_dict(), "config": resolved}, out / "model.pt")
+    folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": model.state_dict(), "config": resolved,
+                                                "data": data}))
     return {"global_step": global_step, "last": last, "val": last_val, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
 
 
@@ -535,13 +579,25 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def load_refiner_file(path: str | Path, device: str = "cpu") -> dict:
+    """The dict saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`, loaded with
+    ``weights_only=True``; :class:`CheckpointError` naming the file when it is not one."""
+    ckpt = load_torch_file(path, "model", map_location=device)
+    if not isinstance(ckpt, dict) or "model" not in ckpt or not isinstance(ckpt.get("config"), dict) or "model" not in ckpt["config"]:
+        raise CheckpointError(f"model: {path} is not a colonorm train-nr model (expected model.pt of colonorm train-nr)")
+    return ckpt
+
+
 def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
     """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`."""
-    ckpt = torch.load(Path(path), map_location=device, weights_only=False)
-    mcfg = ckpt["config"]["model"]
-    mcfg = {k: tuple(v) if isinstance(v, list) else v for k, v in mcfg.items()}
-    model = NormalDepthRefiner(RefineConfig(**mcfg)).to(device)
-    model.load_state_dict(ckpt["model"])
+    ckpt = load_refiner_file(path, device)
+    try:
+        mcfg = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["model"].items()}
+        model = NormalDepthRefiner(RefineConfig(**mcfg)).to(device)
+        model.load_state_dict(ckpt["model"])
+    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"model: {path} does not hold a usable train-nr model ({first[:160]})") from None
     return model
 
 

@@ -15,8 +15,6 @@ Frame numbers ``NNNN`` start at 0000. Pure numpy; no Mitsuba, no torch.
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -32,25 +30,9 @@ def frame_name(index: int, kind: str) -> str:
     return f"{index:04d}_{kind}"
 
 
-# -- atomic writes --------------------------------------------------------------------------------
+# -- atomic writes (one implementation for both packages: colonorm.files is torch-free) ---------------
 
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
+from colonorm.files import atomic_write_bytes, atomic_write_text  # noqa: E402  (re-exported)
 
 
 def png_bytes(image: np.ndarray) -> bytes:
@@ -167,9 +149,8 @@ def parse_poses(text: str, source: str = "pose.txt") -> np.ndarray:
 # -- whole frames -----------------------------------------------------------------------------------
 
 
-def write_frame(folder: Path, index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear") -> None:
-    """Write one frame's five files atomically; the colour image goes last (it marks completion)."""
-    folder = Path(folder)
+def frame_files(index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear") -> dict[str, bytes]:
+    """One frame's five encoded files, ``{file name: bytes}``, the colour image last (it marks completion)."""
     files = {
         "depth.tiff": tiff_bytes(encode_depth(depth_mm)),
         "normals.tiff": tiff_bytes(encode_normals(normals_cam)),
@@ -177,8 +158,18 @@ def write_frame(folder: Path, index: int, rgb, depth_mm, normals_cam, occlusion,
         "specular.png": png_bytes(encode_mask(specular)),
         "color.png": png_bytes(encode_color(rgb, color_encoding)),
     }
-    for kind, data in files.items():
-        atomic_write_bytes(folder / frame_name(index, kind), data)
+    return {frame_name(index, kind): data for kind, data in files.items()}
+
+
+def write_frame(folder, index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear") -> None:
+    """Write one frame's five files atomically, the colour image last. ``folder``: a path, or an
+    :class:`colonorm.files.OwnedFolder` (which records them in its manifest first)."""
+    files = frame_files(index, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding)
+    if hasattr(folder, "write_many"):
+        folder.write_many(files)
+        return
+    for name, data in files.items():
+        atomic_write_bytes(Path(folder) / name, data)
 
 
 def frame_complete(folder: Path, index: int) -> bool:

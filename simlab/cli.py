@@ -14,6 +14,7 @@ from typing import Literal
 
 import tyro
 
+from colonorm.files import Interrupted
 from simlab.backend import BackendError
 from simlab.config import ConfigError, SceneConfig, load_scene, override
 
@@ -147,6 +148,12 @@ def main(argv: list[str] | None = None) -> None:
     except (ConfigError, BackendError, ValueError, OSError) as e:
         print(f"simlab: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+    except Interrupted as e:
+        print(f"simlab: interrupted: {e}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except KeyboardInterrupt:
+        print("simlab: interrupted (files written so far are complete; a rerun of the same command resumes)", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simlab.render import Renderer
+from simlab.render import Renderer, sampler_seed
 from simlab.scene import texel_cos_theta
 
 
@@ -107,7 +107,7 @@ class DiffRenderer:
 
     def _render(self, seed: int, spp: int):
         r = self.renderer
-        return self.mi.render(r.scene, r.params, sensor=r.sensor, integrator=self.integrator, seed=seed, spp=spp)
+        return self.mi.render(r.scene, r.params, sensor=r.sensor, integrator=self.integrator, seed=sampler_seed(seed), spp=spp)
 
     @staticmethod
     def _numpy(img) -> np.ndarray:

@@ -86,6 +86,14 @@ class GroundTruth:
     """(H, W) bool: inside the field of view and hitting the surface."""
 
 
+def sampler_seed(seed: int) -> int:
+    """A seed for Mitsuba's sampler (an unsigned 32-bit integer) from any int >= 0: ``seed mod 2^32``,
+    so every seed below 2^32 renders as it always did and larger ones wrap instead of overflowing."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+    return int(seed) % 2**32
+
+
 class Renderer:
     """Renders frames of one surface under a co-located spot light, for any sequence of poses.
 
@@ -206,6 +214,8 @@ class Renderer:
     # -- RGB ------------------------------------------------------------------------------------
 
     def rgb(self, seed: int = 0, spp: int | None = None) -> np.ndarray:
-        """Path-traced linear radiance ``(H, W, 3)`` float32 at the current pose (not clipped)."""
-        img = self.mi.render(self.scene, sensor=self.sensor, seed=seed, spp=spp or self.render_cfg.spp)
+        """Path-traced linear radiance ``(H, W, 3)`` float32 at the current pose (not clipped).
+
+        ``seed``: any int >= 0; Mitsuba's sampler takes 32 bits, so it gets :func:`sampler_seed`."""
+        img = self.mi.render(self.scene, sensor=self.sensor, seed=sampler_seed(seed), spp=spp or self.render_cfg.spp)
         return np.array(img, dtype=np.float32)[..., :3]

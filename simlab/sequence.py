@@ -6,17 +6,18 @@ model, light incl. mu, view type per frame, seed, preset, resolved config, versi
 seen within 100 mm in at least one frame) and ``face_seen_count.npy`` (per face of ``colon.ply``,
 in how many frames it was seen).
 
-Safety: nothing is written until the whole configuration has been validated; a non-empty folder
-is only reused when it holds the same sequence (then rendering resumes after the last complete
-frame) or when ``overwrite`` is given, and even then only files simlab writes are removed.
+Safety: nothing is written until the whole configuration has been validated. The folder is locked
+while simlab writes it, and every file simlab writes is first recorded in its ``manifest.jsonl``
+(size, SHA-256; :class:`colonorm.files.OwnedFolder`). A non-empty folder is only reused when every
+file in it is listed there: with the same config, rendering resumes (frames whose files still match
+their hashes are kept, the rest rendered again); with ``overwrite``, simlab removes what it listed
+and starts afresh. A folder holding any other file is refused.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import os
-import re
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -27,14 +28,8 @@ import numpy as np
 import trimesh
 
 from simlab import __version__
-from simlab.c3vd import (
-    DEPTH_RANGE_MM,
-    atomic_write_bytes,
-    atomic_write_text,
-    format_poses,
-    frame_complete,
-    write_frame,
-)
+from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
+from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.cameras import make_camera
 from simlab.colon import build_colon
 from simlab.config import SceneConfig, to_dict
@@ -42,14 +37,11 @@ from simlab.scene import Surface
 from simlab.trajectory import make_trajectory
 
 META_VERSION = 1
-_OWN_FILES = re.compile(
-    r"^(\d{4}_(color\.png|depth\.tiff|normals\.tiff|occlusion\.png|specular\.png|flow\.tiff)|pose\.txt|meta\.json|"
-    r"colon\.ply|coverage_mesh\.obj|face_seen_count\.npy|strip\.png|\..*\.tmp)$"
-)
+TOOL = "simlab render"
 
 
 class OutputError(ValueError):
-    """The output folder cannot be used as asked (not empty, not writable, another sequence)."""
+    """The output folder cannot be used as asked (not empty, not writable, another sequence, in use)."""
 
 
 @dataclass
@@ -75,40 +67,41 @@ def _config_json(cfg: SceneConfig) -> dict:
     return json.loads(json.dumps(to_dict(cfg)))
 
 
-def prepare_output(out: Path, cfg: SceneConfig, overwrite: bool) -> bool:
-    """Check (and if asked, clear) the output folder; True when an unfinished run of ``cfg`` is resumed."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"out: {str(out)!r} exists and is not a folder")
-    parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
-    if not parent.is_dir():
-        raise OutputError(f"out: {str(parent)!r} is not a folder")
-    if not _writable(parent):
-        raise OutputError(f"out: {str(parent)!r} is not writable")
-    entries = sorted(p.name for p in out.iterdir()) if out.exists() else []
-    if not entries:
+def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bool:
+    """Check (and if asked, clear) the locked output folder; True when a run of the same ``cfg`` is resumed.
+
+    Only files that ``folder``'s manifest says simlab wrote are ever replaced or removed: a folder
+    holding anything else (a user's files, real C3VD data, a sequence written before manifests) is
+    refused, with or without ``overwrite``."""
+    out = folder.path
+    if not folder.entries and not folder.foreign():
         return False
-    meta_path = out / "meta.json"
-    if not overwrite:
-        if meta_path.is_file():
-            try:
-                meta = json.loads(meta_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                meta = {}
-            if meta.get("config") == _config_json(cfg):
-                return not meta.get("complete", False) or not all(frame_complete(out, i) for i in range(cfg.trajectory.n_frames))
-            raise OutputError(f"out: {str(out)!r} holds another sequence (different config); pass --overwrite to replace it")
-        raise OutputError(f"out: {str(out)!r} is not empty; pass --overwrite to replace its contents")
-    foreign = [e for e in entries if not _OWN_FILES.match(e)]
-    if foreign:
-        raise OutputError(f"out: {str(out)!r} holds files simlab did not write ({', '.join(foreign[:3])}...); refusing to overwrite")
-    for e in entries:
-        (out / e).unlink()
-    return False
+    folder.refuse_foreign("simlab renders only into an empty folder or one it rendered itself")
+    if folder.manifest_tool not in (None, TOOL):
+        raise OutputError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
+    if overwrite:
+        folder.remove_owned()
+        return False
+    if not folder.verified("meta.json"):
+        raise OutputError(f"out: {out / 'meta.json'} is missing or was changed since simlab wrote it; pass --overwrite to "
+                          "render the sequence afresh")
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        meta = None
+    if isinstance(meta, dict) and meta.get("config") == _config_json(cfg):
+        return True
+    raise OutputError(f"out: {out} holds another sequence (different config); pass --overwrite to replace it")
 
 
-def _writable(path: Path) -> bool:
-    return os.access(path, os.W_OK | os.X_OK)
+def frame_verified(folder: OwnedFolder, index: int) -> bool:
+    """True when every file of frame ``index`` is on disk exactly as simlab wrote it (size and SHA-256)."""
+    return all(folder.verified(frame_name(index, k)) for k in FRAME_FILES)
+
+
+def frame_seed(seed: int, index: int) -> int:
+    """Seed of frame ``index``'s RGB render (the sampler takes it modulo 2^32, see :func:`simlab.render.sampler_seed`)."""
+    return seed * 100003 + index
 
 
 def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: bool, stats: SequenceStats | None = None) -> dict:
@@ -145,15 +138,29 @@ def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: b
 
 
 def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, progress: bool = True) -> SequenceStats:
-    """Render ``cfg`` into ``out``; resumes an interrupted run of the same config."""
+    """Render ``cfg`` into ``out``; resumes an interrupted run of the same config.
+
+    The folder is locked while rendering (a second run into it is refused with :class:`OutputError`).
+    A resumed run keeps each frame whose files match the manifest's hashes and renders the others.
+    Ctrl-C stops after the frame being rendered (:class:`colonorm.files.Interrupted`; a rerun resumes).
+    """
+    out = Path(out)
+    try:
+        with OwnedFolder(out, TOOL) as folder, Interruptible() as stop:
+            return _render_into(folder, cfg, overwrite, progress, stop)
+    except FolderError as e:
+        raise OutputError(str(e)) from None
+
+
+def _render_into(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool, progress: bool, stop: Interruptible) -> SequenceStats:
     from tqdm import tqdm
 
     from simlab.backend import versions
     from simlab.render import Renderer
 
     t_start = time.perf_counter()
-    out = Path(out)
-    resume = prepare_output(out, cfg, overwrite)
+    out = folder.path
+    resume = prepare_output(folder, cfg, overwrite)
     stats = SequenceStats()
 
     colon = build_colon(cfg.colon, cfg.seed)
@@ -162,11 +169,10 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
     renderer = Renderer(Surface.from_mesh(colon), camera, cfg.material, cfg.light, cfg.render, cfg.seed)
     vers = versions()
 
-    out.mkdir(parents=True, exist_ok=True)
-    if not resume or not (out / "colon.ply").is_file():
-        atomic_write_bytes(out / "colon.ply", colon.to_trimesh().export(file_type="ply"))
-    atomic_write_text(out / "pose.txt", format_poses(trajectory.world_T_cam))
-    atomic_write_text(out / "meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=False), indent=2))
+    if not (resume and folder.verified("colon.ply")):
+        folder.write_bytes("colon.ply", colon.to_trimesh().export(file_type="ply"))
+    folder.write_text("pose.txt", format_poses(trajectory.world_T_cam))
+    folder.write_text("meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=False), indent=2))
     stats.times["setup"] = time.perf_counter() - t_start
 
     seen = np.zeros(renderer.n_faces, dtype=np.uint32)
@@ -176,6 +182,8 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
     bar = tqdm(total=n, unit="frame", desc=f"simlab {cfg.name}", disable=not progress, dynamic_ncols=True)
     try:
         for i, pose in enumerate(trajectory.world_T_cam):
+            if stop.requested:
+                break
             t0 = time.perf_counter()
             renderer.set_pose(pose)
             gt = renderer.ground_truth()
@@ -183,14 +191,14 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
             stats.times["ground_truth"] += t1 - t0
             faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
             seen[np.unique(faces)] += 1
-            if frame_complete(out, i):
+            if resume and frame_verified(folder, i):
                 stats.frames_resumed += 1
                 bar.update(1)
                 continue
-            rgb = renderer.rgb(seed=cfg.seed * 100003 + i)
+            rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
             t2 = time.perf_counter()
             stats.times["rgb"] += t2 - t1
-            args = (out, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold, cfg.render.color_encoding)
+            args = (folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold, cfg.render.color_encoding)
             if pool is None:
                 write_frame(*args)
             else:
@@ -209,6 +217,10 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
         bar.close()
         if pool is not None:
             pool.shutdown(wait=True)
+    if stop.requested:
+        done = stats.frames_rendered + stats.frames_resumed
+        raise Interrupted(f"{out}: interrupted after {done} of {n} frames (each written completely); "
+                          "run the same command again to render the rest")
 
     mesh = colon.to_trimesh()
     seen_faces = np.flatnonzero(seen > 0)
@@ -216,10 +228,10 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
         coverage = mesh.submesh([seen_faces], append=True)
     else:
         coverage = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
-    atomic_write_bytes(out / "coverage_mesh.obj", coverage.export(file_type="obj").encode())
+    folder.write_bytes("coverage_mesh.obj", coverage.export(file_type="obj").encode())
     buf = io.BytesIO()
     np.save(buf, seen)
-    atomic_write_bytes(out / "face_seen_count.npy", buf.getvalue())
+    folder.write_bytes("face_seen_count.npy", buf.getvalue())
     stats.times["total"] = time.perf_counter() - t_start
-    atomic_write_text(out / "meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=True, stats=stats), indent=2))
+    folder.write_text("meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=True, stats=stats), indent=2))
     return stats

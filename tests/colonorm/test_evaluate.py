@@ -167,7 +167,8 @@ def test_checkpoints_are_predicted_then_evaluated_like_prediction_folders(root):
     import torch
 
     from colonorm.models import ModelConfig, NormDepth
-    from colonorm.train import TrainConfig, atomic_torch_save, config_to_dict
+    from colonorm.files import atomic_torch_save
+    from colonorm.train import TrainConfig, config_to_dict
 
     torch.manual_seed(0)
     cfg = TrainConfig(width=64, height=64, model=ModelConfig())

@@ -193,7 +193,8 @@ def test_normdepth_init_runs_the_checkpoint_on_each_frame(tmp_path):
     import json as _json
 
     from colonorm.models import ModelConfig, NormDepth
-    from colonorm.train import TrainConfig, atomic_torch_save, config_to_dict
+    from colonorm.files import atomic_torch_save
+    from colonorm.train import TrainConfig, config_to_dict
 
     torch.manual_seed(0)
     cfg = TrainConfig(width=64, height=64, model=ModelConfig())
@@ -229,7 +230,7 @@ def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
     lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [(x["phase"], x["step"]) for x in lines[4:]] == [(3, 2)]
     model = load_refiner(tmp_path / "run" / "model.pt")
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["global_step"] == 5
     assert all(torch.equal(v, ckpt["model"][k]) for k, v in model.state_dict().items())
     # a different model in the same folder is refused
@@ -285,7 +286,7 @@ def test_killed_run_resumes_bit_for_bit(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=Counting(fail_at=7), val_dataset=data[:2])
-    assert torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=False)["global_step"] == 6
+    assert torch.load(tmp_path / "killed" / "checkpoint.pt", weights_only=True)["global_step"] == 6
     rest = Counting()
     resumed = fit_nr(TrainNRConfig(out=tmp_path / "killed", **base), dataset=rest, val_dataset=data[:2])
     assert rest.n == 2  # only the two missing steps ran

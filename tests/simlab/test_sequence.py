@@ -91,14 +91,13 @@ def test_resume_renders_only_missing_frames(tmp_path):
     render_sequence(cfg, out, progress=False)
     before = (out / "0000_color.png").read_bytes()
     (out / "0001_color.png").unlink()
-    (out / "0002_depth.tiff").unlink()
-    meta = json.loads((out / "meta.json").read_text())
-    meta["complete"] = False  # as an interrupted run leaves it
-    (out / "meta.json").write_text(json.dumps(meta))
+    depth2 = (out / "0002_depth.tiff").read_bytes()
+    (out / "0002_depth.tiff").write_bytes(depth2[: len(depth2) // 2])  # truncated by hand: must not be kept
     stats = render_sequence(cfg, out, progress=False)
     assert stats.frames_rendered == 2 and stats.frames_resumed == 1
     assert (out / "0000_color.png").read_bytes() == before
     assert all(c3vd.frame_complete(out, i) for i in range(3))
+    assert (out / "0002_depth.tiff").read_bytes() == depth2
     assert json.loads((out / "meta.json").read_text())["complete"]
 
 

@@ -1,0 +1,377 @@
+"""colonorm's commands never lose data and never run code from a file (the reproductions of each defect).
+
+predict refuses its own input and folders holding a user's files; train-nd / train-nr refuse a resume
+on other data and folders they did not write; corrupt or code-carrying checkpoints give one line;
+Ctrl-C checkpoints and exits 130; stale temporaries go; a no-op resume leaves config.json alone;
+failed runs leave no empty folders; a failed predicted frame is counted, visibly.
+
+Oracles: byte copies of folders before the command; the step counts in the checkpoint; the CLI's exit
+code and its single stderr line; a pickle that would create a file if it ran.
+"""
+
+import dataclasses
+import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from functools import wraps
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+import torch
+
+from colonorm.cli import main
+from colonorm.data.c3vd import encode_depth
+from colonorm.files import MANIFEST, atomic_torch_save
+from colonorm.predict import predict
+from colonorm.train import TrainConfig, load_checkpoint, train_nd
+from tests.colonorm.test_evaluate import N, SETTINGS, write_sequence
+from tests.colonorm.test_train import H, W, config, write_plane_sequence
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def one_line_error(capsys, argv, code=2) -> str:
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == code, err
+    assert "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Two plane sequences, folds a -> b, and a trained 2-step checkpoint."""
+    root = tmp_path_factory.mktemp("root")
+    for name, step in (("a", (1.0, 0.3, 1.0)), ("b", (-0.8, 0.5, 0.7))):
+        write_plane_sequence(root / "data" / name, step_mm=step)
+    folds = {"format": "colonorm-folds", "seed": 0, "test_per_fold": 1, "sequences": ["a", "b"],
+             "folds": [{"fold": 0, "train": ["a"], "test": ["b"]}]}
+    (root / "folds.json").write_text(json.dumps(folds))
+    cfg = config(root / "data" / "a", root / "runs" / "nd", steps=2)
+    train_nd(cfg)
+    return root, root / "runs" / "nd" / "checkpoint.pt"
+
+
+# -- predict ---------------------------------------------------------------------------------------
+
+
+def test_predict_refuses_its_own_input(data, tmp_path, capsys):
+    """Reproduction: `predict --inputs g --out g` replaced g's ground-truth depth, normals and pose.txt."""
+    root, ckpt = data
+    g = tmp_path / "g"
+    write_plane_sequence(g)
+    before = snapshot(g)
+    err = one_line_error(capsys, ["predict", str(ckpt), str(g), "--out", str(g)])
+    assert "is the input folder" in err
+    err = one_line_error(capsys, ["predict", str(ckpt), str(g), "--out", str(g), "--overwrite"])
+    assert "is the input folder" in err
+    assert snapshot(g) == before
+
+
+def test_predict_refuses_a_folder_holding_a_users_files(data, tmp_path, capsys):
+    root, ckpt = data
+    out = tmp_path / "pred"
+    out.mkdir()
+    (out / "pose.txt").write_text("my hand-made poses\n")
+    for extra in ([], ["--overwrite"]):
+        err = one_line_error(capsys, ["predict", str(ckpt), str(root / "data" / "a"), "--out", str(out), *extra])
+        assert "holds files colonorm predict did not write (no manifest.jsonl): pose.txt" in err
+    assert sorted(p.name for p in out.iterdir()) == ["pose.txt"]
+    assert (out / "pose.txt").read_text() == "my hand-made poses\n"
+
+
+def test_predict_again_needs_overwrite_which_removes_only_its_own_files(data, tmp_path, capsys):
+    root, ckpt = data
+    out = tmp_path / "pred"
+    predict(ckpt, root / "data" / "a", out)
+    err = one_line_error(capsys, ["predict", str(ckpt), str(root / "data" / "a"), "--out", str(out)])
+    assert "holds an earlier prediction; pass --overwrite" in err
+    first = snapshot(out)
+    predict(ckpt, root / "data" / "a", out, every=1, overwrite=True)
+    assert set(snapshot(out)) == set(first)
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="did not write: notes.txt"):
+        predict(ckpt, root / "data" / "a", out, overwrite=True)
+    assert (out / "notes.txt").read_text() == "mine" and (out / "0000_depth.tiff").is_file()
+
+
+# -- training run folders --------------------------------------------------------------------------
+
+
+def test_resume_refuses_other_data(data, tmp_path):
+    """Reproduction: a resume after folds.json swapped train and test trained on the other split, silently."""
+    root, _ = data
+    folds = tmp_path / "folds.json"
+    folds.write_text((root / "folds.json").read_text())
+    cfg = TrainConfig(data=(root / "data",), folds=folds, out=tmp_path / "run", width=W, height=H, batch_size=2, steps=4,
+                      num_workers=0, progress=False, val_every=0, stop_after=2, checkpoint_every=2)
+    train_nd(cfg)
+    info = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert info["data"]["train"] == [["a", 6]] and info["data"]["val"] == [["b", 6]] and len(info["data"]["folds_sha256"]) == 64
+    d = json.loads(folds.read_text())
+    d["folds"][0]["train"], d["folds"][0]["test"] = ["b"], ["a"]
+    folds.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"resume: .*checkpoint.pt was trained on other data \(train sequences: 1 -> 1, no "
+                                         r"longer a, now also b; val sequences.*the folds file's content changed\)"):
+        train_nd(dataclasses.replace(cfg, resume=True))
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")[2] == 2
+
+
+def test_train_nd_refuses_a_users_config_and_log(data, tmp_path):
+    """Reproduction: train-nd overwrote config.json and log.jsonl in a folder without a checkpoint."""
+    root, _ = data
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "config.json").write_text('{"my": "experiment"}')
+    (out / "log.jsonl").write_text('{"step": 1}\n')
+    before = snapshot(out)
+    with pytest.raises(ValueError, match="holds files colonorm train-nd did not write .*config.json, log.jsonl"):
+        train_nd(config(root / "data" / "a", out, steps=1))
+    assert snapshot(out) == before
+
+
+def test_no_op_resume_keeps_config_json(data, tmp_path):
+    """Reproduction: resuming a finished run rewrote config.json with the new (wrong) step count."""
+    root, _ = data
+    cfg = config(root / "data" / "a", tmp_path / "done", steps=2)
+    train_nd(cfg)
+    before = (tmp_path / "done" / "config.json").read_bytes()
+    res = train_nd(dataclasses.replace(cfg, resume=True, steps=1))
+    assert res.step == 2 and res.losses == []
+    assert (tmp_path / "done" / "config.json").read_bytes() == before
+
+
+def test_failed_runs_leave_no_empty_folders(data, tmp_path):
+    root, _ = data
+    with pytest.raises(ValueError, match="cannot fill one batch"):
+        train_nd(config(root / "data" / "a", tmp_path / "nd" / "x", batch_size=64, steps=1))
+    assert not (tmp_path / "nd").exists() or not any((tmp_path / "nd").iterdir())
+    with pytest.raises(ValueError):
+        from colonorm.evaluate import evaluate
+
+        evaluate(root / "data", root / "folds.json", (tmp_path / "no_such_pred",), tmp_path / "ev", progress=False)
+    assert not (tmp_path / "ev").exists()
+
+
+def test_resume_removes_its_own_stale_temporaries(data, tmp_path):
+    """Reproduction: a kill during a checkpoint write left .checkpoint.pt.*.tmp, even after a resume."""
+    root, _ = data
+    cfg = config(root / "data" / "a", tmp_path / "r", steps=3, stop_after=1, checkpoint_every=1)
+    train_nd(cfg)
+    stale = tmp_path / "r" / ".checkpoint.pt.k1ll3d00.tmp"
+    stale.write_bytes(b"\0" * 1000)
+    train_nd(dataclasses.replace(cfg, resume=True, stop_after=None))
+    assert not stale.exists()
+    assert not [p.name for p in (tmp_path / "r").iterdir() if p.name.endswith(".tmp")]
+
+
+# -- corrupt and code-carrying files ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("content", ["empty", "truncated", "random"])
+def test_corrupt_checkpoints_give_one_line(data, tmp_path, capsys, content):
+    root, ckpt = data
+    raw = ckpt.read_bytes()
+    blob = {"empty": b"", "truncated": raw[: len(raw) // 3], "random": np.random.default_rng(0).bytes(5000)}[content]
+    run = tmp_path / "run"
+    run.mkdir()
+    from colonorm.files import OwnedFolder
+
+    with OwnedFolder(run, "colonorm train-nd") as f:  # a run folder whose checkpoint was damaged afterwards
+        f.write_bytes("checkpoint.pt", blob)
+    bad = run / "checkpoint.pt"
+    a = str(root / "data" / "a")
+    cases = [
+        ["train-nd", "--data", a, "--out", str(run), "--width", str(W), "--height", str(H), "--resume", "--num-workers", "0", "--batch-size", "2",
+         "--no-progress"],
+        ["predict", str(bad), a, "--out", str(tmp_path / "p")],
+        ["evaluate", str(root / "data"), "--folds", str(root / "folds.json"), "--checkpoints", str(bad), "--out", str(tmp_path / "e")],
+        ["evaluate", str(root / "data"), "--folds", str(root / "folds.json"), "--refiners", str(bad), "--out", str(tmp_path / "e2")],
+        ["train-nr", "--data", a, "--init", f"normdepth:{bad}", "--out", str(tmp_path / "nr"), "--no-progress"],
+    ]
+    for argv in cases:
+        err = one_line_error(capsys, argv)
+        assert str(bad) in err and re.search(r"is empty|not a readable torch file", err), (argv[0], err)
+    assert not (tmp_path / "p").exists() and not (tmp_path / "e").exists() and not (tmp_path / "nr").exists()
+
+
+class _Payload:
+    target = None
+
+    def __reduce__(self):
+        return (os.mkdir, (str(_Payload.target),))
+
+
+def test_a_model_file_carrying_code_is_refused_not_run(data, tmp_path, capsys):
+    """Reproduction: `evaluate --refiners` loaded NR models with weights_only=False: any pickled callable ran."""
+    root, ckpt = data
+    _Payload.target = tmp_path / "code_ran"
+    evil = tmp_path / "model.pt"
+    torch.save({"model": {}, "config": {"model": _Payload()}}, evil)
+    err = one_line_error(capsys, ["evaluate", str(root / "data"), "--folds", str(root / "folds.json"), "--refiners", str(evil),
+                                  "--out", str(tmp_path / "e")])
+    assert "refusing to load it" in err and "posix.mkdir" in err
+    evil_ck = tmp_path / "checkpoint.pt"
+    torch.save({"model": {}, "config": _Payload(), "step": 1}, evil_ck)
+    err = one_line_error(capsys, ["predict", str(evil_ck), str(root / "data" / "a"), "--out", str(tmp_path / "p")])
+    assert "refusing to load it" in err
+    assert not _Payload.target.exists()
+
+
+def test_every_saved_file_loads_with_weights_only(data, tmp_path):
+    """Checkpoints and models are plain tensors, numbers, strings and dicts: weights_only=True loads them."""
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+
+    root, ckpt = data
+    assert torch.load(ckpt, weights_only=True)["step"] == 2
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    fit_nr(TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 1, 1), batch_size=1, progress=False),
+           dataset=[item(frame=5)])
+    for name in ("checkpoint.pt", "model.pt"):
+        assert "model" in torch.load(tmp_path / "nr" / name, weights_only=True)
+
+
+def test_train_nr_refuses_other_data_and_a_restart_over_its_checkpoint(tmp_path):
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, checkpoint_every=1)
+    fit_nr(cfg, dataset=[item(frame=5), item(frame=6)])
+    with pytest.raises(ValueError, match=r"trained on other data \(train sequences: 1 -> 1"):
+        fit_nr(dataclasses.replace(cfg, steps=(3, 0, 0)), dataset=[item(frame=5), item(frame=6), item(frame=7)])
+    with pytest.raises(ValueError, match="checkpoint.pt exists; pass --resume"):
+        fit_nr(dataclasses.replace(cfg, resume=False), dataset=[item(frame=5), item(frame=6)])
+    before = (tmp_path / "nr" / "config.json").read_bytes()
+    fit_nr(cfg, dataset=[item(frame=5), item(frame=6)])  # nothing left to do
+    assert (tmp_path / "nr" / "config.json").read_bytes() == before
+
+
+# -- Ctrl-C --------------------------------------------------------------------------------------------
+
+
+def test_ctrl_c_in_training_checkpoints_and_exits_130(data, tmp_path):
+    root, _ = data
+    out = tmp_path / "int"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "colonorm.cli", "train-nd", "--data", str(root / "data" / "a"), "--out", str(out), "--width",
+           str(W), "--height", str(H), "--batch-size", "2", "--steps", "500", "--num-workers", "1", "--no-progress",
+           "--log-every", "1", "--checkpoint-every", "400", "--val-every", "0", "--threads", "1"]
+    proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
+    try:
+        deadline = time.time() + 180
+        while not ((out / "log.jsonl").is_file() and (out / "log.jsonl").read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.time() < deadline, proc.stderr.read() if proc.poll() is not None else "timeout"
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group, DataLoader worker included
+        err = proc.communicate(timeout=180)[1].strip()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.splitlines()[-1].startswith("colonorm: interrupted:"), err
+    step = load_checkpoint(out / "checkpoint.pt")[2]
+    assert 2 <= step < 500
+    steps = [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, step + 1))  # the checkpoint holds every logged step
+
+
+# -- evaluation ------------------------------------------------------------------------------------------
+
+
+def test_an_all_zero_predicted_frame_is_a_visible_failure(tmp_path):
+    """Reproduction: an all-zero frame was dropped from the headline numbers without a note."""
+    from colonorm.evaluate import evaluate
+
+    write_sequence(tmp_path / "data" / "plane")
+    pred = tmp_path / "pred" / "plane"
+    pred.mkdir(parents=True)
+    for i in range(N):
+        z = 0.0 if i == 2 else 13.0
+        tifffile.imwrite(pred / f"{i:04d}_depth.tiff", encode_depth(np.full((24, 32), z, np.float32)))
+    (tmp_path / "folds.json").write_text(json.dumps({"format": "colonorm-folds", "seed": 0, "test_per_fold": 1, "sequences": ["plane"],
+                                                     "folds": [{"fold": 0, "train": [], "test": ["plane"]}]}))
+    rep = evaluate(tmp_path / "data", tmp_path / "folds.json", (tmp_path / "pred",), tmp_path / "out",
+                   settings=dataclasses.replace(SETTINGS, surfaces=False), progress=False, figures=False)
+    overall = rep["methods"]["pred"]["overall"]
+    assert overall["failed_frames"] == 1 and overall["frames"] == N - 1
+    assert rep["methods"]["pred"]["by_view_type"]["enface"]["failed_frames"] == 1
+    md = (tmp_path / "out" / "table1.md").read_text()
+    assert f"**pred: 1 of {N} frames FAILED**" in md
+    assert re.search(r"\| pred \| [^\n]* \| \*\*1\*\* \|", md)
+    assert json.loads((tmp_path / "out" / MANIFEST).read_text().splitlines()[0])["tool"] == "colonorm evaluate"
+
+
+# -- the README's commands ------------------------------------------------------------------------------------
+
+
+def readme_commands(tool: str) -> list[list[str]]:
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```\n(.*?)```", text, flags=re.S)
+    lines = []
+    for block in blocks:
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split("#")[0].strip()
+            if line.startswith(f".venv/bin/{tool} "):
+                lines.append(shlex.split(line)[1:])
+    return lines
+
+
+def test_every_readme_colonorm_command_parses(monkeypatch):
+    """Reproduction: the README's `colonorm predict CKPT SEQ --out` did not run (the CLI wanted --checkpoint)."""
+    import tyro
+
+    from colonorm.cli import commands
+
+    seen = []
+
+    def stub(name, fn):
+        @wraps(fn)
+        def record(*a, **kw):
+            seen.append(name)
+
+        return record
+
+    cmds = readme_commands("colonorm")
+    assert {c[0] for c in cmds} >= {"inspect", "folds", "train-nd", "train-nr", "predict", "evaluate"}
+    stubs = {k: stub(k, f) for k, f in commands().items()}
+    for argv in cmds:
+        tyro.extras.subcommand_cli_from_dict(stubs, prog="colonorm", args=argv)
+        assert seen[-1] == argv[0]
+
+
+def test_every_readme_simlab_command_parses():
+    import tyro
+
+    from simlab.cli import calibrate, render
+
+    seen = []
+    cmds = readme_commands("simlab")
+    assert {c[0] for c in cmds} >= {"render", "calibrate"}
+    stubs = {"render": wraps(render)(lambda *a, **k: seen.append("render")),
+             "calibrate": wraps(calibrate)(lambda *a, **k: seen.append("calibrate"))}
+    for argv in cmds:
+        if "--help" in argv:
+            continue
+        tyro.extras.subcommand_cli_from_dict(stubs, prog="simlab", args=argv)
+        assert seen[-1] == argv[0]
