@@ -17,7 +17,16 @@ import tyro
 from colonorm.files import Interrupted
 
 
-def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None) -> None:
+def _refuse_existing(path: Path, overwrite: bool) -> None:
+    """A file the user may have written is replaced only when they say so."""
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, expected a file name")
+    if path.exists() and not overwrite:
+        raise ValueError(f"{path}: exists; pass --overwrite to replace it")
+
+
+def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None,
+          overwrite: bool = False) -> None:
     """Write cross-validation folds over the sequences of DATA_ROOT as JSON (the paper: 5 folds x 3 test).
 
     Sorted sequence names are shuffled with the seed; fold i tests on the i-th block of TEST
@@ -30,6 +39,7 @@ def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed
         test: Test sequences per fold.
         seed: Seed of the shuffle.
         out: Output JSON (default: DATA_ROOT/folds.json).
+        overwrite: Replace an existing OUT.
     """
     from colonorm.data.folds import find_sequences, make_folds, write_folds
 
@@ -38,12 +48,14 @@ def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed
         raise ValueError(f"{data_root}: no sequence folders found (folders holding NNNN_color.png frames)")
     result = make_folds(names, k=k, test=test, seed=seed)
     out = out if out is not None else data_root / "folds.json"
+    _refuse_existing(out, overwrite)
     write_folds(out, result, data_root=str(data_root))
     print(result.summary())
     print(f"wrote {out}")
 
 
-def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out: Path | None = None, progress: bool = True) -> None:
+def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out: Path | None = None, progress: bool = True,
+            overwrite: bool = False) -> None:
     """Validate a sequence folder (C3VD layout) and print a summary and every problem found.
 
     Args:
@@ -51,12 +63,15 @@ def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out
         decode: Decode every image (finds truncated files and wrong bit depths); --no-decode checks names, poses and meta only.
         json_out: Also write the report as JSON here.
         progress: Show a progress bar while decoding.
+        overwrite: Replace an existing JSON_OUT.
     """
     from colonorm.data.folds import find_sequences, is_sequence_folder
     from colonorm.data.report import inspect_sequence, write_report
 
     if not directory.is_dir():
         raise ValueError(f"{directory}: no such folder" if not directory.exists() else f"{directory}: not a folder")
+    if json_out is not None:
+        _refuse_existing(json_out, overwrite)
     if not is_sequence_folder(directory):
         try:
             inner = find_sequences(directory)

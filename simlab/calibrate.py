@@ -489,19 +489,43 @@ def convergence_plot(result: CalibrationResult, truth: dict | None = None) -> by
     return buf.getvalue()
 
 
-def write_outputs(out: str | Path, result: CalibrationResult, config: CalibrationConfig, source: dict, overwrite: bool = False) -> dict:
-    """Write ``calibration.json`` and ``calibration.png`` into ``out`` (atomically); returns the JSON data."""
-    from simlab.c3vd import atomic_write_bytes, atomic_write_text
+TOOL = "simlab calibrate"
+
+
+def open_output(out: str | Path, overwrite: bool):
+    """The locked output folder of a calibration (:class:`colonorm.files.OwnedFolder`): empty, or holding
+    only an earlier calibration, which needs ``overwrite``; a folder with anything else is refused."""
+    from colonorm.files import FolderError, OwnedFolder
 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CalibrationError(f"out: {str(out)!r} exists and is not a folder")
-    if (out / "calibration.json").exists() and not overwrite:
-        raise CalibrationError(f"out: {str(out / 'calibration.json')!r} exists; pass --overwrite to replace it")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        folder = OwnedFolder(out, TOOL).open()
+    except FolderError as e:
+        raise CalibrationError(str(e)) from None
+    try:
+        folder.refuse_foreign("calibrate writes only into an empty folder or one holding its own earlier calibration")
+        if folder.entries and not overwrite:
+            raise CalibrationError(f"out: {str(out / 'calibration.json')!r} exists; pass --overwrite to replace it")
+    except FolderError as e:
+        folder.close()
+        raise CalibrationError(str(e)) from None
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+def write_outputs(out, result: CalibrationResult, config: CalibrationConfig, source: dict, overwrite: bool = False) -> dict:
+    """Write ``calibration.json`` and ``calibration.png`` into ``out`` (a path, or the folder of
+    :func:`open_output`), atomically and recorded in its manifest; returns the JSON data."""
+    if not hasattr(out, "write_bytes"):
+        with open_output(out, overwrite) as folder:
+            return write_outputs(folder, result, config, source)
     data = result_json(result, config, source)
-    atomic_write_bytes(out / "calibration.png", convergence_plot(result, source.get("true_light")))
-    atomic_write_text(out / "calibration.json", json.dumps(data, indent=2))
+    out.write_bytes("calibration.png", convergence_plot(result, source.get("true_light")))
+    out.write_text("calibration.json", json.dumps(data, indent=2))
     return data
 
 

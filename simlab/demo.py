@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from colonorm.files import OwnedFolder
 from simlab.c3vd import read_frame
 from simlab.cli import apply_overrides
 from simlab.config import load_scene, override
@@ -36,7 +37,13 @@ def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: i
     presets = sorted(Path(scenes).glob("*.toml"))
     if not presets:
         raise SystemExit(f"no presets (*.toml) in {scenes}")
-    out.mkdir(parents=True, exist_ok=True)
+    with OwnedFolder(out, "simlab demo") as folder:
+        folder.refuse_foreign("the demo writes only into an empty folder or its own earlier output")
+        _render_presets(folder, presets, frames, width, spp, overwrite)
+
+
+def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width: int, spp: int, overwrite: bool) -> None:
+    out = folder.path
     summary = {}
     for preset in presets:
         cfg = load_scene(preset)
@@ -45,16 +52,32 @@ def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: i
             cfg = override(cfg, "trajectory", n_frames=frames, transition_frames=max(1, frames // 3))
         cfg = apply_overrides(cfg, frames=frames, resolution=(width, height), spp=spp)
         t0 = time.perf_counter()
-        seq = out / cfg.name
+        seq = folder.own_subfolder(cfg.name, "simlab render")
         render_sequence(cfg, seq, overwrite=overwrite)
         picks = sorted(set(np.linspace(0, frames - 1, min(3, frames)).round().astype(int).tolist()))
         meta = json.loads((seq / "meta.json").read_text())
-        strip = write_strip(out / f"{cfg.name}_strip.png", [read_frame(seq, i) for i in picks],
+        strip = write_strip(folder.claim(f"{cfg.name}_strip.png"), [read_frame(seq, i) for i in picks],
                             [f"#{i} {meta['view_type'][i]}" for i in picks])
         summary[cfg.name] = round(time.perf_counter() - t0, 1)
         print(f"{cfg.name}: {frames} frames {width}x{height} in {summary[cfg.name]} s -> {strip}")
     print("demo done:", ", ".join(f"{k} {v} s" for k, v in summary.items()))
 
 
+def cli(argv: list[str] | None = None) -> None:
+    """``python -m simlab.demo``: errors print one line and exit with status 2, Ctrl-C with 130."""
+    import sys
+
+    from colonorm.files import Interrupted
+
+    try:
+        tyro.cli(main, args=argv)
+    except (ValueError, OSError) as e:
+        print(f"simlab demo: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except (Interrupted, KeyboardInterrupt) as e:
+        print(f"simlab demo: interrupted{': ' + str(e) if str(e) else ''}; run it again to finish", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 if __name__ == "__main__":
-    tyro.cli(main)
+    cli()

@@ -375,3 +375,16 @@ def test_every_readme_simlab_command_parses():
             continue
         tyro.extras.subcommand_cli_from_dict(stubs, prog="simlab", args=argv)
         assert seen[-1] == argv[0]
+
+
+def test_folds_and_inspect_reports_replace_a_file_only_when_asked(data, tmp_path, capsys):
+    root, _ = data
+    mine = tmp_path / "folds.json"
+    mine.write_text("my own folds")
+    err = one_line_error(capsys, ["folds", str(root / "data"), "--out", str(mine)])
+    assert f"{mine}: exists; pass --overwrite" in err and mine.read_text() == "my own folds"
+    main(["folds", str(root / "data"), "--out", str(mine), "--overwrite"])
+    assert json.loads(mine.read_text())["format"] == "colonorm-folds"
+    capsys.readouterr()
+    err = one_line_error(capsys, ["inspect", str(root / "data" / "a"), "--json-out", str(tmp_path), "--no-progress"])
+    assert f"{tmp_path}: is a folder, expected a file name" in err

@@ -149,3 +149,23 @@ def test_ctrl_c_stops_at_a_frame_boundary_and_a_rerun_finishes(tmp_path):
     stats = render_sequence(cfg, out, progress=False)
     assert stats.frames_resumed == len(done) and stats.frames_rendered == 40 - len(done)
     assert json.loads((out / "meta.json").read_text())["complete"]
+
+
+def test_calibrate_and_demo_refuse_folders_with_a_users_files(tmp_path, capsys):
+    from simlab.demo import cli as demo
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "calibration.json").write_text("my calibration")
+    seq = tmp_path / "seq"
+    render_sequence(small(frames=1), seq, progress=False)
+    with pytest.raises(SystemExit) as e:
+        main(["calibrate", str(seq), "--out", str(mine), "--iterations", "1", "--overwrite", "--no-progress"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "holds files simlab calibrate did not write (no manifest.jsonl): calibration.json" in err
+    with pytest.raises(SystemExit) as e:
+        demo(["--out", str(mine), "--frames", "1"])
+    assert e.value.code == 2 and "holds files simlab demo did not write" in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == ["calibration.json"]
+    assert (mine / "calibration.json").read_text() == "my calibration"
