@@ -32,6 +32,8 @@ from simlab.trajectory import TrajectoryConfig
 LIGHT_PROFILES = ("cos", "exp")
 MATERIAL_MODELS = ("mucus", "diffuse", "emissive")
 COLOR_ENCODINGS = ("linear", "srgb")
+DENOISERS = ("off", "oidn")
+DENOISE_QUALITIES = ("high", "balanced", "fast")
 
 
 class ConfigError(ValueError):
@@ -125,6 +127,10 @@ class RenderConfig:
     """A pixel is occluding when its ray, continued behind the surface, hits another within this depth."""
     write_workers: int = 1
     """Background threads that encode and write finished frames while the next one renders."""
+    denoise: str = "off"
+    """RGB denoiser: 'off' (the unbiased path-traced image) or 'oidn' (Intel Open Image Denoise on the ``spp`` render, guided by albedo and normal AOVs; needs pyoidn; the scenes/ presets use it); ground truth is never denoised."""
+    denoise_quality: str = "high"
+    """OIDN filter quality when denoise = 'oidn': 'high', 'balanced' (on the CPU the same as high) or 'fast'."""
 
     def __post_init__(self):
         _check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
@@ -133,6 +139,8 @@ class RenderConfig:
         _check(_finite(self.specular_threshold) and self.specular_threshold > 0, "specular_threshold", "> 0", self.specular_threshold)
         _check(_finite(self.occlusion_range_mm) and self.occlusion_range_mm > 0, "occlusion_range_mm", "> 0", self.occlusion_range_mm)
         _check(isinstance(self.write_workers, int) and self.write_workers >= 0, "write_workers", "an integer >= 0", self.write_workers)
+        _check(self.denoise in DENOISERS, "denoise", f"one of {DENOISERS}", self.denoise)
+        _check(self.denoise_quality in DENOISE_QUALITIES, "denoise_quality", f"one of {DENOISE_QUALITIES}", self.denoise_quality)
 
 
 @dataclass(frozen=True)

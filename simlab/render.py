@@ -8,7 +8,10 @@ Ground truth comes from one ray per pixel *centre* (exact, no jitter): z-depth, 
 normals facing the camera, face ids, occlusion (the ray continued behind the surface meets another
 surface within ``occlusion_range_mm`` of depth), and the direct specular radiance of the mucus layer
 (the BSDF's glossy component evaluated towards the light, with a shadow ray), which thresholded
-gives the specular mask. RGB is path traced with the same camera model through the Python sensor.
+gives the specular mask. RGB is path traced with the same camera model through the Python sensor;
+with ``render.denoise = 'oidn'`` the path-traced image is denoised by Intel Open Image Denoise,
+guided by albedo and normal AOVs rendered with the same samples (:meth:`Renderer.aux`). Only the RGB
+image is denoised, never the ground truth.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 
 from simlab.backend import mitsuba
 from simlab.cameras import Camera
-from simlab.config import LightConfig, MaterialConfig, RenderConfig
+from simlab.config import DENOISE_QUALITIES, DENOISERS, ConfigError, LightConfig, MaterialConfig, RenderConfig
 from simlab.scene import Surface, light_profile, scene_dict
 
 SENSOR_PLUGIN = "simlab_camera"
@@ -115,6 +118,9 @@ class Renderer:
         self._inside = inside.reshape(-1)
         self._light_offset = np.asarray(light.offset_mm, dtype=np.float64)
         self._pose = np.eye(4)
+        self._aov_integrator = None
+        if render.denoise == "oidn":
+            require_oidn()
 
     # -- pose ---------------------------------------------------------------------------------
 
@@ -213,9 +219,83 @@ class Renderer:
 
     # -- RGB ------------------------------------------------------------------------------------
 
-    def rgb(self, seed: int = 0, spp: int | None = None) -> np.ndarray:
+    def rgb(self, seed: int = 0, spp: int | None = None, denoise: str | None = None) -> np.ndarray:
         """Path-traced linear radiance ``(H, W, 3)`` float32 at the current pose (not clipped).
 
-        ``seed``: any int >= 0; Mitsuba's sampler takes 32 bits, so it gets :func:`sampler_seed`."""
-        img = self.mi.render(self.scene, sensor=self.sensor, seed=sampler_seed(seed), spp=spp or self.render_cfg.spp)
-        return np.array(img, dtype=np.float32)[..., :3]
+        ``seed``: any int >= 0; Mitsuba's sampler takes 32 bits, so it gets :func:`sampler_seed`.
+        ``spp``: samples per pixel (default ``render.spp``). ``denoise``: 'off' or 'oidn' (default
+        ``render.denoise``); with 'oidn' the image is rendered at ``spp``, then denoised by
+        :func:`denoise_oidn` with the albedo and normals of :meth:`aux` (same seed and spp)."""
+        mode = self.render_cfg.denoise if denoise is None else denoise
+        if mode not in DENOISERS:
+            raise ValueError(f"denoise: expected one of {DENOISERS}, got {mode!r}")
+        spp = spp or self.render_cfg.spp
+        img = self.mi.render(self.scene, sensor=self.sensor, seed=sampler_seed(seed), spp=spp)
+        color = np.array(img, dtype=np.float32)[..., :3]
+        if mode == "off":
+            return color
+        albedo, normals_cam = self.aux(seed, spp)
+        out = denoise_oidn(color, albedo, normals_cam, self.render_cfg.denoise_quality)
+        out[~self._inside.reshape(out.shape[:2])] = 0.0  # black outside the field of view, as rendered
+        return out
+
+    def aux(self, seed: int = 0, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The denoiser's guides at the current pose: albedo ``(H, W, 3)`` in [0, 1] and shading
+        normals ``(H, W, 3)`` in the OpenCV camera frame, facing the camera, both float32.
+
+        Mitsuba's ``aov`` integrator (``albedo`` = the BSDF's diffuse reflectance, ``sh_normal``) with
+        the same seed and spp as the RGB image, so both average the same film positions (pixel
+        averages: normals at edges are shorter than 1). 0 where nothing is hit or outside the field
+        of view. These are guides for the denoiser, not ground truth (see :meth:`ground_truth`)."""
+        mi = self.mi
+        if self._aov_integrator is None:
+            self._aov_integrator = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal"})
+        img = mi.render(self.scene, sensor=self.sensor, integrator=self._aov_integrator, seed=sampler_seed(seed),
+                        spp=spp or self.render_cfg.spp)
+        a = np.array(img, dtype=np.float32)
+        if a.shape[-1] != 6:
+            raise RuntimeError(f"aov integrator: expected 6 channels (albedo, sh_normal), got {a.shape[-1]}")
+        inside = self._inside.reshape(a.shape[:2])
+        albedo = np.where(inside[..., None], np.clip(a[..., :3], 0.0, 1.0), 0.0).astype(np.float32)
+        R = self._pose[:3, :3]
+        n_cam = a[..., 3:] @ R.astype(np.float32)  # world -> camera: n_cam = R^T n_world
+        facing = np.sum(n_cam * self._dirs_cam.reshape(n_cam.shape).astype(np.float32), axis=-1, keepdims=True) > 0
+        n_cam = np.where(facing, -n_cam, n_cam) * inside[..., None]
+        return albedo, np.clip(n_cam, -1.0, 1.0).astype(np.float32)
+
+
+def require_oidn():
+    """The ``pyoidn`` module, or :class:`simlab.config.ConfigError` naming ``render.denoise``."""
+    try:
+        import pyoidn
+    except (ImportError, OSError) as e:
+        raise ConfigError(f"render.denoise: 'oidn' needs the pyoidn package (pip install pyoidn), which cannot be "
+                          f"imported here ({e}); set render.denoise = 'off' or install it") from None
+    return pyoidn
+
+
+def denoise_oidn(color: np.ndarray, albedo: np.ndarray | None = None, normals: np.ndarray | None = None,
+                 quality: str = "high") -> np.ndarray:
+    """Intel Open Image Denoise (RT filter) on linear radiance ``color`` ``(H, W, 3)``: ``hdr=True``
+    (values may exceed 1), guided by ``albedo`` in [0, 1] and ``normals`` in [-1, 1] (world or
+    camera frame; OIDN takes either, unit length not needed), both ``(H, W, 3)`` or None; the guides
+    may be noisy (``cleanAux`` off). Returns a new float32 ``(H, W, 3)`` image, >= 0."""
+    pyoidn = require_oidn()
+    if quality not in DENOISE_QUALITIES:
+        raise ValueError(f"denoise_quality: expected one of {DENOISE_QUALITIES}, got {quality!r}")
+    images = {"color": color, "albedo": albedo, "normals": normals}
+    prepared = {}
+    for name, x in images.items():
+        if x is None:
+            prepared[name] = None
+            continue
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        if x.ndim != 3 or x.shape[2] != 3 or x.shape != np.shape(color):
+            raise ValueError(f"{name}: expected shape (H, W, 3) like color {np.shape(color)}, got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        prepared[name] = x
+    if normals is not None and albedo is None:
+        raise ValueError("normals: OIDN uses normals only together with albedo; pass albedo too")
+    out = pyoidn.denoise(prepared["color"], prepared["albedo"], prepared["normals"], hdr=True, quality=quality)
+    return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
