@@ -237,7 +237,11 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     A frame whose ground truth is usable but whose prediction is not (all zero, say) is a *failed*
     frame of the method: ``frames[i]["failed"]`` and a note; it is counted in the summaries' ``failed_frames``.
     """
-    claim = claim if claim is not None else (lambda p: Path(p))
+    def _mkdir_claim(p):
+        Path(p).parent.mkdir(parents=True, exist_ok=True)
+        return Path(p)
+
+    claim = claim if claim is not None else _mkdir_claim
     from colonorm.data import open_sequence, parse_poses
 
     seq = open_sequence(gt_dir)

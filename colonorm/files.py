@@ -164,7 +164,7 @@ def load_torch_file(path: str | Path, what: str = "checkpoint", map_location="cp
                                   "refusing to load it: unpickling it could run code") from None
         reason = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("Unsupported")), "not a torch file")
         raise CheckpointError(f"{what}: {path} is not a readable torch file ({reason[:160]})") from None
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+    except Exception as e:  # noqa: BLE001 - torch and pickle raise many types on corrupt files
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise CheckpointError(f"{what}: {path} is not a readable torch file (truncated or corrupt: {first[:160]})") from None
 
@@ -192,22 +192,26 @@ class OwnedFolder:
     ``with OwnedFolder(path, "simlab render") as folder:`` creates the folder if needed, takes its lock
     (:class:`FolderError` naming the holder's PID when another run has it), reads ``manifest.jsonl``
     and removes the temporaries of interrupted atomic writes of files it lists. Writes go through
-    :meth:`write_bytes` / :meth:`write_many` / :meth:`append_text`, which record the file (path, size,
-    SHA-256; an appended log is recorded without a hash) in the manifest *before* writing it, so a
-    crash between the two leaves a listed file, never an unlisted one. Nested paths (``a/b.png``) are
-    allowed; a sub-folder that another command owns is recorded with :meth:`own_subfolder`.
+    :meth:`write_bytes` / :meth:`write_many` / :meth:`append_text` / :meth:`claim`, which record the
+    file in the manifest *before* writing it, so a crash between the two leaves a listed file, never an
+    unlisted one; a failed write restores the previous record. Files written whole are recorded with
+    their size and SHA-256; an appended log and a claimed file (written by a helper) get theirs when the
+    folder is closed. :meth:`remove_owned` removes only files whose size and hash match the record.
+    Nested paths (``a/b.png``) are allowed; a sub-folder that another command owns is recorded with
+    :meth:`own_subfolder`.
 
-    A folder that this command created and in which it wrote nothing is removed again on exit (a
-    failed run leaves no empty folder).
+    Folders this command created and in which it wrote nothing are removed again on exit (a failed run
+    leaves no empty folders).
     """
 
     def __init__(self, path: str | Path, tool: str):
-        self.path = Path(path)
+        self.path = Path(path).absolute()
         self.tool = tool
         self.entries: dict[str, dict] = {}
         self._fd: int | None = None
-        self._created = False
+        self._created: list[Path] = []
         self._wrote = False
+        self._unsealed: set[str] = set()
         self._mutex = threading.Lock()
         self._manifest_tool: str | None = None
 
@@ -227,19 +231,26 @@ class OwnedFolder:
         if self.path.exists() and not self.path.is_dir():
             raise FolderError(f"out: {self.path} exists and is not a folder")
         if not self.path.exists():
-            parent = next((p for p in self.path.parents if p.exists()), Path("."))
+            missing = [self.path] + [p for p in self.path.parents if not p.exists()]
+            parent = self.path.parents[len(missing) - 1]
             if not os.access(parent, os.W_OK | os.X_OK):
                 raise FolderError(f"out: cannot create {self.path} ({parent} is not writable)")
-            try:
-                self.path.mkdir(parents=True)
-                self._created = True
-            except FileExistsError:
-                pass
-            except OSError as e:
-                raise FolderError(f"out: cannot create {self.path} ({e.strerror or e})") from None
+            for d in reversed(missing):
+                try:
+                    d.mkdir()
+                    self._created.append(d)
+                except FileExistsError:
+                    pass
+                except OSError as e:
+                    self._remove_created()
+                    raise FolderError(f"out: cannot create {self.path} ({e.strerror or e})") from None
         if not os.access(self.path, os.W_OK | os.X_OK):
             raise FolderError(f"out: {self.path} is not writable")
-        self._lock()
+        try:
+            self._lock()
+        except BaseException:
+            self._remove_created()
+            raise
         try:
             self._read_manifest()
             self._remove_stale_temporaries()
@@ -253,18 +264,25 @@ class OwnedFolder:
 
         lock_path = self.path / LOCK
         for _ in range(10):
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, file_mode())
+            try:
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, file_mode())
+                writable = True
+            except PermissionError:  # a lock file another user left: locking needs only read access
+                fd, writable = os.open(lock_path, os.O_RDONLY), False
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except OSError as e:
                 holder = ""
                 try:
-                    holder = os.read(fd, 512).decode(errors="replace").strip()
+                    holder = os.pread(fd, 512, 0).decode(errors="replace").strip()
                 except OSError:
                     pass
                 os.close(fd)
-                raise FolderError(f"out: {self.path} is in use by another run ({holder or 'a process holding ' + LOCK}); "
-                                  "wait for it to finish or choose another folder") from None
+                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise FolderError(f"out: {self.path} is in use by another run ({holder or 'a process holding ' + LOCK}); "
+                                      "wait for it to finish or choose another folder") from None
+                raise FolderError(f"out: cannot lock {self.path} ({e.strerror or e}: the file system may not support "
+                                  "flock); choose a folder on a local disk") from None
             try:  # the lock file may have been removed (and made anew) by its last holder meanwhile
                 same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
             except FileNotFoundError:
@@ -274,40 +292,59 @@ class OwnedFolder:
             os.close(fd)
         else:
             raise FolderError(f"out: cannot lock {self.path} (its lock file keeps changing)")
-        stamp = (f"pid {os.getpid()} on {platform.node()}, {self.tool}, since "
-                 f"{datetime.datetime.now().isoformat(timespec='seconds')}")
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, stamp.encode(), 0)
+        if writable:
+            stamp = (f"pid {os.getpid()} on {platform.node()}, {self.tool}, since "
+                     f"{datetime.datetime.now().isoformat(timespec='seconds')}")
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, stamp.encode(), 0)
         self._fd = fd
 
     def close(self) -> None:
         if self._fd is None:
             return
         try:
-            if self._created and not self._wrote:
-                for name in (MANIFEST, LOCK):
-                    try:
-                        (self.path / name).unlink()
-                    except FileNotFoundError:
-                        pass
-                try:
-                    self.path.rmdir()
-                except OSError:
-                    pass
-            else:
-                try:
-                    (self.path / LOCK).unlink()
-                except FileNotFoundError:
-                    pass
+            if self._unsealed:
+                self._seal()
         finally:
-            os.close(self._fd)  # releases the lock
-            self._fd = None
+            try:
+                if self._created and not self._wrote:
+                    for name in (MANIFEST, LOCK):
+                        try:
+                            (self.path / name).unlink()
+                        except FileNotFoundError:
+                            pass
+                else:
+                    try:
+                        (self.path / LOCK).unlink()
+                    except OSError:
+                        pass
+            finally:
+                os.close(self._fd)  # releases the lock
+                self._fd = None
+                if not self._wrote:
+                    self._remove_created()
+
+    def _remove_created(self) -> None:
+        """Remove the folders this command created (deepest first) that are empty."""
+        for d in reversed(self._created):
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        self._created = []
 
     def _require_open(self) -> None:
         if self._fd is None:
             raise RuntimeError(f"{self.path}: OwnedFolder used outside its 'with' block")
 
     # -- the manifest --------------------------------------------------------------------------------
+
+    @staticmethod
+    def _bad_name(name) -> bool:
+        if not isinstance(name, str) or not name or "\\" in name:
+            return True
+        p = Path(name)
+        return p.is_absolute() or ".." in p.parts or name in (MANIFEST, LOCK) or p.as_posix() != name or name.startswith("./")
 
     def _read_manifest(self) -> None:
         path = self.path / MANIFEST
@@ -317,21 +354,25 @@ class OwnedFolder:
         try:
             lines = path.read_bytes().decode().splitlines()
             head = json.loads(lines[0]) if lines else None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
             raise FolderError(f"out: {path} is not a readable manifest ({type(e).__name__}); this folder's files cannot be "
                               "told apart from a user's: choose another folder") from None
         if not isinstance(head, dict) or head.get("format") != MANIFEST_FORMAT:
             raise FolderError(f"out: {path} is not a colonorm-lab manifest; choose another folder")
+        if head.get("version") != MANIFEST_VERSION:
+            raise FolderError(f"out: {path} has manifest version {head.get('version')!r}, this colonorm-lab reads "
+                              f"{MANIFEST_VERSION}; choose another folder")
         self._manifest_tool = head.get("tool")
         for k, line in enumerate(lines[1:]):
             try:
                 rec = json.loads(line)
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, RecursionError):
                 if k == len(lines) - 2:
                     break  # the last record was cut short by a crash: its file was never written
                 raise FolderError(f"out: {path}: line {k + 2} is not JSON; choose another folder") from None
-            if not isinstance(rec, dict) or not isinstance(rec.get("path"), str):
-                raise FolderError(f"out: {path}: line {k + 2} is not a manifest record")
+            if not isinstance(rec, dict) or self._bad_name(rec.get("path")):
+                raise FolderError(f"out: {path}: line {k + 2} is not a manifest record of a file inside the folder; "
+                                  "choose another folder")
             if rec.get("removed"):
                 self.entries.pop(rec["path"], None)
             else:
@@ -352,7 +393,12 @@ class OwnedFolder:
             records = [head] + records
         text = "".join(json.dumps(r) + "\n" for r in records)
         try:
-            with open(path, "a") as f:
+            with open(path, "r+" if not new else "a") as f:
+                if not new:  # drop a record cut short by a crash (or a full disk) before appending
+                    data = f.read()
+                    if data and not data.endswith("\n"):
+                        f.truncate(data.rfind("\n") + 1)
+                    f.seek(0, os.SEEK_END)
                 f.write(text)
                 f.flush()
                 os.fsync(f.fileno())
@@ -362,10 +408,23 @@ class OwnedFolder:
 
     def _register(self, items: dict[str, dict]) -> None:
         for name in items:
-            if Path(name).is_absolute() or ".." in Path(name).parts or name in (MANIFEST, LOCK):
+            if self._bad_name(name):
                 raise ValueError(f"{self.path}: cannot record {name!r} (expected a relative path inside the folder)")
         self._append_records([{"path": n, **e} for n, e in items.items()])
         self.entries.update(items)
+
+    def _seal(self) -> None:
+        """Record size and SHA-256 of the appended logs and claimed files as they are now."""
+        recs = {}
+        for name in sorted(self._unsealed):
+            p = self.path / name
+            if name in self.entries and p.is_file():
+                recs[name] = {**{k: v for k, v in self.entries[name].items() if k not in ("size", "sha256")},
+                              "size": p.stat().st_size, "sha256": file_sha256(p)}
+        self._unsealed.clear()
+        if recs:
+            with self._mutex:
+                self._register(recs)
 
     # -- writing -------------------------------------------------------------------------------------
 
@@ -380,10 +439,28 @@ class OwnedFolder:
         self._require_open()
         with self._mutex:
             targets = {n: self._check_writable(n) for n in files}
+            before = {n: self.entries.get(n) for n in files}
             self._register({n: {"size": len(d), "sha256": sha256(d)} for n, d in files.items()})
-        for n, d in files.items():
-            targets[n].parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(targets[n], d)
+        done = set()
+        try:
+            for n, d in files.items():
+                targets[n].parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(targets[n], d)
+                done.add(n)
+        except BaseException:
+            restore = [{"path": n, **before[n]} if before[n] is not None else {"path": n, "removed": True}
+                       for n in files if n not in done]
+            with self._mutex:
+                try:
+                    self._append_records(restore)  # the files not written keep their earlier record
+                except OSError:
+                    pass
+                for r in restore:
+                    if r.get("removed"):
+                        self.entries.pop(r["path"], None)
+                    else:
+                        self.entries[r["path"]] = {k: v for k, v in r.items() if k != "path"}
+            raise
 
     def write_bytes(self, name: str, data: bytes) -> None:
         self.write_many({name: data})
@@ -392,12 +469,13 @@ class OwnedFolder:
         self.write_many({name: text.encode()})
 
     def append_text(self, name: str, text: str) -> None:
-        """Append to a log file (recorded without a hash: its content grows)."""
+        """Append to a log file (its size and hash are recorded when the folder is closed)."""
         self._require_open()
         with self._mutex:
             target = self._check_writable(name)
-            if self.entries.get(name) != {"log": True}:
-                self._register({name: {"log": True}})
+            if not self.entries.get(name, {}).get("log"):
+                self._register({name: {**self.entries.get(name, {}), "log": True}})
+            self._unsealed.add(name)
         try:
             with open(target, "a") as f:
                 f.write(text)
@@ -405,15 +483,20 @@ class OwnedFolder:
             raise _os_error(target, e) from None
 
     def claim(self, path: str | Path) -> Path:
-        """Record a file that a helper will write itself (by its own atomic write) at ``path`` (absolute
-        inside the folder, or relative to it); returns the absolute path. Recorded without a hash."""
+        """Record a file that a helper will write itself (by its own atomic write) at ``path``: absolute
+        inside the folder, or relative to the folder. Returns the absolute path; its size and hash are
+        recorded when the folder is closed."""
         self._require_open()
         p = Path(path)
-        name = (p.relative_to(self.path) if p.is_absolute() else p).as_posix()
+        try:
+            name = (p.relative_to(self.path) if p.is_absolute() else p).as_posix()
+        except ValueError:
+            raise ValueError(f"{p}: not inside the output folder {self.path}") from None
         with self._mutex:
             target = self._check_writable(name)
             if name not in self.entries:
                 self._register({name: {"claimed": True}})
+            self._unsealed.add(name)
         target.parent.mkdir(parents=True, exist_ok=True)
         return target
 
@@ -421,8 +504,9 @@ class OwnedFolder:
         """Record ``name`` as a sub-folder written by ``tool`` (which keeps its own manifest there)."""
         self._require_open()
         with self._mutex:
-            if (self.path / name).exists() and name not in self.entries:
-                raise FolderError(f"out: {self.path / name} exists and was not written by {self.tool}; refusing to use it")
+            if (self.path / name).exists() and self.entries.get(name) != {"folder": tool}:
+                raise FolderError(f"out: {self.path / name} exists and is not {tool}'s folder recorded by {self.tool}; "
+                                  "refusing to use it")
             if self.entries.get(name) != {"folder": tool}:
                 self._register({name: {"folder": tool}})
         return self.path / name
@@ -436,7 +520,7 @@ class OwnedFolder:
         """True when ``name`` exists with the size and SHA-256 the manifest recorded for it."""
         e = self.entries.get(name)
         p = self.path / name
-        if not e or "sha256" not in e or not p.is_file():
+        if not e or "sha256" not in e or not p.is_file() or p.is_symlink():
             return False
         try:
             return p.stat().st_size == e["size"] and file_sha256(p) == e["sha256"]
@@ -452,9 +536,9 @@ class OwnedFolder:
             keep = []
             for d in sorted(dirs):
                 rel = (rel_root / d).as_posix()
-                if rel in owned_dirs:
+                if rel in owned_dirs and not (Path(root) / d).is_symlink():
                     continue
-                if not any(n.startswith(rel + "/") for n in self.entries):
+                if not any(n.startswith(rel + "/") for n in self.entries) or (Path(root) / d).is_symlink():
                     out.append(rel + "/")
                     continue
                 keep.append(d)
@@ -463,7 +547,7 @@ class OwnedFolder:
                 rel = (rel_root / f).as_posix()
                 if rel in (MANIFEST, LOCK) and rel_root == Path("."):
                     continue
-                if rel not in self.entries:
+                if rel not in self.entries or (Path(root) / f).is_symlink():
                     out.append(rel)
         return sorted(out)
 
@@ -472,33 +556,40 @@ class OwnedFolder:
         foreign = self.foreign()
         if foreign:
             shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
-            why = "" if (self.path / MANIFEST).exists() else f" (no {MANIFEST})"
+            why = "" if (self.path / MANIFEST).exists() else (f" (no {MANIFEST}: written by hand, by another program, "
+                                                                "or by a colonorm-lab version before manifests)")
             raise FolderError(f"out: {self.path} holds files {self.tool} did not write{why}: {shown}; {hint}")
 
-    def remove_owned(self, keep: tuple[str, ...] = ()) -> int:
-        """Remove every file the manifest lists (and owned sub-folders' own files), except ``keep``;
-        returns how many were removed. Files not listed are never touched."""
+    def remove_owned(self) -> int:
+        """Remove every file the manifest lists whose size and SHA-256 still match the record (and owned
+        sub-folders' files, by their own manifests); returns how many were removed. When any listed file
+        was changed since it was written, nothing is removed (:class:`FolderError` lists them)."""
         self._require_open()
-        removed = 0
+        if self._unsealed:
+            self._seal()
         with self._mutex:
+            changed = [n for n, e in self.entries.items() if "folder" not in e and (self.path / n).exists() and not self.verified(n)]
+            if changed:
+                shown = ", ".join(sorted(changed)[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
+                raise FolderError(f"out: {self.path}: {shown} changed since {self.manifest_tool or self.tool} wrote "
+                                  f"{'them' if len(changed) > 1 else 'it'}; nothing was removed (move or delete "
+                                  f"{'them' if len(changed) > 1 else 'it'} by hand first)")
+            removed = 0
             for name, e in sorted(self.entries.items(), key=lambda kv: -len(kv[0])):
-                if name in keep:
-                    continue
                 p = self.path / name
                 if "folder" in e:
-                    if p.is_dir():
+                    if p.is_dir() and not p.is_symlink():
                         with OwnedFolder(p, e["folder"]) as sub:
                             removed += sub.remove_owned()
                             sub._wrote = False
-                            sub._created = True  # now empty of our files: remove it if nothing else is left
+                            sub._created = [sub.path]  # emptied of its files: removed when nothing else is left
                 elif p.is_file():
                     p.unlink()
                     removed += 1
-            gone = [n for n in self.entries if n not in keep]
+            gone = list(self.entries)
             if gone:
                 self._append_records([{"path": n, "removed": True} for n in gone])
-            for n in gone:
-                self.entries.pop(n)
+            self.entries.clear()
             for d in sorted({str(Path(n).parent) for n in gone if "/" in n}, key=len, reverse=True):
                 try:
                     (self.path / d).rmdir()
@@ -528,9 +619,9 @@ class OwnedFolder:
 
 
 class Interruptible:
-    """``with Interruptible() as stop:`` a first Ctrl-C (SIGINT) sets ``stop.requested`` for the loop to
-    check at its next clean boundary; a second one interrupts at once. Outside the main thread it does
-    nothing (Python delivers signals only there)."""
+    """``with Interruptible() as stop:`` a first Ctrl-C (SIGINT) or SIGTERM (what ``torchrun`` sends its
+    workers) sets ``stop.requested`` for the loop to check at its next clean boundary; a second one
+    interrupts at once. Outside the main thread it does nothing (Python delivers signals only there)."""
 
     def __init__(self):
         self.requested = False
@@ -544,13 +635,20 @@ class Interruptible:
 
     def __enter__(self) -> "Interruptible":
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
+            self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def __exit__(self, *exc) -> None:
         if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
+            for sig, old in self._old.items():
+                signal.signal(sig, old)
             self._old = None
+
+
+def ignore_interrupts(*_) -> None:
+    """``worker_init_fn`` of DataLoader workers: Ctrl-C (sent to the whole process group) is the main
+    process's to handle, at its next clean boundary."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def git_revision() -> str | None:

@@ -29,6 +29,7 @@ import tyro
 from colonorm.data.video import open_frames
 from colonorm.geometry import normals_from_depth
 from colonorm.files import FolderError, OwnedFolder, tiff_bytes
+from colonorm.precision import choose_precision
 from colonorm.train import load_checkpoint, pick_device
 
 TOOL = "colonorm predict"
@@ -65,8 +66,13 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
     """The locked output folder of a prediction, checked and (with ``overwrite``) cleared of an earlier
     prediction; :class:`colonorm.files.FolderError` when it is the input or holds files predict did not write."""
     out, inputs = Path(out), Path(inputs)
-    if out.exists() and inputs.exists() and out.resolve() == inputs.resolve():
-        raise FolderError(f"out: {out} is the input folder; predict never writes into its input (choose another --out)")
+    if inputs.exists():
+        o, i = out.resolve(), inputs.resolve()
+        if o == i:
+            raise FolderError(f"out: {out} is the input folder; predict never writes into its input (choose another --out)")
+        if o.is_relative_to(i) or i.is_relative_to(o):
+            raise FolderError(f"out: {out} {'is inside' if o.is_relative_to(i) else 'holds'} the input {inputs}; predict "
+                              "writes only outside its input (choose another --out)")
     folder = OwnedFolder(out, TOOL).open()
     try:
         folder.refuse_foreign("predict writes only into an empty folder or one holding its own earlier prediction")
@@ -86,7 +92,7 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
 @torch.no_grad()
 def predict(checkpoint: tyro.conf.Positional[Path], inputs: tyro.conf.Positional[Path], out: Path, fx: float | None = None,
             fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
-            batch_size: int = 8, device: str = "auto", strip_frames: int = 6, overwrite: bool = False) -> PredictResult:
+            batch_size: int = 8, device: str = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
     Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
@@ -106,12 +112,14 @@ def predict(checkpoint: tyro.conf.Positional[Path], inputs: tyro.conf.Positional
         device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
         strip_frames: Frames shown in strip.png.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
+        amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
     """
-    from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
     from colonorm.data.regrid import View, ViewConfig
 
     dev = pick_device(device)
     model, cfg, step = load_checkpoint(checkpoint, dev)
+    precision = choose_precision(dev, amp, amp, cfg.channels_last)
+    precision.model(model)
     seq = open_frames(inputs, (fx, fy, cx, cy) if None not in (fx, fy, cx, cy) else None, every, count)
     view = View(seq.camera, ViewConfig(resolution=(cfg.width, cfg.height)))
     K1 = torch.from_numpy(view.camera.K.astype(np.float32))[None].to(dev)
@@ -120,10 +128,11 @@ def predict(checkpoint: tyro.conf.Positional[Path], inputs: tyro.conf.Positional
     if n < 1:
         raise ValueError(f"{inputs}: no frames")
     with open_output(out, inputs, overwrite) as folder:
-        return _predict_into(folder, model, cfg, step, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames)
+        return _predict_into(folder, model, cfg, step, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames, precision)
 
 
-def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames):
+def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames,
+                  precision):
     from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
 
     out, n = folder.path, len(seq)
@@ -139,13 +148,16 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
         idx = list(range(start, min(n, start + batch_size)))
         imgs = torch.stack([frame(i) for i in idx]).to(dev)
         K = K1.repeat(len(idx), 1, 1)
-        depth, normals = model.predict_depth(imgs, K)
+        with precision.context():
+            depth, normals = model.predict_depth(precision.images(imgs), K)
         d0 = depth[0]
         n0 = normals[0] if normals is not None else normals_from_depth(d0, K)
         # poses of consecutive pairs (i-1, i): src_T_tgt with the earlier frame as source = prev_T_cur
         seq_imgs = torch.cat([prev[None], imgs]) if prev is not None else imgs
         if len(seq_imgs) > 1:
-            prev_T_cur = model.predict_pose(seq_imgs[1:], seq_imgs[:-1], -1).double().cpu().numpy()
+            with precision.context():
+                prev_T_cur = model.predict_pose(precision.images(seq_imgs[1:]), precision.images(seq_imgs[:-1]), -1)
+            prev_T_cur = prev_T_cur.double().cpu().numpy()
             for T in prev_T_cur:
                 world_T_cam.append(world_T_cam[-1] @ T)
         prev = imgs[-1]
@@ -167,6 +179,7 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
     info = {"checkpoint": str(checkpoint), "checkpoint_step": step, "preset": cfg.preset, "inputs": str(inputs), "frames": n,
             "intrinsics": {"model": "pinhole", "width": cfg.width, "height": cfg.height, "K": K_list},
             "normals": "predicted" if model.normal_decoder is not None else "from predicted depth",
+            "precision": precision.to_dict(),
             "units": "mm; OpenCV camera frame; z-depth; pose.txt world_T_cam column-major, world = first camera"}
     folder.write_text("predict.json", json.dumps(info, indent=2) + "\n")
     return PredictResult(out=out, frames=n, width=cfg.width, height=cfg.height, K=K_list, world_T_cam=poses)

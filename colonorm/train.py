@@ -48,12 +48,14 @@ from colonorm.files import (
     atomic_write_bytes,
     file_sha256,
     git_revision,
+    ignore_interrupts,
     load_torch_file,
     torch_bytes,
     versions,
 )
 from colonorm.losses import InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
+from colonorm.precision import FLOAT32, Precision, choose_precision
 
 PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 TOOL = "colonorm train-nd"
@@ -118,7 +120,12 @@ class TrainConfig:
     threads: int | None = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
     amp: bool = True
-    """Mixed precision (bfloat16 autocast of the networks; the losses stay float32); CUDA only."""
+    """Mixed precision: bfloat16 autocast of the networks where the device has bfloat16 units (the losses and
+    the geometry stay float32: colonorm.precision); False: float32 everywhere."""
+    amp_cpu: bool = True
+    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
+    channels_last: bool = True
+    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
     num_workers: int = 2
     """DataLoader worker processes per training process."""
     log_every: int = 10
@@ -183,7 +190,7 @@ def config_to_dict(cfg) -> dict:
 
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1}
+_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False}
 _LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True}
 
 
@@ -317,18 +324,20 @@ def build_datasets(cfg: TrainConfig):
 # ----------------------------------------------------------------------------------------------
 
 
-def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], use_amp: bool = False):
+def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], precision: Precision | bool = False):
     """L_init of a collated :class:`FrameTupleDataset` batch: (terms, network output).
 
-    The networks see the augmented colours (under bfloat16 autocast when ``use_amp``); the losses
-    the original ones, in float32, with every scale's depth upsampled to full resolution.
+    The networks see the augmented colours (in ``precision``: a :class:`colonorm.precision.Precision`,
+    or True for bfloat16 autocast on the batch's device); the losses the original ones, in float32,
+    with every scale's depth upsampled to full resolution.
     """
     normals = getattr(model, "module", model).normal_decoder is not None
     need_src = (weights.depth > 0) or (normals and weights.normal > 0)
     K = batch["K"]
-    dev_type = K.device.type
-    with torch.autocast(device_type=dev_type, dtype=torch.bfloat16, enabled=use_amp):
-        out = model(batch["rgb_aug"], K, batch["src_rgb_aug"], offsets, source_geometry=need_src)
+    if isinstance(precision, bool):
+        precision = Precision(precision, False, K.device.type, "bfloat16 autocast" if precision else "float32")
+    with precision.context():
+        out = model(precision.images(batch["rgb_aug"]), K, batch["src_rgb_aug"], offsets, source_geometry=need_src)
     target, src = batch["rgb"], batch["src_rgb"]
     size = tuple(target.shape[-2:])
     depths = [upsample_depth(d, size) for d in out.depth_mm]
@@ -343,7 +352,8 @@ VAL_METRICS = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
 
 
 @torch.no_grad()
-def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, batch_size: int = 4) -> dict:
+def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, batch_size: int = 4,
+             precision: Precision = FLOAT32) -> dict:
     """Depth metrics of the scale-0 depth against the ground truth (:func:`colonorm.metrics.depth_metrics`:
     per-image median scaling, valid = ground truth in (0, 100) mm), the mean over at most ``max_tuples`` targets."""
     from colonorm.metrics import MetricError, depth_metrics
@@ -361,7 +371,8 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
                 continue
             rgb = torch.stack([it["rgb"] for it in items]).to(device)
             K = torch.stack([it["K"] for it in items]).to(device)
-            depth, _ = model.predict_depth(rgb, K)
+            with precision.context():
+                depth, _ = model.predict_depth(precision.images(rgb), K)
             gt = torch.stack([it["depth_mm"] for it in items]).to(device)
             valid = torch.stack([it["depth_valid"] for it in items]).to(device)
             for p, g, v in zip(depth[0].float().cpu().numpy(), gt.cpu().numpy(), valid.cpu().numpy()):
@@ -555,6 +566,9 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
         if (out / CHECKPOINT).exists() and not resume:
             raise FolderError(f"out: {out / CHECKPOINT} exists; pass --resume to continue that run or choose another --out")
         if not (out / CHECKPOINT).exists() and folder.entries:
+            if any(n in folder.entries for n in (CHECKPOINT, "model.pt")):
+                raise FolderError(f"out: {out} holds a run's outputs whose {CHECKPOINT} is gone; it is not cleared "
+                                  "automatically: choose another --out (or delete the folder)")
             folder.remove_owned()  # the outputs of a run that stopped before its first checkpoint
     except BaseException:
         folder.close()
@@ -576,7 +590,19 @@ def load_train_checkpoint(path: Path, device) -> dict:
 def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
     out = Path(cfg.out)
     train_set, val_set = build_datasets(cfg)
-    folder = open_run_folder(out, TOOL, cfg.resume) if ctx.main else None
+    folder, refusal = None, None
+    if ctx.main:
+        try:
+            folder = open_run_folder(out, TOOL, cfg.resume)
+        except ValueError as e:
+            refusal = e
+    if ctx.world > 1:  # every process stops when the main one cannot use the folder
+        flag = torch.tensor([1.0 if refusal is not None else 0.0], device=ctx.device)
+        dist.broadcast(flag, 0)
+        if flag.item() > 0 and refusal is None:
+            raise ValueError(f"out: process 0 refused {out} (its message says why)")
+    if refusal is not None:
+        raise refusal
     try:
         with Interruptible() as stop:
             return _train_in(cfg, ctx, t_start, train_set, val_set, folder, stop)
@@ -607,6 +633,8 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
         load_torchvision_weights(model.encoder, cfg.encoder_weights)
         load_torchvision_weights(model.pose_encoder, cfg.encoder_weights)
     model.to(ctx.device)
+    precision = choose_precision(ctx.device, cfg.amp, cfg.amp_cpu, cfg.channels_last)
+    precision.model(model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, [max(1, int(cfg.lr_decay_at * cfg.steps))], gamma=cfg.lr_gamma)
 
@@ -645,7 +673,8 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
     if ctx.main:
         info = {"config": config_to_dict(cfg), "world_size": ctx.world, "device": str(ctx.device), "versions": versions(),
                 "git_revision": git_revision(), "train_tuples": len(train_set), "val_tuples": len(val_set) if val_set else 0,
-                "data": data, "resumed_from_step": start, "units": "mm, radians; OpenCV camera frame; z-depth"}
+                "data": data, "resumed_from_step": start, "precision": precision.to_dict(),
+                "units": "mm, radians; OpenCV camera frame; z-depth"}
         folder.write_text("config.json", json.dumps(info, indent=2) + "\n")
 
     net = model
@@ -653,7 +682,9 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
         unused = cfg.model.normals and cfg.model.normal_scales > 1  # coarse normal heads get no gradient from L_init
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
                                                         find_unused_parameters=unused)
-    use_amp = cfg.amp and ctx.device.type == "cuda"
+    if ctx.main:
+        print(f"{cfg.preset}: networks in {precision.name}{', channels_last' if precision.channels_last else ''} "
+              f"({precision.reason})", file=sys.stderr)
     model.train()
 
     def save(step_done: int):
@@ -682,10 +713,10 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
         batches = batches[:end - step]
         loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
                             pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
-                            persistent_workers=False)
+                            persistent_workers=False, worker_init_fn=ignore_interrupts)
         for batch in loader:
             batch = to_device(batch, ctx.device)
-            terms, _ = batch_loss(net, batch, cfg.weights, offsets, use_amp)
+            terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision)
             if not torch.isfinite(terms.total):
                 raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
             opt.zero_grad(set_to_none=True)
@@ -703,12 +734,13 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
                 now = time.perf_counter()
                 rate = n_log / max(now - t_log, 1e-9)
                 mean = ctx.mean({k: v / n_log for k, v in sums.items()})
-                log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "loss": mean})
+                log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "precision": precision.name,
+                     "loss": mean})
                 bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
                                  "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
                 sums, n_log, t_log = {}, 0, now
             if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
-                result.val = validate(model, val_set, ctx.device, cfg.val_tuples)
+                result.val = validate(model, val_set, ctx.device, cfg.val_tuples, precision=precision)
                 log({"step": step, "val": result.val})
             interrupted = _stop_requested(stop, ctx)
             if step % cfg.checkpoint_every == 0 or step == end or interrupted:

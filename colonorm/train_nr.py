@@ -59,6 +59,7 @@ from colonorm.files import (
     Interrupted,
     atomic_write_bytes,
     git_revision,
+    ignore_interrupts,
     load_torch_file,
     torch_bytes,
     versions,
@@ -540,7 +541,8 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                 opt_state = None
             while done[phase_idx] < n_steps:
                 loader = DataLoader(dataset, batch_sampler=batches_from(phase, done[phase_idx], n_steps), num_workers=cfg.num_workers,
-                                    generator=torch.Generator().manual_seed(cfg.seed))
+                                    generator=torch.Generator().manual_seed(cfg.seed),
+                                    worker_init_fn=ignore_interrupts)
                 for batch in loader:
                     model.train()
                     last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn)
@@ -552,16 +554,17 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                     if step % cfg.log_every == 0 or step == n_steps:
                         log_write({"phase": phase, "step": step, "global_step": global_step, "time_s": time.perf_counter() - t0,
                                    **last})
-                    if step == n_steps or global_step % cfg.checkpoint_every == 0 or stop.requested:
+                    interrupted = stop.requested
+                    if step == n_steps or global_step % cfg.checkpoint_every == 0 or interrupted:
                         save(optimizer)
-                    if stop.requested:
-                        raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "
-                                          "it, a rerun with resume continues")
                     if step == n_steps and val_dataset is not None:
                         with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
                             last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
                                                    cfg.val_tuples, cfg.batch_size, device)
                         log_write({"phase": phase, "step": step, "global_step": global_step, "val": last_val})
+                    if interrupted:  # after the phase-end validation, so a resume redoes nothing
+                        raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "
+                                          "it, a rerun with resume continues")
             phase_idx += 1
     finally:
         bar.close()

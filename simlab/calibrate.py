@@ -506,8 +506,10 @@ def open_output(out: str | Path, overwrite: bool):
         raise CalibrationError(str(e)) from None
     try:
         folder.refuse_foreign("calibrate writes only into an empty folder or one holding its own earlier calibration")
+        if folder.manifest_tool not in (None, TOOL):
+            raise CalibrationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
         if folder.entries and not overwrite:
-            raise CalibrationError(f"out: {str(out / 'calibration.json')!r} exists; pass --overwrite to replace it")
+            raise CalibrationError(f"out: {str(out)!r} holds an earlier calibration; pass --overwrite to replace it")
     except FolderError as e:
         folder.close()
         raise CalibrationError(str(e)) from None
@@ -520,7 +522,9 @@ def open_output(out: str | Path, overwrite: bool):
 def write_outputs(out, result: CalibrationResult, config: CalibrationConfig, source: dict, overwrite: bool = False) -> dict:
     """Write ``calibration.json`` and ``calibration.png`` into ``out`` (a path, or the folder of
     :func:`open_output`), atomically and recorded in its manifest; returns the JSON data."""
-    if not hasattr(out, "write_bytes"):
+    from colonorm.files import OwnedFolder
+
+    if not isinstance(out, OwnedFolder):
         with open_output(out, overwrite) as folder:
             return write_outputs(folder, result, config, source)
     data = result_json(result, config, source)
@@ -529,15 +533,3 @@ def write_outputs(out, result: CalibrationResult, config: CalibrationConfig, sou
     return data
 
 
-def check_output(out: str | Path, overwrite: bool) -> None:
-    """Fail before any work when ``out`` cannot take the results."""
-    import os
-
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise CalibrationError(f"out: {str(out)!r} exists and is not a folder")
-    if (out / "calibration.json").exists() and not overwrite:
-        raise CalibrationError(f"out: {str(out / 'calibration.json')!r} exists; pass --overwrite to replace it")
-    parent = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise CalibrationError(f"out: {str(parent)!r} is not a writable folder")

@@ -95,7 +95,7 @@ def test_predict_refuses_a_folder_holding_a_users_files(data, tmp_path, capsys):
     (out / "pose.txt").write_text("my hand-made poses\n")
     for extra in ([], ["--overwrite"]):
         err = one_line_error(capsys, ["predict", str(ckpt), str(root / "data" / "a"), "--out", str(out), *extra])
-        assert "holds files colonorm predict did not write (no manifest.jsonl): pose.txt" in err
+        assert "holds files colonorm predict did not write (no manifest.jsonl: " in err and "): pose.txt" in err
     assert sorted(p.name for p in out.iterdir()) == ["pose.txt"]
     assert (out / "pose.txt").read_text() == "my hand-made poses\n"
 
@@ -165,7 +165,7 @@ def test_failed_runs_leave_no_empty_folders(data, tmp_path):
     root, _ = data
     with pytest.raises(ValueError, match="cannot fill one batch"):
         train_nd(config(root / "data" / "a", tmp_path / "nd" / "x", batch_size=64, steps=1))
-    assert not (tmp_path / "nd").exists() or not any((tmp_path / "nd").iterdir())
+    assert not (tmp_path / "nd").exists()
     with pytest.raises(ValueError):
         from colonorm.evaluate import evaluate
 
@@ -388,3 +388,42 @@ def test_folds_and_inspect_reports_replace_a_file_only_when_asked(data, tmp_path
     capsys.readouterr()
     err = one_line_error(capsys, ["inspect", str(root / "data" / "a"), "--json-out", str(tmp_path), "--no-progress"])
     assert f"{tmp_path}: is a folder, expected a file name" in err
+
+
+def test_predict_refuses_an_output_inside_its_input(data, tmp_path, capsys):
+    root, ckpt = data
+    g = tmp_path / "g"
+    write_plane_sequence(g)
+    before = snapshot(g)
+    err = one_line_error(capsys, ["predict", str(ckpt), str(g), "--out", str(g / "pred")])
+    assert "is inside the input" in err and snapshot(g) == before
+
+
+def test_a_run_whose_checkpoint_was_deleted_is_not_cleared(data, tmp_path):
+    """A user who deleted checkpoint.pt (kept model.pt or the logs) must not lose the rest to a rerun."""
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 1, 1), batch_size=1, progress=False)
+    fit_nr(cfg, dataset=[item(frame=5)])
+    (tmp_path / "nr" / "checkpoint.pt").unlink()
+    before = snapshot(tmp_path / "nr")
+    with pytest.raises(ValueError, match="whose checkpoint.pt is gone; it is not cleared automatically"):
+        fit_nr(dataclasses.replace(cfg, steps=(0, 0, 0)), dataset=[item(frame=5)])
+    assert snapshot(tmp_path / "nr") == before
+
+
+def test_evaluate_with_a_relative_out_writes_inside_it(tmp_path, monkeypatch):
+    from colonorm.evaluate import evaluate
+
+    write_sequence(tmp_path / "data" / "plane")
+    pred = tmp_path / "pred" / "plane"
+    pred.mkdir(parents=True)
+    for i in range(N):
+        tifffile.imwrite(pred / f"{i:04d}_depth.tiff", encode_depth(np.full((24, 32), 13.0, np.float32)))
+    (tmp_path / "folds.json").write_text(json.dumps({"format": "colonorm-folds", "seed": 0, "test_per_fold": 1, "sequences": ["plane"],
+                                                     "folds": [{"fold": 0, "train": [], "test": ["plane"]}]}))
+    monkeypatch.chdir(tmp_path)
+    evaluate(Path("data"), Path("folds.json"), (Path("pred"),), Path("ev"), settings=SETTINGS, progress=False, figure_frames=1)
+    assert (tmp_path / "ev" / "meshes" / "pred" / "plane_recon.ply").is_file()
+    assert list((tmp_path / "ev" / "figures" / "pred").glob("*.png")) and not (tmp_path / "ev" / "ev").exists()

@@ -94,11 +94,65 @@ def test_owned_folder_records_before_writing_and_refuses_others_files(tmp_path):
             f.refuse_foreign()
         with pytest.raises(FolderError, match="pose.txt exists and was not written by colonorm predict"):
             f.write_text("pose.txt", "ours")
+        changed = (out / "0000_depth.tiff").read_bytes()
         (out / "0000_depth.tiff").write_bytes(b"changed by hand")
         assert not f.verified("0000_depth.tiff")
+        with pytest.raises(FolderError, match="0000_depth.tiff changed since colonorm predict wrote it; nothing was removed"):
+            f.remove_owned()
+        assert (out / "sub" / "x.bin").is_file()
+        (out / "0000_depth.tiff").write_bytes(changed)
         assert f.remove_owned() == 3
     assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "notes", "pose.txt"]
     assert (out / "pose.txt").read_text() == "the user's"
+
+
+def test_manifest_records_outside_the_folder_are_refused(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "run"
+    with OwnedFolder(out, "t") as f:
+        f.write_bytes("a.bin", b"a")
+    for bad in (str(victim), "../victim.txt", "./a.bin"):
+        lines = (out / MANIFEST).read_text().splitlines()[:2]
+        (out / MANIFEST).write_text("\n".join(lines + [json.dumps({"path": bad, "size": 7})]) + "\n")
+        with pytest.raises(FolderError, match="not a manifest record of a file inside the folder"):
+            OwnedFolder(out, "t").open()
+    assert victim.read_text() == "keep me"
+
+
+def test_a_failed_replace_keeps_the_earlier_record(tmp_path, monkeypatch):
+    import errno
+
+    import colonorm.files as files
+
+    out = tmp_path / "run"
+    with OwnedFolder(out, "t") as f:
+        f.write_text("meta.json", "old")
+        real = files.atomic_write_bytes
+
+        def full(path, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(files, "atomic_write_bytes", full)
+        with pytest.raises(OSError):
+            f.write_text("meta.json", "new")
+        monkeypatch.setattr(files, "atomic_write_bytes", real)
+        assert f.verified("meta.json")
+    with OwnedFolder(out, "t") as f:
+        assert f.verified("meta.json") and (out / "meta.json").read_text() == "old"
+
+
+def test_logs_and_claimed_files_get_their_hash_on_close(tmp_path):
+    out = tmp_path / "run"
+    with OwnedFolder(out, "t") as f:
+        f.append_text("log.jsonl", "a\n")
+        atomic_write_text(f.claim(out / "fig" / "x.png"), "png")
+    with OwnedFolder(out, "t") as f:
+        assert f.verified("log.jsonl") and f.verified("fig/x.png")
+        f.append_text("log.jsonl", "b\n")
+    with OwnedFolder(out, "t") as f:
+        assert f.verified("log.jsonl")
+        assert f.remove_owned() == 2
 
 
 def test_lock_refuses_a_second_run_and_a_dead_holder_does_not_block(tmp_path):
@@ -145,6 +199,12 @@ def test_a_cut_manifest_line_is_ignored_a_foreign_manifest_refused(tmp_path):
         fh.write('{"path": "b.bin", "si')  # a crash in the middle of recording b.bin (never written)
     with OwnedFolder(out, "t") as f:
         assert f.owns("a.bin") and not f.owns("b.bin")
+        f.write_bytes("c.bin", b"c")  # appending after the cut line must not glue onto it
+    with OwnedFolder(out, "t") as f:
+        assert f.owns("a.bin") and f.owns("c.bin") and not f.owns("b.bin")
+        f.write_bytes("d.bin", b"d")
+    with OwnedFolder(out, "t") as f:
+        assert {"a.bin", "c.bin", "d.bin"} <= set(f.entries)
     other = tmp_path / "other"
     other.mkdir()
     (other / MANIFEST).write_text('{"files": ["everything"]}\n')
@@ -156,7 +216,7 @@ def test_a_created_folder_left_empty_is_removed(tmp_path):
     out = tmp_path / "a" / "b"
     with OwnedFolder(out, "t"):
         pass
-    assert not out.exists()
+    assert not (tmp_path / "a").exists()  # the parents it created too
     with pytest.raises(RuntimeError):
         with OwnedFolder(out, "t"):
             raise RuntimeError("the run failed before writing anything")

@@ -221,7 +221,7 @@ def test_ddp_two_gloo_processes(plane, tmp_path):
 def test_predict_writes_c3vd_outputs(full_run, plane, tmp_path):
     cfg, _ = full_run
     out = tmp_path / "pred"
-    res = predict(cfg.out / "checkpoint.pt", plane, out, batch_size=4, strip_frames=3)
+    res = predict(cfg.out / "checkpoint.pt", plane, out, batch_size=4, strip_frames=3, amp=False)  # float32: exact oracles below
     assert res.frames == 6
     model, _, _ = load_checkpoint(cfg.out / "checkpoint.pt")
     K = torch.tensor(res.K, dtype=torch.float32)
@@ -249,7 +249,23 @@ def test_predict_writes_c3vd_outputs(full_run, plane, tmp_path):
     strip = cv2.imread(str(out / "strip.png"))
     assert strip.shape == (3 * H, 3 * W, 3)
     info = json.loads((out / "predict.json").read_text())
-    assert info["frames"] == 6 and info["normals"] == "predicted"
+    assert info["frames"] == 6 and info["normals"] == "predicted" and info["precision"]["networks"] == "float32"
+
+
+def test_predict_in_bfloat16_is_close_to_float32(full_run, plane, tmp_path):
+    """Where the CPU has bfloat16 units, predict runs the networks in bfloat16: the depth differs from
+    float32's by well under the 1 % that median-scaled metrics resolve here; elsewhere it is float32."""
+    from colonorm.precision import cpu_has_bf16
+
+    cfg, _ = full_run
+    predict(cfg.out / "checkpoint.pt", plane, tmp_path / "f32", amp=False)
+    predict(cfg.out / "checkpoint.pt", plane, tmp_path / "auto")
+    info = json.loads((tmp_path / "auto" / "predict.json").read_text())
+    assert info["precision"]["networks"] == ("bfloat16" if cpu_has_bf16() else "float32")
+    for i in range(6):
+        a, _ = read_depth(tmp_path / "f32" / frame_name(i, "depth"))
+        b, _ = read_depth(tmp_path / "auto" / frame_name(i, "depth"))
+        assert np.median(np.abs(b - a) / a) < 0.01
 
 
 def test_predict_errors(full_run, tmp_path):

@@ -129,7 +129,7 @@ def test_cli_calibrate_recovers_light_of_rendered_sequence(tiny_sequence, tmp_pa
     printed = capsys.readouterr().out
     assert printed.startswith(f"mu = {data['mu']:.4f}, intensity = ") and "vs meta.json: mu" in printed
     err = run_error(["calibrate", str(tiny_sequence), "--out", str(out), "--no-progress"], capsys)
-    assert "calibration.json' exists; pass --overwrite" in err
+    assert "holds an earlier calibration; pass --overwrite" in err
 
 
 @pytest.mark.parametrize(

@@ -61,7 +61,7 @@ def test_overwrite_never_touches_real_c3vd_files(tmp_path, capsys):
             main(["render", str(PRESET), "--out", str(real), "--frames", "2", *TINY, *extra])
         assert e.value.code == 2
         err = capsys.readouterr().err.strip()
-        assert "\n" not in err and "did not write (no manifest.jsonl)" in err and "0000_color.png" in err
+        assert "\n" not in err and "did not write (no manifest.jsonl: " in err and "0000_color.png" in err
         assert snapshot(real) == before  # not one byte changed, nothing added
 
 
@@ -163,7 +163,7 @@ def test_calibrate_and_demo_refuse_folders_with_a_users_files(tmp_path, capsys):
         main(["calibrate", str(seq), "--out", str(mine), "--iterations", "1", "--overwrite", "--no-progress"])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "holds files simlab calibrate did not write (no manifest.jsonl): calibration.json" in err
+    assert "\n" not in err and "holds files simlab calibrate did not write (no manifest.jsonl: " in err and "): calibration.json" in err
     with pytest.raises(SystemExit) as e:
         demo(["--out", str(mine), "--frames", "1"])
     assert e.value.code == 2 and "holds files simlab demo did not write" in capsys.readouterr().err
