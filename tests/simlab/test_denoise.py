@@ -151,3 +151,12 @@ def test_meta_json_records_the_choice_and_ground_truth_files_match(tmp_path):
             assert (outs["off"] / name).read_bytes() == (outs["oidn"] / name).read_bytes(), name
         assert (outs["off"] / f"{i:04d}_color.png").read_bytes() != (outs["oidn"] / f"{i:04d}_color.png").read_bytes()
 
+
+def test_presets_follow_the_measured_default():
+    """Every scenes/*.toml renders as benchmarks/denoise.py decided (its denoise.json)."""
+    decision = json.loads((ROOT / "benchmarks" / "results" / "denoise.json").read_text())["decision"]
+    for path in sorted((ROOT / "scenes").glob("*.toml")):
+        r = load_scene(path).render
+        assert r.denoise == decision["denoise"], path.name
+        if decision["denoise"] == "oidn":
+            assert (r.spp, r.denoise_quality) == (decision["spp"], decision["denoise_quality"]), path.name
