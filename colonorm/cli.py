@@ -8,13 +8,12 @@ Ctrl-C stops at the next clean boundary (a checkpoint) and exits with 130.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import tyro
 
-from colonorm.files import Interrupted
+from colonorm.files import one_line_errors
 
 
 def _refuse_existing(path: Path, overwrite: bool) -> None:
@@ -100,18 +99,9 @@ def commands() -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
+    with one_line_errors("colonorm"):  # json.JSONDecodeError is a ValueError
         tyro.extras.subcommand_cli_from_dict(commands(), prog="colonorm", args=argv,
                                              description="Surface-normal based colonoscopy reconstruction.")
-    except (ValueError, OSError, json.JSONDecodeError) as e:
-        print(f"colonorm: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except Interrupted as e:
-        print(f"colonorm: interrupted: {e}", file=sys.stderr)
-        raise SystemExit(130) from None
-    except KeyboardInterrupt:
-        print("colonorm: interrupted (files written so far are complete)", file=sys.stderr)
-        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ import tyro
 
 from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, git_revision, tiff_bytes, versions
+from colonorm.precision import choose_precision
 from colonorm.metrics import (
     DEPTH_METRICS,
     STATUS_NAMES,
@@ -463,7 +464,7 @@ def _stamp_matches(folder, name: str, stamp: dict) -> bool:
         return False
 
 
-def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool) -> Path:
+def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool, amp: bool = True) -> Path:
     """Predict every test sequence of ``folds`` with a train-nd checkpoint into OUT/predictions/<name>/
     (skipping sequences already predicted by the same checkpoint); returns that folder."""
     from colonorm.data.folds import load_folds
@@ -471,19 +472,20 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
 
     fold_obj = load_folds(folds)
     root = folder.path / "predictions" / _safe(name)
-    stamp = {"checkpoint": str(checkpoint), "fingerprint": _fingerprint([checkpoint])}
+    stamp = {"checkpoint": str(checkpoint), "fingerprint": _fingerprint([checkpoint]), "amp": amp}
     for s in sorted({s for f in range(fold_obj.k) for s in fold_obj.test[f]}):
         rel = f"predictions/{_safe(name)}/{s}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
         if progress:
             print(f"evaluate: predicting {s} with {checkpoint}", file=sys.stderr)
-        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True)
+        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True, amp=amp)
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
 
-def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool) -> Path:
+def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool,
+                     amp: bool = True) -> Path:
     """Predict every test sequence with a ``colonorm train-nr`` model (``iterations`` x NR, initialised
     as it was trained: from its NormDepth checkpoint, or flat) into OUT/predictions/<name>/ as float32
     depth TIFFs in the NR training's view; returns that folder."""
@@ -508,6 +510,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
         if not nd_path.is_file():
             raise EvaluationError(f"{model_path}: its ND init checkpoint {nd_path} does not exist")
         nd = load_checkpoint(nd_path)[0]
+        choose_precision("cpu", amp, amp, True).model(nd)
     elif init != "flat":
         raise EvaluationError(f"{model_path}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
     v = dict(run["tuples"]["view"])
@@ -515,7 +518,9 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
                           crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
     fold_obj = load_folds(folds)
     root = folder.path / "predictions" / _safe(name)
-    stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path])}
+    precision = choose_precision("cpu", amp, amp, True)
+    precision.model(refiner)
+    stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path]), "precision": precision.name}
     for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
         rel = f"predictions/{_safe(name)}/{sname}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
@@ -532,11 +537,13 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
             d0 = n0 = None
             with torch.no_grad():
                 if nd is not None:
-                    d, n = nd.predict_depth(rgb, K)
+                    with precision.context():
+                        d, n = nd.predict_depth(precision.images(rgb), K)
                     d0, n0 = d[0], (n[0] if n else None)
-                depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0).depth
+                depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0,
+                               precision=precision).depth
             folder.write_bytes(f"{rel}/{i:04d}_depth.tiff", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
-        info = {"source_refiner": stamp, "init": init, "intrinsics": {"model": "pinhole", "width": view.camera.width,
+        info = {"source_refiner": stamp, "init": init, "precision": precision.to_dict(), "intrinsics": {"model": "pinhole", "width": view.camera.width,
                                                                       "height": view.camera.height, "K": view.camera.K.tolist()}}
         folder.write_text(f"{rel}/predict.json", json.dumps(info, indent=2) + "\n")
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
@@ -556,6 +563,7 @@ def evaluate(
     figures: bool = True,
     figure_frames: int = 3,
     progress: bool = True,
+    amp: bool = True,
 ) -> dict:
     """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
 
@@ -580,9 +588,8 @@ def evaluate(
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
         progress: Show progress bars.
+        amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
     """
-    from tqdm import tqdm
-
     from colonorm.data.folds import load_folds
 
     t_start = time.perf_counter()
@@ -632,11 +639,11 @@ def evaluate(
         if folder.manifest_tool not in (None, TOOL):
             raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
         return _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings,
-                              figures, figure_frames, progress, t_start)
+                              figures, figure_frames, progress, t_start, amp)
 
 
 def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings, figures,
-                   figure_frames, progress, t_start) -> dict:
+                   figure_frames, progress, t_start, amp) -> dict:
     from tqdm import tqdm
 
     out = folder.path
@@ -649,9 +656,9 @@ def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, check
     for (r, n), nm in zip(nr_rows, nr_names):
         run_configs[nm] = {"refiner": str(r), "iterations": n,
                            "config": json.loads((r.parent / "config.json").read_text()) if (r.parent / "config.json").is_file() else None}
-    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, folder, progress)
+    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, folder, progress, amp)
                                        for c, n in zip(checkpoints, names[len(predictions):len(predictions) + len(checkpoints)]))
-                   + tuple(_predict_refiner(r, n, nm, data_root, folds, folder, progress) for (r, n), nm in zip(nr_rows, nr_names)))
+                   + tuple(_predict_refiner(r, n, nm, data_root, folds, folder, progress, amp) for (r, n), nm in zip(nr_rows, nr_names)))
 
     methods = {}
     bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)

@@ -17,6 +17,7 @@ Torch-free and Mitsuba-free: simlab imports this module as well (``torch`` only 
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import errno
 import hashlib
@@ -643,6 +644,24 @@ class Interruptible:
             for sig, old in self._old.items():
                 signal.signal(sig, old)
             self._old = None
+
+
+@contextlib.contextmanager
+def one_line_errors(prog: str):
+    """Around a command line: bad input (ValueError, OSError, including this module's errors) prints
+    ``PROG: error: MESSAGE`` and exits with status 2; Ctrl-C (:class:`Interrupted` at a clean boundary,
+    or a second Ctrl-C) prints ``PROG: interrupted: ...`` and exits with 130. No traceback either way."""
+    try:
+        yield
+    except (ValueError, OSError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except Interrupted as e:
+        print(f"{prog}: interrupted: {e}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted (every file written so far is complete; running the command again resumes)", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 def ignore_interrupts(*_) -> None:

@@ -24,6 +24,7 @@ from colonorm.geometry import (
     rotate,
     rays,
     sample,
+    unit,
 )
 
 # ----------------------------------------------------------------------------------------------
@@ -35,13 +36,15 @@ def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03
     """Per-pixel, per-channel SSIM ``(B, C, H, W)`` over 3x3 windows (uniform weights, reflection
     padding: Monodepth2's form), clamped to [-1, 1]; images in [0, 1].
 
-    The five local means come from one 3x3 average pooling of the stacked
-    ``x, y, x^2, y^2, xy``, which is several times faster on the CPU than a separate Gaussian
-    filter per moment.
+    The five local means come from one 3x3 box filter of the stacked ``x, y, x^2, y^2, xy``: a
+    depthwise convolution with weights 1/9, the same sums as Monodepth2's ``AvgPool2d(3, 1)``, which
+    oneDNN runs ~3x faster than the CPU's average pooling (forward and backward).
     """
     C = x.shape[1]
     xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mx, my, sxx, syy, sxy = F.avg_pool2d(torch.cat([xp, yp, xp * xp, yp * yp, xp * yp], 1), 3, 1).split(C, 1)
+    stack = torch.cat([xp, yp, xp * xp, yp * yp, xp * yp], 1)
+    box = torch.full((5 * C, 1, 3, 3), 1.0 / 9.0, dtype=stack.dtype, device=stack.device)
+    mx, my, sxx, syy, sxy = F.conv2d(stack, box, groups=5 * C).split(C, 1)
     var_x, var_y, cov = sxx - mx * mx, syy - my * my, sxy - mx * my
     num = (2 * mx * my + c1) * (2 * cov + c2)
     den = (mx * mx + my * my + c1) * (var_x + var_y + c2)
@@ -285,7 +288,7 @@ def init_loss(
                 pix, computed = reproject(depth, K, T.detach())
             if use_norm:
                 n_s, _ = sample(normals_src[i], pix)
-                norm_terms.append(normal_consistency(F.normalize(n_s, dim=1, eps=1e-12), normals_tgt,
+                norm_terms.append(normal_consistency(unit(n_s), normals_tgt,
                                                      T if weights.consistency_to_pose else T.detach()))
             if use_depth:
                 d_s, _ = sample(depths_src[i], pix)

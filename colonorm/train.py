@@ -50,6 +50,7 @@ from colonorm.files import (
     git_revision,
     ignore_interrupts,
     load_torch_file,
+    one_line_errors,
     torch_bytes,
     versions,
 )
@@ -788,14 +789,8 @@ def _stop_requested(stop: Interruptible, ctx: "_Dist") -> bool:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m colonorm.train`` (also under ``torchrun``)."""
-    try:
+    with one_line_errors("colonorm.train"):
         tyro.cli(train_nd, args=argv, prog="colonorm.train")
-    except (ValueError, OSError) as e:
-        print(f"colonorm.train: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except (Interrupted, KeyboardInterrupt) as e:
-        print(f"colonorm.train: interrupted{': ' + str(e) if str(e) else ''}", file=sys.stderr)
-        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -64,9 +64,10 @@ from colonorm.files import (
     torch_bytes,
     versions,
 )
-from colonorm.geometry import reproject, sample
+from colonorm.geometry import reproject, sample, unit
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
+from colonorm.precision import FLOAT32, Precision, choose_precision
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
@@ -141,6 +142,13 @@ class TrainNRConfig:
     """At most this many validation targets (spread evenly)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    amp: bool = True
+    """bfloat16 autocast of the normal net's and the neural integrator's convolutions where the device has
+    bfloat16 units (light field, rays, losses and the analytic solve stay float32: colonorm.precision)."""
+    amp_cpu: bool = True
+    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
+    channels_last: bool = True
+    """Networks and images in channels_last (NHWC) memory format."""
 
     def __post_init__(self):
         if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
@@ -228,7 +236,7 @@ def refined_normal_consistency(tgt: Refinement, src: Refinement, depth_gt: torch
         pix, computed = reproject(d, K_i, src_T_tgt)
         n_at, _ = sample(n_s, pix)
         m = valid * projection_mask(pix, computed, size[0], size[1])
-        err = normal_consistency(F.normalize(n_at, dim=1, eps=1e-12), n_t, src_T_tgt)
+        err = normal_consistency(unit(n_at), n_t, src_T_tgt)
         total = total + (err * m).sum() / m.sum().clamp(min=1.0)
     return total
 
@@ -246,7 +254,8 @@ def set_phase(model: NormalDepthRefiner, phase: int) -> list[torch.nn.Parameter]
     return [p for p in model.parameters() if p.requires_grad]
 
 
-def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NRLossWeights, init_fn: InitFn) -> dict:
+def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NRLossWeights, init_fn: InitFn,
+                 precision: Precision = FLOAT32) -> dict:
     """The loss of ``phase`` on one batch (tensors already on the model's device) and its parts."""
     kind = "analytic" if phase == 1 else "neural"
     rgb, K = batch["rgb"], batch["K"]
@@ -260,7 +269,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
     dev = rgb.device
     depth0 = depth0.to(dev) if depth0 is not None else None
     normals0 = normals0.to(dev) if normals0 is not None else None
-    out = model(rgb, K, mask, depth0, normals0, integrator=kind)
+    out = model(rgb, K, mask, depth0, normals0, integrator=kind, precision=precision)
     zero = rgb.new_zeros(())
     parts = {"gt": zero, "norm": zero, "dfn": zero}
 
@@ -277,7 +286,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
         if weights.normal > 0 and has_pose:
             d_s, n_s = init_fn(batch, True)
             src = model(batch["src_rgb"][:, 0], K, mask, d_s.to(dev) if d_s is not None else None,
-                        n_s.to(dev) if n_s is not None else None, integrator=kind)
+                        n_s.to(dev) if n_s is not None else None, integrator=kind, precision=precision)
             parts["norm"] = refined_normal_consistency(out, src, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
     if phase in (2, 3):
         fov = mask if mask is not None else None
@@ -301,9 +310,9 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
 
 
 def train_step(model: NormalDepthRefiner, optimizer: torch.optim.Optimizer, batch: dict, phase: int,
-               weights: NRLossWeights, init_fn: InitFn) -> dict[str, float]:
+               weights: NRLossWeights, init_fn: InitFn, precision: Precision = FLOAT32) -> dict[str, float]:
     """One optimiser step of ``phase`` (call :func:`set_phase` first); returns the losses as floats."""
-    res = phase_losses(model, batch, phase, weights, init_fn)
+    res = phase_losses(model, batch, phase, weights, init_fn, precision)
     optimizer.zero_grad(set_to_none=True)
     res["total"].backward()
     optimizer.step()
@@ -336,6 +345,8 @@ def _dataset(cfg: TrainNRConfig) -> Dataset:
 
 
 # config fields a resumed run may change
+# fields added after the first checkpoints were written, with the behaviour those checkpoints had
+_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False}
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out"}
 
 
@@ -350,7 +361,7 @@ def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
 
 @torch.no_grad()
 def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, integrator: str, max_tuples: int,
-                batch_size: int = 4, device: str | torch.device = "cpu") -> dict:
+                batch_size: int = 4, device: str | torch.device = "cpu", precision: Precision = FLOAT32) -> dict:
     """Mean depth metrics (:func:`colonorm.metrics.depth_metrics`, median-scaled) of the refined depth and
     the mean angle (degrees) of the refined normals against the ground truth, over at most ``max_tuples`` targets."""
     from torch.utils.data import default_collate
@@ -374,7 +385,7 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
                 mask = None
             d0, n0 = init_fn(batch, False)
             out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
-                        n0.to(device) if n0 is not None else None, integrator=integrator)
+                        n0.to(device) if n0 is not None else None, integrator=integrator, precision=precision)
             gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
             if "fov_mask" in batch:
                 gt_mask = gt_mask & _bool(batch["fov_mask"])
@@ -467,6 +478,8 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
     model = NormalDepthRefiner(cfg.model).to(device)
+    precision = choose_precision(device, cfg.amp, cfg.amp_cpu, cfg.channels_last)
+    precision.model(model)
     ckpt_path = out / "checkpoint.pt"
     done, global_step, opt_state, phase_idx = [0, 0, 0], 0, None, 0
     last_val: dict = {}
@@ -476,7 +489,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
             raise CheckpointError(f"checkpoint: {ckpt_path} is not a colonorm train-nr checkpoint")
         if ckpt["config"].get("model") != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
-        details = config_changes(ckpt["config"], resolved, _RESUMABLE_CHANGES)
+        details = config_changes({**_LEGACY, **ckpt["config"]}, resolved, _RESUMABLE_CHANGES)
         if details:
             raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
         if "data" in ckpt:
@@ -497,7 +510,10 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
         print(f"nr: nothing to do, {ckpt_path} has done {done} of {list(cfg.steps)} steps", file=sys.stderr)
         return {"global_step": global_step, "last": {}, "val": {}, "out": str(out), "checkpoint": str(ckpt_path),
                 "model": str(out / "model.pt")}
+    print(f"nr: networks in {precision.name}{', channels_last' if precision.channels_last else ''} ({precision.reason})",
+          file=sys.stderr)
     folder.write_text("config.json", json.dumps({**resolved, "data": data, "resumed_from_step": global_step,
+                                                 "precision": precision.to_dict(),
                                                  "provenance": {"versions": versions(), "git_revision": git_revision()}}, indent=2))
 
     def save(optimizer) -> None:
@@ -545,7 +561,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                                     worker_init_fn=ignore_interrupts)
                 for batch in loader:
                     model.train()
-                    last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn)
+                    last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn, precision)
                     done[phase_idx] += 1
                     global_step += 1
                     bar.update(1)
@@ -560,7 +576,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                     if step == n_steps and val_dataset is not None:
                         with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
                             last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
-                                                   cfg.val_tuples, cfg.batch_size, device)
+                                                   cfg.val_tuples, cfg.batch_size, device, precision)
                         log_write({"phase": phase, "step": step, "global_step": global_step, "val": last_val})
                     if interrupted:  # after the phase-end validation, so a resume redoes nothing
                         raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "

@@ -14,7 +14,7 @@ from typing import Literal
 
 import tyro
 
-from colonorm.files import Interrupted
+from colonorm.files import one_line_errors
 from simlab.backend import BackendError
 from simlab.config import ConfigError, SceneConfig, load_scene, override
 
@@ -143,17 +143,12 @@ def calibrate(
 
 def main(argv: list[str] | None = None) -> None:
     try:
-        tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate}, prog="simlab", args=argv,
-                                             description="Synthetic colonoscopy sequences with exact ground truth.")
-    except (ConfigError, BackendError, ValueError, OSError) as e:
+        with one_line_errors("simlab"):
+            tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate}, prog="simlab", args=argv,
+                                                 description="Synthetic colonoscopy sequences with exact ground truth.")
+    except BackendError as e:  # not a ValueError: no usable libLLVM / Mitsuba variant
         print(f"simlab: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-    except Interrupted as e:
-        print(f"simlab: interrupted: {e}", file=sys.stderr)
-        raise SystemExit(130) from None
-    except KeyboardInterrupt:
-        print("simlab: interrupted (files written so far are complete; a rerun of the same command resumes)", file=sys.stderr)
-        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

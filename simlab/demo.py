@@ -43,7 +43,6 @@ def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: i
 
 
 def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width: int, spp: int, overwrite: bool) -> None:
-    out = folder.path
     summary = {}
     for preset in presets:
         cfg = load_scene(preset)
@@ -65,18 +64,10 @@ def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width
 
 def cli(argv: list[str] | None = None) -> None:
     """``python -m simlab.demo``: errors print one line and exit with status 2, Ctrl-C with 130."""
-    import sys
+    from colonorm.files import one_line_errors
 
-    from colonorm.files import Interrupted
-
-    try:
+    with one_line_errors("simlab demo"):
         tyro.cli(main, args=argv)
-    except (ValueError, OSError) as e:
-        print(f"simlab demo: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except (Interrupted, KeyboardInterrupt) as e:
-        print(f"simlab demo: interrupted{': ' + str(e) if str(e) else ''}; run it again to finish", file=sys.stderr)
-        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

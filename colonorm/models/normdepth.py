@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from colonorm.geometry import check_intrinsics, rays, resize_intrinsics
+from colonorm.geometry import check_intrinsics, rays, resize_intrinsics, unit
 from colonorm.models.resnet import NUM_CH_ENC, ResNet18Encoder, check_images
 
 NUM_CH_DEC = (16, 32, 64, 128, 256)
@@ -82,7 +82,7 @@ def face_camera(normals: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     ``n' = n - 2 max(0, n . r) r`` with ``r`` the unit viewing ray of the pixel (``K`` at this
     resolution): identity where ``n . r <= 0``, a reflection (``n' . r = -n . r``) elsewhere.
     """
-    r = F.normalize(rays(K, normals.shape[-2], normals.shape[-1]), dim=1)
+    r = unit(rays(K, normals.shape[-2], normals.shape[-1]))
     return normals - 2.0 * (normals * r).sum(1, keepdim=True).clamp(min=0.0) * r
 
 
@@ -243,7 +243,7 @@ class NormDepth(nn.Module):
         with torch.autocast(images.device.type, enabled=False):  # rays need float32 (pixel coordinates up to ~1000)
             for s, n in enumerate(raw):
                 K_s = resize_intrinsics(K.float(), 2.0**-s, 2.0**-s)
-                normals.append(face_camera(F.normalize(n.float(), dim=1, eps=1e-6), K_s))
+                normals.append(face_camera(unit(n.float(), eps=1e-6), K_s))
         return depth, normals
 
     # -- pose ---------------------------------------------------------------------------------

@@ -39,9 +39,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from colonorm.geometry import check_depth, check_intrinsics, check_tensor, normals_from_depth, rays, resize_intrinsics
+from colonorm.geometry import check_depth, check_intrinsics, check_tensor, normals_from_depth, rays, resize_intrinsics, unit
 from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
 from colonorm.lightfield import PROFILES, light_field
+from colonorm.precision import FLOAT32, Precision
 
 INTEGRATORS = ("neural", "analytic")
 NORMAL_INPUTS = ("depth", "previous")
@@ -156,7 +157,7 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def face_camera(normals: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
     """Reflect unit normals that face away (``n . r > 0``) across the plane orthogonal to the ray
     (continuous: identity at ``n . r = 0``; keeps unit length). ``ray_dirs`` ``(B, 3, H, W)``, any length."""
-    r = F.normalize(ray_dirs, dim=1, eps=1e-12)
+    r = unit(ray_dirs)
     return normals - 2.0 * F.relu((normals * r).sum(1, keepdim=True)) * r
 
 
@@ -228,8 +229,9 @@ class NormalNet(nn.Module):
         u2 = F.relu(self.up2(f3)) + f2
         u1 = F.relu(self.up1(u2)) + f1
         residual = self.tail(u1)[..., :H, :W]
-        n = F.normalize(n_in + residual, dim=1, eps=1e-12)
-        return face_camera(n, ray_dirs)
+        with torch.autocast(x.device.type, enabled=False):  # the unit normals in float32 (colonorm.precision)
+            n = unit(n_in.float() + residual.float())
+            return face_camera(n, ray_dirs.float())
 
 
 class NeuralIntegrator(nn.Module):
@@ -271,13 +273,14 @@ class NeuralIntegrator(nn.Module):
         return torch.cat([res, m], 1)
 
     def forward(self, normals: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        x, (H, W) = _pad_to(self.features(normals, depth, K, mask), 4)
+        with torch.autocast(depth.device.type, enabled=False):  # log-depth gradients need float32 rays
+            x, (H, W) = _pad_to(self.features(normals.float(), depth.float(), K.float(), mask), 4)
         f1 = self.e1(x)
         f2 = self.e2(f1)
         f3 = self.e3(f2)
         g2 = self.d2(torch.cat([F.interpolate(f3, size=f2.shape[-2:], mode="bilinear", align_corners=False), f2], 1))
         g1 = self.d1(torch.cat([F.interpolate(g2, size=f1.shape[-2:], mode="bilinear", align_corners=False), f1], 1))
-        step = self.max_log_step * torch.tanh(self.out(g1)[..., :H, :W])
+        step = self.max_log_step * torch.tanh(self.out(g1)[..., :H, :W].float())
         return depth * torch.exp(step)
 
 
@@ -315,7 +318,7 @@ def _check_inputs(rgb, K, mask, depth, normals) -> torch.Tensor:
 
 def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator, cfg: RefineConfig,
            mask: torch.Tensor | None = None, depth: torch.Tensor | None = None, normals: torch.Tensor | None = None,
-           cache: FactorCache | None = None) -> Refinement:
+           cache: FactorCache | None = None, precision: Precision = FLOAT32) -> Refinement:
     """Run NR (see the module docstring).
 
     Args:
@@ -328,6 +331,8 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
         depth: initial depth ``(B, 1, H, W)`` mm ("ND init"); None: the flat init.
         normals: initial normals ``(B, 3, H, W)`` (used with ``cfg.normal_input == 'previous'``).
         cache: factorisations for the analytic integrator.
+        precision: the networks' precision (:mod:`colonorm.precision`): the normal net's and the neural
+            integrator's convolutions run in it; the light field, rays and the analytic solve stay float32.
     """
     mask = _check_inputs(rgb, K, mask, depth, normals)
     if not (integrator == "analytic" or isinstance(integrator, nn.Module)):
@@ -345,14 +350,14 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
         D = _resize(depth / s0, sizes[0], "area")
     N = None
     if normals is not None and cfg.normal_input == "previous":
-        N = face_camera(F.normalize(_resize(normals, sizes[0], "area"), dim=1, eps=1e-12), rays(resize_intrinsics(K, sizes[0][1] / W, sizes[0][0] / H), *sizes[0]))
+        N = face_camera(unit(_resize(normals, sizes[0], "area")), rays(resize_intrinsics(K, sizes[0][1] / W, sizes[0][0] / H), *sizes[0]))
     elif depth is None and cfg.normal_input == "previous":
         N = torch.zeros(B, 3, *sizes[0], dtype=dtype, device=rgb.device)
         N[:, 2] = -1.0
 
     out = Refinement()
     light_offset = None if cfg.light_offset is None else torch.tensor(cfg.light_offset, dtype=dtype, device=rgb.device)
-    unit = s0.detach().clone()
+    mm_per_unit = s0.detach().clone()
     for k, (h, w) in enumerate(sizes):
         K_s = resize_intrinsics(K, w / W, h / H)
         r_s = rays(K_s, h, w)
@@ -364,22 +369,24 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
         if k > 0:
             D = _resize(D, (h, w), "bilinear")
             if N is not None:
-                N = face_camera(F.normalize(_resize(N, (h, w), "bilinear"), dim=1, eps=1e-12), r_s)
+                N = face_camera(unit(_resize(N, (h, w), "bilinear")), r_s)
         for it in range(cfg.iterations):
             mean = masked_mean(D, m_s)
             D = D / mean
-            unit = unit * mean  # mm per unit of D (up to the initial depth's own scale)
+            mm_per_unit = mm_per_unit * mean  # mm per unit of D (up to the initial depth's own scale)
             n_depth = normals_from_depth(D, K_s)
             n_in = N if (cfg.normal_input == "previous" and N is not None) else n_depth
             # the offset is in mm; D is scale-normalised, so the offset is expressed in D's unit
-            offset = None if light_offset is None else light_offset.view(1, 3) / unit.view(-1, 1)
+            offset = None if light_offset is None else light_offset.view(1, 3) / mm_per_unit.view(-1, 1)
             Fdir, A = light_field(D, K_s, cfg.mu, offset, cfg.profile)
             parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(dtype)] if cfg.mask_channel else [])
-            N = normal_net(torch.cat(parts, 1), n_in, r_s)
+            with precision.context():
+                N = normal_net(precision.images(torch.cat(parts, 1)), n_in, r_s)
             if integrator == "analytic":
                 D = integrate_normals(N, K_s, m_s, reference=D, cache=cache)
             else:
-                D = integrator(N, D, K_s, m_s)
+                with precision.context():
+                    D = integrator(N, D, K_s, m_s)
             out.depths.append(D * s0)
             out.normals.append(N)
             out.K.append(K_s)
@@ -395,8 +402,8 @@ class NormalDepthRefiner(nn.Module):
     """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator`, the analytic integrator's
     factor cache and the :class:`RefineConfig`; ``forward`` is :func:`refine`.
 
-    ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None)``; ``integrator``
-    overrides ``cfg.integrator`` ('neural' or 'analytic').
+    ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None, precision=FLOAT32)``;
+    ``integrator`` overrides ``cfg.integrator`` ('neural' or 'analytic').
     """
 
     def __init__(self, cfg: RefineConfig = RefineConfig()):
@@ -406,12 +413,13 @@ class NormalDepthRefiner(nn.Module):
         self.integrator = NeuralIntegrator(cfg.integrator_width, cfg.max_log_step, cfg.residual_clip)
         self.cache = FactorCache(8)
 
-    def forward(self, rgb, K, mask=None, depth=None, normals=None, integrator: str | None = None) -> Refinement:
+    def forward(self, rgb, K, mask=None, depth=None, normals=None, integrator: str | None = None,
+                precision: Precision = FLOAT32) -> Refinement:
         kind = integrator if integrator is not None else self.cfg.integrator
         if kind not in INTEGRATORS:
             raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {kind!r}")
         return refine(rgb, K, self.normal_net, "analytic" if kind == "analytic" else self.integrator, self.cfg,
-                      mask, depth, normals, self.cache)
+                      mask, depth, normals, self.cache, precision)
 
 
 __all__ = ["INTEGRATORS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
