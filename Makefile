@@ -24,12 +24,14 @@ demo: $(STAMP)
 # The small size of every benchmark (about an hour on 2 CPU cores); results in benchmarks/results/.
 bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out benchmarks/results
+	$(PY) benchmarks/denoise.py --out benchmarks/results
 	$(PY) benchmarks/lightfield.py --out benchmarks/results
 	$(PY) benchmarks/loader_speed.py --out benchmarks/results
 	$(PY) benchmarks/normdepth_speed.py --out benchmarks/results --threads 1
 	$(PY) benchmarks/nr_speed.py --out benchmarks/results
 	$(PY) benchmarks/recon.py --out benchmarks/results
 	$(PY) benchmarks/speed.py --out benchmarks/results
+	$(PY) benchmarks/precision.py --out benchmarks/results
 	$(PY) benchmarks/enface_vs_barrel.py --out benchmarks/results
 	$(PY) benchmarks/mu_sweep.py --out benchmarks/results
 	$(PY) benchmarks/normdepth_coupling.py --out benchmarks/results

@@ -85,6 +85,62 @@ def _inference(kind: str, precision: Precision, h: int, w: int):
     return run
 
 
+def _previous_kernels():
+    """The kernels L_init used before this benchmark's change, to time against side by side: F.normalize,
+    SSIM's 3x3 average pooling and the element-wise finite check (same values, up to rounding)."""
+    import torch.nn.functional as F
+
+    import colonorm.geometry as geometry
+    import colonorm.losses as losses
+
+    def ssim_avgpool(x, y, c1=0.01**2, c2=0.03**2):
+        C = x.shape[1]
+        xp, yp = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+        mx, my, sxx, syy, sxy = F.avg_pool2d(torch.cat([xp, yp, xp * xp, yp * yp, xp * yp], 1), 3, 1).split(C, 1)
+        var_x, var_y, cov = sxx - mx * mx, syy - my * my, sxy - mx * my
+        return ((2 * mx * my + c1) * (2 * cov + c2) / ((mx * mx + my * my + c1) * (var_x + var_y + c2))).clamp(-1.0, 1.0)
+
+    def check_elementwise(name, x, channels=None, ndim=4, finite=True):
+        geometry.check_tensor(name, x, channels, ndim, finite=False)
+        if finite and not torch.isfinite(x).all():
+            raise ValueError(f"{name}: expected finite values")
+
+    return {(losses, "ssim"): ssim_avgpool, (losses, "unit"): lambda v, dim=1, eps=1e-12: F.normalize(v, dim=dim, eps=eps),
+            (losses, "check_tensor"): check_elementwise}
+
+
+def _init_loss_call(b: int, h: int, w: int, kernels: dict | None, compiled: bool = False):
+    """L_init forward + backward on random frames (2 sources, 4 scales, every term), with ``kernels``
+    patched in for the duration of each call (None: the current ones)."""
+    import colonorm.losses as losses
+
+    g = torch.Generator().manual_seed(0)
+    K = _K(b, h, w)
+    target = torch.rand(b, 3, h, w, generator=g)
+    sources = [torch.rand(b, 3, h, w, generator=g) for _ in range(2)]
+    T = torch.eye(4).repeat(b, 1, 1)
+    T[:, 2, 3] = 1.0
+    base = 20.0 + 40.0 * torch.rand(b, 1, h, w, generator=g)
+    normals = torch.nn.functional.normalize(torch.randn(b, 3, h, w, generator=g) + torch.tensor([0, 0, -3.0]).view(1, 3, 1, 1), dim=1)
+    fn = torch.compile(losses.init_loss, dynamic=False) if compiled else losses.init_loss
+
+    def run():
+        saved = {k: getattr(*k) for k in (kernels or {})}
+        for (mod, name), f in (kernels or {}).items():
+            setattr(mod, name, f)
+        try:
+            poses = [T.clone().requires_grad_(True), T.clone().requires_grad_(True)]
+            depths = [base.clone().requires_grad_(True) for _ in range(4)]
+            n = normals.clone().requires_grad_(True)
+            ds = [base.clone().requires_grad_(True) for _ in range(2)]
+            ns = [normals.clone().requires_grad_(True) for _ in range(2)]
+            fn(target, sources, depths, poses, K, n, ds, ns, InitLossWeights()).total.backward()
+        finally:
+            for (mod, name), f in saved.items():
+                setattr(mod, name, f)
+    return run
+
+
 def speed(rounds: int, per_round: int, threads: int) -> dict:
     torch.set_num_threads(threads)
     fast = choose_precision("cpu")
@@ -95,8 +151,16 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
     for kind in ("Monodepth2", "NormDepth", "ND + 1xNR"):
         stages[f"inference {kind} 256x320 B1 | float32"] = _inference(kind, FLOAT32, 256, 320)
         stages[f"inference {kind} 256x320 B1 | {fast.name}"] = _inference(kind, fast, 256, 320)
-    for fn in stages.values():  # warm-up: first calls build oneDNN kernels for each shape
+    previous = _previous_kernels()
+    for h, w in ((256, 320), (128, 160)):
+        stages[f"L_init fwd+bwd {w}x{h} B4, previous kernels"] = _init_loss_call(4, h, w, previous)
+        stages[f"L_init fwd+bwd {w}x{h} B4"] = _init_loss_call(4, h, w, None)
+    stages["L_init fwd+bwd 320x256 B4, torch.compile"] = _init_loss_call(4, 256, 320, None, compiled=True)
+    compile_s = {}
+    for k, fn in stages.items():  # warm-up: first calls build oneDNN kernels for each shape (and compile)
+        t = time.perf_counter()
         fn()
+        compile_s[k] = time.perf_counter() - t
         fn()
     times = {k: [] for k in stages}
     for _ in range(rounds):
@@ -107,7 +171,7 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
             times[k].append((time.perf_counter() - t) / per_round)
     med = {k: statistics.median(v) for k, v in times.items()}
     return {"median_s": med, "all_s": times, "rounds": rounds, "per_round": per_round, "threads": threads,
-            "fast": fast.to_dict()}
+            "fast": fast.to_dict(), "first_call_s": compile_s}
 
 
 def learning(work: Path, steps: int, seeds: int, threads: int, width: int, height: int) -> dict:
@@ -161,13 +225,21 @@ def _markdown(res: dict, out: Path, cmd: str) -> list[str]:
                   f"| stage | float32 (ms) | {fast} + channels_last (ms) | speed-up |", "|---|---|---|---|"]
         med = sp["median_s"]
         for k in med:
-            if not k.endswith("| float32"):
+            if not k.endswith(" | float32"):
                 continue
             base = k.rsplit(" | ", 1)[0]
             a, b = med[k], med.get(f"{base} | {fast}")
             if b is None:
                 continue
             lines.append(f"| {base} | {1000 * a:.0f} | {1000 * b:.0f} | {a / b:.2f}x |")
+        lines += ["", "L_init forward + backward (2 sources, 4 scales, every term; float32 as always):", "",
+                  "| size | previous kernels (ms) | now (ms) | speed-up |", "|---|---|---|---|"]
+        for size in ("320x256", "160x128"):
+            a, b = med[f"L_init fwd+bwd {size} B4, previous kernels"], med[f"L_init fwd+bwd {size} B4"]
+            lines.append(f"| {size}, B 4 | {1000 * a:.0f} | {1000 * b:.0f} | {a / b:.2f}x |")
+        c = med["L_init fwd+bwd 320x256 B4, torch.compile"]
+        lines += ["", f"With `torch.compile` (inductor, C++ on the CPU): {1000 * c:.0f} ms at 320x256, after a first call of "
+                      f"{sp['first_call_s']['L_init fwd+bwd 320x256 B4, torch.compile']:.0f} s."]
         nd, md = med.get(f"inference NormDepth 256x320 B1 | {fast}"), med.get(f"inference Monodepth2 256x320 B1 | {fast}")
         nr = med.get(f"inference ND + 1xNR 256x320 B1 | {fast}")
         if nd and md and nr:

@@ -66,7 +66,8 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         spp: Samples per pixel of the RGB image.
         depth_sweep_frames: Frames for the max_depth 2/3/4 comparison (0 skips it).
     """
-    cfg = apply_overrides(load_scene(preset), frames=frames, resolution=(width, height), spp=spp)
+    # plain path tracing, as labelled (the presets denoise 2 spp: benchmarks/denoise.py measures that)
+    cfg = override(apply_overrides(load_scene(preset), frames=frames, resolution=(width, height), spp=spp), "render", denoise="off")
     t0 = time.perf_counter()
     colon = build_colon(cfg.colon, cfg.seed)
     t_colon = time.perf_counter() - t0

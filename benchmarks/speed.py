@@ -2,9 +2,11 @@
 
 Stages (each timed per frame, batch 1, after a warm-up):
   render GT  simlab ground truth only (depth, normals, face ids), camera moving every frame;
-  render RGB simlab path tracing, 16 spp, max_depth 3;
+  render RGB simlab's RGB as the preset renders it (2 spp denoised by OIDN, max_depth 3: benchmarks/denoise.py);
   Monodepth2 / NormDepth  depth (+ normal) network inference (untrained weights: the cost is the same);
   1xNR / 4xNR  the refinement from an ND-init depth (neural integrator);
+  each network stage twice: in float32 and in the precision colonorm picks on this device
+  (bfloat16 + channels_last where the CPU has bfloat16 units: colonorm.precision);
   TSDF       fusion of one 256x320 depth map into a 1 mm volume (per frame of a 20-frame fusion);
   loader     one frame tuple (target + 2 sources, with ground truth) from a rendered 320x256 sequence.
 The stages run in interleaved rounds (A B C ... A B C ...), so a change of load on the shared machine
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
+import copy
 import dataclasses
 import json
 import os
@@ -36,6 +39,7 @@ from colonorm.files import atomic_write_text
 from colonorm.data import FrameTupleDataset, TupleConfig
 from colonorm.data.regrid import ViewConfig
 from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineConfig
+from colonorm.precision import FLOAT32, choose_precision
 from colonorm.recon import FusionConfig, fuse
 from simlab.backend import versions
 from simlab.cameras import make_camera
@@ -68,7 +72,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         rounds, per_round = 10, 20
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
     torch.set_num_threads(threads)
-    cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=per_round * rounds + 2, resolution=(W, H), spp=16)
+    cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=per_round * rounds + 2, resolution=(W, H))
     colon = build_colon(cfg.colon, cfg.seed)
     traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
     renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
@@ -80,9 +84,13 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     loader = FrameTupleDataset([tmp / "seq"], TupleConfig(k=1, view=ViewConfig(resolution=(W, H)), ground_truth=True))
     K = torch.from_numpy(loader.cameras[0].K.astype(np.float32))[None].to(dev)
 
+    fast = choose_precision(dev)
     md2 = NormDepth(ModelConfig(normals=False)).eval().to(dev)
     nd = NormDepth(ModelConfig()).eval().to(dev)
     nr = NormalDepthRefiner(RefineConfig()).eval().to(dev)
+    nets = {"float32": (md2, nd, nr)}
+    if fast.name != "float32":
+        nets[fast.name] = tuple(fast.model(copy.deepcopy(m)) for m in (md2, nd, nr))
     nr4 = dataclasses.replace(nr.cfg, iterations=4)
     image = loader[0]["rgb"][None].to(dev)
     with torch.no_grad():
@@ -102,17 +110,28 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
         state["k"] = (state["k"] + 1) % len(poses)
         return poses[state["k"]]
 
-    @torch.no_grad()
-    def run_nr(cfg_nr):
-        refine(image, K, nr.normal_net, nr.integrator, cfg_nr, depth=d0[0], normals=n0[0])
+    def net_stages(name: str, prec) -> dict:
+        m2, n_d, r = nets[name]
+        suffix = "" if name == "float32" else f" | {name}"
+
+        @torch.no_grad()
+        def depth(net):
+            with prec.context():
+                net.predict_depth(prec.images(image), K)
+
+        @torch.no_grad()
+        def run_nr(cfg_nr):
+            refine(image, K, r.normal_net, r.integrator, cfg_nr, depth=d0[0], normals=n0[0], precision=prec)
+
+        return {f"Monodepth2{suffix}": lambda: depth(m2), f"NormDepth{suffix}": lambda: depth(n_d),
+                f"1xNR{suffix}": lambda: run_nr(r.cfg), f"4xNR{suffix}": lambda: run_nr(nr4)}
 
     stages = {
         "render GT": lambda: (renderer.set_pose(next_pose()), renderer.ground_truth(extras=False)),
-        "render RGB": lambda: (renderer.set_pose(next_pose()), renderer.rgb(seed=state["k"])),
-        "Monodepth2": lambda: torch.no_grad()(md2.predict_depth)(image, K),
-        "NormDepth": lambda: torch.no_grad()(nd.predict_depth)(image, K),
-        "1xNR": lambda: run_nr(nr.cfg),
-        "4xNR": lambda: run_nr(nr4),
+        f"render RGB ({cfg.render.spp} spp, denoise {cfg.render.denoise})": lambda: (renderer.set_pose(next_pose()),
+                                                                                     renderer.rgb(seed=state["k"])),
+        **net_stages("float32", FLOAT32),
+        **(net_stages(fast.name, fast) if fast.name != "float32" else {}),
         "TSDF (per frame)": None,
         "loader": lambda: loader[state["k"] % len(loader)],
     }
@@ -142,9 +161,16 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
                 sync()
                 times[name].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
-    ratios = {"NormDepth / Monodepth2": med["NormDepth"] / med["Monodepth2"], "1xNR / NormDepth": med["1xNR"] / med["NormDepth"],
-              "4xNR / NormDepth": med["4xNR"] / med["NormDepth"]}
-    result = {"median_s": med, "samples_s": times, "ratios": ratios, "budget_s": BUDGET_S, "size": [W, H], "threads": threads, "device": str(dev),
+    ratios = {}
+    for name in nets:
+        sx = "" if name == "float32" else f" | {name}"
+        ratios.update({f"NormDepth / Monodepth2 ({name})": med[f"NormDepth{sx}"] / med[f"Monodepth2{sx}"],
+                       f"1xNR / NormDepth ({name})": med[f"1xNR{sx}"] / med[f"NormDepth{sx}"],
+                       f"4xNR / NormDepth ({name})": med[f"4xNR{sx}"] / med[f"NormDepth{sx}"]})
+        if sx:
+            for k in ("Monodepth2", "NormDepth", "1xNR", "4xNR"):
+                ratios[f"{k}: float32 / {name}"] = med[k] / med[f"{k}{sx}"]
+    result = {"median_s": med, "samples_s": times, "ratios": ratios, "precision": fast.to_dict(), "budget_s": BUDGET_S, "size": [W, H], "threads": threads, "device": str(dev),
               "rounds": rounds, "per_round": per_round,
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
               "versions": {**versions(), "torch": torch.__version__}, "git": git_revision()}

@@ -178,7 +178,7 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
     K_list = view.camera.K.tolist()
     info = {"checkpoint": str(checkpoint), "checkpoint_step": step, "preset": cfg.preset, "inputs": str(inputs), "frames": n,
             "intrinsics": {"model": "pinhole", "width": cfg.width, "height": cfg.height, "K": K_list},
-            "normals": "predicted" if model.normal_decoder is not None else "from predicted depth",
+            "normals": "predicted" if model.has_normals else "from predicted depth",
             "precision": precision.to_dict(),
             "units": "mm; OpenCV camera frame; z-depth; pose.txt world_T_cam column-major, world = first camera"}
     folder.write_text("predict.json", json.dumps(info, indent=2) + "\n")

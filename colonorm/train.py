@@ -332,7 +332,7 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     or True for bfloat16 autocast on the batch's device); the losses the original ones, in float32,
     with every scale's depth upsampled to full resolution.
     """
-    normals = getattr(model, "module", model).normal_decoder is not None
+    normals = getattr(model, "module", model).has_normals
     need_src = (weights.depth > 0) or (normals and weights.normal > 0)
     K = batch["K"]
     if isinstance(precision, bool):
@@ -356,14 +356,15 @@ VAL_METRICS = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
 def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, batch_size: int = 4,
              precision: Precision = FLOAT32) -> dict:
     """Depth metrics of the scale-0 depth against the ground truth (:func:`colonorm.metrics.depth_metrics`:
-    per-image median scaling, valid = ground truth in (0, 100) mm), the mean over at most ``max_tuples`` targets."""
+    per-image median scaling, valid = ground truth in (0, 100) mm), the mean over at most ``max_tuples`` targets;
+    with predicted normals also ``normal_deg``, the mean angle (degrees) to the ground-truth normals."""
     from colonorm.metrics import MetricError, depth_metrics
 
     was_training = model.training
     model.eval()
     n = len(dataset)
     idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
-    errs = []
+    errs, angles = [], []
     try:
         for start in range(0, len(idx), batch_size):
             items = [dataset[i] for i in idx[start:start + batch_size]]
@@ -373,7 +374,14 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
             rgb = torch.stack([it["rgb"] for it in items]).to(device)
             K = torch.stack([it["K"] for it in items]).to(device)
             with precision.context():
-                depth, _ = model.predict_depth(precision.images(rgb), K)
+                depth, normals = model.predict_depth(precision.images(rgb), K)
+            if normals is not None:
+                n_gt = torch.stack([it["normals_cam"] for it in items]).to(device)
+                n_ok = torch.stack([it["normals_valid"] for it in items]).to(device)[:, 0]
+                cos = (normals[0].float() * n_gt).sum(1).clamp(-1.0, 1.0)
+                for c, m in zip(cos, n_ok):
+                    if m.any():
+                        angles.append(float(torch.rad2deg(torch.acos(c[m])).mean()))
             gt = torch.stack([it["depth_mm"] for it in items]).to(device)
             valid = torch.stack([it["depth_valid"] for it in items]).to(device)
             for p, g, v in zip(depth[0].float().cpu().numpy(), gt.cpu().numpy(), valid.cpu().numpy()):
@@ -385,7 +393,10 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
         model.train(was_training)
     if not errs:
         return {"n_images": 0}
-    return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in VAL_METRICS}}
+    out = {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in VAL_METRICS}}
+    if angles:
+        out["normal_deg"] = float(np.mean(angles))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

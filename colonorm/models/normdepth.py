@@ -48,6 +48,10 @@ class ModelConfig:
     normal_scales: int = 1
     """Normal output scales 0..normal_scales-1. L_init uses full-resolution normals only (colonorm.losses), so
     coarser normal heads would stay untrained (and DistributedDataParallel would find unused parameters)."""
+    normal_head: str = "decoder"
+    """How the normals are predicted: 'decoder' (the paper's separate normal decoder, a second full Monodepth2
+    decoder on the shared encoder) or 'shared' (a 3x3 convolution on the depth decoder's full-resolution
+    features: the same trunk for both, ~no extra inference time; scale 0 only)."""
     pose_translation_mm: float = 30.0
     """mm of translation per unit of the pose head's (x0.01) output. **(choice)** 30, not Monodepth2's 1 (its
     metres read as mm): with 1 the initial translations (~1e-3 mm) give the depth network almost no gradient
@@ -61,6 +65,10 @@ class ModelConfig:
             raise ValueError(f"num_scales: expected 1..5, got {self.num_scales}")
         if not 1 <= self.normal_scales <= 5:
             raise ValueError(f"normal_scales: expected 1..5, got {self.normal_scales}")
+        if self.normal_head not in ("decoder", "shared"):
+            raise ValueError(f"normal_head: expected 'decoder' or 'shared', got {self.normal_head!r}")
+        if self.normal_head == "shared" and self.normal_scales != 1:
+            raise ValueError(f"normal_scales: the shared normal head predicts scale 0 only, got {self.normal_scales}")
         if not self.pose_translation_mm > 0:
             raise ValueError(f"pose_translation_mm: expected > 0, got {self.pose_translation_mm}")
 
@@ -154,7 +162,8 @@ class Decoder(nn.Module):
         for s in range(num_scales):
             self.convs[f"outconv_{s}"] = Conv3x3(NUM_CH_DEC[s], out_channels)
 
-    def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+    def forward(self, features: list[torch.Tensor], return_features: bool = False):
+        """Raw outputs per scale; with ``return_features`` also the full-resolution features ``(B, 16, H, W)``."""
         out = [None] * self.num_scales
         x = features[-1]
         for i in range(4, -1, -1):
@@ -165,7 +174,7 @@ class Decoder(nn.Module):
             x = self.convs[f"upconv_{i}_1"](x)
             if i < self.num_scales:
                 out[i] = self.convs[f"outconv_{i}"](x)
-        return out
+        return (out, x) if return_features else out
 
 
 class PoseDecoder(nn.Module):
@@ -220,9 +229,15 @@ class NormDepth(nn.Module):
         self.cfg = cfg
         self.encoder = ResNet18Encoder(1)
         self.depth_decoder = Decoder(1, cfg.num_scales)
-        self.normal_decoder = Decoder(3, cfg.normal_scales) if cfg.normals else None
+        self.normal_decoder = Decoder(3, cfg.normal_scales) if cfg.normals and cfg.normal_head == "decoder" else None
+        self.normal_head = Conv3x3(NUM_CH_DEC[0], 3) if cfg.normals and cfg.normal_head == "shared" else None
         self.pose_encoder = ResNet18Encoder(2)
         self.pose_decoder = PoseDecoder(NUM_CH_ENC[-1])
+
+    @property
+    def has_normals(self) -> bool:
+        """Whether the network predicts normals (False: the Monodepth2 baseline)."""
+        return self.normal_decoder is not None or self.normal_head is not None
 
     # -- depth and normals ------------------------------------------------------------------
 
@@ -234,12 +249,12 @@ class NormDepth(nn.Module):
                              f"got {images.shape[-2]}x{images.shape[-1]}")
         check_intrinsics(K, images)
         feats = self.encoder(images)
-        depth = [sigmoid_to_depth(torch.sigmoid(d.float()), self.cfg.min_depth_mm, self.cfg.max_depth_mm)
-                 for d in self.depth_decoder(feats)]
-        if self.normal_decoder is None:
+        raw_depth, top = self.depth_decoder(feats, return_features=True)
+        depth = [sigmoid_to_depth(torch.sigmoid(d.float()), self.cfg.min_depth_mm, self.cfg.max_depth_mm) for d in raw_depth]
+        if not self.has_normals:
             return depth, None
         normals = []
-        raw = self.normal_decoder(feats)
+        raw = self.normal_decoder(feats) if self.normal_decoder is not None else [self.normal_head(top)]
         with torch.autocast(images.device.type, enabled=False):  # rays need float32 (pixel coordinates up to ~1000)
             for s, n in enumerate(raw):
                 K_s = resize_intrinsics(K.float(), 2.0**-s, 2.0**-s)

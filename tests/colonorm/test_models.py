@@ -65,6 +65,32 @@ def test_default_normals_at_full_resolution_only():
     assert len(depth) == 4 and len(normals) == 1 and normals[0].shape == (1, 3, 64, 64)
 
 
+def test_shared_normal_head_is_one_convolution_on_the_depth_trunk():
+    """normal_head='shared': unit normals facing the camera from a 3x3 convolution on the depth decoder's
+    full-resolution features (16 -> 3 channels), no second decoder; the depth is the decoder model's."""
+    torch.manual_seed(0)
+    full = NormDepth(ModelConfig())
+    torch.manual_seed(0)
+    shared = NormDepth(ModelConfig(normal_head="shared"))
+    assert shared.normal_decoder is None and shared.has_normals and full.has_normals
+    extra = sum(p.numel() for k, p in shared.state_dict().items() if k.startswith("normal_head"))
+    assert extra == 16 * 3 * 9 + 3
+    shared.encoder.load_state_dict(full.encoder.state_dict())
+    shared.depth_decoder.load_state_dict(full.depth_decoder.state_dict())
+    K = intrinsics(1, 64, 96)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        (d_f, _), (d_s, n_s) = full.eval().predict_depth(x, K), shared.eval().predict_depth(x, K)
+    assert torch.equal(d_f[0], d_s[0]) and n_s[0].shape == (1, 3, 64, 96)
+    assert torch.allclose(n_s[0].norm(dim=1), torch.ones(1, 64, 96), atol=1e-5)
+    rays = torch.linalg.inv(K[0]) @ torch.stack([torch.arange(96.0).repeat(64), torch.arange(64.0).repeat_interleave(96), torch.ones(64 * 96)])
+    assert ((n_s[0].reshape(3, -1) * rays).sum(0) <= 1e-5).all()
+    with pytest.raises(ValueError, match="normal_head: expected 'decoder' or 'shared'"):
+        ModelConfig(normal_head="tiny")
+    with pytest.raises(ValueError, match="shared normal head predicts scale 0 only"):
+        ModelConfig(normal_head="shared", normal_scales=2)
+
+
 def test_monodepth2_has_no_normal_decoder():
     m = NormDepth(ModelConfig(normals=False))
     assert m.normal_decoder is None and not any(k.startswith("normal_decoder") for k in m.state_dict())
