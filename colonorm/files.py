@@ -353,7 +353,10 @@ class OwnedFolder:
         if not path.exists():
             return
         try:
-            lines = path.read_bytes().decode().splitlines()
+            raw = path.read_bytes().decode()
+            lines = raw.splitlines()
+            if len(lines) == 1 and not raw.endswith("\n") and raw.startswith('{"format": "' + MANIFEST_FORMAT):
+                return  # the very first record was cut short: nothing was written after it
             head = json.loads(lines[0]) if lines else None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
             raise FolderError(f"out: {path} is not a readable manifest ({type(e).__name__}); this folder's files cannot be "
@@ -386,21 +389,24 @@ class OwnedFolder:
 
     def _append_records(self, records: list[dict]) -> None:
         path = self.path / MANIFEST
-        new = not path.exists()
-        if new:
-            self._manifest_tool = self.tool
-            head = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "tool": self.tool,
-                    "note": "files written by colonorm-lab commands into this folder; only these are ever replaced or removed"}
-            records = [head] + records
-        text = "".join(json.dumps(r) + "\n" for r in records)
+        head = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "tool": self._manifest_tool or self.tool,
+                "note": "files written by colonorm-lab commands into this folder; only these are ever replaced or removed"}
         try:
-            with open(path, "r+" if not new else "a") as f:
-                if not new:  # drop a record cut short by a crash (or a full disk) before appending
-                    data = f.read()
-                    if data and not data.endswith("\n"):
-                        f.truncate(data.rfind("\n") + 1)
-                    f.seek(0, os.SEEK_END)
-                f.write(text)
+            with open(path, "r+b" if path.exists() else "w+b") as f:
+                end = f.seek(0, os.SEEK_END)
+                if end:  # drop a record cut short by a crash (or a full disk) before appending
+                    f.seek(end - 1)
+                    if f.read(1) != b"\n":
+                        start = max(0, end - 65536)
+                        f.seek(start)
+                        cut = f.read().rfind(b"\n")
+                        end = start + cut + 1 if cut >= 0 else 0
+                        f.truncate(end)
+                    f.seek(end)
+                if end == 0:  # a new manifest (or one whose first line was cut short)
+                    self._manifest_tool = head["tool"]
+                    records = [head] + records
+                f.write("".join(json.dumps(r) + "\n" for r in records).encode())
                 f.flush()
                 os.fsync(f.fileno())
         except OSError as e:

@@ -127,6 +127,9 @@ class TrainConfig:
     """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
     channels_last: bool = True
     """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
+    compile_loss: bool = False
+    """torch.compile L_init (inductor): the same loss ~1.9x faster at 320x256 on the CPU after ~25 s of compiling
+    (benchmarks/precision.py); little gain at 160x128. Results differ from eager only by float rounding."""
     num_workers: int = 2
     """DataLoader worker processes per training process."""
     log_every: int = 10
@@ -191,7 +194,7 @@ def config_to_dict(cfg) -> dict:
 
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False}
+_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False}
 _LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True}
 
 
@@ -325,7 +328,8 @@ def build_datasets(cfg: TrainConfig):
 # ----------------------------------------------------------------------------------------------
 
 
-def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], precision: Precision | bool = False):
+def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], precision: Precision | bool = False,
+               loss_fn=init_loss):
     """L_init of a collated :class:`FrameTupleDataset` batch: (terms, network output).
 
     The networks see the augmented colours (in ``precision``: a :class:`colonorm.precision.Precision`,
@@ -342,7 +346,7 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     target, src = batch["rgb"], batch["src_rgb"]
     size = tuple(target.shape[-2:])
     depths = [upsample_depth(d, size) for d in out.depth_mm]
-    terms = init_loss(target, [src[:, i] for i in range(src.shape[1])], depths, out.src_T_tgt, K,
+    terms = loss_fn(target, [src[:, i] for i in range(src.shape[1])], depths, out.src_T_tgt, K,
                       normals_tgt=out.normals_cam[0] if out.normals_cam is not None else None,
                       depths_src=out.source_depth_mm if weights.depth > 0 else None,
                       normals_src=out.source_normals_cam if weights.normal > 0 else None, weights=weights)
@@ -694,6 +698,7 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
         unused = cfg.model.normals and cfg.model.normal_scales > 1  # coarse normal heads get no gradient from L_init
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
                                                         find_unused_parameters=unused)
+    loss_fn = torch.compile(init_loss, dynamic=False) if cfg.compile_loss else init_loss
     if ctx.main:
         print(f"{cfg.preset}: networks in {precision.name}{', channels_last' if precision.channels_last else ''} "
               f"({precision.reason})", file=sys.stderr)
@@ -728,7 +733,7 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
                             persistent_workers=False, worker_init_fn=ignore_interrupts)
         for batch in loader:
             batch = to_device(batch, ctx.device)
-            terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision)
+            terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision, loss_fn)
             if not torch.isfinite(terms.total):
                 raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
             opt.zero_grad(set_to_none=True)

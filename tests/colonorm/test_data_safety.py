@@ -427,3 +427,28 @@ def test_evaluate_with_a_relative_out_writes_inside_it(tmp_path, monkeypatch):
     evaluate(Path("data"), Path("folds.json"), (Path("pred"),), Path("ev"), settings=SETTINGS, progress=False, figure_frames=1)
     assert (tmp_path / "ev" / "meshes" / "pred" / "plane_recon.ply").is_file()
     assert list((tmp_path / "ev" / "figures" / "pred").glob("*.png")) and not (tmp_path / "ev" / "ev").exists()
+
+
+def test_a_folder_in_use_is_refused_by_every_writer(data, tmp_path):
+    """Reproduction: two runs into one folder both ran. Another run's lock (held here by the test) refuses
+    train-nd, train-nr, predict and evaluate, before they write anything."""
+    from colonorm.evaluate import evaluate
+    from colonorm.files import OwnedFolder
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    root, ckpt = data
+    busy = tmp_path / "busy"
+    holder = OwnedFolder(busy, "another run").open()
+    try:
+        calls = [lambda: train_nd(config(root / "data" / "a", busy, steps=1)),
+                 lambda: fit_nr(TrainNRConfig(out=busy, model=SMALL, steps=(1, 0, 0), batch_size=1, progress=False),
+                                dataset=[item(frame=5)]),
+                 lambda: predict(ckpt, root / "data" / "a", busy),
+                 lambda: evaluate(root / "data", root / "folds.json", (), busy, checkpoints=(ckpt,), progress=False)]
+        for call in calls:
+            with pytest.raises(ValueError, match=rf"{busy} is in use by another run \(pid {os.getpid()} .*another run"):
+                call()
+        assert sorted(p.name for p in busy.iterdir()) == [".colonorm.lock"]
+    finally:
+        holder.close()

@@ -105,3 +105,28 @@ def test_refinement_in_bfloat16_keeps_geometry_float32():
     assert out.depth.dtype == torch.float32 and out.normal.dtype == torch.float32
     assert torch.allclose(out.normal.norm(dim=1), torch.ones(B, H, W), atol=1e-5)
     assert (out.depth - ref.depth).abs().div(ref.depth).max() < 0.02
+
+
+@pytest.mark.slow
+def test_compiled_loss_has_the_eager_value_and_gradient():
+    """TrainConfig.compile_loss: torch.compile(init_loss) gives L_init and its depth gradient as eager does,
+    up to float rounding (slow: compiling takes tens of seconds)."""
+    from colonorm.losses import init_loss
+
+    g = torch.Generator().manual_seed(5)
+    B, H, W = 2, 32, 48
+    K = torch.tensor([[30.0, 0, (W - 1) / 2], [0, 30.0, (H - 1) / 2], [0, 0, 1]]).expand(B, 3, 3).contiguous()
+    target, sources = torch.rand(B, 3, H, W, generator=g), [torch.rand(B, 3, H, W, generator=g) for _ in range(2)]
+    T = torch.eye(4).repeat(B, 1, 1)
+    T[:, 0, 3] = 0.5
+    base = 20.0 + 10.0 * torch.rand(B, 1, H, W, generator=g)
+    normals = unit(torch.randn(B, 3, H, W, generator=g) + torch.tensor([0, 0, -3.0]).view(1, 3, 1, 1))
+
+    def run(fn):
+        d = [base.clone().requires_grad_(True) for _ in range(2)]
+        total = fn(target, sources, d, [T, T.clone()], K, normals, [base, base], [normals, normals], InitLossWeights()).total
+        total.backward()
+        return total.detach(), d[0].grad
+
+    (a, ga), (b, gb) = run(init_loss), run(torch.compile(init_loss, dynamic=False))
+    assert torch.allclose(a, b, rtol=1e-5) and torch.allclose(ga, gb, rtol=1e-4, atol=1e-9)
