@@ -48,6 +48,23 @@ def _K(b, h, w):
     return torch.tensor([[0.8 * w, 0.0, w / 2 - 0.5], [0.0, 0.8 * w, h / 2 - 0.5], [0.0, 0.0, 1.0]]).expand(b, 3, 3).contiguous()
 
 
+def _patched(fn, kernels: dict | None):
+    """``fn`` run with ``kernels`` ({(module, name): function}) in place of the current ones."""
+    if not kernels:
+        return fn
+
+    def run():
+        saved = {k: getattr(*k) for k in kernels}
+        for (mod, name), f in kernels.items():
+            setattr(mod, name, f)
+        try:
+            fn()
+        finally:
+            for (mod, name), f in saved.items():
+                setattr(mod, name, f)
+    return run
+
+
 def _train_step(normals: bool, precision: Precision, b: int, h: int, w: int):
     torch.manual_seed(0)
     model = NormDepth(ModelConfig(normals=normals))
@@ -92,6 +109,7 @@ def _previous_kernels():
 
     import colonorm.geometry as geometry
     import colonorm.losses as losses
+    import colonorm.models.normdepth as normdepth
 
     def ssim_avgpool(x, y, c1=0.01**2, c2=0.03**2):
         C = x.shape[1]
@@ -105,7 +123,10 @@ def _previous_kernels():
         if finite and not torch.isfinite(x).all():
             raise ValueError(f"{name}: expected finite values")
 
-    return {(losses, "ssim"): ssim_avgpool, (losses, "unit"): lambda v, dim=1, eps=1e-12: F.normalize(v, dim=dim, eps=eps),
+    def normalize(v, dim=1, eps=1e-12):
+        return F.normalize(v, dim=dim, eps=eps)
+
+    return {(losses, "ssim"): ssim_avgpool, (losses, "unit"): normalize, (normdepth, "unit"): normalize,
             (losses, "check_tensor"): check_elementwise}
 
 
@@ -145,13 +166,15 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
     torch.set_num_threads(threads)
     fast = choose_precision("cpu")
     stages = {}
+    previous = _previous_kernels()
     for name, normals in (("NormDepth", True), ("Monodepth2", False)):
+        stages[f"train step {name} 160x128 B4, float32 with the previous kernels (before this change)"] = _patched(
+            _train_step(normals, FLOAT32, 4, 128, 160), previous)
         stages[f"train step {name} 160x128 B4 | float32"] = _train_step(normals, FLOAT32, 4, 128, 160)
         stages[f"train step {name} 160x128 B4 | {fast.name}"] = _train_step(normals, fast, 4, 128, 160)
     for kind in ("Monodepth2", "NormDepth", "ND + 1xNR"):
         stages[f"inference {kind} 256x320 B1 | float32"] = _inference(kind, FLOAT32, 256, 320)
         stages[f"inference {kind} 256x320 B1 | {fast.name}"] = _inference(kind, fast, 256, 320)
-    previous = _previous_kernels()
     for h, w in ((256, 320), (128, 160)):
         stages[f"L_init fwd+bwd {w}x{h} B4, previous kernels"] = _init_loss_call(4, h, w, previous)
         stages[f"L_init fwd+bwd {w}x{h} B4"] = _init_loss_call(4, h, w, None)
@@ -240,6 +263,12 @@ def _markdown(res: dict, out: Path, cmd: str) -> list[str]:
         c = med["L_init fwd+bwd 320x256 B4, torch.compile"]
         lines += ["", f"With `torch.compile` (inductor, C++ on the CPU): {1000 * c:.0f} ms at 320x256, after a first call of "
                       f"{sp['first_call_s']['L_init fwd+bwd 320x256 B4, torch.compile']:.0f} s."]
+        lines += ["", "Training step against the step before this change (float32 networks, previous L_init kernels), same run:", "",
+                  f"| network | before (ms) | now, {fast} (ms) | speed-up |", "|---|---|---|---|"]
+        for name in ("NormDepth", "Monodepth2"):
+            a = med[f"train step {name} 160x128 B4, float32 with the previous kernels (before this change)"]
+            b = med[f"train step {name} 160x128 B4 | {fast}"]
+            lines.append(f"| {name}, 160x128, B 4 | {1000 * a:.0f} | {1000 * b:.0f} | {a / b:.2f}x |")
         nd, md = med.get(f"inference NormDepth 256x320 B1 | {fast}"), med.get(f"inference Monodepth2 256x320 B1 | {fast}")
         nr = med.get(f"inference ND + 1xNR 256x320 B1 | {fast}")
         if nd and md and nr:
