@@ -182,7 +182,7 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
              f"Command: `python benchmarks/speed.py --out {out} --rounds {rounds} --per-round {per_round} --threads {threads} --device {device}`.", "",
              "| stage | median (ms) | share of a 30 frames/s budget (33 ms) |", "|---|---|---|"]
     for k, v in med.items():
-        lines.append(f"| {k} | {1000 * v:.1f} | {v / BUDGET_S:.2f}x |")
+        lines.append(f"| {k.replace(' | ', ', ')} | {1000 * v:.1f} | {v / BUDGET_S:.2f}x |")
     lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.2f} |" for k, v in ratios.items()] + [""]
     atomic_write_text(out / "speed.md", "\n".join(lines))
     print("\n".join(lines))
