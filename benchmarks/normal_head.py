@@ -22,7 +22,6 @@ import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -32,12 +31,13 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from precision import inference, interleaved  # noqa: E402
 from simset import SimSetConfig, build  # noqa: E402
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
 from colonorm.data.regrid import ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E402
-from colonorm.models import ModelConfig, NormDepth  # noqa: E402
+from colonorm.models import ModelConfig  # noqa: E402
 from colonorm.precision import choose_precision  # noqa: E402
 from colonorm.train import TrainConfig, load_checkpoint, train_nd, validate  # noqa: E402
 
@@ -45,29 +45,12 @@ from colonorm.train import TrainConfig, load_checkpoint, train_nd, validate  # n
 def inference_speed(rounds: int, per_round: int, threads: int) -> dict:
     torch.set_num_threads(threads)
     prec = choose_precision("cpu")
-    x = torch.rand(1, 3, 256, 320)
-    K = torch.tensor([[[256.0, 0, 159.5], [0, 256.0, 127.5], [0, 0, 1]]])
     nets = {"Monodepth2": ModelConfig(normals=False), "NormDepth, decoder": ModelConfig(), "NormDepth, shared": ModelConfig(normal_head="shared")}
-    fns = {}
-    for name, mc in nets.items():
-        torch.manual_seed(0)
-        m = prec.model(NormDepth(mc).eval())
-
-        @torch.no_grad()
-        def run(m=m):
-            with prec.context():
-                m.predict_depth(prec.images(x), K)
-        run()
-        run()
-        fns[name] = run
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            for _ in range(per_round):
-                fn()
-            times[k].append((time.perf_counter() - t) / per_round)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    fns = {name: inference(name, prec, 256, 320, mc) for name, mc in nets.items()}
+    for fn in fns.values():  # warm-up: oneDNN builds its kernels on the first calls
+        fn()
+        fn()
+    med, _ = interleaved(fns, rounds, per_round)
     return {"median_s": med, "precision": prec.to_dict(), "threads": threads, "rounds": rounds, "per_round": per_round}
 
 

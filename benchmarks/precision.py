@@ -83,9 +83,22 @@ def _train_step(normals: bool, precision: Precision, b: int, h: int, w: int):
     return step
 
 
-def _inference(kind: str, precision: Precision, h: int, w: int):
+def interleaved(stages: dict, rounds: int, per_round: int) -> tuple[dict, dict]:
+    """Time every stage in interleaved rounds (A B C ... A B C ...): (median seconds per call, all samples)."""
+    times = {k: [] for k in stages}
+    for _ in range(rounds):
+        for k, fn in stages.items():
+            t = time.perf_counter()
+            for _ in range(per_round):
+                fn()
+            times[k].append((time.perf_counter() - t) / per_round)
+    return {k: statistics.median(v) for k, v in times.items()}, times
+
+
+def inference(kind: str, precision: Precision, h: int, w: int, model: ModelConfig | None = None):
+    """Batch-1 inference of Monodepth2, NormDepth or ND + 1xNR (``model`` overrides the depth network's config)."""
     torch.manual_seed(0)
-    nd = NormDepth(ModelConfig(normals=kind != "Monodepth2")).eval()
+    nd = NormDepth(model or ModelConfig(normals=kind != "Monodepth2")).eval()
     precision.model(nd)
     x, K = torch.rand(1, 3, h, w), _K(1, h, w)
     nr = None
@@ -173,8 +186,8 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
         stages[f"train step {name} 160x128 B4 | float32"] = _train_step(normals, FLOAT32, 4, 128, 160)
         stages[f"train step {name} 160x128 B4 | {fast.name}"] = _train_step(normals, fast, 4, 128, 160)
     for kind in ("Monodepth2", "NormDepth", "ND + 1xNR"):
-        stages[f"inference {kind} 256x320 B1 | float32"] = _inference(kind, FLOAT32, 256, 320)
-        stages[f"inference {kind} 256x320 B1 | {fast.name}"] = _inference(kind, fast, 256, 320)
+        stages[f"inference {kind} 256x320 B1 | float32"] = inference(kind, FLOAT32, 256, 320)
+        stages[f"inference {kind} 256x320 B1 | {fast.name}"] = inference(kind, fast, 256, 320)
     for h, w in ((256, 320), (128, 160)):
         stages[f"L_init fwd+bwd {w}x{h} B4, previous kernels"] = _init_loss_call(4, h, w, previous)
         stages[f"L_init fwd+bwd {w}x{h} B4"] = _init_loss_call(4, h, w, None)
@@ -185,14 +198,7 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
         fn()
         compile_s[k] = time.perf_counter() - t
         fn()
-    times = {k: [] for k in stages}
-    for _ in range(rounds):
-        for k, fn in stages.items():
-            t = time.perf_counter()
-            for _ in range(per_round):
-                fn()
-            times[k].append((time.perf_counter() - t) / per_round)
-    med = {k: statistics.median(v) for k, v in times.items()}
+    med, times = interleaved(stages, rounds, per_round)
     return {"median_s": med, "all_s": times, "rounds": rounds, "per_round": per_round, "threads": threads,
             "fast": fast.to_dict(), "first_call_s": compile_s}
 

@@ -44,7 +44,7 @@ import numpy as np
 import tyro
 
 from colonorm.data.regrid import ViewConfig
-from colonorm.files import OwnedFolder, git_revision, tiff_bytes, versions
+from colonorm.files import OwnedFolder, file_sha256, git_revision, tiff_bytes, versions
 from colonorm.precision import choose_precision
 from colonorm.metrics import (
     DEPTH_METRICS,
@@ -694,7 +694,7 @@ def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, check
         "format": "colonorm-evaluation",
         "format_version": 1,
         "data_root": str(data_root),
-        "folds": {"path": str(folds), "sha256": hashlib.sha256(Path(folds).read_bytes()).hexdigest(), "k": fold_obj.k,
+        "folds": {"path": str(folds), "sha256": file_sha256(Path(folds)), "k": fold_obj.k,
                   "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
         "protocol": __doc__.split("**(choices)**")[1].split("Outputs in")[0].strip().replace("\n", " "),

@@ -112,11 +112,13 @@ def load_torchvision_weights(encoder: ResNet18Encoder, path: str | Path) -> list
     by their number. Returns the ignored keys. Raises ``FileNotFoundError`` for a missing file and
     ``ValueError`` naming the keys when names or shapes do not match.
     """
+    from colonorm.files import load_torch_file
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"encoder weights: {path} does not exist (expected a torchvision ResNet-18 state dict, "
                                 "e.g. resnet18-f37072fd.pth; nothing is downloaded)")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_torch_file(path, "encoder weights")
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and key in state and isinstance(state[key], dict):
             state = state[key]

@@ -28,7 +28,7 @@ import torch
 
 from colonorm.cli import main
 from colonorm.data.c3vd import encode_depth
-from colonorm.files import MANIFEST, atomic_torch_save
+from colonorm.files import MANIFEST
 from colonorm.predict import predict
 from colonorm.train import TrainConfig, load_checkpoint, train_nd
 from tests.colonorm.test_evaluate import N, SETTINGS, write_sequence
@@ -37,12 +37,7 @@ from tests.colonorm.test_train import H, W, config, write_plane_sequence
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def snapshot(folder: Path) -> dict:
@@ -223,7 +218,7 @@ class _Payload:
 
 
 def test_a_model_file_carrying_code_is_refused_not_run(data, tmp_path, capsys):
-    """Reproduction: `evaluate --refiners` loaded NR models with weights_only=False: any pickled callable ran."""
+    """Reproduction: `evaluate --refiners` unpickled NR models in full: any pickled callable ran."""
     root, ckpt = data
     _Payload.target = tmp_path / "code_ran"
     evil = tmp_path / "model.pt"

@@ -16,12 +16,7 @@ from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.train import batch_loss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_choice_follows_the_hardware_and_the_flags(monkeypatch):

@@ -24,6 +24,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.strategies import Seeds, mutations
+
 from colonorm.cameras import PinholeCamera
 from colonorm.data.c3vd import (
     DataError,
@@ -65,13 +67,6 @@ def _frames(rng):
     return rng.uniform(0, 1, (N, H, W, 3)), depth, n, rng.uniform(size=(N, H, W)) > 0.7, rng.uniform(size=(N, H, W)) > 0.9
 
 
-class Seeds(dict):
-    """file name -> valid bytes (a short repr: hypothesis prints the fixtures of a failing example)."""
-
-    def __repr__(self):
-        return f"Seeds({sorted(self)})"
-
-
 @pytest.fixture(scope="module")
 def valid(tmp_path_factory):
     """A simlab-style sequence written by colonorm's own writer, and the bytes of each of its files."""
@@ -104,24 +99,6 @@ def valid(tmp_path_factory):
 def work(tmp_path_factory):
     """One folder the examples write into (hypothesis reuses fixtures, so each example overwrites it)."""
     return tmp_path_factory.mktemp("work")
-
-
-def mutations(data: bytes):
-    """Random bytes, ``data`` truncated anywhere, ``data`` with bytes flipped, a valid head + random tail."""
-    flips = st.lists(st.tuples(st.integers(0, len(data) - 1), st.integers(1, 255)), min_size=1, max_size=8)
-
-    def flip(changes):
-        b = bytearray(data)
-        for i, x in changes:
-            b[i] ^= x
-        return bytes(b)
-
-    return st.one_of(
-        st.binary(max_size=300),
-        st.integers(0, len(data)).map(lambda n: data[:n]),
-        flips.map(flip),
-        st.tuples(st.integers(0, min(len(data), 64)), st.binary(max_size=200)).map(lambda t: data[: t[0]] + t[1]),
-    )
 
 
 def assert_named_error(err: BaseException, name: str) -> None:

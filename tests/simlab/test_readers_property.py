@@ -23,6 +23,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.strategies import Seeds, mutations
+
 from simlab import c3vd
 from simlab.calibrate import CalibrationError, SequenceFiles, read_sequence_folder
 from simlab.config import ConfigError, SceneConfig, load_scene, to_dict
@@ -32,31 +34,6 @@ PRESETS = sorted(p.name for p in (ROOT / "scenes").glob("*.toml"))
 W, H = 16, 12
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SLOW = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-class Seeds(dict):
-    """file name -> valid bytes (a short repr: hypothesis prints the fixtures of a failing example)."""
-
-    def __repr__(self):
-        return f"Seeds({sorted(self)})"
-
-
-def mutations(data: bytes):
-    """Random bytes, ``data`` truncated anywhere, ``data`` with bytes flipped, a valid head + random tail."""
-    flips = st.lists(st.tuples(st.integers(0, len(data) - 1), st.integers(1, 255)), min_size=1, max_size=8)
-
-    def flip(changes):
-        b = bytearray(data)
-        for i, x in changes:
-            b[i] ^= x
-        return bytes(b)
-
-    return st.one_of(
-        st.binary(max_size=300),
-        st.integers(0, len(data)).map(lambda n: data[:n]),
-        flips.map(flip),
-        st.tuples(st.integers(0, min(len(data), 64)), st.binary(max_size=200)).map(lambda t: data[: t[0]] + t[1]),
-    )
 
 
 def assert_named_error(err: BaseException, types, name: str) -> None:
