@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
@@ -90,7 +91,8 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
 
 
 @torch.no_grad()
-def predict(checkpoint: tyro.conf.Positional[Path], inputs: tyro.conf.Positional[Path], out: Path, fx: float | None = None,
+def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
+            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
             fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
             batch_size: int = 8, device: str = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
