@@ -3,17 +3,38 @@
 Conventions (everywhere in colonorm):
 
 * OpenCV camera frame: +x right, +y down, +z forward (the optical axis); lengths in mm.
-* Pixel coordinates ``(u, v)``: ``u`` along the width, ``v`` along the height, pixel *centres* at
-  integers (pixel ``(0, 0)`` covers ``[-0.5, 0.5]^2``). Resizing an image by ``s`` maps
+* Pixel coordinates ``(u, v)``: ``u`` along the width (column), ``v`` along the height (row), pixel
+  *centres* at integers (pixel ``(0, 0)`` covers ``[-0.5, 0.5]^2``). Resizing an image by ``s`` maps
   ``u -> s (u + 0.5) - 0.5``, so ``fx -> s fx`` and ``cx -> s (cx + 0.5) - 0.5``; cropping at
   ``(x0, y0)`` maps ``cx -> cx - x0``.
 * Ray directions are unit vectors in the camera frame; angles in radians.
 
 Scaramuzza model (OCamCalib), as used by C3VD: for a pixel ``(u, v)``,
-``(x', y') = A^-1 (u - cx, v - cy)`` with ``A = [[c, d], [e, 1]]``, ``rho = |(x', y')|`` and the ray
-is ``(x', y', a0 + a1 rho + a2 rho^2 + ...)``; C3VD's ``a0 > 0`` makes the third component the
-forward (+z) one. Its inverse (the pixel of a ray) has no closed form: :meth:`OmniCamera.project`
-inverts ``theta(rho) = atan2(rho, f(rho))`` with a dense table and Newton steps (to ~1e-9 px).
+``(x', y') = A^-1 (u - cx, v - cy)``, ``rho = |(x', y')|`` and the ray is
+``(x', y', a0 + a1 rho + a2 rho^2 + ...)``; C3VD's ``a0 > 0`` makes the third component the forward
+(+z) one. Its inverse (the pixel of a ray) has no closed form: :meth:`OmniCamera.project` inverts
+``theta(rho) = atan2(rho, f(rho))`` with a dense table and Newton steps (to ~1e-9 px).
+
+The stretch matrix ``A`` built from the three calibration values ``(c, d, e)`` has two readings in
+C3VD's own public code (repository DurrLab/C3VD); :data:`AFFINE_CONVENTIONS` names them:
+
+* ``'c3vd-renderer'`` (the default): ``A = [[c, e], [d, 1]]``. C3VD's ground-truth renderer, which
+  wrote every depth, normal and occlusion image of the data set, sets in ``render/Intrinsics.h``
+  ``stretchMat = glm::mat2(c,d,e,1.0);``. GLM's ``mat2(x0, y0, x1, y1)`` takes its values column by
+  column, so the first column is ``(c, d)`` and the second ``(e, 1)``: as rows, ``[[c, e], [d, 1]]``.
+  ``render/Render.cu`` then casts, for the launch index ``px = (optixGetLaunchIndex().x,
+  optixGetLaunchIndex().y)`` (column, row: the framebuffer index is ``px.x + px.y * size.x``; integer
+  coordinates, so pixel centres at integers as here), ``uvp = px - center`` and
+  ``uvpp = glm::inverse(stretchMat)*uvp`` (``pixel2Ray``), and projects with
+  ``stretchMat*raw_uv + center`` (``forwardProjectVertex``): the same matrix both ways.
+* ``'c3vd-python-loader'``: ``A = [[c, d], [e, 1]]``, as C3VD's example loader
+  ``python/exampleDataLoader.py`` writes it (``stretchMat = np.array([[c, d], [e, 1.0]])``, applied
+  to ``(ix - cx, iy - cy)``). simlab used this reading before the field existed, so a ``meta.json``
+  without ``affine_convention`` reads as ``'c3vd-python-loader'`` (:func:`camera_from_meta`).
+
+With C3VD's calibration the two differ by up to 0.33 degrees in ray direction (at the 80-degree edge
+of the 1350 x 1080 image, ~4.5 px); real C3VD ground truth follows the renderer, so
+:func:`c3vd_camera` uses ``'c3vd-renderer'``.
 
 This module is numpy only. colonorm never imports simlab: the two meet only through ``meta.json``,
 whose ``intrinsics`` entry :func:`camera_from_meta` reads.
@@ -23,11 +44,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Union
+from typing import Literal, Union
 
 import numpy as np
 
 CAMERA_MODELS = ("pinhole", "omni")
+AFFINE_CONVENTIONS = ("c3vd-renderer", "c3vd-python-loader")
+"""Readings of the omni calibration's ``(c, d, e)`` as the stretch matrix ``A`` (module docstring):
+``'c3vd-renderer'``: ``A = [[c, e], [d, 1]]``; ``'c3vd-python-loader'``: ``A = [[c, d], [e, 1]]``."""
+AffineConvention = Literal["c3vd-renderer", "c3vd-python-loader"]
+LEGACY_AFFINE_CONVENTION = "c3vd-python-loader"
+"""The reading of a ``meta.json`` omni camera that has no ``affine_convention`` (written before it existed)."""
 
 # Olympus CF-HQ190L as calibrated by C3VD (METHOD.md section 4), at 1350 x 1080.
 C3VD_SIZE = (1350, 1080)
@@ -55,6 +82,27 @@ def _finite(*values) -> bool:
         return all(math.isfinite(float(v)) for v in values)
     except (TypeError, ValueError):
         return False
+
+
+def affine_matrix(affine, convention: str = "c3vd-renderer") -> np.ndarray:
+    """The stretch matrix ``A`` ``(2, 2)`` float64 with ``(u - cx, v - cy) = A (x', y')``, for the
+    calibration values ``affine = (c, d, e)`` read in ``convention`` (one of :data:`AFFINE_CONVENTIONS`)."""
+    c, d, e = (float(a) for a in affine)
+    if convention == "c3vd-renderer":
+        return np.array([[c, e], [d, 1.0]])
+    if convention == "c3vd-python-loader":
+        return np.array([[c, d], [e, 1.0]])
+    raise CameraError(f"affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
+
+
+def affine_values(matrix, convention: str = "c3vd-renderer") -> tuple[float, float, float]:
+    """Inverse of :func:`affine_matrix`: ``(c, d, e)`` of a matrix ``[[., .], [., 1]]`` in ``convention``."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if convention == "c3vd-renderer":
+        return float(m[0, 0]), float(m[1, 0]), float(m[0, 1])
+    if convention == "c3vd-python-loader":
+        return float(m[0, 0]), float(m[0, 1]), float(m[1, 0])
+    raise CameraError(f"affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
 
 
 def _pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -172,9 +220,12 @@ class OmniCamera:
     poly: tuple[float, ...]
     """a0, a1, ...: the ray's z component as a polynomial of rho (pixels)."""
     affine: tuple[float, float, float]
-    """(c, d, e) of the sensor matrix A = [[c, d], [e, 1]]."""
+    """(c, d, e) of the stretch matrix A, read as ``affine_convention`` says."""
     max_half_angle: float
     """Rays further than this from the optical axis (radians) are outside the field of view."""
+    affine_convention: AffineConvention = "c3vd-renderer"
+    """How (c, d, e) form A: 'c3vd-renderer' ``[[c, e], [d, 1]]`` (C3VD's ground-truth renderer, GLM's
+    column-major ``mat2(c, d, e, 1)``) or 'c3vd-python-loader' ``[[c, d], [e, 1]]`` (C3VD's example loader)."""
     model: str = field(default="omni", init=False)
 
     def __post_init__(self):
@@ -186,6 +237,14 @@ class OmniCamera:
         if not (_finite(self.cx, self.cy) and _finite(self.max_half_angle) and 0 < self.max_half_angle < math.pi):
             raise CameraError(f"omni camera: expected a finite centre and 0 < max_half_angle < pi, got "
                               f"({self.cx}, {self.cy}), {self.max_half_angle}")
+        if self.affine_convention not in AFFINE_CONVENTIONS:
+            raise CameraError(f"omni camera: affine_convention: expected one of {AFFINE_CONVENTIONS}, "
+                              f"got {self.affine_convention!r}")
+
+    @property
+    def affine_matrix(self) -> np.ndarray:
+        """The stretch matrix ``A`` ``(2, 2)``: ``(u - cx, v - cy) = A (x', y')``."""
+        return affine_matrix(self.affine, self.affine_convention)
 
     @property
     def focal_px(self) -> float:
@@ -206,12 +265,12 @@ class OmniCamera:
 
     def rays(self, u, v) -> np.ndarray:
         """Unit rays ``(..., 3)`` through pixels ``u, v``."""
-        c, d, e = self.affine
-        det = c - d * e
+        (a, b), (g, h) = self.affine_matrix
+        det = a * h - b * g
         du = np.asarray(u, dtype=np.float64) - self.cx
         dv = np.asarray(v, dtype=np.float64) - self.cy
-        x = (du - d * dv) / det
-        y = (-e * du + c * dv) / det
+        x = (h * du - b * dv) / det
+        y = (-g * du + a * dv) / det
         z = self._f(np.hypot(x, y))
         ray = np.stack([x, y, z], axis=-1)
         return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
@@ -245,9 +304,9 @@ class OmniCamera:
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.where(r_xy > 0, rho * p[..., 0] / np.where(r_xy > 0, r_xy, 1.0), 0.0)
             y = np.where(r_xy > 0, rho * p[..., 1] / np.where(r_xy > 0, r_xy, 1.0), 0.0)
-        c, d, e = self.affine
-        u = c * x + d * y + self.cx
-        v = e * x + y + self.cy
+        (a, b), (g, h) = self.affine_matrix
+        u = a * x + b * y + self.cx
+        v = g * x + h * y + self.cy
         ok = (theta <= min(self.max_half_angle, theta_t[-1])) & np.isfinite(u) & np.isfinite(v)
         return u, v, ok
 
@@ -255,24 +314,28 @@ class OmniCamera:
         """The same camera for the image resized to ``width x height``, exact also when not isotropic.
 
         With ``sx, sy`` the scales, ``(u' - cx', v' - cy') = diag(sx, sy) A (x', y')``
-        ``= [[sx/sy c, sx/sy d], [e, 1]] (sy x', sy y')``, and the ray ``(x', y', f(rho))`` is parallel
-        to ``(sy x', sy y', sy f(sy rho / sy))``: so ``c, d -> c sx/sy, d sx/sy`` and ``a_k -> a_k sy^(1-k)``.
+        ``= A' (sy x', sy y')`` with ``A'`` = ``A`` with its first row times ``sx/sy`` (its ``[1, 1]``
+        stays 1), and the ray ``(x', y', f(rho))`` is parallel to ``(sy x', sy y', sy f(sy rho / sy))``:
+        so ``a_k -> a_k sy^(1-k)``, and the (c, d, e) of ``A'`` in the same convention (renderer:
+        ``c, e -> c sx/sy, e sx/sy``; python loader: ``c, d -> c sx/sy, d sx/sy``).
         """
         _check_size(width, height, "resize")
         sx, sy = width / self.width, height / self.height
-        c, d, e = self.affine
+        m = self.affine_matrix
+        m[0] *= sx / sy
         return OmniCamera(int(width), int(height), sx * (self.cx + 0.5) - 0.5, sy * (self.cy + 0.5) - 0.5,
                           tuple(float(a) * sy ** (1 - k) for k, a in enumerate(self.poly)),
-                          (c * sx / sy, d * sx / sy, e), self.max_half_angle)
+                          affine_values(m, self.affine_convention), self.max_half_angle, self.affine_convention)
 
     def cropped(self, x0: int, y0: int, width: int, height: int) -> "OmniCamera":
         """The same camera for the crop ``[x0, x0 + width) x [y0, y0 + height)`` of its image."""
         _check_size(width, height, "crop")
-        return OmniCamera(int(width), int(height), self.cx - x0, self.cy - y0, self.poly, self.affine, self.max_half_angle)
+        return OmniCamera(int(width), int(height), self.cx - x0, self.cy - y0, self.poly, self.affine,
+                          self.max_half_angle, self.affine_convention)
 
     def to_meta(self) -> dict:
         return {"model": "omni", "width": self.width, "height": self.height, "center": [self.cx, self.cy],
-                "poly": list(self.poly), "affine": list(self.affine),
+                "poly": list(self.poly), "affine": list(self.affine), "affine_convention": self.affine_convention,
                 "max_half_angle_deg": math.degrees(self.max_half_angle)}
 
 
@@ -280,9 +343,15 @@ Camera = Union[PinholeCamera, OmniCamera]
 
 
 def c3vd_camera(width: int = C3VD_SIZE[0], height: int = C3VD_SIZE[1],
-                max_half_angle_deg: float = C3VD_MAX_HALF_ANGLE_DEG) -> OmniCamera:
-    """The C3VD calibration (METHOD.md section 4), rescaled to images of ``width x height``."""
-    cam = OmniCamera(*C3VD_SIZE, *C3VD_CENTER, C3VD_POLY, C3VD_AFFINE, math.radians(max_half_angle_deg))
+                max_half_angle_deg: float = C3VD_MAX_HALF_ANGLE_DEG,
+                affine_convention: AffineConvention = "c3vd-renderer") -> OmniCamera:
+    """The C3VD calibration (METHOD.md section 4), rescaled to images of ``width x height``.
+
+    ``affine_convention`` defaults to 'c3vd-renderer', the reading of C3VD's ground-truth renderer,
+    which rendered the data set's depth and normals (module docstring); 'c3vd-python-loader' gives
+    the reading of C3VD's example loader (up to 0.33 degrees away at the edge of the field of view).
+    """
+    cam = OmniCamera(*C3VD_SIZE, *C3VD_CENTER, C3VD_POLY, C3VD_AFFINE, math.radians(max_half_angle_deg), affine_convention)
     return cam if (width, height) == C3VD_SIZE else cam.resized(width, height)
 
 
@@ -290,7 +359,10 @@ def camera_from_meta(intr, source: str = "meta.json") -> Camera:
     """The camera of a simlab ``meta.json`` ``intrinsics`` entry; errors name ``source`` and the field.
 
     pinhole: ``{"model": "pinhole", "width", "height", "K"}``; omni: ``{"model": "omni", "width",
-    "height", "center": [cx, cy], "poly": [a0, ...], "affine": [c, d, e], "max_half_angle_deg"}``.
+    "height", "center": [cx, cy], "poly": [a0, ...], "affine": [c, d, e], "affine_convention",
+    "max_half_angle_deg"}``. An omni entry without ``affine_convention`` was written before the field
+    existed, by simlab's python-loader reading, and reads as :data:`LEGACY_AFFINE_CONVENTION`
+    (``'c3vd-python-loader'``), so old sequences keep the rays they were rendered with.
     """
     if not isinstance(intr, dict):
         raise CameraError(f"{source}: intrinsics: expected an object, got {type(intr).__name__}")
@@ -309,9 +381,12 @@ def camera_from_meta(intr, source: str = "meta.json") -> Camera:
         affine = tuple(float(a) for a in intr["affine"])
         if len(center) != 2:
             raise CameraError(f"center: expected [cx, cy], got {intr['center']}")
+        convention = intr.get("affine_convention", LEGACY_AFFINE_CONVENTION)
+        if convention not in AFFINE_CONVENTIONS:
+            raise CameraError(f"affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
         return OmniCamera(int(intr["width"]), int(intr["height"]), center[0], center[1],
                           tuple(float(a) for a in intr["poly"]), affine,
-                          math.radians(float(intr.get("max_half_angle_deg", C3VD_MAX_HALF_ANGLE_DEG))))
+                          math.radians(float(intr.get("max_half_angle_deg", C3VD_MAX_HALF_ANGLE_DEG))), convention)
     except CameraError as e:
         raise CameraError(f"{source}: {e}") from None
     except (TypeError, ValueError) as e:

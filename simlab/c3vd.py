@@ -3,13 +3,21 @@
 | file                 | encoding                                                                  |
 |----------------------|---------------------------------------------------------------------------|
 | NNNN_color.png       | 8-bit RGB                                                                 |
-| NNNN_depth.tiff      | uint16 ``round(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm |
-| NNNN_normals.tiff    | uint16 x3 ``round(65535 * (n + 1) / 2)``, camera frame, facing the camera  |
+| NNNN_depth.tiff      | uint16 ``Q(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm   |
+| NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera      |
 | NNNN_occlusion.png   | uint8, 255 where the pixel's surface hides another surface within 100 mm  |
 | NNNN_specular.png    | (simlab) uint8, 255 where the ground-truth specular highlight is          |
 | pose.txt             | a line per frame: 16 comma-separated floats, ``world_T_cam`` column-major |
 
 Frame numbers ``NNNN`` start at 0000. Pure numpy; no Mitsuba, no torch.
+
+``Q`` is the quantiser (``render.quantize``): ``'round'`` (nearest step, simlab's default) or
+``'truncate'`` (``floor``), which is what C3VD's ground-truth renderer does: in DurrLab/C3VD
+``render/Render.cu`` the float ``65535.f*(owl::clamp(depth / MAX_DEPTH,0.f,1.f))`` (``MAX_DEPTH`` 100)
+is assigned to the uint16 depth buffer, and each normal channel is cast
+``(uint16_t)(65535.f*owl::clamp((normals.x + 1.f)/2.f,0.f,1.f))``; a float-to-unsigned conversion
+drops the fraction. Both decode the same way (``raw * 100 / 65535``); truncated values lie half a step
+(0.76 um of depth, 1.5e-5 per normal component) below the rounded ones on average.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import numpy as np
 import tifffile
 
 DEPTH_RANGE_MM = 100.0
+QUANTIZERS = ("round", "truncate")
 FRAME_FILES = ("color.png", "depth.tiff", "normals.tiff", "occlusion.png", "specular.png")
 
 
@@ -58,15 +67,26 @@ def _check_finite(name: str, x: np.ndarray) -> None:
         raise ValueError(f"{name}: expected finite values, got {int(np.sum(~np.isfinite(x)))} NaN/inf")
 
 
-def encode_depth(depth_mm: np.ndarray) -> np.ndarray:
-    """z-depth in mm ``(H, W)`` -> uint16 C3VD depth (0 stays 0 = no hit; >= 100 mm -> 65535)."""
+def _quantize(x: np.ndarray, quantize: str) -> np.ndarray:
+    """``65535 x`` (x in [0, 1]) as uint16: nearest step (``'round'``) or ``floor`` (``'truncate'``, C3VD's renderer)."""
+    if quantize == "round":
+        return np.round(65535.0 * x).astype(np.uint16)
+    if quantize == "truncate":
+        return np.floor(65535.0 * x).astype(np.uint16)
+    raise ValueError(f"quantize: expected one of {QUANTIZERS}, got {quantize!r}")
+
+
+def encode_depth(depth_mm: np.ndarray, quantize: str = "round") -> np.ndarray:
+    """z-depth in mm ``(H, W)`` -> uint16 C3VD depth (0 stays 0 = no hit; >= 100 mm -> 65535).
+
+    ``quantize``: ``'round'`` or ``'truncate'`` (``floor(65535 z / 100)``, as C3VD's renderer)."""
     d = np.asarray(depth_mm, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"depth_mm: expected shape (H, W), got {d.shape}")
     _check_finite("depth_mm", d)
     if np.any(d < 0):
         raise ValueError(f"depth_mm: expected values >= 0 (0 = no hit), got min {d.min()}")
-    return np.round(65535.0 * np.clip(d / DEPTH_RANGE_MM, 0.0, 1.0)).astype(np.uint16)
+    return _quantize(np.clip(d / DEPTH_RANGE_MM, 0.0, 1.0), quantize)
 
 
 def decode_depth(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,13 +97,14 @@ def decode_depth(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (raw.astype(np.float32) * np.float32(DEPTH_RANGE_MM / 65535.0)), valid
 
 
-def encode_normals(normals: np.ndarray) -> np.ndarray:
-    """Unit normals ``(H, W, 3)`` in [-1, 1] -> uint16 x3 ``round(65535 (n + 1) / 2)``."""
+def encode_normals(normals: np.ndarray, quantize: str = "round") -> np.ndarray:
+    """Unit normals ``(H, W, 3)`` in [-1, 1] -> uint16 x3 ``Q(65535 (n + 1) / 2)``, ``Q`` = ``quantize``
+    (``'round'``, or ``'truncate'`` = ``floor`` as C3VD's renderer)."""
     n = np.asarray(normals, dtype=np.float64)
     if n.ndim != 3 or n.shape[2] != 3:
         raise ValueError(f"normals: expected shape (H, W, 3), got {n.shape}")
     _check_finite("normals", n)
-    return np.round(65535.0 * (np.clip(n, -1.0, 1.0) + 1.0) / 2.0).astype(np.uint16)
+    return _quantize((np.clip(n, -1.0, 1.0) + 1.0) / 2.0, quantize)
 
 
 def decode_normals(raw: np.ndarray) -> np.ndarray:
@@ -149,11 +170,13 @@ def parse_poses(text: str, source: str = "pose.txt") -> np.ndarray:
 # -- whole frames -----------------------------------------------------------------------------------
 
 
-def frame_files(index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear") -> dict[str, bytes]:
-    """One frame's five encoded files, ``{file name: bytes}``, the colour image last (it marks completion)."""
+def frame_files(index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear",
+                quantize="round") -> dict[str, bytes]:
+    """One frame's five encoded files, ``{file name: bytes}``, the colour image last (it marks completion);
+    ``quantize`` encodes depth and normals (:func:`encode_depth`)."""
     files = {
-        "depth.tiff": tiff_bytes(encode_depth(depth_mm)),
-        "normals.tiff": tiff_bytes(encode_normals(normals_cam)),
+        "depth.tiff": tiff_bytes(encode_depth(depth_mm, quantize)),
+        "normals.tiff": tiff_bytes(encode_normals(normals_cam, quantize)),
         "occlusion.png": png_bytes(encode_mask(occlusion)),
         "specular.png": png_bytes(encode_mask(specular)),
         "color.png": png_bytes(encode_color(rgb, color_encoding)),
@@ -161,10 +184,11 @@ def frame_files(index: int, rgb, depth_mm, normals_cam, occlusion, specular, col
     return {frame_name(index, kind): data for kind, data in files.items()}
 
 
-def write_frame(folder, index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear") -> None:
+def write_frame(folder, index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear",
+                quantize="round") -> None:
     """Write one frame's five files atomically, the colour image last. ``folder``: a path, or an
     :class:`colonorm.files.OwnedFolder` (which records them in its manifest first)."""
-    files = frame_files(index, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding)
+    files = frame_files(index, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding, quantize)
     if hasattr(folder, "write_many"):
         folder.write_many(files)
         return

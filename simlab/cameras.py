@@ -12,10 +12,23 @@ The ray math (:meth:`Camera.rays`) is written once for any array module that has
 (numpy or drjit), so the ground-truth pass (numpy, exact pixel centres) and the Mitsuba sensor
 (drjit, jittered film samples) share the same formula.
 
-Scaramuzza model (OCamCalib), as used by C3VD: for a pixel ``(u, v)``,
-``(x', y') = A^-1 (u - cx, v - cy)`` with ``A = [[c, d], [e, 1]]``, ``rho = |(x', y')|`` and the ray
-is ``(x', y', a0 + a1 rho + a2 rho^2 + a3 rho^3 + a4 rho^4)``; with C3VD's positive ``a0`` the third
-component is the forward (+z) one.
+Scaramuzza model (OCamCalib), as used by C3VD: for a pixel ``(u, v)`` (column, row),
+``(x', y') = A^-1 (u - cx, v - cy)``, ``rho = |(x', y')|`` and the ray is
+``(x', y', a0 + a1 rho + a2 rho^2 + a3 rho^3 + a4 rho^4)``; with C3VD's positive ``a0`` the third
+component is the forward (+z) one. The stretch matrix ``A`` comes from the calibration's ``(c, d, e)``
+in one of two readings (:data:`AFFINE_CONVENTIONS`), both from C3VD's public code (DurrLab/C3VD):
+
+* ``'c3vd-renderer'`` (default): ``A = [[c, e], [d, 1]]``. C3VD's ground-truth renderer
+  (``render/Intrinsics.h``: ``stretchMat = glm::mat2(c,d,e,1.0);``, and GLM fills a matrix column by
+  column) casts in ``render/Render.cu`` ``uvpp = glm::inverse(stretchMat)*uvp`` with
+  ``uvp = px - center`` and ``px`` = the launch index (x = column, y = row). Real C3VD's depth,
+  normals and occlusion were rendered so; the ``c3vd_like`` preset uses it.
+* ``'c3vd-python-loader'``: ``A = [[c, d], [e, 1]]``, as C3VD's ``python/exampleDataLoader.py``
+  writes it; simlab rendered with this reading before the choice existed (their ``meta.json`` has no
+  ``affine_convention`` and colonorm reads it as this one).
+
+With C3VD's calibration the two differ by up to 0.33 degrees (~4.5 px at the 80-degree edge of
+1350 x 1080).
 """
 
 from __future__ import annotations
@@ -31,6 +44,19 @@ C3VD_CENTER = (678.5448, 542.9759)
 C3VD_POLY = (769.2436, 0.0, -8.1277e-4, 6.2567e-7, -1.1966e-9)
 C3VD_AFFINE = (0.99998688, 0.0028827, -0.0029632)
 CAMERA_MODELS = ("pinhole", "omni")
+AFFINE_CONVENTIONS = ("c3vd-renderer", "c3vd-python-loader")
+"""How the omni calibration's (c, d, e) form the stretch matrix A (module docstring):
+'c3vd-renderer' ``[[c, e], [d, 1]]``, 'c3vd-python-loader' ``[[c, d], [e, 1]]``."""
+
+
+def affine_matrix(affine, convention: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The stretch matrix ``A`` (rows) with ``(u - cx, v - cy) = A (x', y')`` for ``affine = (c, d, e)``."""
+    c, d, e = (float(a) for a in affine)
+    if convention == "c3vd-renderer":
+        return (c, e), (d, 1.0)  # GLM's column-major glm::mat2(c, d, e, 1)
+    if convention == "c3vd-python-loader":
+        return (c, d), (e, 1.0)
+    raise ValueError(f"omni_affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
 
 
 @dataclass(frozen=True)
@@ -61,6 +87,10 @@ class CameraConfig:
     """Omni: polynomial a0..a4 of the ray's z component as a function of rho (pixels)."""
     omni_affine: tuple[float, float, float] = C3VD_AFFINE
     """Omni: affine sensor parameters (c, d, e)."""
+    omni_affine_convention: str = "c3vd-renderer"
+    """Omni: how (c, d, e) form the stretch matrix A: 'c3vd-renderer' ``[[c, e], [d, 1]]`` (what C3VD's
+    ground-truth renderer uses, so what real C3VD depth and normals follow) or 'c3vd-python-loader'
+    ``[[c, d], [e, 1]]`` (C3VD's example loader; what simlab rendered before this field existed)."""
     max_half_angle_deg: float = 80.0
     """Omni: rays further than this from the optical axis are masked (the black corners of C3VD)."""
 
@@ -79,6 +109,9 @@ class CameraConfig:
                 if v is not None and not (v > 0 and math.isfinite(v)):
                     raise ValueError(f"{name}: expected a positive focal length in pixels, got {v}")
         else:
+            if self.omni_affine_convention not in AFFINE_CONVENTIONS:
+                raise ValueError(f"omni_affine_convention: expected one of {AFFINE_CONVENTIONS}, "
+                                 f"got {self.omni_affine_convention!r}")
             if len(self.omni_poly) < 2 or self.omni_poly[0] <= 0:
                 raise ValueError(f"omni_poly: expected >= 2 coefficients with a0 > 0, got {self.omni_poly}")
             if not (0.0 < self.max_half_angle_deg < 180.0):
@@ -169,12 +202,22 @@ class OmniCamera(Camera):
     poly: tuple[float, ...]
     affine: tuple[float, float, float]
     max_half_angle: float
+    affine_convention: str = "c3vd-renderer"
+    """How (c, d, e) form A (:data:`AFFINE_CONVENTIONS`)."""
     model: str = field(default="omni", init=False)
 
+    def __post_init__(self):
+        affine_matrix(self.affine, self.affine_convention)  # validates the convention
+
+    @property
+    def affine_matrix(self) -> np.ndarray:
+        """The stretch matrix ``A`` ``(2, 2)``: ``(u - cx, v - cy) = A (x', y')``."""
+        return np.array(affine_matrix(self.affine, self.affine_convention))
+
     def _inv_affine(self):
-        c, d, e = self.affine
-        det = c - d * e
-        return 1.0 / det, -d / det, -e / det, c / det  # inverse of [[c, d], [e, 1]]
+        (a, b), (g, h) = affine_matrix(self.affine, self.affine_convention)
+        det = a * h - b * g
+        return h / det, -b / det, -g / det, a / det  # A^-1, row by row
 
     def _f(self, rho, xp=np):
         out = self.poly[-1] + 0.0 * rho
@@ -216,9 +259,9 @@ class OmniCamera(Camera):
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.where(r_xy > 0, rho * p[..., 0] / r_xy, 0.0)
             y = np.where(r_xy > 0, rho * p[..., 1] / r_xy, 0.0)
-        c_, d_, e_ = self.affine
-        u = c_ * x + d_ * y + self.cx
-        v = e_ * x + y + self.cy
+        (a, b), (g, h) = affine_matrix(self.affine, self.affine_convention)
+        u = a * x + b * y + self.cx
+        v = g * x + h * y + self.cy
         ok = (theta <= min(self.max_half_angle, theta_t[-1])) & np.isfinite(u)
         return u, v, ok
 
@@ -230,8 +273,10 @@ class OmniCamera(Camera):
             "center": [self.cx, self.cy],
             "poly": list(self.poly),
             "affine": list(self.affine),
+            "affine_convention": self.affine_convention,
             "max_half_angle_deg": math.degrees(self.max_half_angle),
-            "formula": "ray = (x', y', sum_k poly[k] rho^k), (x', y') = A^-1 (u - cx, v - cy), A = [[c, d], [e, 1]]",
+            "formula": "ray = (x', y', sum_k poly[k] rho^k), (x', y') = A^-1 (u - cx, v - cy), A = "
+                       + ("[[c, e], [d, 1]]" if self.affine_convention == "c3vd-renderer" else "[[c, d], [e, 1]]"),
         }
 
 
@@ -249,4 +294,5 @@ def make_camera(cfg: CameraConfig) -> Camera:
     cx = s * (cfg.omni_center[0] + 0.5) - 0.5
     cy = s * (cfg.omni_center[1] + 0.5) - 0.5
     poly = tuple(float(a) * s ** (1 - k) for k, a in enumerate(cfg.omni_poly))
-    return OmniCamera(cfg.width, cfg.height, cx, cy, poly, tuple(cfg.omni_affine), math.radians(cfg.max_half_angle_deg))
+    return OmniCamera(cfg.width, cfg.height, cx, cy, poly, tuple(cfg.omni_affine), math.radians(cfg.max_half_angle_deg),
+                      cfg.omni_affine_convention)

@@ -24,6 +24,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from simlab.cameras import CameraConfig
 from simlab.colon import ColonConfig
@@ -34,6 +35,8 @@ MATERIAL_MODELS = ("mucus", "diffuse", "emissive")
 COLOR_ENCODINGS = ("linear", "srgb")
 DENOISERS = ("off", "oidn")
 DENOISE_QUALITIES = ("high", "balanced", "fast")
+NORMAL_KINDS = ("shading", "face")
+QUANTIZERS = ("round", "truncate")
 
 
 class ConfigError(ValueError):
@@ -131,6 +134,18 @@ class RenderConfig:
     """RGB denoiser: 'off' (the unbiased path-traced image) or 'oidn' (Intel Open Image Denoise on the ``spp`` render, guided by albedo and normal AOVs; needs pyoidn; the scenes/ presets use it); ground truth is never denoised."""
     denoise_quality: str = "high"
     """OIDN filter quality when denoise = 'oidn': 'high', 'balanced' (on the CPU the same as high) or 'fast'."""
+    normals: Literal["shading", "face"] = "shading"
+    """Ground-truth normals: 'shading' (the interpolated vertex normal, Mitsuba's ``sh_frame.n``: the normal
+    the RGB image was shaded with, so the one the light-field model and NR must recover for smooth tissue;
+    the default) or 'face' (the flat triangle normal, Mitsuba's ``si.n``: what C3VD's renderer wrote
+    for real C3VD, piecewise constant per face; the c3vd_like preset). Either faces the camera. On the
+    presets' colon meshes (edges ~0.6-0.9 mm) the two differ by a median 0.7-1.1 degrees, 95th percentile
+    3.5-6.9 degrees (barrel, enface, c3vd_like at 160x128 / 270x216, 5 frames each): enough to matter for a
+    normal loss, so the images' own shading normals stay the default ground truth."""
+    quantize: Literal["round", "truncate"] = "round"
+    """Encoding of depth and normal TIFFs: 'round' (``round(65535 x)``, error <= half a step, unbiased;
+    the default) or 'truncate' (``floor(65535 x)``, what C3VD's renderer does by assigning the float to a
+    uint16: biased by half a step, 0.76 um of depth; the c3vd_like preset)."""
 
     def __post_init__(self):
         _check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
@@ -141,6 +156,8 @@ class RenderConfig:
         _check(isinstance(self.write_workers, int) and self.write_workers >= 0, "write_workers", "an integer >= 0", self.write_workers)
         _check(self.denoise in DENOISERS, "denoise", f"one of {DENOISERS}", self.denoise)
         _check(self.denoise_quality in DENOISE_QUALITIES, "denoise_quality", f"one of {DENOISE_QUALITIES}", self.denoise_quality)
+        _check(self.normals in NORMAL_KINDS, "normals", f"one of {NORMAL_KINDS}", self.normals)
+        _check(self.quantize in QUANTIZERS, "quantize", f"one of {QUANTIZERS}", self.quantize)
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,11 @@ The scene is built once (:func:`simlab.scene.scene_dict`). Each frame only chang
 ``mi.traverse``), so drjit reuses its compiled kernels from the second frame on.
 
 Ground truth comes from one ray per pixel *centre* (exact, no jitter): z-depth, camera-frame
-normals facing the camera, face ids, occlusion (the ray continued behind the surface meets another
-surface within ``occlusion_range_mm`` of depth), and the direct specular radiance of the mucus layer
-(the BSDF's glossy component evaluated towards the light, with a shadow ray), which thresholded
-gives the specular mask. RGB is path traced with the same camera model through the Python sensor;
+normals facing the camera (``render.normals``: the interpolated shading normal ``si.sh_frame.n``, or
+the flat face normal ``si.n`` that C3VD's renderer writes), face ids, occlusion (the ray continued
+behind the surface meets another surface within ``occlusion_range_mm`` of depth), and the direct
+specular radiance of the mucus layer (the BSDF's glossy component evaluated towards the light, with a
+shadow ray), which thresholded gives the specular mask. RGB is path traced with the same camera model through the Python sensor;
 with ``render.denoise = 'oidn'`` the path-traced image is denoised by Intel Open Image Denoise,
 guided by albedo and normal AOVs rendered with the same samples (:meth:`Renderer.aux`). Only the RGB
 image is denoised, never the ground truth.
@@ -78,7 +79,8 @@ class GroundTruth:
     depth_mm: np.ndarray
     """(H, W) float32 z-depth; 0 where the ray hits nothing or lies outside the field of view."""
     normals_cam: np.ndarray
-    """(H, W, 3) float32 unit normals in the OpenCV camera frame, facing the camera; 0 where no hit."""
+    """(H, W, 3) float32 unit normals in the OpenCV camera frame, facing the camera; 0 where no hit
+    (shading or face normals, as ``render.normals`` says)."""
     face_id: np.ndarray
     """(H, W) int32 index of the face hit, -1 where none."""
     occlusion: np.ndarray
@@ -165,8 +167,11 @@ class Renderer:
         cos_axis = dr.dot(ray.d, axis)
         z = dr.select(hit, pi.t * cos_axis, 0.0)
 
-        # shading normal facing the camera (expressed in the camera frame below, in numpy).
-        nw = si.sh_frame.n
+        # normal facing the camera (expressed in the camera frame below, in numpy): the shading normal
+        # (interpolated vertex normals) or the face's geometric normal, normalize(cross(p1 - p0, p2 - p0)),
+        # as C3VD's renderer (DurrLab/C3VD render/Render.cu: N = normalize(cross(B-A,C-A)), face-forwarded
+        # with "if (dot(dir,Nw) > 0.0) Nw = -Nw", then rotated into the camera frame).
+        nw = si.n if self.render_cfg.normals == "face" else si.sh_frame.n
         nw = dr.select(dr.dot(nw, ray.d) > 0, -nw, nw)
 
         # occlusion: the ray continued behind the surface meets another one before the depth range ends.

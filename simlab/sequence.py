@@ -105,6 +105,10 @@ def frame_seed(seed: int, index: int) -> int:
 
 
 def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: bool, stats: SequenceStats | None = None) -> dict:
+    """meta.json: the encodings written (``render.quantize``: round or floor; ``render.normals``: shading or
+    flat face normals), the camera (with its omni ``affine_convention``), light, view types, config, versions."""
+    q = "floor" if cfg.render.quantize == "truncate" else "round"
+    normals = "flat face" if cfg.render.normals == "face" else "interpolated shading"
     meta = {
         "format": "simlab-c3vd",
         "format_version": META_VERSION,
@@ -115,8 +119,8 @@ def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: b
         "units": {"length": "mm", "depth": "z-depth, mm", "angles": "degrees in config, radians in code"},
         "camera_frame": "OpenCV: +x right, +y down, +z forward; pixel centres at integer coordinates",
         "pose_format": "pose.txt: world_T_cam (camera to world), 16 values column-major, translation at 12-14, mm",
-        "depth_encoding": f"uint16 round(65535 * clip(z_mm / {DEPTH_RANGE_MM:g}, 0, 1)); 0 = no hit",
-        "normal_encoding": "uint16 x3 round(65535 * (n + 1) / 2), camera frame, facing the camera",
+        "depth_encoding": f"uint16 {q}(65535 * clip(z_mm / {DEPTH_RANGE_MM:g}, 0, 1)); 0 = no hit",
+        "normal_encoding": f"uint16 x3 {q}(65535 * (n + 1) / 2), {normals} normals, camera frame, facing the camera",
         "color_encoding": cfg.render.color_encoding,
         "intrinsics": camera.to_meta(),
         "light": {
@@ -198,7 +202,8 @@ def _render_into(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool, progres
             rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
             t2 = time.perf_counter()
             stats.times["rgb"] += t2 - t1
-            args = (folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold, cfg.render.color_encoding)
+            args = (folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
+                    cfg.render.color_encoding, cfg.render.quantize)
             if pool is None:
                 write_frame(*args)
             else:

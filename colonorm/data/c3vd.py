@@ -5,17 +5,24 @@ One flat folder per sequence:
 | file                 | encoding                                                                        |
 |----------------------|---------------------------------------------------------------------------------|
 | NNNN_color.png       | 8-bit RGB                                                                       |
-| NNNN_depth.tiff      | uint16 ``round(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm  |
-| NNNN_normals.tiff    | uint16 x3 ``round(65535 * (n + 1) / 2)``, camera frame, facing the camera        |
+| NNNN_depth.tiff      | uint16 ``Q(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm      |
+| NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera            |
 | NNNN_occlusion.png   | 8-bit mask, > 0 where the surface hides another surface within 100 mm           |
 | NNNN_specular.png    | (simlab only, optional) 8-bit mask of the ground-truth specular highlight       |
 | pose.txt             | a line per frame: 16 comma-separated floats, ``world_T_cam`` column-major (mm)  |
 | meta.json            | (simlab only, optional) intrinsics, light, view type per frame, ...             |
 
+``Q`` is ``round`` (simlab's default) or ``floor`` (real C3VD; simlab's ``render.quantize = 'truncate'``).
+
 Real C3VD has no ``meta.json``: its camera is then the Olympus CF-HQ190L calibration of METHOD.md
-section 4 (1350 x 1080), rescaled to the images' size. Depth is decoded to z-depth in mm with 0 and
-65535 marked invalid; normals to unit vectors in the OpenCV camera frame (0 where the stored vector
-is not unit). Every error names the file and says what was expected and what came.
+section 4 (1350 x 1080), rescaled to the images' size, with the stretch matrix read as C3VD's
+ground-truth renderer reads it (``affine_convention='c3vd-renderer'``, see :mod:`colonorm.cameras`).
+That renderer (DurrLab/C3VD ``render/Render.cu``) stores flat face normals and truncates depth and
+normals to uint16 (``floor``, not ``round``); the decoders are the same for both, the truncated values
+lie half a step (0.76 um of depth) low on average, far below the data's own accuracy.
+
+Depth is decoded to z-depth in mm with 0 and 65535 marked invalid; normals to unit vectors in the
+OpenCV camera frame (0 where the stored vector is not unit). Every error names the file and says what was expected and what came.
 """
 
 from __future__ import annotations
@@ -462,7 +469,7 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
                 s.problems.append(str(e))
     elif s.size is not None:
         s.camera = c3vd_camera(*s.size)
-        s.camera_source = "C3VD calibration (Olympus CF-HQ190L, METHOD.md section 4)"
+        s.camera_source = "C3VD calibration (Olympus CF-HQ190L, METHOD.md section 4; C3VD renderer's affine convention)"
         if s.size != C3VD_SIZE:
             s.camera_source += f", scaled from {C3VD_SIZE[0]}x{C3VD_SIZE[1]}"
             if abs(s.size[0] / s.size[1] - C3VD_SIZE[0] / C3VD_SIZE[1]) > 0.01:

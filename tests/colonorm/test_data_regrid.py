@@ -50,13 +50,17 @@ def test_omni_ray_formula_by_hand():
     expected = np.array([r, 0.0, 60.0 - 0.002 * r * r])
     assert np.allclose(cam.rays(50.0 + r, 40.0), expected / np.linalg.norm(expected))
     assert np.allclose(cam.rays(50.0, 40.0), [0, 0, 1])
-    # the affine matrix A = [[c, d], [e, 1]] maps (x', y') to (u - cx, v - cy)
-    cam2 = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.1, 0.2, -0.1), math.radians(85))
+    # the affine matrix A maps (x', y') to (u - cx, v - cy): python loader A = [[c, d], [e, 1]],
+    # C3VD's renderer (the default) A = [[c, e], [d, 1]]
     x, y = 8.0, -5.0
-    u, v = 1.1 * x + 0.2 * y + 50.0, -0.1 * x + y + 40.0
     rho = math.hypot(x, y)
     expected = np.array([x, y, 60.0 - 0.002 * rho**2])
+    cam2 = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.1, 0.2, -0.1), math.radians(85), "c3vd-python-loader")
+    u, v = 1.1 * x + 0.2 * y + 50.0, -0.1 * x + y + 40.0
     assert np.allclose(cam2.rays(u, v), expected / np.linalg.norm(expected))
+    cam3 = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.1, 0.2, -0.1), math.radians(85))
+    u, v = 1.1 * x - 0.1 * y + 50.0, 0.2 * x + y + 40.0
+    assert np.allclose(cam3.rays(u, v), expected / np.linalg.norm(expected))
 
 
 @pytest.mark.parametrize("cam", [c3vd_camera(), c3vd_camera(270, 216), c3vd_camera(300, 200)])

@@ -35,10 +35,11 @@ def test_omni_ray_pixel_ray_round_trip(az, polar):
 
 
 def test_omni_matches_c3vd_calibration_formula():
-    """Hand-computed ray of one pixel with the published C3VD coefficients."""
+    """Hand-computed ray of one pixel with the published C3VD coefficients; the default stretch matrix
+    is C3VD's renderer's glm::mat2(c, d, e, 1), filled by columns: [[c, e], [d, 1]]."""
     u, v = 1000.0, 300.0
     c, d, e = 0.99998688, 0.0028827, -0.0029632
-    xy = np.linalg.solve([[c, d], [e, 1.0]], [u - 678.5448, v - 542.9759])
+    xy = np.linalg.solve([[c, e], [d, 1.0]], [u - 678.5448, v - 542.9759])
     rho = np.hypot(*xy)
     zc = 769.2436 - 8.1277e-4 * rho**2 + 6.2567e-7 * rho**3 - 1.1966e-9 * rho**4
     ref = np.array([xy[0], xy[1], zc]) / np.linalg.norm([xy[0], xy[1], zc])
