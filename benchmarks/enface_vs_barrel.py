@@ -1,6 +1,7 @@
-"""En face vs down-the-barrel: the six rows of the paper's Table 1 on held-out simulated colons.
+"""En face vs down-the-barrel: the six rows of the paper's Table 1 on held-out simulated colons, over seeds.
 
-One command, each stage resumable (rerunning skips what is done):
+One command, each stage resumable (rerunning, or ``--resume``, skips what is done), every training stage
+repeated for each of ``--seeds`` seeds (initialisation, data order, augmentation):
   1. render the simulated set (``benchmarks/simset.py``): barrel, en face and transition sequences of
      several colons; the test colons' seeds are never used for training;
   2. train Monodepth2, NormDepth - L_norm and NormDepth self-supervised on the training sequences
@@ -11,12 +12,16 @@ One command, each stage resumable (rerunning skips what is done):
      ND init + 4xNR, flat init + 4xNR, and the ground-truth depth itself (the fusion floor);
   5. score them with ``colonorm evaluate`` (depth metrics with median scaling, fused meshes, Chamfer
      after Procrustes + scale), overall and per view type.
+  6. for each of the paper's claims (NormDepth < Monodepth2, ...), overall and per view type: the mean
+     paired difference in Abs Rel, a paired bootstrap 95 % interval over test frames and seeds, and a
+     verdict: holds, reversed, or not resolved at this budget.
 Depth is fused with the ground-truth poses for every method **(choice)**, so the Chamfer distance
-measures depth, not pose drift. Writes OUT/enface_vs_barrel.{md,json} and the evaluation under
-OUT/eval/ (meshes, figures). The default size fits 2 CPU cores (about 1.3 hours: ~25 minutes per
-NormDepth network, ~12 for Monodepth2); ``--full`` is the size for a GPU.
+measures depth, not pose drift. Writes OUT/enface_vs_barrel.{md,json} and the evaluation of seed k under
+WORK/seed<k>/eval/ (meshes; figures for seed 0). The default size fits 2 CPU cores (3 seeds, about 80
+minutes: per seed ~4 minutes of Monodepth2, ~7 per NormDepth network, ~6 of NR); ``--full`` is the size
+for a GPU. A run cut short continues where it stopped with the same command (add ``--resume``).
 
-    python benchmarks/enface_vs_barrel.py --out benchmarks/results [--work out/enface_vs_barrel] [--full]
+    python benchmarks/enface_vs_barrel.py --out benchmarks/results [--work out/enface_vs_barrel] [--seeds 3] [--full]
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.evaluate import EvalSettings, evaluate  # noqa: E402
 from colonorm.metrics import ChamferConfig  # noqa: E402
 from colonorm.models.refine import refine  # noqa: E402
-from colonorm.train import TrainConfig, load_checkpoint, train_nd  # noqa: E402
+from colonorm.train import load_checkpoint, preset_config, train_nd  # noqa: E402
 from colonorm.train_nr import TrainNRConfig, fit_nr, load_refiner  # noqa: E402
 from colonorm.data.dataset import TupleConfig  # noqa: E402
 
@@ -61,9 +66,10 @@ class Size:
 
     sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=2, frames=24, width=160, height=128, spp=8)
     """The simulated set (the networks see it at its render resolution)."""
-    nd_steps: int = 1000
-    """Training steps of each NormDepth / Monodepth2 run."""
-    nr_steps: tuple[int, int, int] = (300, 150, 150)
+    nd_steps: int = 500
+    """Training steps of each NormDepth / Monodepth2 run (3 seeds x 500 steps: seeds matter more than steps
+    for a verdict, since one seed's spread, ~0.01 Abs Rel, was larger than the differences)."""
+    nr_steps: tuple[int, int, int] = (150, 75, 75)
     """Steps of the three NR phases."""
     batch_size: int = 4
     """Tuples per step."""
@@ -76,27 +82,32 @@ FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320,
             nd_steps=20000, nr_steps=(4000, 2000, 2000), batch_size=8, lr=1e-4)
 
 
-def train_all(work: Path, data: Path, size: Size, threads: int) -> dict[str, Path]:
-    ckpts = {}
+def train_all(work: Path, data: Path, size: Size, threads: int, seed: int) -> tuple[dict[str, Path], dict[str, float]]:
+    """Train the three networks and NR for one seed under WORK/train (resuming); (checkpoints, seconds)."""
+    ckpts, secs = {}, {}
     folds = data / "folds.json"
     for preset in ND_PRESETS:
         out = work / "train" / preset
-        cfg = TrainConfig(data=(data,), folds=folds, out=out, preset=preset, width=size.sim.width, height=size.sim.height,
-                          batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0, val_every=max(size.nd_steps // 4, 1),
-                          val_tuples=16, checkpoint_every=100, threads=threads, resume=(out / "checkpoint.pt").is_file())
+        cfg = preset_config(preset, data=(data,), folds=folds, out=out, width=size.sim.width, height=size.sim.height,
+                            batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,
+                            val_every=max(size.nd_steps // 4, 1), val_tuples=16, checkpoint_every=100, threads=threads, seed=seed,
+                            resume=(out / "checkpoint.pt").is_file())
         t = time.perf_counter()
         train_nd(cfg)
-        print(f"{preset}: trained in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+        secs[preset] = time.perf_counter() - t
+        print(f"seed {seed}, {preset}: trained in {secs[preset]:.0f} s", file=sys.stderr)
         ckpts[preset] = out / "checkpoint.pt"
     out = work / "train" / "nr"
     view = ViewConfig(resolution=(size.sim.width, size.sim.height))
     nr = TrainNRConfig(folds=folds, data_root=data, out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
-                       batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50)
+                       batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50, seed=seed,
+                       resume=True)
     t = time.perf_counter()
     fit_nr(nr)
-    print(f"NR: trained in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    secs["nr"] = time.perf_counter() - t
+    print(f"seed {seed}, NR: trained in {secs['nr']:.0f} s", file=sys.stderr)
     ckpts["nr"] = out / "model.pt"
-    return ckpts
+    return ckpts, secs
 
 
 @torch.no_grad()
@@ -160,56 +171,189 @@ def copy_headline_pictures(figures: Path, out: Path) -> dict[str, str]:
     return copied
 
 
+# The paper's claims (its Table 1 on C3VD), each as "A has the lower Abs Rel than B".
+CLAIMS = (
+    ("NormDepth < Monodepth2", "NormDepth", "Monodepth2"),
+    ("NormDepth < NormDepth - L_norm", "NormDepth", "NormDepth - L_norm"),
+    ("ND + 1xNR < NormDepth", "ND init + 1xNR", "NormDepth"),
+    ("ND + 1xNR < ND + 4xNR", "ND init + 1xNR", "ND init + 4xNR"),
+    ("ND + 4xNR < flat + 4xNR", "ND init + 4xNR", "flat init + 4xNR"),
+)
+GROUPS = ("all", "barrel", "enface", "transition")
+"""Frames the claims are judged on: all test frames; frames labelled barrel / en face (any sequence); the frames
+of the transition sequences."""
+
+
+def frame_scores(res: dict, method: str) -> list[tuple[str, int, str, float]]:
+    """(sequence, frame, view type, Abs Rel) of every scored test frame of ``method`` in an evaluation result."""
+    rows = []
+    for seq, r in sorted(res["methods"][method]["sequences"].items()):
+        for f in r["frames"]:
+            d = f.get("depth") or {}
+            if d.get("abs_rel") is not None and not f.get("failed"):
+                rows.append((seq, int(f["frame"]), f.get("view_type", "unknown"), float(d["abs_rel"])))
+    return rows
+
+
+def in_group(group: str, seq: str, view_type: str) -> bool:
+    return group == "all" or (group == "transition" and seq.startswith("transition")) or view_type == group
+
+
+def paired_bootstrap(diff: np.ndarray, n: int, rng: np.random.Generator) -> tuple[float, float]:
+    """95 % percentile interval of the mean of ``diff`` (seeds x frames): each replicate resamples the seeds
+    and, independently, the frames (the same frames for every seed), with replacement."""
+    S, F = diff.shape
+    means = np.empty(n)
+    for b in range(n):
+        si = rng.integers(0, S, S)
+        fi = rng.integers(0, F, F)
+        means[b] = diff[np.ix_(si, fi)].mean()
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def judge_claims(results: list[dict], n_boot: int, seed: int = 0) -> list[dict]:
+    """Every claim in every group: mean paired difference (A - B, Abs Rel), its bootstrap interval and the verdict."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for name, a, b in CLAIMS:
+        for group in GROUPS:
+            diffs, keys = [], None
+            for res in results:
+                sa = {(q, f): (v, x) for q, f, v, x in frame_scores(res, a) if in_group(group, q, v)}
+                sb = {(q, f): x for q, f, v, x in frame_scores(res, b) if in_group(group, q, v)}
+                common = sorted(set(sa) & set(sb))
+                keys = common if keys is None else [k for k in keys if k in set(common)]
+                diffs.append({k: sa[k][1] - sb[k] for k in common})
+            if not keys:
+                continue
+            diff = np.array([[d[k] for k in keys] for d in diffs])
+            lo, hi = paired_bootstrap(diff, n_boot, rng)
+            verdict = "holds" if hi < 0 else "reversed" if lo > 0 else "not resolved at this budget"
+            per_seed = diff.mean(1)
+            out.append({"claim": name, "a": a, "b": b, "group": group, "frames": len(keys), "seeds": diff.shape[0],
+                        "mean_diff": float(diff.mean()), "ci95": [lo, hi], "verdict": verdict,
+                        "per_seed_diff": per_seed.tolist(), "seeds_agreeing": int((per_seed < 0).sum())})
+    return out
+
+
+def summarise(results: list[dict], names: tuple[str, ...]) -> dict:
+    """Per method: mean and standard deviation over seeds of each seed's mean Abs Rel (all frames, per group),
+    RMSE and Chamfer."""
+    table = {}
+    for m in names:
+        row = {}
+        for group in GROUPS:
+            per_seed = []
+            for res in results:
+                v = [x for q, f, vt, x in frame_scores(res, m) if in_group(group, q, vt)]
+                if v:
+                    per_seed.append(float(np.mean(v)))
+            row[f"abs_rel_{group}"] = per_seed
+        row["rmse_mm"] = [res["methods"][m]["overall"]["depth"]["rmse_mm"]["mean"] for res in results]
+        row["chamfer_mm"] = [res["methods"][m]["overall"]["chamfer_mm"]["mean"] for res in results]
+        table[m] = row
+    return table
+
+
+def fmt(values: list, digits: int = 3) -> str:
+    v = [x for x in values if x is not None]
+    if not v:
+        return "-"
+    return f"{np.mean(v):.{digits}f} +- {np.std(v, ddof=1):.{digits}f}" if len(v) > 1 else f"{v[0]:.{digits}f}"
+
+
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), full: bool = False,
-         size: Size = SMALL, threads: int = 2) -> None:
-    """Render, train, predict and evaluate; write OUT/enface_vs_barrel.{md,json}.
+         size: Size = SMALL, seeds: int = 3, threads: int = 2, bootstrap: int = 5000, resume: bool = True) -> None:
+    """Render, train every seed, predict and evaluate; write OUT/enface_vs_barrel.{md,json}.
 
     Args:
         out: Folder for the report.
-        work: Folder for the data, checkpoints, predictions and evaluation (resumable).
+        work: Folder for the data, checkpoints, predictions and evaluations (resumable).
         full: The GPU size (more colons, longer sequences, 320x256, full training); replaces --size.
         size: The experiment's size (the default fits 2 CPU cores).
+        seeds: Training seeds per row (0, 1, ...).
         threads: torch CPU threads.
+        bootstrap: Bootstrap replicates of each interval.
+        resume: Continue what WORK holds (every stage skips what is complete); --no-resume refuses a WORK that holds runs.
     """
+    if seeds < 1:
+        raise ValueError(f"seeds: expected >= 1, got {seeds}")
+    if not resume and (work / "seed0").exists():
+        raise ValueError(f"{work}: holds earlier runs; pass --resume to continue them or choose another --work")
     size = FULL if full else size
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    times = {}
+    times = {"train_s": {}, "evaluate_s": {}}
     data = work / "data"
     sim_info = build(data, size.sim, progress=True)
     times["render_s"] = time.perf_counter() - t0
-    ckpts = train_all(work, data, size, threads)
-    times["train_s"] = time.perf_counter() - t0 - times["render_s"]
-    dirs = predict_all(work, data, ckpts)
-    t1 = time.perf_counter()
     names = (*ROWS, "ground truth")
     # sparser surface samples than the library's defaults: the poorly trained small-size networks fuse large,
     # noisy surfaces whose nearest-neighbour queries dominate otherwise (the floor moves by < 0.05 mm)
     chamfer = ChamferConfig() if full else ChamferConfig(gt_points=30_000, density_per_mm2=4.0, max_target_points=300_000)
-    res = evaluate(data, data / "folds.json", tuple(dirs[n] for n in names), work / "eval", names=names,
-                   settings=EvalSettings(chamfer=chamfer), figures=True, progress=True)
-    times["evaluate_s"] = time.perf_counter() - t1
+    results, ckpts_all = [], {}
+    for k in range(seeds):
+        run = work / f"seed{k}"
+        ckpts, secs = train_all(run, data, size, threads, seed=k)
+        times["train_s"][k] = secs
+        ckpts_all[k] = {n: str(v) for n, v in ckpts.items()}
+        dirs = predict_all(run, data, ckpts)
+        t1 = time.perf_counter()
+        res = evaluate(data, data / "folds.json", tuple(dirs[n] for n in names), run / "eval", names=names,
+                       settings=EvalSettings(chamfer=chamfer), figures=(k == 0), progress=True)
+        times["evaluate_s"][k] = time.perf_counter() - t1
+        results.append(res)
     times["total_s"] = time.perf_counter() - t0
-    table = (work / "eval" / "table1.md").read_text()
-    pictures = copy_headline_pictures(work / "eval" / "figures", out)
-    info = {"size": dataclasses.asdict(size), "full": full, "threads": threads, "simset": sim_info, "times": times,
-            "checkpoints": {k: str(v) for k, v in ckpts.items()},
-            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
-            "evaluation": str(work / "eval" / "results.json")}
+    claims = judge_claims(results, bootstrap)
+    table = summarise(results, names)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "enface_vs_barrel.json", json.dumps({**info, "results": res}, indent=2, default=str))
-    s = size
+    pictures = copy_headline_pictures(work / "seed0" / "eval" / "figures", out)
+    info = {"size": dataclasses.asdict(size), "full": full, "seeds": seeds, "threads": threads, "bootstrap": bootstrap,
+            "simset": sim_info, "times": times, "checkpoints": ckpts_all,
+            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
+            "evaluations": [str(work / f"seed{k}" / "eval" / "results.json") for k in range(seeds)]}
+    atomic_write_text(out / "enface_vs_barrel.json", json.dumps({**info, "table": table, "claims": claims}, indent=2, default=str))
+    md = report(out, info, table, claims, pictures, (work / "seed0" / "eval" / "table1.md").read_text())
+    atomic_write_text(out / "enface_vs_barrel.md", md + "\n")
+    print(md)
+
+
+def report(out: Path, info: dict, table: dict, claims: list[dict], pictures: dict, table1_seed0: str) -> str:
+    """The Markdown report."""
+    size = info["size"]
+    t = info["times"]
+    train_min = sum(sum(v.values()) for v in t["train_s"].values()) / 60
     md = ["# En face vs down-the-barrel (simulated, held-out colons)", "",
-          f"Command: `python benchmarks/enface_vs_barrel.py --out {out}{' --full' if full else ''}`. Machine: {os.cpu_count()} CPUs, "
-          f"{platform.platform()}, CUDA {torch.cuda.is_available()}, torch {threads} threads. Total {times['total_s'] / 60:.1f} min "
-          f"(render {times['render_s'] / 60:.1f}, train {times['train_s'] / 60:.1f}, evaluate {times['evaluate_s'] / 60:.1f}).", "",
-          f"Data: {len(sim_info['train'])} training and {len(sim_info['test'])} test sequences ({s.sim.frames} frames, "
-          f"{s.sim.width}x{s.sim.height}, {s.sim.spp} spp; test colons never seen in training). NormDepth / Monodepth2: "
-          f"{s.nd_steps} steps, batch {s.batch_size}, lr {s.lr}, ResNet-18 from scratch. NR: phases {list(s.nr_steps)} steps, ND init. "
-          "Every method's depth is fused with the ground-truth poses.", ""]
-    md += [f"![{k}]({Path(v).name})" for k, v in pictures.items()] + ["", table]
-    atomic_write_text(out / "enface_vs_barrel.md", "\n".join(md) + "\n")
-    print("\n".join(md))
+          f"Command: `python benchmarks/enface_vs_barrel.py --out {out} --seeds {info['seeds']}{' --full' if info['full'] else ''}`. "
+          f"Machine: {info['machine']['cpu_count']} CPUs, {info['machine']['platform']}, CUDA {info['machine']['cuda']}, torch "
+          f"{info['threads']} threads. Total {t['total_s'] / 60:.1f} min of this invocation (render {t['render_s'] / 60:.1f}; "
+          f"training of all seeds {train_min:.1f}, counted when it ran).", "",
+          f"Data: {len(info['simset']['train'])} training and {len(info['simset']['test'])} test sequences "
+          f"({size['sim']['frames']} frames, {size['sim']['width']}x{size['sim']['height']}, {size['sim']['spp']} spp; test colons "
+          f"never seen in training). NormDepth / Monodepth2: {size['nd_steps']} steps, batch {size['batch_size']}, lr {size['lr']}, "
+          f"ResNet-18 from scratch, presets as defined in colonorm.train.PRESET_DEFAULTS (Monodepth2's objective exactly). NR: phases "
+          f"{list(size['nr_steps'])} steps, ND init. {info['seeds']} seeds per row (initialisation, data order, augmentation; NR of "
+          "seed k refines NormDepth of seed k). Every method's depth is fused with the ground-truth poses.", "",
+          "## Table 1: mean +- standard deviation over seeds", "",
+          "| Method | Abs Rel (all) | Abs Rel barrel frames | Abs Rel en face frames | Abs Rel transition seqs | RMSE mm | Chamfer mm |",
+          "|---|---|---|---|---|---|---|"]
+    for m, r in table.items():
+        md.append(f"| {m} | {fmt(r['abs_rel_all'])} | {fmt(r['abs_rel_barrel'])} | {fmt(r['abs_rel_enface'])} | "
+                  f"{fmt(r['abs_rel_transition'])} | {fmt(r['rmse_mm'], 2)} | {fmt(r['chamfer_mm'], 2)} |")
+    md += ["", "## The paper's claims", "",
+           f"Difference A - B in Abs Rel, the mean over test frames and seeds; 95 % interval of a paired bootstrap "
+           f"({info['bootstrap']} replicates resampling seeds and frames); verdict: *holds* when the interval lies below 0, "
+           "*reversed* when above, otherwise *not resolved at this budget*. Seeds agreeing: how many seeds' own mean "
+           "difference is below 0. Consecutive frames of a sequence are correlated, so the intervals are narrower than an "
+           "interval over independent colons would be.", "",
+           "| claim | frames | A - B | 95 % interval | seeds agreeing | verdict |", "|---|---|---|---|---|---|"]
+    for c in claims:
+        md.append(f"| {c['claim']}, {c['group']} | {c['frames']} | {c['mean_diff']:+.4f} | [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}] | "
+                  f"{c['seeds_agreeing']} / {c['seeds']} | {c['verdict']} |")
+    md += ["", "## Seed 0 in full", ""] + [f"![{k}]({Path(v).name})" for k, v in pictures.items()]
+    md += ["", table1_seed0]
+    return "\n".join(md)
 
 
 if __name__ == "__main__":

@@ -128,7 +128,7 @@ def loss_timing(batch: int, height: int, width: int, scales: int, repeats: int) 
     normals = torch.nn.functional.normalize(torch.randn(batch, 3, height, width, generator=g) + torch.tensor([0, 0, -3.0]).view(1, 3, 1, 1), dim=1)
 
     def run_loss():
-        depths = [base.clone().requires_grad_(True) for _ in range(scales)]
+        depths = [base[..., :: 2**s, :: 2**s].clone().requires_grad_(True) for s in range(scales)]  # each scale at its own size
         n = normals.clone().requires_grad_(True)
         terms = init_loss(target, sources, depths, poses, K, n, [base, base], [normals, normals], InitLossWeights())
         terms.total.backward()

@@ -39,7 +39,7 @@ from colonorm.data.regrid import ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E402
 from colonorm.models import ModelConfig  # noqa: E402
 from colonorm.precision import choose_precision  # noqa: E402
-from colonorm.train import TrainConfig, load_checkpoint, train_nd, validate  # noqa: E402
+from colonorm.train import load_checkpoint, preset_config, train_nd, validate  # noqa: E402
 
 
 def inference_speed(rounds: int, per_round: int, threads: int) -> dict:
@@ -82,7 +82,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/precisio
         for seed in range(seeds):
             run = work / "runs" / (f"normdepth_bf16_s{seed}" if head == "decoder" else f"normdepth_shared_bf16_s{seed}")
             if head == "shared":
-                cfg = TrainConfig(data=(data,), folds=folds, out=run, preset="normdepth", width=width, height=height, batch_size=4,
+                cfg = preset_config("normdepth", data=(data,), folds=folds, out=run, width=width, height=height, batch_size=4,
                                   steps=steps, lr=2e-4, num_workers=0, val_every=steps, val_tuples=32, checkpoint_every=100,
                                   threads=threads, seed=seed, model=ModelConfig(normal_head="shared"),
                                   resume=(run / "checkpoint.pt").is_file(), progress=False)

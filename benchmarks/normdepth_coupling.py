@@ -8,7 +8,11 @@ only where the gradients of the normal terms go (``InitLossWeights.consistency_t
   coupled                          every term reaches every network (the paper's L_init read literally);
   pose from L_photo                L_norm and L_depth do not move the pose network;
   L_orth -> N                      L_orth trains only the normals (and the shared encoder);
-  pose from L_photo, L_orth -> N   as above, and L_orth trains only the normals (this project's default).
+  pose from L_photo, L_orth -> N   as above, and L_orth trains only the normals (this project's default);
+  coupled, earlier reading         coupled, with the mean over M's pixels and L_sm on the upsampled inverse depth
+                                   (the objective this collapse was first found with).
+Every variant starts from its preset's objective (``colonorm.train.PRESET_DEFAULTS``: Monodepth2's exactly,
+and L_init as InitLossWeights reads it) and changes only the fields listed.
 
 Reports the validation Abs Rel (held-out colons, median-scaled) during training, beside the score of a
 constant depth (what a collapsed network gets), the spread of the predicted depth and how far the
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
+import dataclasses
 import json
 import os
 import platform
@@ -40,9 +45,8 @@ from simset import SimSetConfig, build  # noqa: E402
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
 from colonorm.data.regrid import ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_bytes, atomic_write_text, git_revision  # noqa: E402
-from colonorm.losses import InitLossWeights  # noqa: E402
 from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
-from colonorm.train import TrainConfig, load_checkpoint, read_log, train_nd  # noqa: E402
+from colonorm.train import PRESET_DEFAULTS, load_checkpoint, preset_config, read_log, train_nd  # noqa: E402
 
 VARIANTS = {
     "Monodepth2": ("monodepth2", {}),
@@ -50,6 +54,8 @@ VARIANTS = {
     "pose from L_photo": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": True}),
     "L_orth -> N": ("normdepth", {"consistency_to_pose": True, "orthogonality_to_depth": False}),
     "pose from L_photo, L_orth -> N": ("normdepth", {"consistency_to_pose": False, "orthogonality_to_depth": False}),
+    "coupled, earlier reading": ("normdepth", {"consistency_to_pose": True, "orthogonality_to_depth": True, "photo_mean": "masked",
+                                               "smoothness_scale": "full", "smoothness_of": "inverse_depth"}),
 }
 
 
@@ -142,10 +148,10 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
     rows = {}
     for name, (preset, flags) in VARIANTS.items():
         run = work / name.replace(" ", "_").replace(",", "").replace(">", "")
-        cfg = TrainConfig(data=(data,), folds=folds, out=run, preset=preset, width=size.sim.width, height=size.sim.height,
-                          batch_size=size.batch_size, steps=size.steps, lr=size.lr, num_workers=0, val_every=max(size.steps // 6, 1),
-                          val_tuples=16, checkpoint_every=100, threads=threads, weights=InitLossWeights(**flags),
-                          resume=(run / "checkpoint.pt").is_file())
+        cfg = preset_config(preset, data=(data,), folds=folds, out=run, width=size.sim.width, height=size.sim.height,
+                            batch_size=size.batch_size, steps=size.steps, lr=size.lr, num_workers=0, val_every=max(size.steps // 6, 1),
+                            val_tuples=16, checkpoint_every=100, threads=threads,
+                            weights=dataclasses.replace(PRESET_DEFAULTS[preset][1], **flags), resume=(run / "checkpoint.pt").is_file())
         t = time.perf_counter()
         train_nd(cfg)
         log = read_log(run / "log.jsonl")
@@ -177,6 +183,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
     for name, r in rows.items():
         f = r["flags"]
         yn = lambda k: ("-" if not f else ("yes" if f[k] else "no"))  # noqa: E731
+        name = name + (" (mean over M, L_sm at full resolution)" if "photo_mean" in f else "")
         lines.append(f"| {name} | {yn('consistency_to_pose')} | {yn('orthogonality_to_depth')} | {r['val'][-1][1]:.3f} | "
                      f"{min(v for _, v in r['val']):.3f} | {r['depth_p95_over_p5']:.2f} | {r['motion_ratio']:.2f} | "
                      f"{r['final_loss']['orthogonality']:.4f} |")

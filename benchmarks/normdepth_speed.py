@@ -29,7 +29,7 @@ import tyro
 
 from colonorm.files import atomic_write_text
 from colonorm.models import NormDepth
-from colonorm.train import TrainConfig, batch_loss, git_revision, pick_device, resolve, versions
+from colonorm.train import batch_loss, git_revision, pick_device, preset_config, versions
 
 
 def _sync(device):
@@ -63,7 +63,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, train_steps: 
     dev = pick_device(device)
     use_amp = dev.type == "cuda"
     torch.manual_seed(seed)
-    presets = {name: resolve(TrainConfig(preset=name, width=width, height=height, batch_size=batch_size))
+    presets = {name: preset_config(name, width=width, height=height, batch_size=batch_size)
                for name in ("normdepth", "monodepth2")}
     models = {name: NormDepth(cfg.model).to(dev) for name, cfg in presets.items()}
     g = torch.Generator().manual_seed(seed)

@@ -41,7 +41,7 @@ from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E4
 from colonorm.losses import InitLossWeights  # noqa: E402
 from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineConfig  # noqa: E402
 from colonorm.precision import FLOAT32, Precision, choose_precision, cpu_has_bf16  # noqa: E402
-from colonorm.train import TrainConfig, batch_loss, read_log, train_nd  # noqa: E402
+from colonorm.train import batch_loss, preset_config, read_log, train_nd  # noqa: E402
 
 
 def _K(b, h, w):
@@ -164,7 +164,7 @@ def _init_loss_call(b: int, h: int, w: int, kernels: dict | None, compiled: bool
             setattr(mod, name, f)
         try:
             poses = [T.clone().requires_grad_(True), T.clone().requires_grad_(True)]
-            depths = [base.clone().requires_grad_(True) for _ in range(4)]
+            depths = [base[..., :: 2**s, :: 2**s].clone().requires_grad_(True) for s in range(4)]  # each scale at its own size
             n = normals.clone().requires_grad_(True)
             ds = [base.clone().requires_grad_(True) for _ in range(2)]
             ns = [normals.clone().requires_grad_(True) for _ in range(2)]
@@ -214,7 +214,7 @@ def learning(work: Path, steps: int, seeds: int, threads: int, width: int, heigh
             for seed in range(seeds):
                 name = f"{preset}_{'bf16' if amp else 'f32'}_s{seed}"
                 run = work / "runs" / name
-                cfg = TrainConfig(data=(data,), folds=folds, out=run, preset=preset, width=width, height=height, batch_size=4,
+                cfg = preset_config(preset, data=(data,), folds=folds, out=run, width=width, height=height, batch_size=4,
                                   steps=steps, lr=2e-4, num_workers=0, val_every=steps, val_tuples=32, checkpoint_every=100,
                                   threads=threads, seed=seed, amp=amp, amp_cpu=amp, channels_last=amp,
                                   resume=(run / "checkpoint.pt").is_file(), progress=False)

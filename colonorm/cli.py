@@ -99,7 +99,13 @@ def commands() -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
     with one_line_errors("colonorm"):  # json.JSONDecodeError is a ValueError
+        if argv[:1] == ["train-nd"]:  # the --preset gives the defaults of every other flag
+            from colonorm.train import config_from_cli, train_nd
+
+            train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
+            return
         tyro.extras.subcommand_cli_from_dict(commands(), prog="colonorm", args=argv,
                                              description="Surface-normal based colonoscopy reconstruction.")
 

@@ -8,6 +8,7 @@ wrappers hold only the weights. Shapes follow :mod:`colonorm.geometry`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import kornia
 import torch
@@ -76,10 +77,12 @@ def min_reprojection(warped_errors: list[torch.Tensor], identity_errors: list[to
     return reproj, (reproj < ident - margin).to(reproj.dtype)
 
 
-def smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """Edge-aware smoothness of mean-normalised inverse depth (Monodepth2), a scalar."""
+def smoothness(depth: torch.Tensor, image: torch.Tensor, depth_range_mm: tuple[float, float] | None = None) -> torch.Tensor:
+    """Edge-aware smoothness (Monodepth2's ``get_smooth_loss``) of the mean-normalised disparity, a scalar:
+    the network's sigmoid disparity when ``depth_range_mm`` (min, max) is given (:func:`scale_disparity`),
+    else ``1 / depth``. ``image`` at the depth's resolution."""
     check_depth("depth", depth)
-    disp = 1.0 / depth
+    disp = scale_disparity(depth, depth_range_mm) if depth_range_mm is not None else 1.0 / depth
     disp = disp / (disp.mean((2, 3), keepdim=True) + 1e-7)
     return kornia.losses.inverse_depth_smoothness_loss(disp, image)
 
@@ -170,7 +173,13 @@ def projection_mask(pix: torch.Tensor, computed_depth: torch.Tensor, height: int
 
 @dataclass(frozen=True)
 class InitLossWeights:
-    """Weights of L_init (Eq. 6). The paper does not publish its values: these are this project's."""
+    """Weights and reading choices of L_init (Eq. 6). The paper does not publish its lambdas: these are
+    this project's. Each way this objective can be read is a named field below; the defaults are the
+    paper's reading where the paper is explicit (the mask M of stationary, invalid-projected and specular
+    pixels), Monodepth2's where the paper defers to it ("their implementation of L_photo and L_sm":
+    smoothness of the disparity at each scale's own resolution, the mean over all pixels), and a measured
+    choice where neither says (the gradient routing). :data:`MONODEPTH2` is Monodepth2's objective exactly.
+    """
 
     normal: float = 0.2
     """lambda_1: normal consistency L_norm (0 gives the 'NormDepth - L_norm' ablation)."""
@@ -181,19 +190,57 @@ class InitLossWeights:
     smoothness: float = 1e-3
     """lambda_4: edge-aware smoothness, divided by 2^scale at each scale (Monodepth2)."""
     automask: bool = True
-    """Mask stationary pixels (Monodepth2's auto-masking)."""
+    """Mask stationary pixels (Monodepth2's auto-masking: the minimum also runs over the un-warped sources)."""
+    automask_margin: float = 1e-5
+    """Tie-break of the auto-mask: the un-warped errors enter the minimum lowered by this constant. Monodepth2
+    adds ``1e-5 N(0, 1)`` noise to them instead; a constant of the same size breaks ties the same way
+    deterministically (identical frames count as stationary), and moves the loss's value by at most 1e-5."""
     specular: bool = True
-    """Mask specular highlights of the target (see :func:`specular_mask`)."""
+    """Mask specular highlights of the target (see :func:`specular_mask`); the paper's M. Monodepth2: False."""
+    invalid_projections: Literal["mask", "border"] = "mask"
+    """Target pixels whose projection leaves a source image (or falls behind its camera). "mask": the paper's M
+    masks invalid projected pixels: such a source does not compete in the per-pixel minimum, and a pixel with
+    no valid source is masked. "border": Monodepth2: every source competes, sampled with border padding."""
+    photo_mean: Literal["all", "masked"] = "all"
+    """How the masked terms become a scalar. "all": Monodepth2's mean over all pixels of the per-pixel minimum
+    (so stationary pixels count with their un-warped error, which carries no gradient), the paper's other mask
+    factors (specular, invalid) zeroing their pixels: Eq. 6's ``(.) M`` then Monodepth2's mean. "masked": the
+    mean over the pixels where M is 1 (the photometric gradient grows as 1 / mask fraction)."""
+    smoothness_scale: Literal["native", "full"] = "native"
+    """Where L_sm of scale s is evaluated. "native": Monodepth2: on the scale's own H/2^s x W/2^s output against
+    the target resized to that size (area average; Monodepth2's data loader resizes with PIL's antialiasing
+    filter, which torch lacks). "full": on the output upsampled to full resolution (coarse scales then weigh
+    0.09-0.42 of Monodepth2's)."""
+    smoothness_of: Literal["disparity", "inverse_depth"] = "disparity"
+    """What L_sm smooths (mean-normalised). "disparity": Monodepth2's sigmoid output, recovered exactly from the
+    depth and the network's depth range. "inverse_depth": 1 / depth (differs by the range's offset 1/max_d)."""
     ssim_alpha: float = 0.85
     """Weight of SSIM in the photometric error."""
     orthogonality_to_depth: bool = False
-    """Let L_orth's gradient reach the depth. **(choice)** False: only the normal decoder (and the encoder
-    it shares with the depth) learns from it; with True, NormDepth trained from scratch flattens its
-    depth to a plane facing the camera (``benchmarks/normdepth_coupling.py``)."""
+    """Let L_orth's gradient reach the depth. **(choice, measured)** False: only the normal decoder (and the encoder
+    it shares with the depth) learns from it; with True, NormDepth trained from scratch flattens its depth to a
+    plane facing the camera (``benchmarks/normdepth_coupling.py``)."""
     consistency_to_pose: bool = False
-    """Let L_norm's and L_depth's gradients reach the pose. **(choice)** False: the pose learns from
-    L_photo only; with True the pose network shrinks its translations (both terms vanish without
-    motion), the depth shrinks with them to the minimum depth and the network stops learning."""
+    """Let L_norm's and L_depth's gradients reach the pose. **(choice, measured)** False: the pose learns from
+    L_photo only; with True the pose network shrinks its translations (both terms vanish without motion), the
+    depth shrinks with them to the minimum depth and the network stops learning."""
+
+    def __post_init__(self):
+        for name, allowed in (("invalid_projections", ("mask", "border")), ("photo_mean", ("all", "masked")),
+                              ("smoothness_scale", ("native", "full")), ("smoothness_of", ("disparity", "inverse_depth"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("normal", "depth", "orthogonality", "smoothness", "automask_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+                raise ValueError(f"{name}: expected a finite weight >= 0, got {v!r}")
+
+
+MONODEPTH2 = InitLossWeights(normal=0.0, depth=0.0, orthogonality=0.0, smoothness=1e-3, automask=True, specular=False,
+                             invalid_projections="border", photo_mean="all", smoothness_scale="native",
+                             smoothness_of="disparity")
+"""Monodepth2's training objective (its ``trainer.py`` with default options): photometric minimum with
+auto-masking over all pixels, border-padded warps, smoothness of each scale's own disparity."""
 
 
 @dataclass
@@ -213,6 +260,20 @@ class InitLossTerms:
         return {k: float(v.detach()) for k, v in vars(self).items() if isinstance(v, torch.Tensor)}
 
 
+def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Depth to ``size`` by bilinear upsampling (align_corners=False) of its inverse. Inverse depth is affine in
+    the network's sigmoid, so this is Monodepth2's upsampling of the disparity, then its conversion to depth."""
+    if tuple(depth.shape[-2:]) == tuple(size):
+        return depth
+    return 1.0 / F.interpolate(1.0 / depth, size=size, mode="bilinear", align_corners=False)
+
+
+def scale_disparity(depth: torch.Tensor, depth_range_mm: tuple[float, float]) -> torch.Tensor:
+    """The network's sigmoid output from its depth: ``(1/D - 1/max_d) / (1/min_d - 1/max_d)``."""
+    lo, hi = 1.0 / depth_range_mm[1], 1.0 / depth_range_mm[0]
+    return (1.0 / depth - lo) / (hi - lo)
+
+
 def init_loss(
     target: torch.Tensor,
     sources: list[torch.Tensor],
@@ -223,22 +284,26 @@ def init_loss(
     depths_src: list[torch.Tensor] | None = None,
     normals_src: list[torch.Tensor] | None = None,
     weights: InitLossWeights = InitLossWeights(),
+    depth_range_mm: tuple[float, float] = (1.0, 100.0),
 ) -> InitLossTerms:
-    """Eq. 6: ``L_init = (L_photo + l1 L_norm + l2 L_depth) (.) M + l3 L_orth + l4 L_sm``.
+    """Eq. 6: ``L_init = (L_photo + l1 L_norm + l2 L_depth) (.) M + l3 L_orth + l4 L_sm``, the mean over scales.
 
     Args:
         target: ``(B, 3, H, W)`` target frame in [0, 1].
         sources: source frames, each ``(B, 3, H, W)``.
-        depths_tgt: target depth at each scale, already upsampled to ``(B, 1, H, W)`` (Monodepth2).
+        depths_tgt: target depth at each scale s at its own resolution ``(B, 1, H/2^s, W/2^s)``; every scale is
+            upsampled to full resolution for the warps (Monodepth2).
         src_T_tgt: relative pose of each source, ``(B, 4, 4)``.
         K: ``(B, 3, 3)`` intrinsics at full resolution.
         normals_tgt: predicted target normals ``(B, 3, H, W)`` (needed for L_norm and L_orth).
         depths_src: full-resolution source depth per source (needed for L_depth).
         normals_src: source normals per source (needed for L_norm).
-        weights: the lambdas and mask switches.
+        weights: the lambdas, mask switches and reading choices (:class:`InitLossWeights`).
+        depth_range_mm: the network's (min_depth_mm, max_depth_mm), to recover its disparity for L_sm.
 
-    The masked terms are averaged over the pixels where ``M`` is 1; M = valid projection (for the
-    source that attains the minimum photometric error) x auto-mask x (1 - specular mask).
+    M = valid projection (for the source that attains the minimum photometric error; see
+    ``weights.invalid_projections``) x auto-mask x (1 - specular mask); ``weights.photo_mean`` says how the
+    masked terms are averaged.
     """
     check_tensor("target", target, channels=3)
     check_intrinsics(K, target)
@@ -252,17 +317,19 @@ def init_loss(
     use_norm = weights.normal > 0 and normals_tgt is not None and normals_src is not None
     use_depth = weights.depth > 0 and depths_src is not None
     H, W = target.shape[-2:]
+    B = target.shape[0]
 
-    def same_size(name, x, channels):
+    def same_size(name, x, channels, size=(H, W), what="at the target's"):
         check_tensor(name, x, channels=channels)
-        if x.shape[0] != target.shape[0] or x.shape[-2:] != target.shape[-2:]:
-            raise ValueError(f"{name}: expected batch {target.shape[0]} at the target's {H}x{W} (upsample coarser scales "
-                             f"first), got shape {tuple(x.shape)}")
+        if x.shape[0] != B or tuple(x.shape[-2:]) != tuple(size):
+            raise ValueError(f"{name}: expected batch {B} {what} {size[0]}x{size[1]}, got shape {tuple(x.shape)}")
 
     if not depths_tgt:
         raise ValueError("depths_tgt: expected the target depth at one or more scales, got none")
     for s_, d in enumerate(depths_tgt):
-        same_size(f"depths_tgt[{s_}]", d, 1)
+        if H % 2**s_ or W % 2**s_:
+            raise ValueError(f"depths_tgt: scale {s_} needs a target size divisible by {2**s_}, got {H}x{W}")
+        same_size(f"depths_tgt[{s_}]", d, 1, (H // 2**s_, W // 2**s_), f"at scale {s_}'s own resolution")
     if normals_tgt is not None:
         same_size("normals_tgt", normals_tgt, 3)
     for name, maps, c in (("depths_src", depths_src, 1), ("normals_src", normals_src, 3)):
@@ -271,19 +338,25 @@ def init_loss(
                 raise ValueError(f"{name}: expected one map per source ({len(sources)}), got {len(maps)}")
             for i, m in enumerate(maps):
                 same_size(f"{name}[{i}]", m, c)
+    if weights.smoothness_of == "disparity" and not (0 < depth_range_mm[0] < depth_range_mm[1]):
+        raise ValueError(f"depth_range_mm: expected 0 < min < max, got {depth_range_mm}")
 
-    identity = [photometric_error(s, target, weights.ssim_alpha) for s in sources] if weights.automask else None
-    spec = 1.0 - specular_mask(target) if weights.specular else torch.ones_like(target[:, :1])
+    identity = None
+    if weights.automask:
+        identity = torch.cat([photometric_error(s, target, weights.ssim_alpha) for s in sources], 1).min(1, keepdim=True).values
+    spec = 1.0 - specular_mask(target) if weights.specular else None
     zero = target.new_zeros(())
     acc = {k: zero for k in ("total", "photo", "normal", "depth", "orthogonality", "smoothness", "mask_fraction")}
-    for scale, depth in enumerate(depths_tgt):
-        check_depth(f"depths_tgt[{scale}]", depth)
+    for scale, depth_native in enumerate(depths_tgt):
+        check_depth(f"depths_tgt[{scale}]", depth_native)
+        depth = upsample_depth(depth_native, (H, W))
         errors, valids, norm_terms, depth_terms = [], [], [], []
         for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
             pix, computed = reproject(depth, K, T)
             warped, _ = sample(src, pix)
             errors.append(photometric_error(warped, target, weights.ssim_alpha))
-            valids.append(projection_mask(pix, computed, H, W))
+            if weights.invalid_projections == "mask":
+                valids.append(projection_mask(pix, computed, H, W))
             if (use_norm or use_depth) and not weights.consistency_to_pose:
                 pix, computed = reproject(depth, K, T.detach())
             if use_norm:
@@ -294,22 +367,35 @@ def init_loss(
                 d_s, _ = sample(depths_src[i], pix)
                 depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
         err = torch.cat(errors, 1)
-        # invalid projections must not win the minimum
-        big = err.detach().max() + 1.0
-        err_valid = torch.where(torch.cat(valids, 1) > 0, err, big)
-        photo, best = err_valid.min(1, keepdim=True)
-        valid = torch.cat(valids, 1).gather(1, best)
-        mask = valid * spec
-        if identity is not None:
-            _, auto = min_reprojection([photo], identity)
-            mask = mask * auto
-        denom = mask.sum().clamp(min=1.0)
-        l_photo = (photo * mask).sum() / denom
-        l_norm = (torch.cat(norm_terms, 1).gather(1, best) * mask).sum() / denom if use_norm else zero
-        l_depth = (torch.cat(depth_terms, 1).gather(1, best) * mask).sum() / denom if use_depth else zero
+        if valids:  # invalid projections must not win the minimum
+            valid_all = torch.cat(valids, 1)
+            err = torch.where(valid_all > 0, err, err.detach().max() + 1.0)
+            photo, best = err.min(1, keepdim=True)
+            keep = valid_all.gather(1, best)
+        else:
+            photo, best = err.min(1, keepdim=True)
+            keep = torch.ones_like(photo)
+        if spec is not None:
+            keep = keep * spec
+        mask = keep
+        if identity is not None:  # Monodepth2: the minimum over [un-warped - margin, warped]
+            auto = (photo < identity - weights.automask_margin).to(photo.dtype)
+            mask = keep * auto
+            photo_value = torch.minimum(photo, identity - weights.automask_margin)
+        else:
+            photo_value = photo
+
+        def reduce(x, m):
+            return (x * m).mean() if weights.photo_mean == "all" else (x * m).sum() / m.sum().clamp(min=1.0)
+
+        l_photo = reduce(photo_value, keep) if weights.photo_mean == "all" else reduce(photo, mask)
+        l_norm = reduce(torch.cat(norm_terms, 1).gather(1, best), mask) if use_norm else zero
+        l_depth = reduce(torch.cat(depth_terms, 1).gather(1, best), mask) if use_depth else zero
         d_orth = depth if weights.orthogonality_to_depth else depth.detach()
         l_orth = orthogonality(normals_tgt, d_orth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
-        l_sm = smoothness(depth, target)
+        d_sm, img = (depth_native, F.interpolate(target, size=depth_native.shape[-2:], mode="area")) \
+            if weights.smoothness_scale == "native" else (depth, target)
+        l_sm = smoothness(d_sm, img, depth_range_mm if weights.smoothness_of == "disparity" else None)
         total = l_photo + weights.normal * l_norm + weights.depth * l_depth + weights.orthogonality * l_orth + weights.smoothness / (2**scale) * l_sm
         for k, v in (("total", total), ("photo", l_photo), ("normal", l_norm), ("depth", l_depth), ("orthogonality", l_orth),
                      ("smoothness", l_sm), ("mask_fraction", mask.mean().detach())):

@@ -3,9 +3,10 @@
     python -m colonorm.train --data SEQ_DIR [SEQ_DIR ...] --out runs/nd [--preset normdepth] [--resume]
     torchrun --nproc_per_node 2 -m colonorm.train --data ... --out ...      # DistributedDataParallel
 
-Presets (:data:`PRESETS`): ``normdepth`` (the full L_init), ``normdepth-no-lnorm`` (lambda_1 = 0),
-``monodepth2`` (photometric + smoothness, no normal decoder). A preset sets the normal decoder and
-the lambdas that define it; every other hyper-parameter is a field of :class:`TrainConfig`.
+Presets (:data:`PRESET_DEFAULTS`): ``normdepth`` (the full L_init), ``normdepth-no-lnorm`` (lambda_1 = 0),
+``monodepth2`` (Monodepth2's objective exactly, no normal decoder). A preset gives the defaults of the
+networks and the loss (:func:`preset_config`, ``--preset``); explicit flags win over them, and
+``config.json`` records the values the run used.
 
 Outputs in ``--out``: ``config.json`` (the resolved config, world size, device, versions, git
 revision), ``checkpoint.pt`` (model, optimizer, scheduler, RNG states, step; written atomically
@@ -35,7 +36,6 @@ from typing import Annotated, Literal
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 import tyro
 from torch.utils.data import DataLoader, Dataset
 
@@ -54,7 +54,7 @@ from colonorm.files import (
     torch_bytes,
     versions,
 )
-from colonorm.losses import InitLossWeights, init_loss
+from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss, upsample_depth  # noqa: F401  (upsample_depth: re-exported)
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
 
@@ -77,7 +77,8 @@ class TrainConfig:
     out: Path = Path("runs/normdepth")
     """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
-    """normdepth: full L_init; normdepth-no-lnorm: lambda_1 = 0; monodepth2: photometric + smoothness, no normal decoder."""
+    """The defaults the networks and loss start from (explicit flags win): normdepth: L_init; normdepth-no-lnorm:
+    lambda_1 = 0; monodepth2: Monodepth2's objective exactly, no normal decoder."""
     folds: Path | None = None
     """Fold file (``colonorm folds``): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
@@ -109,9 +110,9 @@ class TrainConfig:
     augment: bool = True
     """Colour augmentation of the network inputs (the losses see the original colours)."""
     model: ModelConfig = ModelConfig()
-    """Networks (the preset sets model.normals)."""
+    """Networks (default: the preset's)."""
     weights: InitLossWeights = InitLossWeights()
-    """Loss weights (the preset sets lambda_1, and for monodepth2 lambda_2 and lambda_3 to 0)."""
+    """Loss weights and reading choices (default: the preset's)."""
     encoder_weights: Path | None = None
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
     seed: int = 0
@@ -150,6 +151,9 @@ class TrainConfig:
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {PRESETS}, got {self.preset!r}")
+        if self.preset != "normdepth" and self.model == ModelConfig() and self.weights == InitLossWeights():
+            raise ValueError(f"preset: {self.preset!r} with the normdepth preset's networks and loss; build the config with "
+                             f"preset_config({self.preset!r}, ...) (a preset sets defaults, it overrides nothing)")
         if self.width % 32 or self.height % 32 or self.width < 64 or self.height < 64:
             raise ValueError(f"width, height: expected multiples of 32 and at least 64, got {self.width}x{self.height}")
         for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples", "video_every"):
@@ -166,16 +170,44 @@ class TrainConfig:
             raise ValueError(f"stop_after: expected an integer >= 1 or None, got {self.stop_after}")
 
 
-def resolve(cfg: TrainConfig) -> TrainConfig:
-    """The config with its preset applied (normal decoder and the lambdas the preset defines)."""
-    w, m = cfg.weights, cfg.model
-    if cfg.preset == "normdepth":
-        m = dataclasses.replace(m, normals=True)
-    elif cfg.preset == "normdepth-no-lnorm":
-        m, w = dataclasses.replace(m, normals=True), dataclasses.replace(w, normal=0.0)
-    else:
-        m, w = dataclasses.replace(m, normals=False), dataclasses.replace(w, normal=0.0, depth=0.0, orthogonality=0.0)
-    return dataclasses.replace(cfg, model=m, weights=w)
+PRESET_DEFAULTS: dict[str, tuple[ModelConfig, InitLossWeights]] = {
+    "normdepth": (ModelConfig(normals=True), InitLossWeights()),
+    "normdepth-no-lnorm": (ModelConfig(normals=True), InitLossWeights(normal=0.0)),
+    "monodepth2": (ModelConfig(normals=False), MONODEPTH2),
+}
+"""The networks and the objective each preset starts from: NormDepth's L_init as :class:`InitLossWeights`
+reads it by default, its lambda_1 = 0 ablation, and Monodepth2's objective exactly (no normal decoder)."""
+
+
+def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
+    """A :class:`TrainConfig` that starts from ``preset``'s networks and objective; ``fields`` win, including
+    ``model`` and ``weights`` (given whole). ``--preset`` on the command line does the same, flag by flag."""
+    if preset not in PRESET_DEFAULTS:
+        raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
+    model, weights = PRESET_DEFAULTS[preset]
+    return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
+
+
+def _preset_in(argv: list[str]) -> str:
+    """The value of ``--preset`` in ``argv`` (the last one wins, as in argparse), default "normdepth"."""
+    preset = "normdepth"
+    for i, a in enumerate(argv):
+        if a == "--preset" and i + 1 < len(argv):
+            preset = argv[i + 1]
+        elif a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+    return preset
+
+
+def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
+    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default = preset_config(_preset_in(argv))
+    return tyro.cli(TrainConfig, default=default, args=argv, prog=prog, description=CLI_DESCRIPTION)
+
+
+CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 self-supervised on frame tuples. "
+                   "--preset sets the defaults shown (networks and loss); explicit flags win over them.")
 
 
 def config_to_dict(cfg) -> dict:
@@ -195,7 +227,9 @@ def config_to_dict(cfg) -> dict:
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
 _LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False}
-_LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True}
+_LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True, "automask_margin": 1e-5,
+                   "invalid_projections": "mask", "photo_mean": "masked", "smoothness_scale": "full",
+                   "smoothness_of": "inverse_depth"}
 
 
 def upgrade_config_dict(d: dict) -> dict:
@@ -284,13 +318,6 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
-def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Depth to ``size`` by bilinear upsampling of its inverse (Monodepth2 upsamples disparity)."""
-    if tuple(depth.shape[-2:]) == tuple(size):
-        return depth
-    return 1.0 / F.interpolate(1.0 / depth, size=size, mode="bilinear", align_corners=False)
-
-
 # ----------------------------------------------------------------------------------------------
 # Data
 # ----------------------------------------------------------------------------------------------
@@ -334,7 +361,7 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
 
     The networks see the augmented colours (in ``precision``: a :class:`colonorm.precision.Precision`,
     or True for bfloat16 autocast on the batch's device); the losses the original ones, in float32,
-    with every scale's depth upsampled to full resolution.
+    with every scale's depth at its own resolution (init_loss upsamples it for the warps).
     """
     normals = getattr(model, "module", model).has_normals
     need_src = (weights.depth > 0) or (normals and weights.normal > 0)
@@ -344,12 +371,12 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     with precision.context():
         out = model(precision.images(batch["rgb_aug"]), K, batch["src_rgb_aug"], offsets, source_geometry=need_src)
     target, src = batch["rgb"], batch["src_rgb"]
-    size = tuple(target.shape[-2:])
-    depths = [upsample_depth(d, size) for d in out.depth_mm]
-    terms = loss_fn(target, [src[:, i] for i in range(src.shape[1])], depths, out.src_T_tgt, K,
+    m = getattr(model, "module", model).cfg
+    terms = loss_fn(target, [src[:, i] for i in range(src.shape[1])], list(out.depth_mm), out.src_T_tgt, K,
                       normals_tgt=out.normals_cam[0] if out.normals_cam is not None else None,
                       depths_src=out.source_depth_mm if weights.depth > 0 else None,
-                      normals_src=out.source_normals_cam if weights.normal > 0 else None, weights=weights)
+                      normals_src=out.source_normals_cam if weights.normal > 0 else None, weights=weights,
+                      depth_range_mm=(m.min_depth_mm, m.max_depth_mm))
     return terms, out
 
 
@@ -560,7 +587,6 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult
         cfg: The training configuration (see each option).
     """
     t_start = time.perf_counter()
-    cfg = resolve(cfg)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     ctx = _Dist(cfg.device)
@@ -806,7 +832,7 @@ def _stop_requested(stop: Interruptible, ctx: "_Dist") -> bool:
 def main(argv: list[str] | None = None) -> None:
     """``python -m colonorm.train`` (also under ``torchrun``)."""
     with one_line_errors("colonorm.train"):
-        tyro.cli(train_nd, args=argv, prog="colonorm.train")
+        train_nd(config_from_cli(argv, "colonorm.train"))
 
 
 if __name__ == "__main__":

@@ -251,8 +251,8 @@ def test_init_loss_errors_name_the_argument():
         init_loss(t, [t], [d], [torch.eye(3)[None]], K)
     with pytest.raises(ValueError, match=r"target: expected 3 channels"):
         init_loss(t[:, :1], [t], [d], [T], K)
-    with pytest.raises(ValueError, match=r"depths_tgt\[1\]: expected batch 1 at the target's 12x16 \(upsample coarser scales first\), got shape \(1, 1, 6, 8\)"):
-        init_loss(t, [t], [d, d[..., ::2, ::2]], [T], K)
+    with pytest.raises(ValueError, match=r"depths_tgt\[1\]: expected batch 1 at scale 1's own resolution 6x8, got shape \(1, 1, 12, 16\)"):
+        init_loss(t, [t], [d, d], [T], K)
     with pytest.raises(ValueError, match=r"normals_tgt: expected 3 channels"):
         init_loss(t, [t], [d], [T], K, normals_tgt=d)
     with pytest.raises(ValueError, match=r"depths_src: expected one map per source \(1\), got 2"):

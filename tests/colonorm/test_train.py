@@ -20,9 +20,9 @@ import torch
 
 import colonorm.train as train_mod
 from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name, parse_poses, read_depth, read_normals
-from colonorm.losses import InitLossWeights
+from colonorm.losses import MONODEPTH2, InitLossWeights
 from colonorm.predict import predict
-from colonorm.train import TrainConfig, load_checkpoint, read_log, resolve, train_nd
+from colonorm.train import TrainConfig, config_from_cli, load_checkpoint, preset_config, read_log, train_nd
 
 ROOT = Path(__file__).resolve().parents[2]
 W = H = 64
@@ -74,22 +74,48 @@ def config(plane, out, **kw):
     base = dict(data=(plane,), out=out, width=W, height=H, batch_size=2, steps=5, lr=1e-4, num_workers=0, progress=False,
                 log_every=1, checkpoint_every=3, val_every=0)
     base.update(kw)
-    return TrainConfig(**base)
+    return preset_config(base.pop("preset", "normdepth"), **base)
 
 
 def params(model):
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
-def test_presets_set_their_lambdas():
+def test_presets_set_their_defaults():
+    """Oracle: the presets' definitions (METHOD.md): normdepth is the default L_init; the ablation differs by
+    lambda_1 = 0 only; monodepth2 is Monodepth2's objective, field by field."""
     w = InitLossWeights()
-    nd = resolve(TrainConfig(preset="normdepth"))
+    nd = preset_config("normdepth")
     assert nd.model.normals and nd.weights == w
-    ab = resolve(TrainConfig(preset="normdepth-no-lnorm"))
-    assert ab.model.normals and ab.weights.normal == 0 and ab.weights.depth == w.depth and ab.weights.orthogonality == w.orthogonality
-    md = resolve(TrainConfig(preset="monodepth2"))
-    assert not md.model.normals and (md.weights.normal, md.weights.depth, md.weights.orthogonality) == (0, 0, 0)
-    assert md.weights.smoothness == w.smoothness
+    ab = preset_config("normdepth-no-lnorm")
+    assert ab.model.normals and ab.weights == dataclasses.replace(w, normal=0.0)
+    md = preset_config("monodepth2")
+    assert not md.model.normals and md.weights == MONODEPTH2
+    assert (MONODEPTH2.normal, MONODEPTH2.depth, MONODEPTH2.orthogonality, MONODEPTH2.smoothness) == (0, 0, 0, 1e-3)
+    assert (MONODEPTH2.specular, MONODEPTH2.invalid_projections, MONODEPTH2.photo_mean, MONODEPTH2.smoothness_scale,
+            MONODEPTH2.smoothness_of, MONODEPTH2.automask) == (False, "border", "all", "native", "disparity", True)
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--preset", "monodepth2", "--weights.depth", "0.3"], {"weights.depth": 0.3, "model.normals": False, "weights.specular": False}),
+    (["--preset", "normdepth", "--model.no-normals"], {"model.normals": False, "weights.normal": 0.2}),
+    (["--weights.photo-mean", "masked", "--preset=normdepth-no-lnorm"], {"weights.photo_mean": "masked", "weights.normal": 0.0}),
+    ([], {"preset": "normdepth", "model.normals": True, "weights.invalid_projections": "mask"}),
+])
+def test_explicit_flags_win_over_the_preset(argv, expect):
+    """Oracle: the flags given; every other field is the preset's default."""
+    cfg = config_from_cli(argv, "colonorm train-nd")
+    for key, value in expect.items():
+        obj = cfg
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        assert obj == value, key
+
+
+def test_a_preset_name_alone_is_refused():
+    """A config labelled monodepth2 that holds normdepth's networks and loss would silently train NormDepth."""
+    with pytest.raises(ValueError, match=r"preset: 'monodepth2' with the normdepth preset's networks and loss; build the config with preset_config"):
+        TrainConfig(preset="monodepth2")
 
 
 def test_config_errors():
@@ -129,7 +155,7 @@ def test_run_outputs(full_run):
     png = cv2.imread(str(out / "loss_curves.png"))
     assert png is not None and png.shape[0] > 100
     _, saved_cfg, step = load_checkpoint(out / "checkpoint.pt")
-    assert step == 5 and saved_cfg == resolve(cfg)
+    assert step == 5 and saved_cfg == cfg
 
 
 def test_validation_is_median_scaled(full_run, plane):
