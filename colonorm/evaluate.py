@@ -24,9 +24,10 @@ then over folds (``+-`` = std over folds); the Chamfer distance is averaged over
 that type and the Chamfer distance uses the sequences whose frames are all of that type.
 
 Outputs in ``out``: ``table1.md``, ``results.json`` (every number, per frame to per fold, plus
-provenance: configuration, git revision, versions), ``meshes/<method>/<sequence>_recon.ply`` (aligned),
-``..._coverage.ply`` (ground-truth mesh coloured by coverage status), ``figures/<method>/...png``.
-Per-sequence results are cached under ``out/cache`` and reused when nothing changed (a rerun resumes).
+provenance: configuration, git revision, versions, and for each NR row the light its model assumed),
+``meshes/<method>/<sequence>_recon.ply`` (aligned), ``..._coverage.ply`` (ground-truth mesh coloured
+by coverage status), ``figures/<method>/...png``. Per-sequence results are cached under ``out/cache``
+and reused when nothing changed (a rerun resumes).
 """
 
 from __future__ import annotations
@@ -543,8 +544,8 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
                 depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0,
                                precision=precision).depth
             folder.write_bytes(f"{rel}/{i:04d}_depth.tiff", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
-        info = {"source_refiner": stamp, "init": init, "precision": precision.to_dict(), "intrinsics": {"model": "pinhole", "width": view.camera.width,
-                                                                      "height": view.camera.height, "K": view.camera.K.tolist()}}
+        info = {"source_refiner": stamp, "init": init, "light": refiner.light.to_dict(), "precision": precision.to_dict(),
+                "intrinsics": {"model": "pinhole", "width": view.camera.width, "height": view.camera.height, "K": view.camera.K.tolist()}}
         folder.write_text(f"{rel}/predict.json", json.dumps(info, indent=2) + "\n")
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
@@ -653,8 +654,10 @@ def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, check
         cfg_file = c.parent / "config.json"
         run_configs[n] = {"checkpoint": str(c), "config": json.loads(cfg_file.read_text()) if cfg_file.is_file() else None}
     nr_names = names[len(predictions) + len(checkpoints):]
+    from colonorm.train_nr import load_refiner
+
     for (r, n), nm in zip(nr_rows, nr_names):
-        run_configs[nm] = {"refiner": str(r), "iterations": n,
+        run_configs[nm] = {"refiner": str(r), "iterations": n, "light": load_refiner(r).light.to_dict(),
                            "config": json.loads((r.parent / "config.json").read_text()) if (r.parent / "config.json").is_file() else None}
     predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, folder, progress, amp)
                                        for c, n in zip(checkpoints, names[len(predictions):len(predictions) + len(checkpoints)]))
@@ -814,6 +817,8 @@ def markdown(report: dict) -> list[str]:
            f"- git revision: {report['provenance']['git_revision']}; versions: " +
            ", ".join(f"{a} {b}" for a, b in report["provenance"]["versions"].items()),
            f"- settings: `{json.dumps(report['provenance']['settings'])}`", f"- protocol: {report['protocol']}",
+           *[f"- {m}: NR assumed the light mu {c['light']['mu']:g}, profile {c['light']['profile']}, offset {c['light']['offset_mm']} mm "
+             f"({c['light']['source']})" for m, c in report["provenance"]["checkpoints"].items() if c.get("light")],
            f"- coverage status colours in *_coverage.ply: {', '.join(STATUS_NAMES)} = grey, green, red, blue, orange"]
     return md
 

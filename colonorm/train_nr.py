@@ -24,6 +24,18 @@ Initial depth (``init``): ``'flat'`` (the flat init); ``'precomputed:DIR'`` read
 :func:`fit_nr`; ``'normdepth:CKPT'`` (the ND init) runs a ``colonorm train-nd`` checkpoint on each
 frame (:func:`normdepth_init`).
 
+The light (``light``): NR's light field needs the scope light's mu (and profile, offset).
+``'assumed'`` takes ``model.mu``, ``model.profile`` and ``model.light_offset`` as given (default mu 2,
+cos, co-located: simlab's default light, not a measurement); ``'sequence'`` reads every training
+sequence's ``meta.json`` light and refuses sequences that disagree or record none (real C3VD); a path
+reads ``simlab calibrate``'s ``calibration.json`` (its mu, and its profile when recorded; the offset,
+which the file does not record, from ``model.light_offset``). A light value also set differently in
+``model`` is refused. The resolved :class:`colonorm.lightfield.LightModel` (with its ``source``) is
+written into the model's config (``light_model`` in config.json, checkpoint.pt, model.pt) and
+:func:`load_refiner` uses it; models saved before this record load with the light of their model
+config (mu 2.0 unless it was set), the light they were trained with. An offset light with the flat
+init needs ``model.flat_depth`` set to the scene's depth in mm (the offset is read against it).
+
 Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
 steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
 done in each phase and the optimiser; resumed from when ``resume``, continuing the last phase that
@@ -65,14 +77,16 @@ from colonorm.files import (
     versions,
 )
 from colonorm.geometry import reproject, sample, unit
+from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
-from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement
+from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement, config_from_dict
 from colonorm.precision import FLOAT32, Precision, choose_precision
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
 CHECKPOINT_VERSION = 1
 DEPTH_UNITS = ("relative", "mm")
+LEGACY_LIGHT_SOURCE = "assumed (saved before train-nr recorded its light: the model config's mu, 2.0 unless set)"
 InitFn = Callable[[dict, bool], tuple]
 
 
@@ -124,6 +138,9 @@ class TrainNRConfig:
     """Adam learning rate (a new optimiser per phase)."""
     init: str = "flat"
     """Initial depth: 'flat', 'precomputed:DIR' or 'normdepth:CKPT' (see the module docstring)."""
+    light: str = "assumed"
+    """The light NR assumes: 'assumed' (model.mu / profile / light_offset as given), 'sequence' (the training
+    sequences' meta.json light) or the path of simlab calibrate's calibration.json."""
     seed: int = 0
     """Seed of the weights and the data order."""
     num_workers: int = 0
@@ -161,6 +178,48 @@ class TrainNRConfig:
             raise ValueError(f"lr: expected a positive learning rate, got {self.lr}")
         if not (self.init == "flat" or self.init.startswith("precomputed:") or self.init.startswith("normdepth:")):
             raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {self.init!r}")
+        if not isinstance(self.light, str) or not self.light.strip():
+            raise ValueError(f"light: expected 'assumed', 'sequence' or the path of a calibration.json, got {self.light!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The light
+# ----------------------------------------------------------------------------------------------
+
+
+def resolve_light(spec: str, dataset, model: RefineConfig) -> LightModel:
+    """The :class:`LightModel` of ``spec`` (see the module docstring) for training on ``dataset``
+    (its ``sources`` are read with 'sequence') with the networks ``model``. Fields the light does not
+    give (a calibration's offset) come from ``model``; a field ``model`` sets to a non-default value
+    other than the light's is refused."""
+    if spec == "assumed":
+        return LightModel.of(model, "assumed")
+    if spec == "sequence":
+        sources = getattr(dataset, "sources", None)
+        if sources is None:
+            raise LightModelError(f"light: 'sequence' reads the training sequences' meta.json, but the training data "
+                                  f"(a {type(dataset).__name__}) holds no sequences; pass --light CALIBRATION.json or --light assumed")
+        light, given = common_light(sources), {"mu", "profile", "offset_mm"}
+    else:
+        light, given = calibration_fields(spec)
+    default, now = RefineConfig(), LightModel.of(model)
+    flags = {"mu": "--model.mu", "profile": "--model.profile", "offset_mm": "--model.light-offset"}
+    for name in sorted(given):
+        mine, theirs, dflt = getattr(now, name), getattr(light, name), getattr(LightModel.of(default), name)
+        if mine != dflt and not LightModel(**{**now.to_dict(), name: theirs}).same_field(now):
+            raise LightModelError(f"light: {light.source} gives {name} {theirs!r} but {flags[name]} sets {mine!r}; "
+                                  f"drop {flags[name]} or pass --light assumed")
+    return LightModel(mu=light.mu if "mu" in given else now.mu, profile=light.profile if "profile" in given else now.profile,
+                      offset_mm=light.offset_mm if "offset_mm" in given else now.offset_mm, intensity=light.intensity,
+                      source=light.source)
+
+
+def recorded_light(config: dict, path) -> LightModel:
+    """The light a saved NR model assumed: its ``light_model`` record, or for a model saved before
+    the record, the light of its model config (the behaviour it had; source :data:`LEGACY_LIGHT_SOURCE`)."""
+    if "light_model" in config:
+        return LightModel.from_dict(config["light_model"], f"model: {path}: light_model")
+    return LightModel.of(config_from_dict(config["model"]), LEGACY_LIGHT_SOURCE)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -346,7 +405,23 @@ def _dataset(cfg: TrainNRConfig) -> Dataset:
 
 # config fields a resumed run may change
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False}
+_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False, "light": "assumed"}
+
+
+def _upgrade_run_config(saved: dict) -> dict:
+    """A saved run config with the fields it predates filled in as that run behaved (the model's new
+    fields, the light it assumed), for comparison with a resolved config."""
+    out = {**_LEGACY, **saved}
+    if isinstance(saved.get("model"), dict):
+        try:
+            model = config_from_dict(saved["model"])
+        except (TypeError, ValueError):
+            return out
+        out["model"] = _jsonable(model)
+        if "light_model" not in saved:
+            out["light_model"] = LightModel.of(model, "assumed").to_dict()
+    return out
+
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out"}
 
 
@@ -460,9 +535,17 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     val_dataset = val_dataset if val_dataset is not None else _val_dataset(cfg)
     if len(dataset) == 0:
         raise ValueError("dataset: expected at least one frame tuple, got none")
+    light = resolve_light(cfg.light, dataset, cfg.model)
+    if not light.same_field(LightModel.of(cfg.model)):
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, mu=light.mu, profile=light.profile,
+                                                                 light_offset=light.light_offset))
+    if not light.co_located and init_fn is None and cfg.init == "flat" and cfg.model.flat_depth == RefineConfig().flat_depth:
+        raise LightModelError(f"light: {light.describe()} is offset from the camera centre, and the flat init's scene is "
+                              f"flat_depth = {cfg.model.flat_depth:g} mm deep, against which the offset would be read; set "
+                              "--model.flat-depth to the scene's typical depth in mm (or start from an ND init)")
     init_fn = init_fn if init_fn is not None else make_init(cfg.init)
     out = Path(cfg.out)
-    resolved = _jsonable(cfg)
+    resolved = {**_jsonable(cfg), "light_model": light.to_dict()}
     data = data_record(dataset, val_dataset, cfg.folds)
     with open_run_folder(out, TOOL, cfg.resume) as folder, Interruptible() as stop:
         return _fit_in(cfg, folder, stop, dataset, val_dataset, init_fn, resolved, data)
@@ -487,9 +570,10 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
         ckpt = load_torch_file(ckpt_path, "checkpoint", map_location=device)
         if not isinstance(ckpt, dict) or any(k not in ckpt for k in ("model", "optimizer", "done", "global_step", "config")):
             raise CheckpointError(f"checkpoint: {ckpt_path} is not a colonorm train-nr checkpoint")
-        if ckpt["config"].get("model") != resolved["model"]:
+        saved = _upgrade_run_config(ckpt["config"])
+        if saved.get("model") != resolved["model"]:
             raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
-        details = config_changes({**_LEGACY, **ckpt["config"]}, resolved, _RESUMABLE_CHANGES)
+        details = config_changes(saved, resolved, _RESUMABLE_CHANGES)
         if details:
             raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
         if "data" in ckpt:
@@ -512,6 +596,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                 "model": str(out / "model.pt")}
     print(f"nr: networks in {precision.name}{', channels_last' if precision.channels_last else ''} ({precision.reason})",
           file=sys.stderr)
+    print(f"nr: light {LightModel.from_dict(resolved['light_model'], 'light').describe()}", file=sys.stderr)
     folder.write_text("config.json", json.dumps({**resolved, "data": data, "resumed_from_step": global_step,
                                                  "precision": precision.to_dict(),
                                                  "provenance": {"versions": versions(), "git_revision": git_revision()}}, indent=2))
@@ -593,7 +678,10 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
 
 def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
     """Train NR (normal-depth refinement) in three phases on sequences with ground truth, and write
-    config.json, log.jsonl, checkpoint.pt and model.pt into the output folder."""
+    config.json, log.jsonl, checkpoint.pt and model.pt into the output folder.
+
+    --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
+    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
     summary = fit_nr(cfg)
     print(json.dumps(summary, indent=2))
 
@@ -608,11 +696,13 @@ def load_refiner_file(path: str | Path, device: str = "cpu") -> dict:
 
 
 def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
-    """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`."""
+    """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`,
+    with ``light`` the light it recorded (:func:`recorded_light`); config fields added since it was
+    saved take the values it was trained with (:data:`colonorm.models.refine.LEGACY_FIELDS`)."""
     ckpt = load_refiner_file(path, device)
     try:
-        mcfg = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"]["model"].items()}
-        model = NormalDepthRefiner(RefineConfig(**mcfg)).to(device)
+        mcfg = config_from_dict(ckpt["config"]["model"])
+        model = NormalDepthRefiner(mcfg, light=recorded_light(ckpt["config"], path)).to(device)
         model.load_state_dict(ckpt["model"])
     except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
@@ -620,5 +710,6 @@ def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
     return model
 
 
-__all__ = ["NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses", "plot_nr_curves", "validate_nr",
-           "refined_normal_consistency", "set_phase", "train_nr", "train_step"]
+__all__ = ["LEGACY_LIGHT_SOURCE", "NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",
+           "plot_nr_curves", "recorded_light", "refined_normal_consistency", "resolve_light", "set_phase", "train_nr", "train_step",
+           "validate_nr"]

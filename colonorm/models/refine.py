@@ -18,16 +18,47 @@ Recursion (:func:`refine`): scales from the coarsest (smaller side in [coarsest,
 the full image when it is smaller) to the input size, each twice the previous; ``iterations`` steps
 ("n x NR") at every scale **(choice: n refinement passes per scale, FastNFPS-style; the paper does
 not say how iterations and scales interleave)**; between scales depth and normals are upsampled
-bilinearly. The networks are shared across scales and iterations. Start: the "flat init" (constant
-depth, normals (0, 0, -1)) or a given depth and optionally normals (the "ND init": NormDepth's output,
-or any precomputed maps), area-downsampled to the coarsest scale. Depth is scale-free inside (divided
-by the masked mean of the initial depth, and renormalised to masked mean 1 before each step, since
-``A`` depends on scale); the outputs are multiplied back by the initial depth's masked mean (so a
-flat init's outputs have masked mean ``flat_depth``).
+bilinearly. The networks are shared across scales and iterations (unless ``separate_first_scale``).
+Start: the "flat init" (constant depth, normals (0, 0, -1)) or a given depth and optionally normals
+(the "ND init": NormDepth's output, or any precomputed maps), area-downsampled to the coarsest scale.
+Depth is scale-free inside (divided by the masked mean of the initial depth, and renormalised to
+masked mean 1 before each step, since ``A`` depends on scale); the outputs are multiplied back by the
+initial depth's masked mean (so a flat init's outputs have masked mean ``flat_depth``).
 
 ``normal_input`` picks ``N_in``: ``'depth'`` (default; METHOD.md, the paper: normals computed from the
 current depth) or ``'previous'`` (the previous step's refined normals, upsampled between scales; the
 given initial normals on the first step).
+
+The light (``mu``, ``profile``, ``light_offset``) is what ``colonorm train-nr --light`` resolved
+(:class:`colonorm.lightfield.LightModel`, recorded with the model). An offset light is placed at
+``light_offset`` mm against the depth in mm, i.e. at the initial depth's scale (the flat init's scale
+is ``flat_depth`` mm); a co-located light is scale-free.
+
+**Against FastNFPS** (Lichy et al.'s public code, ``dlichy/FastNFPSCode``, ``models/multiscale_net.py``,
+``models/normal_pred_net.py``, ``models/normal_integration_net.py``, ``models/resnet_module.py``,
+``train.py``), each difference is a field below or a fixed choice stated here:
+
+* ``detach_between_scales`` (FastNFPS: ``detach_scale=True``, the upsampled depth and normals are
+  detached before every scale) - default False here: the loss of a later scale also trains the
+  earlier scales' outputs (the behaviour of every model trained so far).
+* ``separate_first_scale`` (FastNFPS: ``*_base`` normal and integration networks for the first
+  scale, which starts from the flat init, and ``*_rec`` networks shared by every later scale) -
+  default False here: one normal net and one integrator for every step, the paper's single NR.
+* ``detach_integration`` (FastNFPS: ``detach_integration=True``, the integration net gets detached
+  normals, so depth losses train only the integrator) - default False here: training phase 1 trains
+  the normal net through the differentiable analytic solve, which the detach would cut.
+* BatchNorm (FastNFPS: ``nn.BatchNorm2d`` after every convolution of both networks, trained with
+  batch size 1 by default) - **fixed choice: none here.** The networks are shared across scales, so
+  one set of running statistics would mix 64-pixel and full-size features; NR runs on single frames
+  at inference and trains on batches of 1-4; phase 2 freezes the normal net through
+  ``requires_grad``, which would not stop BatchNorm from updating its running statistics; and a
+  bit-for-bit resume is simpler without buffers. The near-identity start (small last layer, residual
+  added to the input normal) gives the stable start instead. Not measured against BatchNorm.
+* Fixed choices of the layout (METHOD.md's description): residual blocks end with a ReLU after the
+  sum (FastNFPS: no ReLU after the sum), the normal net has additive skips between levels (FastNFPS:
+  none), the integrator is a 16-wide plain U-net (FastNFPS: 32-wide, residual blocks, bicubic
+  upsampling); ``iterations`` passes per scale (FastNFPS: one); three training phases (FastNFPS: one
+  end-to-end loss).
 """
 
 from __future__ import annotations
@@ -41,7 +72,7 @@ from torch import nn
 
 from colonorm.geometry import check_depth, check_intrinsics, check_tensor, normals_from_depth, rays, resize_intrinsics, unit
 from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
-from colonorm.lightfield import PROFILES, light_field
+from colonorm.lightfield import PROFILES, LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
 
 INTEGRATORS = ("neural", "analytic")
@@ -57,7 +88,8 @@ class RefineConfig:
     coarsest: int = 64
     """Smaller image side of the coarsest scale is in [coarsest, 2 coarsest) (whole image if smaller)."""
     mu: float = 2.0
-    """Angular attenuation exponent of the light field input (the scope's spot light)."""
+    """Angular attenuation exponent of the light field input (the scope's spot light; train-nr --light
+    sets it from a calibration.json or the sequences' meta.json)."""
     profile: str = "cos"
     """Angular profile of the light field: 'cos' (cos^mu) or 'exp'."""
     light_offset: tuple[float, float, float] | None = None
@@ -82,6 +114,15 @@ class RefineConfig:
     """Depth (mm) of the flat init; it sets the scale of the outputs when no initial depth is given."""
     detach_steps: bool = False
     """Stop gradients between refinement steps (truncated back-propagation)."""
+    detach_between_scales: bool = False
+    """Stop gradients between scales: the upsampled depth and normals start each scale detached
+    (FastNFPS's default); False lets a later scale's loss reach the earlier scales' outputs."""
+    separate_first_scale: bool = False
+    """Own normal net and integrator for the first step (coarsest scale, first iteration: FastNFPS's
+    'base' networks, from the initial depth), another pair shared by every later step ('rec')."""
+    detach_integration: bool = False
+    """Integrate detached normals, so depth losses train only the integrator (FastNFPS's default);
+    False lets the depth terms train the normal net too (phase 1 relies on it)."""
 
     def __post_init__(self):
         for name in ("iterations", "coarsest", "width", "resblocks", "integrator_width"):
@@ -102,6 +143,23 @@ class RefineConfig:
                 raise ValueError(f"{name}: expected a positive number, got {v}")
         if self.light_offset is not None and len(self.light_offset) != 3:
             raise ValueError(f"light_offset: expected (x, y, z) in mm, got {self.light_offset}")
+        for name in ("mask_channel", "detach_steps", "detach_between_scales", "separate_first_scale", "detach_integration"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+
+
+# fields added after the first NR models were saved, with the behaviour those models had
+LEGACY_FIELDS = {"detach_between_scales": False, "separate_first_scale": False, "detach_integration": False}
+
+
+def upgrade_config_dict(d: dict) -> dict:
+    """A saved RefineConfig dict with the fields it predates filled in as those models behaved (lists as tuples)."""
+    return {**LEGACY_FIELDS, **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}}
+
+
+def config_from_dict(d: dict) -> "RefineConfig":
+    """The :class:`RefineConfig` of a saved dict (:func:`upgrade_config_dict` first)."""
+    return RefineConfig(**upgrade_config_dict(d))
 
 
 @dataclass
@@ -284,6 +342,22 @@ class NeuralIntegrator(nn.Module):
         return depth * torch.exp(step)
 
 
+class StepNets(nn.Module):
+    """Two networks of one kind (``separate_first_scale``): ``first`` runs the first refinement step,
+    ``later`` every other one (FastNFPS's 'base' and 'rec' networks)."""
+
+    def __init__(self, first: nn.Module, later: nn.Module):
+        super().__init__()
+        self.first, self.later = first, later
+
+    def for_step(self, step: int) -> nn.Module:
+        return self.first if step == 0 else self.later
+
+
+def _step_net(net, step: int):
+    return net.for_step(step) if isinstance(net, StepNets) else net
+
+
 # ----------------------------------------------------------------------------------------------
 # Recursion
 # ----------------------------------------------------------------------------------------------
@@ -324,8 +398,10 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
     Args:
         rgb: ``(B, 3, H, W)`` image in [0, 1].
         K: ``(B, 3, 3)`` pinhole intrinsics at the image's resolution.
-        normal_net: the :class:`NormalNet` (11 input channels with ``cfg.mask_channel``, else 10).
-        integrator: a :class:`NeuralIntegrator`, or ``'analytic'`` for the least-squares solve.
+        normal_net: the :class:`NormalNet` (11 input channels with ``cfg.mask_channel``, else 10), or
+            with ``cfg.separate_first_scale`` a :class:`StepNets` of two.
+        integrator: a :class:`NeuralIntegrator` (a :class:`StepNets` of two with
+            ``cfg.separate_first_scale``), or ``'analytic'`` for the least-squares solve.
         cfg: the recursion's hyper-parameters (``cfg.integrator`` is not read here).
         mask: ``(B, 1, H, W)`` valid pixels (e.g. the field of view); default all.
         depth: initial depth ``(B, 1, H, W)`` mm ("ND init"); None: the flat init.
@@ -337,6 +413,10 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
     mask = _check_inputs(rgb, K, mask, depth, normals)
     if not (integrator == "analytic" or isinstance(integrator, nn.Module)):
         raise ValueError(f"integrator: expected a NeuralIntegrator or 'analytic', got {integrator!r}")
+    for name, net in (("normal_net", normal_net), ("integrator", integrator)):
+        if isinstance(net, nn.Module) and isinstance(net, StepNets) != cfg.separate_first_scale:
+            raise ValueError(f"{name}: cfg.separate_first_scale is {cfg.separate_first_scale} but got "
+                             f"{'a StepNets pair' if isinstance(net, StepNets) else 'one network'}; pass the refiner's own networks")
     B, _, H, W = rgb.shape
     dtype = rgb.dtype
     mask_f = mask.to(dtype)
@@ -367,6 +447,9 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
         rgb_s = _resize(rgb, (h, w), "area")
         rgb_s = rgb_s / masked_mean(rgb_s, m_s).clamp(min=1e-6)
         if k > 0:
+            if cfg.detach_between_scales:
+                D = D.detach()
+                N = N.detach() if N is not None else None
             D = _resize(D, (h, w), "bilinear")
             if N is not None:
                 N = face_camera(unit(_resize(N, (h, w), "bilinear")), r_s)
@@ -380,13 +463,15 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
             offset = None if light_offset is None else light_offset.view(1, 3) / mm_per_unit.view(-1, 1)
             Fdir, A = light_field(D, K_s, cfg.mu, offset, cfg.profile)
             parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(dtype)] if cfg.mask_channel else [])
+            step = len(out.depths)
             with precision.context():
-                N = normal_net(precision.images(torch.cat(parts, 1)), n_in, r_s)
+                N = _step_net(normal_net, step)(precision.images(torch.cat(parts, 1)), n_in, r_s)
+            N_int = N.detach() if cfg.detach_integration else N
             if integrator == "analytic":
-                D = integrate_normals(N, K_s, m_s, reference=D, cache=cache)
+                D = integrate_normals(N_int, K_s, m_s, reference=D, cache=cache)
             else:
                 with precision.context():
-                    D = integrator(N, D, K_s, m_s)
+                    D = _step_net(integrator, step)(N_int, D, K_s, m_s)
             out.depths.append(D * s0)
             out.normals.append(N)
             out.K.append(K_s)
@@ -399,19 +484,36 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
 
 
 class NormalDepthRefiner(nn.Module):
-    """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator`, the analytic integrator's
-    factor cache and the :class:`RefineConfig`; ``forward`` is :func:`refine`.
+    """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator` (each a :class:`StepNets` pair
+    with ``cfg.separate_first_scale``), the analytic integrator's factor cache, the
+    :class:`RefineConfig` and ``light``, the :class:`colonorm.lightfield.LightModel` it assumes (from
+    ``cfg``; :func:`colonorm.train_nr.load_refiner` sets the recorded one); ``forward`` is :func:`refine`.
 
     ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None, precision=FLOAT32)``;
     ``integrator`` overrides ``cfg.integrator`` ('neural' or 'analytic').
     """
 
-    def __init__(self, cfg: RefineConfig = RefineConfig()):
+    def __init__(self, cfg: RefineConfig = RefineConfig(), light: LightModel | None = None):
         super().__init__()
         self.cfg = cfg
-        self.normal_net = NormalNet(11 if cfg.mask_channel else 10, cfg.width, cfg.resblocks)
-        self.integrator = NeuralIntegrator(cfg.integrator_width, cfg.max_log_step, cfg.residual_clip)
+
+        def normal_net():
+            return NormalNet(11 if cfg.mask_channel else 10, cfg.width, cfg.resblocks)
+
+        def integrator():
+            return NeuralIntegrator(cfg.integrator_width, cfg.max_log_step, cfg.residual_clip)
+
+        if cfg.separate_first_scale:
+            self.normal_net = StepNets(normal_net(), normal_net())
+            self.integrator = StepNets(integrator(), integrator())
+        else:
+            self.normal_net = normal_net()
+            self.integrator = integrator()
         self.cache = FactorCache(8)
+        self.light = LightModel.of(cfg) if light is None else light
+        if not self.light.same_field(LightModel.of(cfg)):
+            raise ValueError(f"light: {self.light.describe()} is not the light of the config (mu {cfg.mu}, {cfg.profile}, "
+                             f"offset {cfg.light_offset})")
 
     def forward(self, rgb, K, mask=None, depth=None, normals=None, integrator: str | None = None,
                 precision: Precision = FLOAT32) -> Refinement:
@@ -422,5 +524,5 @@ class NormalDepthRefiner(nn.Module):
                       mask, depth, normals, self.cache, precision)
 
 
-__all__ = ["INTEGRATORS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
-           "face_camera", "masked_mean", "refine", "scale_sizes"]
+__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
+           "StepNets", "config_from_dict", "face_camera", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]

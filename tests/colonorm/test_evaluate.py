@@ -214,9 +214,53 @@ def test_refiners_are_run_as_trained_and_evaluated_per_iteration_count(root):
     assert rep["provenance"]["checkpoints"]["nr 2xNR"]["iterations"] == 2
     one = root / "out_nr" / "predictions" / "nr 1xNR"
     assert (one / "plane" / "0000_depth.tiff").is_file()
+    # a model saved without a light record ran with its config's mu (2.0), and says so
+    from colonorm.train_nr import LEGACY_LIGHT_SOURCE
+
+    for where in (rep["provenance"]["checkpoints"]["nr 2xNR"]["light"], json.loads((one / "plane" / "predict.json").read_text())["light"]):
+        assert where == {"mu": 2.0, "profile": "cos", "offset_mm": [0.0, 0.0, 0.0], "intensity": None, "source": LEGACY_LIGHT_SOURCE}
     same = evaluate(root / "data", root / "folds.json", (one,), root / "out_nr_dir", names=("x",), settings=settings,
                     progress=False, figures=False)
     assert rep["methods"]["nr 1xNR"]["overall"]["depth"]["abs_rel"]["mean"] == pytest.approx(
         same["methods"]["x"]["overall"]["depth"]["abs_rel"]["mean"], rel=1e-12)
     with pytest.raises(EvaluationError, match="refiner model does not exist"):
         evaluate(root / "data", root / "folds.json", (), root / "out_y", refiners=(root / "nope.pt",), progress=False)
+
+
+def test_evaluate_records_the_light_each_refiner_assumed(root):
+    """A model whose record says mu 3.5 from a calibration: results.json, the prediction's predict.json
+    and table1.md carry that light, and the prediction is the one of a mu-3.5 light field (it differs
+    from the same networks run at mu 2)."""
+    import dataclasses
+
+    import tifffile
+    import torch
+
+    from colonorm.lightfield import LightModel
+    from colonorm.models.refine import NormalDepthRefiner, RefineConfig, refine
+
+    torch.manual_seed(0)
+    cfg = RefineConfig(width=8, resblocks=1, integrator_width=4, mu=3.5)
+    model = NormalDepthRefiner(cfg)
+    with torch.no_grad():  # large residuals, so the light field visibly matters
+        model.normal_net.tail.weight.mul_(50.0)
+    light = LightModel(mu=3.5, intensity=420.0, source="calibration cal/calibration.json")
+    run_dir = root / "runs" / "calibrated"
+    run_dir.mkdir(parents=True)
+    config = {"model": dataclasses.asdict(cfg), "init": "flat", "light": "cal/calibration.json", "light_model": light.to_dict(),
+              "tuples": {"view": {"resolution": [W, H], "fov_deg": 100.0, "crop": None, "depth_mode": "tangent"}}}
+    torch.save({"model": model.state_dict(), "config": config}, run_dir / "model.pt")
+    settings = dataclasses.replace(SETTINGS, resize_predictions=True, surfaces=False)
+    rep = evaluate(root / "data", root / "folds.json", (), root / "out_cal", refiners=(run_dir / "model.pt",), settings=settings,
+                   progress=False, figures=False, amp=False)
+    assert rep["provenance"]["checkpoints"]["calibrated 1xNR"]["light"] == light.to_dict()
+    pred = root / "out_cal" / "predictions" / "calibrated 1xNR" / "plane"
+    assert json.loads((pred / "predict.json").read_text())["light"] == light.to_dict()
+    table = (root / "out_cal" / "table1.md").read_text()
+    assert "- calibrated 1xNR: NR assumed the light mu 3.5, profile cos, offset [0.0, 0.0, 0.0] mm (calibration cal/calibration.json)" in table
+    rgb = torch.from_numpy(cv2.imread(str(root / "data" / "plane" / "0000_color.png"))[..., ::-1].astype(np.float32) / 255).permute(2, 0, 1)[None]
+    K_t = torch.from_numpy(K.astype(np.float32))[None]
+    with torch.no_grad():
+        at = {mu: refine(rgb, K_t, model.normal_net, model.integrator, dataclasses.replace(cfg, mu=mu)).depth[0, 0].numpy() for mu in (3.5, 2.0)}
+    written = tifffile.imread(pred / "0000_depth.tiff")
+    assert np.abs(written - at[3.5]).max() < 0.01 * np.abs(at[2.0] - at[3.5]).max()

@@ -3,7 +3,9 @@
 Oracles: hand-computed scale pyramids; the identity network (zero residual) with the analytic
 integrator, which must return the flat init unchanged and an ND init up to discretisation; unit,
 camera-facing outputs at every step; gradients reaching every parameter; L_dfn decreasing when only
-the neural integrator trains; checked messages for bad input.
+the neural integrator trains; checked messages for bad input; the FastNFPS options: a detached path
+carries exactly no gradient (None) where the attached one carries a non-zero one, separate first-step
+networks share no parameter and a perturbation of one set changes only the steps that run it.
 """
 
 import re
@@ -14,10 +16,13 @@ import torch
 from colonorm.geometry import normals_from_depth, rays
 from colonorm.losses import dfn_loss
 from colonorm.models.refine import (
+    LEGACY_FIELDS,
     NeuralIntegrator,
     NormalDepthRefiner,
     NormalNet,
     RefineConfig,
+    StepNets,
+    config_from_dict,
     face_camera,
     masked_mean,
     refine,
@@ -207,6 +212,8 @@ def test_bad_input_is_rejected_with_a_message(kwargs, message):
         (dict(mu=-1.0), "mu: expected a finite angular attenuation"),
         (dict(max_log_step=0.0), "max_log_step: expected a positive number"),
         (dict(light_offset=(1.0, 2.0)), "light_offset: expected (x, y, z)"),
+        (dict(detach_between_scales=1), "detach_between_scales: expected true or false"),
+        (dict(separate_first_scale="yes"), "separate_first_scale: expected true or false"),
     ],
 )
 def test_bad_config_is_rejected_with_a_message(kwargs, message):
@@ -249,3 +256,116 @@ def test_offset_light_field_seen_by_the_normal_net_is_the_one_in_mm():
     # ignoring the offset's scale (mm given to unit-mean depth) would give another direction field
     F_wrong, _ = light_field(depth / depth.mean(), K, 2.0, light_offset=offset)
     assert (F_wrong - F_mm).abs().max() > 0.05
+
+
+# ----------------------------------------------------------------------------------------------
+# FastNFPS options: detach between scales, detached integration, separate first-step networks
+# ----------------------------------------------------------------------------------------------
+
+
+def _two_scale_run(cfg_kwargs, integrator="neural", seed=0):
+    torch.manual_seed(seed)
+    h, w = 48, 56  # coarsest 24: two scales
+    model = NormalDepthRefiner(RefineConfig(iterations=1, coarsest=24, **SMALL, **cfg_kwargs))
+    K = camera(h, w)
+    out = model(torch.rand(1, 3, h, w), K, depth=sphere_depth(h, w, K), integrator=integrator)
+    assert out.scale == [0, 1]
+    return model, out
+
+
+def _grads(loss, tensors):
+    """d loss / d tensors, None where no path leads (also when nothing in ``loss`` needs a gradient)."""
+    if not loss.requires_grad:
+        return [None] * len(tensors)
+    return torch.autograd.grad(loss, tensors, retain_graph=True, allow_unused=True)
+
+
+@pytest.mark.parametrize("integrator", ["neural", "analytic"])
+def test_detach_between_scales_stops_the_later_scale_loss_at_the_scale_boundary(integrator):
+    """Oracle: d(loss of scale 1) / d(refined normals of scale 0) (which reach scale 1 through the
+    integrated depth) is None (no path) with the detach and non-zero without; with separate first-step
+    networks, scale 1's loss reaches their parameters only without the detach; the shared networks
+    learn from scale 1's loss either way."""
+    for detach in (False, True):
+        model, out = _two_scale_run(dict(detach_between_scales=detach), integrator)
+        loss = out.depths[1].log().mean() + out.normals[1].abs().mean()
+        g = _grads(loss, [out.normals[0]])[0]
+        assert (g is None) if detach else (g is not None and float(g.abs().sum()) > 0)
+        head = _grads(loss, [model.normal_net.head.weight])[0]
+        assert head is not None and float(head.abs().sum()) > 0
+        model, out = _two_scale_run(dict(detach_between_scales=detach, separate_first_scale=True), integrator)
+        loss = out.depths[1].log().mean() + out.normals[1].abs().mean()
+        first = _grads(loss, list(model.normal_net.first.parameters()))
+        if detach:
+            assert all(gi is None for gi in first)
+        else:
+            assert all(gi is not None for gi in first) and sum(float(gi.abs().sum()) for gi in first) > 0
+
+
+@pytest.mark.parametrize("integrator", ["neural", "analytic"])
+def test_detach_integration_keeps_depth_losses_out_of_the_normals(integrator):
+    """Oracle: d(depth of a step) / d(refined normals of that step) is None with the detach, non-zero without."""
+    for detach in (False, True):
+        _, out = _two_scale_run(dict(detach_integration=detach), integrator)
+        g = _grads(out.depths[0].log().mean(), [out.normals[0]])[0]
+        assert (g is None) if detach else (g is not None and float(g.abs().sum()) > 0)
+
+
+def test_separate_first_scale_has_its_own_networks():
+    """The first step runs the 'first' pair and every later one the 'later' pair: the two share no
+    parameter, perturbing 'later' leaves step 0 bit-identical and changes step 1, perturbing 'first'
+    changes step 0, and step 0's loss sends no gradient to 'later'."""
+    model, out = _two_scale_run(dict(separate_first_scale=True))
+    assert isinstance(model.normal_net, StepNets) and isinstance(model.integrator, StepNets)
+    ptrs = lambda m: {p.data_ptr() for p in m.parameters()}  # noqa: E731
+    for pair in (model.normal_net, model.integrator):
+        assert ptrs(pair.first).isdisjoint(ptrs(pair.later))
+    keys = set(model.state_dict())
+    assert "normal_net.first.head.weight" in keys and "integrator.later.out.weight" in keys
+    assert sum(p.numel() for p in model.parameters()) == 2 * sum(
+        p.numel() for p in NormalDepthRefiner(RefineConfig(**SMALL)).parameters())
+    assert all(p.grad is None for p in model.parameters())
+    g = _grads(out.depths[0].log().mean() + out.normals[0].abs().mean(), list(model.parameters()))
+    named = [n for n, _ in model.named_parameters()]
+    assert all(gi is None for n, gi in zip(named, g) if ".later." in n)
+    assert any(gi is not None and float(gi.abs().sum()) > 0 for n, gi in zip(named, g) if ".first." in n)
+
+    def rerun(m):
+        torch.manual_seed(0)
+        h, w = 48, 56
+        K = camera(h, w)
+        with torch.no_grad():
+            return m(torch.rand(1, 3, h, w), K, depth=sphere_depth(h, w, K))
+
+    base = rerun(model)
+    with torch.no_grad():
+        model.normal_net.later.tail.bias.add_(0.3)
+    moved = rerun(model)
+    assert torch.equal(moved.depths[0], base.depths[0]) and torch.equal(moved.normals[0], base.normals[0])
+    assert not torch.allclose(moved.normals[1], base.normals[1])
+    with torch.no_grad():
+        model.normal_net.first.tail.bias.add_(0.3)
+    assert not torch.allclose(rerun(model).normals[0], base.normals[0])
+
+
+def test_refine_refuses_networks_that_do_not_match_separate_first_scale():
+    rgb, K = torch.rand(1, 3, 40, 48), camera(40, 48)
+    one, pair = NormalNet(11, 8, 1), StepNets(NormalNet(11, 8, 1), NormalNet(11, 8, 1))
+    with pytest.raises(ValueError, match="normal_net: cfg.separate_first_scale is True but got one network"):
+        refine(rgb, K, one, "analytic", RefineConfig(separate_first_scale=True))
+    with pytest.raises(ValueError, match="normal_net: cfg.separate_first_scale is False but got a StepNets pair"):
+        refine(rgb, K, pair, "analytic", RefineConfig())
+    with pytest.raises(ValueError, match="integrator: cfg.separate_first_scale is True but got one network"):
+        refine(rgb, K, pair, NeuralIntegrator(4), RefineConfig(separate_first_scale=True))
+
+
+def test_config_saved_before_the_fastnfps_fields_loads_as_it_behaved():
+    """A model config dict from before these fields (JSON lists) becomes the config it ran with."""
+    import dataclasses
+
+    old = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(RefineConfig(light_offset=(1.0, 0.0, 0.5))).items()
+           if k not in LEGACY_FIELDS}
+    cfg = config_from_dict(old)
+    assert cfg == RefineConfig(light_offset=(1.0, 0.0, 0.5))
+    assert not (cfg.detach_between_scales or cfg.separate_first_scale or cfg.detach_integration)
+    assert set(LEGACY_FIELDS) == {"detach_between_scales", "separate_first_scale", "detach_integration"}
