@@ -93,9 +93,10 @@ def commands() -> dict:
     from colonorm.predict import predict
     from colonorm.train import train_nd
     from colonorm.train_nr import train_nr
+    from colonorm.view import view
 
     return {"folds": folds, "inspect": inspect, "train-nd": train_nd, "train-nr": train_nr, "predict": predict,
-            "evaluate": evaluate}
+            "evaluate": evaluate, "view": view}
 
 
 def main(argv: list[str] | None = None) -> None:
