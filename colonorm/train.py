@@ -54,6 +54,7 @@ from colonorm.files import (
     torch_bytes,
     versions,
 )
+from colonorm.events import EventLog
 from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss, upsample_depth  # noqa: F401  (upsample_depth: re-exported)
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
@@ -64,7 +65,7 @@ CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 1
 # fields that may differ between a run and its resumption
 _RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
-                      "val_data", "val_tuples", "stop_after", "threads")
+                      "val_data", "val_tuples", "stop_after", "threads", "tensorboard", "image_every")
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,10 @@ class TrainConfig:
     """Steps between validations (and one at the end); 0 validates only at the end."""
     val_tuples: int = 64
     """At most this many validation targets (spread evenly)."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under OUT/tensorboard (every loss term, learning rate, validation metrics)."""
+    image_every: int = 250
+    """Steps between TensorBoard pictures (target, depth, normals, error) of a fixed validation tuple; 0: none."""
     progress: bool = True
     """Show a progress bar (main process only)."""
     resume: bool = False
@@ -160,6 +165,8 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if isinstance(self.image_every, bool) or not isinstance(self.image_every, int) or self.image_every < 0:
+            raise ValueError(f"image_every: expected an integer >= 0, got {self.image_every!r}")
         if not (0.0 < self.lr_decay_at <= 1.0):
             raise ValueError(f"lr_decay_at: expected a fraction in (0, 1], got {self.lr_decay_at}")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -430,6 +437,26 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
     return out
 
 
+@torch.no_grad()
+def prediction_panel(model: NormDepth, item: dict, device: torch.device, precision: Precision = FLOAT32) -> np.ndarray:
+    """:func:`colonorm.events.depth_panel` of the model's scale-0 prediction for one dataset item (with the
+    error against its ground truth when it has one)."""
+    from colonorm.events import depth_panel
+
+    was_training = model.training
+    model.eval()
+    try:
+        rgb = item["rgb"][None].to(device)
+        with precision.context():
+            depth, normals = model.predict_depth(precision.images(rgb), item["K"][None].to(device))
+    finally:
+        model.train(was_training)
+    has_gt = bool(item.get("has_gt", False))
+    return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), depth[0][0, 0].float().cpu().numpy(),
+                       normals[0][0].permute(1, 2, 0).float().cpu().numpy() if normals is not None else None,
+                       item["depth_mm"][0].numpy() if has_gt else None, item["depth_valid"][0].numpy() if has_gt else None)
+
+
 # ----------------------------------------------------------------------------------------------
 # Logs and pictures
 # ----------------------------------------------------------------------------------------------
@@ -655,8 +682,6 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 
 def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, folder: OwnedFolder | None,
               stop: Interruptible) -> TrainResult:
-    from tqdm import tqdm
-
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT
     ctx.barrier()
@@ -739,10 +764,32 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             folder.write_bytes("loss_curves.png", plot_loss_curves(read_log(log_path)))
         ctx.barrier()
 
+    events = EventLog(folder, first_step=start) if (ctx.main and cfg.tensorboard) else None
+    panel_set = val_set if val_set is not None else train_set
+    panel_item = panel_set[len(panel_set) // 2] if (events is not None and cfg.image_every) else None
+
     def log(record: dict):
         if ctx.main:
             folder.append_text("log.jsonl", json.dumps(record) + "\n")
+        if events is not None:
+            events.scalars(record["step"], {k: v for k, v in record.items() if k in ("loss", "val", "lr", "steps_per_s")})
+            events.flush()
 
+    try:
+        return _steps(cfg, ctx, model, net, opt, sched, train_set, val_set, precision, loss_fn, start, end, steps_per_epoch,
+                      global_batch, offsets, result, save, log, stop, events, panel_item, t_start)
+    finally:
+        if events is not None:
+            events.close()
+
+
+def _steps(cfg, ctx, model, net, opt, sched, train_set, val_set, precision, loss_fn, start, end, steps_per_epoch, global_batch,
+           offsets, result, save, log, stop, events, panel_item, t_start) -> TrainResult:
+    """The optimisation loop of :func:`_train_in` (from ``start`` to ``end``)."""
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    ckpt_path = out / CHECKPOINT
     bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
     step, t_log, n_log = start, time.perf_counter(), 0
     sums: dict[str, float] = {}
@@ -785,6 +832,9 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
                 result.val = validate(model, val_set, ctx.device, cfg.val_tuples, precision=precision)
                 log({"step": step, "val": result.val})
+            if panel_item is not None and (step % cfg.image_every == 0 or step == end):
+                events.image(step, "prediction (target | depth | normals | error)",
+                             prediction_panel(model, panel_item, ctx.device, precision))
             interrupted = _stop_requested(stop, ctx)
             if step % cfg.checkpoint_every == 0 or step == end or interrupted:
                 save(step)

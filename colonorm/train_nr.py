@@ -76,6 +76,7 @@ from colonorm.files import (
     torch_bytes,
     versions,
 )
+from colonorm.events import EventLog
 from colonorm.geometry import reproject, sample, unit
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
 from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
@@ -159,6 +160,11 @@ class TrainNRConfig:
     """At most this many validation targets (spread evenly)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under OUT/tensorboard (every loss term, validation metrics, pictures)."""
+    image_every: int = 250
+    """Global steps between TensorBoard pictures (target, depth, normals, error) of a fixed tuple, and at each
+    phase end; 0: none."""
     amp: bool = True
     """bfloat16 autocast of the normal net's and the neural integrator's convolutions where the device has
     bfloat16 units (light field, rays, losses and the analytic solve stay float32: colonorm.precision)."""
@@ -180,6 +186,8 @@ class TrainNRConfig:
             raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {self.init!r}")
         if not isinstance(self.light, str) or not self.light.strip():
             raise ValueError(f"light: expected 'assumed', 'sequence' or the path of a calibration.json, got {self.light!r}")
+        if isinstance(self.image_every, bool) or not isinstance(self.image_every, int) or self.image_every < 0:
+            raise ValueError(f"image_every: expected an integer >= 0, got {self.image_every!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -422,7 +430,8 @@ def _upgrade_run_config(saved: dict) -> dict:
             out["light_model"] = LightModel.of(model, "assumed").to_dict()
     return out
 
-_RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out"}
+_RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out",
+                      "tensorboard", "image_every"}
 
 
 def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
@@ -479,6 +488,31 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
         return {"n_images": 0}
     keys = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
     return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in keys}, "normal_deg": float(np.mean(angles))}
+
+
+@torch.no_grad()
+def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, integrator: str, device, precision: Precision = FLOAT32):
+    """:func:`colonorm.events.depth_panel` of the refined depth and normals of one dataset item."""
+    from torch.utils.data import default_collate
+
+    from colonorm.events import depth_panel
+
+    was_training = model.training
+    model.eval()
+    try:
+        batch = _to_device(default_collate([item]), device)
+        mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
+        if mask is not None and not mask.flatten(1).any(1).all():
+            mask = None
+        d0, n0 = init_fn(batch, False)
+        out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
+                    n0.to(device) if n0 is not None else None, integrator=integrator, precision=precision)
+    finally:
+        model.train(was_training)
+    has_gt = bool(item.get("has_gt", True))
+    return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), out.depth[0, 0].float().cpu().numpy(),
+                       out.normal[0].permute(1, 2, 0).float().cpu().numpy(), item["depth_mm"][0].numpy() if has_gt else None,
+                       (item["depth_valid"][0].numpy() & item["normals_valid"][0].numpy()) if has_gt else None)
 
 
 def plot_nr_curves(records: list[dict], path: Path | None = None) -> bytes:
@@ -625,8 +659,20 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
         kept = [r for r in read_log(log_path) if r["global_step"] <= global_step]
         folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
 
+    events = EventLog(folder, first_step=global_step) if cfg.tensorboard else None
+    panel_set = val_dataset if val_dataset is not None else dataset
+    panel_item = panel_set[len(panel_set) // 2] if (events is not None and cfg.image_every) else None
+
     def log_write(record: dict) -> None:
         folder.append_text("log.jsonl", json.dumps(record) + "\n")
+        if events is not None:
+            values = {k: v for k, v in record.items() if k not in ("phase", "step", "global_step", "time_s")}
+            events.scalars(record["global_step"], {f"phase{record['phase']}": values})
+            events.flush()
+
+    def picture(phase: int) -> None:
+        events.image(global_step, "prediction (target | depth | normals | error)",
+                     refinement_panel(model, panel_item, init_fn, "analytic" if phase == 1 else "neural", device, precision))
 
     t0 = time.perf_counter()
     try:
@@ -663,12 +709,17 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                             last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
                                                    cfg.val_tuples, cfg.batch_size, device, precision)
                         log_write({"phase": phase, "step": step, "global_step": global_step, "val": last_val})
+                    if panel_item is not None and (global_step % cfg.image_every == 0 or step == n_steps):
+                        with torch.random.fork_rng(devices=[]):
+                            picture(phase)
                     if interrupted:  # after the phase-end validation, so a resume redoes nothing
                         raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "
                                           "it, a rerun with resume continues")
             phase_idx += 1
     finally:
         bar.close()
+        if events is not None:
+            events.close()
     folder.write_bytes("loss_curves.png", plot_nr_curves(read_log(log_path)))
     set_phase(model, 3)
     folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": model.state_dict(), "config": resolved,

@@ -158,6 +158,33 @@ def test_run_outputs(full_run):
     assert step == 5 and saved_cfg == cfg
 
 
+def test_tensorboard_shows_what_log_jsonl_holds(full_run):
+    """Oracle: log.jsonl (the same records), read back through TensorBoard's own event reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg, res = full_run
+    files = sorted((cfg.out / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(files) == 1
+    records = [json.loads(line) for line in (cfg.out / "manifest.jsonl").read_text().splitlines()]
+    sealed = [r for r in records if r.get("path") == f"tensorboard/{files[0].name}" and "sha256" in r]
+    assert sealed and sealed[-1]["size"] == files[0].stat().st_size  # recorded first, hashed when the run closed
+    ea = EventAccumulator(str(files[0]), size_guidance={"images": 0, "scalars": 0})
+    ea.Reload()
+    log = read_log(cfg.out / "log.jsonl")
+    for term in ("total", "photo", "normal", "depth", "orthogonality", "smoothness"):
+        got = [(e.step, e.value) for e in ea.Scalars(f"loss/{term}")]
+        want = [(r["step"], r["loss"][term]) for r in log if "loss" in r]
+        assert [g[0] for g in got] == [w[0] for w in want]
+        assert np.allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-6, atol=1e-9)
+    assert [e.step for e in ea.Scalars("lr")] == [1, 2, 3, 4, 5]
+    assert np.isclose(ea.Scalars("val/abs_rel")[-1].value, res.val["abs_rel"], rtol=1e-6)
+    (tag,) = ea.Tags()["images"]
+    (img,) = ea.Images(tag)
+    picture = cv2.imdecode(np.frombuffer(img.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)
+    # target | depth | normals | error, each W wide with 2-pixel gaps
+    assert img.step == 5 and picture.shape == (H, 4 * W + 6, 3) and picture.std() > 1
+
+
 def test_validation_is_median_scaled(full_run, plane):
     """On the plane (constant ground truth), a constant prediction of any scale is perfect after median scaling."""
     from colonorm.data.dataset import FrameTupleDataset, TupleConfig

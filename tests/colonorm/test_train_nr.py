@@ -233,6 +233,21 @@ def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["global_step"] == 5
     assert all(torch.equal(v, ckpt["model"][k]) for k, v in model.state_dict().items())
+    # TensorBoard: one event file per invocation; the resumed one marks its first step as a restart
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    files = sorted((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(files) == 2
+    seen = {}
+    for f in files:
+        ea = EventAccumulator(str(f), size_guidance={"scalars": 0, "images": 0})
+        ea.Reload()
+        for tag in ea.Tags()["scalars"]:
+            seen.setdefault(tag, []).extend((e.step, e.value) for e in ea.Scalars(tag))
+        seen.setdefault("images", []).extend(e.step for t in ea.Tags()["images"] for e in ea.Images(t))
+    assert [st for st, _ in seen["phase1/total"]] == [1, 2] and [st for st, _ in seen["phase3/total"]] == [4, 5]
+    assert np.isclose(seen["phase3/total"][-1][1], lines[-1]["total"], rtol=1e-6)  # the log.jsonl record
+    assert seen["images"] == [2, 3, 4, 5]  # each phase end (the resumed run's phase 3 ends at 5)
     # a different model in the same folder is refused
     cfg3 = TrainNRConfig(**{**cfg.__dict__, "model": RefineConfig(width=4, resblocks=1, integrator_width=4)})
     with pytest.raises(ValueError, match="different model config"):
