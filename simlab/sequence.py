@@ -67,6 +67,24 @@ def _config_json(cfg: SceneConfig) -> dict:
     return json.loads(json.dumps(to_dict(cfg)))
 
 
+# config fields added after sequences were first rendered, with the value those renders had
+_LEGACY_CONFIG = {"camera": {"omni_affine_convention": "c3vd-python-loader"},
+                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high"}}
+
+
+def same_config(saved, cfg: SceneConfig) -> bool:
+    """True when a meta.json's ``config`` renders what ``cfg`` renders: fields it predates count with the value
+    they had then, and a pinhole camera's omni parameters are ignored."""
+    if not isinstance(saved, dict):
+        return False
+    now = _config_json(cfg)
+    saved = {k: ({**_LEGACY_CONFIG[k], **v} if k in _LEGACY_CONFIG and isinstance(v, dict) else v) for k, v in saved.items()}
+    if now["camera"].get("model") == "pinhole" and isinstance(saved.get("camera"), dict):
+        saved["camera"] = {k: v for k, v in saved["camera"].items() if not k.startswith("omni_")}
+        now["camera"] = {k: v for k, v in now["camera"].items() if not k.startswith("omni_")}
+    return saved == now
+
+
 def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bool:
     """Check (and if asked, clear) the locked output folder; True when a run of the same ``cfg`` is resumed.
 
@@ -89,7 +107,7 @@ def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bo
         meta = json.loads((out / "meta.json").read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         meta = None
-    if isinstance(meta, dict) and meta.get("config") == _config_json(cfg):
+    if isinstance(meta, dict) and same_config(meta.get("config"), cfg):
         return True
     raise OutputError(f"out: {out} holds another sequence (different config); pass --overwrite to replace it")
 

@@ -145,3 +145,34 @@ def test_same_seed_same_files_other_seed_other_colon(sequence, tmp_path):
     other = apply_overrides(cfg, seed=cfg.seed + 1)
     render_sequence(other, tmp_path / "other", progress=False)
     assert (tmp_path / "other" / "0000_depth.tiff").read_bytes() != (out / "0000_depth.tiff").read_bytes()
+
+
+def test_a_render_made_before_newer_fields_resumes_as_what_it_was():
+    """Oracle: the values those renders had (shading normals, rounding, no denoiser, the python loader's
+    omni affine); a field that changes what is rendered still refuses the resume."""
+    import dataclasses
+
+    from simlab.sequence import _config_json, same_config
+
+    def older(cfg, **drop):
+        d = _config_json(cfg)
+        for section, fields in drop.items():
+            for f in fields:
+                d[section].pop(f)
+        return d
+
+    new = {"render": ("normals", "quantize", "denoise", "denoise_quality"), "camera": ("omni_affine_convention",)}
+    barrel = dataclasses.replace(small(), render=dataclasses.replace(small().render, denoise="off", denoise_quality="high"))
+    assert same_config(older(barrel, **new), barrel)
+    assert not same_config(older(small(), **new), small())  # the preset denoises now; that render did not
+    face = dataclasses.replace(barrel, render=dataclasses.replace(barrel.render, normals="face"))
+    assert not same_config(older(barrel, **new), face)
+    # a pinhole camera ignores the omni parameters
+    saved = _config_json(barrel)
+    saved["camera"]["omni_affine"] = [1.0, 0.0, 0.0]
+    assert same_config(saved, barrel)
+    omni = small(ROOT / "scenes" / "c3vd_like.toml", resolution=(135, 108))
+    assert not same_config(older(omni, camera=("omni_affine_convention",)), omni)  # the renderer reading now
+    as_loader = dataclasses.replace(omni, camera=dataclasses.replace(omni.camera, omni_affine_convention="c3vd-python-loader"))
+    assert same_config(older(as_loader, camera=("omni_affine_convention",)), as_loader)
+    assert not same_config(None, barrel)
