@@ -1,5 +1,6 @@
-"""``simlab`` command line: ``simlab render PRESET --out DIR [options]`` and
-``simlab calibrate SEQUENCE --out DIR [options]`` (recover the light's mu and intensity from frames).
+"""``simlab`` command line: ``simlab render PRESET --out DIR [options]``,
+``simlab calibrate SEQUENCE --out DIR [options]`` (recover the light's mu and intensity from frames) and
+``simlab dataset SPEC.toml --out ROOT [options]`` (many sequences, their folds and contact sheets).
 
 Errors in the preset, the options or the output folder print one line naming the field
 (``simlab: error: light.mu: expected a finite value >= 0, got -1.0``) and exit with status 2
@@ -141,11 +142,63 @@ def calibrate(
     print(f"wrote {out / 'calibration.json'} and {out / 'calibration.png'}")
 
 
+def dataset(
+    spec: tyro.conf.Positional[Path],
+    out: Path,
+    workers: int | None = None,
+    threads: int | None = None,
+    ray: str | None = None,
+    gpus_per_task: float | None = None,
+    retries: int = 2,
+    progress: bool = True,
+) -> None:
+    """Render every sequence of a dataset spec (TOML) into OUT/<name>/, with OUT/folds.json, OUT/dataset.json
+    and OUT/contact_sheets/<name>.png.
+
+    The spec names presets, seeds (and how many are held out for testing), frames, resolution, spp, and
+    optional sweeps (mu, light_offset_mm, camera_model); see simlab/dataset.py. A rerun finishes what is
+    missing: complete, verified sequences are kept as they are, others resume per frame.
+
+    Args:
+        spec: Dataset spec TOML file.
+        out: Data set folder (empty, or written by an earlier run of simlab dataset).
+        workers: Worker processes, one scene each (default: the number of cores); 1 renders in this process.
+        threads: drjit threads per worker or Ray task (default: cores / workers; 1 per Ray task).
+        ray: Run the sequences as Ray tasks: `--ray` alone (Ray's default: RAY_ADDRESS, a running local
+            cluster, or a new local instance) or `--ray ADDRESS` (auto, ray://HOST:10001, HOST:6379).
+        gpus_per_task: GPUs each Ray task asks for (default: 1 when simlab renders with CUDA here, else 0).
+        retries: Further attempts for a sequence whose worker died or crashed (they resume per frame).
+        progress: Show one progress bar over all frames (with an ETA).
+    """
+    from simlab.dataset import build_dataset, load_spec
+
+    cfg = load_spec(spec)
+    result = build_dataset(cfg, out, workers=workers, threads=threads, ray=ray, gpus_per_task=gpus_per_task,
+                           retries=retries, progress=progress)
+    rate = f", {3600 * result.rendered / result.seconds:.0f} sequences/hour" if result.rendered else ""
+    repl = f"; {len(result.replaced)} seeds replaced (cannot be planned)" if result.replaced else ""
+    print(f"wrote {out}: {len(result.sequences)} sequences ({len(result.train)} train, {len(result.test)} test): "
+          f"{result.rendered} rendered ({result.frames_rendered} frames), {result.kept} already complete; "
+          f"{result.seconds:.1f} s ({result.mode}{rate}){repl}; folds.json, dataset.json, contact_sheets/")
+
+
+def _bare_ray_flag(argv: list[str] | None) -> list[str]:
+    """``simlab dataset ... --ray`` without an address: Ray's default ('default')."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["dataset"]:
+        for i, a in enumerate(args):
+            if a == "--ray" and (i + 1 == len(args) or args[i + 1].startswith("-")):
+                args.insert(i + 1, "default")
+                break
+    return args
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         with one_line_errors("simlab"):
-            tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate}, prog="simlab", args=argv,
-                                                 description="Synthetic colonoscopy sequences with exact ground truth.")
+            argv = _bare_ray_flag(argv)
+            tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate, "dataset": dataset}, prog="simlab",
+                                                 args=argv, description="Synthetic colonoscopy sequences with exact ground truth.")
     except BackendError as e:  # not a ValueError: no usable libLLVM / Mitsuba variant
         print(f"simlab: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
