@@ -53,7 +53,8 @@ file matches its manifest (size, SHA-256) is not dispatched again; any other seq
 (spawned, one Mitsuba scene each, reused across sequences) with ``threads`` drjit threads each
 (default ``cores // N``, set with ``drjit.set_thread_count``, so N workers never oversubscribe the
 cores); ``ray = ADDRESS`` submits the same jobs as Ray tasks (``num_cpus = threads``, and one GPU
-each when simlab renders with a CUDA variant). Frames are rendered with seeds that depend only on the
+each when simlab renders with a CUDA variant; each task writes its sequence folder itself, so on a
+cluster ROOT must be on a file system that every node mounts at the same path). Frames are rendered with seeds that depend only on the
 sequence, and drjit's result does not depend on its thread count, so every mode writes the same bytes.
 """
 
@@ -648,7 +649,10 @@ class _SerialRunner:
 
 def _pool_worker(conn, threads: int) -> None:
     """A worker process: set the thread counts once, then render the jobs it is sent until None."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # idle: Ctrl-C is the main process's; while rendering, render_sequence's
+    # Ctrl-C and SIGTERM are the main process's to handle; while a sequence renders, render_sequence's own handler
+    # stops it after the frame being rendered (a signal between two sequences, or as one ends, changes nothing)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     set_threads(threads)
     while True:
         try:

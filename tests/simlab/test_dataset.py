@@ -461,3 +461,25 @@ def test_simlab_dataset_imports_neither_torch_nor_colonorm_data():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(serial, spec_file, tmp_path):
+    root = tmp_path / "stopped"
+    cmd = [sys.executable, "-m", "simlab.cli", "dataset", str(spec_file), "--out", str(root), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:  # stop once the first frames are written
+        if any('"0000_color.png"' in p.read_text() for p in root.glob("*/manifest.jsonl")):
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "simlab: interrupted: " in err and "run the same command again" in err
+    doc = _dataset_json(root)
+    assert not doc["complete"] and "interrupted" in doc["counts"]["by_status"]
+    result = build_dataset(load_spec(spec_file), root, workers=2, progress=False)
+    assert result.kept + result.rendered == 4
+    assert verify_dataset(root) == []
+    assert_same_dataset(serial[0], root, final_state_manifests=frozenset(NAMES + ["manifest.jsonl"]))
