@@ -199,42 +199,58 @@ def in_group(group: str, seq: str, view_type: str) -> bool:
     return group == "all" or (group == "transition" and seq.startswith("transition")) or view_type == group
 
 
-def paired_bootstrap(diff: np.ndarray, n: int, rng: np.random.Generator) -> tuple[float, float]:
-    """95 % percentile interval of the mean of ``diff`` (seeds x frames): each replicate resamples the seeds
-    and, independently, the frames (the same frames for every seed), with replacement."""
+def paired_bootstrap(diff: np.ndarray, clusters: np.ndarray, n: int, rng: np.random.Generator) -> tuple[tuple, tuple]:
+    """95 % percentile intervals of the mean of ``diff`` (seeds x frames, paired within each seed), from
+    replicates that resample the seeds and, crossed with them, (a) the frames, independently, or (b) whole
+    sequences (``clusters``: each frame's sequence), since consecutive frames of one sequence are correlated.
+    Returns ((lo, hi) over frames, (lo, hi) over sequences)."""
     S, F = diff.shape
-    means = np.empty(n)
+    ids, inverse = np.unique(clusters, return_inverse=True)
+    C = len(ids)
+    sums = np.stack([np.bincount(inverse, weights=diff[s], minlength=C) for s in range(S)])  # seeds x sequences
+    counts = np.bincount(inverse, minlength=C).astype(float)
+    by_frame, by_seq = np.empty(n), np.empty(n)
     for b in range(n):
         si = rng.integers(0, S, S)
-        fi = rng.integers(0, F, F)
-        means[b] = diff[np.ix_(si, fi)].mean()
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
+        by_frame[b] = diff[np.ix_(si, rng.integers(0, F, F))].mean()
+        ci = rng.integers(0, C, C)
+        by_seq[b] = sums[np.ix_(si, ci)].sum() / (S * counts[ci].sum())
+    return tuple(np.percentile(by_frame, [2.5, 97.5]).tolist()), tuple(np.percentile(by_seq, [2.5, 97.5]).tolist())
+
+
+def verdict(ci: tuple[float, float]) -> str:
+    return "holds" if ci[1] < 0 else "reversed" if ci[0] > 0 else "not resolved at this budget"
 
 
 def judge_claims(results: list[dict], n_boot: int, seed: int = 0) -> list[dict]:
-    """Every claim in every group: mean paired difference (A - B, Abs Rel), its bootstrap interval and the verdict."""
+    """Every claim in every group: mean paired difference (A - B, Abs Rel), its bootstrap intervals and verdicts.
+    Frames that either method failed (no usable prediction) are left out of the pair and counted."""
     rng = np.random.default_rng(seed)
     out = []
     for name, a, b in CLAIMS:
         for group in GROUPS:
             diffs, keys = [], None
             for res in results:
-                sa = {(q, f): (v, x) for q, f, v, x in frame_scores(res, a) if in_group(group, q, v)}
+                sa = {(q, f): x for q, f, v, x in frame_scores(res, a) if in_group(group, q, v)}
                 sb = {(q, f): x for q, f, v, x in frame_scores(res, b) if in_group(group, q, v)}
-                common = sorted(set(sa) & set(sb))
-                keys = common if keys is None else [k for k in keys if k in set(common)]
-                diffs.append({k: sa[k][1] - sb[k] for k in common})
+                common = set(sa) & set(sb)
+                keys = sorted(common) if keys is None else [k for k in keys if k in common]
+                diffs.append({k: sa[k] - sb[k] for k in common})
             if not keys:
                 continue
             diff = np.array([[d[k] for k in keys] for d in diffs])
-            lo, hi = paired_bootstrap(diff, n_boot, rng)
-            verdict = "holds" if hi < 0 else "reversed" if lo > 0 else "not resolved at this budget"
+            ci_frames, ci_seqs = paired_bootstrap(diff, np.array([k[0] for k in keys]), n_boot, rng)
             per_seed = diff.mean(1)
-            out.append({"claim": name, "a": a, "b": b, "group": group, "frames": len(keys), "seeds": diff.shape[0],
-                        "mean_diff": float(diff.mean()), "ci95": [lo, hi], "verdict": verdict,
+            out.append({"claim": name, "a": a, "b": b, "group": group, "frames": len(keys), "sequences": len({k[0] for k in keys}),
+                        "seeds": diff.shape[0], "mean_diff": float(diff.mean()), "ci95_frames": list(ci_frames),
+                        "ci95_sequences": list(ci_seqs), "verdict": verdict(ci_frames), "verdict_sequences": verdict(ci_seqs),
                         "per_seed_diff": per_seed.tolist(), "seeds_agreeing": int((per_seed < 0).sum())})
     return out
+
+
+def failed_frames(res: dict, method: str) -> int:
+    """Test frames of ``method`` without a usable prediction."""
+    return sum(bool(f.get("failed")) for r in res["methods"][method]["sequences"].values() for f in r["frames"])
 
 
 def summarise(results: list[dict], names: tuple[str, ...]) -> dict:
@@ -251,6 +267,7 @@ def summarise(results: list[dict], names: tuple[str, ...]) -> dict:
                     per_seed.append(float(np.mean(v)))
             row[f"abs_rel_{group}"] = per_seed
         row["rmse_mm"] = [res["methods"][m]["overall"]["depth"]["rmse_mm"]["mean"] for res in results]
+        row["failed_frames"] = [failed_frames(res, m) for res in results]
         row["chamfer_mm"] = [res["methods"][m]["overall"]["chamfer_mm"]["mean"] for res in results]
         table[m] = row
     return table
@@ -336,21 +353,27 @@ def report(out: Path, info: dict, table: dict, claims: list[dict], pictures: dic
           f"{list(size['nr_steps'])} steps, ND init. {info['seeds']} seeds per row (initialisation, data order, augmentation; NR of "
           "seed k refines NormDepth of seed k). Every method's depth is fused with the ground-truth poses.", "",
           "## Table 1: mean +- standard deviation over seeds", "",
-          "| Method | Abs Rel (all) | Abs Rel barrel frames | Abs Rel en face frames | Abs Rel transition seqs | RMSE mm | Chamfer mm |",
-          "|---|---|---|---|---|---|---|"]
+          "| Method | Abs Rel (all) | Abs Rel barrel frames | Abs Rel en face frames | Abs Rel transition seqs | RMSE mm | Chamfer mm | failed frames |",
+          "|---|---|---|---|---|---|---|---|"]
     for m, r in table.items():
         md.append(f"| {m} | {fmt(r['abs_rel_all'])} | {fmt(r['abs_rel_barrel'])} | {fmt(r['abs_rel_enface'])} | "
-                  f"{fmt(r['abs_rel_transition'])} | {fmt(r['rmse_mm'], 2)} | {fmt(r['chamfer_mm'], 2)} |")
+                  f"{fmt(r['abs_rel_transition'])} | {fmt(r['rmse_mm'], 2)} | {fmt(r['chamfer_mm'], 2)} | {sum(r['failed_frames'])} |")
     md += ["", "## The paper's claims", "",
-           f"Difference A - B in Abs Rel, the mean over test frames and seeds; 95 % interval of a paired bootstrap "
-           f"({info['bootstrap']} replicates resampling seeds and frames); verdict: *holds* when the interval lies below 0, "
-           "*reversed* when above, otherwise *not resolved at this budget*. Seeds agreeing: how many seeds' own mean "
-           "difference is below 0. Consecutive frames of a sequence are correlated, so the intervals are narrower than an "
-           "interval over independent colons would be.", "",
-           "| claim | frames | A - B | 95 % interval | seeds agreeing | verdict |", "|---|---|---|---|---|---|"]
+           f"Difference A - B in Abs Rel, the mean over test frames and seeds (paired: the same frames, the same seed "
+           f"index). Two 95 % intervals of a paired bootstrap ({info['bootstrap']} replicates), both resampling the seeds: "
+           "crossed with the frames (as if frames were independent), and crossed with whole test sequences (frames of one "
+           "sequence are correlated: the honest interval for a claim about colons, wide with few sequences, and no more than "
+           "a range of two values with two). Verdict: "
+           "*holds* when the interval lies below 0, *reversed* when above, otherwise *not resolved at this budget*. Seeds "
+           "agreeing: how many seeds' own mean difference is below 0. With 3 seeds, resampling seeds understates their "
+           "spread (by a factor (S - 1) / S in variance).", "",
+           "| claim | frames (sequences) | A - B | 95 % over frames | verdict | 95 % over sequences | verdict | seeds agreeing |",
+           "|---|---|---|---|---|---|---|---|"]
     for c in claims:
-        md.append(f"| {c['claim']}, {c['group']} | {c['frames']} | {c['mean_diff']:+.4f} | [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}] | "
-                  f"{c['seeds_agreeing']} / {c['seeds']} | {c['verdict']} |")
+        f, q = c["ci95_frames"], c["ci95_sequences"]
+        md.append(f"| {c['claim']}, {c['group']} | {c['frames']} ({c['sequences']}) | {c['mean_diff']:+.4f} | "
+                  f"[{f[0]:+.4f}, {f[1]:+.4f}] | {c['verdict']} | [{q[0]:+.4f}, {q[1]:+.4f}] | {c['verdict_sequences']} | "
+                  f"{c['seeds_agreeing']} / {c['seeds']} |")
     md += ["", "## Seed 0 in full", ""] + [f"![{k}]({Path(v).name})" for k, v in pictures.items()]
     md += ["", table1_seed0]
     return "\n".join(md)

@@ -12,6 +12,7 @@ checkpoint replace those the interrupted invocation logged.
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import time
@@ -20,25 +21,30 @@ import numpy as np
 import torch
 
 SUBFOLDER = "tensorboard"
+_COUNTER = itertools.count()
 
 
 class EventLog:
     """An append-only TensorBoard event file inside an :class:`colonorm.files.OwnedFolder` (main process only)."""
 
-    def __init__(self, folder, first_step: int = 0):
+    def __init__(self, folder, first_step: int = 1):
+        """``first_step``: the first step this invocation logs (a resumed run's checkpoint step + 1)."""
         from tensorboard.compat.proto.event_pb2 import Event, SessionLog
         from tensorboard.summary.writer.record_writer import RecordWriter
 
         self._Event = Event
-        name = f"{SUBFOLDER}/events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.colonorm"
-        path = folder.claim(name)
-        if path.exists():
-            raise FileExistsError(f"{path}: exists; refusing to append to another event file")
-        self.path = path
-        self._writer = RecordWriter(open(path, "ab"))
+        while True:
+            name = (f"{SUBFOLDER}/events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}."
+                    f"{next(_COUNTER)}.colonorm")
+            if not (folder.path / name).exists():
+                break
+        self.path = folder.claim(name)
+        self._writer = RecordWriter(open(self.path, "xb"))
         self._write(Event(wall_time=time.time(), file_version="brain.Event:2"))
-        if first_step > 0:  # a resumed run: events at or after this step in earlier files are hidden
-            self._write(Event(wall_time=time.time(), step=first_step, session_log=SessionLog(status=SessionLog.START)))
+        # TensorBoard hides the events at or after a restart's step in earlier files; it ignores the first
+        # restart of a run, so every file starts with one (a fresh run's at its first step)
+        self._write(Event(wall_time=time.time(), step=max(int(first_step), 0),
+                          session_log=SessionLog(status=SessionLog.START)))
         self.flush()
 
     def _write(self, event) -> None:

@@ -239,8 +239,15 @@ class InitLossWeights:
 MONODEPTH2 = InitLossWeights(normal=0.0, depth=0.0, orthogonality=0.0, smoothness=1e-3, automask=True, specular=False,
                              invalid_projections="border", photo_mean="all", smoothness_scale="native",
                              smoothness_of="disparity")
-"""Monodepth2's training objective (its ``trainer.py`` with default options): photometric minimum with
-auto-masking over all pixels, border-padded warps, smoothness of each scale's own disparity."""
+"""Monodepth2's training objective (its ``trainer.py`` ``compute_losses`` with default options): photometric
+minimum with auto-masking averaged over all pixels, border-padded warps, smoothness of each scale's own
+disparity. What remains different, each below float noise in the loss or a documented field above:
+``automask_margin`` (a constant for its random tie-break, the value moves by < 1e-5); the image at scale s for
+the smoothness weight (area average of the float target; Monodepth2 resizes the uint8 frame with PIL's
+antialiasing filter); the projection divides by z (Monodepth2 by z + 1e-7). The warp samples with
+``align_corners=True``, the grid Monodepth2 builds (``(u / (W - 1) - 0.5) * 2``) and the behaviour of the torch
+0.4.1 it was published with; on torch >= 1.3 its unchanged ``grid_sample`` call defaults to
+``align_corners=False``, half a pixel off its own grid."""
 
 
 @dataclass
@@ -410,8 +417,9 @@ class InitLoss(nn.Module):
         super().__init__()
         self.weights = weights
 
-    def forward(self, target, sources, depths_tgt, src_T_tgt, K, normals_tgt=None, depths_src=None, normals_src=None) -> InitLossTerms:
-        return init_loss(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, self.weights)
+    def forward(self, target, sources, depths_tgt, src_T_tgt, K, normals_tgt=None, depths_src=None, normals_src=None,
+                depth_range_mm: tuple[float, float] = (1.0, 100.0)) -> InitLossTerms:
+        return init_loss(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, self.weights, depth_range_mm)
 
 
 class PhotometricLoss(nn.Module):
@@ -428,8 +436,8 @@ class PhotometricLoss(nn.Module):
 class SmoothnessLoss(nn.Module):
     """``forward`` is :func:`smoothness`."""
 
-    def forward(self, depth, image):
-        return smoothness(depth, image)
+    def forward(self, depth, image, depth_range_mm=None):
+        return smoothness(depth, image, depth_range_mm)
 
 
 class NormalConsistencyLoss(nn.Module):

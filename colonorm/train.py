@@ -157,8 +157,9 @@ class TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {PRESETS}, got {self.preset!r}")
         if self.preset != "normdepth" and self.model == ModelConfig() and self.weights == InitLossWeights():
-            raise ValueError(f"preset: {self.preset!r} with the normdepth preset's networks and loss; build the config with "
-                             f"preset_config({self.preset!r}, ...) (a preset sets defaults, it overrides nothing)")
+            raise ValueError(f"preset: {self.preset!r} labels exactly the normdepth preset's networks and loss (a preset sets "
+                             f"defaults, it overrides nothing): in Python build it with preset_config({self.preset!r}, ...); "
+                             "on the command line these values are --preset normdepth")
         if self.width % 32 or self.height % 32 or self.width < 64 or self.height < 64:
             raise ValueError(f"width, height: expected multiples of 32 and at least 64, got {self.width}x{self.height}")
         for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples", "video_every"):
@@ -187,11 +188,15 @@ reads it by default, its lambda_1 = 0 ablation, and Monodepth2's objective exact
 
 
 def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
-    """A :class:`TrainConfig` that starts from ``preset``'s networks and objective; ``fields`` win, including
-    ``model`` and ``weights`` (given whole). ``--preset`` on the command line does the same, flag by flag."""
+    """A :class:`TrainConfig` that starts from ``preset``'s networks and objective; ``fields`` win. ``model`` and
+    ``weights`` are either whole configs or dicts of changes to the preset's (``weights={"depth": 0.3}``).
+    ``--preset`` on the command line does the same, flag by flag."""
     if preset not in PRESET_DEFAULTS:
         raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
     model, weights = PRESET_DEFAULTS[preset]
+    for name, base in (("model", model), ("weights", weights)):
+        if isinstance(fields.get(name), dict):
+            fields[name] = dataclasses.replace(base, **fields[name])
     return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
 
 
@@ -764,9 +769,7 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             folder.write_bytes("loss_curves.png", plot_loss_curves(read_log(log_path)))
         ctx.barrier()
 
-    events = EventLog(folder, first_step=start) if (ctx.main and cfg.tensorboard) else None
-    panel_set = val_set if val_set is not None else train_set
-    panel_item = panel_set[len(panel_set) // 2] if (events is not None and cfg.image_every) else None
+    events = None
 
     def log(record: dict):
         if ctx.main:
@@ -776,6 +779,12 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             events.flush()
 
     try:
+        events = EventLog(folder, first_step=start + 1) if (ctx.main and cfg.tensorboard) else None
+        panel_item = None
+        if events is not None and cfg.image_every:
+            panel_set = val_set if val_set is not None else train_set
+            with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
+                panel_item = panel_set[len(panel_set) // 2]
         return _steps(cfg, ctx, model, net, opt, sched, train_set, val_set, precision, loss_fn, start, end, steps_per_epoch,
                       global_batch, offsets, result, save, log, stop, events, panel_item, t_start)
     finally:

@@ -659,9 +659,8 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
         kept = [r for r in read_log(log_path) if r["global_step"] <= global_step]
         folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
 
-    events = EventLog(folder, first_step=global_step) if cfg.tensorboard else None
-    panel_set = val_dataset if val_dataset is not None else dataset
-    panel_item = panel_set[len(panel_set) // 2] if (events is not None and cfg.image_every) else None
+    events = None
+    panel_item = None
 
     def log_write(record: dict) -> None:
         folder.append_text("log.jsonl", json.dumps(record) + "\n")
@@ -676,6 +675,11 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
 
     t0 = time.perf_counter()
     try:
+        events = EventLog(folder, first_step=global_step + 1) if cfg.tensorboard else None
+        if events is not None and cfg.image_every:
+            panel_set = val_dataset if val_dataset is not None else dataset
+            with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
+                panel_item = panel_set[len(panel_set) // 2]
         while phase_idx < 3:
             phase, n_steps = PHASES[phase_idx], cfg.steps[phase_idx]
             if done[phase_idx] >= n_steps:

@@ -114,8 +114,13 @@ def test_explicit_flags_win_over_the_preset(argv, expect):
 
 def test_a_preset_name_alone_is_refused():
     """A config labelled monodepth2 that holds normdepth's networks and loss would silently train NormDepth."""
-    with pytest.raises(ValueError, match=r"preset: 'monodepth2' with the normdepth preset's networks and loss; build the config with preset_config"):
+    with pytest.raises(ValueError, match=r"preset: 'monodepth2' labels exactly the normdepth preset's networks and loss .* "
+                       r"preset_config\('monodepth2', ...\); on the command line these values are --preset normdepth"):
         TrainConfig(preset="monodepth2")
+    # changes to a preset's networks or loss keep the rest of the preset
+    md = preset_config("monodepth2", model={"num_scales": 3}, weights={"depth": 0.3})
+    assert not md.model.normals and md.model.num_scales == 3
+    assert md.weights == dataclasses.replace(MONODEPTH2, depth=0.3)
 
 
 def test_config_errors():
@@ -234,6 +239,16 @@ def test_resume_after_kill_is_bit_for_bit(full_run, plane, tmp_path, monkeypatch
     assert not different, different[:5]
     steps = [r["step"] for r in read_log(out / "log.jsonl") if "loss" in r]
     assert steps == [1, 2, 3, 4, 5]  # the log was cut back to the checkpoint, then continued
+    # TensorBoard reads the folder as one run: the resumed file hides the killed run's steps after the checkpoint
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    assert len(list((out / "tensorboard").glob("events.out.tfevents.*"))) == 2
+    ea = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0})
+    ea.Reload()
+    total = ea.Scalars("loss/total")
+    assert [e.step for e in total] == [1, 2, 3, 4, 5]
+    want = {r["step"]: r["loss"]["total"] for r in read_log(out / "log.jsonl") if "loss" in r}
+    assert np.allclose([e.value for e in total], [want[e.step] for e in total], rtol=1e-6)
 
 
 def test_monodepth2_preset_trains_without_normals(plane, tmp_path):

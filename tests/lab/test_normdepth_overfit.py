@@ -41,8 +41,10 @@ def batch(tmp_path_factory):
 
 
 def static_vs_motion_photo(b, depth, src_T_tgt):
-    """Photometric error (no auto-mask, no specular mask) with the given depth/poses and with the identity pose."""
-    w = InitLossWeights(normal=0, depth=0, orthogonality=0, smoothness=0, automask=False, specular=False)
+    """Photometric error (no auto-mask, no specular mask) with the given depth/poses and with the identity pose,
+    each averaged over its validly projected pixels (a mean over all pixels would favour poses that send pixels
+    out of view, which then count as 0)."""
+    w = InitLossWeights(normal=0, depth=0, orthogonality=0, smoothness=0, automask=False, specular=False, photo_mean="masked")
     src = [b["src_rgb"][:, i] for i in range(2)]
     moving = init_loss(b["rgb"], src, [depth], src_T_tgt, b["K"], weights=w).photo
     eye = torch.eye(4).repeat(b["rgb"].shape[0], 1, 1)
