@@ -281,7 +281,8 @@ def fmt(values: list, digits: int = 3) -> str:
 
 
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), full: bool = False,
-         size: Size = SMALL, seeds: int = 3, threads: int = 2, bootstrap: int = 5000, resume: bool = True) -> None:
+         size: Size = SMALL, seeds: int = 3, threads: int = 2, bootstrap: int = 5000, resume: bool = True,
+         only_seeds: tuple[int, ...] = ()) -> None:
     """Render, train every seed, predict and evaluate; write OUT/enface_vs_barrel.{md,json}.
 
     Args:
@@ -293,6 +294,8 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         threads: torch CPU threads.
         bootstrap: Bootstrap replicates of each interval.
         resume: Continue what WORK holds (every stage skips what is complete); --no-resume refuses a WORK that holds runs.
+        only_seeds: Train, predict and evaluate only these seeds, and write no report: one process per seed runs
+            seeds in parallel (each with --threads 1); a last run without it (everything done) writes the report.
     """
     if seeds < 1:
         raise ValueError(f"seeds: expected >= 1, got {seeds}")
@@ -310,7 +313,9 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     # noisy surfaces whose nearest-neighbour queries dominate otherwise (the floor moves by < 0.05 mm)
     chamfer = ChamferConfig() if full else ChamferConfig(gt_points=30_000, density_per_mm2=4.0, max_target_points=300_000)
     results, ckpts_all = [], {}
-    for k in range(seeds):
+    if any(k < 0 or k >= seeds for k in only_seeds):
+        raise ValueError(f"only_seeds: expected seeds in 0..{seeds - 1}, got {list(only_seeds)}")
+    for k in (sorted(set(only_seeds)) or range(seeds)):
         run = work / f"seed{k}"
         ckpts, secs = train_all(run, data, size, threads, seed=k)
         times["train_s"][k] = secs
@@ -322,6 +327,10 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         times["evaluate_s"][k] = time.perf_counter() - t1
         results.append(res)
     times["total_s"] = time.perf_counter() - t0
+    if only_seeds:
+        print(f"seeds {sorted(set(only_seeds))} done in {times['total_s'] / 60:.1f} min; the same command without "
+              "--only-seeds writes the report once every seed is done", file=sys.stderr)
+        return
     claims = judge_claims(results, bootstrap)
     table = summarise(results, names)
     out.mkdir(parents=True, exist_ok=True)
