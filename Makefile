@@ -21,9 +21,10 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m simlab.demo --out out/demo
 
-# The small size of every benchmark (about an hour on 2 CPU cores); results in benchmarks/results/.
+# The small size of every benchmark (about 3 hours on 2 CPU cores; each script resumes where it stopped); results in benchmarks/results/.
 bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out benchmarks/results
+	$(PY) benchmarks/dataset_speed.py --out benchmarks/results
 	$(PY) benchmarks/denoise.py --out benchmarks/results
 	$(PY) benchmarks/lightfield.py --out benchmarks/results
 	$(PY) benchmarks/loader_speed.py --out benchmarks/results
