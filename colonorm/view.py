@@ -12,16 +12,22 @@ One picture (pyvista; interactive where a display exists, ``--screenshot FILE.pn
   :class:`colonorm.data.View`);
 * optionally a prediction folder (``NNNN_depth.tiff`` as ``colonorm predict`` writes them, in the
   view its ``predict.json`` names) in a second panel: each frame median-scaled to the ground truth and
-  placed with the ground-truth poses.
+  placed with the ground-truth poses; a uint16 file's 0 and 65535 (saturated) are no value, as in the
+  ground truth (:func:`read_prediction_depth`).
 
 The function that builds this geometry (:func:`build_view`) also measures its **frame-to-frame
 consistency**: for every shown frame ``i > 0``, the median distance (mm) from frame ``i``'s
 back-projected points to the nearest point of frame ``i - 1``'s (``scipy.spatial.cKDTree``; frame
 ``i - 1`` sampled densely, at most :data:`REFERENCE_POINTS` points), and the median of that over the
-frames. Right poses, camera model and depth give about the points' own spacing (a fraction of a mm);
-a pose file read row-major, poses that are ``cam_T_world``, a flipped axis or wrong intrinsics put
-consecutive frames' surfaces millimetres apart. ``--compare-poses`` prints the number for each
-reading of the poses in :data:`POSE_READINGS`.
+frames. Each frame is sampled with a regular pixel stride chosen from its own count of valid depth
+pixels inside the field of view (an omnidirectional frame, or one looking down the lumen past 100 mm,
+has far fewer than ``width x height``), never below ``min_points`` points where the frame has that
+many; a pair in which either frame has fewer than ``min_points`` (:data:`MIN_POINTS`) points is
+skipped, and counted, rather than weighing as much as any other in the median. Right poses, camera
+model and depth give about the points' own spacing (a fraction of a mm); a pose file read row-major,
+poses that are ``cam_T_world``, a flipped axis or wrong intrinsics put consecutive frames' surfaces
+millimetres apart. ``--compare-poses`` prints the number for each reading of the poses in
+:data:`POSE_READINGS`.
 
 Conventions: mm; OpenCV camera frame (+x right, +y down, +z forward); z-depth; ``world_T_cam``
 poses (camera to world) as :func:`colonorm.data.open_sequence` reads them (column-major pose.txt).
@@ -29,6 +35,7 @@ poses (camera to world) as :func:`colonorm.data.open_sequence` reads them (colum
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -48,6 +55,8 @@ lost to the bottom row); ``inverted``: each pose inverted, as if the file held `
 MESH_CHOICES = ("auto", "gt", "fused", "none")
 REFERENCE_POINTS = 250_000
 """At most this many points of frame ``i - 1`` (a regular pixel stride) are searched for frame ``i``'s neighbours."""
+MIN_POINTS = 100
+"""Default least number of depth points in each frame of a measured pair (fewer: the pair is skipped)."""
 
 
 class ViewError(ValueError):
@@ -67,14 +76,25 @@ class Consistency(_Named):
     pairs: int
     """Frame pairs measured."""
     points: int
-    """Query points in all (frame ``i``'s shown points)."""
+    """Query points in all (frame ``i``'s shown points, over the measured pairs)."""
+    skipped: int = 0
+    """Frame pairs not measured: frame ``i`` or frame ``i - 1`` has fewer than ``min_points`` points."""
+    min_points: int = MIN_POINTS
+    """The least number of points in each frame of a measured pair."""
+
+    def _skipped_text(self) -> str:
+        if not self.skipped:
+            return ""
+        return (f"{self.skipped} pair{'s' if self.skipped != 1 else ''} skipped "
+                f"(a frame with fewer than {self.min_points} points)")
 
     def line(self) -> str:
         if not self.pairs:
-            return "no pair of consecutive frames with depth"
+            return "no pair of consecutive frames with depth" + (f"; {self._skipped_text()}" if self.skipped else "")
         vals = list(self.per_frame_mm.values())
         return (f"median {self.median_mm:.3g} mm over {self.pairs} frame pair{'s' if self.pairs != 1 else ''} "
-                f"(frame i to frame i-1, nearest neighbour; per pair {min(vals):.3g}-{max(vals):.3g} mm)")
+                f"(frame i to frame i-1, nearest neighbour; per pair {min(vals):.3g}-{max(vals):.3g} mm)"
+                + (f"; {self._skipped_text()}" if self.skipped else ""))
 
 
 @dataclass
@@ -179,10 +199,16 @@ class _Backprojector:
         self.rays = rays
         self.camera = camera
 
-    def points(self, depth_mm: np.ndarray, valid: np.ndarray, stride: int = 1) -> np.ndarray:
-        """``(M, 3)`` camera-frame points of the valid pixels on every ``stride``-th row and column."""
+    def points(self, depth_mm: np.ndarray, valid: np.ndarray, target: int, min_points: int = 1) -> np.ndarray:
+        """``(M, 3)`` camera-frame points of the valid in-view pixels on every ``s``-th row and column, where ``s``
+        (:func:`_stride`) brings the frame's own count of such pixels to about ``target`` points, but no fewer
+        than ``min_points`` where the frame has that many."""
         m = valid & self.fov & (depth_mm > 0)
-        sl = (slice(None, None, stride), slice(None, None, stride))
+        n = int(m.sum())
+        s = _stride(n, target)
+        while s > 1 and int(m[::s, ::s].sum()) < min(min_points, n):
+            s -= 1
+        sl = (slice(None, None, s), slice(None, None, s))
         m = m[sl]
         return depth_mm[sl][m].astype(np.float64)[:, None] * self.q[sl][m]
 
@@ -199,6 +225,7 @@ class _Backprojector:
 
 
 def _stride(n_pixels: int, points: int) -> int:
+    """The pixel stride (rows and columns) that leaves at most about ``points`` of ``n_pixels`` valid pixels."""
     return max(1, math.ceil(math.sqrt(n_pixels / max(points, 1))))
 
 
@@ -209,20 +236,27 @@ def _median_nn(query: np.ndarray, reference: np.ndarray) -> float:
     return float(np.median(d))
 
 
-def frame_consistency(frames, points, references, poses) -> Consistency:
+def frame_consistency(frames, points, references, poses, min_points: int = MIN_POINTS) -> Consistency:
     """:class:`Consistency` of shown frames ``frames`` with camera-frame ``points`` against the camera-frame
-    ``references`` of the frame before each (a dict frame -> points), placed by ``poses`` ``(N, 4, 4)``."""
+    ``references`` of the frame before each (a dict frame -> points), placed by ``poses`` ``(N, 4, 4)``.
+
+    A pair whose frame ``i`` has fewer than ``min_points`` points, or whose frame ``i - 1`` has fewer (or
+    none in ``references``), is not measured; :attr:`Consistency.skipped` counts them."""
     per = {}
-    n_points = 0
+    n_points = skipped = 0
     for i, p in zip(frames, points):
+        if i == 0:
+            continue
         ref = references.get(i - 1)
-        if i == 0 or ref is None or len(p) == 0 or len(ref) == 0:
+        if ref is None or min(len(p), len(ref)) < max(min_points, 1):
+            skipped += 1
             continue
         per[int(i)] = _median_nn(to_world(p, poses[i]), to_world(ref, poses[i - 1]))
         n_points += len(p)
     vals = np.array(list(per.values()))
     return Consistency(median_mm=float(np.median(vals)) if len(vals) else float("nan"), per_frame_mm=per,
-                       p90_mm=float(np.percentile(vals, 90)) if len(vals) else float("nan"), pairs=len(per), points=n_points)
+                       p90_mm=float(np.percentile(vals, 90)) if len(vals) else float("nan"), pairs=len(per), points=n_points,
+                       skipped=skipped, min_points=int(min_points))
 
 
 class _DepthSource:
@@ -274,41 +308,57 @@ def prediction_camera(pred_dir: Path, seq, size: tuple[int, int], notes: list):
     return View(seq.camera, ViewConfig(resolution=size)).camera
 
 
+def read_prediction_depth(path: Path, shape: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A predicted ``NNNN_depth.tiff`` -> (depth ``(H, W)`` float32, valid ``(H, W)`` bool).
+
+    The depth is :func:`colonorm.evaluate.decode_prediction`'s (uint16 in C3VD encoding: mm; float: any unit);
+    the valid pixels follow the ground truth's rule: a uint16 file's 0 (no value) and 65535 (at or beyond
+    100 mm, saturated) are invalid, as :func:`colonorm.data.c3vd.decode_depth` has them; a float file's
+    pixels are valid where > 0. ``shape``: the ``(H, W)`` expected (a :class:`ViewError` otherwise)."""
+    from colonorm.data.c3vd import decode_depth, read_tiff
+    from colonorm.evaluate import decode_prediction
+
+    source = f"{path.parent.name}/{path.name}"
+    raw = read_tiff(path, source)
+    depth = decode_prediction(raw, source)
+    if shape is not None and depth.shape != tuple(shape):
+        raise ViewError(f"{source}: {depth.shape[1]}x{depth.shape[0]} pixels, expected {shape[1]}x{shape[0]} like "
+                        "the prediction's first frame")
+    valid = decode_depth(raw, source)[1] if raw.dtype == np.uint16 else depth > 0
+    return depth, valid
+
+
 def _prediction_source(pred_dir: Path, seq, gt: _DepthSource, notes: list) -> _DepthSource:
     from colonorm.data.regrid import Regrid
-    from colonorm.evaluate import decode_prediction, prediction_frames, read_prediction
+    from colonorm.evaluate import prediction_frames
     from colonorm.metrics import MetricError, depth_metrics
-    from colonorm.data.c3vd import read_tiff
 
     pred_dir = Path(pred_dir)
     files = prediction_frames(pred_dir, len(seq))
-    first = decode_prediction(read_tiff(files[0], f"{pred_dir.name}/{files[0].name}"), f"{pred_dir.name}/{files[0].name}")
-    H, W = first.shape
+    H, W = read_prediction_depth(files[0])[0].shape
     cam = prediction_camera(pred_dir, seq, (W, H), notes)
     regrid = None if cam == seq.camera else Regrid(seq.camera, cam, "nearest")
 
     def read(i):
-        pred = read_prediction(files[i], (H, W))
+        pred, valid = read_prediction_depth(files[i], (H, W))
         g, gv = gt.read(i)
         if regrid is not None:
             g, gv = regrid.depth(g, gv)
         g = np.where(gv, g, 0.0)
         try:
-            scale = depth_metrics(pred, g).scale
+            scale = depth_metrics(pred, g, mask=valid).scale  # scaled over the pixels shown
         except MetricError as e:
             note = f"{pred_dir.name}: frame {i} left out ({e})"
             notes.extend([] if note in notes else [note])
             return np.zeros_like(pred), np.zeros(pred.shape, dtype=bool)
-        return (pred * np.float32(scale)).astype(np.float32), pred > 0
+        return np.where(valid, pred * np.float32(scale), np.float32(0.0)).astype(np.float32), valid
 
     return _DepthSource(f"prediction {pred_dir.name} (median-scaled per frame, ground-truth poses)", cam, read)
 
 
-def _cloud(src: _DepthSource, frames, poses, points_per_frame: int, extra_poses: dict | None = None):
+def _cloud(src: _DepthSource, frames, poses, points_per_frame: int, extra_poses: dict | None = None,
+           min_points: int = MIN_POINTS):
     """The source's cloud over the shown frames, its consistency, and (``extra_poses``) the consistency under other poses."""
-    H, W = src.camera.height, src.camera.width
-    stride = _stride(H * W, points_per_frame)
-    ref_stride = _stride(H * W, REFERENCE_POINTS)
     cam_points, refs, last = [], {}, {}
 
     def depth(i):  # frame i - 1 of one shown frame may be the shown frame before it (every = 1): read once
@@ -319,11 +369,11 @@ def _cloud(src: _DepthSource, frames, poses, points_per_frame: int, extra_poses:
 
     for i in frames:
         if i > 0:
-            refs[i - 1] = src.bp.points(*depth(i - 1), ref_stride)
-        cam_points.append(src.bp.points(*depth(i), stride))
+            refs[i - 1] = src.bp.points(*depth(i - 1), REFERENCE_POINTS, min_points)
+        cam_points.append(src.bp.points(*depth(i), points_per_frame, min_points))
     world = [to_world(p, poses[i]) for i, p in zip(frames, cam_points)]
-    cloud = Cloud(src.label, list(frames), world, frame_consistency(frames, cam_points, refs, poses), src.camera)
-    readings = {r: frame_consistency(frames, cam_points, refs, T) for r, T in (extra_poses or {}).items()}
+    cloud = Cloud(src.label, list(frames), world, frame_consistency(frames, cam_points, refs, poses, min_points), src.camera)
+    readings = {r: frame_consistency(frames, cam_points, refs, T, min_points) for r, T in (extra_poses or {}).items()}
     return cloud, readings
 
 
@@ -389,19 +439,21 @@ def _fused_mesh(seq, gt: _DepthSource, frames, poses, voxel_mm: float, notes: li
 
 def build_view(sequence, every: int = 10, points_per_frame: int = 4000, prediction: Path | None = None, mesh: str = "auto",
                pose_reading: str = "as-stored", compare_poses: bool = False, voxel_mm: float = 1.0,
-               frustum_mm: float | None = None) -> ViewGeometry:
+               frustum_mm: float | None = None, min_points: int = MIN_POINTS) -> ViewGeometry:
     """The picture's geometry and its frame-to-frame consistency (see the module docstring).
 
     Args:
         sequence: A sequence folder (C3VD layout) or an opened :class:`colonorm.data.Sequence`.
         every: Show every ``every``-th frame (0, every, 2 every, ...).
-        points_per_frame: About this many points drawn (and measured) per shown frame (a regular pixel stride).
+        points_per_frame: About this many points drawn (and measured) per shown frame (a regular pixel stride
+            chosen from the frame's count of valid in-view depth pixels).
         prediction: Optional folder of predicted ``NNNN_depth.tiff`` (``colonorm predict``'s output).
         mesh: 'auto' (ground-truth mesh, else fusion), 'gt', 'fused' or 'none'.
         pose_reading: One of :data:`POSE_READINGS` (the default reads pose.txt as the C3VD layout says).
         compare_poses: Also measure the ground truth's consistency under every pose reading.
         voxel_mm: Voxel size of the fusion.
         frustum_mm: Length of the frustums' edges (None: a quarter of the median distance to the shown points).
+        min_points: A frame pair is measured only when both frames have at least this many points (else skipped, and counted).
     """
     from colonorm.data import Sequence, open_sequence
 
@@ -409,6 +461,8 @@ def build_view(sequence, every: int = 10, points_per_frame: int = 4000, predicti
         raise ViewError(f"every: expected an integer >= 1, got {every!r}")
     if not (isinstance(points_per_frame, int) and points_per_frame >= 1):
         raise ViewError(f"points_per_frame: expected an integer >= 1, got {points_per_frame!r}")
+    if not (isinstance(min_points, int) and min_points >= 1):
+        raise ViewError(f"min_points: expected an integer >= 1, got {min_points!r}")
     if mesh not in MESH_CHOICES:
         raise ViewError(f"mesh: expected one of {MESH_CHOICES}, got {mesh!r}")
     if pose_reading not in POSE_READINGS:
@@ -426,10 +480,11 @@ def build_view(sequence, every: int = 10, points_per_frame: int = 4000, predicti
     poses = read_poses(seq.world_T_cam, pose_reading)
     gt = _gt_source(seq)
     others = {r: read_poses(seq.world_T_cam, r) for r in POSE_READINGS} if compare_poses else None
-    gt_cloud, readings = _cloud(gt, frames, poses, points_per_frame, others)
+    gt_cloud, readings = _cloud(gt, frames, poses, points_per_frame, others, min_points)
     clouds = [gt_cloud]
     if prediction is not None:
-        clouds.append(_cloud(_prediction_source(Path(prediction), seq, gt, notes), frames, poses, points_per_frame)[0])
+        clouds.append(_cloud(_prediction_source(Path(prediction), seq, gt, notes), frames, poses, points_per_frame,
+                             min_points=min_points)[0])
 
     the_mesh, source = None, "none"
     if mesh in ("auto", "gt"):
@@ -504,6 +559,8 @@ def _add_panel(plotter, geo: ViewGeometry, cloud: Cloud, clim, point_size: float
         plotter.add_mesh(pv.lines_from_points(centres), color="black", line_width=3)
     c = cloud.consistency
     text = f"{cloud.label}\nframe-to-frame consistency: " + (f"median {c.median_mm:.3g} mm ({c.pairs} pairs)" if c.pairs else "n/a")
+    if c.skipped:
+        text += f", {c.skipped} skipped"
     if first:
         text = f"{Path(geo.name).name}: {len(geo.frames)} of {geo.n_frames} frames, mesh {geo.mesh_source}\n" + text
     plotter.add_text(text, font_size=9, position="upper_left")
@@ -519,21 +576,135 @@ def _view_camera(geo: ViewGeometry):
     return _side_view(SimpleNamespace(vertices=np.concatenate(pts)))
 
 
+def _owning_folder(path: Path) -> Path | None:
+    """The folder holding ``path`` or any folder above it that holds a ``manifest.jsonl``, else None.
+
+    Such a folder is written by simlab or colonorm (:class:`colonorm.files.OwnedFolder`); a file anything
+    else puts anywhere inside it is foreign there, and the next run that writes the folder refuses it."""
+    from colonorm.files import MANIFEST
+
+    folder = Path(os.path.abspath(path)).parent
+    for d in (folder, *folder.parents):
+        if (d / MANIFEST).is_file():
+            return d
+    return None
+
+
+def _check_screenshot(path: Path, overwrite: bool) -> None:
+    """:class:`ViewError` when ``path`` cannot take the picture: not .png, exists (without ``overwrite``), a folder,
+    in no folder, or inside a folder that simlab or colonorm owns (:func:`_owning_folder`)."""
+    if path.suffix.lower() != ".png":
+        raise ViewError(f"screenshot: expected a .png file name, got {path}")
+    if path.is_dir():
+        raise ViewError(f"{path}: is a folder, expected a file name")
+    if path.exists() and not overwrite:
+        raise ViewError(f"{path}: exists; pass --overwrite to replace it")
+    if not path.parent.is_dir():
+        raise ViewError(f"screenshot: {path.parent} is not a folder")
+    owner = _owning_folder(path)
+    if owner is not None:
+        from colonorm.files import MANIFEST
+
+        raise ViewError(f"screenshot: {owner} holds a {MANIFEST} (simlab or colonorm writes that folder, and a file "
+                        "put there would make it refuse a later run); choose a path outside it")
+
+
+def _write_png(path: Path, data: bytes, overwrite: bool) -> None:
+    """Write ``data`` to ``path`` atomically; without ``overwrite`` the name is taken only if nothing holds it
+    at that instant (a hard link of the flushed temporary, which fails on an existing name), so a file that
+    appeared after the first check is never replaced."""
+    import errno
+    import tempfile
+
+    from colonorm.files import atomic_write_bytes, file_mode
+
+    _check_screenshot(path, overwrite)  # again, just before writing: the render took a while
+    if overwrite:
+        atomic_write_bytes(path, data)
+        return
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise OSError(e.errno, f"{path}: cannot write ({e.strerror or e})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), file_mode())
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            raise
+        except OSError as e:
+            if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.ENOSYS, errno.EXDEV):
+                raise
+            # no hard links on this file system: claim the name exclusively, then move the temporary onto it
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, file_mode()))
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                os.unlink(path)  # the empty file this call just claimed
+                raise
+    except FileExistsError:
+        raise ViewError(f"{path}: exists; pass --overwrite to replace it") from None
+    except OSError as e:
+        raise OSError(e.errno, f"{path}: cannot write ({e.strerror or e})") from None
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+EGL_WINDOW = ("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+"""The environment variable, and its value, that makes VTK open an EGL render window (no X server needed)."""
+
+
+@contextlib.contextmanager
+def _egl_window(active: bool):
+    """Within the block, VTK's render windows are EGL ones (when ``active`` and the variable is not set already);
+    the environment is restored afterwards. VTK reads the variable each time it creates a render window
+    (:class:`pyvista.Plotter`), so it is needed only while the plotter lives; without it VTK tries an X window
+    first and warns when there is no X server, before falling back to EGL."""
+    key, value = EGL_WINDOW
+    if not active or key in os.environ:
+        yield
+        return
+    os.environ[key] = value
+    try:
+        yield
+    finally:
+        if os.environ.get(key) == value:
+            del os.environ[key]
+
+
 def render_view(geo: ViewGeometry, screenshot: Path | None = None, size: tuple[int, int] = (1200, 800),
-                point_size: float = 3.0, cut_mesh: bool = True) -> Path | None:
+                point_size: float = 3.0, cut_mesh: bool = True, overwrite: bool = False) -> Path | None:
     """Draw ``geo``: off-screen into the PNG ``screenshot`` (written atomically), or in an interactive window.
 
     The view looks across the longest axis of the shown points; ``cut_mesh`` cuts away the half of the
-    mesh on the viewer's side of the path (a colon hides what lies inside it)."""
+    mesh on the viewer's side of the path (a colon hides what lies inside it). An existing ``screenshot``
+    is replaced only with ``overwrite`` (checked again at the moment of writing), and never one inside a
+    folder that simlab or colonorm owns (one holding a ``manifest.jsonl``). Off-screen without a display,
+    VTK is sent to an EGL window for the plotter's life only (:func:`_egl_window`)."""
+    if screenshot is not None:
+        screenshot = Path(screenshot)
+        _check_screenshot(screenshot, overwrite)
+    with _egl_window(screenshot is not None and not has_display()):
+        png = _render(geo, screenshot, size, point_size, cut_mesh)
+    if png is None:
+        return None
+    _write_png(screenshot, png, overwrite)
+    return screenshot
+
+
+def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes | None:
+    """The picture as PNG bytes (``screenshot`` set), or None after the interactive window closed."""
     import pyvista as pv
 
     from colonorm.pictures import PictureError
 
     panels = len(geo.clouds)
     clim = [0.0, float(max(geo.n_frames - 1, 1))]
-    if screenshot is not None and not has_display():
-        # VTK tries an X window first and warns when there is no X server; go to EGL directly
-        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     try:
         plotter = pv.Plotter(off_screen=screenshot is not None, shape=(1, panels), window_size=[int(size[0]), int(size[1])])
         try:
@@ -557,8 +728,6 @@ def render_view(geo: ViewGeometry, screenshot: Path | None = None, size: tuple[i
             plotter.close()
         import cv2
 
-        from colonorm.files import atomic_write_bytes
-
         ok, png = cv2.imencode(".png", np.ascontiguousarray(img[..., :3][..., ::-1]))
         if not ok:
             raise RuntimeError("PNG encoding failed")
@@ -566,8 +735,7 @@ def render_view(geo: ViewGeometry, screenshot: Path | None = None, size: tuple[i
         name = screenshot.name if screenshot is not None else "the view"
         raise PictureError(f"{name}: could not render with pyvista{' off-screen' if screenshot is not None else ''} "
                            f"({type(e).__name__}: {e})") from e
-    atomic_write_bytes(screenshot, png.tobytes())
-    return screenshot
+    return png.tobytes()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -580,7 +748,7 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
          screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
          points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
          compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
-         point_size: float = 3.0) -> ViewGeometry:
+         point_size: float = 3.0, min_points: int = MIN_POINTS) -> ViewGeometry:
     """Show a sequence in 3-D (camera path, frustums, back-projected depth, mesh) and print its frame-to-frame consistency.
 
     The consistency is the median distance (mm) from each shown frame's back-projected depth to the
@@ -592,7 +760,8 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
         every: Show every N-th frame.
         prediction: Also show this folder of predicted NNNN_depth.tiff (colonorm predict's output).
         mesh: Surface shown: auto (ground truth, else fused), gt, fused (TSDF of the shown frames) or none.
-        screenshot: Write the picture to this PNG off-screen instead of opening a window.
+        screenshot: Write the picture to this PNG off-screen instead of opening a window (not inside a folder
+            holding a manifest.jsonl: simlab and colonorm own those).
         overwrite: Replace an existing SCREENSHOT.
         size: Picture size (width height) in pixels.
         points_per_frame: About this many depth points per shown frame.
@@ -601,15 +770,10 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
         voxel_mm: Voxel size of the fused mesh.
         frustum_mm: Edge length of the frustums in mm; None: a quarter of the median distance to the points.
         point_size: Size of the depth points in pixels.
+        min_points: Measure a frame pair only when both frames have at least this many depth points (else skip it).
     """
-    from colonorm.cli import _refuse_existing
-
     if screenshot is not None:
-        if screenshot.suffix.lower() != ".png":
-            raise ViewError(f"screenshot: expected a .png file name, got {screenshot}")
-        _refuse_existing(screenshot, overwrite)
-        if not screenshot.parent.is_dir():
-            raise ViewError(f"screenshot: {screenshot.parent} is not a folder")
+        _check_screenshot(screenshot, overwrite)
     elif not has_display():
         raise ViewError("no display to open a window on (neither DISPLAY nor WAYLAND_DISPLAY is set): pass "
                         "--screenshot FILE.png to write the picture off-screen")
@@ -618,13 +782,14 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
     if not sequence.is_dir():
         raise ViewError(f"{sequence}: no such folder" if not sequence.exists() else f"{sequence}: not a folder")
     geo = build_view(sequence, every=every, points_per_frame=points_per_frame, prediction=prediction, mesh=mesh,
-                     pose_reading=poses, compare_poses=compare_poses, voxel_mm=voxel_mm, frustum_mm=frustum_mm)
+                     pose_reading=poses, compare_poses=compare_poses, voxel_mm=voxel_mm, frustum_mm=frustum_mm,
+                     min_points=min_points)
     print(geo.summary())
     sys.stdout.flush()
     from colonorm.pictures import PictureError
 
     try:
-        render_view(geo, screenshot, size, point_size)
+        render_view(geo, screenshot, size, point_size, overwrite=overwrite)
     except PictureError as e:
         raise ViewError(str(e)) from None
     if screenshot is not None:
@@ -632,6 +797,6 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
     return geo
 
 
-__all__ = ["Cloud", "Consistency", "MESH_CHOICES", "POSE_READINGS", "REFERENCE_POINTS", "ViewError", "ViewGeometry",
-           "build_view", "frame_consistency", "has_display", "prediction_camera", "read_poses", "render_view", "to_world",
-           "view"]
+__all__ = ["Cloud", "Consistency", "EGL_WINDOW", "MESH_CHOICES", "MIN_POINTS", "POSE_READINGS", "REFERENCE_POINTS",
+           "ViewError", "ViewGeometry", "build_view", "frame_consistency", "has_display", "prediction_camera",
+           "read_prediction_depth", "read_poses", "render_view", "to_world", "view"]

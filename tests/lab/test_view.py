@@ -7,7 +7,8 @@ read row-major (each 4x4 transposed) or inverted (as cam_T_world) the same depth
 apart (measured 1.1 and 2.1 mm: the scope moves 1.5 mm a frame); a "prediction" equal to the ground truth
 at half the scale is put back by median scaling (the same consistency), the same depth in reversed frame
 order is not; one made in a coarser view is read through the camera its predict.json names; the picture
-with a prediction has the size asked for.
+with a prediction has the size asked for; the ground-truth files themselves given as a prediction (uint16,
+65535 where the lumen runs past 100 mm) give back exactly the ground truth's points and consistency.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import simlab  # noqa: F401  (before any drjit/mitsuba import: chooses libLLVM)
 
 import json
 from pathlib import Path
+
+import shutil
 
 import cv2
 import numpy as np
@@ -94,3 +97,18 @@ def test_prediction_is_median_scaled_and_its_consistency_reported(barrel, tmp_pa
     assert img.shape == (160, 400, 3)
     for panel in (img[:, :200], img[:, 200:]):  # both panels hold a drawing
         assert np.mean(np.any(panel != panel[0, -1], axis=-1)) > 0.02
+
+
+def test_ground_truth_files_as_a_prediction_give_the_ground_truth(barrel, tmp_path):
+    pred = tmp_path / "as_stored"
+    pred.mkdir()
+    for i in range(N):
+        shutil.copy(barrel / f"{i:04d}_depth.tiff", pred)
+    saturated = sum(int((tifffile.imread(pred / f"{i:04d}_depth.tiff") == 65535).sum()) for i in range(N))
+    assert saturated > 0  # the barrel looks down the lumen past 100 mm: those pixels hold no value
+    geo = build_view(barrel, every=1, prediction=pred, mesh="none")
+    truth, pred_cloud = geo.clouds
+    assert [len(p) for p in pred_cloud.points] == [len(p) for p in truth.points]
+    for a, b in zip(truth.points, pred_cloud.points):
+        assert np.allclose(a, b, atol=1e-4)  # scale 1: the same values, the same pixels
+    assert pred_cloud.consistency.per_frame_mm == pytest.approx(truth.consistency.per_frame_mm, rel=1e-4)
