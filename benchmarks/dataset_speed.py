@@ -1,14 +1,17 @@
 """`simlab dataset` throughput on this machine: sequences per hour in this process (serial), with a
 pool of 2 worker processes, and as Ray tasks on a local Ray instance of 2 CPUs, for one small spec.
 
-Each mode renders the same spec into a fresh folder (the modes run one after the other, in the order
-given, on an otherwise idle machine for numbers worth comparing). Reported per mode: wall time,
-sequences/hour, frames/s, and where the time went, summed over the sequences from their meta.json
-(``timing_s``: scene build = colon + trajectory + Mitsuba scene, incl. the first kernels' compilation;
-per-frame ground truth and RGB; waiting for the frame writes), the contact sheets (timed again
-here), and what is left of ``wall x workers`` (process start and imports, idle workers at the end,
-checking and bookkeeping). The outputs of the modes are compared file by file (timings removed).
-Writes ``OUT/dataset_speed.json`` and ``OUT/dataset_speed.md``.
+Each mode renders the same spec into a fresh, empty folder (the modes run one after the other, in the
+order given, on an otherwise idle machine for numbers worth comparing; ``--keep`` refuses a folder
+that exists already, so no mode ever times a resume). The pool's workers and the Ray tasks get the same
+drjit threads each (``cores // workers``), and Ray as many CPUs as the pool uses (``workers x threads``).
+Reported per mode: wall time, sequences/hour, frames/s, and where the time went, summed over the
+sequences from their meta.json (``timing_s``: scene build = colon + trajectory + Mitsuba scene, incl.
+the first kernels' compilation; per-frame ground truth and RGB; waiting for the frame writes), the
+contact sheets (as the run timed them, in the driver: the workers wait meanwhile, so they count
+``workers`` times in ``wall x workers``), and what is left of ``wall x workers`` (process start and
+imports, idle workers at the end, checking and bookkeeping). The outputs of the modes are compared
+file by file (timings removed). Writes ``OUT/dataset_speed.json`` and ``OUT/dataset_speed.md``.
 
     python benchmarks/dataset_speed.py --out benchmarks/results
     python benchmarks/dataset_speed.py --smoke --out /tmp/dataset_speed   # a tiny spec, to check the script
@@ -31,7 +34,7 @@ from pathlib import Path
 import tyro
 
 from colonorm.files import atomic_write_text
-from simlab.dataset import build_dataset, contact_sheet, cores, load_spec, verify_dataset
+from simlab.dataset import build_dataset, cores, load_spec, verify_dataset
 from simlab.sequence import git_revision
 
 
@@ -99,21 +102,29 @@ def _data_digest(root: Path) -> str:
     return h.hexdigest()
 
 
+def threads_per_worker(workers: int) -> int:
+    """drjit threads of each pool worker and each Ray task: the pool's default, ``cores // workers``."""
+    return max(1, cores() // workers)
+
+
 def run_mode(mode: str, spec_path: Path, root: Path, workers: int) -> dict:
+    if root.exists():
+        raise ValueError(f"{root}: exists; each mode renders into a fresh folder (a second run would time a resume)")
     spec = load_spec(spec_path)
+    threads = threads_per_worker(workers)
     t0 = time.perf_counter()
     if mode == "serial":
         build_dataset(spec, root, workers=1, progress=False)
     elif mode == "pool":
-        build_dataset(spec, root, workers=workers, progress=False)
+        build_dataset(spec, root, workers=workers, threads=threads, progress=False)
     elif mode == "ray":
         import ray
 
         t_init = time.perf_counter()
-        ray.init(num_cpus=workers, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+        ray.init(num_cpus=workers * threads, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
         t_init = time.perf_counter() - t_init
         try:
-            build_dataset(spec, root, ray="default", progress=False)
+            build_dataset(spec, root, ray="default", threads=threads, progress=False)
         finally:
             ray.shutdown()
     else:
@@ -129,12 +140,11 @@ def run_mode(mode: str, spec_path: Path, root: Path, workers: int) -> dict:
         parts["rgb"] += t["rgb"]
         parts["write_wait"] += t["write"]
         parts["sequence_total"] += t["total"]
-    tc = time.perf_counter()
-    for s in doc["sequences"]:
-        contact_sheet(root / s["name"])
-    parts["contact_sheets"] = time.perf_counter() - tc
+    parts["contact_sheets"] = doc["run"]["contact_sheets_s"]  # the driver's seconds, as the run timed them
     parallel = 1 if mode == "serial" else workers
-    parts["other"] = wall * parallel - parts["sequence_total"] - parts["contact_sheets"]
+    # every worker slot waits while the driver writes the contact sheets: they take contact_sheets x parallel of
+    # wall x parallel
+    parts["other"] = wall * parallel - parts["sequence_total"] - parts["contact_sheets"] * parallel
     n = len(doc["sequences"])
     frames = sum(s["n_frames"] for s in doc["sequences"])
     out = {"mode": mode, "workers": parallel, "threads_per_worker": doc["run"]["threads_per_worker"], "wall_s": round(wall, 2),
@@ -165,12 +175,18 @@ def main(out: Path = Path("benchmarks/results"), cfg: SpeedConfig = SpeedConfig(
         out: Folder for dataset_speed.json and dataset_speed.md.
         cfg: The spec and the modes.
         smoke: A tiny spec (2 presets x 2 seeds x 2 frames, 64x48, 2 spp, no denoising) to check the script.
-        keep: Render into KEEP/<mode>/ and keep it (default: a temporary folder, removed at the end).
+        keep: Render into KEEP/<mode>/ and keep it (default: a temporary folder, removed at the end); KEEP/<mode>
+            must not exist yet (a second run would time a resume).
     """
     cfg = SMOKE if smoke else cfg
     from simlab.backend import versions
 
     machine = _machine()
+    if keep is not None:
+        taken = [str(Path(keep) / m) for m in cfg.modes if (Path(keep) / m).exists()]
+        if taken:
+            raise SystemExit(f"dataset_speed: error: keep: {', '.join(taken)} exist{'s' if len(taken) == 1 else ''}; "
+                             "each mode renders into a fresh folder (a second run would time a resume): choose another KEEP")
     work = Path(tempfile.mkdtemp(prefix="dataset_speed_")) if keep is None else Path(keep)
     try:
         spec_path = work / "spec.toml"
@@ -205,7 +221,8 @@ def main(out: Path = Path("benchmarks/results"), cfg: SpeedConfig = SpeedConfig(
     for r in runs:
         md.append(f"| {r['mode']} | {r['workers']} x {r['threads_per_worker'] or 'all'} | {r['wall_s']} | {r['sequences_per_hour']} "
                   f"| {r['frames_per_s']} | {base['wall_s'] / r['wall_s']:.2f}x | {'yes' if r['verified'] else 'NO'} |")
-    md += ["", "Where the time goes (seconds summed over the sequences; `other` = wall x workers minus the rest: process "
+    md += ["", "Where the time goes (seconds summed over the sequences; contact sheets: the driver's wall seconds, during "
+           "which every worker waits, so they count workers times below; `other` = wall x workers minus the rest: process "
            "start and imports, workers idle at the end, checking and bookkeeping):", "",
            "| mode | scene build | ground truth | RGB | waiting for writes | contact sheets | other |", "|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -214,7 +231,8 @@ def main(out: Path = Path("benchmarks/results"), cfg: SpeedConfig = SpeedConfig(
                   f"{s['contact_sheets']} | {s['other']} |")
     for r in runs:
         s, total = r["seconds"], r["wall_s"] * r["workers"]
-        share = {k: 100 * s[k] / total for k in ("rgb", "ground_truth", "scene_build", "write_wait", "contact_sheets", "other")}
+        share = {k: 100 * s[k] / total for k in ("rgb", "ground_truth", "scene_build", "write_wait", "other")}
+        share["contact_sheets"] = 100 * s["contact_sheets"] * r["workers"] / total  # every worker waits meanwhile
         md.append(f"- {r['mode']}: RGB rendering {share['rgb']:.0f} %, scene build {share['scene_build']:.0f} %, ground truth "
                   f"{share['ground_truth']:.0f} %, waiting for writes {share['write_wait']:.0f} %, contact sheets "
                   f"{share['contact_sheets']:.0f} %, other {share['other']:.0f} % of {r['workers']} x {r['wall_s']} s.")

@@ -19,7 +19,7 @@ every sequence, and optional sweeps; each combination is one sequence::
 
 With ``frames``, a transition preset turns over a third of the frames (``transition_frames =
 frames // 3``, as ``benchmarks/simset.py`` and the demo do). Sequences are named
-``<preset>_s<seed>[_mu<mu>][_off<x>_<y>_<z>][_<camera model>]`` and rendered into ``ROOT/<name>/`` by
+``<preset>_s<seed>[_mu<mu>][_off<x>_<y>_<z>][_<camera model>]`` (a sweep's -0.0 is read as 0) and rendered into ``ROOT/<name>/`` by
 :func:`simlab.sequence.render_sequence` (the C3VD layout of ``simlab render``).
 
 **Seeds depend only on the spec.** A seed whose colon or trajectory cannot be planned (simlab refuses
@@ -32,10 +32,15 @@ running a spec (serially, with a pool, on Ray) renders the same seeds, byte for 
 ``ROOT`` gets, besides one folder per sequence:
 
 * ``folds.json``: one fold in colonorm's folds format (:mod:`colonorm.data.folds`, written here
-  without importing it: that package imports torch): test = every sequence of a test seed;
-* ``dataset.json``: the resolved spec, versions, and per sequence its preset, view type, seed,
-  split, sweep values, replaced seeds and status; what depends on the run (attempts, frames rendered
-  or kept, timings, the mode) is under the ``run`` keys only;
+  without importing it: that package imports torch): test = every sequence of a test seed. It is
+  written together with dataset.json (at the start of a run, as sequences are replaced, at the end),
+  so the two always name the same sequences and splits; dataset.json's ``complete`` says whether all
+  of them are rendered;
+* ``dataset.json``: the resolved spec and its SHA-256 (``spec_sha256``), versions, and per sequence its
+  preset, view type, seed, split, sweep values, replaced seeds, status, what rendered it
+  (``rendered_by``: simlab, Mitsuba and drjit versions and the variant, from its meta.json) and the
+  drjit thread count its bytes depend on (``drjit_threads``, see *Same bytes* below); what depends on
+  the run (attempts, threads, frames rendered or kept, timings, the mode) is under the ``run`` keys only;
 * ``contact_sheets/<name>.png``: a few frames of each sequence (RGB | depth | normals | specular).
 
 **Ownership, nested.** ``ROOT`` is an :class:`colonorm.files.OwnedFolder` of ``simlab dataset`` (its
@@ -44,18 +49,44 @@ each sequence folder as a sub-folder owned by ``simlab render``, recorded before
 Each sequence folder is locked and recorded by ``simlab render``'s own machinery, in the worker
 that renders it. A folder holding files neither command wrote is refused.
 
-**Resume.** A sequence whose meta.json says complete, with the spec's config, and whose every
-file matches its manifest (size, SHA-256) is not dispatched again; any other sequence goes to
-:func:`render_sequence`, which keeps the frames that verify and renders the rest. A worker that dies
-(killed, out of memory) has its sequence retried (``retries`` times); the retry resumes per frame.
+**Resume, and a spec edited between runs.** Before anything is written, every sequence folder in
+ROOT is checked against the spec: a folder the spec no longer names (a preset, seed or sweep value
+taken out) is refused, in one line, unless ``prune`` (``--prune``) removes it (only the files simlab
+wrote, by their manifests; its contact sheet too); a folder of a sequence the spec names but whose
+meta.json records another config, another Mitsuba variant or Mitsuba/drjit version, or whose bytes
+depend on another drjit thread count, is refused unless ``overwrite`` (``--overwrite``) renders it
+again (again removing only what simlab wrote). A spec that only adds sequences, or changes nothing a
+sequence depends on (its name, comments), continues the data set. A sequence whose meta.json says
+complete, with the spec's config, and whose every file matches its manifest (size, SHA-256) is not
+dispatched again; any other sequence goes to :func:`render_sequence`, which keeps the frames that
+verify and renders the rest. A worker that dies (killed, out of memory) has its sequence retried
+(``retries`` times); the retry resumes per frame.
 
 **Parallel.** ``workers = 1`` renders in this process; ``workers = N > 1`` starts N worker processes
-(spawned, one Mitsuba scene each, reused across sequences) with ``threads`` drjit threads each
-(default ``cores // N``, set with ``drjit.set_thread_count``, so N workers never oversubscribe the
-cores); ``ray = ADDRESS`` submits the same jobs as Ray tasks (``num_cpus = threads``, and one GPU
-each when simlab renders with a CUDA variant; each task writes its sequence folder itself, so on a
-cluster ROOT must be on a file system that every node mounts at the same path). Frames are rendered with seeds that depend only on the
-sequence, and drjit's result does not depend on its thread count, so every mode writes the same bytes.
+(spawned once, each reused across sequences; every sequence builds its own Mitsuba scene), each in
+its own process group (a Ctrl-C or a SIGTERM to the command's process group reaches only this
+process, which asks every worker once, through an event, to stop after its current frame) and, on
+Linux, killed with this process (``PR_SET_PDEATHSIG``); ``ray = ADDRESS`` submits the same jobs as Ray
+tasks (``num_cpus`` = the job's threads, and one GPU each when simlab renders with a CUDA variant;
+each task writes its sequence folder itself, so on a cluster ROOT must be on a file system that
+every node mounts at the same path; stopping cancels each task once, which Ray delivers as a Ctrl-C:
+the task stops after its frame). Each job carries this process's Mitsuba variant and Mitsuba and
+drjit versions: a worker sets that variant, and one that cannot (another variant already set in it,
+other versions installed) refuses the job in one line. Each sequence renders with a number of drjit
+threads (also OpenCV's and OIDN's, :func:`set_threads`) that is part of its job: ``threads`` if given,
+else the mode's (serial: the cores; pool: ``cores // N``; Ray: 1) when its ``spp`` is a power of two,
+else 1 in every mode.
+
+**Same bytes.** Frames are rendered with seeds that depend only on the sequence. With the LLVM
+variant, drjit sums a pixel's samples in an order that can depend on how its threads split the
+image when ``spp`` is not a power of two (measured: last-bit differences in a few float pixels at
+160x128 and 5 spp, and at 320x256 and 3 spp, between 1 and 2 threads and even between two runs with 2
+threads; none at 64x48, none at any size for 2, 4, 8, 16 spp). So every mode (serial, pool, Ray) and
+every rerun writes the same bytes when each sequence's spp is a power of two (any thread count) or it
+renders with one drjit thread (the default for other spp); with ``threads`` > 1 and such an spp the
+floats may differ in the last bit, which the 8-bit RGB PNG mostly, not always, hides. dataset.json
+records that count per sequence (``drjit_threads``: None when any count gives the same bytes). OIDN's
+output does not depend on its thread count (measured: 1 and 2). The CUDA variant was not measured here.
 """
 
 from __future__ import annotations
@@ -69,6 +100,7 @@ import os
 import platform
 import re
 import signal
+import sys
 import threading
 import time
 import tomllib
@@ -300,7 +332,9 @@ def _parse_sweep(value) -> tuple[tuple[str, tuple[object, ...]], ...]:
                 raise SpecError(f"sweep.light_offset_mm[{k}]: expected 3 numbers [x, y, z] (mm, camera frame), got {_short(v)}")
             if key == "camera_model" and not isinstance(v, str):
                 raise SpecError(f"sweep.camera_model[{k}]: expected 'pinhole' or 'omni', got {_short(v)}")
-            clean.append(float(v) if key == "mu" else tuple(float(c) for c in v) if key == "light_offset_mm" else v)
+            # + 0.0 turns -0.0 into 0.0: the same value names the same sequence (and writes the same config)
+            clean.append(float(v) + 0.0 if key == "mu" else tuple(float(c) + 0.0 for c in v) if key == "light_offset_mm"
+                         else v)
         names = [_variant_suffix(((key, v),)) for v in clean]
         if len(set(names)) != len(names):
             dup = next(n for n in names if names.count(n) > 1)
@@ -470,6 +504,14 @@ class SequenceJob:
     """Seeds tried before this one that could not be planned."""
     cfg: object = None
     """The :class:`simlab.config.SceneConfig`."""
+    threads: int | None = None
+    """drjit (and OpenCV and OIDN) threads it renders with in this run (None: the process's setting)."""
+    pinned_threads: int | None = None
+    """The drjit thread count its bytes depend on: ``threads`` when its spp is not a power of two, else None
+    (every count gives the same bytes); recorded in dataset.json as ``drjit_threads``."""
+    renderer: tuple = ()
+    """``(("variant", ...), ("mitsuba", ...), ("drjit", ...))`` of the process that planned it: a worker
+    renders with that variant and those versions, or refuses the job (empty: whatever the worker has)."""
 
     @property
     def view_type(self) -> str:
@@ -498,11 +540,34 @@ def _job(spec, root, k, slot_seed, seed, split, variant, replaces) -> SequenceJo
 
 
 def replacement(spec: DatasetSpec, job: SequenceJob, root: Path) -> SequenceJob | None:
-    """The job of the seed that replaces ``job``'s (``seed + W``), or None after :data:`MAX_REPLACEMENTS`."""
+    """The job of the seed that replaces ``job``'s (``seed + W``), or None after :data:`MAX_REPLACEMENTS`;
+    it renders like ``job`` (threads, renderer)."""
     if len(job.replaces) >= MAX_REPLACEMENTS:
         return None
-    return _job(spec, root, job.preset_index, job.slot_seed, job.seed + spec.seed_stride, job.split, job.variant,
-                job.replaces + (job.seed,))
+    nxt = _job(spec, root, job.preset_index, job.slot_seed, job.seed + spec.seed_stride, job.split, job.variant,
+               job.replaces + (job.seed,))
+    return dataclasses.replace(nxt, threads=job.threads, pinned_threads=job.pinned_threads, renderer=job.renderer)
+
+
+def _power_of_two(n: int) -> bool:
+    return n >= 1 and n & (n - 1) == 0
+
+
+def render_threads(spp: int, threads: int | None, mode_threads: int | None) -> tuple[int | None, int | None]:
+    """``(threads, pinned_threads)`` of a sequence rendered at ``spp``: the drjit threads it renders with and
+    the count its bytes depend on (see the module docstring, *Same bytes*). ``threads``: the user's setting
+    (None: not set); ``mode_threads``: the mode's default (serial: the cores, pool: cores // workers, Ray: 1).
+    A power of two renders with ``threads`` or the mode's count, pinned to none; any other spp with
+    ``threads`` or 1, pinned to that."""
+    if _power_of_two(spp):
+        return (threads or mode_threads), None
+    return (threads or 1), (threads or 1)
+
+
+def with_run(job: SequenceJob, threads: int | None, mode_threads: int | None, renderer: tuple = ()) -> SequenceJob:
+    """``job`` with the threads (:func:`render_threads`) and renderer it is rendered with."""
+    run_threads, pinned = render_threads(job.cfg.render.spp, threads, mode_threads)
+    return dataclasses.replace(job, threads=run_threads, pinned_threads=pinned, renderer=tuple(renderer))
 
 
 def config_json(cfg) -> dict:
@@ -565,7 +630,8 @@ def planning_error(cfg) -> str | None:
 
 
 def set_threads(threads: int | None) -> int | None:
-    """Set drjit's (and Mitsuba's: they share it) thread pool and OpenCV's to ``threads``; returns drjit's previous count."""
+    """Set drjit's (and Mitsuba's: they share it), OpenCV's and OIDN's (:func:`simlab.render.set_oidn_threads`)
+    thread counts to ``threads``; returns drjit's previous count (None: ``threads`` is None, nothing changed)."""
     if not threads:
         return None
     from simlab.backend import mitsuba
@@ -574,16 +640,62 @@ def set_threads(threads: int | None) -> int | None:
     import cv2
     import drjit as dr
 
+    from simlab.render import set_oidn_threads
+
     old = dr.thread_count()
     dr.set_thread_count(int(threads))
     cv2.setNumThreads(int(threads))
+    set_oidn_threads(int(threads))
     return old
 
 
-def run_job(job: SequenceJob, threads: int | None = None) -> dict:
-    """Render one sequence with :func:`render_sequence` (resuming per frame); a result dict with ``status``
-    'complete', 'unplannable' (its colon or trajectory cannot be planned: nothing was written),
-    'failed' (``retry``: whether another attempt could succeed) or 'interrupted'."""
+def renderer_here(variant: str) -> tuple:
+    """``(("variant", variant), ("mitsuba", VERSION), ("drjit", VERSION))``: what :attr:`SequenceJob.renderer`
+    asks of the worker (the versions installed here, read without importing Mitsuba)."""
+    import importlib.metadata as md
+
+    def version(pkg):
+        try:
+            return md.version(pkg)
+        except md.PackageNotFoundError:
+            return None
+
+    return (("variant", variant), ("mitsuba", version("mitsuba")), ("drjit", version("drjit")))
+
+
+def use_renderer(renderer: tuple) -> str | None:
+    """Make this process render with ``renderer``'s variant (when Mitsuba has none set yet); why it cannot
+    (another variant set already, other Mitsuba or drjit versions), or None."""
+    want = dict(renderer)
+    if not want:
+        return None
+    from simlab.backend import mitsuba, select_libllvm
+
+    select_libllvm()  # before drjit is imported (a no-op after)
+    import mitsuba as mi_module
+
+    if mi_module.variant() is None and want.get("variant") in mi_module.variants():
+        try:
+            mi_module.set_variant(want["variant"])
+        except Exception as e:  # noqa: BLE001 - e.g. a CUDA variant on a node without a GPU
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            return f"{platform.node()} cannot render with variant {want['variant']} ({first[:160]})"
+    mi = mitsuba()
+    import drjit as dr
+
+    have = {"variant": mi.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__}
+    diff = [k for k in want if want[k] != have.get(k)]
+    if not diff:
+        return None
+    return (f"{platform.node()} renders with {', '.join(f'{k} {have.get(k)}' for k in diff)}, the data set with "
+            f"{', '.join(f'{k} {want[k]}' for k in diff)}: install the same Mitsuba and drjit everywhere (a process "
+            "keeps the variant it set first)")
+
+
+def run_job(job: SequenceJob) -> dict:
+    """Render one sequence with :func:`render_sequence` (resuming per frame), with the job's threads and
+    renderer; a result dict with ``status`` 'complete', 'unplannable' (its colon or trajectory cannot be
+    planned: nothing was written), 'failed' (``retry``: whether another attempt could succeed) or 'interrupted'."""
     import simlab  # noqa: F401  (points drjit at a usable libLLVM before anything imports it)
     from simlab.config import ConfigError
     from simlab.sequence import OutputError, render_sequence
@@ -592,7 +704,10 @@ def run_job(job: SequenceJob, threads: int | None = None) -> dict:
     base = {"name": job.name, "worker": f"pid {os.getpid()} on {platform.node()}"}
     old = None
     try:
-        old = set_threads(threads)
+        problem = use_renderer(job.renderer)
+        if problem is not None:
+            return {**base, "status": "failed", "error": problem, "retry": False}
+        old = set_threads(job.threads)
         stats = render_sequence(job.cfg, job.path, progress=False)
     except Interrupted as e:
         return {**base, "status": "interrupted", "error": str(e)}
@@ -609,6 +724,7 @@ def run_job(job: SequenceJob, threads: int | None = None) -> dict:
         if old is not None:
             set_threads(old)
     return {**base, "status": "complete", "frames_rendered": stats.frames_rendered, "frames_resumed": stats.frames_resumed,
+            "threads": job.threads,
             "timing_s": {**{k: round(v, 3) for k, v in stats.times.items()}, "job": round(time.perf_counter() - t0, 3)}}
 
 
@@ -622,8 +738,7 @@ class _SerialRunner:
 
     mode = "serial"
 
-    def __init__(self, threads: int | None):
-        self.threads = threads
+    def __init__(self):
         self.job = None
 
     def has_capacity(self) -> bool:
@@ -638,7 +753,7 @@ class _SerialRunner:
 
     def poll(self, timeout: float) -> list[tuple[SequenceJob, dict]]:
         job, self.job = self.job, None
-        return [(job, run_job(job, self.threads))] if job is not None else []
+        return [(job, run_job(job))] if job is not None else []
 
     def stop(self, signum: int | None) -> None:
         pass
@@ -647,13 +762,62 @@ class _SerialRunner:
         pass
 
 
-def _pool_worker(conn, threads: int) -> None:
-    """A worker process: set the thread counts once, then render the jobs it is sent until None."""
-    # Ctrl-C and SIGTERM are the main process's to handle; while a sequence renders, render_sequence's own handler
-    # stops it after the frame being rendered (a signal between two sequences, or as one ends, changes nothing)
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """On Linux, have the kernel SIGKILL this process when its parent dies (``prctl(PR_SET_PDEATHSIG)``, through
+    ctypes; elsewhere nothing), and exit now if ``parent_pid`` is no longer the parent (it died first)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+class _StopWatcher(threading.Thread):
+    """In a pool worker: once the parent sets ``event``, ask the sequence being rendered to stop after its
+    frame, by one SIGTERM to this process, sent only while render_sequence's handler
+    (:class:`colonorm.files.Interruptible`) is installed and has no stop request yet: a second signal would
+    interrupt the frame itself."""
+
+    def __init__(self, event):
+        super().__init__(name="simlab-dataset-stop", daemon=True)
+        self.event = event
+        self.rendering = threading.Event()  # set by the worker around each job
+
+    def run(self) -> None:
+        self.event.wait()
+        while True:
+            if self.rendering.is_set():
+                owner = getattr(signal.getsignal(signal.SIGTERM), "__self__", None)
+                if isinstance(owner, Interruptible):
+                    if not owner.requested:
+                        os.kill(os.getpid(), signal.SIGTERM)
+                    return  # the worker starts no job once the event is set
+            time.sleep(0.02)
+
+
+def _pool_worker(conn, stop, parent_pid: int) -> None:
+    """A worker process: render the jobs it is sent until None; once ``stop`` is set, the sequence being
+    rendered stops after its frame (:class:`_StopWatcher`) and no other one starts."""
+    # its own process group: a Ctrl-C or a SIGTERM to the command's process group reaches only the parent, which
+    # sets ``stop``; outside a render the signals are ignored, and during one render_sequence's own handler takes
+    # the one SIGTERM the watcher sends
+    try:
+        os.setpgid(0, 0)
+    except OSError:
+        pass
+    die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    set_threads(threads)
+    watcher = _StopWatcher(stop)
+    watcher.start()
     while True:
         try:
             job = conn.recv()
@@ -661,24 +825,36 @@ def _pool_worker(conn, threads: int) -> None:
             return
         if job is None:
             return
-        conn.send(run_job(job))
+        watcher.rendering.set()
+        try:
+            if stop.is_set():
+                result = {"name": job.name, "worker": f"pid {os.getpid()} on {platform.node()}", "status": "interrupted",
+                          "error": "stopped before it started"}
+            else:
+                result = run_job(job)
+        finally:
+            watcher.rendering.clear()
+        conn.send(result)
 
 
 class _PoolRunner:
     """Jobs in ``workers`` spawned processes (reused; a dead one is replaced and its job reported as crashed)."""
 
     mode = "pool"
+    join_s = 10.0
+    """How long :meth:`close` waits for a worker to exit, then again after SIGTERM, before it SIGKILLs it."""
 
-    def __init__(self, workers: int, threads: int):
+    def __init__(self, workers: int):
         import multiprocessing as mp
 
         self.ctx = mp.get_context("spawn")  # a fresh interpreter: no drjit/LLVM state copied from this process
-        self.threads = threads
+        self.stop_event = self.ctx.Event()
         self.slots: list[dict | None] = [None] * workers
 
     def _start(self, k: int) -> dict:
         parent, child = self.ctx.Pipe()
-        proc = self.ctx.Process(target=_pool_worker, args=(child, self.threads), name=f"simlab-dataset-worker-{k}", daemon=True)
+        proc = self.ctx.Process(target=_pool_worker, args=(child, self.stop_event, os.getpid()),
+                                name=f"simlab-dataset-worker-{k}", daemon=True)
         proc.start()
         child.close()
         return {"proc": proc, "conn": parent, "job": None}
@@ -700,6 +876,17 @@ class _PoolRunner:
         slot["conn"].send(job)
         slot["job"] = job
 
+    @staticmethod
+    def _end(proc, wait_s: float) -> None:
+        """Wait ``wait_s`` for ``proc`` to exit, then SIGTERM it and wait again, then SIGKILL it."""
+        proc.join(timeout=wait_s)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=wait_s)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=wait_s)
+
     def poll(self, timeout: float) -> list[tuple[SequenceJob, dict]]:
         from multiprocessing.connection import wait
 
@@ -717,8 +904,8 @@ class _PoolRunner:
                     result = slot["conn"].recv()
             except (EOFError, OSError):
                 result = None
-            if result is None:  # the worker died while rendering
-                slot["proc"].join(timeout=5)
+            if result is None:  # the worker died while rendering (or closed its end: it is ended here)
+                self._end(slot["proc"], min(5.0, self.join_s))
                 code = slot["proc"].exitcode
                 why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
                 result = {"name": job.name, "status": "failed", "retry": True, "crashed": True,
@@ -731,10 +918,7 @@ class _PoolRunner:
         return out
 
     def stop(self, signum: int | None) -> None:
-        if signum == signal.SIGTERM:  # Ctrl-C reached the workers already (same process group); SIGTERM did not
-            for s in self.slots:
-                if s is not None and s["job"] is not None and s["proc"].is_alive():
-                    os.kill(s["proc"].pid, signal.SIGTERM)
+        self.stop_event.set()  # each worker stops after its frame, asked once (_StopWatcher)
 
     def close(self) -> None:
         for s in self.slots:
@@ -747,21 +931,18 @@ class _PoolRunner:
         for s in self.slots:
             if s is None:
                 continue
-            s["proc"].join(timeout=10)
-            if s["proc"].is_alive():
-                s["proc"].terminate()
-                s["proc"].join(timeout=5)
+            self._end(s["proc"], self.join_s)
             s["conn"].close()
         self.slots = [None] * len(self.slots)
 
 
 class _RayRunner:
-    """Jobs as Ray tasks (``num_cpus = threads``, ``num_gpus = gpus``); Ray's own retries are off: a task
-    whose worker died comes back as crashed and is retried like a pool job."""
+    """Jobs as Ray tasks (``num_cpus`` = the job's threads, ``num_gpus = gpus``); Ray's own retries are off: a
+    task whose worker died comes back as crashed and is retried like a pool job."""
 
     mode = "ray"
 
-    def __init__(self, address: str | None, threads: int, gpus: float):
+    def __init__(self, address: str | None, gpus: float):
         try:
             import ray
         except ImportError:
@@ -769,10 +950,15 @@ class _RayRunner:
         self.ray = ray
         self.own = not ray.is_initialized()
         if self.own:
-            ray.init(address=None if address in (None, "default") else address, logging_level="WARNING", log_to_driver=False)
-        self.threads = threads
-        self.task = ray.remote(num_cpus=threads, num_gpus=gpus, max_retries=0)(run_job)
+            try:
+                ray.init(address=None if address in (None, "default") else address, logging_level="WARNING",
+                         log_to_driver=False)
+            except Exception as e:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError, ...
+                first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+                raise DatasetError(f"ray: cannot start or reach Ray at {address!r} ({type(e).__name__}: {first[:200]})") from None
+        self.task = ray.remote(num_gpus=gpus, max_retries=0)(run_job)
         self.refs: dict = {}
+        self.closed = False
 
     def has_capacity(self) -> bool:
         return True  # Ray queues what the cluster cannot run yet
@@ -782,7 +968,7 @@ class _RayRunner:
         return len(self.refs)
 
     def submit(self, job: SequenceJob) -> None:
-        self.refs[self.task.remote(job, self.threads)] = job
+        self.refs[self.task.options(num_cpus=job.threads or 1).remote(job)] = job
 
     def poll(self, timeout: float) -> list[tuple[SequenceJob, dict]]:
         if not self.refs:
@@ -801,12 +987,13 @@ class _RayRunner:
         return out
 
     def stop(self, signum: int | None) -> None:
-        for ref in self.refs:
+        for ref in self.refs:  # once each: Ray delivers it to a running task as a Ctrl-C (it stops after its frame)
             self.ray.cancel(ref)
 
     def close(self) -> None:
-        if self.own:
+        if self.own and not self.closed:
             self.ray.shutdown()
+        self.closed = True
 
 
 class _Stop(Interruptible):
@@ -1009,7 +1196,7 @@ def contact_sheet(seq: Path, n: int = CONTACT_FRAMES) -> bytes:
 
 def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = None, threads: int | None = None,
                   ray: str | None = None, gpus_per_task: float | None = None, retries: int = 2,
-                  progress: bool = True) -> DatasetResult:
+                  progress: bool = True, prune: bool = False, overwrite: bool = False) -> DatasetResult:
     """Render every sequence of ``spec`` into ``root`` (resuming), then write folds.json, the contact
     sheets and dataset.json; see the module docstring.
 
@@ -1018,13 +1205,20 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
         root: The data set folder (an owned folder of ``simlab dataset``).
         workers: Worker processes (default: the cores; 1 with a CUDA variant); 1 renders in this process.
             Not used with ``ray``.
-        threads: drjit threads per worker or Ray task (default: cores // workers; 1 per Ray task).
+        threads: drjit threads of every sequence, in every mode (default: for a power-of-two spp, the
+            cores serially, cores // workers in a pool, 1 per Ray task; for any other spp 1, which keeps
+            the bytes the same in every mode).
         ray: Run the jobs as Ray tasks: an address for ``ray.init`` ('auto', 'ray://HOST:10001', ...) or
             'default' (Ray's default: RAY_ADDRESS, a running local cluster, or a new local instance).
-            An already initialised Ray is used as it is.
+            An already initialised Ray is used as it is. Ray is started (or reached) before anything is written.
         gpus_per_task: GPUs each Ray task requests (default: 1 when simlab renders with a CUDA variant here, else 0).
         retries: Further attempts for a sequence whose worker died or whose renderer crashed.
         progress: One progress bar over all frames, with an ETA.
+        prune: Remove the sequence folders in ``root`` that the spec no longer names (only files simlab
+            wrote; without it such a folder is refused before anything is written).
+        overwrite: Render again the sequences whose folder holds another config, or was rendered by another
+            Mitsuba variant or version or drjit thread count (only files simlab wrote are removed; without
+            it such a folder is refused before anything is written).
 
     Raises :class:`DatasetError` (after writing dataset.json) when a sequence fails, and
     :class:`colonorm.files.Interrupted` when Ctrl-C stopped the run (a rerun continues).
@@ -1043,28 +1237,196 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     variant = render_variant()
     cuda = variant.startswith("cuda")
     if ray is not None:
-        mode, n_workers = "ray", None
-        threads = threads or 1
+        mode, n_workers, mode_threads = "ray", None, 1
         gpus = float(gpus_per_task) if gpus_per_task is not None else (1.0 if cuda else 0.0)
     else:
         n_workers = workers or (1 if cuda else cores())
         mode = "serial" if n_workers == 1 else "pool"
-        threads = threads or (None if mode == "serial" else max(1, cores() // n_workers))
+        mode_threads = cores() if mode == "serial" else max(1, cores() // n_workers)
         gpus = None
     root = Path(root).absolute()
+    renderer = renderer_here(variant)
+    jobs = [with_run(j, threads, mode_threads, renderer) for j in plan_jobs(spec, root)]
 
-    jobs = plan_jobs(spec, root)
-    folder = OwnedFolder(root, TOOL).open()
+    # the runner first (Ray connects here): a Ray that is missing or cannot be reached leaves no folder behind
+    runner = _SerialRunner() if mode == "serial" else _PoolRunner(n_workers) if mode == "pool" else _RayRunner(ray, gpus)
     try:
-        folder.refuse_foreign("simlab dataset writes only into an empty folder or one it wrote itself")
-        if folder.manifest_tool not in (None, TOOL):
-            raise FolderError(f"out: {root} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
-        return _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, progress, variant, started, t_start)
+        folder = OwnedFolder(root, TOOL).open()
+        try:
+            folder.refuse_foreign("simlab dataset writes only into an empty folder or one it wrote itself")
+            if folder.manifest_tool not in (None, TOOL):
+                raise FolderError(f"out: {root} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
+            _reconcile(spec, folder, jobs, prune, overwrite)
+            return _build(spec, folder, jobs, mode, n_workers, threads or mode_threads, gpus, ray, retries, progress,
+                          variant, started, t_start, runner, prune)
+        finally:
+            folder.close()
     finally:
-        folder.close()
+        runner.close()
 
 
-def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, progress, variant, started, t_start):
+# ----------------------------------------------------------------------------------------------
+# What ROOT holds already: sequences the spec no longer names, or that another config or renderer wrote
+# ----------------------------------------------------------------------------------------------
+
+
+def _sequence_folders(folder: OwnedFolder) -> list[str]:
+    """The sequence folders the root manifest lists that hold something simlab render wrote (its manifest)."""
+    from simlab.sequence import TOOL as RENDER_TOOL
+
+    return sorted(n for n, e in folder.entries.items()
+                  if e.get("folder") == RENDER_TOOL and (folder.path / n / MANIFEST).is_file())
+
+
+def _previous_sequences(folder: OwnedFolder) -> dict[str, dict]:
+    """The sequence records of the dataset.json an earlier run wrote (empty: none, or changed since)."""
+    if not folder.verified("dataset.json"):
+        return {}
+    try:
+        doc = json.loads((folder.path / "dataset.json").read_text())
+        return {r["name"]: r for r in doc.get("sequences", []) if isinstance(r, dict) and "name" in r}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, AttributeError):
+        return {}
+
+
+def _first_difference(a, b, where: str = "") -> str:
+    """The first dotted key where two config dicts differ, with both values."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))
+    return f"{where or 'config'}: {_short(a, 30)} -> {_short(b, 30)}"
+
+
+def _difference(job: SequenceJob, previous: dict | None) -> str | None:
+    """Why the existing folder of ``job`` cannot be kept or resumed by this run (None: it can); a
+    :class:`FolderError` when nothing may touch it (files simlab render did not write)."""
+    from simlab.sequence import TOOL as RENDER_TOOL
+
+    path = Path(job.path)
+    with OwnedFolder(path, RENDER_TOOL) as sub:  # the lock: a render running there is refused (FolderError)
+        if sub.manifest_tool not in (None, RENDER_TOOL):
+            raise FolderError(f"out: {path} was written by {sub.manifest_tool}, not {RENDER_TOOL}; move it out of the data set")
+        sub.refuse_foreign("simlab renders, keeps or removes only a sequence folder holding nothing else: move them out")
+        if not sub.entries:
+            return None
+        if not sub.verified("meta.json"):
+            return "meta.json missing or changed since simlab wrote it"
+        try:
+            meta = json.loads((path / "meta.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            return "meta.json unreadable"
+    if not isinstance(meta, dict):
+        return "meta.json unreadable"
+    want = config_json(job.cfg)
+    if meta.get("config") != want:
+        return f"another config ({_first_difference(meta.get('config'), want)})"
+    have = meta.get("versions") if isinstance(meta.get("versions"), dict) else {}
+    diff = [k for k, v in job.renderer if have.get(k) != v]
+    if diff:
+        return (f"rendered with {', '.join(f'{k} {have.get(k)}' for k in diff)}, this run renders with "
+                f"{', '.join(f'{k} {dict(job.renderer)[k]}' for k in diff)}")
+    if previous is not None and "drjit_threads" in previous and previous["drjit_threads"] != job.pinned_threads:
+        n = previous["drjit_threads"]
+        return (f"rendered with {n} drjit thread{'' if n == 1 else 's'} (spp {job.cfg.render.spp}: its bytes depend on "
+                f"the count), this run uses {job.pinned_threads} (--threads {n} keeps it)")
+    return None
+
+
+def _removal_problem(folder: OwnedFolder, name: str) -> str | None:
+    """Why the sequence folder ``name`` cannot be removed by its manifest (files simlab did not write, or changed)."""
+    from simlab.sequence import TOOL as RENDER_TOOL
+
+    path = folder.path / name
+    with OwnedFolder(path, RENDER_TOOL) as sub:
+        foreign = sub.foreign()
+        if foreign:
+            return f"{name}/ holds files simlab render did not write ({', '.join(foreign[:3])}); move them out first"
+        changed = [n for n, e in sub.entries.items() if "folder" not in e and (path / n).exists() and not sub.verified(n)]
+        if changed:
+            return f"{name}/{sorted(changed)[0]} changed since simlab wrote it; move or delete it by hand first"
+    sheet = f"contact_sheets/{name}.png"
+    if (folder.path / sheet).exists() and not folder.verified(sheet):
+        return f"{sheet} changed since simlab wrote it; move or delete it by hand first"
+    return None
+
+
+def _remove_sequence(folder: OwnedFolder, name: str) -> None:
+    """Remove a sequence folder by its own manifest (:meth:`OwnedFolder.remove_owned`: only files simlab render
+    wrote), then the folder itself once nothing but that manifest is left, and its contact sheet."""
+    from simlab.sequence import TOOL as RENDER_TOOL
+
+    path = folder.path / name
+    with OwnedFolder(path, RENDER_TOOL) as sub:
+        sub.remove_owned()
+    if path.is_dir() and [p.name for p in path.iterdir()] in ([], [MANIFEST]):
+        (path / MANIFEST).unlink(missing_ok=True)  # every file it listed is gone
+        path.rmdir()
+    sheet = f"contact_sheets/{name}.png"
+    if folder.verified(sheet):
+        (folder.path / sheet).unlink()  # the root manifest's record stays, for a file no longer there
+
+
+def _remove_sequences(folder: OwnedFolder, names: list[str]) -> None:
+    problems = [p for p in (_removal_problem(folder, n) for n in names) if p]
+    if problems:
+        raise FolderError(f"out: {folder.path}: {problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
+                          + "; nothing was removed")
+    for name in names:
+        _remove_sequence(folder, name)
+
+
+def _listing(names, n: int = 3) -> str:
+    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
+def _reconcile(spec: DatasetSpec, folder: OwnedFolder, jobs: list[SequenceJob], prune: bool, overwrite: bool) -> None:
+    """Before anything is written: refuse (one line) sequence folders the spec no longer names (unless
+    ``prune``) and folders of its sequences that this run cannot keep or resume (unless ``overwrite``);
+    with those options, remove them (only files simlab wrote)."""
+    candidates: dict[str, tuple[SequenceJob, int]] = {}  # every name a slot can take: its seed + k W, k <= MAX_REPLACEMENTS
+    for job in jobs:
+        for k in range(MAX_REPLACEMENTS + 1):
+            candidates.setdefault(sequence_name(job.preset, job.slot_seed + k * spec.seed_stride, job.variant), (job, k))
+    present = _sequence_folders(folder)
+    stale = [n for n in present if n not in candidates]
+    previous = _previous_sequences(folder)
+    changed = []
+    for name in present:
+        if name not in candidates:
+            continue
+        job, k = candidates[name]
+        for _ in range(k):
+            job = replacement(spec, job, folder.path)
+        why = _difference(job, previous.get(name))
+        if why:
+            changed.append((name, why))
+    problems = []
+    if stale and not prune:
+        problems.append(f"holds {len(stale)} sequence{'s' if len(stale) > 1 else ''} the spec does not name "
+                        f"({_listing(stale)}); pass --prune to remove {'them' if len(stale) > 1 else 'it'} (only files "
+                        "simlab wrote)")
+    if changed and not overwrite:
+        shown = "; ".join(f"{n}: {why}" for n, why in changed[:2]) + (f"; and {len(changed) - 2} more" if len(changed) > 2 else "")
+        problems.append(f"holds {len(changed)} sequence{'s' if len(changed) > 1 else ''} this run would not keep or resume "
+                        f"({shown}); pass --overwrite to render {'them' if len(changed) > 1 else 'it'} again (only files "
+                        "simlab wrote are replaced)")
+    if problems:
+        raise DatasetError(f"out: {folder.path} " + ", and ".join(problems) + "; or choose another folder")
+    _remove_sequences(folder, (stale if prune else []) + ([n for n, _ in changed] if overwrite else []))
+
+
+def _rendered_by(path: Path) -> dict | None:
+    """simlab, Mitsuba and drjit versions and the variant from a sequence's meta.json (None: unreadable)."""
+    try:
+        v = json.loads((Path(path) / "meta.json").read_text()).get("versions", {})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None
+    return {k: v.get(k) for k in ("simlab", "mitsuba", "drjit", "variant")} if isinstance(v, dict) else None
+
+
+def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, progress, variant, started, t_start, runner,
+           prune):
     from simlab.sequence import TOOL as RENDER_TOOL
 
     root = folder.path
@@ -1075,11 +1437,15 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
     current: dict[tuple, SequenceJob] = dict(zip(order, jobs))  # slot -> the sequence that fills it (after replacements)
     replaced: list[dict] = []
     unplannable: dict[tuple[int, int], str] = {}
+    spec_sha = hashlib.sha256(json.dumps(spec.to_dict(), sort_keys=True).encode()).hexdigest()
+    extra_run: dict = {}
 
     def record(job, status, run=None, error=None):
         rec = {"name": job.name, "preset": job.preset, "view_type": job.view_type, "seed": job.seed, "split": job.split,
                "sweep": {k: (list(v) if isinstance(v, tuple) else v) for k, v in job.variant},
-               "replaces": list(job.replaces), "n_frames": job.n_frames, "status": status}
+               "replaces": list(job.replaces), "n_frames": job.n_frames, "status": status,
+               "drjit_threads": job.pinned_threads,
+               "rendered_by": _rendered_by(Path(job.path)) if status == "complete" else None}
         if error:
             rec["error"] = error
         rec["run"] = run or {}
@@ -1105,6 +1471,7 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
             "name": spec.name,
             "complete": all(r["status"] == "complete" for r in seqs),
             "spec_file": {"name": Path(spec.source).name if spec.source else None, "sha256": spec.sha256},
+            "spec_sha256": spec_sha,
             "spec": spec.to_dict(),
             "counts": {"sequences": len(seqs), "train": sum(r["split"] == "train" for r in seqs),
                        "test": sum(r["split"] == "test" for r in seqs),
@@ -1119,8 +1486,15 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
                     "git_revision": revision, "host": platform.node(), "root": str(root), "spec_path": spec.source,
                     "started": started, "final": final, "wall_s": round(wall, 3) if wall is not None else None,
                     "sequences_rendered": n_rendered, "frames_rendered": frames,
-                    "sequences_per_hour": round(3600 * n_rendered / wall, 2) if wall and n_rendered else None},
+                    "sequences_per_hour": round(3600 * n_rendered / wall, 2) if wall and n_rendered else None,
+                    **extra_run},
         }
+        # folds.json first, from the same records: the two never name different sequences or splits
+        folds = folds_dict([r["name"] for r in seqs if r["split"] == "train"], [r["name"] for r in seqs if r["split"] == "test"])
+        folds["written_by"] = f"{TOOL} {_versions(variant)['simlab']}"
+        text = json.dumps(folds, indent=2) + "\n"
+        if not (folder.verified("folds.json") and (root / "folds.json").read_text() == text):
+            folder.write_text("folds.json", text)
         folder.write_text("dataset.json", json.dumps(doc, indent=2) + "\n")
 
     from simlab.sequence import git_revision
@@ -1133,15 +1507,11 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
     attempts: dict[str, int] = {}
     errors: dict[str, str] = {}  # the error of a failed attempt that was retried
     failed: list[str] = []
-    runner = None
     interrupted = None
     try:
         with _Stop() as stop:
-            if todo:
-                runner = (_SerialRunner(threads) if mode == "serial" else _PoolRunner(n_workers, threads) if mode == "pool"
-                          else _RayRunner(ray, threads, gpus))
             stopping = False
-            while todo or (runner is not None and runner.busy):
+            while todo or runner.busy:
                 if stop.requested and not stopping:
                     stopping = True
                     runner.stop(stop.signum)
@@ -1157,7 +1527,7 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
                     runner.submit(job)
                 for job, res in runner.poll(0.25):
                     status = res.get("status")
-                    run = {"attempts": attempts.get(job.name, 0), "worker": res.get("worker")}
+                    run = {"attempts": attempts.get(job.name, 0), "worker": res.get("worker"), "threads": job.threads}
                     if job.name in errors:
                         run["last_error"] = errors[job.name]
                     if status == "complete":
@@ -1188,19 +1558,25 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
                         else:
                             record(job, "failed", run, res.get("error"))
                             failed.append(job.name)
-                if runner is not None and mode == "serial" and stop.requested:
+                if mode == "serial" and stop.requested:
                     stopping = True
-                if stopping and (runner is None or not runner.busy):
+                if stopping and not runner.busy:
                     break
             stopped = stop.requested or stopping
     finally:
         bar.close()
-        if runner is not None:
-            runner.close()
+        runner.close()
     wall = time.perf_counter() - t_start
 
     seqs = [records[current[k].name] for k in order]
+    names = {r["name"] for r in seqs}
+    # folders of this spec's slots that another choice of seed left (only after a change in planning)
+    leftover = [n for n in _sequence_folders(folder) if n not in names]
+    if leftover and prune:
+        _remove_sequences(folder, leftover)
+        leftover = []
     complete = [r for r in seqs if r["status"] == "complete"]
+    t_sheets = time.perf_counter()
     for r in complete:  # the contact sheets, in spec order
         name = f"contact_sheets/{r['name']}.png"
         if r["name"] in kept_names and folder.verified(name):
@@ -1208,14 +1584,7 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
         data = contact_sheet(root / r["name"])
         if not (folder.verified(name) and (root / name).read_bytes() == data):
             folder.write_bytes(name, data)
-    if len(complete) == len(seqs):
-        train = [r["name"] for r in seqs if r["split"] == "train"]
-        test = [r["name"] for r in seqs if r["split"] == "test"]
-        folds = folds_dict(train, test)
-        folds["written_by"] = f"{TOOL} {_versions(variant)['simlab']}"
-        text = json.dumps(folds, indent=2) + "\n"
-        if not (folder.verified("folds.json") and (root / "folds.json").read_text() == text):
-            folder.write_text("folds.json", text)
+    extra_run["contact_sheets_s"] = round(time.perf_counter() - t_sheets, 3)
     write_meta(True, wall)
 
     if stopped or interrupted:
@@ -1228,6 +1597,9 @@ def _build(spec, folder, jobs, mode, n_workers, threads, gpus, ray, retries, pro
         more = f" and {len(bad) - 3} more" if len(bad) > 3 else ""
         raise DatasetError(f"{len(bad)} of {len(seqs)} sequences failed ({shown}{more}); {root / 'dataset.json'} lists them; "
                            "run the command again to retry")
+    if leftover:
+        raise DatasetError(f"out: {root} holds {len(leftover)} sequence folder{'s' if len(leftover) > 1 else ''} the spec no "
+                           f"longer chose ({_listing(leftover)}); pass --prune to remove them (only files simlab wrote)")
     rendered = [r for r in seqs if r["run"].get("attempts")]
     return DatasetResult(str(root), tuple(r["name"] for r in seqs),
                          tuple(sorted(r["name"] for r in seqs if r["split"] == "train")),
@@ -1274,13 +1646,15 @@ def _replace(spec, root, folder, job, reason, current, records, replaced, todo, 
 def verify_dataset(root: str | Path) -> list[str]:
     """Problems of a data set written by :func:`build_dataset` (empty list: none): dataset.json,
     folds.json and the contact sheets match the root manifest, dataset.json says complete, every
-    sequence verifies (:func:`sequence_problems`) and train and test seeds are disjoint per view type."""
+    sequence verifies (:func:`sequence_problems`), no sequence folder is left that dataset.json does not
+    list, and train and test seeds are disjoint per view type."""
     root = Path(root)
     problems = []
     with OwnedFolder(root, TOOL) as folder:
         if folder.manifest_tool != TOOL:
             return [f"{root}: not a simlab dataset folder"]
         problems += [f"{name}: not written by {TOOL}" for name in folder.foreign()]
+        listed = set()
         for name in ("dataset.json", "folds.json"):
             if not folder.verified(name):
                 problems.append(f"{name} missing or changed")
@@ -1291,9 +1665,12 @@ def verify_dataset(root: str | Path) -> list[str]:
         if not doc.get("complete"):
             problems.append("dataset.json: not complete")
         for r in doc["sequences"]:
+            listed.add(r["name"])
             problems += [f"{r['name']}: {p}" for p in sequence_problems(root / r["name"])]
             if not folder.verified(f"contact_sheets/{r['name']}.png"):
                 problems.append(f"contact_sheets/{r['name']}.png missing or changed")
+        problems += [f"{name}: a sequence folder dataset.json does not list (rerun with --prune)"
+                     for name in _sequence_folders(folder) if name not in listed]
         seeds = {}
         for r in doc["sequences"]:
             seeds.setdefault((r["view_type"], r["split"]), set()).add(r["seed"])

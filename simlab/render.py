@@ -18,6 +18,7 @@ image is denoised, never the ground truth.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -279,13 +280,106 @@ def require_oidn():
     return pyoidn
 
 
+class _OidnDevice:
+    """The OIDN CPU device and RT filter of this process (made on first use, remade when the thread count changes)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.threads: int | None = None
+        self.device = None
+        self.filter = None
+
+    def set_threads(self, threads: int | None) -> int | None:
+        with self.lock:
+            old, self.threads = self.threads, threads
+            if threads != old:
+                self._release()
+            return old
+
+    def _release(self) -> None:
+        if self.filter is not None:
+            self.filter.release()
+        if self.device is not None:
+            self.device.release()
+        self.device = self.filter = None
+
+    def _check(self, what: str) -> None:
+        err = self.device.get_error()
+        if err is not None:
+            raise RuntimeError(f"OIDN {what} failed: {err}")
+
+    def _open(self, pyoidn) -> None:
+        if self.device is not None:
+            return
+        self.device = pyoidn.Device()
+        if self.threads is not None:
+            self.device.set_int("numThreads", int(self.threads))
+            self.device.set_bool("setAffinity", False)  # pinned threads of several processes would share the same cores
+        self.device.commit()
+        self._check("device creation")
+        self.filter = pyoidn.Filter(self.device, pyoidn.OIDN_FILTER_TYPE_RT)
+        self._check("filter creation")
+
+    def run(self, images: dict, quality: str) -> np.ndarray:
+        pyoidn = require_oidn()
+        qualities = {"high": pyoidn.OIDN_QUALITY_HIGH, "balanced": pyoidn.OIDN_QUALITY_BALANCED,
+                     "fast": pyoidn.OIDN_QUALITY_FAST}
+        out = np.empty_like(images["color"])
+        with self.lock:
+            self._open(pyoidn)
+            bound = {**{k: v for k, v in images.items() if v is not None}, "output": out}
+            try:
+                for name, x in bound.items():
+                    self.filter.set_image(name, x, pyoidn.OIDN_FORMAT_FLOAT3)
+                self.filter.set_bool("hdr", True)
+                self.filter.set_bool("cleanAux", False)
+                self.filter.set_int("quality", qualities[quality])
+                self.filter.commit()
+                self._check("filter commit")
+                self.filter.execute()
+                self._check("filter execution")
+            except BaseException:
+                self._release()
+                raise
+            for name in bound:  # nothing stays bound to arrays this call owns
+                self.filter.unset_image(name)
+        return out
+
+    def device_threads(self) -> int:
+        pyoidn = require_oidn()
+        with self.lock:
+            self._open(pyoidn)
+            return int(self.device.get_int("numThreads"))
+
+
+_OIDN = _OidnDevice()
+
+
+def set_oidn_threads(threads: int | None) -> int | None:
+    """Threads of the OIDN device that :func:`denoise_oidn` uses in this process (None: OIDN's defaults, a
+    thread per core, pinned to cores where OIDN finds it faster; a number also turns OIDN's pinning off
+    (``setAffinity``), so that the worker processes of a pool, one such device each, do not pin their threads
+    to the same cores); returns the previous setting. Like drjit's thread count, a setting of the process, not
+    of the render: it is not part of any config, and OIDN's output does not depend on it (checked in
+    tests/simlab/test_dataset.py)."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads: expected an integer >= 1 or None, got {threads!r}")
+    return _OIDN.set_threads(threads)
+
+
+def oidn_device_threads() -> int:
+    """The threads of the OIDN device :func:`denoise_oidn` uses here, as OIDN reports them (making the device)."""
+    return _OIDN.device_threads()
+
+
 def denoise_oidn(color: np.ndarray, albedo: np.ndarray | None = None, normals: np.ndarray | None = None,
                  quality: str = "high") -> np.ndarray:
     """Intel Open Image Denoise (RT filter) on linear radiance ``color`` ``(H, W, 3)``: ``hdr=True``
     (values may exceed 1), guided by ``albedo`` in [0, 1] and ``normals`` in [-1, 1] (world or
     camera frame; OIDN takes either, unit length not needed), both ``(H, W, 3)`` or None; the guides
-    may be noisy (``cleanAux`` off). Returns a new float32 ``(H, W, 3)`` image, >= 0."""
-    pyoidn = require_oidn()
+    may be noisy (``cleanAux`` off). Runs on this process's OIDN CPU device (:func:`set_oidn_threads`).
+    Returns a new float32 ``(H, W, 3)`` image, >= 0."""
+    require_oidn()
     if quality not in DENOISE_QUALITIES:
         raise ValueError(f"denoise_quality: expected one of {DENOISE_QUALITIES}, got {quality!r}")
     images = {"color": color, "albedo": albedo, "normals": normals}
@@ -295,12 +389,12 @@ def denoise_oidn(color: np.ndarray, albedo: np.ndarray | None = None, normals: n
             prepared[name] = None
             continue
         x = np.ascontiguousarray(x, dtype=np.float32)
-        if x.ndim != 3 or x.shape[2] != 3 or x.shape != np.shape(color):
+        if x.ndim != 3 or x.shape[2] != 3 or x.shape != np.shape(color) or min(x.shape[:2]) == 0:
             raise ValueError(f"{name}: expected shape (H, W, 3) like color {np.shape(color)}, got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError(f"{name}: expected finite values, got NaN or inf")
         prepared[name] = x
     if normals is not None and albedo is None:
         raise ValueError("normals: OIDN uses normals only together with albedo; pass albedo too")
-    out = pyoidn.denoise(prepared["color"], prepared["albedo"], prepared["normals"], hdr=True, quality=quality)
-    return np.maximum(np.asarray(out, dtype=np.float32), 0.0)
+    out = _OIDN.run({"color": prepared["color"], "albedo": prepared["albedo"], "normal": prepared["normals"]}, quality)
+    return np.maximum(out, 0.0)

@@ -1,5 +1,8 @@
 """`simlab dataset`: a pool, Ray and this process write the same bytes; a killed worker is retried;
-a rerun keeps complete sequences; bad specs get one line; folds.json is colonorm's format.
+a rerun keeps complete sequences; a spec edited between runs, another renderer or another config is
+refused in one line before anything is written (``prune`` / ``overwrite`` remove only what simlab
+wrote); workers stop after their frame, asked once, and die with their parent; bad specs get one line;
+folds.json is colonorm's format and always matches dataset.json.
 
 Byte comparisons cover every file of the data set except the lock files (they name the process
 holding them). Three kinds of file legitimately hold timings and are compared with those removed:
@@ -8,7 +11,9 @@ commit lands between two runs), ``dataset.json`` without its ``run`` keys, and e
 with the size and SHA-256 of those two files masked (nothing else).
 """
 
+import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -20,9 +25,11 @@ from pathlib import Path
 
 import pytest
 
+from colonorm.files import FolderError, Interrupted
 from simlab import c3vd
 from simlab.cli import _bare_ray_flag, main
 from simlab.dataset import (
+    DatasetError,
     SpecError,
     build_dataset,
     contact_sheet,
@@ -142,6 +149,12 @@ def test_serial_run_writes_every_sequence_folds_and_contact_sheets(serial):
     assert {s["name"]: s["split"] for s in doc["sequences"]} == {n: "test" if n.endswith("101") else "train" for n in NAMES}
     assert all(s["run"]["attempts"] == 1 and s["run"]["frames_rendered"] == 4 for s in doc["sequences"])
     assert doc["versions"]["mitsuba"].startswith("3.") and doc["run"]["mode"] == "serial"
+    for s in doc["sequences"]:  # what rendered it, as its meta.json says; spp 2: its bytes depend on no thread count
+        versions = json.loads((root / s["name"] / "meta.json").read_text())["versions"]
+        assert s["rendered_by"] == {k: versions[k] for k in ("simlab", "mitsuba", "drjit", "variant")}
+        assert s["drjit_threads"] is None and s["run"]["threads"] == doc["run"]["threads_per_worker"]
+    spec = doc["spec"]
+    assert doc["spec_sha256"] == hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
     assert verify_dataset(root) == []
     # the root manifest lists each sequence as a sub-folder of simlab render's, and the files it wrote itself
     records = [json.loads(line) for line in (root / "manifest.jsonl").read_text().splitlines()]
@@ -464,22 +477,303 @@ def test_simlab_dataset_imports_neither_torch_nor_colonorm_data():
 
 
 @pytest.mark.slow
-def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(serial, spec_file, tmp_path):
+@pytest.mark.parametrize("to", ["parent", "group"])
+def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(serial, spec_file, tmp_path, to):
+    """SIGTERM to the command, or to its whole process group (as a job scheduler sends it): each worker is
+    asked once and stops after its frame (a second signal would interrupt the frame: the worker would die)."""
     root = tmp_path / "stopped"
     cmd = [sys.executable, "-m", "simlab.cli", "dataset", str(spec_file), "--out", str(root), "--workers", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # its own process group, which the test may signal
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:  # stop once the first frames are written
         if any('"0000_color.png"' in p.read_text() for p in root.glob("*/manifest.jsonl")):
             break
         time.sleep(0.01)
-    proc.send_signal(signal.SIGTERM)
+    if to == "parent":
+        proc.send_signal(signal.SIGTERM)
+    else:
+        os.killpg(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "simlab: interrupted: " in err and "run the same command again" in err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     doc = _dataset_json(root)
     assert not doc["complete"] and "interrupted" in doc["counts"]["by_status"]
+    stopped = [s for s in doc["sequences"] if s["status"] == "interrupted"]
+    assert stopped and all("interrupted after" in s["error"] or s["error"] == "stopped before it started" for s in stopped)
     result = build_dataset(load_spec(spec_file), root, workers=2, progress=False)
     assert result.kept + result.rendered == 4
     assert verify_dataset(root) == []
     assert_same_dataset(serial[0], root, final_state_manifests=frozenset(NAMES + ["manifest.jsonl"]))
+
+
+# -- threads: the same bytes in every mode ------------------------------------------------------------
+
+
+def test_render_threads_depend_on_spp_not_on_the_mode():
+    from simlab.dataset import render_threads, with_run
+
+    # (spp, --threads, the mode's count) -> (threads it renders with, the count its bytes depend on)
+    assert render_threads(2, None, 8) == (8, None)  # a power of two: any count, the same bytes
+    assert render_threads(1, None, 1) == (1, None)
+    assert render_threads(16, 3, 8) == (3, None)
+    assert render_threads(3, None, 8) == (1, 1)  # otherwise one thread, in every mode
+    assert render_threads(5, None, 1) == (1, 1)
+    assert render_threads(3, 4, 8) == (4, 4)  # the user's count, recorded
+    spec = parse_spec({"presets": ["barrel"], "seeds": {"first": 1, "count": 2, "test": 1}, "spp": 3})
+    jobs = plan_jobs(spec, Path("/nowhere"))
+    for mode_threads in (16, 8, 1):  # serial on 16 cores, a pool of 2, Ray
+        assert {(j.threads, j.pinned_threads) for j in (with_run(j, None, mode_threads) for j in jobs)} == {(1, 1)}
+
+
+def test_a_rerun_with_another_thread_count_for_a_non_power_of_two_spp_is_refused(tmp_path):
+    spec = parse_spec({"presets": ["barrel"], "seeds": {"first": 100, "count": 2, "test": 1}, "frames": 1,
+                       "resolution": [32, 24], "spp": 3, "override": {"render": {"denoise": "off"}}})
+    root = tmp_path / "spp3"
+    build_dataset(spec, root, workers=1, progress=False)
+    assert [(s["drjit_threads"], s["run"]["threads"]) for s in _dataset_json(root)["sequences"]] == [(1, 1), (1, 1)]
+    before = _stats(root)
+    with pytest.raises(DatasetError) as e:
+        build_dataset(spec, root, workers=1, threads=2, progress=False)
+    assert ("barrel_s100: rendered with 1 drjit thread (spp 3: its bytes depend on the count), this run uses 2 "
+            "(--threads 1 keeps it)") in _error_line(e)
+    assert _stats(root) == before
+    result = build_dataset(spec, root, workers=1, threads=1, progress=False)
+    assert result.kept == 2 and result.rendered == 0
+
+
+def test_oidn_runs_with_the_workers_threads_and_denoises_the_same():
+    pyoidn = pytest.importorskip("pyoidn")
+    import numpy as np
+
+    from simlab.dataset import set_threads
+    from simlab.render import denoise_oidn, oidn_device_threads, set_oidn_threads
+
+    rng = np.random.default_rng(0)
+    color, albedo = (rng.random((24, 32, 3)) * 2).astype(np.float32), rng.random((24, 32, 3)).astype(np.float32)
+    normals = (rng.random((24, 32, 3)) * 2 - 1).astype(np.float32)
+    reference = np.maximum(pyoidn.denoise(color, albedo, normals, hdr=True, quality="high"), 0)  # the library's own call
+    before = set_oidn_threads(None)
+    old = set_threads(1)
+    try:
+        assert oidn_device_threads() == 1  # as OIDN itself reports it
+        assert (denoise_oidn(color, albedo, normals) == reference).all()
+    finally:
+        set_threads(old)
+        set_oidn_threads(before)
+    assert (denoise_oidn(color, albedo, normals) == reference).all()
+
+
+# -- a spec edited between runs, another renderer, another config ----------------------------------------
+
+
+def _error_line(exc) -> str:
+    text = str(exc.value)
+    assert "\n" not in text, text
+    return text
+
+
+def test_sequences_the_spec_no_longer_names_are_refused_then_pruned(serial, tmp_path):
+    root = tmp_path / "edited"
+    shutil.copytree(serial[0], root)
+    spec_path = tmp_path / "barrel_only.toml"
+    spec_path.write_text(_replace_line("presets", 'presets = ["barrel"]'))
+    before = _stats(root)
+    with pytest.raises(DatasetError) as e:
+        build_dataset(load_spec(spec_path), root, workers=1, progress=False)
+    assert "holds 2 sequences the spec does not name (enface_s100, enface_s101); pass --prune" in _error_line(e)
+    assert _stats(root) == before  # nothing written, nothing removed
+
+    result = build_dataset(load_spec(spec_path), root, workers=1, progress=False, prune=True)
+    assert result.rendered == 0 and result.kept == 2 and result.sequences == ("barrel_s100", "barrel_s101")
+    assert sorted(p.name for p in root.iterdir()) == ["barrel_s100", "barrel_s101", "contact_sheets", "dataset.json",
+                                                      "folds.json", "manifest.jsonl"]
+    assert sorted(p.name for p in (root / "contact_sheets").iterdir()) == ["barrel_s100.png", "barrel_s101.png"]
+    folds = json.loads((root / "folds.json").read_text())["folds"][0]
+    assert (folds["train"], folds["test"]) == (["barrel_s100"], ["barrel_s101"])
+    assert [s["name"] for s in _dataset_json(root)["sequences"]] == ["barrel_s100", "barrel_s101"]
+    assert verify_dataset(root) == []
+    for name in ("barrel_s100", "barrel_s101"):  # the kept sequences are the serial run's, file for file
+        assert all(_comparable(root, f, False) == _comparable(serial[0], f, False)
+                   for f in _files(serial[0]) if f.startswith(name + "/"))
+
+
+def test_prune_keeps_a_sequence_folder_holding_a_users_file(serial, tmp_path):
+    root = tmp_path / "users"
+    shutil.copytree(serial[0], root)
+    (root / "enface_s100" / "notes.txt").write_text("mine")
+    spec_path = tmp_path / "barrel_only.toml"
+    spec_path.write_text(_replace_line("presets", 'presets = ["barrel"]'))
+    before = _stats(root)
+    with pytest.raises(FolderError) as e:
+        build_dataset(load_spec(spec_path), root, workers=1, progress=False, prune=True)
+    assert "enface_s100/ holds files simlab render did not write (notes.txt); move them out first" in _error_line(e)
+    assert _stats(root) == before and (root / "enface_s100" / "notes.txt").read_text() == "mine"
+
+
+def test_another_config_is_refused_then_overwritten(serial, tmp_path):
+    root = tmp_path / "changed"
+    shutil.copytree(serial[0], root)
+    spec_path = tmp_path / "cheaper.toml"  # barrel only, 2 frames at 1 spp: every kept name, another config
+    spec_path.write_text(_replace_line("presets", 'presets = ["barrel"]').replace("frames = 4", "frames = 2")
+                         .replace("spp = 2", "spp = 1"))
+    before = _stats(root)
+    with pytest.raises(DatasetError) as e:
+        build_dataset(load_spec(spec_path), root, workers=1, progress=False, prune=True)
+    line = _error_line(e)
+    assert "holds 2 sequences this run would not keep or resume (barrel_s100: another config (" in line
+    assert "pass --overwrite to render them again" in line and "--prune" not in line  # prune was given
+    assert _stats(root) == before
+
+    result = build_dataset(load_spec(spec_path), root, workers=1, progress=False, prune=True, overwrite=True)
+    assert result.rendered == 2 and result.kept == 0 and result.frames_rendered == 4
+    assert verify_dataset(root) == []
+    fresh = tmp_path / "fresh"  # the reference: the same spec rendered into an empty folder
+    build_dataset(load_spec(spec_path), fresh, workers=1, progress=False)
+    files = [f for f in _files(fresh) if f.split("/")[0].startswith("barrel_")]
+    assert files == [f for f in _files(root) if f.split("/")[0].startswith("barrel_")] and len(files) > 8
+    # the overwritten folders' manifests record the removal first: compared by the state they record
+    assert all(_comparable(root, f, True) == _comparable(fresh, f, True) for f in files)
+    assert _comparable(root, "dataset.json", False) == _comparable(fresh, "dataset.json", False)
+
+
+def test_a_sequence_of_another_variant_is_refused(serial, spec_file, tmp_path):
+    from colonorm.files import OwnedFolder
+
+    root = tmp_path / "variant"
+    shutil.copytree(serial[0], root)
+    here = _dataset_json(root)["versions"]["variant"]
+    other = "cuda_ad_rgb" if here.startswith("llvm") else "llvm_ad_rgb"
+    with OwnedFolder(root / "barrel_s101", "simlab render") as folder:  # as simlab render writes it on another machine
+        meta = json.loads((root / "barrel_s101" / "meta.json").read_text())
+        meta["versions"]["variant"] = other
+        folder.write_text("meta.json", json.dumps(meta, indent=2))
+    before = _stats(root)
+    with pytest.raises(DatasetError) as e:
+        build_dataset(load_spec(spec_file), root, workers=1, progress=False)
+    line = _error_line(e)
+    assert (f"holds 1 sequence this run would not keep or resume (barrel_s101: rendered with variant {other}, this run "
+            f"renders with variant {here}); pass --overwrite") in line
+    assert _stats(root) == before
+
+
+def test_a_worker_refuses_a_job_for_another_renderer(tmp_path):
+    import importlib.metadata as md
+
+    from simlab.dataset import render_variant, run_job, with_run
+
+    spec = parse_spec({"presets": ["barrel"], "seeds": {"first": 1, "count": 2, "test": 1}, "frames": 1,
+                       "resolution": [16, 12], "spp": 1})
+    job = with_run(plan_jobs(spec, tmp_path)[0], None, 1,
+                   (("variant", "no_such_variant"), ("mitsuba", "0.0.1"), ("drjit", md.version("drjit"))))
+    res = run_job(job)
+    assert res["status"] == "failed" and res["retry"] is False
+    assert f"renders with variant {render_variant()}, mitsuba {md.version('mitsuba')}, the data set with" in res["error"]
+    assert "the data set with variant no_such_variant, mitsuba 0.0.1" in res["error"]
+    assert not Path(job.path).exists()
+
+
+def test_folds_json_matches_dataset_json_from_the_start_of_a_run(serial, tmp_path, monkeypatch):
+    import simlab.dataset as dataset
+
+    root = tmp_path / "more"
+    shutil.copytree(serial[0], root)
+    spec_path = tmp_path / "three.toml"  # 100 and 101 train, 102 held out: 101 moves from test to train
+    spec_path.write_text(_replace_line("seeds", "seeds = {first = 100, count = 3, test = 1}"))
+    seen = []
+
+    def stop_at_once(job, *_):  # in place of rendering: what ROOT says while the first new sequence is dispatched
+        seen.append((json.loads((root / "folds.json").read_text()), _dataset_json(root)))
+        return {"name": job.name, "status": "interrupted", "error": "stopped for the test"}
+
+    monkeypatch.setattr(dataset, "run_job", stop_at_once)
+    with pytest.raises(Interrupted):
+        build_dataset(load_spec(spec_path), root, workers=1, progress=False)
+    seen.append((json.loads((root / "folds.json").read_text()), _dataset_json(root)))
+    for folds, doc in seen:
+        splits = {s["name"]: s["split"] for s in doc["sequences"]}
+        assert folds["folds"][0]["test"] == sorted(n for n, s in splits.items() if s == "test") == ["barrel_s102", "enface_s102"]
+        assert folds["folds"][0]["train"] == sorted(n for n, s in splits.items() if s == "train")
+        assert len(splits) == 6 and not doc["complete"]
+
+
+def test_verify_reports_a_sequence_folder_dataset_json_does_not_list(serial, tmp_path):
+    from colonorm.files import OwnedFolder
+
+    root = tmp_path / "extra"
+    shutil.copytree(serial[0], root)
+    with OwnedFolder(root, "simlab dataset") as folder:
+        folder.own_subfolder("barrel_s999", "simlab render")
+    shutil.copytree(root / "barrel_s100", root / "barrel_s999")
+    assert verify_dataset(root) == ["barrel_s999: a sequence folder dataset.json does not list (rerun with --prune)"]
+
+
+def test_a_negative_zero_in_a_sweep_names_the_same_sequence(tmp_path):
+    for sweep in ({"light_offset_mm": [[0, 0, 0], [-0.0, 0, 0]]}, {"mu": [0.0, -0.0]}):
+        with pytest.raises(SpecError, match=r"expected distinct values"):
+            parse_spec({"presets": ["barrel"], "seeds": {"first": 1, "count": 2, "test": 1}, "sweep": sweep})
+    spec = parse_spec({"presets": ["barrel"], "seeds": {"first": 1, "count": 2, "test": 1},
+                       "sweep": {"light_offset_mm": [[-0.0, 0, -0.0]], "mu": [-0.0]}})
+    job = plan_jobs(spec, tmp_path)[0]
+    assert job.name == "barrel_s1_mu0_off0_0_0"
+    assert all(math.copysign(1.0, c) == 1.0 for c in (*job.cfg.light.offset_mm, job.cfg.light.mu))
+
+
+# -- Ray that cannot start; workers that do not exit ------------------------------------------------------
+
+
+def test_ray_missing_leaves_no_folder(spec_file, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    root = tmp_path / "ray"
+    with pytest.raises(DatasetError, match=r"^ray: --ray needs the ray package"):
+        build_dataset(load_spec(spec_file), root, ray="default", progress=False)
+    assert not root.exists()
+    with pytest.raises(SystemExit) as e:
+        main(["dataset", str(spec_file), "--out", str(root), "--ray"])
+    assert e.value.code == 2 and capsys.readouterr().err.startswith("simlab: error: ray: --ray needs the ray package")
+    assert not root.exists()
+
+
+def test_a_worker_that_does_not_exit_is_killed():
+    from simlab.dataset import _PoolRunner
+
+    runner = _PoolRunner(1)
+    runner.join_s = 0.5
+    slot = runner.slots[0] = runner._start(0)
+    proc = slot["proc"]
+    try:
+        os.kill(proc.pid, signal.SIGSTOP)  # a stopped process heeds neither the None message nor SIGTERM
+        runner.close()
+        assert proc.exitcode == -signal.SIGKILL
+    finally:
+        if proc.is_alive():
+            proc.kill()
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0] in ("Z", "X")
+    except (OSError, IndexError):
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_worker_dies_with_its_sigkilled_parent(tmp_path):
+    child = ("import os, time\nfrom simlab.dataset import die_with_parent\ndie_with_parent(os.getppid())\n"
+             "print('ready', flush=True)\ntime.sleep(120)\n")
+    parent = ("import subprocess, sys, time\n"
+              f"p = subprocess.Popen([sys.executable, '-c', {child!r}], stdout=subprocess.PIPE, text=True)\n"
+              "assert p.stdout.readline().strip() == 'ready'\nprint(p.pid, flush=True)\ntime.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", parent], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        worker = int(proc.stdout.readline())
+        assert not _gone(worker)
+        proc.kill()
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 10
+        while not _gone(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(worker)
+    finally:
+        proc.kill()
