@@ -150,6 +150,8 @@ def dataset(
     ray: str | None = None,
     gpus_per_task: float | None = None,
     retries: int = 2,
+    prune: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> None:
     """Render every sequence of a dataset spec (TOML) into OUT/<name>/, with OUT/folds.json, OUT/dataset.json
@@ -162,19 +164,22 @@ def dataset(
     Args:
         spec: Dataset spec TOML file.
         out: Data set folder (empty, or written by an earlier run of simlab dataset).
-        workers: Worker processes, one scene each (default: the number of cores); 1 renders in this process.
-        threads: drjit threads per worker or Ray task (default: cores / workers; 1 per Ray task).
+        workers: Worker processes (default: the number of cores); 1 renders in this process.
+        threads: drjit threads of every sequence (default: for a power-of-two spp, cores serially, cores / workers in a
+            pool, 1 per Ray task; for any other spp 1, so that every mode writes the same bytes).
         ray: Run the sequences as Ray tasks: `--ray` alone (Ray's default: RAY_ADDRESS, a running local
             cluster, or a new local instance) or `--ray ADDRESS` (auto, ray://HOST:10001, HOST:6379).
         gpus_per_task: GPUs each Ray task asks for (default: 1 when simlab renders with CUDA here, else 0).
         retries: Further attempts for a sequence whose worker died or crashed (they resume per frame).
+        prune: Remove the sequence folders OUT holds that the spec no longer names (only files simlab wrote).
+        overwrite: Render again the sequences whose config, Mitsuba variant or version differs (only files simlab wrote).
         progress: Show one progress bar over all frames (with an ETA).
     """
     from simlab.dataset import build_dataset, load_spec
 
     cfg = load_spec(spec)
     result = build_dataset(cfg, out, workers=workers, threads=threads, ray=ray, gpus_per_task=gpus_per_task,
-                           retries=retries, progress=progress)
+                           retries=retries, prune=prune, overwrite=overwrite, progress=progress)
     rate = f", {3600 * result.rendered / result.seconds:.0f} sequences/hour" if result.rendered else ""
     repl = f"; {len(result.replaced)} seeds replaced (cannot be planned)" if result.replaced else ""
     print(f"wrote {out}: {len(result.sequences)} sequences ({len(result.train)} train, {len(result.test)} test): "

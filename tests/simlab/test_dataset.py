@@ -777,3 +777,21 @@ def test_a_worker_dies_with_its_sigkilled_parent(tmp_path):
         assert _gone(worker)
     finally:
         proc.kill()
+
+
+def test_command_line_passes_prune_and_overwrite(spec_file, tmp_path, monkeypatch):
+    """Oracle: the keyword arguments build_dataset receives from the command line."""
+    import simlab.dataset as dataset_mod
+
+    seen = {}
+
+    def fake(spec, root, **kw):
+        seen.update(kw)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(dataset_mod, "build_dataset", fake)
+    for argv, want in ((["--prune"], (True, False)), (["--overwrite"], (False, True)), ([], (False, False))):
+        seen.clear()
+        with pytest.raises(SystemExit):
+            main(["dataset", str(spec_file), "--out", str(tmp_path / "d"), *argv])
+        assert (seen["prune"], seen["overwrite"]) == want
