@@ -322,7 +322,7 @@ def test_an_all_zero_predicted_frame_is_a_visible_failure(tmp_path):
 
 def readme_commands(tool: str) -> list[list[str]]:
     text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```\n(.*?)```", text, flags=re.S)
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S)
     lines = []
     for block in blocks:
         for line in block.replace("\\\n", " ").splitlines():
@@ -348,7 +348,7 @@ def test_every_readme_colonorm_command_parses(monkeypatch):
         return record
 
     cmds = readme_commands("colonorm")
-    assert {c[0] for c in cmds} >= {"inspect", "folds", "train-nd", "train-nr", "predict", "evaluate"}
+    assert {c[0] for c in cmds} >= {"inspect", "folds", "train-nd", "train-nr", "predict", "evaluate", "view"}
     stubs = {k: stub(k, f) for k, f in commands().items()}
     for argv in cmds:
         tyro.extras.subcommand_cli_from_dict(stubs, prog="colonorm", args=argv)
@@ -358,17 +358,18 @@ def test_every_readme_colonorm_command_parses(monkeypatch):
 def test_every_readme_simlab_command_parses():
     import tyro
 
-    from simlab.cli import calibrate, render
+    from simlab.cli import _bare_ray_flag, calibrate, dataset, render
 
     seen = []
     cmds = readme_commands("simlab")
-    assert {c[0] for c in cmds} >= {"render", "calibrate"}
+    assert {c[0] for c in cmds} >= {"render", "calibrate", "dataset"}
     stubs = {"render": wraps(render)(lambda *a, **k: seen.append("render")),
-             "calibrate": wraps(calibrate)(lambda *a, **k: seen.append("calibrate"))}
+             "calibrate": wraps(calibrate)(lambda *a, **k: seen.append("calibrate")),
+             "dataset": wraps(dataset)(lambda *a, **k: seen.append("dataset"))}
     for argv in cmds:
         if "--help" in argv:
             continue
-        tyro.extras.subcommand_cli_from_dict(stubs, prog="simlab", args=argv)
+        tyro.extras.subcommand_cli_from_dict(stubs, prog="simlab", args=_bare_ray_flag(argv))  # as simlab's main reads it
         assert seen[-1] == argv[0]
 
 
