@@ -50,6 +50,7 @@ from colonorm.data import open_sequence  # noqa: E402
 from colonorm.data.folds import load_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.evaluate import EvalSettings, evaluate  # noqa: E402
+from colonorm.layout import frame_name  # noqa: E402
 from colonorm.metrics import ChamferConfig  # noqa: E402
 from colonorm.models.refine import refine  # noqa: E402
 from colonorm.train import load_checkpoint, preset_config, train_nd  # noqa: E402
@@ -127,7 +128,7 @@ def predict_all(work: Path, data: Path, ckpts: dict[str, Path]) -> dict[str, Pat
         for d in dirs.values():
             (d / seq_name).mkdir(parents=True, exist_ok=True)
         for i in tqdm(range(len(seq)), desc=f"predict {seq_name}", file=sys.stderr):
-            name = f"{i:04d}_depth.tiff"
+            name = frame_name(i, "depth")
             if all((d / seq_name / name).is_file() for d in dirs.values()):
                 continue
             frame = view.apply(seq.read_frame(i, gt=True))

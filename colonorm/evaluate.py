@@ -45,7 +45,8 @@ import numpy as np
 import tyro
 
 from colonorm.data.regrid import ViewConfig
-from colonorm.files import OwnedFolder, file_sha256, git_revision, tiff_bytes, versions
+from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
+from colonorm.layout import DataError, frame_name, parse_frame_name, raw_depth_mm, read_mesh, read_tiff, tiff_bytes
 from colonorm.precision import choose_precision
 from colonorm.metrics import (
     DEPTH_METRICS,
@@ -104,13 +105,14 @@ class EvalSettings:
 def decode_prediction(raw: np.ndarray, source: str) -> np.ndarray:
     """A predicted depth TIFF -> ``(H, W)`` float32 depth (0 = no prediction).
 
-    uint16 in C3VD encoding: ``raw * 100 / 65535`` mm (65535 reads as 100 mm, saturated, not as
-    missing); float32/float64: taken as depth in any unit. NaN/inf are an error.
+    uint16 in C3VD encoding: ``raw * 100 / 65535`` mm (:func:`colonorm.layout.raw_depth_mm`: 65535
+    reads as 100 mm, saturated, not as missing); float32/float64: taken as depth in any unit. NaN/inf
+    are an error.
     """
     if raw.ndim != 2:
         raise EvaluationError(f"{source}: expected a single-channel (H, W) depth image, got shape {raw.shape}")
     if raw.dtype == np.uint16:
-        return raw.astype(np.float32) * np.float32(100.0 / 65535.0)
+        return raw_depth_mm(raw)
     if raw.dtype in (np.float32, np.float64):
         d = raw.astype(np.float32)
         bad = ~np.isfinite(d)
@@ -121,14 +123,11 @@ def decode_prediction(raw: np.ndarray, source: str) -> np.ndarray:
 
 
 def _read_tiff(path: Path, source: str) -> np.ndarray:
-    import tifffile
-
+    """:func:`colonorm.layout.read_tiff`, its :class:`DataError` as an :class:`EvaluationError`."""
     try:
-        return tifffile.imread(path)
-    except FileNotFoundError:
-        raise EvaluationError(f"{source}: missing") from None
-    except Exception as e:  # tifffile raises many types on corrupt files
-        raise EvaluationError(f"{source}: not a readable TIFF ({type(e).__name__}: {e})") from None
+        return read_tiff(path, source)
+    except DataError as e:
+        raise EvaluationError(str(e)) from None
 
 
 def prediction_frames(pred_dir: Path, n: int) -> list[Path]:
@@ -138,9 +137,9 @@ def prediction_frames(pred_dir: Path, n: int) -> list[Path]:
                               f"for its {n} frames)")
     found = {}
     for p in pred_dir.iterdir():
-        stem = p.name.split("_")[0]
-        if p.name.endswith(("_depth.tiff", "_depth.tif")) and stem.isdigit():
-            found[int(stem)] = p
+        parsed = parse_frame_name(p.name)
+        if parsed is not None and parsed[1:] in (("depth", "tiff"), ("depth", "tif")):
+            found[parsed[0]] = p
     missing = [i for i in range(n) if i not in found]
     extra = sorted(i for i in found if i >= n)
     if missing or extra:
@@ -193,7 +192,7 @@ class _GroundTruth:
         self.shape = (self.camera.height, self.camera.width)
 
     def depth(self, i):
-        from colonorm.data.c3vd import decode_depth
+        from colonorm.layout import decode_depth
 
         seq = self.seq
         if self.view is not None:
@@ -205,21 +204,17 @@ class _GroundTruth:
     def rgb(self, i):
         if self.view is not None:
             return self.view.apply(self.seq.read_frame(i, gt=False)).rgb
-        from colonorm.data.c3vd import read_color
+        from colonorm.layout import read_color
 
         return read_color(self.seq.path(i, "color"))
 
 
 def _load_mesh(path: Path):
-    import trimesh
-
+    """:func:`colonorm.layout.read_mesh`, its :class:`DataError` as an :class:`EvaluationError`."""
     try:
-        m = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
-        raise EvaluationError(f"{path}: not a readable mesh ({type(e).__name__}: {e})") from None
-    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
-        raise EvaluationError(f"{path}: empty or not a triangle mesh")
-    return m
+        return read_mesh(path)
+    except DataError as e:
+        raise EvaluationError(str(e)) from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -543,9 +538,9 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
                     d0, n0 = d[0], (n[0] if n else None)
                 depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0,
                                precision=precision).depth
-            folder.write_bytes(f"{rel}/{i:04d}_depth.tiff", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
+            folder.write_bytes(f"{rel}/{frame_name(i, 'depth')}", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
         info = {"source_refiner": stamp, "init": init, "light": refiner.light.to_dict(), "precision": precision.to_dict(),
-                "intrinsics": {"model": "pinhole", "width": view.camera.width, "height": view.camera.height, "K": view.camera.K.tolist()}}
+                "intrinsics": view.camera.to_meta()}
         folder.write_text(f"{rel}/predict.json", json.dumps(info, indent=2) + "\n")
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root

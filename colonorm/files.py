@@ -32,6 +32,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from colonorm.layout.codecs import tiff_bytes  # noqa: F401  (re-exported: the TIFF codec is the format layer's)
+
 MANIFEST = "manifest.jsonl"
 LOCK = ".colonorm.lock"
 MANIFEST_FORMAT = "colonorm-lab manifest"
@@ -115,19 +117,8 @@ def atomic_torch_save(obj, path: str | Path) -> None:
     atomic_write_bytes(path, torch_bytes(obj))
 
 
-def tiff_bytes(array) -> bytes:
-    """A TIFF of ``array`` (any dtype tifffile writes), encoded in memory."""
-    import io
-
-    import tifffile
-
-    buf = io.BytesIO()
-    tifffile.imwrite(buf, array)
-    return buf.getvalue()
-
-
 def atomic_write_tiff(path: str | Path, array) -> None:
-    """:func:`tiff_bytes`, then :func:`atomic_write_bytes`."""
+    """:func:`colonorm.layout.tiff_bytes`, then :func:`atomic_write_bytes`."""
     atomic_write_bytes(path, tiff_bytes(array))
 
 

@@ -32,8 +32,7 @@ import torch
 from torch import nn
 
 from colonorm.geometry import backproject, check_depth, check_intrinsics, check_tensor
-
-PROFILES = ("cos", "exp")
+from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
 
 
 def _check_mu(mu) -> None:

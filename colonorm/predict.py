@@ -29,7 +29,8 @@ import tyro
 
 from colonorm.data.video import open_frames
 from colonorm.geometry import normals_from_depth
-from colonorm.files import FolderError, OwnedFolder, tiff_bytes
+from colonorm.files import FolderError, OwnedFolder
+from colonorm.layout import tiff_bytes
 from colonorm.precision import choose_precision
 from colonorm.train import load_checkpoint, pick_device
 
@@ -135,7 +136,7 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
 
 def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev, checkpoint, inputs, batch_size, strip_frames,
                   precision):
-    from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
+    from colonorm.layout import encode_depth, encode_normals, format_poses, frame_name
 
     out, n = folder.path, len(seq)
 
@@ -179,7 +180,7 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
     folder.write_bytes("strip.png", png.tobytes())
     K_list = view.camera.K.tolist()
     info = {"checkpoint": str(checkpoint), "checkpoint_step": step, "preset": cfg.preset, "inputs": str(inputs), "frames": n,
-            "intrinsics": {"model": "pinhole", "width": cfg.width, "height": cfg.height, "K": K_list},
+            "intrinsics": view.camera.to_meta(),  # meta.json's intrinsics entry (colonorm.layout)
             "normals": "predicted" if model.has_normals else "from predicted depth",
             "precision": precision.to_dict(),
             "units": "mm; OpenCV camera frame; z-depth; pose.txt world_T_cam column-major, world = first camera"}

@@ -378,15 +378,13 @@ def _cloud(src: _DepthSource, frames, poses, points_per_frame: int, extra_poses:
 
 
 def _load_mesh(path: Path):
-    import trimesh
+    """:func:`colonorm.layout.read_mesh`, its :class:`DataError` as a :class:`ViewError`."""
+    from colonorm.layout import DataError, read_mesh
 
     try:
-        m = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # noqa: BLE001 - trimesh raises many types on bad files
-        raise ViewError(f"{path}: not a readable mesh ({type(e).__name__}: {e})") from None
-    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
-        raise ViewError(f"{path}: empty or not a triangle mesh")
-    return m
+        return read_mesh(path)
+    except DataError as e:
+        raise ViewError(str(e)) from None
 
 
 def _gt_mesh(seq, notes: list):

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-FRAME_COLOR = "{:04d}_color.png"
+from colonorm.layout import DataError, frame_name, meta_color_encoding, parse_poses, read_color, read_meta, read_text
 
 
 class CalibrationError(ValueError):
@@ -223,16 +223,6 @@ def calibrate_light(renderer, poses, targets, valid=None, config: CalibrationCon
 # ----------------------------------------------------------------------------------------------
 
 
-def _decode_color(raw: np.ndarray, encoding: str) -> np.ndarray:
-    """8-bit RGB -> linear radiance (inverse of :func:`simlab.c3vd.encode_color`, up to the clip)."""
-    x = raw.astype(np.float64) / 255.0
-    if encoding == "srgb":
-        x = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-    elif encoding != "linear":
-        raise CalibrationError(f"meta.json: color_encoding: expected 'linear' or 'srgb', got {encoding!r}")
-    return x.astype(np.float32)
-
-
 def _ply_face_count(path: Path) -> int | None:
     """Number of faces a PLY header declares (None if unreadable)."""
     try:
@@ -304,24 +294,12 @@ class SequenceFiles:
     frames: tuple
 
 
-def _read_text(path: Path) -> str:
-    """A small text file of the sequence; errors name it."""
-    try:
-        return path.read_bytes().decode("utf-8")
-    except OSError as e:
-        raise CalibrationError(f"{path}: cannot read ({e.strerror or e})") from None
-    except UnicodeDecodeError as e:
-        raise CalibrationError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-
-
 def read_sequence_folder(folder: str | Path, frames=(0,), downscale: int = 1, saturation: float = 0.98) -> SequenceFiles:
-    """Read ``meta.json``, ``pose.txt`` and the chosen ``NNNN_color.png`` of a simlab sequence folder.
+    """Read ``meta.json``, ``pose.txt`` and the chosen ``NNNN_color.png`` of a simlab sequence folder,
+    with the format layer's readers (:mod:`colonorm.layout`).
 
     Every error is a :class:`CalibrationError` naming the file (or the option) and the problem.
     """
-    import cv2
-
-    from simlab.c3vd import parse_poses
     from simlab.config import ConfigError, scene_from_dict
 
     folder = Path(folder)
@@ -330,12 +308,11 @@ def read_sequence_folder(folder: str | Path, frames=(0,), downscale: int = 1, sa
     meta_path = folder / "meta.json"
     if not meta_path.is_file():
         raise CalibrationError(f"sequence: {str(folder)!r} has no meta.json (expected a folder written by `simlab render`)")
-    text = _read_text(meta_path)
     try:
-        meta = json.loads(text)
-    except (ValueError, RecursionError) as e:
-        raise CalibrationError(f"{meta_path}: not readable JSON: {' '.join(str(e).split()) or 'nested too deeply'}") from None
-    if not isinstance(meta, dict) or "config" not in meta:
+        meta = read_meta(meta_path, str(meta_path))
+    except DataError as e:
+        raise CalibrationError(str(e)) from None
+    if "config" not in meta:
         raise CalibrationError(f"{meta_path}: no 'config' entry (expected meta.json of `simlab render`)")
     if not isinstance(meta["config"], dict):
         raise CalibrationError(f"{meta_path}: config: expected an object (the scene config), got {type(meta['config']).__name__}")
@@ -351,34 +328,29 @@ def read_sequence_folder(folder: str | Path, frames=(0,), downscale: int = 1, sa
     pose_path = folder / "pose.txt"
     if not pose_path.is_file():
         raise CalibrationError(f"sequence: {str(folder)!r} has no pose.txt")
-    text = _read_text(pose_path)
     try:
-        poses_all = parse_poses(text, str(pose_path))
-    except ValueError as e:
+        poses_all = parse_poses(read_text(pose_path, str(pose_path)), str(pose_path))
+    except DataError as e:
         raise CalibrationError(str(e)) from None
     for i in frames:
         if not (isinstance(i, int) and 0 <= i < len(poses_all)):
             raise CalibrationError(f"frames: expected indices in [0, {len(poses_all) - 1}] (pose.txt has {len(poses_all)} lines), got {i!r}")
-        if not (folder / FRAME_COLOR.format(i)).is_file():
-            raise CalibrationError(f"frames: {FRAME_COLOR.format(i)} is missing in {str(folder)!r}")
+        if not (folder / frame_name(i, "color")).is_file():
+            raise CalibrationError(f"frames: {frame_name(i, 'color')} is missing in {str(folder)!r}")
 
-    encoding = meta.get("color_encoding", cfg.render.color_encoding)
-    if encoding not in ("linear", "srgb"):
-        raise CalibrationError(f"{meta_path}: color_encoding: expected 'linear' or 'srgb', got {encoding!r}")
+    try:
+        encoding = meta_color_encoding(meta, str(meta_path), default=cfg.render.color_encoding)
+    except DataError as e:
+        raise CalibrationError(str(e)) from None
     targets, saturated = [], []
     for i in frames:
-        path = folder / FRAME_COLOR.format(i)
+        path = folder / frame_name(i, "color")
         try:
-            data = np.fromfile(path, dtype=np.uint8)
-        except OSError as e:
-            raise CalibrationError(f"{path}: cannot read ({e.strerror or e})") from None
-        raw = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-        if raw is None or raw.ndim != 3 or raw.size == 0:
-            raise CalibrationError(f"{path}: not a readable PNG (truncated or corrupt, {data.size} bytes)")
-        raw = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
-        if raw.shape[:2] != (cfg.camera.height, cfg.camera.width):
-            raise CalibrationError(f"{path}: expected {cfg.camera.width}x{cfg.camera.height} (meta.json), got {raw.shape[1]}x{raw.shape[0]}")
-        lin = _decode_color(raw, encoding)
+            lin = read_color(path, str(path), encoding)  # linear radiance (the inverse of the sRGB curve if 'srgb')
+        except DataError as e:
+            raise CalibrationError(str(e)) from None
+        if lin.shape[:2] != (cfg.camera.height, cfg.camera.width):
+            raise CalibrationError(f"{path}: expected {cfg.camera.width}x{cfg.camera.height} (meta.json), got {lin.shape[1]}x{lin.shape[0]}")
         sat = np.any(lin >= saturation, axis=-1)
         targets.append(_block_mean(lin, downscale))
         saturated.append(_block_mean(sat.astype(np.float32), downscale) > 0)

@@ -26,17 +26,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from colonorm.layout import COLOR_ENCODINGS, LIGHT_PROFILES, QUANTIZERS  # noqa: F401  (the format's vocabularies)
 from simlab.cameras import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
 
-LIGHT_PROFILES = ("cos", "exp")
 MATERIAL_MODELS = ("mucus", "diffuse", "emissive")
-COLOR_ENCODINGS = ("linear", "srgb")
 DENOISERS = ("off", "oidn")
 DENOISE_QUALITIES = ("high", "balanced", "fast")
 NORMAL_KINDS = ("shading", "face")
-QUANTIZERS = ("round", "truncate")
 
 
 class ConfigError(ValueError):

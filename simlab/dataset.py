@@ -109,11 +109,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
+from colonorm.layout import FOLDS_FORMAT
 
 TOOL = "simlab dataset"
 FORMAT = "simlab-dataset"
 FORMAT_VERSION = 1
-FOLDS_FORMAT = "colonorm-folds"  # colonorm.data.folds.FOLDS_FORMAT (importing that package loads torch)
 MAX_REPLACEMENTS = 10
 CONTACT_FRAMES = 4
 SCENES = Path(__file__).resolve().parent.parent / "scenes"

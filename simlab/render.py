@@ -60,7 +60,7 @@ def _define_sensor(mi):
             x, y, z = self.camera.rays(u, v, xp=dr)
             d_cam = mi.Vector3f(x, y, z)
             ray = mi.Ray3f(self.origin, self.rot @ d_cam, time, [])
-            inside = z > (math.cos(self.camera.max_half_angle) if self.camera.model == "omni" else 0.0)
+            inside = self.camera.in_fov(z)
             return ray, dr.select(inside, mi.Color3f(1.0), mi.Color3f(0.0))
 
         def sample_ray_differential(self, time, sample1, sample2, sample3, active=True):

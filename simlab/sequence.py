@@ -29,6 +29,7 @@ import trimesh
 
 from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
+from colonorm.layout import light_entry, meta_entries
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.cameras import make_camera
 from simlab.colon import build_colon
@@ -125,31 +126,16 @@ def frame_seed(seed: int, index: int) -> int:
 def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: bool, stats: SequenceStats | None = None) -> dict:
     """meta.json: the encodings written (``render.quantize``: round or floor; ``render.normals``: shading or
     flat face normals), the camera (with its omni ``affine_convention``), light, view types, config, versions."""
-    q = "floor" if cfg.render.quantize == "truncate" else "round"
     normals = "flat face" if cfg.render.normals == "face" else "interpolated shading"
+    light = light_entry(cfg.light.profile, cfg.light.mu, cfg.light.intensity, cfg.light.offset_mm, cfg.light.cutoff_deg)
     meta = {
         "format": "simlab-c3vd",
         "format_version": META_VERSION,
         "complete": complete,
         "preset": cfg.name,
         "seed": cfg.seed,
-        "n_frames": len(trajectory.view_type),
-        "units": {"length": "mm", "depth": "z-depth, mm", "angles": "degrees in config, radians in code"},
-        "camera_frame": "OpenCV: +x right, +y down, +z forward; pixel centres at integer coordinates",
-        "pose_format": "pose.txt: world_T_cam (camera to world), 16 values column-major, translation at 12-14, mm",
-        "depth_encoding": f"uint16 {q}(65535 * clip(z_mm / {DEPTH_RANGE_MM:g}, 0, 1)); 0 = no hit",
-        "normal_encoding": f"uint16 x3 {q}(65535 * (n + 1) / 2), {normals} normals, camera frame, facing the camera",
-        "color_encoding": cfg.render.color_encoding,
-        "intrinsics": camera.to_meta(),
-        "light": {
-            "profile": cfg.light.profile,
-            "mu": cfg.light.mu,
-            "intensity": cfg.light.intensity,
-            "offset_mm": list(cfg.light.offset_mm),
-            "cutoff_deg": cfg.light.cutoff_deg,
-            "formula": "cos(theta)^mu / d^2" if cfg.light.profile == "cos" else "exp(-mu (1 - cos theta)) / d^2",
-        },
-        "view_type": list(trajectory.view_type),
+        **meta_entries(camera, len(trajectory.view_type), cfg.render.color_encoding, trajectory.view_type,
+                       cfg.render.quantize, normals, light),
         "config": _config_json(cfg),
         "versions": {"simlab": __version__, **versions},
         "git_revision": git_revision(),

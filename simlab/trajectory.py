@@ -27,14 +27,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from colonorm.layout import KNOWN_VIEW_TYPES
 from simlab.colon import ColonMesh, _fail, _is_int, _is_real
 
 __all__ = ["KINDS", "VIEW_TYPES", "Trajectory", "TrajectoryConfig", "make_trajectory"]
 
 KINDS: tuple[str, ...] = ("barrel", "enface", "transition")
 """Trajectory kinds."""
-VIEW_TYPES: tuple[str, ...] = ("barrel", "enface", "transition")
-"""Per-frame view labels."""
+VIEW_TYPES: tuple[str, ...] = KNOWN_VIEW_TYPES
+"""Per-frame view labels (meta.json's ``view_type``: the format layer's vocabulary)."""
 
 _NOISE_TERMS = 4  # sinusoids per jitter channel
 _DISTANCE_STEP_MM = 0.25  # grid on which the en face camera distance is checked for clearance

@@ -22,9 +22,7 @@ import numpy as np
 
 from colonorm.files import atomic_write_text
 
-from colonorm.data.c3vd import DataError
-
-FOLDS_FORMAT = "colonorm-folds"
+from colonorm.layout import FOLDS_FORMAT, DataError, parse_frame_name  # noqa: F401  (FOLDS_FORMAT re-exported)
 
 
 class FoldRangeError(DataError, IndexError):
@@ -187,9 +185,10 @@ def make_folds(sequences, k: int = 5, test: int = 3, seed: int = 0) -> Folds:
 def is_sequence_folder(path: Path) -> bool:
     """A folder holding at least one ``NNNN_color.png``."""
     try:
-        return any(p.name.endswith("_color.png") and p.name.split("_")[0].isdigit() for p in Path(path).iterdir())
+        names = [parse_frame_name(p.name) for p in Path(path).iterdir()]
     except OSError:
         return False
+    return any(n is not None and n[1:] == ("color", "png") for n in names)
 
 
 def find_sequences(root: str | Path) -> list[str]:

@@ -81,7 +81,7 @@ class Regrid:
         v = np.where(inside, v, -10.0)
         self.iu = np.clip(np.floor(u + 0.5), 0, W - 1).astype(np.intp)
         self.iv = np.clip(np.floor(v + 0.5), 0, H - 1).astype(np.intp)
-        r_src = src.rays(self.iu, self.iv)
+        r_src = np.stack(src.rays(self.iu, self.iv), axis=-1)
         self.inside = inside & src.valid(r_src)
         self.coverage = float(self.inside.mean())
         """Fraction of output pixels that see into the source's field of view."""

@@ -73,7 +73,7 @@ def test_the_two_readings_differ_by_a_third_of_a_degree():
 def test_project_inverts_rays_for_both_readings(convention, size):
     cam = c3vd_camera(*size, affine_convention=convention)
     v, u = np.mgrid[0:cam.height:7, 0:cam.width:7].astype(float)
-    d = cam.rays(u, v)
+    d = np.stack(cam.rays(u, v), axis=-1)  # rays are (x, y, z) components, for every array module
     inside = cam.valid(d)
     pu, pv, ok = cam.project(d * 11.0)
     assert np.array_equal(ok, inside) and inside.mean() > 0.5

@@ -29,10 +29,17 @@ def test_depth_special_values():
 
 
 @settings(max_examples=60, deadline=None)
-@given(arrays(np.float64, (4, 6, 3), elements=st.floats(-1.0, 1.0)))
-def test_normals_round_trip_within_quantisation(n):
-    back = c3vd.decode_normals(c3vd.encode_normals(n))
-    assert np.all(np.abs(back - n) <= 1.0 / 65535 + 1e-6)
+@given(arrays(np.float64, (4, 6, 3), elements=st.floats(-1.0, 1.0)).filter(lambda v: np.all(np.linalg.norm(v, axis=-1) > 0.1)))
+def test_normals_round_trip_within_quantisation(v):
+    """Unit normals come back unit: the (one, shared) decoder renormalises and marks non-unit codes invalid."""
+    n = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    back, valid = c3vd.decode_normals(c3vd.encode_normals(n))
+    assert valid.all() and np.allclose(np.linalg.norm(back, axis=-1), 1.0, atol=1e-6)
+    # each component is within half a step (1/65535) before renormalising; projecting that error onto the
+    # tangent plane moves a component by at most (1 + sqrt(3)) / 2 of it
+    assert np.all(np.abs(back - n) <= (1 + np.sqrt(3)) / 2 / 65535 + 1e-6)
+    short, ok = c3vd.decode_normals(c3vd.encode_normals(0.5 * n))  # not unit (e.g. no hit): invalid, 0
+    assert not ok.any() and not short.any()
 
 
 def test_pose_text_is_column_major_with_translation_at_12_to_14():

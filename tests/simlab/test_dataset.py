@@ -310,7 +310,7 @@ def test_rerun_keeps_complete_sequences_and_renders_only_what_is_missing(serial,
     assert "contact_sheets/barrel_s100.png" not in changed and "folds.json" not in changed
     # in the damaged sequence only the frame that was missing (and the per-sequence files) were written again
     frames = {f for f in changed if f.startswith("enface_s101/") and f.split("/")[1][:4].isdigit()}
-    assert frames == {f"enface_s101/0002_{k}" for k in c3vd.FRAME_FILES} - {"enface_s101/0002_depth.tiff"}
+    assert frames == {f"enface_s101/{c3vd.frame_name(2, k)}" for k in c3vd.FRAME_FILES} - {"enface_s101/0002_depth.tiff"}
     assert (root / "enface_s101" / "0002_depth.tiff").read_bytes() == (serial[0] / "enface_s101" / "0002_depth.tiff").read_bytes()
     # the dataset's manifest recorded dataset.json once more: compared by the state it records
     assert_same_dataset(serial[0], root, final_state_manifests=frozenset({"enface_s101", "manifest.jsonl"}))

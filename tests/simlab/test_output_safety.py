@@ -69,7 +69,7 @@ def test_overwrite_removes_only_what_simlab_recorded(tmp_path):
     out = tmp_path / "s"
     render_sequence(small(), out, progress=False)
     listed = {json.loads(x).get("path") for x in (out / MANIFEST).read_text().splitlines()[1:]}
-    assert {c3vd.frame_name(1, "color.png"), "meta.json", "pose.txt", "colon.ply"} <= listed
+    assert {c3vd.frame_name(1, "color"), "meta.json", "pose.txt", "colon.ply"} <= listed
     (out / "my_notes.txt").write_text("mine")
     with pytest.raises(OutputError, match="holds files simlab render did not write: my_notes.txt"):
         render_sequence(small(spp=2), out, overwrite=True, progress=False)
@@ -140,7 +140,7 @@ def test_ctrl_c_stops_at_a_frame_boundary_and_a_rerun_finishes(tmp_path):
     assert "run the same command again" in err
     meta = json.loads((out / "meta.json").read_text())
     assert not meta["complete"]
-    done = [i for i in range(40) if (out / c3vd.frame_name(i, "color.png")).exists()]
+    done = [i for i in range(40) if (out / c3vd.frame_name(i, "color")).exists()]
     assert 2 <= len(done) < 40 and done == list(range(len(done)))
     with OwnedFolder(out, "simlab render") as f:  # every frame on disk is whole: its files match their hashes
         assert all(f.verified(c3vd.frame_name(i, k)) for i in done for k in c3vd.FRAME_FILES)

@@ -216,7 +216,7 @@ def sequence(tmp_path_factory):
     rng = np.random.default_rng(1)
     for i in range(2):
         rgb = rng.uniform(0, 1.2, (H, W, 3))  # some pixels clip (saturated)
-        c3vd.atomic_write_bytes(root / c3vd.frame_name(i, "color.png"), c3vd.png_bytes(c3vd.encode_color(rgb, "srgb")))
+        c3vd.atomic_write_bytes(root / c3vd.frame_name(i, "color"), c3vd.png_bytes(c3vd.encode_color(rgb, "srgb")))
     return root, Seeds({p.name: p.read_bytes() for p in root.iterdir()})
 
 
