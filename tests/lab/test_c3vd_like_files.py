@@ -27,7 +27,7 @@ from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import render_sequence
 
-from colonorm.cameras import OmniCamera, camera_from_meta
+from colonorm.cameras import OmniCamera, c3vd_camera, camera_from_meta
 from colonorm.data import open_sequence
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -70,6 +70,9 @@ def test_rendered_sequence_camera_matches_simlab(tmp_path, convention):
     d_sim, in_sim = make_camera(cfg.camera).pixel_rays()
     d, inside = seq.camera.pixel_rays()
     assert np.max(np.abs(d - d_sim)) < 1e-12 and np.array_equal(inside, in_sim)
+    # through meta.json colonorm gets the very camera simlab rendered with: the C3VD calibration
+    # rescaled to the frames, as colonorm assumes for a real C3VD folder of that size
+    assert seq.camera == make_camera(cfg.camera) == c3vd_camera(135, 108, affine_convention=convention)
 
 
 def test_c3vd_like_files_hold_truncated_face_normal_ground_truth(tmp_path):

@@ -71,6 +71,20 @@ def test_sequence_reads_back_to_its_ground_truth(rendered):
         assert f.view_type == traj.view_type[i]
 
 
+def test_simlab_and_colonorm_decode_the_same_frames(rendered):
+    """simlab's check reader and colonorm's Sequence read every file of the sequence to the same arrays."""
+    from simlab import c3vd
+
+    _, out, _, _ = rendered
+    seq = open_sequence(out)
+    for i in range(len(seq)):
+        a, b = c3vd.read_frame(out, i), seq.read_frame(i)
+        assert np.array_equal(a["rgb"], np.round(b.rgb * 255).astype(np.uint8))
+        for key in ("depth_mm", "depth_valid", "normals_cam", "normals_valid", "occlusion", "specular"):
+            assert np.array_equal(a[key], getattr(b, key)), key
+        assert not a["depth_mm"][~a["depth_valid"]].any() and not a["normals_cam"][~a["normals_valid"]].any()
+
+
 def test_dataset_item_at_native_resolution_is_the_ground_truth(rendered):
     cfg, out, traj, renderer = rendered
     ds = FrameTupleDataset(out, TupleConfig(view=ViewConfig(resolution=None)))
