@@ -228,6 +228,11 @@ def _coerce(value, hint, where: str):
     return value
 
 
+def _shown(key) -> str:
+    """A key as an error message shows it: as written when printable, else quoted (one line, whatever it holds)."""
+    return key if isinstance(key, str) and key.isprintable() else repr(key)
+
+
 def build_section(cls, values: dict, section: str):
     """Instantiate a section dataclass from a dict, naming ``section.field`` in every error."""
     hints = typing.get_type_hints(cls)
@@ -235,7 +240,7 @@ def build_section(cls, values: dict, section: str):
     kwargs = {}
     for key, value in values.items():
         if key not in known:
-            raise ConfigError(f"{section}.{key}: unknown key (known keys: {', '.join(known)})")
+            raise ConfigError(f"{section}.{_shown(key)}: unknown key (known keys: {', '.join(known)})")
         kwargs[key] = _coerce(value, hints[key], f"{section}.{key}")
     try:
         return cls(**kwargs)
@@ -261,7 +266,7 @@ def scene_from_dict(data: dict) -> SceneConfig:
     for key, value in top.items():
         if key not in hints:
             known = ", ".join(f.name for f in dataclasses.fields(SceneConfig))
-            raise ConfigError(f"{key}: unknown key (known keys: {known})")
+            raise ConfigError(f"{_shown(key)}: unknown key (known keys: {known})")
         top[key] = _coerce(value, hints[key], key)
     try:
         return SceneConfig(**top, **parts)

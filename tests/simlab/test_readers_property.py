@@ -310,3 +310,13 @@ def test_bad_meta_json_in_calibrate_names_the_file(sequence, work, raw, message)
     with pytest.raises(CalibrationError) as e:
         read_sequence_folder(root)
     assert str(e.value).startswith(f"{root / 'meta.json'}: {message}")
+
+
+def test_an_unprintable_unknown_key_is_named_on_one_line(tmp_path):
+    """Reproduction: hypothesis drew the TOML key "\\n"; the error then spanned two lines."""
+    from simlab.config import ConfigError, scene_from_dict
+
+    for data in ({"camera": {"\n": 1}}, {"\n": 1}):
+        with pytest.raises(ConfigError) as e:
+            scene_from_dict(data)
+        assert "\n" not in str(e.value) and "'\\n': unknown key" in str(e.value)
