@@ -68,9 +68,12 @@ def _os_error(path: Path, e: OSError) -> OSError:
     return type(e)(e.errno, f"{path}: cannot write ({reason})") if e.errno is not None else OSError(f"{path}: cannot write ({reason})")
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes, exclusive: bool = False) -> None:
     """Write ``data`` to a temporary file beside ``path``, flush it to disk, then rename it into place.
 
+    ``exclusive``: take the name only if nothing holds it at that instant (a hard link of the flushed temporary,
+    which fails on an existing name; where the file system has no hard links, the name is claimed with
+    ``O_EXCL`` first), so a file that appeared after the caller's check is never replaced: FileExistsError.
     Raises OSError naming ``path`` (a folder in its place, disk full, no permission)."""
     path = Path(path)
     if path.is_dir():
@@ -85,13 +88,37 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if exclusive:
+            _link_exclusive(tmp, path)
+            if os.path.lexists(tmp):  # the hard link's other name
+                os.unlink(tmp)
+        else:
+            os.replace(tmp, path)
     except BaseException as e:
-        if os.path.exists(tmp):
+        if os.path.lexists(tmp):
             os.unlink(tmp)
+        if isinstance(e, FileExistsError):
+            raise FileExistsError(errno.EEXIST, f"{path}: exists") from None
         if isinstance(e, OSError):
             raise _os_error(path, e) from None
         raise
+
+
+def _link_exclusive(tmp: str, path: Path) -> None:
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.ENOSYS, errno.EXDEV):
+            raise
+        # no hard links on this file system: claim the name exclusively, then move the temporary onto it
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, file_mode()))
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            os.unlink(path)  # the empty file this call just claimed
+            raise
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

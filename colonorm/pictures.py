@@ -73,6 +73,16 @@ def depth_error_figure(path, gt_mm, pred_mm, title: str = "", rgb=None, max_mm: 
         raise PictureError(f"{path.name}: could not draw the depth/error figure ({type(e).__name__}: {e})") from e
 
 
+def screenshot_png(img: np.ndarray) -> bytes:
+    """PNG bytes of a pyvista screenshot ``(H, W, 3 or 4)`` RGB(A) uint8."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(img[..., :3][..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return png.tobytes()
+
+
 def _polydata(mesh):
     import pyvista as pv
 
@@ -120,12 +130,7 @@ def mesh_pair_picture(path, recon_mesh, gt_mesh, title: str = "", camera_centres
             img = plotter.screenshot(None, return_img=True)
         finally:
             plotter.close()
-        import cv2
-
-        ok, png = cv2.imencode(".png", np.ascontiguousarray(img[..., :3][..., ::-1]))
-        if not ok:
-            raise RuntimeError("PNG encoding failed")
-        atomic_write_bytes(path, png.tobytes())
+        atomic_write_bytes(path, screenshot_png(img))
         return path
     except Exception as e:  # noqa: BLE001 - pyvista/VTK raise many kinds; one clear error for callers
         raise PictureError(f"{path.name}: could not render the mesh picture with pyvista off-screen "

@@ -687,6 +687,8 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 
 def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, folder: OwnedFolder | None,
               stop: Interruptible) -> TrainResult:
+    from tqdm import tqdm
+
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT
     ctx.barrier()
@@ -785,77 +787,66 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             panel_set = val_set if val_set is not None else train_set
             with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
                 panel_item = panel_set[len(panel_set) // 2]
-        return _steps(cfg, ctx, model, net, opt, sched, train_set, val_set, precision, loss_fn, start, end, steps_per_epoch,
-                      global_batch, offsets, result, save, log, stop, events, panel_item, t_start)
+        bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
+        step, t_log, n_log = start, time.perf_counter(), 0
+        sums: dict[str, float] = {}
+        while step < end:
+            epoch, offset = divmod(step, steps_per_epoch)
+            perm = epoch_order(len(train_set), cfg.seed, epoch)
+            batches = []
+            for j in range(offset, steps_per_epoch):
+                g = perm[j * global_batch:(j + 1) * global_batch]
+                batches.append(g[ctx.rank * cfg.batch_size:(ctx.rank + 1) * cfg.batch_size].tolist())
+            batches = batches[:end - step]
+            loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
+                                pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
+                                persistent_workers=False, worker_init_fn=ignore_interrupts)
+            for batch in loader:
+                batch = to_device(batch, ctx.device)
+                terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision, loss_fn)
+                if not torch.isfinite(terms.total):
+                    raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
+                opt.zero_grad(set_to_none=True)
+                terms.total.backward()
+                opt.step()
+                sched.step()
+                step += 1
+                vals = terms.as_floats()
+                result.losses.append(vals["total"])
+                for k, v in vals.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                n_log += 1
+                bar.update(1)
+                if step % cfg.log_every == 0 or step == end:
+                    now = time.perf_counter()
+                    rate = n_log / max(now - t_log, 1e-9)
+                    mean = ctx.mean({k: v / n_log for k, v in sums.items()})
+                    log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "precision": precision.name,
+                         "loss": mean})
+                    bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
+                                     "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
+                    sums, n_log, t_log = {}, 0, now
+                if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
+                    result.val = validate(model, val_set, ctx.device, cfg.val_tuples, precision=precision)
+                    log({"step": step, "val": result.val})
+                if panel_item is not None and (step % cfg.image_every == 0 or step == end):
+                    events.image(step, "prediction (target | depth | normals | error)",
+                                 prediction_panel(model, panel_item, ctx.device, precision))
+                interrupted = _stop_requested(stop, ctx)
+                if step % cfg.checkpoint_every == 0 or step == end or interrupted:
+                    save(step)
+                if interrupted:
+                    bar.close()
+                    raise Interrupted(f"{out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
+        bar.close()
+        result.step = step
+        result.seconds = time.perf_counter() - t_start
+        if ctx.main:
+            print(f"{cfg.preset}: step {step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
+        return result
     finally:
         if events is not None:
             events.close()
-
-
-def _steps(cfg, ctx, model, net, opt, sched, train_set, val_set, precision, loss_fn, start, end, steps_per_epoch, global_batch,
-           offsets, result, save, log, stop, events, panel_item, t_start) -> TrainResult:
-    """The optimisation loop of :func:`_train_in` (from ``start`` to ``end``)."""
-    from tqdm import tqdm
-
-    out = Path(cfg.out)
-    ckpt_path = out / CHECKPOINT
-    bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
-    step, t_log, n_log = start, time.perf_counter(), 0
-    sums: dict[str, float] = {}
-    while step < end:
-        epoch, offset = divmod(step, steps_per_epoch)
-        perm = epoch_order(len(train_set), cfg.seed, epoch)
-        batches = []
-        for j in range(offset, steps_per_epoch):
-            g = perm[j * global_batch:(j + 1) * global_batch]
-            batches.append(g[ctx.rank * cfg.batch_size:(ctx.rank + 1) * cfg.batch_size].tolist())
-        batches = batches[:end - step]
-        loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
-                            pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
-                            persistent_workers=False, worker_init_fn=ignore_interrupts)
-        for batch in loader:
-            batch = to_device(batch, ctx.device)
-            terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision, loss_fn)
-            if not torch.isfinite(terms.total):
-                raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
-            opt.zero_grad(set_to_none=True)
-            terms.total.backward()
-            opt.step()
-            sched.step()
-            step += 1
-            vals = terms.as_floats()
-            result.losses.append(vals["total"])
-            for k, v in vals.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n_log += 1
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == end:
-                now = time.perf_counter()
-                rate = n_log / max(now - t_log, 1e-9)
-                mean = ctx.mean({k: v / n_log for k, v in sums.items()})
-                log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "precision": precision.name,
-                     "loss": mean})
-                bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
-                                 "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
-                sums, n_log, t_log = {}, 0, now
-            if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
-                result.val = validate(model, val_set, ctx.device, cfg.val_tuples, precision=precision)
-                log({"step": step, "val": result.val})
-            if panel_item is not None and (step % cfg.image_every == 0 or step == end):
-                events.image(step, "prediction (target | depth | normals | error)",
-                             prediction_panel(model, panel_item, ctx.device, precision))
-            interrupted = _stop_requested(stop, ctx)
-            if step % cfg.checkpoint_every == 0 or step == end or interrupted:
-                save(step)
-            if interrupted:
-                bar.close()
-                raise Interrupted(f"{out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
-    bar.close()
-    result.step = step
-    result.seconds = time.perf_counter() - t_start
-    if ctx.main:
-        print(f"{cfg.preset}: step {step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
-    return result
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:

@@ -444,6 +444,16 @@ def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
 
 
 @torch.no_grad()
+def _refine_batch(model: NormalDepthRefiner, batch: dict, init_fn: InitFn, integrator: str, device, precision: Precision):
+    """The refinement of a collated batch from its init (the field-of-view mask where every image has one)."""
+    mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
+    if mask is not None and not mask.flatten(1).any(1).all():
+        mask = None
+    d0, n0 = init_fn(batch, False)
+    return model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
+                 n0.to(device) if n0 is not None else None, integrator=integrator, precision=precision)
+
+
 def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, integrator: str, max_tuples: int,
                 batch_size: int = 4, device: str | torch.device = "cpu", precision: Precision = FLOAT32) -> dict:
     """Mean depth metrics (:func:`colonorm.metrics.depth_metrics`, median-scaled) of the refined depth and
@@ -464,12 +474,7 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
             if not items:
                 continue
             batch = _to_device(default_collate(items), device)
-            mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
-            if mask is not None and not mask.flatten(1).any(1).all():
-                mask = None
-            d0, n0 = init_fn(batch, False)
-            out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
-                        n0.to(device) if n0 is not None else None, integrator=integrator, precision=precision)
+            out = _refine_batch(model, batch, init_fn, integrator, device, precision)
             gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
             if "fov_mask" in batch:
                 gt_mask = gt_mask & _bool(batch["fov_mask"])
@@ -500,13 +505,7 @@ def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, int
     was_training = model.training
     model.eval()
     try:
-        batch = _to_device(default_collate([item]), device)
-        mask = _bool(batch["fov_mask"]) if "fov_mask" in batch else None
-        if mask is not None and not mask.flatten(1).any(1).all():
-            mask = None
-        d0, n0 = init_fn(batch, False)
-        out = model(batch["rgb"], batch["K"], mask, d0.to(device) if d0 is not None else None,
-                    n0.to(device) if n0 is not None else None, integrator=integrator, precision=precision)
+        out = _refine_batch(model, _to_device(default_collate([item]), device), init_fn, integrator, device, precision)
     finally:
         model.train(was_training)
     has_gt = bool(item.get("has_gt", True))

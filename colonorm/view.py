@@ -611,48 +611,15 @@ def _check_screenshot(path: Path, overwrite: bool) -> None:
 
 def _write_png(path: Path, data: bytes, overwrite: bool) -> None:
     """Write ``data`` to ``path`` atomically; without ``overwrite`` the name is taken only if nothing holds it
-    at that instant (a hard link of the flushed temporary, which fails on an existing name), so a file that
-    appeared after the first check is never replaced."""
-    import errno
-    import tempfile
-
-    from colonorm.files import atomic_write_bytes, file_mode
+    at that instant (:func:`colonorm.files.atomic_write_bytes` ``exclusive``), so a file that appeared after
+    the first check is never replaced."""
+    from colonorm.files import atomic_write_bytes
 
     _check_screenshot(path, overwrite)  # again, just before writing: the render took a while
-    if overwrite:
-        atomic_write_bytes(path, data)
-        return
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as e:
-        raise OSError(e.errno, f"{path}: cannot write ({e.strerror or e})") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), file_mode())
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            raise
-        except OSError as e:
-            if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.ENOSYS, errno.EXDEV):
-                raise
-            # no hard links on this file system: claim the name exclusively, then move the temporary onto it
-            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, file_mode()))
-            try:
-                os.replace(tmp, path)
-            except OSError:
-                os.unlink(path)  # the empty file this call just claimed
-                raise
+        atomic_write_bytes(path, data, exclusive=not overwrite)
     except FileExistsError:
         raise ViewError(f"{path}: exists; pass --overwrite to replace it") from None
-    except OSError as e:
-        raise OSError(e.errno, f"{path}: cannot write ({e.strerror or e})") from None
-    finally:
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
 
 
 EGL_WINDOW = ("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -701,7 +668,7 @@ def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes 
     """The picture as PNG bytes (``screenshot`` set), or None after the interactive window closed."""
     import pyvista as pv
 
-    from colonorm.pictures import PictureError
+    from colonorm.pictures import PictureError, screenshot_png
 
     panels = len(geo.clouds)
     clim = [0.0, float(max(geo.n_frames - 1, 1))]
@@ -726,16 +693,12 @@ def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes 
             img = plotter.screenshot(None, return_img=True)
         finally:
             plotter.close()
-        import cv2
-
-        ok, png = cv2.imencode(".png", np.ascontiguousarray(img[..., :3][..., ::-1]))
-        if not ok:
-            raise RuntimeError("PNG encoding failed")
+        png = screenshot_png(img)
     except Exception as e:  # noqa: BLE001 - pyvista/VTK raise many kinds; one clear error
         name = screenshot.name if screenshot is not None else "the view"
         raise PictureError(f"{name}: could not render with pyvista{' off-screen' if screenshot is not None else ''} "
                            f"({type(e).__name__}: {e})") from e
-    return png.tobytes()
+    return png
 
 
 # ----------------------------------------------------------------------------------------------
