@@ -21,6 +21,7 @@ import tyro
 from colonorm.data.folds import Folds, write_folds
 from simlab.cli import apply_overrides
 from simlab.config import load_scene, override
+from simlab.dataset import planning_error
 from simlab.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,11 +71,14 @@ def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True)
                 scene = override(scene, "trajectory", n_frames=cfg.frames, transition_frames=max(1, cfg.frames // 3))
             scene = apply_overrides(scene, frames=cfg.frames, resolution=(cfg.width, cfg.height), spp=cfg.spp, seed=seed, mu=cfg.mu)
             name = sequence_name(preset, seed, cfg.mu)
-            try:
+            # only a colon the trajectory cannot be planned in moves on to the next seed; any other error (a
+            # folder locked by a concurrent run, a changed config) stops, or the set would silently change
+            reason = planning_error(scene)
+            if reason is None:
                 render_sequence(scene, root / name, progress=progress)
                 made.append(name)
-            except ValueError as e:  # a colon the trajectory cannot be planned in
-                skipped.append({"sequence": name, "reason": str(e)})
+            else:
+                skipped.append({"sequence": name, "reason": reason})
             seed += 1
             if seed > cfg.first_seed + 10 * (cfg.train_seeds + cfg.test_seeds):
                 raise RuntimeError(f"{preset}: could not plan enough trajectories; last errors: {skipped[-3:]}")
