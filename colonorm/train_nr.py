@@ -195,6 +195,12 @@ class TrainNRConfig:
 # ----------------------------------------------------------------------------------------------
 
 
+def run_config(cfg: TrainNRConfig, light: LightModel) -> dict:
+    """The resolved config that config.json, checkpoint.pt and model.pt record: every field of ``cfg``
+    (JSON types) and the light the networks assumed (``light_model``, :meth:`LightModel.to_dict`)."""
+    return {**_jsonable(cfg), "light_model": light.to_dict()}
+
+
 def resolve_light(spec: str, dataset, model: RefineConfig) -> LightModel:
     """The :class:`LightModel` of ``spec`` (see the module docstring) for training on ``dataset``
     (its ``sources`` are read with 'sequence') with the networks ``model``. Fields the light does not
@@ -578,7 +584,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
                               "--model.flat-depth to the scene's typical depth in mm (or start from an ND init)")
     init_fn = init_fn if init_fn is not None else make_init(cfg.init)
     out = Path(cfg.out)
-    resolved = {**_jsonable(cfg), "light_model": light.to_dict()}
+    resolved = run_config(cfg, light)
     data = data_record(dataset, val_dataset, cfg.folds)
     with open_run_folder(out, TOOL, cfg.resume) as folder, Interruptible() as stop:
         return _fit_in(cfg, folder, stop, dataset, val_dataset, init_fn, resolved, data)

@@ -200,12 +200,19 @@ def test_refiners_are_run_as_trained_and_evaluated_per_iteration_count(root):
 
     from colonorm.models.refine import NormalDepthRefiner, RefineConfig
 
+    from colonorm.data.dataset import TupleConfig
+    from colonorm.data.regrid import ViewConfig
+    from colonorm.lightfield import LightModel
+    from colonorm.train_nr import TrainNRConfig, run_config
+
     torch.manual_seed(0)
     model = NormalDepthRefiner(RefineConfig(width=8, resblocks=1, integrator_width=4))
     run_dir = root / "runs" / "nr"
     run_dir.mkdir(parents=True)
-    config = {"model": dataclasses.asdict(model.cfg), "init": "flat",
-              "tuples": {"view": {"resolution": [64, 64], "fov_deg": 100.0, "crop": None, "depth_mode": "tangent"}}}
+    cfg = TrainNRConfig(model=model.cfg, init="flat", tuples=TupleConfig(view=ViewConfig(resolution=(64, 64), fov_deg=100.0)))
+    config = run_config(cfg, LightModel.of(model.cfg))  # the record train-nr writes, as it writes it
+    # a model of before the light was recorded: the same record without its light fields
+    del config["light"], config["light_model"]
     torch.save({"model": model.state_dict(), "config": config}, run_dir / "model.pt")
     settings = dataclasses.replace(SETTINGS, resize_predictions=True, surfaces=False)
     rep = evaluate(root / "data", root / "folds.json", (), root / "out_nr", refiners=(run_dir / "model.pt",),
@@ -236,8 +243,11 @@ def test_evaluate_records_the_light_each_refiner_assumed(root):
     import tifffile
     import torch
 
+    from colonorm.data.dataset import TupleConfig
+    from colonorm.data.regrid import ViewConfig
     from colonorm.lightfield import LightModel
     from colonorm.models.refine import NormalDepthRefiner, RefineConfig, refine
+    from colonorm.train_nr import TrainNRConfig, run_config
 
     torch.manual_seed(0)
     cfg = RefineConfig(width=8, resblocks=1, integrator_width=4, mu=3.5)
@@ -247,8 +257,8 @@ def test_evaluate_records_the_light_each_refiner_assumed(root):
     light = LightModel(mu=3.5, intensity=420.0, source="calibration cal/calibration.json")
     run_dir = root / "runs" / "calibrated"
     run_dir.mkdir(parents=True)
-    config = {"model": dataclasses.asdict(cfg), "init": "flat", "light": "cal/calibration.json", "light_model": light.to_dict(),
-              "tuples": {"view": {"resolution": [W, H], "fov_deg": 100.0, "crop": None, "depth_mode": "tangent"}}}
+    config = run_config(TrainNRConfig(model=cfg, init="flat", light="cal/calibration.json",
+                                      tuples=TupleConfig(view=ViewConfig(resolution=(W, H), fov_deg=100.0))), light)
     torch.save({"model": model.state_dict(), "config": config}, run_dir / "model.pt")
     settings = dataclasses.replace(SETTINGS, resize_predictions=True, surfaces=False)
     rep = evaluate(root / "data", root / "folds.json", (), root / "out_cal", refiners=(run_dir / "model.pt",), settings=settings,

@@ -20,8 +20,15 @@ from colonorm.losses import (
     specular_mask,
 )
 
-torch.manual_seed(0)
 D64 = torch.float64
+
+
+@pytest.fixture(autouse=True)
+def seeded():
+    """Every test draws its random inputs from seed 0, whatever ran before it (and leaves the global RNG as found)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        yield
 
 
 def K_of(B=1, H=12, W=16, f=12.0, dtype=D64):

@@ -21,6 +21,7 @@ import torch
 import colonorm.train as train_mod
 from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name, parse_poses, read_depth, read_normals
 from colonorm.losses import MONODEPTH2, InitLossWeights
+from colonorm.models.resnet import ResNet18Encoder
 from colonorm.predict import predict
 from colonorm.train import TrainConfig, config_from_cli, load_checkpoint, preset_config, read_log, train_nd
 
@@ -262,6 +263,25 @@ def test_monodepth2_preset_trains_without_normals(plane, tmp_path):
 def test_encoder_weights_option(plane, tmp_path):
     with pytest.raises(FileNotFoundError, match="encoder weights: .*missing.pth does not exist"):
         train_nd(config(plane, tmp_path / "w", steps=1, encoder_weights=tmp_path / "missing.pth"))
+    # Oracle: a torchvision-style file of known values; after one Adam step of lr 1e-7 both encoders hold them
+    # (each weight moves by at most ~lr), the depth encoder as given, the pose encoder's conv1 split over its frames
+    gen = torch.Generator().manual_seed(5)
+    state = {k: torch.randn(v.shape, generator=gen) if v.is_floating_point() else v
+             for k, v in ResNet18Encoder(1).state_dict().items()}
+    state["fc.weight"] = torch.zeros(1000, 512)  # torchvision's classifier is ignored
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    train_nd(config(plane, tmp_path / "loaded", steps=1, lr=1e-7, encoder_weights=path))
+    model, _, _ = load_checkpoint(tmp_path / "loaded" / "checkpoint.pt")
+    for name in ("layer3.1.conv2.weight", "conv1.weight"):
+        got = model.encoder.state_dict()[name]
+        assert torch.allclose(got, state[name], atol=1e-5), name
+    pose_conv1 = model.pose_encoder.state_dict()["conv1.weight"]
+    frames = pose_conv1.shape[1] // 3
+    assert torch.allclose(pose_conv1, state["conv1.weight"].repeat(1, frames, 1, 1) / frames, atol=1e-5)
+    train_nd(config(plane, tmp_path / "fresh", steps=1, lr=1e-7))  # without the option: not those values
+    fresh, _, _ = load_checkpoint(tmp_path / "fresh" / "checkpoint.pt")
+    assert not torch.allclose(fresh.encoder.state_dict()["conv1.weight"], state["conv1.weight"], atol=1e-2)
 
 
 def test_ddp_two_gloo_processes(plane, tmp_path):

@@ -16,7 +16,7 @@ import trimesh
 from simlab.calibrate import CalibrationConfig, CalibrationError, calibrate_light, saturation_weight, scaled_camera_config
 from simlab.cameras import CameraConfig, make_camera
 from simlab.cli import main
-from simlab.config import LightConfig, MaterialConfig, RenderConfig
+from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
 from simlab.render import Renderer
 from simlab.shapes import cylinder
 
@@ -178,7 +178,10 @@ def test_cli_calibrate_barrel_preset(tmp_path, capsys):
     out = tmp_path / "cal"
     main(["calibrate", str(seq), "--out", str(out), "--frames", "0", "1", "--init-mu", "3.2", "--no-progress"])
     data = json.loads((out / "calibration.json").read_text())
-    assert abs(data["mu"] - 2.0) < 0.05 and abs(data["intensity"] / 2500.0 - 1.0) < 0.02, (data["mu"], data["intensity"])
+    truth = load_scene(ROOT / "scenes" / "barrel.toml").light  # the preset's own light, whatever it is
+    assert abs(data["mu"] - truth.mu) < 0.05 and abs(data["intensity"] / truth.intensity - 1.0) < 0.02, \
+        (data["mu"], data["intensity"], truth)
+    assert abs(3.2 - truth.mu) > 0.5, "the fit must start away from the truth for the check to mean anything"
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ validation messages.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -259,24 +260,34 @@ def _self_clear(colon: ColonMesh, r_max: float) -> bool:
 
 
 def test_no_self_intersection(polyp_colon: ColonMesh) -> None:
-    assert _self_clear(polyp_colon, 23.0 * 1.1)
+    cfg = ColonConfig(n_sessile_polyps=3, n_pedunculated_polyps=2)  # the fixture's config
+    assert _self_clear(polyp_colon, cfg.max_radius_mm * 1.1)
     # Every wall vertex is nearest to its own ring: no other part of the tube reaches it.
-    n_wall = polyp_colon.arclength.size * 161
+    per_ring = cfg.n_around + 1  # the seam column is duplicated for uv
+    n_wall = polyp_colon.arclength.size * per_ring
     v = polyp_colon.vertices[:n_wall]
     _, ring = cKDTree(polyp_colon.centreline).query(v)
-    assert np.array_equal(ring, np.repeat(np.arange(polyp_colon.arclength.size), 161))
+    assert np.array_equal(ring, np.repeat(np.arange(polyp_colon.arclength.size), per_ring))
 
 
 def test_self_intersection_checked_or_rejected() -> None:
     cfg = ColonConfig(length_mm=900.0, n_bends=12, max_bend_angle_deg=180.0, segment="descending", bend_radius_mm=30.0,
                       ring_spacing_mm=2.0, n_around=32)
+    built = rejected = 0
     for seed in range(4):
         try:
             colon = build_colon(cfg, seed)
         except ValueError as err:
             assert str(err).startswith("n_bends:")
+            rejected += 1
             continue
+        built += 1
         assert _self_clear(colon, cfg.max_radius_mm)
+    assert built >= 1, "every seed was rejected: the self-clearance check of a built colon never ran"
+    # the rejection branch is real too: a tube far too long for its bends cannot stay clear of itself
+    crowded = dataclasses.replace(cfg, length_mm=4000.0, n_bends=40)
+    with pytest.raises(ValueError, match="^n_bends:"):
+        build_colon(crowded, 0)
 
 
 def test_face_normals_point_into_lumen(polyp_colon: ColonMesh) -> None:
