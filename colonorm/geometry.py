@@ -8,6 +8,7 @@ the relative pose ``src_T_tgt`` maps target-camera points into the source camera
 
 from __future__ import annotations
 
+import kornia
 import torch
 import torch.nn.functional as F
 
@@ -28,6 +29,22 @@ def check_tensor(name: str, x, channels: int | None = None, ndim: int = 4, finit
     # one reduction first: a finite sum means every value is finite (a NaN or inf makes it NaN or inf); only
     # when it is not (a bad value, or an overflow of the sum) are the values checked one by one
     if finite and x.is_floating_point() and not torch.isfinite(x.sum()) and not torch.isfinite(x).all():
+        raise ValueError(f"{name}: expected finite values, got {int((~torch.isfinite(x)).sum())} NaN/inf")
+
+
+def check_images(name: str, x, channels: int, multiple: int = 32) -> None:
+    """Raise ``ValueError`` unless ``x`` is a finite ``(B, channels, H, W)`` tensor with H, W divisible by ``multiple``."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.ndim != 4:
+        raise ValueError(f"{name}: expected shape (B, {channels}, H, W), got {tuple(x.shape)}")
+    if x.shape[1] != channels:
+        raise ValueError(f"{name}: expected {channels} channels, got shape {tuple(x.shape)}")
+    H, W = x.shape[-2:]
+    if H % multiple or W % multiple:
+        raise ValueError(f"{name}: expected height and width divisible by {multiple}, got {H}x{W} (HxW); "
+                         f"e.g. {max(multiple, H // multiple * multiple)}x{max(multiple, W // multiple * multiple)}")
+    if not torch.isfinite(x).all():
         raise ValueError(f"{name}: expected finite values, got {int((~torch.isfinite(x)).sum())} NaN/inf")
 
 
@@ -119,14 +136,25 @@ def reproject(depth_tgt: torch.Tensor, K: torch.Tensor, src_T_tgt: torch.Tensor)
     return project(transform_points(src_T_tgt, backproject(depth_tgt, K)), K)
 
 
+def invert_rigid(T: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid ``(B, 4, 4)`` transforms, ``[R^T | -R^T t]`` (kornia's ``inverse_transformation``)."""
+    return kornia.geometry.linalg.inverse_transformation(T)
+
+
 def relative_pose(world_T_tgt: torch.Tensor, world_T_src: torch.Tensor) -> torch.Tensor:
     """``src_T_tgt = (world_T_src)^-1 world_T_tgt`` for rigid ``(B, 4, 4)`` poses."""
-    R, t = world_T_src[:, :3, :3], world_T_src[:, :3, 3:]
-    inv = torch.zeros_like(world_T_src)
-    inv[:, :3, :3] = R.transpose(1, 2)
-    inv[:, :3, 3:] = -R.transpose(1, 2) @ t
-    inv[:, 3, 3] = 1.0
-    return inv @ world_T_tgt
+    return invert_rigid(world_T_src) @ world_T_tgt
+
+
+def face_camera(normals: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``(B, 3, H, W)`` reflected where they face away from the camera.
+
+    ``n' = n - 2 max(0, n . r) r`` with ``r`` the unit viewing ray (``ray_dirs`` ``(B, 3, H, W)``, any
+    length, e.g. :func:`rays`): identity where ``n . r <= 0``, a reflection (``n' . r = -n . r``, unit
+    length kept) elsewhere; continuous at ``n . r = 0``.
+    """
+    r = unit(ray_dirs)
+    return normals - 2.0 * (normals * r).sum(1, keepdim=True).clamp(min=0.0) * r
 
 
 def sample(image: torch.Tensor, pix: torch.Tensor, mode: str = "bilinear") -> tuple[torch.Tensor, torch.Tensor]:

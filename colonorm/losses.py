@@ -159,11 +159,31 @@ def specular_mask(image: torch.Tensor, threshold: float = 0.98, min_specular: fl
     return m
 
 
-def projection_mask(pix: torch.Tensor, computed_depth: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """1 where the projected pixel falls inside the source image (within its pixels' extent,
-    ``[-0.5, W - 0.5)``) and in front of its camera."""
-    inside = (pix[..., 0] >= -0.5) & (pix[..., 0] < width - 0.5) & (pix[..., 1] >= -0.5) & (pix[..., 1] < height - 0.5)
-    return (inside.unsqueeze(1) & (computed_depth > 0)).to(computed_depth.dtype)
+def projection_mask(inside: torch.Tensor, computed_depth: torch.Tensor) -> torch.Tensor:
+    """1 where the projected pixel falls inside the source image (``inside``, the mask
+    :func:`colonorm.geometry.sample` returns: within its pixels' extent) and in front of its camera
+    (``computed_depth`` > 0), ``(B, 1, H, W)`` in ``computed_depth``'s dtype."""
+    return ((inside > 0) & (computed_depth > 0)).to(computed_depth.dtype)
+
+
+def refined_normal_consistency(normals_tgt: list[torch.Tensor], normals_src: list[torch.Tensor], Ks: list[torch.Tensor],
+                               depth_gt: torch.Tensor, depth_valid: torch.Tensor, src_T_tgt: torch.Tensor) -> torch.Tensor:
+    """NR's L_norm summed over refinement steps: ``|N_s<p_s> - R_{t->s} N_t|_1`` averaged over the target
+    pixels with ground-truth depth whose warp (by that depth) lands inside the source image. Step ``i``
+    has the target's and source's normals ``(B, 3, h_i, w_i)`` and its intrinsics ``Ks[i]``; ``depth_gt``
+    and ``depth_valid`` ``(B, 1, H, W)`` are resized to each step's size (nearest)."""
+    total = depth_gt.new_zeros(())
+    for n_t, n_s, K_i in zip(normals_tgt, normals_src, Ks):
+        size = n_t.shape[-2:]
+        d = F.interpolate(depth_gt, size=size, mode="nearest")
+        valid = F.interpolate(depth_valid.float(), size=size, mode="nearest") * (d > 0).float()
+        d = torch.where(valid > 0, d, torch.ones_like(d))
+        pix, computed = reproject(d, K_i, src_T_tgt)
+        n_at, inside = sample(n_s, pix)
+        m = valid * projection_mask(inside, computed)
+        err = normal_consistency(unit(n_at), n_t, src_T_tgt)
+        total = total + (err * m).sum() / m.sum().clamp(min=1.0)
+    return total
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,10 +380,10 @@ def init_loss(
         errors, valids, norm_terms, depth_terms = [], [], [], []
         for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
             pix, computed = reproject(depth, K, T)
-            warped, _ = sample(src, pix)
+            warped, inside = sample(src, pix)
             errors.append(photometric_error(warped, target, weights.ssim_alpha))
             if weights.invalid_projections == "mask":
-                valids.append(projection_mask(pix, computed, H, W))
+                valids.append(projection_mask(inside, computed))
             if (use_norm or use_depth) and not weights.consistency_to_pose:
                 pix, computed = reproject(depth, K, T.detach())
             if use_norm:

@@ -55,7 +55,7 @@ from colonorm.files import (
     versions,
 )
 from colonorm.events import EventLog
-from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss, upsample_depth  # noqa: F401  (upsample_depth: re-exported)
+from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
 

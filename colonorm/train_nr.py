@@ -60,7 +60,6 @@ from typing import Annotated, Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import tyro
 from torch.utils.data import DataLoader, Dataset
 
@@ -77,10 +76,9 @@ from colonorm.files import (
     versions,
 )
 from colonorm.events import EventLog
-from colonorm.geometry import reproject, sample, unit
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
-from colonorm.losses import dfn_loss, gt_loss, median_scale, normal_consistency, projection_mask
-from colonorm.models.refine import NormalDepthRefiner, RefineConfig, Refinement, config_from_dict
+from colonorm.losses import dfn_loss, gt_loss, median_scale, refined_normal_consistency
+from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from_dict
 from colonorm.precision import FLOAT32, Precision, choose_precision
 
 PHASES = (1, 2, 3)
@@ -296,24 +294,6 @@ def _bool(x: torch.Tensor) -> torch.Tensor:
     return x if x.dtype == torch.bool else x > 0.5
 
 
-def refined_normal_consistency(tgt: Refinement, src: Refinement, depth_gt: torch.Tensor, depth_valid: torch.Tensor,
-                               src_T_tgt: torch.Tensor) -> torch.Tensor:
-    """L_norm summed over refinement steps: ``|N_s<p_s> - R_{t->s} N_t|_1`` averaged over target pixels
-    with ground-truth depth whose warp (by that depth) lands inside the source image."""
-    total = depth_gt.new_zeros(())
-    for n_t, n_s, K_i in zip(tgt.normals, src.normals, tgt.K):
-        size = n_t.shape[-2:]
-        d = F.interpolate(depth_gt, size=size, mode="nearest")
-        valid = F.interpolate(depth_valid.float(), size=size, mode="nearest") * (d > 0).float()
-        d = torch.where(valid > 0, d, torch.ones_like(d))
-        pix, computed = reproject(d, K_i, src_T_tgt)
-        n_at, _ = sample(n_s, pix)
-        m = valid * projection_mask(pix, computed, size[0], size[1])
-        err = normal_consistency(unit(n_at), n_t, src_T_tgt)
-        total = total + (err * m).sum() / m.sum().clamp(min=1.0)
-    return total
-
-
 def _to_device(batch: dict, device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -360,7 +340,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
             d_s, n_s = init_fn(batch, True)
             src = model(batch["src_rgb"][:, 0], K, mask, d_s.to(dev) if d_s is not None else None,
                         n_s.to(dev) if n_s is not None else None, integrator=kind, precision=precision)
-            parts["norm"] = refined_normal_consistency(out, src, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
+            parts["norm"] = refined_normal_consistency(out.normals, src.normals, out.K, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
     if phase in (2, 3):
         fov = mask if mask is not None else None
         parts["dfn"] = dfn_loss(out.depths, out.normals, out.K, fov)
@@ -771,5 +751,5 @@ def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
 
 
 __all__ = ["LEGACY_LIGHT_SOURCE", "NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",
-           "plot_nr_curves", "recorded_light", "refined_normal_consistency", "resolve_light", "set_phase", "train_nr", "train_step",
+           "plot_nr_curves", "recorded_light", "resolve_light", "set_phase", "train_nr", "train_step",
            "validate_nr"]

@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
+from simlab.validation import fail, is_int, is_real
+
 if TYPE_CHECKING:  # pragma: no cover
     import trimesh
 
@@ -74,22 +76,6 @@ _CHUNK = 1 << 16  # points per chunk when evaluating the fold sum (bounds tempor
 # --------------------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------------------
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-
-
-def _is_real(value: object) -> bool:
-    return (
-        isinstance(value, (int, float, np.integer, np.floating))
-        and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(float(value))
-    )
-
-
-def _fail(name: str, expected: str, got: object) -> None:
-    raise ValueError(f"{name}: expected {expected}, got {got!r}")
 
 
 @dataclass(frozen=True)
@@ -142,77 +128,77 @@ class ColonConfig:
     """Vertices per ring (the seam column is stored twice so that uv is continuous)."""
 
     def __post_init__(self) -> None:
-        if not (_is_real(self.length_mm) and self.length_mm > 0):
-            _fail("length_mm", "a finite number > 0", self.length_mm)
+        if not (is_real(self.length_mm) and self.length_mm > 0):
+            fail("length_mm", "a finite number > 0", self.length_mm)
         if self.segment not in SEGMENTS:
-            _fail("segment", f"one of {SEGMENTS}", self.segment)
-        if self.radius_mm is not None and not (_is_real(self.radius_mm) and self.radius_mm > 0):
-            _fail("radius_mm", "None or a finite number > 0", self.radius_mm)
-        if not (_is_real(self.radius_variation) and 0 <= self.radius_variation < 0.5):
-            _fail("radius_variation", "a number in [0, 0.5)", self.radius_variation)
-        if not _is_real(self.bend_radius_mm):
-            _fail("bend_radius_mm", "a finite number", self.bend_radius_mm)
+            fail("segment", f"one of {SEGMENTS}", self.segment)
+        if self.radius_mm is not None and not (is_real(self.radius_mm) and self.radius_mm > 0):
+            fail("radius_mm", "None or a finite number > 0", self.radius_mm)
+        if not (is_real(self.radius_variation) and 0 <= self.radius_variation < 0.5):
+            fail("radius_variation", "a number in [0, 0.5)", self.radius_variation)
+        if not is_real(self.bend_radius_mm):
+            fail("bend_radius_mm", "a finite number", self.bend_radius_mm)
         r_max = self.max_radius_mm
         if self.bend_radius_mm < 1.5 * r_max:
-            _fail("bend_radius_mm", f">= 1.5 x the largest lumen radius ({1.5 * r_max:.6g} mm)", self.bend_radius_mm)
-        if not (_is_int(self.n_bends) and self.n_bends >= 0):
-            _fail("n_bends", "an int >= 0", self.n_bends)
-        if not (_is_real(self.max_bend_angle_deg) and 0 <= self.max_bend_angle_deg <= 180):
-            _fail("max_bend_angle_deg", "a number in [0, 180]", self.max_bend_angle_deg)
-        if not (_is_real(self.fold_width_mm) and self.fold_width_mm > 0):
-            _fail("fold_width_mm", "a finite number > 0", self.fold_width_mm)
-        if not (_is_real(self.fold_spacing_jitter) and 0 <= self.fold_spacing_jitter < 1):
-            _fail("fold_spacing_jitter", "a number in [0, 1)", self.fold_spacing_jitter)
-        if not _is_real(self.fold_spacing_mm) or self.fold_spacing_mm <= 0:
-            _fail("fold_spacing_mm", "a finite number > 0", self.fold_spacing_mm)
+            fail("bend_radius_mm", f">= 1.5 x the largest lumen radius ({1.5 * r_max:.6g} mm)", self.bend_radius_mm)
+        if not (is_int(self.n_bends) and self.n_bends >= 0):
+            fail("n_bends", "an int >= 0", self.n_bends)
+        if not (is_real(self.max_bend_angle_deg) and 0 <= self.max_bend_angle_deg <= 180):
+            fail("max_bend_angle_deg", "a number in [0, 180]", self.max_bend_angle_deg)
+        if not (is_real(self.fold_width_mm) and self.fold_width_mm > 0):
+            fail("fold_width_mm", "a finite number > 0", self.fold_width_mm)
+        if not (is_real(self.fold_spacing_jitter) and 0 <= self.fold_spacing_jitter < 1):
+            fail("fold_spacing_jitter", "a number in [0, 1)", self.fold_spacing_jitter)
+        if not is_real(self.fold_spacing_mm) or self.fold_spacing_mm <= 0:
+            fail("fold_spacing_mm", "a finite number > 0", self.fold_spacing_mm)
         min_gap = self.fold_spacing_mm * (1 - self.fold_spacing_jitter)
         if min_gap < self.fold_width_mm:
-            _fail(
+            fail(
                 "fold_spacing_mm",
                 f"fold_spacing_mm * (1 - fold_spacing_jitter) >= fold_width_mm ({self.fold_width_mm:.6g} mm)",
                 self.fold_spacing_mm,
             )
-        if not (_is_real(self.fold_height_jitter) and 0 <= self.fold_height_jitter < 1):
-            _fail("fold_height_jitter", "a number in [0, 1)", self.fold_height_jitter)
-        if self.fold_height_mm is not None and not (_is_real(self.fold_height_mm) and self.fold_height_mm >= 0):
-            _fail("fold_height_mm", "None or a finite number >= 0", self.fold_height_mm)
+        if not (is_real(self.fold_height_jitter) and 0 <= self.fold_height_jitter < 1):
+            fail("fold_height_jitter", "a number in [0, 1)", self.fold_height_jitter)
+        if self.fold_height_mm is not None and not (is_real(self.fold_height_mm) and self.fold_height_mm >= 0):
+            fail("fold_height_mm", "None or a finite number >= 0", self.fold_height_mm)
         r_min = self.mean_radius_mm * (1 - self.radius_variation)
         tallest = self.resolved_fold_height_mm * (1 + self.fold_height_jitter)
         if tallest >= r_min:
-            _fail(
+            fail(
                 "fold_height_mm",
                 f"fold_height_mm * (1 + fold_height_jitter) < the smallest lumen radius ({r_min:.6g} mm)",
                 self.resolved_fold_height_mm,
             )
-        if not (_is_real(self.fold_sharpness) and 1 <= self.fold_sharpness <= 20):
-            _fail("fold_sharpness", "a number in [1, 20]", self.fold_sharpness)
-        if not (_is_real(self.fold_stagger_mm) and 0 <= self.fold_stagger_mm <= 0.25 * min_gap):
+        if not (is_real(self.fold_sharpness) and 1 <= self.fold_sharpness <= 20):
+            fail("fold_sharpness", "a number in [1, 20]", self.fold_sharpness)
+        if not (is_real(self.fold_stagger_mm) and 0 <= self.fold_stagger_mm <= 0.25 * min_gap):
             limit = f"[0, {0.25 * min_gap:.6g}] (a quarter of the smallest fold gap)"
-            _fail("fold_stagger_mm", f"a number in {limit}", self.fold_stagger_mm)
-        if not (_is_int(self.n_taeniae) and self.n_taeniae >= 0):
-            _fail("n_taeniae", "an int >= 0", self.n_taeniae)
+            fail("fold_stagger_mm", f"a number in {limit}", self.fold_stagger_mm)
+        if not (is_int(self.n_taeniae) and self.n_taeniae >= 0):
+            fail("n_taeniae", "an int >= 0", self.n_taeniae)
         arc = 2 * math.pi * self.mean_radius_mm / max(self.n_taeniae, 1)
-        if not (_is_real(self.taenia_width_mm) and 0 < self.taenia_width_mm < 0.5 * arc):
+        if not (is_real(self.taenia_width_mm) and 0 < self.taenia_width_mm < 0.5 * arc):
             limit = f"(0, {0.5 * arc:.6g}) (half the arc between taeniae)"
-            _fail("taenia_width_mm", f"a number in {limit}", self.taenia_width_mm)
-        if self.taenia_depth is not None and not (_is_real(self.taenia_depth) and 0 <= self.taenia_depth < 0.5):
-            _fail("taenia_depth", "None or a number in [0, 0.5)", self.taenia_depth)
-        if not (_is_int(self.n_sessile_polyps) and self.n_sessile_polyps >= 0):
-            _fail("n_sessile_polyps", "an int >= 0", self.n_sessile_polyps)
-        if not (_is_int(self.n_pedunculated_polyps) and self.n_pedunculated_polyps >= 0):
-            _fail("n_pedunculated_polyps", "an int >= 0", self.n_pedunculated_polyps)
+            fail("taenia_width_mm", f"a number in {limit}", self.taenia_width_mm)
+        if self.taenia_depth is not None and not (is_real(self.taenia_depth) and 0 <= self.taenia_depth < 0.5):
+            fail("taenia_depth", "None or a number in [0, 0.5)", self.taenia_depth)
+        if not (is_int(self.n_sessile_polyps) and self.n_sessile_polyps >= 0):
+            fail("n_sessile_polyps", "an int >= 0", self.n_sessile_polyps)
+        if not (is_int(self.n_pedunculated_polyps) and self.n_pedunculated_polyps >= 0):
+            fail("n_pedunculated_polyps", "an int >= 0", self.n_pedunculated_polyps)
         pr = self.polyp_radius_mm
         if not (
             isinstance(pr, (tuple, list))
             and len(pr) == 2
-            and all(_is_real(v) for v in pr)
+            and all(is_real(v) for v in pr)
             and 0 < pr[0] <= pr[1] <= 0.5 * r_min
         ):
-            _fail("polyp_radius_mm", f"(lo, hi) with 0 < lo <= hi <= {0.5 * r_min:.6g} (half the smallest lumen radius)", pr)
-        if not (_is_real(self.ring_spacing_mm) and 0 < self.ring_spacing_mm <= self.length_mm / 4):
-            _fail("ring_spacing_mm", f"a number in (0, {self.length_mm / 4:.6g}] (a quarter of length_mm)", self.ring_spacing_mm)
-        if not (_is_int(self.n_around) and self.n_around >= 8):
-            _fail("n_around", "an int >= 8", self.n_around)
+            fail("polyp_radius_mm", f"(lo, hi) with 0 < lo <= hi <= {0.5 * r_min:.6g} (half the smallest lumen radius)", pr)
+        if not (is_real(self.ring_spacing_mm) and 0 < self.ring_spacing_mm <= self.length_mm / 4):
+            fail("ring_spacing_mm", f"a number in (0, {self.length_mm / 4:.6g}] (a quarter of length_mm)", self.ring_spacing_mm)
+        if not (is_int(self.n_around) and self.n_around >= 8):
+            fail("n_around", "an int >= 8", self.n_around)
 
     # Resolved values of the fields whose default depends on the segment.
     @property
@@ -804,8 +790,8 @@ def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
     Raises:
         ValueError: bad seed, or no centreline without self-approach / no room for the polyps.
     """
-    if not (_is_int(seed) and seed >= 0):
-        _fail("seed", "an int >= 0", seed)
+    if not (is_int(seed) and seed >= 0):
+        fail("seed", "an int >= 0", seed)
     cfg = cfg.resolved()
     streams = [np.random.default_rng(child) for child in np.random.SeedSequence(int(seed)).spawn(6)]
     rng_centre, rng_radius, rng_taenia, rng_folds, rng_sessile, rng_pedunculated = streams

@@ -110,6 +110,7 @@ from pathlib import Path
 
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
+from simlab.validation import is_int
 
 TOOL = "simlab dataset"
 FORMAT = "simlab-dataset"
@@ -216,10 +217,6 @@ def _short(value, limit: int = 60) -> str:
     return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
 def _seed_list(value, where: str) -> tuple[int, ...]:
     """Seeds from a list of integers and ``"A-B"`` ranges, or a ``{first, count}`` table."""
     if isinstance(value, dict):
@@ -227,9 +224,9 @@ def _seed_list(value, where: str) -> tuple[int, ...]:
         if unknown:
             raise SpecError(f"{where}.{unknown[0]}: unknown key (a range is {{first = SEED, count = N}})")
         first, count = value.get("first"), value.get("count")
-        if not (_is_int(first) and first >= 0):
+        if not (is_int(first) and first >= 0):
             raise SpecError(f"{where}.first: expected a seed (an integer >= 0), got {_short(first)}")
-        if not (_is_int(count) and 1 <= count <= _MAX_SEEDS):
+        if not (is_int(count) and 1 <= count <= _MAX_SEEDS):
             raise SpecError(f"{where}.count: expected an integer in 1..{_MAX_SEEDS}, got {_short(count)}")
         return tuple(range(first, first + count))
     if not isinstance(value, list) or not value:
@@ -238,7 +235,7 @@ def _seed_list(value, where: str) -> tuple[int, ...]:
     seeds: list[int] = []
     for k, v in enumerate(value):
         m = _RANGE.match(v) if isinstance(v, str) else None
-        if _is_int(v) and v >= 0:
+        if is_int(v) and v >= 0:
             seeds.append(v)
         elif m and int(m[1]) <= int(m[2]) and int(m[2]) - int(m[1]) < _MAX_SEEDS:
             seeds.extend(range(int(m[1]), int(m[2]) + 1))
@@ -263,14 +260,14 @@ def _parse_seeds(value) -> tuple[tuple[int, ...], tuple[int, ...]]:
     keys = set(value)
     if keys <= {"first", "count", "test"} and {"first", "count"} <= keys:
         first, count, test = value["first"], value["count"], value.get("test")
-        if not (_is_int(first) and first >= 0):
+        if not (is_int(first) and first >= 0):
             raise SpecError(f"seeds.first: expected a seed (an integer >= 0), got {_short(first)}")
-        if not (_is_int(count) and 2 <= count <= _MAX_SEEDS):
+        if not (is_int(count) and 2 <= count <= _MAX_SEEDS):
             raise SpecError(f"seeds.count: expected an integer in 2..{_MAX_SEEDS} (at least one train and one test seed), "
                             f"got {_short(count)}")
         if test is None:
             raise SpecError("seeds.test: missing (how many of the seeds are held out for testing, e.g. test = 1)")
-        if not (_is_int(test) and 1 <= test <= count - 1):
+        if not (is_int(test) and 1 <= test <= count - 1):
             raise SpecError(f"seeds.test: expected an integer in 1..{count - 1} (held-out seeds; at least one must be left "
                             f"to train on), got {_short(test)}")
         seeds = tuple(range(first, first + count))
@@ -381,15 +378,15 @@ def parse_spec(data: dict, base: Path = Path("."), default_name: str = "dataset"
             raise SpecError(f"presets[{k}]: {presets_raw[k]!r}: a second preset named {n!r} (sequence names would collide)")
     train, test = _parse_seeds(data.get("seeds"))
     frames = data.get("frames")
-    if frames is not None and not (_is_int(frames) and frames >= 1):
+    if frames is not None and not (is_int(frames) and frames >= 1):
         raise SpecError(f"frames: expected an integer >= 1, got {_short(frames)}")
     res = data.get("resolution")
     if res is not None:
-        if not (isinstance(res, list) and len(res) == 2 and all(_is_int(v) and v >= 1 for v in res)):
+        if not (isinstance(res, list) and len(res) == 2 and all(is_int(v) and v >= 1 for v in res)):
             raise SpecError(f"resolution: expected [width, height] in pixels, got {_short(res)}")
         res = (res[0], res[1])
     spp = data.get("spp")
-    if spp is not None and not (_is_int(spp) and spp >= 1):
+    if spp is not None and not (is_int(spp) and spp >= 1):
         raise SpecError(f"spp: expected an integer >= 1, got {_short(spp)}")
     sweep_raw = data.get("sweep")
     sweep = _parse_sweep(sweep_raw)
@@ -606,7 +603,7 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
         n = meta.get("n_frames")
         problems = [f"{name} missing or changed" for name, e in sorted(folder.entries.items())
                     if "folder" not in e and not folder.verified(name)]
-        if not _is_int(n):
+        if not is_int(n):
             return problems + ["meta.json: no n_frames"]
         problems += [f"{frame_name(i, k)} missing" for i in range(n) for k in FRAME_FILES if not folder.owns(frame_name(i, k))]
         return problems
@@ -1225,11 +1222,11 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     """
     t_start = time.perf_counter()
     started = datetime.datetime.now().isoformat(timespec="seconds")
-    if not (_is_int(retries) and retries >= 0):
+    if not (is_int(retries) and retries >= 0):
         raise ValueError(f"retries: expected an integer >= 0, got {retries!r}")
-    if workers is not None and not (_is_int(workers) and workers >= 1):
+    if workers is not None and not (is_int(workers) and workers >= 1):
         raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
-    if threads is not None and not (_is_int(threads) and threads >= 1):
+    if threads is not None and not (is_int(threads) and threads >= 1):
         raise ValueError(f"threads: expected an integer >= 1, got {threads!r}")
     if ray is not None and workers is not None:
         raise ValueError("workers: not used with --ray (Ray runs as many tasks at once as the cluster has CPUs for "

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from simlab.render import Renderer, sampler_seed
-from simlab.scene import texel_cos_theta
+from simlab.scene import light_profile, texel_cos_theta
 
 
 def _check_light(mu: float, intensity: float) -> None:
@@ -87,16 +87,10 @@ class DiffRenderer:
 
     # -- scene parameters -------------------------------------------------------------------------
 
-    def _profile(self, mu):
-        dr = self.dr
-        if self.profile == "cos":
-            return dr.power(self._cos_theta, mu)  # texel cosines are > 0 (cutoff < 90 degrees)
-        return dr.exp(-mu * (1.0 - self._cos_theta))
-
     def _apply(self, mu, log_intensity) -> None:
         """Write the light texture and intensity (drjit Floats, possibly carrying gradients)."""
         params = self.renderer.params
-        params["light.texture.data"] = self._profile(mu)
+        params["light.texture.data"] = light_profile(self._cos_theta, self.profile, mu, xp=self.dr)
         params["light.intensity.value"] = self.mi.Color3f(self.dr.exp(log_intensity))
         params.update()
 

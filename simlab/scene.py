@@ -47,11 +47,14 @@ def light_profile(cos_theta, profile: str, mu: float, xp=np):
     """Relative radiant intensity of the spot light at angle theta from its axis (1 on the axis).
 
     ``'cos'``: ``cos(theta)^mu`` (the paper's model); ``'exp'``: ``exp(-mu (1 - cos theta))``
-    (the EndoMapper calibration form). ``xp`` is numpy or drjit; negative cosines give 0.
+    (the EndoMapper calibration form). ``xp`` is numpy or drjit; negative cosines give 0. ``mu`` is a
+    number or a drjit Float (which may carry a derivative, :mod:`simlab.diffrender`).
     """
     c = xp.maximum(cos_theta, 0.0)
     if profile == "cos":
-        return c**mu if mu != 0 else c * 0.0 + 1.0
+        if isinstance(mu, (int, float)) and mu == 0:
+            return c * 0.0 + 1.0  # 0^0 = 1 where the cosine is 0
+        return c**mu
     if profile == "exp":
         return xp.exp(-mu * (1.0 - c))
     raise ValueError(f"profile: expected 'cos' or 'exp', got {profile!r}")

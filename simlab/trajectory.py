@@ -28,7 +28,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from colonorm.layout import KNOWN_VIEW_TYPES
-from simlab.colon import ColonMesh, _fail, _is_int, _is_real
+from simlab.colon import ColonMesh
+from simlab.validation import fail, is_int, is_range, is_real
 
 __all__ = ["KINDS", "VIEW_TYPES", "Trajectory", "TrajectoryConfig", "make_trajectory"]
 
@@ -43,15 +44,6 @@ _BISECTION_STEPS = 14  # pulling a barrel camera in towards the centreline: 2^-1
 _MAX_DISTANCE_RATE_MM = 1.0  # en face: largest change of the camera-wall distance per frame, where avoidable
 _AIM_OFFSET_MM = 0.1  # rays from an aim point start this far in front of it, clear of its own facet
 _ENFACE_PHI_TRIES = 12  # angular starts tried for an en face glide
-
-
-def _is_range(value: object, lo: float = 0.0) -> bool:
-    return (
-        isinstance(value, (tuple, list))
-        and len(value) == 2
-        and all(_is_real(v) for v in value)
-        and lo < value[0] <= value[1]
-    )
 
 
 @dataclass(frozen=True)
@@ -93,39 +85,39 @@ class TrajectoryConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            _fail("kind", f"one of {KINDS}", self.kind)
-        if not (_is_int(self.n_frames) and self.n_frames >= 1):
-            _fail("n_frames", "an int >= 1", self.n_frames)
-        if not _is_real(self.start_mm):
-            _fail("start_mm", "a finite number", self.start_mm)
-        if not (_is_real(self.speed_mm_per_frame) and abs(self.speed_mm_per_frame) <= 10):
-            _fail("speed_mm_per_frame", "a number in [-10, 10]", self.speed_mm_per_frame)
-        if not (_is_real(self.lateral_jitter_mm) and self.lateral_jitter_mm >= 0):
-            _fail("lateral_jitter_mm", "a finite number >= 0", self.lateral_jitter_mm)
-        if not (_is_real(self.tilt_jitter_deg) and 0 <= self.tilt_jitter_deg <= 45):
-            _fail("tilt_jitter_deg", "a number in [0, 45]", self.tilt_jitter_deg)
-        if not (_is_real(self.roll_deg_per_frame) and abs(self.roll_deg_per_frame) <= 10):
-            _fail("roll_deg_per_frame", "a number in [-10, 10]", self.roll_deg_per_frame)
-        if not (_is_real(self.clearance_mm) and self.clearance_mm >= 0.5):
-            _fail("clearance_mm", "a finite number >= 0.5", self.clearance_mm)
-        if not (_is_range(self.enface_distance_mm) and self.enface_distance_mm[0] > self.clearance_mm):
-            _fail("enface_distance_mm", f"(lo, hi) with clearance_mm ({self.clearance_mm}) < lo <= hi", self.enface_distance_mm)
-        if not (_is_real(self.enface_tilt_deg) and 0 <= self.enface_tilt_deg <= 60):
-            _fail("enface_tilt_deg", "a number in [0, 60]", self.enface_tilt_deg)
-        if not (_is_real(self.enface_phi_deg_per_frame) and abs(self.enface_phi_deg_per_frame) <= 10):
-            _fail("enface_phi_deg_per_frame", "a number in [-10, 10]", self.enface_phi_deg_per_frame)
-        if not (_is_real(self.enface_sweep_mm) and self.enface_sweep_mm >= 0):
-            _fail("enface_sweep_mm", "a finite number >= 0", self.enface_sweep_mm)
+            fail("kind", f"one of {KINDS}", self.kind)
+        if not (is_int(self.n_frames) and self.n_frames >= 1):
+            fail("n_frames", "an int >= 1", self.n_frames)
+        if not is_real(self.start_mm):
+            fail("start_mm", "a finite number", self.start_mm)
+        if not (is_real(self.speed_mm_per_frame) and abs(self.speed_mm_per_frame) <= 10):
+            fail("speed_mm_per_frame", "a number in [-10, 10]", self.speed_mm_per_frame)
+        if not (is_real(self.lateral_jitter_mm) and self.lateral_jitter_mm >= 0):
+            fail("lateral_jitter_mm", "a finite number >= 0", self.lateral_jitter_mm)
+        if not (is_real(self.tilt_jitter_deg) and 0 <= self.tilt_jitter_deg <= 45):
+            fail("tilt_jitter_deg", "a number in [0, 45]", self.tilt_jitter_deg)
+        if not (is_real(self.roll_deg_per_frame) and abs(self.roll_deg_per_frame) <= 10):
+            fail("roll_deg_per_frame", "a number in [-10, 10]", self.roll_deg_per_frame)
+        if not (is_real(self.clearance_mm) and self.clearance_mm >= 0.5):
+            fail("clearance_mm", "a finite number >= 0.5", self.clearance_mm)
+        if not (is_range(self.enface_distance_mm) and self.enface_distance_mm[0] > self.clearance_mm):
+            fail("enface_distance_mm", f"(lo, hi) with clearance_mm ({self.clearance_mm}) < lo <= hi", self.enface_distance_mm)
+        if not (is_real(self.enface_tilt_deg) and 0 <= self.enface_tilt_deg <= 60):
+            fail("enface_tilt_deg", "a number in [0, 60]", self.enface_tilt_deg)
+        if not (is_real(self.enface_phi_deg_per_frame) and abs(self.enface_phi_deg_per_frame) <= 10):
+            fail("enface_phi_deg_per_frame", "a number in [-10, 10]", self.enface_phi_deg_per_frame)
+        if not (is_real(self.enface_sweep_mm) and self.enface_sweep_mm >= 0):
+            fail("enface_sweep_mm", "a finite number >= 0", self.enface_sweep_mm)
         if not isinstance(self.enface_between_folds, (bool, np.bool_)):
-            _fail("enface_between_folds", "a bool", self.enface_between_folds)
-        if not (_is_int(self.transition_frames) and self.transition_frames >= 1):
-            _fail("transition_frames", "an int >= 1", self.transition_frames)
+            fail("enface_between_folds", "a bool", self.enface_between_folds)
+        if not (is_int(self.transition_frames) and self.transition_frames >= 1):
+            fail("transition_frames", "an int >= 1", self.transition_frames)
         if self.kind == "transition" and self.n_frames < self.transition_frames + 2:
-            _fail("n_frames", f"an int >= transition_frames + 2 = {self.transition_frames + 2} for kind 'transition'", self.n_frames)
-        if not (_is_real(self.end_margin_mm) and self.end_margin_mm >= 0):
-            _fail("end_margin_mm", "a finite number >= 0", self.end_margin_mm)
-        if not _is_range(self.jitter_period_frames, lo=1.0):
-            _fail("jitter_period_frames", "(lo, hi) with 1 < lo <= hi", self.jitter_period_frames)
+            fail("n_frames", f"an int >= transition_frames + 2 = {self.transition_frames + 2} for kind 'transition'", self.n_frames)
+        if not (is_real(self.end_margin_mm) and self.end_margin_mm >= 0):
+            fail("end_margin_mm", "a finite number >= 0", self.end_margin_mm)
+        if not is_range(self.jitter_period_frames, lo=1.0):
+            fail("jitter_period_frames", "(lo, hi) with 1 < lo <= hi", self.jitter_period_frames)
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,9 +132,9 @@ class Trajectory:
     def __post_init__(self) -> None:
         pose = np.asarray(self.world_T_cam)
         if pose.ndim != 3 or pose.shape[1:] != (4, 4):
-            _fail("world_T_cam", "an array of shape (N, 4, 4)", pose.shape)
+            fail("world_T_cam", "an array of shape (N, 4, 4)", pose.shape)
         if len(self.view_type) != pose.shape[0] or any(v not in VIEW_TYPES for v in self.view_type):
-            _fail("view_type", f"{pose.shape[0]} labels from {VIEW_TYPES}", self.view_type)
+            fail("view_type", f"{pose.shape[0]} labels from {VIEW_TYPES}", self.view_type)
 
     def __len__(self) -> int:
         return int(self.world_T_cam.shape[0])
@@ -518,8 +510,8 @@ def make_trajectory(cfg: TrajectoryConfig, colon: ColonMesh, seed: int) -> Traje
         ValueError: the path would leave the colon (``start_mm`` / ``n_frames``), no clear spot for
             the camera (``clearance_mm`` / ``enface_distance_mm``), bad seed.
     """
-    if not (_is_int(seed) and seed >= 0):
-        _fail("seed", "an int >= 0", seed)
+    if not (is_int(seed) and seed >= 0):
+        fail("seed", "an int >= 0", seed)
     rng_barrel, rng_enface = (np.random.default_rng(c) for c in np.random.SeedSequence(int(seed)).spawn(2))
     n = cfg.n_frames
     mesh = _MeshQuery(colon.vertices, colon.faces, cfg.clearance_mm)

@@ -34,6 +34,7 @@ from torch.utils.data import Dataset
 
 from colonorm.data.c3vd import VIEW_TYPES, DataError, Sequence, open_sequence
 from colonorm.data.regrid import View, ViewConfig
+from colonorm.layout.poses import relative_pose
 
 
 @dataclass(frozen=True)
@@ -80,14 +81,6 @@ def color_jitter(images: torch.Tensor, brightness: float, contrast: float, satur
     if hue != 0:
         x = kornia.enhance.adjust_hue(x, hue * 2 * math.pi).clamp(0, 1)
     return x
-
-
-def relative_pose(world_T_tgt: np.ndarray, world_T_src: np.ndarray) -> np.ndarray:
-    """``src_T_tgt = inv(world_T_src) @ world_T_tgt`` (maps target-camera points into the source camera), float64."""
-    R, t = world_T_src[:3, :3], world_T_src[:3, 3]
-    inv = np.eye(4)
-    inv[:3, :3], inv[:3, 3] = R.T, -R.T @ t
-    return inv @ world_T_tgt
 
 
 def _as_sources(sources) -> list:

@@ -110,7 +110,7 @@ from colonorm.layout.meta import (
     meta_view_types,
     read_meta,
 )
-from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pose_lines
+from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pose_lines, relative_pose
 
 __all__ = [
     "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
@@ -122,6 +122,6 @@ __all__ = [
     "decode_normals", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
     "frame_files", "frame_name", "light_entry", "meta_camera", "meta_color_encoding", "meta_entries", "meta_view_types",
     "one_line", "parse_frame_name", "parse_poses", "png_bytes", "png_size", "raw_depth_mm", "read_bytes", "read_color",
-    "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_text", "read_tiff",
+    "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_text", "read_tiff", "relative_pose",
     "srgb_decode", "srgb_encode", "tiff_bytes",
 ]

@@ -25,6 +25,15 @@ def format_poses(world_T_cam: np.ndarray) -> str:
     return "".join(",".join(f"{x:.10g}" for x in p.T.reshape(-1)) + "\n" for p in m)
 
 
+def relative_pose(world_T_tgt: np.ndarray, world_T_src: np.ndarray) -> np.ndarray:
+    """``src_T_tgt = inv(world_T_src) @ world_T_tgt`` of two rigid ``(4, 4)`` poses (maps target-camera
+    points into the source camera), float64; the inverse is the rigid ``[R^T | -R^T t]``."""
+    R, t = np.asarray(world_T_src, np.float64)[:3, :3], np.asarray(world_T_src, np.float64)[:3, 3]
+    inv = np.eye(4)
+    inv[:3, :3], inv[:3, 3] = R.T, -R.T @ t
+    return inv @ np.asarray(world_T_tgt, np.float64)
+
+
 def _pose_line_problems(m: np.ndarray, where: str, rigid_tol: float) -> list[str]:
     if not np.all(np.isfinite(m)):
         return [f"{where} has NaN/inf values"]

@@ -17,8 +17,6 @@ from colonorm.models.normdepth import (
     NormDepth,
     NormDepthOutput,
     PoseDecoder,
-    face_camera,
-    invert_pose,
     pose_from_params,
     sigmoid_to_depth,
 )
@@ -27,6 +25,6 @@ from colonorm.models.resnet import ResNet18Encoder, load_torchvision_weights
 
 __all__ = [
     "Decoder", "ModelConfig", "NeuralIntegrator", "NormDepth", "NormDepthOutput", "NormalDepthRefiner", "NormalNet",
-    "PoseDecoder", "RefineConfig", "Refinement", "ResNet18Encoder", "face_camera", "invert_pose", "load_torchvision_weights",
+    "PoseDecoder", "RefineConfig", "Refinement", "ResNet18Encoder", "load_torchvision_weights",
     "pose_from_params", "refine", "sigmoid_to_depth",
 ]

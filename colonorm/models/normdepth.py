@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from colonorm.geometry import check_intrinsics, rays, resize_intrinsics, unit
-from colonorm.models.resnet import NUM_CH_ENC, ResNet18Encoder, check_images
+from colonorm.geometry import check_images, check_intrinsics, face_camera, invert_rigid, rays, resize_intrinsics, unit
+from colonorm.models.resnet import NUM_CH_ENC, ResNet18Encoder
 
 NUM_CH_DEC = (16, 32, 64, 128, 256)
 
@@ -84,16 +84,6 @@ def sigmoid_to_depth(sigmoid: torch.Tensor, min_depth_mm: float, max_depth_mm: f
     return 1.0 / (lo + (hi - lo) * sigmoid)
 
 
-def face_camera(normals: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Unit normals ``(B, 3, H, W)`` reflected where they face away from the camera.
-
-    ``n' = n - 2 max(0, n . r) r`` with ``r`` the unit viewing ray of the pixel (``K`` at this
-    resolution): identity where ``n . r <= 0``, a reflection (``n' . r = -n . r``) elsewhere.
-    """
-    r = unit(rays(K, normals.shape[-2], normals.shape[-1]))
-    return normals - 2.0 * (normals * r).sum(1, keepdim=True).clamp(min=0.0) * r
-
-
 def pose_from_params(axisangle: torch.Tensor, translation_mm: torch.Tensor) -> torch.Tensor:
     """``(B, 3)`` axis-angle (rad) and translation (mm) -> ``(B, 4, 4)`` ``[R | t]``."""
     B = axisangle.shape[0]
@@ -102,16 +92,6 @@ def pose_from_params(axisangle: torch.Tensor, translation_mm: torch.Tensor) -> t
     T[:, :3, 3] = translation_mm
     T[:, 3, 3] = 1.0
     return T
-
-
-def invert_pose(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of rigid ``(B, 4, 4)`` transforms: ``[R^T | -R^T t]``."""
-    R, t = T[:, :3, :3], T[:, :3, 3:]
-    out = torch.zeros_like(T)
-    out[:, :3, :3] = R.transpose(1, 2)
-    out[:, :3, 3:] = -R.transpose(1, 2) @ t
-    out[:, 3, 3] = 1.0
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -258,7 +238,7 @@ class NormDepth(nn.Module):
         with torch.autocast(images.device.type, enabled=False):  # rays need float32 (pixel coordinates up to ~1000)
             for s, n in enumerate(raw):
                 K_s = resize_intrinsics(K.float(), 2.0**-s, 2.0**-s)
-                normals.append(face_camera(unit(n.float(), eps=1e-6), K_s))
+                normals.append(face_camera(unit(n.float(), eps=1e-6), rays(K_s, n.shape[-2], n.shape[-1])))
         return depth, normals
 
     # -- pose ---------------------------------------------------------------------------------
@@ -279,7 +259,7 @@ class NormDepth(nn.Module):
         aa, t = self.pair_pose(source, target) if offset < 0 else self.pair_pose(target, source)
         with torch.autocast(target.device.type, enabled=False):
             T = pose_from_params(aa, t)
-            return invert_pose(T) if offset < 0 else T
+            return invert_rigid(T) if offset < 0 else T
 
     # -- training ----------------------------------------------------------------------------
 
@@ -324,5 +304,5 @@ class NormDepth(nn.Module):
         with torch.autocast(target.device.type, enabled=False):  # rigid transforms in float32
             for i, o in enumerate(offsets):
                 T = pose_from_params(out.axisangle[:, i], out.translation_mm[:, i])
-                out.src_T_tgt.append(invert_pose(T) if o < 0 else T)
+                out.src_T_tgt.append(invert_rigid(T) if o < 0 else T)
         return out

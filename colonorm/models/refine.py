@@ -70,7 +70,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from colonorm.geometry import check_depth, check_intrinsics, check_tensor, normals_from_depth, rays, resize_intrinsics, unit
+from colonorm.geometry import check_depth, check_intrinsics, check_tensor, face_camera, normals_from_depth, rays, resize_intrinsics, unit
 from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
 from colonorm.lightfield import PROFILES, LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
@@ -210,13 +210,6 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``x`` ``(B, C, H, W)`` over the mask ``(B, 1, H, W)`` and all channels, ``(B, 1, 1, 1)``."""
     m = mask.to(x.dtype).expand_as(x)
     return (x * m).sum((1, 2, 3), keepdim=True) / m.sum((1, 2, 3), keepdim=True).clamp(min=1.0)
-
-
-def face_camera(normals: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
-    """Reflect unit normals that face away (``n . r > 0``) across the plane orthogonal to the ray
-    (continuous: identity at ``n . r = 0``; keeps unit length). ``ray_dirs`` ``(B, 3, H, W)``, any length."""
-    r = unit(ray_dirs)
-    return normals - 2.0 * F.relu((normals * r).sum(1, keepdim=True)) * r
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
@@ -525,4 +518,4 @@ class NormalDepthRefiner(nn.Module):
 
 
 __all__ = ["INTEGRATORS", "LEGACY_FIELDS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
-           "StepNets", "config_from_dict", "face_camera", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]
+           "StepNets", "config_from_dict", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from colonorm.geometry import check_images
+
 NUM_CH_ENC = (64, 64, 128, 256, 512)
 """Channels of the five encoder feature maps."""
 
@@ -47,22 +49,6 @@ class BasicBlock(nn.Module):
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
         return self.relu(out + identity)
-
-
-def check_images(name: str, x, channels: int, multiple: int = 32) -> None:
-    """Raise ``ValueError`` unless ``x`` is a finite ``(B, channels, H, W)`` tensor with H, W divisible by ``multiple``."""
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if x.ndim != 4:
-        raise ValueError(f"{name}: expected shape (B, {channels}, H, W), got {tuple(x.shape)}")
-    if x.shape[1] != channels:
-        raise ValueError(f"{name}: expected {channels} channels, got shape {tuple(x.shape)}")
-    H, W = x.shape[-2:]
-    if H % multiple or W % multiple:
-        raise ValueError(f"{name}: expected height and width divisible by {multiple}, got {H}x{W} (HxW); "
-                         f"e.g. {max(multiple, H // multiple * multiple)}x{max(multiple, W // multiple * multiple)}")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name}: expected finite values, got {int((~torch.isfinite(x)).sum())} NaN/inf")
 
 
 class ResNet18Encoder(nn.Module):

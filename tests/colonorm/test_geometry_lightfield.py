@@ -7,8 +7,10 @@ import torch
 
 from colonorm.geometry import (
     backproject,
+    face_camera,
     normals_from_depth,
     project,
+    rays,
     relative_pose,
     reproject,
     resize_intrinsics,
@@ -171,3 +173,24 @@ def test_gradcheck_light_field_and_shading():
 def test_bad_input_names_the_argument(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_face_camera_hand_cases():
+    K = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]])  # one pixel on the optical axis: ray (0, 0, 1)
+    away = torch.tensor([0.6, 0.0, 0.8]).reshape(1, 3, 1, 1)
+    toward = torch.tensor([0.6, 0.0, -0.8]).reshape(1, 3, 1, 1)
+    assert torch.allclose(face_camera(away, rays(K, 1, 1)), toward)  # reflected about the image plane
+    assert torch.equal(face_camera(toward, rays(K, 1, 1)), toward)  # facing: unchanged
+
+
+def test_face_camera_reflects_only_back_facing_normals():
+    r = torch.tensor([0.2, -0.1, 1.0]).view(1, 3, 1, 1)
+    good = torch.nn.functional.normalize(torch.tensor([0.3, 0.2, -1.0]).view(1, 3, 1, 1), dim=1)
+    assert torch.equal(face_camera(good, r), good)
+    bad = -good
+    out = face_camera(bad, r)
+    assert float((out * r).sum()) <= 1e-6 and float(out.norm()) == pytest.approx(1.0, abs=1e-6)
+    # the tangential part is kept (a reflection, not a flip)
+    rn = r / r.norm()
+    tang = lambda n: n - (n * rn).sum(1, keepdim=True) * rn  # noqa: E731
+    assert torch.allclose(tang(out), tang(bad), atol=1e-6)

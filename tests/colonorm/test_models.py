@@ -5,13 +5,11 @@ import math
 import pytest
 import torch
 
-from colonorm.geometry import rays, resize_intrinsics
+from colonorm.geometry import invert_rigid, rays, resize_intrinsics
 from colonorm.models import (
     ModelConfig,
     NormDepth,
     ResNet18Encoder,
-    face_camera,
-    invert_pose,
     load_torchvision_weights,
     pose_from_params,
     sigmoid_to_depth,
@@ -126,14 +124,6 @@ def test_predicted_normals_are_unit_and_face_the_camera(model):
         assert (n * r).sum(1).max() <= 1e-6
 
 
-def test_face_camera_hand_cases():
-    K = intrinsics(1, 1, 1, f=1.0)  # one pixel on the optical axis: ray (0, 0, 1)
-    away = torch.tensor([0.6, 0.0, 0.8]).reshape(1, 3, 1, 1)
-    toward = torch.tensor([0.6, 0.0, -0.8]).reshape(1, 3, 1, 1)
-    assert torch.allclose(face_camera(away, K), toward)  # reflected about the image plane
-    assert torch.equal(face_camera(toward, K), toward)  # facing: unchanged
-
-
 def test_sigmoid_to_depth_endpoints():
     s = torch.tensor([0.0, 1.0, 0.5])
     d = sigmoid_to_depth(s, 1.0, 100.0)
@@ -146,14 +136,14 @@ def test_pose_from_params_hand_case_and_inverse():
     T = pose_from_params(aa, t)
     expected = torch.tensor([[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0], [0.0, 0.0, 0.0, 1.0]])
     assert torch.allclose(T[0], expected, atol=1e-6)
-    assert torch.allclose(invert_pose(T) @ T, torch.eye(4)[None], atol=1e-6)
+    assert torch.allclose(invert_rigid(T) @ T, torch.eye(4)[None], atol=1e-6)
 
 
 def test_pose_of_earlier_source_is_inverse_of_pair(model):
     a, b = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
     with torch.no_grad():
         b_T_a = pose_from_params(*model.pair_pose(a, b))
-        assert torch.allclose(model.predict_pose(b, a, -1), invert_pose(b_T_a), atol=1e-6)  # target b, source a before it
+        assert torch.allclose(model.predict_pose(b, a, -1), invert_rigid(b_T_a), atol=1e-6)  # target b, source a before it
         assert torch.allclose(model.predict_pose(a, b, +2), b_T_a, atol=1e-6)
 
 

@@ -23,7 +23,6 @@ from colonorm.models.refine import (
     RefineConfig,
     StepNets,
     config_from_dict,
-    face_camera,
     masked_mean,
     refine,
     scale_sizes,
@@ -71,19 +70,6 @@ def test_scale_sizes_hand_computed():
     assert scale_sizes(130, 150) == [(65, 75), (130, 150)]
     assert scale_sizes(80, 96) == [(80, 96)]
     assert scale_sizes(40, 48, coarsest=16) == [(20, 24), (40, 48)]
-
-
-def test_face_camera_reflects_only_back_facing_normals():
-    r = torch.tensor([0.2, -0.1, 1.0]).view(1, 3, 1, 1)
-    good = torch.nn.functional.normalize(torch.tensor([0.3, 0.2, -1.0]).view(1, 3, 1, 1), dim=1)
-    assert torch.equal(face_camera(good, r), good)
-    bad = -good
-    out = face_camera(bad, r)
-    assert float((out * r).sum()) <= 1e-6 and float(out.norm()) == pytest.approx(1.0, abs=1e-6)
-    # the tangential part is kept (a reflection, not a flip)
-    rn = r / r.norm()
-    tang = lambda n: n - (n * rn).sum(1, keepdim=True) * rn  # noqa: E731
-    assert torch.allclose(tang(out), tang(bad), atol=1e-6)
 
 
 @pytest.mark.parametrize("iterations", [1, 4])

@@ -20,7 +20,8 @@ from colonorm.data.dataset import FrameTupleDataset, TupleConfig
 from colonorm.data.regrid import ViewConfig
 from colonorm.losses import InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth
-from colonorm.train import batch_loss, upsample_depth
+from colonorm.losses import upsample_depth
+from colonorm.train import batch_loss
 from simlab.cli import apply_overrides
 from simlab.config import load_scene
 from simlab.sequence import render_sequence
