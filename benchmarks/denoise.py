@@ -45,14 +45,10 @@ import tyro
 
 from colonorm.files import atomic_write_bytes, atomic_write_text
 from simlab.backend import versions
-from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import SceneConfig, load_scene, to_dict
+from simlab.config import SceneConfig, apply_overrides, load_scene, to_dict
 from simlab.render import Renderer, denoise_oidn
-from simlab.scene import Surface
 from simlab.sequence import frame_seed, git_revision
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_FPS = 2.0
@@ -151,9 +147,8 @@ def quality(img: np.ndarray, ref: np.ndarray) -> dict:
 
 def _frames(preset: Path, n: int, width: int, height: int, view: str | None) -> tuple[SceneConfig, list[Frame]]:
     cfg = apply_overrides(load_scene(preset), resolution=(width, height))
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    r = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    sim = Simulation.from_config(cfg)
+    traj, r = sim.trajectory, sim.renderer
     pool = [i for i, v in enumerate(traj.view_type) if view is None or v == view] or list(range(len(traj.view_type)))
     picks = sorted({pool[int(round(k))] for k in np.linspace(0, len(pool) - 1, n + 2)[1:-1]}) if n > 0 else []
     return cfg, [Frame(cfg.name, i, r, traj.world_T_cam[i], frame_seed(cfg.seed, i)) for i in picks]

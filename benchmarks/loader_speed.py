@@ -37,8 +37,7 @@ from colonorm.files import atomic_write_text
 from colonorm import __version__ as colonorm_version
 from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, open_sequence
 from simlab.backend import versions
-from simlab.cli import apply_overrides
-from simlab.config import load_scene, to_dict
+from simlab.config import apply_overrides, load_scene, to_dict
 from simlab.sequence import OutputError, git_revision, render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -29,7 +29,8 @@ import tyro
 
 from colonorm.files import atomic_write_text
 from colonorm.models import NormDepth
-from colonorm.train import batch_loss, git_revision, pick_device, preset_config, versions
+from colonorm.run import pick_device
+from colonorm.train import batch_loss, git_revision, preset_config, versions
 
 
 def _sync(device):

@@ -34,14 +34,9 @@ import tyro
 
 from colonorm.files import atomic_write_text
 from simlab.backend import versions as simlab_versions
-from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import load_scene, to_dict
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.config import apply_overrides, load_scene, to_dict
 from simlab.sequence import git_revision
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 from colonorm.evaluate import versions as colonorm_versions
 from colonorm.metrics import ChamferConfig, CoverageConfig, align_and_chamfer, coverage, surface_distance
@@ -52,10 +47,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def ground_truth(preset: Path, frames: int, width: int, height: int):
     cfg = apply_overrides(load_scene(preset), frames=frames, resolution=(width, height))
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    cam = make_camera(cfg.camera)
-    r = Renderer(Surface.from_mesh(colon), cam, cfg.material, cfg.light, cfg.render, cfg.seed)
+    sim = Simulation.from_config(cfg)
+    colon, traj, cam, r = sim.colon, sim.trajectory, sim.camera, sim.renderer
     depths, seen = [], np.zeros(len(colon.faces), dtype=np.int64)
     for T in traj.world_T_cam:
         r.set_pose(T)

@@ -27,9 +27,8 @@ import tyro
 from colonorm.files import atomic_write_text
 from simlab.backend import versions
 from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
+from simlab.config import apply_overrides, load_scene, override, to_dict
 from simlab.colon import build_colon
-from simlab.config import load_scene, override, to_dict
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import git_revision, render_sequence

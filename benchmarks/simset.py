@@ -19,9 +19,8 @@ from pathlib import Path
 import tyro
 
 from colonorm.data.folds import Folds, write_folds
-from simlab.cli import apply_overrides
-from simlab.config import load_scene, override
-from simlab.dataset import planning_error
+from simlab.config import apply_overrides, load_scene, override
+from simlab.simulation import planning_error
 from simlab.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -42,14 +42,9 @@ from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineCo
 from colonorm.precision import FLOAT32, choose_precision
 from colonorm.recon import FusionConfig, fuse
 from simlab.backend import versions
-from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import load_scene
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.config import apply_overrides, load_scene
 from simlab.sequence import git_revision, render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 W, H = 320, 256
@@ -73,9 +68,8 @@ def main(out: Path = Path("benchmarks/results"), rounds: int = 3, per_round: int
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
     torch.set_num_threads(threads)
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=per_round * rounds + 2, resolution=(W, H))
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    sim = Simulation.from_config(cfg)
+    traj, renderer = sim.trajectory, sim.renderer
     poses = traj.world_T_cam
 
     tmp = Path(tempfile.mkdtemp(prefix="colonorm_speed_"))

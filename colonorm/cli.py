@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
+from colonorm.clitools import run_subcommands
 from colonorm.files import one_line_errors
 
 
@@ -24,7 +26,7 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
         raise ValueError(f"{path}: exists; pass --overwrite to replace it")
 
 
-def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None,
+def folds(data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None,
           overwrite: bool = False) -> None:
     """Write cross-validation folds over the sequences of DATA_ROOT as JSON (the paper: 5 folds x 3 test).
 
@@ -53,7 +55,7 @@ def folds(data_root: tyro.conf.Positional[Path], k: int = 5, test: int = 3, seed
     print(f"wrote {out}")
 
 
-def inspect(directory: tyro.conf.Positional[Path], decode: bool = True, json_out: Path | None = None, progress: bool = True,
+def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], decode: bool = True, json_out: Path | None = None, progress: bool = True,
             overwrite: bool = False) -> None:
     """Validate a sequence folder (C3VD layout) and print a summary and every problem found.
 
@@ -107,8 +109,7 @@ def main(argv: list[str] | None = None) -> None:
 
             train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
             return
-        tyro.extras.subcommand_cli_from_dict(commands(), prog="colonorm", args=argv,
-                                             description="Surface-normal based colonoscopy reconstruction.")
+        run_subcommands(commands(), "colonorm", "Surface-normal based colonoscopy reconstruction.", argv)
 
 
 if __name__ == "__main__":

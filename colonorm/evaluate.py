@@ -39,6 +39,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+from typing import Annotated
 from pathlib import Path
 
 import numpy as np
@@ -547,7 +548,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
 
 
 def evaluate(
-    data_root: tyro.conf.Positional[Path],
+    data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")],
     folds: Path,
     predictions: tuple[Path, ...] = (),
     out: Path = Path("eval"),

@@ -32,7 +32,8 @@ from colonorm.geometry import normals_from_depth
 from colonorm.files import FolderError, OwnedFolder
 from colonorm.layout import tiff_bytes
 from colonorm.precision import choose_precision
-from colonorm.train import load_checkpoint, pick_device
+from colonorm.run import Device, pick_device
+from colonorm.train import load_checkpoint
 
 TOOL = "colonorm predict"
 
@@ -95,7 +96,7 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
 def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
             inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
             fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
-            batch_size: int = 8, device: str = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
+            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
     Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an

@@ -58,6 +58,7 @@ from colonorm.events import EventLog
 from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
+from colonorm.run import Device, pick_device
 
 PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 TOOL = "colonorm train-nd"
@@ -118,7 +119,7 @@ class TrainConfig:
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
     seed: int = 0
     """Seed of the initialisation, the data order and the augmentation."""
-    device: str = "auto"
+    device: Device = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
     threads: int | None = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
@@ -268,15 +269,6 @@ def config_from_dict(d: dict) -> TrainConfig:
 # ----------------------------------------------------------------------------------------------
 # Small helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def pick_device(pref: str, local_rank: int = 0) -> torch.device:
-    """'auto' -> CUDA (this process's local rank) when available, else CPU."""
-    if pref == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device: 'cuda' asked for, but torch sees no CUDA device")
-    if pref in ("auto", "cuda") and torch.cuda.is_available():
-        return torch.device("cuda", local_rank % torch.cuda.device_count())
-    return torch.device("cpu")
 
 
 def item_seed(seed: int, epoch: int, index: int) -> int:

@@ -80,6 +80,7 @@ from colonorm.lightfield import LightModel, LightModelError, calibration_fields,
 from colonorm.losses import dfn_loss, gt_loss, median_scale, refined_normal_consistency
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from_dict
 from colonorm.precision import FLOAT32, Precision, choose_precision
+from colonorm.run import Device, pick_device
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
@@ -144,7 +145,7 @@ class TrainNRConfig:
     """Seed of the weights and the data order."""
     num_workers: int = 0
     """DataLoader workers."""
-    device: str = "cpu"
+    device: Device = "cpu"
     """Torch device of the networks (the analytic integrator always solves on the CPU)."""
     log_every: int = 10
     """Steps between log lines."""
@@ -578,7 +579,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
     out = folder.path
 
     torch.manual_seed(cfg.seed)
-    device = torch.device(cfg.device)
+    device = pick_device(cfg.device)
     model = NormalDepthRefiner(cfg.model).to(device)
     precision = choose_precision(device, cfg.amp, cfg.amp_cpu, cfg.channels_last)
     precision.model(model)

@@ -363,23 +363,19 @@ def load_sequence(folder: str | Path, frames=(0,), downscale: int = 1, saturatio
     The scene is rebuilt from the config in ``meta.json`` (the colon is deterministic in its config
     and seed; ``colon.ply``, if present, must have the same number of faces).
     """
-    from simlab.cameras import make_camera
-    from simlab.colon import build_colon
-    from simlab.render import Renderer
-    from simlab.scene import Surface
+    from simlab.simulation import Simulation
 
     folder = Path(folder)
     files = read_sequence_folder(folder, frames, downscale, saturation)
     cfg = files.config
-    colon = build_colon(cfg.colon, cfg.seed)
+    sim = Simulation.from_config(cfg, camera=scaled_camera_config(cfg.camera, downscale))
+    colon = sim.colon
     ply = folder / "colon.ply"
     if ply.is_file():
         n_ply = _ply_face_count(ply)
         if n_ply is not None and n_ply != len(colon.faces):
             raise CalibrationError(f"{ply}: has {n_ply} faces, but the config in meta.json builds {len(colon.faces)}")
-    camera = make_camera(scaled_camera_config(cfg.camera, downscale))
-    renderer = Renderer(Surface.from_mesh(colon), camera, cfg.material, cfg.light, cfg.render, cfg.seed)
-    return SequenceTargets(renderer, files.poses_all[list(files.frames)], files.targets, files.saturated, files.frames,
+    return SequenceTargets(sim.renderer, files.poses_all[list(files.frames)], files.targets, files.saturated, files.frames,
                            files.meta)
 
 

@@ -11,44 +11,18 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
+from colonorm.clitools import run_subcommands
 from colonorm.files import one_line_errors
 from simlab.backend import BackendError
-from simlab.config import ConfigError, SceneConfig, load_scene, override
-
-
-def apply_overrides(cfg: SceneConfig, frames: int | None = None, resolution: tuple[int, int] | None = None,
-                    spp: int | None = None, seed: int | None = None, camera_model: str | None = None,
-                    mu: float | None = None) -> SceneConfig:
-    """The preset with command-line overrides applied and validated like the TOML."""
-    import dataclasses
-
-    if frames is not None:
-        cfg = override(cfg, "trajectory", n_frames=frames)
-    cam = {}
-    if camera_model is not None:
-        cam["model"] = camera_model
-    if resolution is not None:
-        cam["width"], cam["height"] = resolution
-    if cam:
-        cfg = override(cfg, "camera", **cam)
-    if spp is not None:
-        cfg = override(cfg, "render", spp=spp)
-    if mu is not None:
-        cfg = override(cfg, "light", mu=mu)
-    if seed is not None:
-        try:
-            cfg = dataclasses.replace(cfg, seed=seed)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-    return cfg
+from simlab.config import apply_overrides, load_scene
 
 
 def render(
-    preset: tyro.conf.Positional[Path],
+    preset: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="PRESET")],
     out: Path,
     frames: int | None = None,
     resolution: tuple[int, int] | None = None,
@@ -83,7 +57,7 @@ def render(
 
 
 def calibrate(
-    sequence: tyro.conf.Positional[Path],
+    sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")],
     out: Path,
     frames: tuple[int, ...] = (0,),
     iterations: int = 150,
@@ -143,7 +117,7 @@ def calibrate(
 
 
 def dataset(
-    spec: tyro.conf.Positional[Path],
+    spec: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SPEC")],
     out: Path,
     workers: int | None = None,
     threads: int | None = None,
@@ -198,12 +172,16 @@ def _bare_ray_flag(argv: list[str] | None) -> list[str]:
     return args
 
 
+def commands() -> dict:
+    """Every subcommand of ``simlab``."""
+    return {"render": render, "calibrate": calibrate, "dataset": dataset}
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
         with one_line_errors("simlab"):
             argv = _bare_ray_flag(argv)
-            tyro.extras.subcommand_cli_from_dict({"render": render, "calibrate": calibrate, "dataset": dataset}, prog="simlab",
-                                                 args=argv, description="Synthetic colonoscopy sequences with exact ground truth.")
+            run_subcommands(commands(), "simlab", "Synthetic colonoscopy sequences with exact ground truth.", argv)
     except BackendError as e:  # not a ValueError: no usable libLLVM / Mitsuba variant
         print(f"simlab: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

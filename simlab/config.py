@@ -318,3 +318,29 @@ def override(cfg, section: str, **changes):
     current = getattr(cfg, section)
     merged = {**{f.name: getattr(current, f.name) for f in dataclasses.fields(current) if f.init}, **changes}
     return dataclasses.replace(cfg, **{section: build_section(type(current), merged, section)})
+
+
+def apply_overrides(cfg: SceneConfig, frames: int | None = None, resolution: tuple[int, int] | None = None,
+                    spp: int | None = None, seed: int | None = None, camera_model: str | None = None,
+                    mu: float | None = None) -> SceneConfig:
+    """``cfg`` with the common overrides (the command line's --frames, --resolution, --spp, --seed,
+    --camera-model, --mu) applied and validated like the TOML; None leaves a field as it is."""
+    if frames is not None:
+        cfg = override(cfg, "trajectory", n_frames=frames)
+    cam = {}
+    if camera_model is not None:
+        cam["model"] = camera_model
+    if resolution is not None:
+        cam["width"], cam["height"] = resolution
+    if cam:
+        cfg = override(cfg, "camera", **cam)
+    if spp is not None:
+        cfg = override(cfg, "render", spp=spp)
+    if mu is not None:
+        cfg = override(cfg, "light", mu=mu)
+    if seed is not None:
+        try:
+            cfg = dataclasses.replace(cfg, seed=seed)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    return cfg

@@ -460,7 +460,7 @@ def sequence_name(preset: str, seed: int, variant=()) -> str:
 def sequence_config(spec: DatasetSpec, preset_index: int, seed: int, variant=()):
     """The :class:`simlab.config.SceneConfig` of one sequence: the preset, then ``override``, then
     frames / resolution / spp, then the sweep values, with ``seed``."""
-    from simlab.cli import apply_overrides
+    from simlab.config import apply_overrides
     from simlab.config import load_scene, override
 
     cfg = spec.bases[preset_index] if spec.bases else load_scene(spec.presets[preset_index].path)
@@ -614,18 +614,6 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
 # ----------------------------------------------------------------------------------------------
 
 
-def planning_error(cfg) -> str | None:
-    """Why ``cfg``'s colon or trajectory cannot be planned (simlab's ValueError), or None when it can."""
-    from simlab.colon import build_colon
-    from simlab.trajectory import make_trajectory
-
-    try:
-        make_trajectory(cfg.trajectory, build_colon(cfg.colon, cfg.seed), cfg.seed)
-    except ValueError as e:
-        return str(e)
-    return None
-
-
 def set_threads(threads: int | None) -> int | None:
     """Set drjit's (and Mitsuba's: they share it), OpenCV's and OIDN's (:func:`simlab.render.set_oidn_threads`)
     thread counts to ``threads``; returns drjit's previous count (None: ``threads`` is None, nothing changed)."""
@@ -696,6 +684,7 @@ def run_job(job: SequenceJob) -> dict:
     import simlab  # noqa: F401  (points drjit at a usable libLLVM before anything imports it)
     from simlab.config import ConfigError
     from simlab.sequence import OutputError, render_sequence
+    from simlab.simulation import planning_error
 
     t0 = time.perf_counter()
     base = {"name": job.name, "worker": f"pid {os.getpid()} on {platform.node()}"}

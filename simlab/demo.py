@@ -14,8 +14,7 @@ import tyro
 
 from colonorm.files import OwnedFolder
 from simlab.c3vd import read_frame
-from simlab.cli import apply_overrides
-from simlab.config import load_scene, override
+from simlab.config import apply_overrides, load_scene, override
 from simlab.pictures import write_strip
 from simlab.sequence import render_sequence
 

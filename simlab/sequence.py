@@ -31,11 +31,8 @@ from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
-from simlab.cameras import make_camera
-from simlab.colon import build_colon
 from simlab.config import SceneConfig, to_dict
-from simlab.scene import Surface
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 META_VERSION = 1
 TOOL = "simlab render"
@@ -164,17 +161,14 @@ def _render_into(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool, progres
     from tqdm import tqdm
 
     from simlab.backend import versions
-    from simlab.render import Renderer
 
     t_start = time.perf_counter()
     out = folder.path
     resume = prepare_output(folder, cfg, overwrite)
     stats = SequenceStats()
 
-    colon = build_colon(cfg.colon, cfg.seed)
-    trajectory = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    camera = make_camera(cfg.camera)
-    renderer = Renderer(Surface.from_mesh(colon), camera, cfg.material, cfg.light, cfg.render, cfg.seed)
+    sim = Simulation.from_config(cfg)
+    colon, trajectory, camera, renderer = sim.colon, sim.trajectory, sim.camera, sim.renderer
     vers = versions()
 
     if not (resume and folder.verified("colon.ply")):

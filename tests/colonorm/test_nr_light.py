@@ -37,12 +37,7 @@ from tests.colonorm.test_evaluate import write_sequence
 from tests.colonorm.test_train_nr import SMALL, H, W, K, item
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def calibration(mu=3.25, intensity=512.0, true_light=None, **extra) -> dict:

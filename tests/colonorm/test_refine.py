@@ -31,13 +31,7 @@ from colonorm.models.refine import (
 SMALL = dict(width=8, resblocks=1, integrator_width=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two OpenMP threads on a shared 2-core machine run small convolutions several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def camera(h, w, f=None, B=1):

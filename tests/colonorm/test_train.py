@@ -31,12 +31,7 @@ F_PX = 40.0
 PLANE_Z = 40.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the machine is shared: oversubscribed threads are many times slower
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def write_plane_sequence(root: Path, n_frames: int = 6, step_mm=(1.0, 0.3, 1.0)) -> Path:

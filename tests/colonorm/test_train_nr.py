@@ -34,13 +34,7 @@ SMALL = RefineConfig(width=8, resblocks=1, integrator_width=4, coarsest=24)
 CENTER, RADIUS = np.array([4.0, -3.0, 40.0]), 55.0
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two OpenMP threads on a shared 2-core machine run small convolutions several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def K():

@@ -20,9 +20,8 @@ import tifffile
 import trimesh
 
 from simlab.cameras import AFFINE_CONVENTIONS, CameraConfig, make_camera
-from simlab.cli import apply_overrides
+from simlab.config import apply_overrides, load_scene, override
 from simlab.colon import build_colon
-from simlab.config import load_scene, override
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import render_sequence

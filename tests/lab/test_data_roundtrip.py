@@ -15,13 +15,9 @@ import pytest
 import torch
 
 from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import load_scene
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.config import apply_overrides, load_scene
 from simlab.sequence import render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 from colonorm.cameras import OmniCamera, PinholeCamera
 from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, inspect_sequence, open_sequence
@@ -39,10 +35,8 @@ def rendered(tmp_path_factory):
     cfg = small("enface.toml", 4, (64, 48))
     out = tmp_path_factory.mktemp("lab") / "enface"
     render_sequence(cfg, out, progress=False)
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
-    return cfg, out, traj, renderer
+    sim = Simulation.from_config(cfg)
+    return cfg, out, sim.trajectory, sim.renderer
 
 
 def test_sequence_reads_back_to_its_ground_truth(rendered):

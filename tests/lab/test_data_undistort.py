@@ -16,14 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import load_scene, override
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.config import apply_overrides, load_scene, override
 from simlab.sequence import render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 from colonorm.data import FrameTupleDataset, TupleConfig, View, ViewConfig, open_sequence
 
@@ -41,11 +36,9 @@ def omni_and_pinhole(tmp_path_factory):
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=3, resolution=(270, 216), spp=1)
     out = tmp_path_factory.mktemp("undistort") / "c3vd_like"
     render_sequence(cfg, out, progress=False)
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
     pin_cfg = override(cfg, "camera", model="pinhole", width=PIN_W, height=PIN_H, fov_deg=PIN_FOV)
-    pinhole = Renderer(Surface.from_mesh(colon), make_camera(pin_cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
-    return out, traj, pinhole, make_camera(pin_cfg.camera)
+    sim = Simulation.from_config(cfg, camera=pin_cfg.camera)  # the sequence's colon and path, seen by a pinhole camera
+    return out, sim.trajectory, sim.renderer, sim.camera
 
 
 @pytest.mark.parametrize("index", [0, 2])

@@ -23,9 +23,8 @@ from colonorm.evaluate import EvalSettings, evaluate
 from colonorm.metrics import ChamferConfig
 from colonorm.recon import FusionConfig
 from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
+from simlab.config import apply_overrides, load_scene, override
 from simlab.colon import build_colon
-from simlab.config import load_scene, override
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import render_sequence

@@ -12,14 +12,9 @@ import numpy as np
 import pytest
 import tifffile
 
-from simlab.cameras import make_camera
-from simlab.cli import apply_overrides
-from simlab.colon import build_colon
-from simlab.config import load_scene, override
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.config import apply_overrides, load_scene, override
 from simlab.sequence import render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 from colonorm.data import format_poses, parse_poses
 from colonorm.evaluate import EvalSettings, EvaluationError, evaluate
@@ -33,10 +28,8 @@ VOXEL = 1.0
 def gt_frames(preset: str, frames: int, resolution=(160, 128)):
     """Exact ground truth of a preset's trajectory: depth maps, poses, K and the mesh of the faces seen within 100 mm."""
     cfg = apply_overrides(load_scene(ROOT / "scenes" / f"{preset}.toml"), frames=frames, resolution=resolution)
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    cam = make_camera(cfg.camera)
-    r = Renderer(Surface.from_mesh(colon), cam, cfg.material, cfg.light, cfg.render, cfg.seed)
+    sim = Simulation.from_config(cfg)
+    colon, traj, cam, r = sim.colon, sim.trajectory, sim.camera, sim.renderer
     depths, seen = [], np.zeros(len(colon.faces), dtype=np.int64)
     for T in traj.world_T_cam:
         r.set_pose(T)

@@ -33,13 +33,7 @@ CAM = make_camera(CameraConfig(width=96, height=80, fov_deg=90.0))
 K = torch.tensor(CAM.K, dtype=torch.float64)[None]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Two OpenMP threads on a shared 2-core machine run small convolutions several times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def to_torch(x, dtype=torch.float64):

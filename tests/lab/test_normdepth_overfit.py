@@ -22,8 +22,7 @@ from colonorm.losses import InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth
 from colonorm.losses import upsample_depth
 from colonorm.train import batch_loss
-from simlab.cli import apply_overrides
-from simlab.config import load_scene
+from simlab.config import apply_overrides, load_scene
 from simlab.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parents[2]

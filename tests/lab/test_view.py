@@ -29,8 +29,7 @@ from colonorm.cli import main
 from colonorm.data import open_sequence
 from colonorm.data.regrid import Regrid
 from colonorm.view import build_view
-from simlab.cli import apply_overrides
-from simlab.config import load_scene, override
+from simlab.config import apply_overrides, load_scene, override
 from simlab.sequence import render_sequence
 
 ROOT = Path(__file__).resolve().parents[2]

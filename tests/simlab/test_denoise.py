@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from simlab.cameras import CameraConfig, make_camera
-from simlab.cli import apply_overrides
-from simlab.config import ConfigError, LightConfig, MaterialConfig, RenderConfig, load_scene, override
+from simlab.config import ConfigError, LightConfig, MaterialConfig, RenderConfig, apply_overrides, load_scene, override
 from simlab.render import Renderer, denoise_oidn
 from simlab.scene import Surface
 from simlab.sequence import render_sequence

@@ -19,8 +19,8 @@ import pytest
 
 from colonorm.files import MANIFEST, OwnedFolder
 from simlab import c3vd
-from simlab.cli import apply_overrides, main
-from simlab.config import load_scene
+from simlab.cli import main
+from simlab.config import apply_overrides, load_scene
 from simlab.render import sampler_seed
 from simlab.sequence import OutputError, frame_seed, render_sequence
 

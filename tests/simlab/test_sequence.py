@@ -9,14 +9,14 @@ import tifffile
 import trimesh
 
 from simlab import c3vd
-from simlab.cli import apply_overrides, main
+from simlab.cli import main
+from simlab.config import apply_overrides, load_scene
 from simlab.colon import build_colon
-from simlab.config import load_scene
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.cameras import make_camera
 from simlab.sequence import render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[2]
 PRESET = ROOT / "scenes" / "barrel.toml"
@@ -53,11 +53,10 @@ def test_layout_and_meta(sequence):
 
 def test_files_decode_to_rendered_ground_truth(sequence):
     cfg, out, _ = sequence
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
+    sim = Simulation.from_config(cfg)
     poses = c3vd.parse_poses((out / "pose.txt").read_text())
-    assert np.allclose(poses, traj.world_T_cam, atol=1e-6)
-    r = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    assert np.allclose(poses, sim.trajectory.world_T_cam, atol=1e-6)
+    r = sim.renderer
     r.set_pose(poses[2])
     gt = r.ground_truth()
     fr = c3vd.read_frame(out, 2)
