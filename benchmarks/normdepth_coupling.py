@@ -46,7 +46,8 @@ from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
 from colonorm.data.regrid import ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_bytes, atomic_write_text, git_revision  # noqa: E402
 from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
-from colonorm.train import PRESET_DEFAULTS, load_checkpoint, preset_config, read_log, train_nd  # noqa: E402
+from colonorm.run import read_log  # noqa: E402
+from colonorm.train import PRESET_DEFAULTS, load_checkpoint, preset_config, train_nd  # noqa: E402
 
 VARIANTS = {
     "Monodepth2": ("monodepth2", {}),

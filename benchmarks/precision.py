@@ -41,7 +41,8 @@ from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E4
 from colonorm.losses import InitLossWeights  # noqa: E402
 from colonorm.models import ModelConfig, NormalDepthRefiner, NormDepth, RefineConfig  # noqa: E402
 from colonorm.precision import FLOAT32, Precision, choose_precision, cpu_has_bf16  # noqa: E402
-from colonorm.train import batch_loss, preset_config, read_log, train_nd  # noqa: E402
+from colonorm.run import read_log  # noqa: E402
+from colonorm.train import batch_loss, preset_config, train_nd  # noqa: E402
 
 
 def _K(b, h, w):

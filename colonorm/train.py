@@ -37,16 +37,14 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import tyro
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from colonorm.files import (
     CheckpointError,
-    FolderError,
     Interrupted,
     Interruptible,
     OwnedFolder,
     atomic_write_bytes,
-    file_sha256,
     git_revision,
     ignore_interrupts,
     load_torch_file,
@@ -58,11 +56,24 @@ from colonorm.events import EventLog
 from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
-from colonorm.run import Device, pick_device
+from colonorm.run import (
+    CHECKPOINT,
+    Device,
+    SeededItems,
+    config_changes,
+    data_changes,
+    data_record,
+    epoch_order,
+    open_run_folder,
+    pick_device,
+    read_log,
+    rng_state,
+    set_rng_state,
+    to_device,
+)
 
 PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 TOOL = "colonorm train-nd"
-CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 1
 # fields that may differ between a run and its resumption
 _RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
@@ -271,57 +282,6 @@ def config_from_dict(d: dict) -> TrainConfig:
 # ----------------------------------------------------------------------------------------------
 
 
-def item_seed(seed: int, epoch: int, index: int) -> int:
-    """Seed of one tuple's augmentation in one epoch."""
-    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
-
-
-def epoch_order(n: int, seed: int, epoch: int) -> torch.Tensor:
-    """The permutation of the ``n`` tuples in ``epoch``."""
-    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
-
-
-class SeededItems(Dataset):
-    """A dataset whose items draw their random augmentation from a seed of ``(seed, epoch, index)``
-    (the caller's RNG is left untouched), so augmentation does not depend on workers or resumption."""
-
-    def __init__(self, dataset: Dataset, seed: int, epoch: int):
-        self.dataset, self.seed, self.epoch = dataset, seed, epoch
-
-    def __len__(self):
-        return len(self.dataset)
-
-    def __getitem__(self, i):
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(item_seed(self.seed, self.epoch, int(i)))
-            return self.dataset[int(i)]
-
-
-def rng_state() -> dict:
-    np_state = np.random.get_state()
-    out = {"torch": torch.get_rng_state(), "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                                                     "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
-           "python": random.getstate()}
-    if torch.cuda.is_available():
-        out["cuda"] = torch.cuda.get_rng_state_all()
-    return out
-
-
-def set_rng_state(state: dict) -> None:
-    """Restore :func:`rng_state` (its tensors may have been loaded onto another device)."""
-    torch.set_rng_state(state["torch"].cpu())
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([c.cpu() for c in state["cuda"]])
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-
-
 # ----------------------------------------------------------------------------------------------
 # Data
 # ----------------------------------------------------------------------------------------------
@@ -459,12 +419,6 @@ def prediction_panel(model: NormDepth, item: dict, device: torch.device, precisi
 # ----------------------------------------------------------------------------------------------
 
 
-def read_log(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def plot_loss_curves(records: list[dict], path: Path | None = None) -> bytes:
     """PNG of every logged loss term (and validation Abs Rel) against the step; written to ``path``
     when given, returned as bytes."""
@@ -557,44 +511,6 @@ class _Dist:
             dist.destroy_process_group()
 
 
-def data_record(train_set, val_set, folds: Path | None) -> dict:
-    """What a run trains and validates on: each sequence's name and frame count, and the SHA-256 of
-    the folds file (a resume whose record differs is refused: it would train on other data)."""
-
-    def names(ds):
-        if ds is None:
-            return []
-        if not hasattr(ds, "sources"):  # a dataset given in code: described by its type and length only
-            return [[f"<{type(ds).__name__}>", len(ds)]]
-        return [[s.name, len(s)] for s in ds.sources]
-
-    return {"train": names(train_set), "val": names(val_set),
-            "folds_sha256": file_sha256(Path(folds)) if folds is not None else None}
-
-
-def data_changes(saved: dict, now: dict) -> str:
-    """How two :func:`data_record` s differ, as a short phrase (empty when equal)."""
-    out = []
-    for split in ("train", "val"):
-        a = {tuple(x) for x in saved.get(split, [])}
-        b = {tuple(x) for x in now.get(split, [])}
-        if a != b:
-            gone = sorted(n for n, _ in a - b)
-            new = sorted(n for n, _ in b - a)
-            out.append(f"{split} sequences: {len(a)} -> {len(b)}" + (f", no longer {', '.join(gone[:3])}" if gone else "")
-                       + (f", now also {', '.join(new[:3])}" if new else ""))
-    if saved.get("folds_sha256") != now.get("folds_sha256"):
-        out.append("the folds file's content changed")
-    return "; ".join(out)
-
-
-def config_changes(saved: dict, now: dict, allowed) -> str:
-    """The fields (at most 4) of ``now`` outside ``allowed`` that differ from ``saved``, as
-    ``'k: old -> new; ...'``; empty when a resume may go on."""
-    diff = [k for k in now if k not in allowed and saved.get(k) != now[k]]
-    return "; ".join(f"{k}: {saved.get(k)!r} -> {now[k]!r}" for k in diff[:4])
-
-
 def _check_resume(saved: dict, cfg: TrainConfig) -> None:
     details = config_changes(upgrade_config_dict(saved), config_to_dict(cfg), _RESUMABLE_CHANGES)
     if details:
@@ -618,28 +534,6 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult
         return _train(cfg, ctx, t_start)
     finally:
         ctx.close()
-
-
-def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
-    """The locked run folder of a training: empty, or written by ``tool`` before. Without ``resume``,
-    a folder holding a checkpoint is refused; one holding only the outputs of a run that never
-    checkpointed is cleared of them. A folder holding any file ``tool`` did not write is refused."""
-    folder = OwnedFolder(out, tool).open()
-    try:
-        folder.refuse_foreign("training writes only into an empty folder or its own run folder")
-        if folder.manifest_tool not in (None, tool):
-            raise FolderError(f"out: {out} was written by {folder.manifest_tool}, not {tool}; choose another --out")
-        if (out / CHECKPOINT).exists() and not resume:
-            raise FolderError(f"out: {out / CHECKPOINT} exists; pass --resume to continue that run or choose another --out")
-        if not (out / CHECKPOINT).exists() and folder.entries:
-            if any(n in folder.entries for n in (CHECKPOINT, "model.pt")):
-                raise FolderError(f"out: {out} holds a run's outputs whose {CHECKPOINT} is gone; it is not cleared "
-                                  "automatically: choose another --out (or delete the folder)")
-            folder.remove_owned()  # the outputs of a run that stopped before its first checkpoint
-    except BaseException:
-        folder.close()
-        raise
-    return folder
 
 
 def load_train_checkpoint(path: Path, device) -> dict:

@@ -80,7 +80,19 @@ from colonorm.lightfield import LightModel, LightModelError, calibration_fields,
 from colonorm.losses import dfn_loss, gt_loss, median_scale, refined_normal_consistency
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from_dict
 from colonorm.precision import FLOAT32, Precision, choose_precision
-from colonorm.run import Device, pick_device
+from colonorm.run import (
+    Device,
+    config_changes,
+    data_changes,
+    data_record,
+    epoch_order,
+    open_run_folder,
+    pick_device,
+    read_log,
+    rng_state,
+    set_rng_state,
+    to_device,
+)
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
@@ -145,14 +157,15 @@ class TrainNRConfig:
     """Seed of the weights and the data order."""
     num_workers: int = 0
     """DataLoader workers."""
-    device: Device = "cpu"
+    device: Device = "auto"
     """Torch device of the networks (the analytic integrator always solves on the CPU)."""
     log_every: int = 10
     """Steps between log lines."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and one at each phase end)."""
-    resume: bool = True
-    """Continue from out/checkpoint.pt when it exists."""
+    resume: bool = False
+    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
+    checkpoint is refused (as train-nd)."""
     val_data: tuple[Path, ...] = ()
     """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
     val_tuples: int = 32
@@ -293,10 +306,6 @@ def make_init(spec: str) -> InitFn:
 
 def _bool(x: torch.Tensor) -> torch.Tensor:
     return x if x.dtype == torch.bool else x > 0.5
-
-
-def _to_device(batch: dict, device) -> dict:
-    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 def set_phase(model: NormalDepthRefiner, phase: int) -> list[torch.nn.Parameter]:
@@ -460,7 +469,7 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
             items = [it for it in items if bool(it.get("has_gt", True))]
             if not items:
                 continue
-            batch = _to_device(default_collate(items), device)
+            batch = to_device(default_collate(items), device)
             out = _refine_batch(model, batch, init_fn, integrator, device, precision)
             gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
             if "fov_mask" in batch:
@@ -492,7 +501,7 @@ def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, int
     was_training = model.training
     model.eval()
     try:
-        out = _refine_batch(model, _to_device(default_collate([item]), device), init_fn, integrator, device, precision)
+        out = _refine_batch(model, to_device(default_collate([item]), device), init_fn, integrator, device, precision)
     finally:
         model.train(was_training)
     has_gt = bool(item.get("has_gt", True))
@@ -549,7 +558,6 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
     The run folder is locked while training and holds only files train-nr wrote (its manifest); an
     existing checkpoint is continued only with ``resume`` and only on the same data (sequence names,
     frame counts, folds file hash). Ctrl-C checkpoints at the next step and raises :class:`Interrupted`."""
-    from colonorm.train import data_record, open_run_folder
 
     dataset = dataset if dataset is not None else _dataset(cfg)
     val_dataset = val_dataset if val_dataset is not None else _val_dataset(cfg)
@@ -574,7 +582,6 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
 def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, resolved: dict, data: dict) -> dict:
     from tqdm import tqdm
 
-    from colonorm.train import config_changes, data_changes, epoch_order, read_log, rng_state, set_rng_state
 
     out = folder.path
 
@@ -682,7 +689,7 @@ def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, res
                                     worker_init_fn=ignore_interrupts)
                 for batch in loader:
                     model.train()
-                    last = train_step(model, optimizer, _to_device(batch, device), phase, cfg.weights, init_fn, precision)
+                    last = train_step(model, optimizer, to_device(batch, device), phase, cfg.weights, init_fn, precision)
                     done[phase_idx] += 1
                     global_step += 1
                     bar.update(1)

@@ -13,12 +13,10 @@ import dataclasses
 import json
 import os
 import re
-import shlex
 import signal
 import subprocess
 import sys
 import time
-from functools import wraps
 from pathlib import Path
 
 import numpy as np
@@ -251,7 +249,7 @@ def test_train_nr_refuses_other_data_and_a_restart_over_its_checkpoint(tmp_path)
     from colonorm.train_nr import TrainNRConfig, fit_nr
     from tests.colonorm.test_train_nr import SMALL, item
 
-    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, checkpoint_every=1)
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, checkpoint_every=1, resume=True)
     fit_nr(cfg, dataset=[item(frame=5), item(frame=6)])
     with pytest.raises(ValueError, match=r"trained on other data \(train sequences: 1 -> 1"):
         fit_nr(dataclasses.replace(cfg, steps=(3, 0, 0)), dataset=[item(frame=5), item(frame=6), item(frame=7)])
@@ -315,62 +313,6 @@ def test_an_all_zero_predicted_frame_is_a_visible_failure(tmp_path):
     assert f"**pred: 1 of {N} frames FAILED**" in md
     assert re.search(r"\| pred \| [^\n]* \| \*\*1\*\* \|", md)
     assert json.loads((tmp_path / "out" / MANIFEST).read_text().splitlines()[0])["tool"] == "colonorm evaluate"
-
-
-# -- the README's commands ------------------------------------------------------------------------------------
-
-
-def readme_commands(tool: str) -> list[list[str]]:
-    text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S)
-    lines = []
-    for block in blocks:
-        for line in block.replace("\\\n", " ").splitlines():
-            line = line.split("#")[0].strip()
-            if line.startswith(f".venv/bin/{tool} "):
-                lines.append(shlex.split(line)[1:])
-    return lines
-
-
-def test_every_readme_colonorm_command_parses(monkeypatch):
-    """Reproduction: the README's `colonorm predict CKPT SEQ --out` did not run (the CLI wanted --checkpoint)."""
-    import tyro
-
-    from colonorm.cli import commands
-
-    seen = []
-
-    def stub(name, fn):
-        @wraps(fn)
-        def record(*a, **kw):
-            seen.append(name)
-
-        return record
-
-    cmds = readme_commands("colonorm")
-    assert {c[0] for c in cmds} >= {"inspect", "folds", "train-nd", "train-nr", "predict", "evaluate", "view"}
-    stubs = {k: stub(k, f) for k, f in commands().items()}
-    for argv in cmds:
-        tyro.extras.subcommand_cli_from_dict(stubs, prog="colonorm", args=argv)
-        assert seen[-1] == argv[0]
-
-
-def test_every_readme_simlab_command_parses():
-    import tyro
-
-    from simlab.cli import _bare_ray_flag, calibrate, dataset, render
-
-    seen = []
-    cmds = readme_commands("simlab")
-    assert {c[0] for c in cmds} >= {"render", "calibrate", "dataset"}
-    stubs = {"render": wraps(render)(lambda *a, **k: seen.append("render")),
-             "calibrate": wraps(calibrate)(lambda *a, **k: seen.append("calibrate")),
-             "dataset": wraps(dataset)(lambda *a, **k: seen.append("dataset"))}
-    for argv in cmds:
-        if "--help" in argv:
-            continue
-        tyro.extras.subcommand_cli_from_dict(stubs, prog="simlab", args=_bare_ray_flag(argv))  # as simlab's main reads it
-        assert seen[-1] == argv[0]
 
 
 def test_folds_and_inspect_reports_replace_a_file_only_when_asked(data, tmp_path, capsys):

@@ -23,7 +23,7 @@ from colonorm.files import CheckpointError
 from colonorm.geometry import resize_intrinsics
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light, light_field, read_calibration
 from colonorm.models.refine import LEGACY_FIELDS, NormalDepthRefiner, RefineConfig
-from colonorm.train import config_changes
+from colonorm.run import config_changes
 from colonorm.train_nr import (
     LEGACY_LIGHT_SOURCE,
     _RESUMABLE_CHANGES,

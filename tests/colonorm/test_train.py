@@ -23,7 +23,8 @@ from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame
 from colonorm.losses import MONODEPTH2, InitLossWeights
 from colonorm.models.resnet import ResNet18Encoder
 from colonorm.predict import predict
-from colonorm.train import TrainConfig, config_from_cli, load_checkpoint, preset_config, read_log, train_nd
+from colonorm.run import read_log
+from colonorm.train import TrainConfig, config_from_cli, load_checkpoint, preset_config, train_nd
 
 ROOT = Path(__file__).resolve().parents[2]
 W = H = 64

@@ -209,7 +209,7 @@ def test_normdepth_init_runs_the_checkpoint_on_each_frame(tmp_path):
 def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
     data = [item(frame=5), item(src_offset=(-1.0, 2.0, 2.0), frame=6)]
     cfg = TrainNRConfig(out=tmp_path / "run", model=SMALL, steps=(2, 1, 1), batch_size=2, log_every=1, checkpoint_every=1,
-                        progress=False, weights=NRLossWeights(normal=0.1))
+                        progress=False, weights=NRLossWeights(normal=0.1), resume=True)
     s = fit_nr(cfg, dataset=data)
     assert s["global_step"] == 4
     conf = json.loads((tmp_path / "run" / "config.json").read_text())
@@ -274,7 +274,7 @@ def test_killed_run_resumes_bit_for_bit(tmp_path):
     (data order, optimiser and RNG restored), and writes its loss curves and validation records."""
     data = [item(frame=5), item(src_offset=(-1.0, 2.0, 2.0), frame=6), item(src_offset=(1.5, -1.0, 1.0), frame=7)]
     base = dict(model=SMALL, steps=(3, 2, 3), batch_size=1, log_every=1, checkpoint_every=1, progress=False,
-                weights=NRLossWeights(normal=0.1))
+                weights=NRLossWeights(normal=0.1), resume=True)
     whole = fit_nr(TrainNRConfig(out=tmp_path / "whole", **base), dataset=data, val_dataset=data[:2])
 
     class Counting(torch.utils.data.Dataset):

@@ -51,10 +51,9 @@ COMMANDS = readme_commands()
 
 
 def test_the_readme_has_its_commands():
-    """The extraction finds the README's commands of both tools (the parse test below is not vacuous)."""
-    assert len(COMMANDS) >= 10
-    assert {c[0] for c in COMMANDS} == set(TOOLS)
-    assert any(c[:2] == ["colonorm", "train-nd"] for c in COMMANDS)
+    """The extraction finds a README command of every subcommand of both tools (the parse test below is not vacuous)."""
+    assert {c[1] for c in COMMANDS if c[0] == "colonorm"} >= {"inspect", "folds", "train-nd", "train-nr", "predict", "evaluate", "view"}
+    assert {c[1] for c in COMMANDS if c[0] == "simlab"} >= {"render", "calibrate", "dataset"}
 
 
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(c)[:60] for c in COMMANDS])
