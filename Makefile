@@ -21,7 +21,7 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m simlab.demo --out out/demo
 
-# The small size of every benchmark (about 3 hours on 2 CPU cores; each script resumes where it stopped); results in benchmarks/results/.
+# The small size of every benchmark (about 5 hours on 2 CPU cores, 3.5 of them the 3-seed Table 1; each script resumes where it stopped); results in benchmarks/results/
 bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out benchmarks/results
 	$(PY) benchmarks/dataset_speed.py --out benchmarks/results
