@@ -92,13 +92,13 @@ def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
 def commands() -> dict:
     """Every subcommand: the data tools here, and the training, prediction and evaluation entry points."""
     from colonorm.evaluate import evaluate
-    from colonorm.predict import predict
+    from colonorm.predict import predict, predict_nr
     from colonorm.train import train_nd
     from colonorm.train_nr import train_nr
     from colonorm.view import view
 
     return {"folds": folds, "inspect": inspect, "train-nd": train_nd, "train-nr": train_nr, "predict": predict,
-            "evaluate": evaluate, "view": view}
+            "predict-nr": predict_nr, "evaluate": evaluate, "view": view}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -14,14 +14,8 @@ sequence's ``coverage_mesh.obj`` by the paper's Chamfer protocol (:func:`colonor
 with simlab's ``colon.ply`` + ``face_seen_count.npy``, also the coverage / hole metrics; with
 predicted poses, ATE and RPE.
 
-**(choices)** With predicted poses, the predicted trajectory is first aligned to the ground truth by
-the Procrustes similarity on the camera points, the depth scaled by its scale, and the fusion runs in
-the ground-truth frame (so the voxel size is in mm); the 1-D scale search follows. Without predicted
-poses, each depth map is median-scaled to the ground truth (the same factor as its depth metrics) and
-fused with the ground-truth poses. Aggregation: depth metrics are averaged over the frames of a fold,
-then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences
-(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of
-that type and the Chamfer distance uses the sequences whose frames are all of that type.
+**(choices)** :data:`PROTOCOL` (how poses, scale and aggregation are handled; also written into
+results.json).
 
 Outputs in ``out``: ``table1.md``, ``results.json`` (every number, per frame to per fold, plus
 provenance: configuration, git revision, versions, and for each NR row the light its model assumed),
@@ -47,7 +41,7 @@ import tyro
 
 from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
-from colonorm.layout import DataError, frame_name, parse_frame_name, raw_depth_mm, read_mesh, read_tiff, tiff_bytes
+from colonorm.layout import DataError, predictions, read_mesh
 from colonorm.precision import choose_precision
 from colonorm.metrics import (
     DEPTH_METRICS,
@@ -71,6 +65,19 @@ from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fus
 CACHE_VERSION = 2
 TOOL = "colonorm evaluate"
 _TABLE_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse_mm": "RMSE (mm)", "log_rmse": "log RMSE"}
+
+
+PROTOCOL = (
+    "With predicted poses, the predicted trajectory is first aligned to the ground truth by "
+    "the Procrustes similarity on the camera points, the depth scaled by its scale, and the fusion runs in "
+    "the ground-truth frame (so the voxel size is in mm); the 1-D scale search follows. Without predicted "
+    "poses, each depth map is median-scaled to the ground truth (the same factor as its depth metrics) and "
+    "fused with the ground-truth poses. Aggregation: depth metrics are averaged over the frames of a fold, "
+    "then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences "
+    "(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of "
+    "that type and the Chamfer distance uses the sequences whose frames are all of that type."
+)
+"""How poses, scale and aggregation are handled (the **(choices)** of this evaluation)."""
 
 
 class EvaluationError(ValueError):
@@ -103,69 +110,28 @@ class EvalSettings:
 # ----------------------------------------------------------------------------------------------
 
 
-def decode_prediction(raw: np.ndarray, source: str) -> np.ndarray:
-    """A predicted depth TIFF -> ``(H, W)`` float32 depth (0 = no prediction).
-
-    uint16 in C3VD encoding: ``raw * 100 / 65535`` mm (:func:`colonorm.layout.raw_depth_mm`: 65535
-    reads as 100 mm, saturated, not as missing); float32/float64: taken as depth in any unit. NaN/inf
-    are an error.
-    """
-    if raw.ndim != 2:
-        raise EvaluationError(f"{source}: expected a single-channel (H, W) depth image, got shape {raw.shape}")
-    if raw.dtype == np.uint16:
-        return raw_depth_mm(raw)
-    if raw.dtype in (np.float32, np.float64):
-        d = raw.astype(np.float32)
-        bad = ~np.isfinite(d)
-        if bad.any():
-            raise EvaluationError(f"{source}: expected finite depth, got {int(bad.sum())} NaN/inf pixels")
-        return np.where(d > 0, d, 0).astype(np.float32)
-    raise EvaluationError(f"{source}: expected uint16 (C3VD encoding) or float32 depth, got {raw.dtype}")
-
-
-def _read_tiff(path: Path, source: str) -> np.ndarray:
-    """:func:`colonorm.layout.read_tiff`, its :class:`DataError` as an :class:`EvaluationError`."""
+def _as_evaluation_error(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` with the format layer's :class:`DataError` as an :class:`EvaluationError`."""
     try:
-        return read_tiff(path, source)
+        return fn(*args, **kwargs)
     except DataError as e:
         raise EvaluationError(str(e)) from None
 
 
+def decode_prediction(raw: np.ndarray, source: str) -> np.ndarray:
+    """:func:`colonorm.layout.decode_prediction` (its errors as :class:`EvaluationError`)."""
+    return _as_evaluation_error(predictions.decode_prediction, raw, source)
+
+
 def prediction_frames(pred_dir: Path, n: int) -> list[Path]:
-    """The ``NNNN_depth.tiff`` files of a predicted sequence; they must be exactly frames ``0..n-1``."""
-    if not pred_dir.is_dir():
-        raise EvaluationError(f"{pred_dir}: missing prediction folder for this sequence (expected NNNN_depth.tiff "
-                              f"for its {n} frames)")
-    found = {}
-    for p in pred_dir.iterdir():
-        parsed = parse_frame_name(p.name)
-        if parsed is not None and parsed[1:] in (("depth", "tiff"), ("depth", "tif")):
-            found[parsed[0]] = p
-    missing = [i for i in range(n) if i not in found]
-    extra = sorted(i for i in found if i >= n)
-    if missing or extra:
-        what = []
-        if missing:
-            what.append(f"missing {', '.join(f'{i:04d}' for i in missing[:5])}{' ...' if len(missing) > 5 else ''}")
-        if extra:
-            what.append(f"extra {', '.join(f'{i:04d}' for i in extra[:5])}{' ...' if len(extra) > 5 else ''}")
-        raise EvaluationError(f"{pred_dir}: mismatched frame counts: {len(found)} predicted depth frames, the ground truth "
-                              f"has {n} ({'; '.join(what)})")
-    return [found[i] for i in range(n)]
+    """:func:`colonorm.layout.prediction_frames`: the depth files of frames ``0..n-1`` (errors as :class:`EvaluationError`)."""
+    return _as_evaluation_error(predictions.prediction_frames, pred_dir, n)
 
 
 def read_prediction(path: Path, shape: tuple[int, int], resize: bool = False) -> np.ndarray:
     """A predicted depth file as ``(H, W)`` float32 of the ground truth's ``shape`` (resized if asked, else an error)."""
-    source = f"{path.parent.name}/{path.name}"
-    d = decode_prediction(_read_tiff(path, source), source)
-    if d.shape != tuple(shape):
-        if not resize:
-            raise EvaluationError(f"{source}: {d.shape[1]}x{d.shape[0]} pixels, expected {shape[1]}x{shape[0]} like the ground "
-                                  "truth (settings.resize_predictions resizes a prediction whose view is a plain resize)")
-        import cv2
-
-        d = cv2.resize(d, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
-    return d
+    like = " like the ground truth (settings.resize_predictions resizes a prediction whose view is a plain resize)"
+    return _as_evaluation_error(predictions.read_prediction, path, shape, resize, like)[0]
 
 
 class _LazyDepth:
@@ -193,14 +159,13 @@ class _GroundTruth:
         self.shape = (self.camera.height, self.camera.width)
 
     def depth(self, i):
-        from colonorm.layout import decode_depth
+        from colonorm.layout import read_depth
 
         seq = self.seq
         if self.view is not None:
             f = self.view.apply(seq.read_frame(i, gt=True))
             return np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
-        name = f"{seq.name}/{seq.path(i, 'depth').name}"
-        return decode_depth(_read_tiff(seq.path(i, "depth"), name), name)[0]
+        return _as_evaluation_error(read_depth, seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}")[0]
 
     def rgb(self, i):
         if self.view is not None:
@@ -483,66 +448,30 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
 
 def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool,
                      amp: bool = True) -> Path:
-    """Predict every test sequence with a ``colonorm train-nr`` model (``iterations`` x NR, initialised
-    as it was trained: from its NormDepth checkpoint, or flat) into OUT/predictions/<name>/ as float32
-    depth TIFFs in the NR training's view; returns that folder."""
-    import dataclasses
-
-    import torch
-
-    from colonorm.data import open_sequence
+    """Predict every test sequence of ``folds`` with a ``colonorm train-nr`` model (:func:`colonorm.predict.predict_nr`,
+    ``iterations`` x NR) into OUT/predictions/<name>/ (skipping sequences already predicted by the same model);
+    returns that folder."""
     from colonorm.data.folds import load_folds
-    from colonorm.data.regrid import View, ViewConfig
-    from colonorm.models.refine import refine
-    from colonorm.train import load_checkpoint
-    from colonorm.train_nr import load_refiner, load_refiner_file
+    from colonorm.predict import TOOL as PREDICT_TOOL, predict_nr
+    from colonorm.train_nr import load_refiner_file
 
     run = load_refiner_file(model_path)["config"]
-    refiner = load_refiner(model_path).eval()
-    cfg = dataclasses.replace(refiner.cfg, iterations=iterations)
     init = str(run.get("init", "flat"))
-    nd = None
-    if init.startswith("normdepth:"):
-        nd_path = Path(init.split(":", 1)[1])
-        if not nd_path.is_file():
-            raise EvaluationError(f"{model_path}: its ND init checkpoint {nd_path} does not exist")
-        nd = load_checkpoint(nd_path)[0]
-        choose_precision("cpu", amp, amp, True).model(nd)
-    elif init != "flat":
+    if init.startswith("normdepth:") and not Path(init.split(":", 1)[1]).is_file():
+        raise EvaluationError(f"{model_path}: its ND init checkpoint {init.split(':', 1)[1]} does not exist")
+    if not (init == "flat" or init.startswith("normdepth:")):
         raise EvaluationError(f"{model_path}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
-    v = dict(run["tuples"]["view"])
-    view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
-                          crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
     fold_obj = load_folds(folds)
     root = folder.path / "predictions" / _safe(name)
-    precision = choose_precision("cpu", amp, amp, True)
-    precision.model(refiner)
-    stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path]), "precision": precision.name}
+    stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path]),
+             "precision": choose_precision("cpu", amp, amp, True).name}
     for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
         rel = f"predictions/{_safe(name)}/{sname}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
-        seq = open_sequence(data_root / sname)
-        view = View(seq.camera, view_cfg)
-        K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
         if progress:
             print(f"evaluate: refining {sname} with {model_path} ({iterations}xNR, {init.split(':')[0]} init)", file=sys.stderr)
-        for i in range(len(seq)):
-            f = view.apply(seq.read_frame(i, gt=False))
-            rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
-            mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
-            d0 = n0 = None
-            with torch.no_grad():
-                if nd is not None:
-                    with precision.context():
-                        d, n = nd.predict_depth(precision.images(rgb), K)
-                    d0, n0 = d[0], (n[0] if n else None)
-                depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0,
-                               precision=precision).depth
-            folder.write_bytes(f"{rel}/{frame_name(i, 'depth')}", tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
-        info = {"source_refiner": stamp, "init": init, "light": refiner.light.to_dict(), "precision": precision.to_dict(),
-                "intrinsics": view.camera.to_meta()}
-        folder.write_text(f"{rel}/predict.json", json.dumps(info, indent=2) + "\n")
+        predict_nr(model_path, data_root / sname, folder.own_subfolder(rel, PREDICT_TOOL), iterations, overwrite=True, amp=amp)
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
@@ -696,7 +625,7 @@ def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, check
         "folds": {"path": str(folds), "sha256": file_sha256(Path(folds)), "k": fold_obj.k,
                   "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
-        "protocol": __doc__.split("**(choices)**")[1].split("Outputs in")[0].strip().replace("\n", " "),
+        "protocol": PROTOCOL,
         "provenance": {"checkpoints": run_configs, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
                        "predictions": {n: str(p) for n, p in zip(names, predictions)}, "git_revision": git_revision(),
                        "versions": versions(), "platform": platform.platform(), "command": sys.argv,

@@ -309,28 +309,19 @@ def prediction_camera(pred_dir: Path, seq, size: tuple[int, int], notes: list):
 
 
 def read_prediction_depth(path: Path, shape: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """A predicted ``NNNN_depth.tiff`` -> (depth ``(H, W)`` float32, valid ``(H, W)`` bool).
+    """:func:`colonorm.layout.read_prediction`: (depth ``(H, W)`` float32, valid ``(H, W)`` bool), the valid
+    pixels by the ground truth's rule. ``shape``: the ``(H, W)`` expected (a :class:`ViewError` otherwise)."""
+    from colonorm.layout import DataError, read_prediction
 
-    The depth is :func:`colonorm.evaluate.decode_prediction`'s (uint16 in C3VD encoding: mm; float: any unit);
-    the valid pixels follow the ground truth's rule: a uint16 file's 0 (no value) and 65535 (at or beyond
-    100 mm, saturated) are invalid, as :func:`colonorm.data.c3vd.decode_depth` has them; a float file's
-    pixels are valid where > 0. ``shape``: the ``(H, W)`` expected (a :class:`ViewError` otherwise)."""
-    from colonorm.data.c3vd import decode_depth, read_tiff
-    from colonorm.evaluate import decode_prediction
-
-    source = f"{path.parent.name}/{path.name}"
-    raw = read_tiff(path, source)
-    depth = decode_prediction(raw, source)
-    if shape is not None and depth.shape != tuple(shape):
-        raise ViewError(f"{source}: {depth.shape[1]}x{depth.shape[0]} pixels, expected {shape[1]}x{shape[0]} like "
-                        "the prediction's first frame")
-    valid = decode_depth(raw, source)[1] if raw.dtype == np.uint16 else depth > 0
-    return depth, valid
+    try:
+        return read_prediction(path, shape, like=" like the prediction's first frame")
+    except DataError as e:
+        raise ViewError(str(e)) from None
 
 
 def _prediction_source(pred_dir: Path, seq, gt: _DepthSource, notes: list) -> _DepthSource:
     from colonorm.data.regrid import Regrid
-    from colonorm.evaluate import prediction_frames
+    from colonorm.layout import prediction_frames
     from colonorm.metrics import MetricError, depth_metrics
 
     pred_dir = Path(pred_dir)

@@ -7,6 +7,7 @@ C3VD too, so everything both sides must agree on lives here, in one implementati
   normal / colour / mask codecs (:func:`encode_depth`, :func:`decode_depth`, ...), image bytes
   (:func:`png_bytes`, :func:`tiff_bytes`, :func:`frame_files`) and the file readers
   (:func:`read_png`, :func:`read_tiff`, :func:`read_depth`, ...);
+* :mod:`colonorm.layout.predictions`: predicted depth folders (:func:`read_prediction`, ...);
 * :mod:`colonorm.layout.poses`: ``pose.txt`` (:func:`format_poses`, :func:`parse_poses`, :func:`read_pose_lines`);
 * :mod:`colonorm.layout.meta`: the ``meta.json`` schema (:func:`meta_entries`, :func:`read_meta`, ...);
 * :mod:`colonorm.layout.cameras`: the pinhole and omnidirectional (Scaramuzza, C3VD) camera models,
@@ -110,7 +111,9 @@ from colonorm.layout.meta import (
     meta_view_types,
     read_meta,
 )
+from colonorm.layout import predictions
 from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pose_lines, relative_pose
+from colonorm.layout.predictions import decode_prediction, prediction_frames, read_prediction
 
 __all__ = [
     "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
@@ -119,9 +122,9 @@ __all__ = [
     "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "UNITS", "VIEW_TYPES",
     "AffineConvention", "Camera", "CameraError", "DataError", "OmniCamera", "PinholeCamera", "affine_matrix",
     "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "decode_color", "decode_depth", "decode_mask",
-    "decode_normals", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
+    "decode_normals", "decode_prediction", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
     "frame_files", "frame_name", "light_entry", "meta_camera", "meta_color_encoding", "meta_entries", "meta_view_types",
-    "one_line", "parse_frame_name", "parse_poses", "png_bytes", "png_size", "raw_depth_mm", "read_bytes", "read_color",
-    "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_text", "read_tiff", "relative_pose",
+    "one_line", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
+    "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_prediction", "read_text", "read_tiff", "relative_pose",
     "srgb_decode", "srgb_encode", "tiff_bytes",
 ]
