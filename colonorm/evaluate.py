@@ -33,7 +33,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Annotated
+from typing import Annotated, Union
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +88,8 @@ class EvalSettings:
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     surfaces: bool = True
     """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
-    view: ViewConfig | None = None
+    view: Union[Annotated[ViewConfig, tyro.conf.subcommand("pinhole-view", prefix_name=False)],
+                Annotated[None, tyro.conf.subcommand("own-camera", prefix_name=False)]] = None
     """Compare in this pinhole view: the ground truth (depth, colour) is re-gridded to it as the networks
     see the frames (:class:`colonorm.data.View`; an omnidirectional camera is undistorted), and fusion
     uses its intrinsics. Needed for omnidirectional sequences such as real C3VD, whose predictions are
