@@ -42,7 +42,6 @@ import tyro
 from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
 from colonorm.layout import DataError, predictions, read_mesh
-from colonorm.precision import choose_precision
 from colonorm.metrics import (
     DEPTH_METRICS,
     AlignConfig,
@@ -417,30 +416,28 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
 
 def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool,
                      amp: bool = True) -> Path:
-    """Predict every test sequence of ``folds`` with a ``colonorm train-nr`` model (:func:`colonorm.predict.predict_nr`,
-    ``iterations`` x NR) into OUT/predictions/<name>/ (skipping sequences already predicted by the same model);
-    returns that folder."""
+    """Predict every test sequence of ``folds`` with a ``colonorm train-nr`` model (:func:`colonorm.predict.load_nr_predictor`,
+    ``iterations`` x NR, loaded once) into OUT/predictions/<name>/ (skipping sequences already predicted by the same
+    model); returns that folder."""
     from colonorm.data.folds import load_folds
-    from colonorm.predict import TOOL as PREDICT_TOOL, predict_nr
-    from colonorm.train_nr import load_refiner_file
+    from colonorm.predict import TOOL as PREDICT_TOOL, load_nr_predictor
 
-    run = load_refiner_file(model_path)["config"]
-    init = str(run.get("init", "flat"))
-    if init.startswith("normdepth:") and not Path(init.split(":", 1)[1]).is_file():
-        raise EvaluationError(f"{model_path}: its ND init checkpoint {init.split(':', 1)[1]} does not exist")
-    if not (init == "flat" or init.startswith("normdepth:")):
-        raise EvaluationError(f"{model_path}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
+    try:
+        predictor = load_nr_predictor(model_path, iterations, amp)
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationError(str(e)) from None
     fold_obj = load_folds(folds)
     root = folder.path / "predictions" / _safe(name)
     stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path]),
-             "precision": choose_precision("cpu", amp, amp, True).name}
+             "precision": predictor.precision.name}
     for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
         rel = f"predictions/{_safe(name)}/{sname}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
         if progress:
-            print(f"evaluate: refining {sname} with {model_path} ({iterations}xNR, {init.split(':')[0]} init)", file=sys.stderr)
-        predict_nr(model_path, data_root / sname, folder.own_subfolder(rel, PREDICT_TOOL), iterations, overwrite=True, amp=amp)
+            print(f"evaluate: refining {sname} with {model_path} ({iterations}xNR, {predictor.init.split(':')[0]} init)",
+                  file=sys.stderr)
+        predictor.predict(data_root / sname, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True)
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 

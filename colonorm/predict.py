@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import cv2
 import numpy as np
@@ -34,6 +34,11 @@ from colonorm.layout import tiff_bytes
 from colonorm.precision import choose_precision
 from colonorm.run import Device, pick_device
 from colonorm.train import load_checkpoint
+
+if TYPE_CHECKING:  # pragma: no cover
+    from colonorm.data.regrid import ViewConfig
+    from colonorm.models import NormDepth, NormalDepthRefiner, RefineConfig
+    from colonorm.precision import Precision
 
 TOOL = "colonorm predict"
 
@@ -189,7 +194,86 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
     return PredictResult(out=out, frames=n, width=cfg.width, height=cfg.height, K=K_list, world_T_cam=poses)
 
 
-@torch.no_grad()
+@dataclass
+class NRPredictor:
+    """A train-nr model loaded once, ready to predict sequences (:func:`load_nr_predictor`)."""
+
+    model: Path
+    iterations: int
+    refiner: NormalDepthRefiner
+    cfg: RefineConfig
+    """The refiner's config with ``iterations``."""
+    init: str
+    """'flat' or 'normdepth:CKPT', as the model was trained."""
+    nd: NormDepth | None
+    view_cfg: ViewConfig
+    precision: Precision
+
+    @torch.no_grad()
+    def predict(self, sequence: Path, out: Path, overwrite: bool = False) -> Path:
+        """Write float32 ``NNNN_depth.tiff`` (mm, in the NR training's view) and ``predict.json`` of every
+        frame of ``sequence`` into ``out``; returns ``out``."""
+        from colonorm.data import open_sequence
+        from colonorm.data.regrid import View
+        from colonorm.layout import frame_name
+        from colonorm.models.refine import refine
+
+        seq = open_sequence(sequence)
+        view = View(seq.camera, self.view_cfg)
+        K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
+        precision, refiner = self.precision, self.refiner
+        with open_output(Path(out), Path(sequence), overwrite) as folder:
+            for i in range(len(seq)):
+                f = view.apply(seq.read_frame(i, gt=False))
+                rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
+                mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
+                d0 = n0 = None
+                if self.nd is not None:
+                    with precision.context():
+                        d, n = self.nd.predict_depth(precision.images(rgb), K)
+                    d0, n0 = d[0], (n[0] if n else None)
+                depth = refine(rgb, K, refiner.normal_net, refiner.integrator, self.cfg, mask=mask, depth=d0, normals=n0,
+                               precision=precision).depth
+                folder.write_bytes(frame_name(i, "depth"), tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
+            info = {"model": str(self.model), "iterations": self.iterations, "init": self.init, "light": refiner.light.to_dict(),
+                    "precision": precision.to_dict(), "intrinsics": view.camera.to_meta(), "frames": len(seq),
+                    "units": "mm; OpenCV camera frame; z-depth in the intrinsics' view"}
+            folder.write_text("predict.json", json.dumps(info, indent=2) + "\n")
+            return folder.path
+
+
+def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True) -> NRPredictor:
+    """Load a train-nr model (and the NormDepth checkpoint it was initialised from, ``--init normdepth:CKPT``;
+    or a flat init) to refine with ``iterations`` x NR in its training's view. A missing ND checkpoint is a
+    ``FileNotFoundError``, an init that cannot be reproduced a ``ValueError``."""
+    import dataclasses
+
+    from colonorm.data.regrid import ViewConfig
+    from colonorm.train_nr import load_refiner, load_refiner_file
+
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations: expected an integer >= 1, got {iterations!r}")
+    run = load_refiner_file(model)["config"]
+    init = str(run.get("init", "flat"))
+    nd = None
+    precision = choose_precision("cpu", amp, amp, True)
+    if init.startswith("normdepth:"):
+        nd_path = Path(init.split(":", 1)[1])
+        if not nd_path.is_file():
+            raise FileNotFoundError(f"{model}: its ND init checkpoint {nd_path} does not exist")
+        nd = load_checkpoint(nd_path)[0]
+        precision.model(nd)
+    elif init != "flat":
+        raise ValueError(f"{model}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
+    refiner = load_refiner(model).eval()
+    precision.model(refiner)
+    v = dict(run["tuples"]["view"])
+    view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
+                          crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
+    return NRPredictor(Path(model), iterations, refiner, dataclasses.replace(refiner.cfg, iterations=iterations), init, nd,
+                       view_cfg, precision)
+
+
 def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],
                sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], out: Path,
                iterations: int = 1, overwrite: bool = False, amp: bool = True) -> Path:
@@ -208,53 +292,5 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
         amp: bfloat16 autocast of the networks where the CPU has bfloat16 units (--no-amp: float32).
     """
-    import dataclasses
-
-    from colonorm.data import open_sequence
-    from colonorm.data.regrid import View, ViewConfig
-    from colonorm.layout import frame_name
-    from colonorm.models.refine import refine
-    from colonorm.train_nr import load_refiner, load_refiner_file
-
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ValueError(f"iterations: expected an integer >= 1, got {iterations!r}")
-    run = load_refiner_file(model)["config"]
-    refiner = load_refiner(model).eval()
-    cfg = dataclasses.replace(refiner.cfg, iterations=iterations)
-    init = str(run.get("init", "flat"))
-    nd = None
-    precision = choose_precision("cpu", amp, amp, True)
-    if init.startswith("normdepth:"):
-        nd_path = Path(init.split(":", 1)[1])
-        if not nd_path.is_file():
-            raise FileNotFoundError(f"{model}: its ND init checkpoint {nd_path} does not exist")
-        nd = load_checkpoint(nd_path)[0]
-        precision.model(nd)
-    elif init != "flat":
-        raise ValueError(f"{model}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
-    v = dict(run["tuples"]["view"])
-    view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
-                          crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
-    precision.model(refiner)
-    seq = open_sequence(sequence)
-    view = View(seq.camera, view_cfg)
-    K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
-    with open_output(Path(out), Path(sequence), overwrite) as folder:
-        for i in range(len(seq)):
-            f = view.apply(seq.read_frame(i, gt=False))
-            rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
-            mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
-            d0 = n0 = None
-            if nd is not None:
-                with precision.context():
-                    d, n = nd.predict_depth(precision.images(rgb), K)
-                d0, n0 = d[0], (n[0] if n else None)
-            depth = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg, mask=mask, depth=d0, normals=n0,
-                           precision=precision).depth
-            folder.write_bytes(frame_name(i, "depth"), tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
-        info = {"model": str(model), "iterations": iterations, "init": init, "light": refiner.light.to_dict(),
-                "precision": precision.to_dict(), "intrinsics": view.camera.to_meta(), "frames": len(seq),
-                "units": "mm; OpenCV camera frame; z-depth in the intrinsics' view"}
-        folder.write_text("predict.json", json.dumps(info, indent=2) + "\n")
-        return folder.path
+    return load_nr_predictor(model, iterations, amp).predict(sequence, out, overwrite)
 

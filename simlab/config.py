@@ -274,6 +274,21 @@ def scene_from_dict(data: dict) -> SceneConfig:
         raise ConfigError(str(e)) from None
 
 
+def parse_toml(raw: bytes, label: str, kind: str, error: type[ValueError]) -> dict:
+    """The table of a TOML file's bytes; not UTF-8 text or invalid TOML is a one-line ``error``
+    ``"<label>: not a <kind> (...)"`` / ``"<label>: invalid TOML: ..."``."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{label}: not a {kind} (not UTF-8 text: {e.reason} at byte {e.start})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{label}: invalid TOML: {' '.join(str(e).split())}") from None
+    except RecursionError:
+        raise error(f"{label}: invalid TOML: nested too deeply") from None
+
+
 def load_scene(path: str | Path) -> SceneConfig:
     """Read a TOML preset; errors name the file and the ``section.field``."""
     path = Path(path)
@@ -285,16 +300,7 @@ def load_scene(path: str | Path) -> SceneConfig:
         raw = path.read_bytes()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not a TOML preset (not UTF-8 text: {e.reason} at byte {e.start})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML: {' '.join(str(e).split())}") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: invalid TOML: nested too deeply") from None
+    data = parse_toml(raw, str(path), "TOML preset", ConfigError)
     try:
         return scene_from_dict(data)
     except ConfigError as e:

@@ -103,7 +103,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -420,14 +419,9 @@ def load_spec(path: str | Path) -> DatasetSpec:
         raw = path.read_bytes()
     except OSError as e:
         raise SpecError(f"spec: {path}: cannot read ({e.strerror or e})") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise SpecError(f"{path.name}: not a TOML spec (not UTF-8 text: {e.reason} at byte {e.start})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"{path.name}: invalid TOML: {' '.join(str(e).split())}") from None
-    except RecursionError:
-        raise SpecError(f"{path.name}: invalid TOML: nested too deeply") from None
+    from simlab.config import parse_toml
+
+    data = parse_toml(raw, path.name, "TOML spec", SpecError)
     try:
         spec = parse_spec(data, path.resolve().parent, default_name=path.stem)
     except SpecError as e:
