@@ -3,25 +3,36 @@
 * the device (:data:`Device`, :func:`pick_device`);
 * the run folder (:func:`open_run_folder`: locked, owned, resumed or refused), its ``log.jsonl``
   (:func:`read_log`) and the resume guards (:func:`data_record`, :func:`data_changes`, :func:`config_changes`);
+* what a run writes: ``config.json`` (:func:`write_run_config`: the resolved config with its data record and
+  provenance, the same schema for every tool), versioned checkpoints (:func:`checkpoint_bytes`,
+  :func:`load_run_checkpoint`, :func:`resume_guard`) and ``loss_curves.png`` (:func:`plot_curves`);
 * reproducibility: the epoch order (:func:`epoch_order`), per-item augmentation seeds (:class:`SeededItems`)
   and the RNG state a checkpoint holds (:func:`rng_state`, :func:`set_rng_state`);
+* validation: the targets scored (:func:`validation_batches`), the mean metrics (:class:`ValidationScore`)
+  and the model's eval mode while scoring (:func:`evaluating`);
 * :func:`to_device` of a collated batch.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import random
+import sys
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Iterator, Literal, get_args
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from colonorm.files import FolderError, OwnedFolder, file_sha256
+from colonorm.files import CheckpointError, FolderError, OwnedFolder, file_sha256, git_revision, load_torch_file, torch_bytes, versions
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 1
+"""Format version of every checkpoint and model file a colonorm training writes."""
+UNITS = "mm, radians; OpenCV camera frame; z-depth"
 
 Device = Literal["auto", "cpu", "cuda"]
 """Where a run computes: 'auto' (CUDA when torch sees a device, else the CPU), 'cpu' or 'cuda'."""
@@ -155,3 +166,164 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
         folder.close()
         raise
     return folder
+
+
+# ----------------------------------------------------------------------------------------------
+# What a run writes: config.json, checkpoints, curves
+# ----------------------------------------------------------------------------------------------
+
+
+def write_run_config(folder: OwnedFolder, tool: str, config: dict, **record) -> None:
+    """``config.json`` of a run: ``{"tool", "config", **record, "units", "provenance"}``, where ``config``
+    is the resolved config, ``record`` what the tool adds (data record, device, world size, tuples,
+    precision, the step it resumed from) and ``provenance`` the versions and git revision."""
+    info = {"tool": tool, "config": config, **record, "units": UNITS,
+            "provenance": {"versions": versions(), "git_revision": git_revision()}}
+    folder.write_text("config.json", json.dumps(info, indent=2) + "\n")
+
+
+def checkpoint_bytes(**entries) -> bytes:
+    """The bytes of a checkpoint (or model file): ``entries`` plus what every one holds, the format
+    version :data:`CHECKPOINT_VERSION`, the RNG state (:func:`rng_state`) and the torch thread count."""
+    return torch_bytes({"version": CHECKPOINT_VERSION, "rng": rng_state(), "threads": torch.get_num_threads(), **entries})
+
+
+def load_run_checkpoint(path: Path, tool: str, need: tuple[str, ...], map_location, unversioned: bool = False) -> dict:
+    """A checkpoint of ``tool`` as a dict (weights only), holding the entries ``need``; a missing entry
+    or another format version is a :class:`CheckpointError` naming the file. ``unversioned`` accepts
+    a file written before checkpoints carried a version, as version 1."""
+    ck = load_torch_file(path, "checkpoint", map_location=map_location)
+    if not isinstance(ck, dict) or any(k not in ck for k in need):
+        raise CheckpointError(f"checkpoint: {path} is not a {tool} checkpoint (expected the entries {', '.join(need)})")
+    version = ck.get("version", 1 if unversioned else None)
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(f"checkpoint: {path} has checkpoint version {version}, expected {CHECKPOINT_VERSION}")
+    return ck
+
+
+def resume_guard(ck: dict, path: Path, saved_config: dict, config: dict, allowed, data: dict, main: bool = True) -> None:
+    """Refuse (``ValueError``) to continue checkpoint ``ck`` of ``path`` with another ``config`` (fields
+    outside ``allowed``) or on other ``data`` (:func:`data_record`); warn (on stderr, in the ``main``
+    process) where the check or a bit-for-bit continuation is not possible."""
+    details = config_changes(saved_config, config, allowed)
+    if details:
+        raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same settings")
+    if "data" in ck:
+        saved = json.loads(ck["data"]) if isinstance(ck["data"], str) else ck["data"]
+        changed = data_changes(saved, data)
+        if changed:
+            raise ValueError(f"resume: {path} was trained on other data ({changed}); resume with the same data or choose another --out")
+    elif main:
+        print(f"resume: {path} predates data records: cannot check that the data are the same", file=sys.stderr)
+    if main and ck.get("threads") not in (None, torch.get_num_threads()):
+        print(f"resume: the checkpoint was written with {ck['threads']} torch threads, this process has "
+              f"{torch.get_num_threads()}: the continuation is not bit-for-bit", file=sys.stderr)
+
+
+def plot_curves(losses: dict[str, list[tuple[int, float]]], val: list[tuple[int, float]], xlabel: str, loss_title: str,
+                batch_abs_rel: list[tuple[int, float]] = (), marks: tuple[int, ...] = (), path: Path | None = None,
+                folder: OwnedFolder | None = None) -> bytes:
+    """PNG of a run's curves: each loss term's ``(step, value)`` points above 0 (log scale) with vertical
+    lines at ``marks``, and the Abs Rel of the training batches and of ``val`` (median-scaled). Written to
+    ``folder`` as ``loss_curves.png`` (or to ``path``) when given; returned as bytes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for k, pts in losses.items():
+        pts = [(x, y) for x, y in pts if y > 0]
+        if pts:
+            axes[0].plot(*zip(*pts), ".-", ms=3, label=k)
+    for x in marks:
+        axes[0].axvline(x, color="0.8", lw=0.8)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel(xlabel)
+    axes[0].set_title(loss_title)
+    axes[0].legend(fontsize=8)
+    if batch_abs_rel:
+        axes[1].plot(*zip(*batch_abs_rel), ".", ms=3, label="train Abs Rel (batch)")
+    if val:
+        axes[1].plot(*zip(*val), "o-", label="validation Abs Rel")
+    if batch_abs_rel or val:
+        axes[1].set_xlabel(xlabel)
+        axes[1].set_title("depth, median-scaled")
+        axes[1].legend(fontsize=8)
+    else:
+        axes[1].set_axis_off()
+        axes[1].text(0.5, 0.5, "no validation data with ground truth", ha="center", va="center")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    if folder is not None:
+        folder.write_bytes("loss_curves.png", buf.getvalue())
+    elif path is not None:
+        from colonorm.files import atomic_write_bytes
+
+        atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation
+# ----------------------------------------------------------------------------------------------
+
+
+VAL_METRICS = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
+
+
+@contextlib.contextmanager
+def evaluating(model: torch.nn.Module) -> Iterator[None]:
+    """The model in eval mode inside the block, back in the mode it had afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        yield
+    finally:
+        model.train(was_training)
+
+
+def validation_batches(dataset, max_tuples: int, batch_size: int) -> Iterator[list[dict]]:
+    """Lists of at most ``batch_size`` items with ground truth, from at most ``max_tuples`` targets
+    spread evenly over ``dataset`` (the same targets at every validation)."""
+    n = len(dataset)
+    idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
+    for start in range(0, len(idx), batch_size):
+        items = [dataset[i] for i in idx[start:start + batch_size]]
+        items = [it for it in items if bool(it.get("has_gt", True))]
+        if items:
+            yield items
+
+
+class ValidationScore:
+    """The mean :data:`VAL_METRICS` (:func:`colonorm.metrics.depth_metrics`: per-image median scaling) of
+    the depth images added, and the mean normal angle (degrees) of the normal images added."""
+
+    def __init__(self):
+        self.errs: list[dict] = []
+        self.angles: list[float] = []
+
+    def add_depth(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> bool:
+        """Score one (H, W) depth image in mm; False (and nothing added) without usable ground truth."""
+        from colonorm.metrics import MetricError, depth_metrics
+
+        try:
+            self.errs.append(depth_metrics(pred, gt, mask=mask).to_dict())
+        except MetricError:
+            return False
+        return True
+
+    def add_angle(self, degrees: float) -> None:
+        self.angles.append(float(degrees))
+
+    def summary(self) -> dict:
+        """``{"n_images", *VAL_METRICS, "normal_deg"}`` (``{"n_images": 0}`` when nothing was scored;
+        no ``normal_deg`` without normals)."""
+        if not self.errs:
+            return {"n_images": 0}
+        out = {"n_images": len(self.errs), **{k: float(np.mean([e[k] for e in self.errs])) for k in VAL_METRICS}}
+        if self.angles:
+            out["normal_deg"] = float(np.mean(self.angles))
+        return out

@@ -23,7 +23,6 @@ on them). Units and frames: see :mod:`colonorm.geometry` (mm, OpenCV camera, z-d
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 import random
@@ -31,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Callable, Literal
 
 import numpy as np
 import torch
@@ -44,13 +43,9 @@ from colonorm.files import (
     Interrupted,
     Interruptible,
     OwnedFolder,
-    atomic_write_bytes,
-    git_revision,
     ignore_interrupts,
     load_torch_file,
     one_line_errors,
-    torch_bytes,
-    versions,
 )
 from colonorm.events import EventLog
 from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
@@ -60,21 +55,25 @@ from colonorm.run import (
     CHECKPOINT,
     Device,
     SeededItems,
-    config_changes,
-    data_changes,
+    ValidationScore,
+    checkpoint_bytes,
     data_record,
     epoch_order,
+    evaluating,
+    load_run_checkpoint,
     open_run_folder,
     pick_device,
+    plot_curves,
     read_log,
-    rng_state,
+    resume_guard,
     set_rng_state,
     to_device,
+    validation_batches,
+    write_run_config,
 )
 
 PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 TOOL = "colonorm train-nd"
-CHECKPOINT_VERSION = 1
 # fields that may differ between a run and its resumption
 _RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
                       "val_data", "val_tuples", "stop_after", "threads", "tensorboard", "image_every")
@@ -344,28 +343,15 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     return terms, out
 
 
-VAL_METRICS = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
-
-
 @torch.no_grad()
 def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, batch_size: int = 4,
              precision: Precision = FLOAT32) -> dict:
     """Depth metrics of the scale-0 depth against the ground truth (:func:`colonorm.metrics.depth_metrics`:
     per-image median scaling, valid = ground truth in (0, 100) mm), the mean over at most ``max_tuples`` targets;
     with predicted normals also ``normal_deg``, the mean angle (degrees) to the ground-truth normals."""
-    from colonorm.metrics import MetricError, depth_metrics
-
-    was_training = model.training
-    model.eval()
-    n = len(dataset)
-    idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
-    errs, angles = [], []
-    try:
-        for start in range(0, len(idx), batch_size):
-            items = [dataset[i] for i in idx[start:start + batch_size]]
-            items = [it for it in items if bool(it["has_gt"])]
-            if not items:
-                continue
+    score = ValidationScore()
+    with evaluating(model):
+        for items in validation_batches(dataset, max_tuples, batch_size):
             rgb = torch.stack([it["rgb"] for it in items]).to(device)
             K = torch.stack([it["K"] for it in items]).to(device)
             with precision.context():
@@ -376,22 +362,12 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
                 cos = (normals[0].float() * n_gt).sum(1).clamp(-1.0, 1.0)
                 for c, m in zip(cos, n_ok):
                     if m.any():
-                        angles.append(float(torch.rad2deg(torch.acos(c[m])).mean()))
+                        score.add_angle(float(torch.rad2deg(torch.acos(c[m])).mean()))
             gt = torch.stack([it["depth_mm"] for it in items]).to(device)
             valid = torch.stack([it["depth_valid"] for it in items]).to(device)
             for p, g, v in zip(depth[0].float().cpu().numpy(), gt.cpu().numpy(), valid.cpu().numpy()):
-                try:
-                    errs.append(depth_metrics(p[0], g[0], mask=v[0]).to_dict())
-                except MetricError:  # a target without usable ground truth
-                    continue
-    finally:
-        model.train(was_training)
-    if not errs:
-        return {"n_images": 0}
-    out = {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in VAL_METRICS}}
-    if angles:
-        out["normal_deg"] = float(np.mean(angles))
-    return out
+                score.add_depth(p[0], g[0], v[0])
+    return score.summary()
 
 
 @torch.no_grad()
@@ -400,14 +376,10 @@ def prediction_panel(model: NormDepth, item: dict, device: torch.device, precisi
     error against its ground truth when it has one)."""
     from colonorm.events import depth_panel
 
-    was_training = model.training
-    model.eval()
-    try:
+    with evaluating(model):
         rgb = item["rgb"][None].to(device)
         with precision.context():
             depth, normals = model.predict_depth(precision.images(rgb), item["K"][None].to(device))
-    finally:
-        model.train(was_training)
     has_gt = bool(item.get("has_gt", False))
     return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), depth[0][0, 0].float().cpu().numpy(),
                        normals[0][0].permute(1, 2, 0).float().cpu().numpy() if normals is not None else None,
@@ -419,41 +391,16 @@ def prediction_panel(model: NormDepth, item: dict, device: torch.device, precisi
 # ----------------------------------------------------------------------------------------------
 
 
-def plot_loss_curves(records: list[dict], path: Path | None = None) -> bytes:
-    """PNG of every logged loss term (and validation Abs Rel) against the step; written to ``path``
-    when given, returned as bytes."""
-    import matplotlib
+LOSS_TERMS = ("total", "photo", "normal", "depth", "orthogonality", "smoothness")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def plot_loss_curves(records: list[dict], path: Path | None = None, folder: OwnedFolder | None = None) -> bytes:
+    """:func:`colonorm.run.plot_curves` of a train-nd ``log.jsonl``: every loss term and the validation
+    Abs Rel against the step."""
     train = [r for r in records if "loss" in r]
-    val = [r for r in records if "val" in r and "abs_rel" in r["val"]]
-    keys = ["total", "photo", "normal", "depth", "orthogonality", "smoothness"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for k in keys:
-        ys = [r["loss"].get(k, 0.0) for r in train]
-        if any(y > 0 for y in ys):
-            axes[0].plot([r["step"] for r in train], ys, label=k)
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("step")
-    axes[0].set_title("training loss terms (unweighted, mean over scales)")
-    axes[0].legend(fontsize=8)
-    if val:
-        axes[1].plot([r["step"] for r in val], [r["val"]["abs_rel"] for r in val], "o-", label="Abs Rel")
-        axes[1].set_xlabel("step")
-        axes[1].set_title("validation (median-scaled)")
-        axes[1].legend(fontsize=8)
-    else:
-        axes[1].set_axis_off()
-        axes[1].text(0.5, 0.5, "no validation data with ground truth", ha="center", va="center")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    if path is not None:
-        atomic_write_bytes(path, buf.getvalue())
-    return buf.getvalue()
+    val = [(r["step"], r["val"]["abs_rel"]) for r in records if "val" in r and "abs_rel" in r["val"]]
+    losses = {k: [(r["step"], r["loss"].get(k, 0.0)) for r in train] for k in LOSS_TERMS}
+    return plot_curves(losses, val, "step", "training loss terms (unweighted, mean over scales)", path=path, folder=folder)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -511,12 +458,6 @@ class _Dist:
             dist.destroy_process_group()
 
 
-def _check_resume(saved: dict, cfg: TrainConfig) -> None:
-    details = config_changes(upgrade_config_dict(saved), config_to_dict(cfg), _RESUMABLE_CHANGES)
-    if details:
-        raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same settings")
-
-
 def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
     """Train NormDepth, its "- L_norm" ablation or Monodepth2 self-supervised on frame tuples.
 
@@ -536,15 +477,12 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult
         ctx.close()
 
 
+_CHECKPOINT_ENTRIES = ("version", "step", "model", "optimizer", "scheduler", "rng", "config")
+
+
 def load_train_checkpoint(path: Path, device) -> dict:
     """A train-nd ``checkpoint.pt`` as a dict (weights only; :class:`CheckpointError` naming the file)."""
-    ck = load_torch_file(path, "checkpoint", map_location=device)
-    need = ("version", "step", "model", "optimizer", "scheduler", "rng", "config")
-    if not isinstance(ck, dict) or any(k not in ck for k in need):
-        raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected the entries {', '.join(need)})")
-    if ck.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"checkpoint: {path} has checkpoint version {ck.get('version')}, expected {CHECKPOINT_VERSION}")
-    return ck
+    return load_run_checkpoint(path, TOOL, _CHECKPOINT_ENTRIES, device)
 
 
 def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
@@ -571,20 +509,21 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
             folder.close()
 
 
-def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, folder: OwnedFolder | None,
-              stop: Interruptible) -> TrainResult:
-    from tqdm import tqdm
+@dataclass
+class _Optimisation:
+    """What one train-nd process optimises: the model (``net`` is its DistributedDataParallel wrapper in
+    a multi-process job), Adam, the step schedule, the precision and the loss function."""
 
-    out = Path(cfg.out)
-    ckpt_path = out / CHECKPOINT
-    ctx.barrier()
-    offsets = tuple(train_set.offsets)
-    global_batch = cfg.batch_size * ctx.world
-    steps_per_epoch = len(train_set) // global_batch
-    if steps_per_epoch < 1:
-        raise ValueError(f"batch_size: {len(train_set)} training tuples cannot fill one batch of {cfg.batch_size} x {ctx.world} "
-                         "process(es); lower --batch-size or add data")
+    model: NormDepth
+    net: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    precision: Precision
+    loss_fn: Callable
 
+
+def _optimisation(cfg: TrainConfig, ctx: _Dist) -> _Optimisation:
+    """A fresh model (from ``cfg.seed``, with ``--encoder-weights`` loaded), its optimiser and schedule."""
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     random.seed(cfg.seed)
@@ -597,67 +536,99 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
     precision.model(model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, [max(1, int(cfg.lr_decay_at * cfg.steps))], gamma=cfg.lr_gamma)
-
-    start = 0
-    log_path = out / "log.jsonl"
-    data = data_record(train_set, val_set, cfg.folds)
-    if cfg.resume and ckpt_path.exists():
-        ck = load_train_checkpoint(ckpt_path, ctx.device)
-        _check_resume(json.loads(ck["config"]), cfg)
-        if "data" in ck:
-            changed = data_changes(json.loads(ck["data"]), data)
-            if changed:
-                raise ValueError(f"resume: {ckpt_path} was trained on other data ({changed}); resume with the same data or "
-                                 "choose another --out")
-        elif ctx.main:
-            print(f"resume: {ckpt_path} predates data records: cannot check that the data are the same", file=sys.stderr)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        set_rng_state(ck["rng"])
-        start = int(ck["step"])
-        if ctx.main and ck.get("threads") not in (None, torch.get_num_threads()):
-            print(f"resume: the checkpoint was written with {ck['threads']} torch threads, this process has "
-                  f"{torch.get_num_threads()}: the continuation is not bit-for-bit", file=sys.stderr)
-    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
-    result = TrainResult(out=out, step=start, resumed_from=start)
-    if start >= end:  # nothing to do: the run is as its checkpoint left it
-        if ctx.main:
-            print(f"{cfg.preset}: nothing to do, {ckpt_path} is at step {start} of {cfg.steps}", file=sys.stderr)
-        result.seconds = time.perf_counter() - t_start
-        return result
-    if ctx.main and start > 0:  # drop log records written after the checkpoint (the steps are redone)
-        kept = [r for r in read_log(log_path) if r["step"] <= start]
-        folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
-
-    if ctx.main:
-        info = {"config": config_to_dict(cfg), "world_size": ctx.world, "device": str(ctx.device), "versions": versions(),
-                "git_revision": git_revision(), "train_tuples": len(train_set), "val_tuples": len(val_set) if val_set else 0,
-                "data": data, "resumed_from_step": start, "precision": precision.to_dict(),
-                "units": "mm, radians; OpenCV camera frame; z-depth"}
-        folder.write_text("config.json", json.dumps(info, indent=2) + "\n")
-
     net = model
     if ctx.world > 1:
         unused = cfg.model.normals and cfg.model.normal_scales > 1  # coarse normal heads get no gradient from L_init
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
                                                         find_unused_parameters=unused)
     loss_fn = torch.compile(init_loss, dynamic=False) if cfg.compile_loss else init_loss
+    return _Optimisation(model, net, opt, sched, precision, loss_fn)
+
+
+def _resume(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, data: dict) -> int:
+    """The step of ``OUT/checkpoint.pt`` with the model, optimiser, schedule and RNGs restored from it
+    (0 without ``--resume`` or without a checkpoint)."""
+    path = Path(cfg.out) / CHECKPOINT
+    if not (cfg.resume and path.exists()):
+        return 0
+    ck = load_train_checkpoint(path, ctx.device)
+    resume_guard(ck, path, upgrade_config_dict(json.loads(ck["config"])), config_to_dict(cfg), _RESUMABLE_CHANGES, data, ctx.main)
+    run.model.load_state_dict(ck["model"])
+    run.opt.load_state_dict(ck["optimizer"])
+    run.sched.load_state_dict(ck["scheduler"])
+    set_rng_state(ck["rng"])
+    return int(ck["step"])
+
+
+def _epoch_batches(cfg: TrainConfig, ctx: _Dist, n: int, step: int, end: int, steps_per_epoch: int) -> tuple[int, list[list[int]]]:
+    """(epoch, this process's index batches) from ``step`` to the end of its epoch (or ``end``): the
+    epoch's permutation of the ``n`` tuples, cut into global batches split over the processes."""
+    epoch, offset = divmod(step, steps_per_epoch)
+    perm = epoch_order(n, cfg.seed, epoch)
+    global_batch = cfg.batch_size * ctx.world
+    batches = []
+    for j in range(offset, steps_per_epoch):
+        g = perm[j * global_batch:(j + 1) * global_batch]
+        batches.append(g[ctx.rank * cfg.batch_size:(ctx.rank + 1) * cfg.batch_size].tolist())
+    return epoch, batches[:end - step]
+
+
+def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, folder: OwnedFolder | None,
+              stop: Interruptible) -> TrainResult:
+    out = Path(cfg.out)
+    ctx.barrier()
+    steps_per_epoch = len(train_set) // (cfg.batch_size * ctx.world)
+    if steps_per_epoch < 1:
+        raise ValueError(f"batch_size: {len(train_set)} training tuples cannot fill one batch of {cfg.batch_size} x {ctx.world} "
+                         "process(es); lower --batch-size or add data")
+    run = _optimisation(cfg, ctx)
+    data = data_record(train_set, val_set, cfg.folds)
+    start = _resume(cfg, ctx, run, data)
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
+    result = TrainResult(out=out, step=start, resumed_from=start)
+    if start >= end:  # nothing to do: the run is as its checkpoint left it
+        if ctx.main:
+            print(f"{cfg.preset}: nothing to do, {out / CHECKPOINT} is at step {start} of {cfg.steps}", file=sys.stderr)
+        result.seconds = time.perf_counter() - t_start
+        return result
     if ctx.main:
-        print(f"{cfg.preset}: networks in {precision.name}{', channels_last' if precision.channels_last else ''} "
-              f"({precision.reason})", file=sys.stderr)
-    model.train()
+        if start > 0:  # drop log records written after the checkpoint (the steps are redone)
+            kept = [r for r in read_log(out / "log.jsonl") if r["step"] <= start]
+            folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+        write_run_config(folder, TOOL, config_to_dict(cfg), world_size=ctx.world, device=str(ctx.device),
+                         train_tuples=len(train_set), val_tuples=len(val_set) if val_set else 0, data=data,
+                         resumed_from_step=start, precision=run.precision.to_dict())
+        print(f"{cfg.preset}: networks in {run.precision.name}{', channels_last' if run.precision.channels_last else ''} "
+              f"({run.precision.reason})", file=sys.stderr)
+    events = EventLog(folder, first_step=start + 1) if (ctx.main and cfg.tensorboard) else None
+    try:
+        result.step = _steps(cfg, ctx, run, train_set, val_set, folder, stop, events, data, start, end, steps_per_epoch, result)
+    finally:
+        if events is not None:
+            events.close()
+    result.seconds = time.perf_counter() - t_start
+    if ctx.main:
+        print(f"{cfg.preset}: step {result.step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
+    return result
+
+
+def _steps(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, train_set, val_set, folder: OwnedFolder | None,
+           stop: Interruptible, events: EventLog | None, data: dict, start: int, end: int, steps_per_epoch: int,
+           result: TrainResult) -> int:
+    """The optimisation from step ``start`` to ``end``, with its logging, validation, pictures and
+    checkpoints; the last step done (``end``). Ctrl-C checkpoints and raises :class:`Interrupted`."""
+    from tqdm import tqdm
+
+    offsets = tuple(train_set.offsets)
+    log_path, ckpt_path = Path(cfg.out) / "log.jsonl", Path(cfg.out) / CHECKPOINT
 
     def save(step_done: int):
         if ctx.main:
-            folder.write_bytes(CHECKPOINT, torch_bytes({
-                "version": CHECKPOINT_VERSION, "step": step_done, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(), "rng": rng_state(), "config": json.dumps(config_to_dict(cfg)),
-                "data": json.dumps(data), "threads": torch.get_num_threads(), "world_size": ctx.world}))
-            folder.write_bytes("loss_curves.png", plot_loss_curves(read_log(log_path)))
+            folder.write_bytes(CHECKPOINT, checkpoint_bytes(
+                step=step_done, model=run.model.state_dict(), optimizer=run.opt.state_dict(), scheduler=run.sched.state_dict(),
+                config=json.dumps(config_to_dict(cfg)), data=json.dumps(data), world_size=ctx.world))
+            plot_loss_curves(read_log(log_path), folder=folder)
         ctx.barrier()
-
-    events = None
 
     def log(record: dict):
         if ctx.main:
@@ -666,73 +637,63 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             events.scalars(record["step"], {k: v for k, v in record.items() if k in ("loss", "val", "lr", "steps_per_s")})
             events.flush()
 
-    try:
-        events = EventLog(folder, first_step=start + 1) if (ctx.main and cfg.tensorboard) else None
-        panel_item = None
-        if events is not None and cfg.image_every:
-            panel_set = val_set if val_set is not None else train_set
-            with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
-                panel_item = panel_set[len(panel_set) // 2]
-        bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
-        step, t_log, n_log = start, time.perf_counter(), 0
-        sums: dict[str, float] = {}
-        while step < end:
-            epoch, offset = divmod(step, steps_per_epoch)
-            perm = epoch_order(len(train_set), cfg.seed, epoch)
-            batches = []
-            for j in range(offset, steps_per_epoch):
-                g = perm[j * global_batch:(j + 1) * global_batch]
-                batches.append(g[ctx.rank * cfg.batch_size:(ctx.rank + 1) * cfg.batch_size].tolist())
-            batches = batches[:end - step]
-            loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
-                                pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
-                                persistent_workers=False, worker_init_fn=ignore_interrupts)
-            for batch in loader:
-                batch = to_device(batch, ctx.device)
-                terms, _ = batch_loss(net, batch, cfg.weights, offsets, precision, loss_fn)
-                if not torch.isfinite(terms.total):
-                    raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
-                opt.zero_grad(set_to_none=True)
-                terms.total.backward()
-                opt.step()
-                sched.step()
-                step += 1
-                vals = terms.as_floats()
-                result.losses.append(vals["total"])
-                for k, v in vals.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                n_log += 1
-                bar.update(1)
-                if step % cfg.log_every == 0 or step == end:
-                    now = time.perf_counter()
-                    rate = n_log / max(now - t_log, 1e-9)
-                    mean = ctx.mean({k: v / n_log for k, v in sums.items()})
-                    log({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], "steps_per_s": rate, "precision": precision.name,
-                         "loss": mean})
-                    bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
-                                     "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
-                    sums, n_log, t_log = {}, 0, now
-                if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
-                    result.val = validate(model, val_set, ctx.device, cfg.val_tuples, precision=precision)
-                    log({"step": step, "val": result.val})
-                if panel_item is not None and (step % cfg.image_every == 0 or step == end):
-                    events.image(step, "prediction (target | depth | normals | error)",
-                                 prediction_panel(model, panel_item, ctx.device, precision))
-                interrupted = _stop_requested(stop, ctx)
-                if step % cfg.checkpoint_every == 0 or step == end or interrupted:
-                    save(step)
-                if interrupted:
-                    bar.close()
-                    raise Interrupted(f"{out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
-        bar.close()
-        result.step = step
-        result.seconds = time.perf_counter() - t_start
-        if ctx.main:
-            print(f"{cfg.preset}: step {step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
-        return result
-    finally:
-        if events is not None:
-            events.close()
+    panel_item = None
+    if events is not None and cfg.image_every:
+        panel_set = val_set if val_set is not None else train_set
+        with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
+            panel_item = panel_set[len(panel_set) // 2]
+    run.model.train()
+    bar = tqdm(total=cfg.steps, initial=start, disable=not (ctx.main and cfg.progress), dynamic_ncols=True, desc=cfg.preset)
+    step, t_log, n_log = start, time.perf_counter(), 0
+    sums: dict[str, float] = {}
+    while step < end:
+        epoch, batches = _epoch_batches(cfg, ctx, len(train_set), step, end, steps_per_epoch)
+        loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
+                            pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
+                            persistent_workers=False, worker_init_fn=ignore_interrupts)
+        for batch in loader:
+            vals = _train_step(run, to_device(batch, ctx.device), cfg.weights, offsets, step)
+            step += 1
+            result.losses.append(vals["total"])
+            for k, v in vals.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n_log += 1
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == end:
+                now = time.perf_counter()
+                rate = n_log / max(now - t_log, 1e-9)
+                mean = ctx.mean({k: v / n_log for k, v in sums.items()})
+                log({"step": step, "epoch": epoch, "lr": run.sched.get_last_lr()[0], "steps_per_s": rate,
+                     "precision": run.precision.name, "loss": mean})
+                bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
+                                 "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
+                sums, n_log, t_log = {}, 0, now
+            if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
+                result.val = validate(run.model, val_set, ctx.device, cfg.val_tuples, precision=run.precision)
+                log({"step": step, "val": result.val})
+            if panel_item is not None and (step % cfg.image_every == 0 or step == end):
+                events.image(step, "prediction (target | depth | normals | error)",
+                             prediction_panel(run.model, panel_item, ctx.device, run.precision))
+            interrupted = _stop_requested(stop, ctx)
+            if step % cfg.checkpoint_every == 0 or step == end or interrupted:
+                save(step)
+            if interrupted:
+                bar.close()
+                raise Interrupted(f"{cfg.out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
+    bar.close()
+    return step
+
+
+def _train_step(run: _Optimisation, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], step: int) -> dict[str, float]:
+    """One optimiser step on ``batch``; the loss terms as floats. A non-finite L_init is a ``FloatingPointError``."""
+    terms, _ = batch_loss(run.net, batch, weights, offsets, run.precision, run.loss_fn)
+    if not torch.isfinite(terms.total):
+        raise FloatingPointError(f"step {step}: L_init is {float(terms.total)} ({terms.as_floats()})")
+    run.opt.zero_grad(set_to_none=True)
+    terms.total.backward()
+    run.opt.step()
+    run.sched.step()
+    return terms.as_floats()
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:

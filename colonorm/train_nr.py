@@ -68,12 +68,8 @@ from colonorm.files import (
     CheckpointError,
     Interruptible,
     Interrupted,
-    atomic_write_bytes,
-    git_revision,
     ignore_interrupts,
     load_torch_file,
-    torch_bytes,
-    versions,
 )
 from colonorm.events import EventLog
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
@@ -81,22 +77,27 @@ from colonorm.losses import dfn_loss, gt_loss, median_scale, refined_normal_cons
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from_dict
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
+    CHECKPOINT,
     Device,
-    config_changes,
-    data_changes,
+    ValidationScore,
+    checkpoint_bytes,
     data_record,
     epoch_order,
+    evaluating,
+    load_run_checkpoint,
     open_run_folder,
     pick_device,
+    plot_curves,
     read_log,
-    rng_state,
+    resume_guard,
     set_rng_state,
     to_device,
+    validation_batches,
+    write_run_config,
 )
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
-CHECKPOINT_VERSION = 1
 DEPTH_UNITS = ("relative", "mm")
 LEGACY_LIGHT_SOURCE = "assumed (saved before train-nr recorded its light: the model config's mu, 2.0 unless set)"
 InitFn = Callable[[dict, bool], tuple]
@@ -456,19 +457,9 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
     the mean angle (degrees) of the refined normals against the ground truth, over at most ``max_tuples`` targets."""
     from torch.utils.data import default_collate
 
-    from colonorm.metrics import MetricError, depth_metrics
-
-    was_training = model.training
-    model.eval()
-    n = len(dataset)
-    idx = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, max_tuples))})
-    errs, angles = [], []
-    try:
-        for start in range(0, len(idx), batch_size):
-            items = [dataset[i] for i in idx[start:start + batch_size]]
-            items = [it for it in items if bool(it.get("has_gt", True))]
-            if not items:
-                continue
+    score = ValidationScore()
+    with evaluating(model):
+        for items in validation_batches(dataset, max_tuples, batch_size):
             batch = to_device(default_collate(items), device)
             out = _refine_batch(model, batch, init_fn, integrator, device, precision)
             gt_mask = _bool(batch["depth_valid"]) & _bool(batch["normals_valid"])
@@ -477,18 +468,9 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
             cos = (out.normal * batch["normals_cam"]).sum(1, keepdim=True).clamp(-1, 1)
             ang = torch.rad2deg(torch.acos(cos))
             for b in range(len(items)):
-                try:
-                    errs.append(depth_metrics(out.depth[b, 0].cpu().numpy(), batch["depth_mm"][b, 0].cpu().numpy(),
-                                              mask=gt_mask[b, 0].cpu().numpy()).to_dict())
-                except MetricError:  # a target without usable ground truth
-                    continue
-                angles.append(float(ang[b][gt_mask[b]].mean()))
-    finally:
-        model.train(was_training)
-    if not errs:
-        return {"n_images": 0}
-    keys = ("abs_rel", "sq_rel", "rmse_mm", "log_rmse", "delta1")
-    return {"n_images": len(errs), **{k: float(np.mean([e[k] for e in errs])) for k in keys}, "normal_deg": float(np.mean(angles))}
+                if score.add_depth(out.depth[b, 0].cpu().numpy(), batch["depth_mm"][b, 0].cpu().numpy(), gt_mask[b, 0].cpu().numpy()):
+                    score.add_angle(float(ang[b][gt_mask[b]].mean()))
+    return score.summary()
 
 
 @torch.no_grad()
@@ -498,55 +480,27 @@ def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, int
 
     from colonorm.events import depth_panel
 
-    was_training = model.training
-    model.eval()
-    try:
+    with evaluating(model):
         out = _refine_batch(model, to_device(default_collate([item]), device), init_fn, integrator, device, precision)
-    finally:
-        model.train(was_training)
     has_gt = bool(item.get("has_gt", True))
     return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), out.depth[0, 0].float().cpu().numpy(),
                        out.normal[0].permute(1, 2, 0).float().cpu().numpy(), item["depth_mm"][0].numpy() if has_gt else None,
                        (item["depth_valid"][0].numpy() & item["normals_valid"][0].numpy()) if has_gt else None)
 
 
-def plot_nr_curves(records: list[dict], path: Path | None = None) -> bytes:
-    """PNG of the logged NR losses (per phase) and the training / validation Abs Rel against the global step
-    (written to ``path`` when given; returned as bytes)."""
-    import io
+NR_LOSS_TERMS = ("total", "gt", "norm", "dfn")
 
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def plot_nr_curves(records: list[dict], path: Path | None = None, folder=None) -> bytes:
+    """:func:`colonorm.run.plot_curves` of a train-nr ``log.jsonl``: the NR losses (grey lines at the
+    phase starts) and the training / validation Abs Rel against the global step."""
     train = [r for r in records if "total" in r]
-    val = [r for r in records if "val" in r and "abs_rel" in r["val"]]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for k in ("total", "gt", "norm", "dfn"):
-        pts = [(r["global_step"], r[k]) for r in train if r.get(k, 0.0) > 0]
-        if pts:
-            axes[0].plot(*zip(*pts), ".-", ms=3, label=k)
-    for prev, r in zip([None] + train[:-1], train):
-        if prev is None or prev["phase"] != r["phase"]:
-            axes[0].axvline(r["global_step"] - r["step"], color="0.8", lw=0.8)
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("step (all phases)")
-    axes[0].set_title("NR training losses (grey lines: phase starts)")
-    axes[0].legend(fontsize=8)
-    axes[1].plot([r["global_step"] for r in train], [r["abs_rel"] for r in train], ".", ms=3, label="train Abs Rel (batch)")
-    if val:
-        axes[1].plot([r["global_step"] for r in val], [r["val"]["abs_rel"] for r in val], "o-", label="validation Abs Rel")
-    axes[1].set_xlabel("step (all phases)")
-    axes[1].set_title("refined depth, median-scaled")
-    axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    if path is not None:
-        atomic_write_bytes(path, buf.getvalue())
-    return buf.getvalue()
+    val = [(r["global_step"], r["val"]["abs_rel"]) for r in records if "val" in r and "abs_rel" in r["val"]]
+    losses = {k: [(r["global_step"], r.get(k, 0.0)) for r in train] for k in NR_LOSS_TERMS}
+    starts = tuple(r["global_step"] - r["step"] for prev, r in zip([None] + train[:-1], train)
+                   if prev is None or prev["phase"] != r["phase"])
+    return plot_curves(losses, val, "step (all phases)", "NR training losses (grey lines: phase starts)",
+                       batch_abs_rel=[(r["global_step"], r["abs_rel"]) for r in train], marks=starts, path=path, folder=folder)
 
 
 def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn | None = None,
@@ -580,148 +534,172 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
 
 
 def _fit_in(cfg: TrainNRConfig, folder, stop, dataset, val_dataset, init_fn, resolved: dict, data: dict) -> dict:
-    from tqdm import tqdm
+    run = _NRRun(cfg, folder, dataset, val_dataset, init_fn, resolved, data)
+    if run.finished():
+        print(f"nr: nothing to do, {run.ckpt_path} has done {run.at.done} of {list(cfg.steps)} steps", file=sys.stderr)
+        return run.summary()
+    return run.train(stop)
 
 
-    out = folder.path
+@dataclass
+class _Progress:
+    """Where a train-nr run stands: the steps done in each phase, in all phases, the phase it is in and
+    the optimiser state to continue that phase with."""
 
-    torch.manual_seed(cfg.seed)
-    device = pick_device(cfg.device)
-    model = NormalDepthRefiner(cfg.model).to(device)
-    precision = choose_precision(device, cfg.amp, cfg.amp_cpu, cfg.channels_last)
-    precision.model(model)
-    ckpt_path = out / "checkpoint.pt"
-    done, global_step, opt_state, phase_idx = [0, 0, 0], 0, None, 0
-    last_val: dict = {}
-    if cfg.resume and ckpt_path.is_file():
-        ckpt = load_torch_file(ckpt_path, "checkpoint", map_location=device)
-        if not isinstance(ckpt, dict) or any(k not in ckpt for k in ("model", "optimizer", "done", "global_step", "config")):
-            raise CheckpointError(f"checkpoint: {ckpt_path} is not a colonorm train-nr checkpoint")
-        saved = _upgrade_run_config(ckpt["config"])
-        if saved.get("model") != resolved["model"]:
-            raise ValueError(f"resume: {ckpt_path} holds a different model config; use another out or resume=False")
-        details = config_changes(saved, resolved, _RESUMABLE_CHANGES)
-        if details:
-            raise ValueError(f"resume: {ckpt_path} was trained with another config ({details}); use another out or resume=False")
-        if "data" in ckpt:
-            changed = data_changes(ckpt["data"], data)
-            if changed:
-                raise ValueError(f"resume: {ckpt_path} was trained on other data ({changed}); resume with the same data or "
-                                 "choose another out")
-        else:
-            print(f"resume: {ckpt_path} predates data records: cannot check that the data are the same", file=sys.stderr)
-        model.load_state_dict(ckpt["model"])
-        done, global_step, opt_state = list(ckpt["done"]), ckpt["global_step"], ckpt["optimizer"]
-        if "rng" in ckpt:
-            set_rng_state(ckpt["rng"])
-        # continue in the last phase that made progress (it may have been given more steps), then the later ones
-        phase_idx = max([i for i in range(3) if done[i] > 0], default=0)
+    done: list[int] = field(default_factory=lambda: [0, 0, 0])
+    global_step: int = 0
+    phase_idx: int = 0
+    opt_state: dict | None = None
 
-    if all(done[i] >= cfg.steps[i] for i in range(3)) and (out / "model.pt").is_file():
-        print(f"nr: nothing to do, {ckpt_path} has done {done} of {list(cfg.steps)} steps", file=sys.stderr)
-        return {"global_step": global_step, "last": {}, "val": {}, "out": str(out), "checkpoint": str(ckpt_path),
-                "model": str(out / "model.pt")}
-    print(f"nr: networks in {precision.name}{', channels_last' if precision.channels_last else ''} ({precision.reason})",
-          file=sys.stderr)
-    print(f"nr: light {LightModel.from_dict(resolved['light_model'], 'light').describe()}", file=sys.stderr)
-    folder.write_text("config.json", json.dumps({**resolved, "data": data, "resumed_from_step": global_step,
-                                                 "precision": precision.to_dict(),
-                                                 "provenance": {"versions": versions(), "git_revision": git_revision()}}, indent=2))
 
-    def save(optimizer) -> None:
-        folder.write_bytes("checkpoint.pt", torch_bytes({
-            "version": CHECKPOINT_VERSION, "model": model.state_dict(),
-            "optimizer": optimizer.state_dict() if optimizer is not None else None, "done": list(done), "phase_index": phase_idx,
-            "global_step": global_step, "rng": rng_state(), "config": resolved, "data": data}))
+_NR_CHECKPOINT_ENTRIES = ("model", "optimizer", "done", "global_step", "config")
 
-    n = len(dataset)
-    drop_last = n >= cfg.batch_size
-    steps_per_epoch = n // cfg.batch_size if drop_last else 1
 
-    def batches_from(phase: int, step: int, n_steps: int) -> list[list[int]]:
+def _resume_nr(cfg: TrainNRConfig, path: Path, model: NormalDepthRefiner, resolved: dict, data: dict, device) -> _Progress:
+    """The progress of ``path`` with the model and the RNGs restored from it (a fresh start without
+    ``resume`` or without a checkpoint)."""
+    if not (cfg.resume and path.is_file()):
+        return _Progress()
+    ckpt = load_run_checkpoint(path, TOOL, _NR_CHECKPOINT_ENTRIES, device, unversioned=True)
+    saved = _upgrade_run_config(ckpt["config"])
+    if saved.get("model") != resolved["model"]:
+        raise ValueError(f"resume: {path} holds a different model config; use another --out or the same settings")
+    resume_guard(ckpt, path, saved, resolved, _RESUMABLE_CHANGES, data)
+    model.load_state_dict(ckpt["model"])
+    if "rng" in ckpt:
+        set_rng_state(ckpt["rng"])
+    done = list(ckpt["done"])
+    # continue in the last phase that made progress (it may have been given more steps), then the later ones
+    return _Progress(done, ckpt["global_step"], max([i for i in range(3) if done[i] > 0], default=0), ckpt["optimizer"])
+
+
+class _NRRun:
+    """One train-nr run in its locked folder: the model, where it stands (:class:`_Progress`) and what
+    it writes (checkpoints, ``log.jsonl``, TensorBoard events and pictures, ``model.pt``)."""
+
+    def __init__(self, cfg: TrainNRConfig, folder, dataset, val_dataset, init_fn: InitFn, resolved: dict, data: dict):
+        self.cfg, self.folder, self.dataset, self.val_dataset, self.init_fn = cfg, folder, dataset, val_dataset, init_fn
+        self.resolved, self.data = resolved, data
+        torch.manual_seed(cfg.seed)
+        self.device = pick_device(cfg.device)
+        self.model = NormalDepthRefiner(cfg.model).to(self.device)
+        self.precision = choose_precision(self.device, cfg.amp, cfg.amp_cpu, cfg.channels_last)
+        self.precision.model(self.model)
+        self.ckpt_path = folder.path / CHECKPOINT
+        self.at = _resume_nr(cfg, self.ckpt_path, self.model, resolved, data, self.device)
+        self.last: dict = {}
+        self.last_val: dict = {}
+        self.events: EventLog | None = None
+        self.panel_item = None
+        n = len(dataset)
+        self.steps_per_epoch = n // cfg.batch_size if n >= cfg.batch_size else 1
+
+    def finished(self) -> bool:
+        return all(self.at.done[i] >= self.cfg.steps[i] for i in range(3)) and (self.folder.path / "model.pt").is_file()
+
+    def summary(self) -> dict:
+        out = self.folder.path
+        return {"global_step": self.at.global_step, "last": self.last, "val": self.last_val, "out": str(out),
+                "checkpoint": str(self.ckpt_path), "model": str(out / "model.pt")}
+
+    def train(self, stop: Interruptible) -> dict:
+        """Every phase from where the run stands; then ``loss_curves.png`` and ``model.pt``."""
+        from tqdm import tqdm
+
+        cfg, at = self.cfg, self.at
+        print(f"nr: networks in {self.precision.name}{', channels_last' if self.precision.channels_last else ''} "
+              f"({self.precision.reason})", file=sys.stderr)
+        print(f"nr: light {LightModel.from_dict(self.resolved['light_model'], 'light').describe()}", file=sys.stderr)
+        write_run_config(self.folder, TOOL, self.resolved, world_size=1, device=str(self.device), train_tuples=len(self.dataset),
+                         val_tuples=len(self.val_dataset) if self.val_dataset is not None else 0, data=self.data,
+                         resumed_from_step=at.global_step, precision=self.precision.to_dict())
+        bar = tqdm(total=sum(cfg.steps), initial=min(at.global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr",
+                   dynamic_ncols=True)
+        if at.global_step > 0:  # drop records written after the checkpoint (those steps are redone)
+            kept = [r for r in read_log(self.folder.path / "log.jsonl") if r["global_step"] <= at.global_step]
+            self.folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+        t0 = time.perf_counter()
+        try:
+            self.events = EventLog(self.folder, first_step=at.global_step + 1) if cfg.tensorboard else None
+            if self.events is not None and cfg.image_every:
+                panel_set = self.val_dataset if self.val_dataset is not None else self.dataset
+                with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
+                    self.panel_item = panel_set[len(panel_set) // 2]
+            while at.phase_idx < 3:
+                if at.done[at.phase_idx] < cfg.steps[at.phase_idx]:
+                    self._phase(stop, bar, t0)
+                at.phase_idx, at.opt_state = at.phase_idx + 1, None
+        finally:
+            bar.close()
+            if self.events is not None:
+                self.events.close()
+        plot_nr_curves(read_log(self.folder.path / "log.jsonl"), folder=self.folder)
+        set_phase(self.model, 3)
+        self.folder.write_bytes("model.pt", checkpoint_bytes(model=self.model.state_dict(), config=self.resolved, data=self.data))
+        return self.summary()
+
+    def _phase(self, stop: Interruptible, bar, t0: float) -> None:
+        """The remaining steps of the phase the run is in, with logging, checkpoints, the phase-end
+        validation and pictures. Ctrl-C checkpoints and raises :class:`Interrupted`."""
+        cfg, at = self.cfg, self.at
+        i = at.phase_idx
+        phase, n_steps = PHASES[i], cfg.steps[i]
+        optimizer = torch.optim.Adam(set_phase(self.model, phase), lr=cfg.lr)
+        if at.opt_state is not None:
+            optimizer.load_state_dict(at.opt_state)
+            at.opt_state = None
+        integrator = "analytic" if phase == 1 else "neural"
+        while at.done[i] < n_steps:
+            loader = DataLoader(self.dataset, batch_sampler=self._batches(phase, at.done[i], n_steps), num_workers=cfg.num_workers,
+                                generator=torch.Generator().manual_seed(cfg.seed), worker_init_fn=ignore_interrupts)
+            for batch in loader:
+                self.model.train()
+                self.last = train_step(self.model, optimizer, to_device(batch, self.device), phase, cfg.weights, self.init_fn,
+                                       self.precision)
+                at.done[i] += 1
+                at.global_step += 1
+                bar.update(1)
+                bar.set_postfix(phase=phase, loss=f"{self.last['total']:.4f}", abs_rel=f"{self.last['abs_rel']:.3f}")
+                step = at.done[i]
+                if step % cfg.log_every == 0 or step == n_steps:
+                    self._log({"phase": phase, "step": step, "global_step": at.global_step, "time_s": time.perf_counter() - t0,
+                               **self.last})
+                interrupted = stop.requested
+                if step == n_steps or at.global_step % cfg.checkpoint_every == 0 or interrupted:
+                    self._save(optimizer)
+                if step == n_steps and self.val_dataset is not None:
+                    with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
+                        self.last_val = validate_nr(self.model, self.val_dataset, self.init_fn, integrator, cfg.val_tuples,
+                                                    cfg.batch_size, self.device, self.precision)
+                    self._log({"phase": phase, "step": step, "global_step": at.global_step, "val": self.last_val})
+                if self.panel_item is not None and (at.global_step % cfg.image_every == 0 or step == n_steps):
+                    with torch.random.fork_rng(devices=[]):
+                        self.events.image(at.global_step, "prediction (target | depth | normals | error)",
+                                          refinement_panel(self.model, self.panel_item, self.init_fn, integrator, self.device,
+                                                           self.precision))
+                if interrupted:  # after the phase-end validation, so a resume redoes nothing
+                    raise Interrupted(f"{self.folder.path}: interrupted in phase {phase} at step {step} of {n_steps}; "
+                                      f"{self.ckpt_path} holds it, a rerun with resume continues")
+
+    def _batches(self, phase: int, step: int, n_steps: int) -> list[list[int]]:
         """Index batches of ``phase`` from its step ``step`` to the end of that step's epoch (or ``n_steps``)."""
-        epoch, offset = divmod(step, steps_per_epoch)
-        perm = epoch_order(n, cfg.seed * 7919 + phase, epoch).tolist()
-        out_ = [perm[j * cfg.batch_size:(j + 1) * cfg.batch_size] for j in range(offset, steps_per_epoch)]
-        return out_[:n_steps - step]
+        epoch, offset = divmod(step, self.steps_per_epoch)
+        perm = epoch_order(len(self.dataset), self.cfg.seed * 7919 + phase, epoch).tolist()
+        b = self.cfg.batch_size
+        return [perm[j * b:(j + 1) * b] for j in range(offset, self.steps_per_epoch)][:n_steps - step]
 
-    bar = tqdm(total=sum(cfg.steps), initial=min(global_step, sum(cfg.steps)), disable=not cfg.progress, desc="nr", dynamic_ncols=True)
-    last: dict = {}
-    log_path = out / "log.jsonl"
-    if global_step > 0:  # drop records written after the checkpoint (those steps are redone)
-        kept = [r for r in read_log(log_path) if r["global_step"] <= global_step]
-        folder.write_text("log.jsonl", "".join(json.dumps(r) + "\n" for r in kept))
+    def _save(self, optimizer) -> None:
+        at = self.at
+        self.folder.write_bytes(CHECKPOINT, checkpoint_bytes(
+            model=self.model.state_dict(), optimizer=optimizer.state_dict() if optimizer is not None else None, done=list(at.done),
+            phase_index=at.phase_idx, global_step=at.global_step, config=self.resolved, data=self.data))
 
-    events = None
-    panel_item = None
-
-    def log_write(record: dict) -> None:
-        folder.append_text("log.jsonl", json.dumps(record) + "\n")
-        if events is not None:
+    def _log(self, record: dict) -> None:
+        self.folder.append_text("log.jsonl", json.dumps(record) + "\n")
+        if self.events is not None:
             values = {k: v for k, v in record.items() if k not in ("phase", "step", "global_step", "time_s")}
-            events.scalars(record["global_step"], {f"phase{record['phase']}": values})
-            events.flush()
-
-    def picture(phase: int) -> None:
-        events.image(global_step, "prediction (target | depth | normals | error)",
-                     refinement_panel(model, panel_item, init_fn, "analytic" if phase == 1 else "neural", device, precision))
-
-    t0 = time.perf_counter()
-    try:
-        events = EventLog(folder, first_step=global_step + 1) if cfg.tensorboard else None
-        if events is not None and cfg.image_every:
-            panel_set = val_dataset if val_dataset is not None else dataset
-            with torch.random.fork_rng(devices=[]):  # an item's augmentation must not move the training RNG
-                panel_item = panel_set[len(panel_set) // 2]
-        while phase_idx < 3:
-            phase, n_steps = PHASES[phase_idx], cfg.steps[phase_idx]
-            if done[phase_idx] >= n_steps:
-                phase_idx, opt_state = phase_idx + 1, None
-                continue
-            params = set_phase(model, phase)
-            optimizer = torch.optim.Adam(params, lr=cfg.lr)
-            if opt_state is not None:
-                optimizer.load_state_dict(opt_state)
-                opt_state = None
-            while done[phase_idx] < n_steps:
-                loader = DataLoader(dataset, batch_sampler=batches_from(phase, done[phase_idx], n_steps), num_workers=cfg.num_workers,
-                                    generator=torch.Generator().manual_seed(cfg.seed),
-                                    worker_init_fn=ignore_interrupts)
-                for batch in loader:
-                    model.train()
-                    last = train_step(model, optimizer, to_device(batch, device), phase, cfg.weights, init_fn, precision)
-                    done[phase_idx] += 1
-                    global_step += 1
-                    bar.update(1)
-                    bar.set_postfix(phase=phase, loss=f"{last['total']:.4f}", abs_rel=f"{last['abs_rel']:.3f}")
-                    step = done[phase_idx]
-                    if step % cfg.log_every == 0 or step == n_steps:
-                        log_write({"phase": phase, "step": step, "global_step": global_step, "time_s": time.perf_counter() - t0,
-                                   **last})
-                    interrupted = stop.requested
-                    if step == n_steps or global_step % cfg.checkpoint_every == 0 or interrupted:
-                        save(optimizer)
-                    if step == n_steps and val_dataset is not None:
-                        with torch.random.fork_rng(devices=[]):  # validation leaves the training RNG as it was
-                            last_val = validate_nr(model, val_dataset, init_fn, "analytic" if phase == 1 else "neural",
-                                                   cfg.val_tuples, cfg.batch_size, device, precision)
-                        log_write({"phase": phase, "step": step, "global_step": global_step, "val": last_val})
-                    if panel_item is not None and (global_step % cfg.image_every == 0 or step == n_steps):
-                        with torch.random.fork_rng(devices=[]):
-                            picture(phase)
-                    if interrupted:  # after the phase-end validation, so a resume redoes nothing
-                        raise Interrupted(f"{out}: interrupted in phase {phase} at step {step} of {n_steps}; {ckpt_path} holds "
-                                          "it, a rerun with resume continues")
-            phase_idx += 1
-    finally:
-        bar.close()
-        if events is not None:
-            events.close()
-    folder.write_bytes("loss_curves.png", plot_nr_curves(read_log(log_path)))
-    set_phase(model, 3)
-    folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": model.state_dict(), "config": resolved,
-                                                "data": data}))
-    return {"global_step": global_step, "last": last, "val": last_val, "out": str(out), "checkpoint": str(ckpt_path), "model": str(out / "model.pt")}
+            self.events.scalars(record["global_step"], {f"phase{record['phase']}": values})
+            self.events.flush()
 
 
 def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:

@@ -93,7 +93,7 @@ def test_calibration_json_gives_the_model_its_mu(tmp_path):
     assert light.source == f"calibration {cal}"
     assert read_calibration(tmp_path / "cal") == light  # the calibration's output folder names the same file
     fit_nr(short_run(tmp_path, light=str(cal)), dataset=[item()])
-    conf = json.loads((tmp_path / "run" / "config.json").read_text())
+    conf = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     assert conf["light"] == str(cal) and conf["model"]["mu"] == 3.25
     assert conf["light_model"] == {"mu": 3.25, "profile": "cos", "offset_mm": [0.0, 0.0, 0.0], "intensity": 512.0,
                                    "source": f"calibration {cal}"}
@@ -271,8 +271,7 @@ def test_a_run_from_before_the_record_resumes_as_it_was(tmp_path):
     """Oracle: a saved config stripped of the light fields and the FastNFPS fields, upgraded, shows no
     change against the config of the same run today (so a resume goes on), while another light does."""
     fit_nr(short_run(tmp_path), dataset=[item()])
-    now = json.loads((tmp_path / "run" / "config.json").read_text())
-    now = {k: v for k, v in now.items() if k not in ("data", "resumed_from_step", "precision", "provenance")}
+    now = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     old = {k: v for k, v in now.items() if k not in ("light", "light_model")}
     old["model"] = {k: v for k, v in now["model"].items() if k not in LEGACY_FIELDS}
     up = _upgrade_run_config(old)

@@ -213,7 +213,9 @@ def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
     s = fit_nr(cfg, dataset=data)
     assert s["global_step"] == 4
     conf = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert conf["steps"] == [2, 1, 1] and conf["model"]["width"] == 8
+    assert conf["tool"] == "colonorm train-nr" and conf["world_size"] == 1 and conf["train_tuples"] == 2
+    assert conf["config"]["steps"] == [2, 1, 1] and conf["config"]["model"]["width"] == 8
+    assert conf["provenance"]["versions"]["torch"] and "git_revision" in conf["provenance"]
     lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [(x["phase"], x["step"]) for x in lines] == [(1, 1), (1, 2), (2, 1), (3, 1)]
     assert all(np.isfinite(x["total"]) for x in lines)
