@@ -100,7 +100,7 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int) -> tu
         ckpts[preset] = out / "checkpoint.pt"
     out = work / "train" / "nr"
     view = ViewConfig(resolution=(size.sim.width, size.sim.height))
-    nr = TrainNRConfig(folds=folds, data_root=data, out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
+    nr = TrainNRConfig(folds=folds, data=(data,), out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
                        batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50, seed=seed,
                        resume=True)
     t = time.perf_counter()

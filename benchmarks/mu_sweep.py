@@ -152,7 +152,7 @@ def light_paths(work: Path, size: Size, ckpts: dict, true_mu: float, calibration
     for arm, light in arms.items():  # as enface_vs_barrel's NR (seed 0), only the light differs
         out = work / "mu_sweep" / f"nr_mu{true_mu:g}_{arm}"
         t = time.perf_counter()
-        fit_nr(TrainNRConfig(folds=root / "folds.json", data_root=root, out=out, tuples=TupleConfig(k=1, view=view),
+        fit_nr(TrainNRConfig(folds=root / "folds.json", data=(root,), out=out, tuples=TupleConfig(k=1, view=view),
                              steps=size.nr_steps, batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}",
                              checkpoint_every=50, seed=0, light=light, resume=True))
         seconds[arm] = time.perf_counter() - t

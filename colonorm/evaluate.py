@@ -482,126 +482,165 @@ def evaluate(
         progress: Show progress bars.
         amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
     """
-    from colonorm.data.folds import load_folds
+    from tqdm import tqdm
 
     t_start = time.perf_counter()
     data_root, out = Path(data_root), Path(out)
-    predictions = tuple(Path(p) for p in predictions)
-    checkpoints = tuple(Path(c) for c in checkpoints)
-    for c in checkpoints:
-        if not c.is_file():
-            raise EvaluationError(f"{c}: checkpoint does not exist (expected OUT/checkpoint.pt of colonorm train-nd)")
-    refiners = tuple(Path(r) for r in refiners)
-    for r in refiners:
-        if not r.is_file():
-            raise EvaluationError(f"{r}: refiner model does not exist (expected OUT/model.pt of colonorm train-nr)")
+    methods = _methods(tuple(Path(p) for p in predictions), tuple(Path(c) for c in checkpoints), tuple(Path(r) for r in refiners),
+                       refiner_iterations, names)
+    fold_obj, tests = _test_sequences(data_root, Path(folds))
+    with OwnedFolder(out, TOOL) as folder:
+        folder.refuse_foreign("evaluate writes only into an empty folder or one it wrote itself")
+        if folder.manifest_tool not in (None, TOOL):
+            raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
+        run_configs = {m.name: m.record() for m in methods if m.kind != "predictions"}
+        roots = [m.predictions_in(folder, data_root, folds, progress, amp) for m in methods]
+        cache = _Cache(folder, settings, figures, figure_frames)
+        with tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True) as bar:
+            scored = {m.name: _score_method(m.name, root, data_root, tests, cache, bar) for m, root in zip(methods, roots)}
+        report = _report(data_root, Path(folds), fold_obj, scored, run_configs, cache, roots, t_start)
+        folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
+        folder.write_text("table1.md", "\n".join(markdown(report)) + "\n")
+    return report
+
+
+@dataclass(frozen=True)
+class _Method:
+    """One row of the table: a folder of predictions, a train-nd checkpoint, or a train-nr model run
+    ``iterations`` times."""
+
+    name: str
+    kind: str
+    """'predictions', 'checkpoint' or 'refiner'."""
+    path: Path
+    iterations: int = 0
+
+    def record(self) -> dict:
+        """The provenance entry of a checkpoint or refiner row: its file, its run's config.json (and the light NR assumed)."""
+        from colonorm.train_nr import load_refiner
+
+        cfg_file = self.path.parent / "config.json"
+        config = json.loads(cfg_file.read_text()) if cfg_file.is_file() else None
+        if self.kind == "checkpoint":
+            return {"checkpoint": str(self.path), "config": config}
+        return {"refiner": str(self.path), "iterations": self.iterations, "light": load_refiner(self.path).light.to_dict(),
+                "config": config}
+
+    def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool) -> Path:
+        """The folder of this row's predictions (predicted into OUT/predictions/<name>/ first, for a checkpoint or refiner)."""
+        if self.kind == "checkpoint":
+            return _predict_checkpoint(self.path, self.name, data_root, folds, folder, progress, amp)
+        if self.kind == "refiner":
+            return _predict_refiner(self.path, self.iterations, self.name, data_root, folds, folder, progress, amp)
+        return self.path
+
+
+def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refiners: tuple[Path, ...],
+             refiner_iterations: tuple[int, ...], names: tuple[str, ...]) -> list[_Method]:
+    """The table's rows, checked before anything is written: prediction folders, then checkpoints,
+    then each refiner with each iteration count, named by ``names`` or by their folders."""
     from colonorm.train import load_checkpoint
     from colonorm.train_nr import load_refiner
 
+    for c in checkpoints:
+        if not c.is_file():
+            raise EvaluationError(f"{c}: checkpoint does not exist (expected OUT/checkpoint.pt of colonorm train-nd)")
+    for r in refiners:
+        if not r.is_file():
+            raise EvaluationError(f"{r}: refiner model does not exist (expected OUT/model.pt of colonorm train-nr)")
     for c in checkpoints:  # a corrupt or code-carrying file stops the run here, before anything is written
         load_checkpoint(c)
     for r in refiners:
         load_refiner(r)
     if refiners and (not refiner_iterations or any(int(n) < 1 for n in refiner_iterations)):
         raise EvaluationError(f"refiner_iterations: expected counts >= 1, got {list(refiner_iterations)}")
-    nr_rows = [(r, int(n)) for r in refiners for n in refiner_iterations]
-    if not predictions and not checkpoints and not nr_rows:
+    rows = ([("predictions", p, 0, p.name) for p in predictions] + [("checkpoint", c, 0, c.parent.name) for c in checkpoints]
+            + [("refiner", r, int(n), f"{r.parent.name} {int(n)}xNR") for r in refiners for n in refiner_iterations])
+    if not rows:
         raise EvaluationError("predictions, checkpoints, refiners: expected at least one method to evaluate")
-    n_methods = len(predictions) + len(checkpoints) + len(nr_rows)
-    names = tuple(names) if names else (tuple(p.name for p in predictions) + tuple(c.parent.name for c in checkpoints)
-                                        + tuple(f"{r.parent.name} {n}xNR" for r, n in nr_rows))
-    if len(names) != n_methods:
-        raise EvaluationError(f"names: expected one per prediction folder, checkpoint and refiner row ({n_methods}), got {len(names)}")
+    names = tuple(names) if names else tuple(row[3] for row in rows)
+    if len(names) != len(rows):
+        raise EvaluationError(f"names: expected one per prediction folder, checkpoint and refiner row ({len(rows)}), got {len(names)}")
     if len(set(names)) != len(names):
         raise EvaluationError(f"names: expected distinct method names, got {list(names)} (pass --names)")
-    if not data_root.is_dir():
-        raise EvaluationError(f"{data_root}: data root is not a folder")
     for p in predictions:
         if not p.is_dir():
             raise EvaluationError(f"{p}: prediction folder does not exist")
+    return [_Method(n, kind, path, it) for n, (kind, path, it, _) in zip(names, rows)]
+
+
+def _test_sequences(data_root: Path, folds: Path):
+    """(the folds, [(fold, sequence name)] of every fold's test split), each sequence checked to exist."""
+    from colonorm.data.folds import load_folds
+
+    if not data_root.is_dir():
+        raise EvaluationError(f"{data_root}: data root is not a folder")
     fold_obj = load_folds(folds)
     tests = [(f, s) for f in range(fold_obj.k) for s in fold_obj.test[f]]
     if not tests:
         raise EvaluationError(f"{folds}: no test sequences in any fold")
     for _, s in tests:
         if not (data_root / s).is_dir():
-            raise EvaluationError(f"{data_root / s}: test sequence of {Path(folds).name} not found under the data root")
-    with OwnedFolder(out, TOOL) as folder:
-        folder.refuse_foreign("evaluate writes only into an empty folder or one it wrote itself")
-        if folder.manifest_tool not in (None, TOOL):
-            raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
-        return _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings,
-                              figures, figure_frames, progress, t_start, amp)
+            raise EvaluationError(f"{data_root / s}: test sequence of {folds.name} not found under the data root")
+    return fold_obj, tests
 
 
-def _evaluate_into(folder, data_root, folds, fold_obj, tests, predictions, checkpoints, nr_rows, names, settings, figures,
-                   figure_frames, progress, t_start, amp) -> dict:
-    from tqdm import tqdm
+class _Cache:
+    """Per-sequence results in OUT/cache/<method>/<sequence>.json, keyed by the settings and the
+    fingerprints of the ground truth and the prediction (a changed input is scored again)."""
 
-    out = folder.path
-    settings_d = _jsonable(asdict(settings))
-    run_configs = {}
-    for c, n in zip(checkpoints, names[len(predictions):]):
-        cfg_file = c.parent / "config.json"
-        run_configs[n] = {"checkpoint": str(c), "config": json.loads(cfg_file.read_text()) if cfg_file.is_file() else None}
-    nr_names = names[len(predictions) + len(checkpoints):]
-    from colonorm.train_nr import load_refiner
+    def __init__(self, folder, settings: EvalSettings, figures: bool, figure_frames: int):
+        self.folder, self.settings, self.figures, self.figure_frames = folder, settings, figures, figure_frames
+        self.settings_d = _jsonable(asdict(settings))
 
-    for (r, n), nm in zip(nr_rows, nr_names):
-        run_configs[nm] = {"refiner": str(r), "iterations": n, "light": load_refiner(r).light.to_dict(),
-                           "config": json.loads((r.parent / "config.json").read_text()) if (r.parent / "config.json").is_file() else None}
-    predictions = (predictions + tuple(_predict_checkpoint(c, n, data_root, folds, folder, progress, amp)
-                                       for c, n in zip(checkpoints, names[len(predictions):len(predictions) + len(checkpoints)]))
-                   + tuple(_predict_refiner(r, n, nm, data_root, folds, folder, progress, amp) for (r, n), nm in zip(nr_rows, nr_names)))
+    def result(self, name: str, gt_dir: Path, pred_dir: Path) -> dict:
+        """:func:`evaluate_sequence` of one method on one sequence, from the cache when its key matches."""
+        out = self.folder.path
+        cache_name = f"cache/{_safe(name)}/{_safe(gt_dir.name)}.json"
+        key = {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
+               "gt": _fingerprint(sorted(gt_dir.iterdir())),
+               "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
+        if self.folder.verified(cache_name):
+            try:
+                c = json.loads((out / cache_name).read_text())
+                if c.get("key") == key:
+                    return c["result"]
+            except (OSError, ValueError, KeyError):
+                pass
+        r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(gt_dir.name),
+                              fig_dir=(out / "figures" / _safe(name)) if self.figures else None,
+                              figure_frames=self.figure_frames, progress=False, label=name, claim=self.folder.claim)
+        r = _jsonable(r)
+        self.folder.write_text(cache_name, json.dumps({"key": key, "result": r}))
+        return r
 
-    methods = {}
-    bar = tqdm(total=len(names) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True)
-    for name, pred_root in zip(names, predictions):
-        per_seq = {}
-        for fold, s in tests:
-            gt_dir, pred_dir = data_root / s, pred_root / s
-            cache_name = f"cache/{_safe(name)}/{_safe(s)}.json"
-            cache = out / cache_name
-            key = {"version": CACHE_VERSION, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
-                   "gt": _fingerprint(sorted(gt_dir.iterdir())),
-                   "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
-            r = None
-            if folder.verified(cache_name):
-                try:
-                    c = json.loads(cache.read_text())
-                    r = c["result"] if c.get("key") == key else None
-                except (OSError, ValueError, KeyError):
-                    r = None
-            if r is None:
-                r = evaluate_sequence(gt_dir, pred_dir, settings, out_mesh=out / "meshes" / _safe(name) / _safe(s),
-                                      fig_dir=(out / "figures" / _safe(name)) if figures else None,
-                                      figure_frames=figure_frames, progress=False, label=name, claim=folder.claim)
-                r = _jsonable(r)
-                folder.write_text(cache_name, json.dumps({"key": key, "result": r}))
-            r["fold"] = fold
-            per_seq[s] = r
-            bar.update(1)
-        methods[name] = {"prediction_dir": str(pred_root), "sequences": per_seq, **summaries(per_seq)}
-    bar.close()
 
+def _score_method(name: str, pred_root: Path, data_root: Path, tests, cache: _Cache, bar) -> dict:
+    """One method's per-sequence results on every test sequence and their :func:`summaries`."""
+    per_seq = {}
+    for fold, s in tests:
+        r = cache.result(name, data_root / s, pred_root / s)
+        r["fold"] = fold
+        per_seq[s] = r
+        bar.update(1)
+    return {"prediction_dir": str(pred_root), "sequences": per_seq, **summaries(per_seq)}
+
+
+def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: dict, cache: _Cache, roots, t_start: float) -> dict:
+    """results.json: every method's results, the protocol and the provenance."""
     report = {
         "format": "colonorm-evaluation",
         "format_version": 1,
         "data_root": str(data_root),
-        "folds": {"path": str(folds), "sha256": file_sha256(Path(folds)), "k": fold_obj.k,
-                  "test": [list(t) for t in fold_obj.test]},
+        "folds": {"path": str(folds), "sha256": file_sha256(folds), "k": fold_obj.k, "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
         "protocol": PROTOCOL,
-        "provenance": {"checkpoints": run_configs, "settings": settings_d, "figures": figures, "figure_frames": figure_frames,
-                       "predictions": {n: str(p) for n, p in zip(names, predictions)}, "git_revision": git_revision(),
-                       "versions": versions(), "platform": platform.platform(), "command": sys.argv,
-                       "time_s": None},
+        "provenance": {"checkpoints": run_configs, "settings": cache.settings_d, "figures": cache.figures,
+                       "figure_frames": cache.figure_frames, "predictions": {n: str(p) for n, p in zip(methods, roots)},
+                       "git_revision": git_revision(), "versions": versions(), "platform": platform.platform(),
+                       "command": sys.argv, "time_s": round(time.perf_counter() - t_start, 2)},
     }
-    report["provenance"]["time_s"] = round(time.perf_counter() - t_start, 2)
-    report = _jsonable(report)
-    folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
-    folder.write_text("table1.md", "\n".join(markdown(report)) + "\n")
-    return report
+    return _jsonable(report)
 
 
 __all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",

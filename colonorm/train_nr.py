@@ -128,13 +128,11 @@ class TrainNRConfig:
     """One NR training run (three phases)."""
 
     data: tuple[Path, ...] = ()
-    """Sequence folders (C3VD layout) to train on; or use folds + data_root."""
+    """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
     folds: Path | None = None
-    """Folds JSON (colonorm folds); with data_root, trains on the 'train' split of fold."""
+    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
-    """Fold index (with folds)."""
-    data_root: Path | None = None
-    """Folder holding the sequences named in folds."""
+    """Which fold of --folds."""
     out: Path = Path("runs/nr")
     """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt."""
     model: RefineConfig = field(default_factory=RefineConfig)
@@ -399,13 +397,18 @@ def _jsonable(x):
 
 
 def _dataset(cfg: TrainNRConfig) -> Dataset:
-    if cfg.folds is not None:
-        if cfg.data_root is None:
-            raise ValueError("data_root: expected the folder of the sequences named in folds, got None")
-        return FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "train", cfg.data_root, cfg.tuples)
     if not cfg.data:
-        raise ValueError("data: expected at least one sequence folder (or folds + data_root), got none")
+        raise ValueError("data: expected at least one sequence folder (or, with --folds, the data root), got none")
+    if cfg.folds is not None:
+        return FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "train", _data_root(cfg), cfg.tuples)
     return FrameTupleDataset(list(cfg.data), cfg.tuples)
+
+
+def _data_root(cfg: TrainNRConfig) -> Path:
+    """The data root of a run with --folds (--data holds exactly it)."""
+    if len(cfg.data) != 1:
+        raise ValueError(f"data: with --folds, expected the one data root, got {len(cfg.data)} paths")
+    return Path(cfg.data[0])
 
 
 # config fields a resumed run may change
@@ -417,6 +420,10 @@ def _upgrade_run_config(saved: dict) -> dict:
     """A saved run config with the fields it predates filled in as that run behaved (the model's new
     fields, the light it assumed), for comparison with a resolved config."""
     out = {**_LEGACY, **saved}
+    if "data_root" in out:  # runs from before --data named the data root of --folds, as train-nd's does
+        root = out.pop("data_root")
+        if root is not None and out.get("folds") is not None:
+            out["data"] = [root]
     if isinstance(saved.get("model"), dict):
         try:
             model = config_from_dict(saved["model"])
@@ -434,8 +441,8 @@ _RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "l
 def _val_dataset(cfg: TrainNRConfig) -> Dataset | None:
     if cfg.val_data:
         return FrameTupleDataset(list(cfg.val_data), cfg.tuples)
-    if cfg.folds is not None and cfg.data_root is not None:
-        ds = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "test", cfg.data_root, cfg.tuples)
+    if cfg.folds is not None and cfg.data:
+        ds = FrameTupleDataset.from_folds(cfg.folds, cfg.fold, "test", _data_root(cfg), cfg.tuples)
         return ds if len(ds) else None
     return None
 

@@ -390,3 +390,28 @@ def test_a_folder_in_use_is_refused_by_every_writer(data, tmp_path):
         assert sorted(p.name for p in busy.iterdir()) == [".colonorm.lock"]
     finally:
         holder.close()
+
+
+def test_both_trainings_read_data_root_and_folds_alike(data, tmp_path):
+    """Oracle: with --data DATA_ROOT --folds F, train-nd and train-nr train on the fold's training split
+    and validate on its test split (the same data record); two paths with --folds are refused; a
+    train-nr config from before (folds + data_root) upgrades to the same config as today's."""
+    from colonorm.run import config_changes
+    from colonorm.train_nr import _RESUMABLE_CHANGES, TrainNRConfig, _upgrade_run_config, fit_nr
+    from tests.colonorm.test_train_nr import SMALL
+
+    root, _ = data
+    nd = TrainConfig(data=(root / "data",), folds=root / "folds.json", out=tmp_path / "nd", width=W, height=H, batch_size=2,
+                     steps=1, num_workers=0, progress=False, val_every=0)
+    train_nd(nd)
+    nr = TrainNRConfig(data=(root / "data",), folds=root / "folds.json", out=tmp_path / "nr", model=SMALL, steps=(1, 0, 0),
+                       batch_size=1, progress=False, val_tuples=1)
+    fit_nr(nr)
+    nd_info, nr_info = (json.loads((tmp_path / n / "config.json").read_text()) for n in ("nd", "nr"))
+    assert nd_info["data"] == nr_info["data"] and nd_info["data"]["train"] == [["a", 6]] and nd_info["data"]["val"] == [["b", 6]]
+    assert set(nd_info) == set(nr_info)
+    with pytest.raises(ValueError, match="data: with --folds, expected the one data root, got 2 paths"):
+        fit_nr(dataclasses.replace(nr, data=(root / "data", root / "data"), out=tmp_path / "nr2"))
+    now = nr_info["config"]
+    old = {**{k: v for k, v in now.items() if k != "data"}, "data": [], "data_root": str(root / "data")}
+    assert config_changes(_upgrade_run_config(old), now, _RESUMABLE_CHANGES) == ""
