@@ -776,6 +776,109 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray) -
     return acc / np.where(norm > 0, norm, 1.0)
 
 
+def _centreline(cfg: ColonConfig, rng: np.random.Generator, s_grid: np.ndarray, seed: int) -> tuple[np.ndarray, ...]:
+    """Centre (R, 3), tangent, normal and binormal (R, 3) at ``s_grid`` (mm) of the first bends drawn from
+    ``rng`` (redrawn from the same stream) that keep the tube clear of itself."""
+    for _ in range(_CENTRELINE_ATTEMPTS):
+        bends = _draw_bends(cfg, rng)
+        frame = _sample_centreline(bends, s_grid)
+        if not _self_approach(frame[0], s_grid, cfg):
+            return frame
+    raise ValueError(
+        f"n_bends: expected bends that keep the tube clear of itself, got {cfg.n_bends} bends of up to "
+        f"{cfg.max_bend_angle_deg} deg over {cfg.length_mm} mm that self-approach in {_CENTRELINE_ATTEMPTS} "
+        f"draws (seed {seed})"
+    )
+
+
+def _wall_model(cfg: ColonConfig, rng_radius: np.random.Generator, rng_taenia: np.random.Generator, s_grid: np.ndarray,
+                fold_s: np.ndarray, fold_h: np.ndarray) -> WallModel:
+    """The wall radius function without sessile polyps: radius noise, taeniae and the folds drawn
+    (crescent positions and heights (F, n_sect), mm)."""
+    return WallModel(
+        radius_mm=cfg.mean_radius_mm,
+        variation=float(cfg.radius_variation),
+        **_draw_radius_noise(rng_radius, s_grid),
+        n_taeniae=int(cfg.n_taeniae),
+        taenia_phase=float(rng_taenia.uniform(0.0, 2 * np.pi / max(cfg.n_taeniae, 1))),
+        taenia_depth=cfg.resolved_taenia_depth,
+        taenia_power=_taenia_power(cfg) if cfg.n_taeniae else 1.0,
+        fold_s_mm=fold_s,
+        fold_height_mm=fold_h,
+        fold_width_mm=float(cfg.fold_width_mm),
+        fold_sharpness=float(cfg.fold_sharpness),
+    )
+
+
+def _sessile_bumps(rng: np.random.Generator, wall: WallModel, anchors: list[tuple[float, float, float, float]]) -> np.ndarray:
+    """(P, 5) sessile polyps of the radius function, one per anchor: s (mm), phi, radius (mm), height
+    (mm, drawn from ``rng``) and the wall radius (mm) at the anchor."""
+    return np.array(
+        [(s, phi, a, a * rng.uniform(0.4, 0.8), float(wall.radius(s, phi))) for s, phi, a, _ in anchors],
+        dtype=np.float64,
+    ).reshape(-1, 5)
+
+
+def _wall_mesh(cfg: ColonConfig, wall: WallModel, s_grid: np.ndarray, centre: np.ndarray, normal: np.ndarray,
+               binormal: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The wall as rings at ``s_grid`` of ``n_around + 1`` columns (the seam column duplicated for uv).
+
+    Returns vertices (V, 3) in mm, faces (F, 3), face parts (F,) int8 (1: touches a sessile polyp,
+    else 0), uv (V, 2) and weld ids (V,) (the seam column shares the ids of the first).
+    """
+    n, n_rings = cfg.n_around, s_grid.size
+    phi = 2 * np.pi * np.arange(n + 1) / n
+    radius = wall.surface_radius(s_grid[:, None], phi[None, :n])
+    radius = np.concatenate([radius, radius[:, :1]], axis=1)
+    direction = np.cos(phi)[None, :, None] * normal[:, None, :] + np.sin(phi)[None, :, None] * binormal[:, None, :]
+    direction[:, n] = direction[:, 0]
+    vertices = (centre[:, None, :] + radius[..., None] * direction).reshape(-1, 3)
+    uv = np.stack(np.broadcast_arrays(phi[None, :] / (2 * np.pi), s_grid[:, None] / cfg.length_mm), axis=-1).reshape(-1, 2)
+
+    i, j = np.meshgrid(np.arange(n_rings - 1), np.arange(n), indexing="ij")
+    v00 = (i * (n + 1) + j).ravel()
+    v10, v01, v11 = v00 + (n + 1), v00 + 1, v00 + (n + 1) + 1
+    faces = np.concatenate(
+        [np.stack([v00, v10, v01], axis=-1), np.stack([v10, v11, v01], axis=-1)], axis=0
+    ).astype(np.int64)
+    bump = wall.sessile_depth(s_grid[:, None], phi[None, :]).ravel() if wall.sessile.size else np.zeros(vertices.shape[0])
+    face_part = np.where(np.any(bump[faces] > 0, axis=1), 1, 0).astype(np.int8)
+    weld = (np.arange(n_rings)[:, None] * (n + 1) + np.mod(np.arange(n + 1), n)[None, :]).ravel()
+    return vertices, faces, face_part, uv, weld
+
+
+def _sessile_polyps(sessile: np.ndarray, s_grid: np.ndarray, centre: np.ndarray, tangent: np.ndarray,
+                    normal: np.ndarray) -> list[Polyp]:
+    """The records of the (P, 5) sessile bumps of the radius function, tips on the wall (mm)."""
+    polyps = []
+    for s, ph, a, h, r_p in sessile:
+        c, _, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
+        tip = c + (r_p - h) * (np.cos(ph) * nrm + np.sin(ph) * bin_)
+        polyps.append(Polyp(kind="sessile", s_mm=float(s), phi=float(ph), radius_mm=float(a), height_mm=float(h), tip=tip))
+    return polyps
+
+
+def _pedunculated_polyp(cfg: ColonConfig, rng: np.random.Generator, anchor: tuple[float, float, float, float],
+                        wall: WallModel, s_grid: np.ndarray, centre: np.ndarray, tangent: np.ndarray,
+                        normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, Polyp]:
+    """A pedunculated polyp standing on the wall at ``anchor`` (s, phi, head radius, footprint).
+
+    Returns its world vertices (V, 3) in mm, faces (F, 3) indexing those vertices, uv (V, 2) (the
+    wall's, clipped to [0, 1]) and its record.
+    """
+    s, ph, head_radius, _ = anchor
+    c, _, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
+    e_r = np.cos(ph) * nrm + np.sin(ph) * bin_
+    e_phi = -np.sin(ph) * nrm + np.cos(ph) * bin_
+    r_wall = float(wall.surface_radius(s, ph))
+    base = c + r_wall * e_r
+    pv, pf, stalk, head, tip = _pedunculated_mesh(rng, base, -e_r, e_phi, head_radius, r_wall)
+    ps, pphi, _ = _tube_coords(pv, s_grid, centre, tangent, normal)
+    pu = np.clip((ph + _wrap_angle(pphi - ph)) / (2 * np.pi), 0.0, 1.0)
+    uv = np.stack([pu, np.clip(ps / cfg.length_mm, 0.0, 1.0)], axis=-1)
+    return pv, pf, uv, Polyp(kind="pedunculated", s_mm=float(s), phi=float(ph), radius_mm=head, height_mm=stalk, tip=tip)
+
+
 def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
     """Build a procedural colon lumen mesh.
 
@@ -798,102 +901,33 @@ def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
 
     n_rings = max(int(round(cfg.length_mm / cfg.ring_spacing_mm)) + 1, 2)
     s_grid = np.linspace(0.0, cfg.length_mm, n_rings)
-
-    # Centreline: redraw (deterministically, from the same stream) until no part comes back near another.
-    for _ in range(_CENTRELINE_ATTEMPTS):
-        bends = _draw_bends(cfg, rng_centre)
-        centre, tangent, normal, binormal = _sample_centreline(bends, s_grid)
-        if not _self_approach(centre, s_grid, cfg):
-            break
-    else:
-        raise ValueError(
-            f"n_bends: expected bends that keep the tube clear of itself, got {cfg.n_bends} bends of up to "
-            f"{cfg.max_bend_angle_deg} deg over {cfg.length_mm} mm that self-approach in {_CENTRELINE_ATTEMPTS} "
-            f"draws (seed {seed})"
-        )
-
+    centre, tangent, normal, binormal = _centreline(cfg, rng_centre, s_grid, seed)
     fold_positions, fold_s, fold_h = _draw_folds(cfg, rng_folds)
-    wall = WallModel(
-        radius_mm=cfg.mean_radius_mm,
-        variation=float(cfg.radius_variation),
-        **_draw_radius_noise(rng_radius, s_grid),
-        n_taeniae=int(cfg.n_taeniae),
-        taenia_phase=float(rng_taenia.uniform(0.0, 2 * np.pi / max(cfg.n_taeniae, 1))),
-        taenia_depth=cfg.resolved_taenia_depth,
-        taenia_power=_taenia_power(cfg) if cfg.n_taeniae else 1.0,
-        fold_s_mm=fold_s,
-        fold_height_mm=fold_h,
-        fold_width_mm=float(cfg.fold_width_mm),
-        fold_sharpness=float(cfg.fold_sharpness),
-    )
+    wall = _wall_model(cfg, rng_radius, rng_taenia, s_grid, fold_s, fold_h)
 
     # Polyps: sessile bumps go into the radius function, pedunculated ones become sub-meshes.
     sessile_anchors = _place_polyps(cfg, rng_sessile, cfg.n_sessile_polyps, False, wall, fold_positions, [])
     pedunculated_anchors = _place_polyps(
         cfg, rng_pedunculated, cfg.n_pedunculated_polyps, True, wall, fold_positions, sessile_anchors
     )
-    sessile = np.array(
-        [
-            (s, phi, a, a * rng_sessile.uniform(0.4, 0.8), float(wall.radius(s, phi)))
-            for s, phi, a, _ in sessile_anchors
-        ],
-        dtype=np.float64,
-    ).reshape(-1, 5)
-    wall = replace(wall, sessile=sessile)
+    wall = replace(wall, sessile=_sessile_bumps(rng_sessile, wall, sessile_anchors))
 
-    # Wall mesh: rings at s_grid, n_around + 1 columns (the seam column duplicated for uv).
-    n = cfg.n_around
-    phi = 2 * np.pi * np.arange(n + 1) / n
-    radius = wall.surface_radius(s_grid[:, None], phi[None, :n])
-    radius = np.concatenate([radius, radius[:, :1]], axis=1)
-    direction = np.cos(phi)[None, :, None] * normal[:, None, :] + np.sin(phi)[None, :, None] * binormal[:, None, :]
-    direction[:, n] = direction[:, 0]
-    vertices = (centre[:, None, :] + radius[..., None] * direction).reshape(-1, 3)
-    uv = np.stack(np.broadcast_arrays(phi[None, :] / (2 * np.pi), s_grid[:, None] / cfg.length_mm), axis=-1).reshape(-1, 2)
-
-    i, j = np.meshgrid(np.arange(n_rings - 1), np.arange(n), indexing="ij")
-    v00 = (i * (n + 1) + j).ravel()
-    v10, v01, v11 = v00 + (n + 1), v00 + 1, v00 + (n + 1) + 1
-    faces = np.concatenate(
-        [np.stack([v00, v10, v01], axis=-1), np.stack([v10, v11, v01], axis=-1)], axis=0
-    ).astype(np.int64)
-    bump = wall.sessile_depth(s_grid[:, None], phi[None, :]).ravel() if sessile.size else np.zeros(vertices.shape[0])
-    face_part = np.where(np.any(bump[faces] > 0, axis=1), 1, 0).astype(np.int8)
-    weld = (np.arange(n_rings)[:, None] * (n + 1) + np.mod(np.arange(n + 1), n)[None, :]).ravel()
-
-    polyps = []
-    for s, ph, a, h, r_p in sessile:
-        c, _, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
-        tip = c + (r_p - h) * (np.cos(ph) * nrm + np.sin(ph) * bin_)
-        polyps.append(Polyp(kind="sessile", s_mm=float(s), phi=float(ph), radius_mm=float(a), height_mm=float(h), tip=tip))
-
-    vertex_blocks, face_blocks, part_blocks, uv_blocks, weld_blocks = [vertices], [faces], [face_part], [uv], [weld]
-    offset = vertices.shape[0]
-    for s, ph, head_radius, _ in pedunculated_anchors:
-        c, t, nrm, bin_ = (x[0] for x in _interp_frame(np.array([s]), s_grid, centre, tangent, normal))
-        e_r = np.cos(ph) * nrm + np.sin(ph) * bin_
-        e_phi = -np.sin(ph) * nrm + np.cos(ph) * bin_
-        r_wall = float(wall.surface_radius(s, ph))
-        base = c + r_wall * e_r
-        pv, pf, stalk, head, tip = _pedunculated_mesh(rng_pedunculated, base, -e_r, e_phi, head_radius, r_wall)
-        ps, pphi, _ = _tube_coords(pv, s_grid, centre, tangent, normal)
-        pu = np.clip((ph + _wrap_angle(pphi - ph)) / (2 * np.pi), 0.0, 1.0)
-        uv_blocks.append(np.stack([pu, np.clip(ps / cfg.length_mm, 0.0, 1.0)], axis=-1))
-        vertex_blocks.append(pv)
-        face_blocks.append(pf + offset)
-        part_blocks.append(np.full(pf.shape[0], 2, dtype=np.int8))
-        weld_blocks.append(np.arange(pv.shape[0]) + offset)
+    blocks = [_wall_mesh(cfg, wall, s_grid, centre, normal, binormal)]  # (vertices, faces, face part, uv, weld)
+    polyps = _sessile_polyps(wall.sessile, s_grid, centre, tangent, normal)
+    offset = blocks[0][0].shape[0]
+    for anchor in pedunculated_anchors:
+        pv, pf, puv, polyp = _pedunculated_polyp(cfg, rng_pedunculated, anchor, wall, s_grid, centre, tangent, normal)
+        blocks.append((pv, pf + offset, np.full(pf.shape[0], 2, dtype=np.int8), puv, np.arange(pv.shape[0]) + offset))
         offset += pv.shape[0]
-        polyps.append(Polyp(kind="pedunculated", s_mm=float(s), phi=float(ph), radius_mm=head, height_mm=stalk, tip=tip))
+        polyps.append(polyp)
 
-    vertices = np.concatenate(vertex_blocks)
-    faces = np.concatenate(face_blocks)
+    vertices, faces, face_part, uv, weld = (np.concatenate(b) for b in zip(*blocks))
     return ColonMesh(
         vertices=vertices,
         faces=faces,
-        uv=np.concatenate(uv_blocks),
+        uv=uv,
         uv_scale_mm=(2 * math.pi * cfg.mean_radius_mm, float(cfg.length_mm)),
-        face_part=np.concatenate(part_blocks),
+        face_part=face_part,
         centreline=centre,
         arclength=s_grid,
         tangent=tangent,
@@ -901,7 +935,7 @@ def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
         binormal=binormal,
         fold_positions_mm=fold_positions,
         mean_radius_mm=cfg.mean_radius_mm,
-        vertex_normals=_vertex_normals(vertices, faces, np.concatenate(weld_blocks)),
+        vertex_normals=_vertex_normals(vertices, faces, weld),
         wall=wall,
         polyps=tuple(polyps),
     )
