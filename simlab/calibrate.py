@@ -110,32 +110,9 @@ def saturation_weight(target: np.ndarray, valid: np.ndarray, threshold: float) -
     return w.astype(np.float32), int((valid & sat).sum())
 
 
-def calibrate_light(renderer, poses, targets, valid=None, config: CalibrationConfig = CalibrationConfig(),
-                    progress: bool = False) -> CalibrationResult:
-    """Fit ``mu`` and ``I0`` of ``renderer``'s light so its renders match ``targets``.
-
-    Args:
-        renderer: a :class:`simlab.render.Renderer` of the scene the targets show.
-        poses: ``(N, 4, 4)`` ``world_T_cam`` of the targets.
-        targets: ``(N, H, W, 3)`` linear radiance (clipped to [0, 1] like a written frame, or not).
-        valid: ``(N, H, W)`` pixels to use (before the saturation mask); default: those whose
-            ground-truth ray hits the surface.
-        config: optimiser options.
-        progress: show a tqdm bar.
-    """
-    import drjit as dr
-    from tqdm import tqdm
-
-    from simlab.diffrender import DiffRenderer
-
-    mi = renderer.mi
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    targets = np.asarray(targets, dtype=np.float32)
-    shape = (len(poses), renderer.camera.height, renderer.camera.width, 3)
-    if targets.shape != shape:
-        raise CalibrationError(f"targets: expected shape {shape} (one image per pose), got {targets.shape}")
-    if not np.all(np.isfinite(targets)):
-        raise CalibrationError("targets: expected finite values, got NaN/inf")
+def _pixel_weights(renderer, poses: np.ndarray, targets: np.ndarray, valid, threshold: float) -> tuple[list[np.ndarray], int, int]:
+    """Per frame the ``(H, W)`` weights of :func:`saturation_weight` (``valid`` None: the pixels whose
+    ground-truth ray hits the surface), the valid pixels dropped as saturated and the pixels used."""
     weights, n_sat = [], 0
     for k, pose in enumerate(poses):
         if valid is None:
@@ -143,40 +120,56 @@ def calibrate_light(renderer, poses, targets, valid=None, config: CalibrationCon
             v = renderer.ground_truth(extras=False).valid
         else:
             v = np.asarray(valid[k], dtype=bool)
-        w, s = saturation_weight(targets[k], v, config.saturation)
+        w, s = saturation_weight(targets[k], v, threshold)
         weights.append(w)
         n_sat += s
     n_pixels = int(sum(w.sum() for w in weights))
     if n_pixels == 0:
         raise CalibrationError("targets: no pixel hits the surface below the saturation threshold")
+    return weights, n_sat, n_pixels
 
-    diff = DiffRenderer(renderer)
+
+def _least_squares_intensity(renderer, diff, poses, targets, weights, config: CalibrationConfig) -> float:
+    """The intensity that scales the renders at ``init_mu`` onto the targets (weighted least squares)."""
+    ref = renderer.light.intensity
+    num = den = 0.0
+    for k, pose in enumerate(poses):
+        renderer.set_pose(pose)
+        img = diff.render(config.init_mu, ref, seed=config.seed + k, spp=config.spp)
+        w = weights[k][..., None]
+        num += float(np.sum(w * img * targets[k]))
+        den += float(np.sum(w * img * img))
+    if not (num > 0 and den > 0):
+        raise CalibrationError("targets: the render at init_mu is black where the targets are not; cannot scale the intensity")
+    return ref * num / den
+
+
+def _coupling(renderer, diff, poses, weights, config: CalibrationConfig, intensity: float) -> float:
+    """The ``c`` of ``b = log I0 + c mu``: ``sum w img d_mu img / sum w img^2`` over all frames at
+    ``init_mu`` and ``intensity`` (0 when the renders are black)."""
+    num = den = 0.0
+    for k, pose in enumerate(poses):
+        renderer.set_pose(pose)
+        g = diff.render_with_gradients(config.init_mu, intensity, seed=config.seed + k, spp=config.spp)
+        w = weights[k][..., None]
+        num += float(np.sum(w * g.image * g.d_mu))
+        den += float(np.sum(w * g.image * g.image))
+    return num / den if den > 0 else 0.0
+
+
+def _adam(renderer, diff, poses, targets, weights, config: CalibrationConfig, init_intensity: float, coupling: float,
+          progress: bool) -> tuple[float, float, dict, list[float], float]:
+    """Adam on ``(mu, log I0 + coupling mu)`` from ``init_mu`` and ``init_intensity``, with the learning rate
+    decaying from ``lr`` to ``lr_final``.
+
+    Returns the final mu and intensity, the history of :class:`CalibrationResult`, the wall time of
+    each iteration and of the whole loop (s).
+    """
+    import drjit as dr
+    from tqdm import tqdm
+
+    mi = renderer.mi
     n = len(poses)
-    init_intensity = config.init_intensity
-    if init_intensity is None:  # least-squares scale of the image at init_mu
-        ref = renderer.light.intensity
-        num = den = 0.0
-        for k, pose in enumerate(poses):
-            renderer.set_pose(pose)
-            img = diff.render(config.init_mu, ref, seed=config.seed + k, spp=config.spp)
-            w = weights[k][..., None]
-            num += float(np.sum(w * img * targets[k]))
-            den += float(np.sum(w * img * img))
-        if not (num > 0 and den > 0):
-            raise CalibrationError("targets: the render at init_mu is black where the targets are not; cannot scale the intensity")
-        init_intensity = ref * num / den
-
-    coupling = 0.0
-    if config.decorrelate:
-        num = den = 0.0
-        for k, pose in enumerate(poses):
-            renderer.set_pose(pose)
-            g = diff.render_with_gradients(config.init_mu, init_intensity, seed=config.seed + k, spp=config.spp)
-            w = weights[k][..., None]
-            num += float(np.sum(w * g.image * g.d_mu))
-            den += float(np.sum(w * g.image * g.image))
-        coupling = num / den if den > 0 else 0.0
-
     opt = dr.opt.Adam(lr=config.lr)
     opt["mu"] = mi.Float(float(config.init_mu))
     opt["log_brightness"] = mi.Float(math.log(init_intensity) + coupling * float(config.init_mu))
@@ -209,7 +202,40 @@ def calibrate_light(renderer, poses, targets, valid=None, config: CalibrationCon
         bar.close()
     seconds = time.perf_counter() - t_start
     mu = float(opt["mu"][0])
-    intensity = math.exp(float(opt["log_brightness"][0]) - coupling * mu)
+    return mu, math.exp(float(opt["log_brightness"][0]) - coupling * mu), history, it_times, seconds
+
+
+def calibrate_light(renderer, poses, targets, valid=None, config: CalibrationConfig = CalibrationConfig(),
+                    progress: bool = False) -> CalibrationResult:
+    """Fit ``mu`` and ``I0`` of ``renderer``'s light so its renders match ``targets``.
+
+    Args:
+        renderer: a :class:`simlab.render.Renderer` of the scene the targets show.
+        poses: ``(N, 4, 4)`` ``world_T_cam`` of the targets.
+        targets: ``(N, H, W, 3)`` linear radiance (clipped to [0, 1] like a written frame, or not).
+        valid: ``(N, H, W)`` pixels to use (before the saturation mask); default: those whose
+            ground-truth ray hits the surface.
+        config: optimiser options.
+        progress: show a tqdm bar.
+    """
+    from simlab.diffrender import DiffRenderer
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    targets = np.asarray(targets, dtype=np.float32)
+    shape = (len(poses), renderer.camera.height, renderer.camera.width, 3)
+    if targets.shape != shape:
+        raise CalibrationError(f"targets: expected shape {shape} (one image per pose), got {targets.shape}")
+    if not np.all(np.isfinite(targets)):
+        raise CalibrationError("targets: expected finite values, got NaN/inf")
+    weights, n_sat, n_pixels = _pixel_weights(renderer, poses, targets, valid, config.saturation)
+
+    diff = DiffRenderer(renderer)
+    init_intensity = config.init_intensity
+    if init_intensity is None:
+        init_intensity = _least_squares_intensity(renderer, diff, poses, targets, weights, config)
+    coupling = _coupling(renderer, diff, poses, weights, config, init_intensity) if config.decorrelate else 0.0
+    mu, intensity, history, it_times, seconds = _adam(renderer, diff, poses, targets, weights, config, init_intensity,
+                                                      coupling, progress)
     diff.restore()
     return CalibrationResult(
         mu=mu, intensity=intensity, init_mu=float(config.init_mu), init_intensity=float(init_intensity), coupling=coupling,
