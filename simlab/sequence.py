@@ -158,83 +158,125 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
 
 
 def _render_into(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool, progress: bool, stop: Interruptible) -> SequenceStats:
-    from tqdm import tqdm
-
+    """Render ``cfg`` into the locked ``folder``: colon.ply, pose.txt and an incomplete meta.json, the
+    frames (those that verify are kept when resuming), then the coverage files and the complete meta.json."""
     from simlab.backend import versions
 
     t_start = time.perf_counter()
-    out = folder.path
     resume = prepare_output(folder, cfg, overwrite)
     stats = SequenceStats()
 
     sim = Simulation.from_config(cfg)
-    colon, trajectory, camera, renderer = sim.colon, sim.trajectory, sim.camera, sim.renderer
     vers = versions()
-
-    if not (resume and folder.verified("colon.ply")):
-        folder.write_bytes("colon.ply", colon.to_trimesh().export(file_type="ply"))
-    folder.write_text("pose.txt", format_poses(trajectory.world_T_cam))
-    folder.write_text("meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=False), indent=2))
+    _write_scene(folder, cfg, sim, vers, resume)
     stats.times["setup"] = time.perf_counter() - t_start
 
-    seen = np.zeros(renderer.n_faces, dtype=np.uint32)
-    n = len(trajectory.view_type)
-    pool = ThreadPoolExecutor(max_workers=cfg.render.write_workers) if cfg.render.write_workers > 0 else None
-    pending = []
-    bar = tqdm(total=n, unit="frame", desc=f"simlab {cfg.name}", disable=not progress, dynamic_ncols=True)
+    seen = _render_frames(folder, cfg, sim, resume, stats, progress, stop)
+    if stop.requested:
+        done = stats.frames_rendered + stats.frames_resumed
+        raise Interrupted(f"{folder.path}: interrupted after {done} of {len(sim.trajectory.view_type)} frames (each "
+                          "written completely); run the same command again to render the rest")
+    _write_coverage(folder, sim.colon, seen)
+    stats.times["total"] = time.perf_counter() - t_start
+    folder.write_text("meta.json", json.dumps(build_meta(cfg, sim.camera, sim.trajectory, vers, complete=True, stats=stats),
+                                              indent=2))
+    return stats
+
+
+def _write_scene(folder: OwnedFolder, cfg: SceneConfig, sim: Simulation, vers: dict, resume: bool) -> None:
+    """colon.ply (unless a resumed run finds it verified), pose.txt and meta.json with ``complete`` false."""
+    if not (resume and folder.verified("colon.ply")):
+        folder.write_bytes("colon.ply", sim.colon.to_trimesh().export(file_type="ply"))
+    folder.write_text("pose.txt", format_poses(sim.trajectory.world_T_cam))
+    folder.write_text("meta.json", json.dumps(build_meta(cfg, sim.camera, sim.trajectory, vers, complete=False), indent=2))
+
+
+class _FrameWriter:
+    """Writes frames (:func:`write_frame`) in this thread (``workers`` 0) or on ``workers`` threads, at
+    most 4 waiting; a failed write is raised by the next call."""
+
+    def __init__(self, workers: int):
+        self.pool = ThreadPoolExecutor(max_workers=workers) if workers > 0 else None
+        self.pending = []
+
+    def write(self, *args) -> None:
+        if self.pool is None:
+            write_frame(*args)
+            return
+        while len(self.pending) >= 4 or (self.pending and self.pending[0].done()):
+            self.pending.pop(0).result()  # bounded queue; re-raises a failed write at once
+        self.pending.append(self.pool.submit(write_frame, *args))
+
+    def wait(self) -> None:
+        """Wait for every write handed off (raising the first that failed)."""
+        for f in self.pending:
+            f.result()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+
+
+def _render_frames(folder: OwnedFolder, cfg: SceneConfig, sim: Simulation, resume: bool, stats: SequenceStats,
+                   progress: bool, stop: Interruptible) -> np.ndarray:
+    """Every frame of ``sim``'s trajectory into ``folder``, in order, until ``stop`` is requested.
+
+    Returns per face of the mesh in how many frames it was seen within ``DEPTH_RANGE_MM`` ((n_faces,)
+    uint32); the counts and times go into ``stats``.
+    """
+    from tqdm import tqdm
+
+    seen = np.zeros(sim.renderer.n_faces, dtype=np.uint32)
+    writer = _FrameWriter(cfg.render.write_workers)
+    bar = tqdm(total=len(sim.trajectory.view_type), unit="frame", desc=f"simlab {cfg.name}", disable=not progress,
+               dynamic_ncols=True)
     try:
-        for i, pose in enumerate(trajectory.world_T_cam):
+        for i, pose in enumerate(sim.trajectory.world_T_cam):
             if stop.requested:
                 break
-            t0 = time.perf_counter()
-            renderer.set_pose(pose)
-            gt = renderer.ground_truth()
-            t1 = time.perf_counter()
-            stats.times["ground_truth"] += t1 - t0
-            faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
-            seen[np.unique(faces)] += 1
-            if resume and frame_verified(folder, i):
-                stats.frames_resumed += 1
-                bar.update(1)
-                continue
-            rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
-            t2 = time.perf_counter()
-            stats.times["rgb"] += t2 - t1
-            args = (folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
-                    cfg.render.color_encoding, cfg.render.quantize)
-            if pool is None:
-                write_frame(*args)
-            else:
-                while len(pending) >= 4 or (pending and pending[0].done()):
-                    pending.pop(0).result()  # bounded queue; re-raises a failed write at once
-                pending.append(pool.submit(write_frame, *args))
-            stats.times["write"] += time.perf_counter() - t2
-            stats.frame_s.append(time.perf_counter() - t0)
-            stats.frames_rendered += 1
+            _render_frame(folder, cfg, sim.renderer, i, pose, resume, seen, stats, writer)
             bar.update(1)
         t3 = time.perf_counter()
-        for f in pending:
-            f.result()
+        writer.wait()
         stats.times["write"] += time.perf_counter() - t3
     finally:
         bar.close()
-        if pool is not None:
-            pool.shutdown(wait=True)
-    if stop.requested:
-        done = stats.frames_rendered + stats.frames_resumed
-        raise Interrupted(f"{out}: interrupted after {done} of {n} frames (each written completely); "
-                          "run the same command again to render the rest")
+        writer.close()
+    return seen
 
-    mesh = colon.to_trimesh()
+
+def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, pose: np.ndarray, resume: bool,
+                  seen: np.ndarray, stats: SequenceStats, writer: _FrameWriter) -> None:
+    """Frame ``i`` at ``pose`` (4, 4): its ground truth adds to ``seen``; its files are kept when resuming
+    and they verify, else its RGB is rendered and the frame handed to ``writer``."""
+    t0 = time.perf_counter()
+    renderer.set_pose(pose)
+    gt = renderer.ground_truth()
+    t1 = time.perf_counter()
+    stats.times["ground_truth"] += t1 - t0
+    faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
+    seen[np.unique(faces)] += 1
+    if resume and frame_verified(folder, i):
+        stats.frames_resumed += 1
+        return
+    rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
+    t2 = time.perf_counter()
+    stats.times["rgb"] += t2 - t1
+    writer.write(folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
+                 cfg.render.color_encoding, cfg.render.quantize)
+    stats.times["write"] += time.perf_counter() - t2
+    stats.frame_s.append(time.perf_counter() - t0)
+    stats.frames_rendered += 1
+
+
+def _write_coverage(folder: OwnedFolder, colon, seen: np.ndarray) -> None:
+    """coverage_mesh.obj (the faces of ``colon`` seen at least once; empty when none) and face_seen_count.npy (``seen``)."""
     seen_faces = np.flatnonzero(seen > 0)
     if len(seen_faces):
-        coverage = mesh.submesh([seen_faces], append=True)
+        coverage = colon.to_trimesh().submesh([seen_faces], append=True)
     else:
         coverage = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     folder.write_bytes("coverage_mesh.obj", coverage.export(file_type="obj").encode())
     buf = io.BytesIO()
     np.save(buf, seen)
     folder.write_bytes("face_seen_count.npy", buf.getvalue())
-    stats.times["total"] = time.perf_counter() - t_start
-    folder.write_text("meta.json", json.dumps(build_meta(cfg, camera, trajectory, vers, complete=True, stats=stats), indent=2))
-    return stats
