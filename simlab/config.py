@@ -13,12 +13,16 @@ A preset (``scenes/*.toml``) has one table per section::
 
 Angles are in degrees in TOML (fields named ``*_deg``), lengths in millimetres. Unknown keys and bad
 values raise :class:`ConfigError` with a one-line message naming ``section.field``.
+
+The presets of ``scenes/`` form a registry by file name (:func:`presets`): :func:`load_preset` takes
+such a name (``"barrel"``) or the path of any TOML preset (``"scenes/barrel.toml"``, a user's own file).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 import types
 import typing
@@ -305,6 +309,38 @@ def load_scene(path: str | Path) -> SceneConfig:
         return scene_from_dict(data)
     except ConfigError as e:
         raise ConfigError(f"{path.name}: {e}") from None
+
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+"""The folder of the registered presets, one ``<name>.toml`` each."""
+
+
+def preset_names() -> list[str]:
+    """The names of the registered presets (the ``scenes/*.toml`` file names without ``.toml``), sorted."""
+    return sorted(p.stem for p in SCENES.glob("*.toml"))
+
+
+def presets() -> dict[str, SceneConfig]:
+    """The registered presets: name -> the :class:`SceneConfig` its ``scenes/<name>.toml`` holds."""
+    return {name: load_scene(SCENES / f"{name}.toml") for name in preset_names()}
+
+
+def preset_path(spec: str | Path) -> Path:
+    """The TOML file of ``spec``: a path when it ends with ``.toml`` or holds a ``/`` (as given, not
+    checked here), else a registered preset's name; an unknown name is a one-line :class:`ConfigError`
+    naming the known presets."""
+    text = str(spec)
+    if isinstance(spec, Path) or text.endswith(".toml") or "/" in text or os.sep in text:
+        return Path(spec).expanduser()
+    names = preset_names()
+    if text not in names:
+        raise ConfigError(f"unknown preset {text!r} (known presets: {', '.join(names)}; or a path to a TOML preset)")
+    return SCENES / f"{text}.toml"
+
+
+def load_preset(spec: str | Path) -> SceneConfig:
+    """The :class:`SceneConfig` of a registered preset's name or of a TOML preset's path (see :func:`preset_path`)."""
+    return load_scene(preset_path(spec))
 
 
 def to_dict(cfg) -> dict:
