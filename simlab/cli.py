@@ -2,6 +2,12 @@
 ``simlab calibrate SEQUENCE --out DIR [options]`` (recover the light's mu and intensity from frames) and
 ``simlab dataset SPEC.toml --out ROOT [options]`` (many sequences, their folds and contact sheets).
 
+``simlab render`` starts from the preset's :class:`~simlab.config.SceneConfig` (a registered name such
+as ``barrel``, or a TOML path): every field of it is a flag (``--light.mu 4 --colon.n-bends 3``) whose
+default is the preset's value, so an explicit flag always wins. The command line is read twice: once
+to find PRESET, once with that preset's values as the defaults (the flags are the same for every
+preset; only their defaults differ).
+
 Errors in the preset, the options or the output folder print one line naming the field
 (``simlab: error: light.mu: expected a finite value >= 0, got -1.0``) and exit with status 2
 before anything is written.
@@ -9,39 +15,52 @@ before anything is written.
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
+import re
 import sys
+import textwrap
+import typing
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Callable, Literal
 
 import tyro
 
-from colonorm.clitools import run_subcommands
+from colonorm.clitools import parse_only, run_subcommands
 from colonorm.files import one_line_errors
 from simlab.backend import BackendError
-from simlab.config import apply_overrides, load_scene
+from simlab.config import SceneConfig, apply_overrides, load_preset, preset_names, scene_from_dict, to_dict
+
+HELP_WIDTH = 90
+"""Longest help line of a scene flag (characters); a longer docstring sentence loses its parentheses, then its tail."""
 
 
 def render(
-    preset: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="PRESET")],
+    preset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="PRESET")],
     out: Path,
+    config: SceneConfig = SceneConfig(),
     frames: int | None = None,
     resolution: tuple[int, int] | None = None,
     spp: int | None = None,
-    seed: int | None = None,
     camera_model: Literal["pinhole", "omni"] | None = None,
     mu: float | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> None:
-    """Render a scene preset (scenes/*.toml) into a C3VD-layout sequence folder.
+    """Render a scene preset into a C3VD-layout sequence folder.
+
+    PRESET is a registered preset (scenes/<name>.toml) or the path of a TOML preset. Every field of its
+    config is a flag (--light.mu 4, --colon.n-bends 3) whose default is the preset's value; the shortcuts
+    --frames, --resolution, --spp, --camera-model and --mu override those fields after them.
 
     Args:
-        preset: Scene preset TOML file.
+        preset: A registered preset or a TOML preset path.
         out: Output folder; an interrupted run of the same config resumes, anything else needs --overwrite.
+        config: The scene, starting from the preset's values.
         frames: Number of frames (overrides trajectory.n_frames).
         resolution: Image width and height in pixels (overrides camera.width/height).
         spp: Samples per pixel of the RGB image (overrides render.spp).
-        seed: Seed of the colon shape, texture and trajectory jitter.
         camera_model: Camera model (overrides camera.model).
         mu: Angular attenuation exponent of the spot light (overrides light.mu).
         overwrite: Replace an existing sequence in OUT (only files simlab writes are removed).
@@ -49,11 +68,109 @@ def render(
     """
     from simlab.sequence import render_sequence
 
-    cfg = apply_overrides(load_scene(preset), frames, resolution, spp, seed, camera_model, mu)
+    cfg = apply_overrides(scene_from_dict(to_dict(config)), frames, resolution, spp, None, camera_model, mu)
     stats = render_sequence(cfg, out, overwrite=overwrite, progress=progress)
     t = stats.times
     print(f"wrote {out}: {stats.frames_rendered} frames rendered, {stats.frames_resumed} already there; "
           f"{t['total']:.1f} s (setup {t['setup']:.1f}, ground truth {t['ground_truth']:.1f}, rgb {t['rgb']:.1f}, write {t['write']:.1f})")
+
+
+def _field_docs(cls) -> dict[str, str]:
+    """Each field's docstring in ``cls``'s source: the string literal right below the field."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {a.target.id: b.value.value for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
+
+
+def _depths(text: str) -> list[int]:
+    """Bracket depth (round and square) before each character of ``text``."""
+    depth, out = 0, []
+    for c in text:
+        depth -= c in ")]"
+        out.append(depth)
+        depth += c in "(["
+    return out
+
+
+def help_line(doc: str, width: int = HELP_WIDTH) -> str:
+    """The first sentence of a field docstring as one line of at most ``width`` characters: while too long,
+    its longest outermost `` (...)`` aside goes (short ones, units and symbols, stay); then its tail, after
+    the last ``;``, ``,`` or space outside brackets that fits."""
+    text = " ".join(doc.replace("``", "").split())
+    text = re.split(r"(?<=[a-z0-9)'])\. ", text, maxsplit=1)[0]
+    while len(text) > width:
+        depth = _depths(text)
+        asides = [(i, next(j for j in range(i + 2, len(text)) if text[j] == ")" and depth[j] == 0))
+                  for i in range(len(text) - 1) if text[i:i + 2] == " (" and depth[i] == 0]
+        asides = [(i, j) for i, j in asides if j - i > 12]  # short ones (units, symbols) stay
+        if not asides:
+            break
+        i, j = max(asides, key=lambda a: a[1] - a[0])
+        text = text[:i] + text[j + 1:]
+    if len(text) > width:
+        depth = _depths(text)
+        cuts = [i for i in range(width - 3) if depth[i] == 0 and (text[i:i + 2] in ("; ", ", ") or text[i] == " ")]
+        best = [i for i in cuts if text[i] in ";,"] or cuts
+        text = text[:best[-1]] + "..."
+    return text
+
+
+def flags_type(cls, defaults):
+    """A frozen dataclass with the fields of the config dataclass ``cls`` (its sections likewise), the
+    values of ``defaults`` (a ``cls``) as defaults, one short help line per field, and no validation: what
+    tyro reads the command line into (:func:`simlab.config.scene_from_dict` then validates it, naming
+    ``section.field`` in its errors)."""
+    hints = typing.get_type_hints(cls)
+    docs = _field_docs(cls)
+    fields = []
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        hint, value = hints[f.name], getattr(defaults, f.name)
+        if dataclasses.is_dataclass(hint):
+            section = flags_type(hint, value)
+            fields.append((f.name, section, dataclasses.field(default=section())))
+        else:
+            fields.append((f.name, Annotated[hint, tyro.conf.arg(help=help_line(docs.get(f.name, "")))], dataclasses.field(default=value)))
+    doc = help_line(inspect.getdoc(cls) or cls.__name__)
+    return dataclasses.make_dataclass(cls.__name__, fields, frozen=True, namespace={"__doc__": doc})
+
+
+def render_command(defaults: SceneConfig, preset: str | None = None) -> Callable:
+    """:func:`render` with ``defaults`` (the config of ``preset``, a name or path; None: simlab's own) as
+    the defaults of its scene flags."""
+    flags = flags_type(SceneConfig, defaults)
+    hints = typing.get_type_hints(render, include_extras=True)
+    shown = f"the defaults below are {preset}'s" if preset else "the defaults below are simlab's own (`simlab render barrel --help`: barrel's)"
+    hints["preset"] = Annotated[str, tyro.conf.Positional, tyro.conf.arg(
+        metavar="PRESET", help=f"A registered preset ({', '.join(preset_names())}) or a TOML preset path; {shown}.")]
+    hints["config"] = Annotated[flags, tyro.conf.arg(name="")]
+    signature = inspect.signature(render)
+    params = [p.replace(annotation=hints[p.name], default=flags() if p.name == "config" else p.default) for p in signature.parameters.values()]
+
+    def command(*args, **kwargs):
+        return render(*args, **kwargs)
+
+    command.__name__, command.__qualname__, command.__doc__ = render.__name__, render.__qualname__, render.__doc__
+    command.__signature__ = signature.replace(parameters=params)
+    command.__annotations__ = hints
+    return command
+
+
+def render_preset(argv: list[str] | None) -> str | None:
+    """PRESET of ``simlab ARGV`` when it is ``render PRESET ...`` (None for another command, or for
+    ``render --help`` without one)."""
+    args = list(argv or [])
+    if args[:1] != ["render"]:
+        return None
+    args = args[1:]
+    if args and not args[0].startswith("-"):
+        return args[0]
+    if "-h" in args or "--help" in args:
+        return None
+    # options before PRESET: a parse with simlab's own defaults finds it (every preset has the same flags)
+    return parse_only({"render": render_command(SceneConfig())}, "simlab", ["render", *args])[1]["preset"]
 
 
 def calibrate(
@@ -172,16 +289,20 @@ def _bare_ray_flag(argv: list[str] | None) -> list[str]:
     return args
 
 
-def commands() -> dict:
-    """Every subcommand of ``simlab``."""
-    return {"render": render, "calibrate": calibrate, "dataset": dataset}
+def commands(argv: list[str] | None = None) -> dict:
+    """Every subcommand of ``simlab``, ``render`` starting from the preset that ``argv`` (``simlab``'s
+    arguments, e.g. ``["render", "barrel", "--out", "o"]``) names: a registered name or a TOML path (an
+    unknown name is a one-line :class:`~simlab.config.ConfigError` naming the known ones)."""
+    preset = render_preset(argv)
+    defaults = SceneConfig() if preset is None else load_preset(preset)
+    return {"render": render_command(defaults, preset), "calibrate": calibrate, "dataset": dataset}
 
 
 def main(argv: list[str] | None = None) -> None:
     try:
         with one_line_errors("simlab"):
             argv = _bare_ray_flag(argv)
-            run_subcommands(commands(), "simlab", "Synthetic colonoscopy sequences with exact ground truth.", argv)
+            run_subcommands(commands(argv), "simlab", "Synthetic colonoscopy sequences with exact ground truth.", argv)
     except BackendError as e:  # not a ValueError: no usable libLLVM / Mitsuba variant
         print(f"simlab: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

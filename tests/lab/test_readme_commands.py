@@ -44,7 +44,8 @@ def parse(argv: list[str]):
         return parse_only(commands(), "colonorm", args)
     from simlab.cli import _bare_ray_flag, commands
 
-    return parse_only(commands(), "simlab", _bare_ray_flag(args))
+    args = _bare_ray_flag(args)
+    return parse_only(commands(args), "simlab", args)  # render's flags start from the preset that args name
 
 
 COMMANDS = readme_commands()
