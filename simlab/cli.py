@@ -68,11 +68,24 @@ def render(
     """
     from simlab.sequence import render_sequence
 
-    cfg = apply_overrides(scene_from_dict(to_dict(config)), frames, resolution, spp, None, camera_model, mu)
+    cfg = scene_config(config, frames, resolution, spp, camera_model, mu)
     stats = render_sequence(cfg, out, overwrite=overwrite, progress=progress)
     t = stats.times
     print(f"wrote {out}: {stats.frames_rendered} frames rendered, {stats.frames_resumed} already there; "
           f"{t['total']:.1f} s (setup {t['setup']:.1f}, ground truth {t['ground_truth']:.1f}, rgb {t['rgb']:.1f}, write {t['write']:.1f})")
+
+
+def scene_config(config, frames: int | None = None, resolution: tuple[int, int] | None = None, spp: int | None = None,
+                 camera_model: str | None = None, mu: float | None = None) -> SceneConfig:
+    """The validated :class:`SceneConfig` of :func:`render`'s scene flags (``config``, as parsed) with its
+    shortcuts applied; a bad value is a one-line :class:`~simlab.config.ConfigError` naming ``section.field``."""
+    return apply_overrides(scene_from_dict(to_dict(config)), frames, resolution, spp, None, camera_model, mu)
+
+
+def render_config(argv: list[str]) -> SceneConfig:
+    """The config that ``simlab render ...`` (``argv`` without ``simlab``) would render, rendering nothing."""
+    _, args = parse_only(commands(argv), "simlab", argv)
+    return scene_config(**{k: args[k] for k in ("config", "frames", "resolution", "spp", "camera_model", "mu")})
 
 
 def _field_docs(cls) -> dict[str, str]:
@@ -98,7 +111,7 @@ def help_line(doc: str, width: int = HELP_WIDTH) -> str:
     its longest outermost `` (...)`` aside goes (short ones, units and symbols, stay); then its tail, after
     the last ``;``, ``,`` or space outside brackets that fits."""
     text = " ".join(doc.replace("``", "").split())
-    text = re.split(r"(?<=[a-z0-9)'])\. ", text, maxsplit=1)[0]
+    text = re.split(r"(?<=[a-z0-9)']\.) ", text, maxsplit=1)[0]
     while len(text) > width:
         depth = _depths(text)
         asides = [(i, next(j for j in range(i + 2, len(text)) if text[j] == ")" and depth[j] == 0))
