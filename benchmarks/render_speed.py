@@ -26,13 +26,9 @@ import tyro
 
 from colonorm.files import atomic_write_text
 from simlab.backend import versions
-from simlab.cameras import make_camera
 from simlab.config import apply_overrides, load_scene, override, to_dict
-from simlab.colon import build_colon
-from simlab.render import Renderer
-from simlab.scene import Surface
 from simlab.sequence import git_revision, render_sequence
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -68,13 +64,12 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     # plain path tracing, as labelled (the presets denoise 2 spp: benchmarks/denoise.py measures that)
     cfg = override(apply_overrides(load_scene(preset), frames=frames, resolution=(width, height), spp=spp), "render", denoise="off")
     t0 = time.perf_counter()
-    colon = build_colon(cfg.colon, cfg.seed)
-    t_colon = time.perf_counter() - t0
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
+    sim = Simulation.from_config(cfg)  # the colon mesh, the camera path and the camera
+    t_plan = time.perf_counter() - t0
     t1 = time.perf_counter()
-    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    renderer = sim.renderer  # built on first use: texture, Mitsuba scene
     t_scene = time.perf_counter() - t1
-    poses = traj.world_T_cam
+    colon, poses = sim.colon, sim.trajectory.world_T_cam
 
     # Each mode runs over all poses as one block (a block right after a path-traced frame pays for
     # its cache misses); the blocks are repeated twice, A B C A B C, so drifting load from elsewhere
@@ -97,8 +92,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
     # Where the RGB time goes: the same frames with max_depth 2 (direct light only), 3, 4.
     depth_sweep = {}
     if depth_sweep_frames > 0:
-        sweep = {md: Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light,
-                              override(cfg, "render", max_depth=md).render, cfg.seed) for md in (2, 3, 4)}
+        sweep = {md: Simulation.from_config(override(cfg, "render", max_depth=md)).renderer for md in (2, 3, 4)}
         sweep_times = {md: [] for md in sweep}
         for _ in range(2):
             for md, rend in sweep.items():
@@ -129,7 +123,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         "settings": {"preset": str(preset.relative_to(ROOT)) if preset.is_relative_to(ROOT) else str(preset),
                      "width": width, "height": height, "spp": spp, "frames": frames, "max_depth": cfg.render.max_depth,
                      "faces": int(len(colon.faces))},
-        "setup": {"colon_build_s": t_colon, "scene_build_s": t_scene},
+        "setup": {"colon_and_path_s": t_plan, "scene_build_s": t_scene},
         "results": res,
         "rgb_by_max_depth": depth_sweep,
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()},
@@ -150,7 +144,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, preset: Path 
         f"| (b) RGB {spp} spp, interreflections | {b['first_s']:.3f} | {b['steady_median_s']:.3f} | {b['steady_fps']:.2f} |",
         f"| (c) whole `simlab render` | {c['first_s']:.3f} | {c['steady_median_s']:.3f} | {c['steady_fps']:.2f} |",
         "",
-        f"(c) / ((a') + (b)) steady = {c['ratio_to_a_plus_b']:.3f}. Setup: colon mesh {t_colon:.2f} s, scene build {t_scene:.2f} s;"
+        f"(c) / ((a') + (b)) steady = {c['ratio_to_a_plus_b']:.3f}. Setup: colon mesh and camera path {t_plan:.2f} s, scene build {t_scene:.2f} s;"
         f" whole run {c['total_s']:.1f} s = setup {c['setup_s']:.1f} + ground truth {c['ground_truth_s']:.1f}"
         f" + RGB {c['rgb_s']:.1f} + waiting for writes {c['write_wait_s']:.2f} (+ coverage and meta).",
     ]
