@@ -9,6 +9,7 @@ Scenes are small procedural colons seen by a pinhole camera from a down-the-barr
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
+import dataclasses
 import math
 
 import numpy as np
@@ -19,12 +20,13 @@ import torch
 from colonorm import geometry as G
 from colonorm import losses as L
 from colonorm.lightfield import lambertian_shading, light_field
-from simlab.cameras import CameraConfig, make_camera
-from simlab.colon import ColonConfig, build_colon
-from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
+from simlab.cameras import CameraConfig
+from simlab.colon import ColonConfig
+from simlab.config import LightConfig, MaterialConfig, RenderConfig, SceneConfig, load_preset
 from simlab.render import Renderer
 from simlab.scene import Surface
-from simlab.trajectory import TrajectoryConfig, make_trajectory
+from simlab.simulation import Simulation
+from simlab.trajectory import TrajectoryConfig
 
 ALBEDO = (0.7, 0.4, 0.35)
 INTENSITY = 1000.0
@@ -32,10 +34,10 @@ INTENSITY = 1000.0
 
 @pytest.fixture(scope="module")
 def colon_scene():
-    colon = build_colon(ColonConfig(length_mm=120.0, n_bends=1), seed=3)
-    traj = make_trajectory(TrajectoryConfig(kind="barrel", n_frames=8, start_mm=20.0, speed_mm_per_frame=2.0), colon, seed=3)
-    cam = make_camera(CameraConfig(width=96, height=80, fov_deg=90.0))
-    return Surface.from_mesh(colon), traj, cam
+    """One colon, path and camera; each test renders it with its own material and light."""
+    sim = Simulation.from_config(SceneConfig(seed=3, colon=ColonConfig(length_mm=120.0, n_bends=1), camera=CameraConfig(width=96, height=80, fov_deg=90.0),
+                                             trajectory=TrajectoryConfig(kind="barrel", n_frames=8, start_mm=20.0, speed_mm_per_frame=2.0)))
+    return Surface.from_mesh(sim.colon), sim.trajectory, sim.camera
 
 
 def to_torch(x, dtype=torch.float64):
@@ -210,11 +212,9 @@ def test_automask_hides_a_static_pair(frame_pair):
 def specular_detection(preset: str, frames=(5, 25, 45), size=(160, 128)):
     """(true positives, GT specular pixels, false positives, GT non-specular pixels) of
     :func:`colonorm.losses.specular_mask` on frames of a preset, against simlab's specular mask."""
-    cfg = load_scene(f"scenes/{preset}.toml")
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    cam = make_camera(CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
-    r = Renderer(Surface.from_mesh(colon), cam, cfg.material, cfg.light, RenderConfig(spp=16, max_depth=3))
+    cfg = dataclasses.replace(load_preset(preset), render=RenderConfig(spp=16, max_depth=3))
+    sim = Simulation.from_config(cfg, camera=CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
+    traj, r = sim.trajectory, sim.renderer
     tp = pos = fp = neg = 0
     for i in frames:
         r.set_pose(traj.world_T_cam[i])
