@@ -33,7 +33,7 @@ from simlab.backend import BackendError
 from simlab.config import SceneConfig, apply_overrides, load_preset, preset_names, scene_from_dict, to_dict
 
 HELP_WIDTH = 90
-"""Longest help line of a scene flag (characters); a longer docstring sentence loses its parentheses, then its tail."""
+"""Longest help line of a scene flag (characters): see :func:`help_line`."""
 
 
 def render(
