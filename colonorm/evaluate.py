@@ -94,8 +94,8 @@ class EvalSettings:
     uses its intrinsics. Needed for omnidirectional sequences such as real C3VD, whose predictions are
     made in an undistorted view. None: the sequence's own camera (pinhole for the Chamfer distance)."""
     resize_predictions: bool = False
-    """Resize predicted depth of another size to the ground truth's (nearest neighbour, like Monodepth2's
-    evaluation resizes); valid only when the prediction's view is a plain resize of the ground-truth image."""
+    # valid only when the prediction's view is a plain resize of the ground-truth image
+    """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -464,18 +464,13 @@ def evaluate(
 
     Args:
         data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
-        folds: Folds JSON (``colonorm folds``); each fold's "test" sequences are evaluated.
+        folds: Folds JSON (colonorm folds); each fold's "test" sequences are evaluated.
         predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
         out: Output folder.
-        checkpoints: ``colonorm train-nd`` checkpoints; each predicts depth and poses of every test sequence
-            (``colonorm predict``, into OUT/predictions/<name>/) and is evaluated as one more method.
-        refiners: ``colonorm train-nr`` models (OUT/model.pt); each is run with every count of
-            ``refiner_iterations`` (initialised as it was trained: from its NormDepth checkpoint, or flat),
-            in its training view, into OUT/predictions/<name>/, and evaluated as one method per count.
+        checkpoints: colonorm train-nd checkpoints, each predicting every test sequence into OUT/predictions/<name>/.
+        refiners: colonorm train-nr models (OUT/model.pt), each run from its training's init with every refiner_iterations.
         refiner_iterations: NR iterations per refiner row ("n x NR").
-        names: Method names, one per prediction folder, then per checkpoint, then per refiner and
-            iteration count (default: the folder names; for a checkpoint, its run folder's name; for a
-            refiner, "<run folder> <n>xNR").
+        names: Method names, per prediction folder, checkpoint, then refiner and count (default: the folder names).
         settings: Metric, fusion, Chamfer and coverage settings.
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).

@@ -337,9 +337,9 @@ class AlignConfig:
     with_scale: bool = True
     """Estimate a scale (a similarity); False: a rigid transform."""
     orientation_points: bool = True
-    """Besides each camera centre, also match the point one trajectory-spread ahead on its optical axis
-    (the spread is the RMS distance of each trajectory's centres from their mean, so the points move
-    with a similarity). Fixes the roll about a straight path, which the centres alone leave free."""
+    # the spread is the RMS distance of each trajectory's centres from their mean, so the points move with a
+    # similarity; this fixes the roll about a straight path, which the centres alone leave free
+    """Also match the point one trajectory-spread ahead of each camera centre on its optical axis."""
 
 
 def trajectory_points(world_T_cam, orientation_points: bool = True) -> np.ndarray:
@@ -419,8 +419,8 @@ class ChamferConfig:
     gt_points: int = 100_000
     """Area-uniform samples of the ground-truth surface (the points the Chamfer distance averages over)."""
     density_per_mm2: float = 16.0
-    """Samples per mm^2 of the surface a distance is measured *to* (plus its vertices); sets the
-    sample spacing ~ 1/sqrt(density) and so the bias of the nearest-sample distance."""
+    # sets the sample spacing ~ 1/sqrt(density) and so the bias of the nearest-sample distance
+    """Samples per mm^2 of the surface a distance is measured to (plus its vertices)."""
     max_target_points: int = 3_000_000
     """Cap on the samples of a target surface (the density is lowered to fit; reported)."""
     thresholds_mm: tuple[float, ...] = (1.0, 2.0, 5.0)
@@ -430,8 +430,8 @@ class ChamferConfig:
     scale_tol: float = 1e-4
     """Tolerance of the 1-D scale search (on the log of the factor, i.e. relative)."""
     search_points: int = 20_000
-    """Ground-truth samples (a random subset of ``gt_points``) the scale search evaluates; the reported
-    distances use all ``gt_points``. Keeps the search fast when a poor reconstruction is large."""
+    # keeps the search fast when a poor reconstruction is large; the reported distances use all gt_points
+    """Ground-truth samples (a random subset of gt_points) the scale search evaluates."""
     workers: int = 1
     """Threads of the nearest-neighbour queries (-1: all cores; 1 avoids contention on a small shared machine)."""
     seed: int = 0
@@ -639,9 +639,8 @@ class CoverageConfig:
     roi_mm: float | None = 50.0
     """Region of interest: faces whose centroid lies within this distance of a camera centre (None: all faces)."""
     seen_dilate_mm: float = 1.0
-    """A face also counts as seen when its centroid lies within this distance of a seen face's centroid:
-    seen counts come from one ray per pixel, which misses faces smaller than a pixel's footprint
-    (0 = take the counts as they are)."""
+    # the seen counts come from one ray per pixel, which misses faces smaller than a pixel's footprint
+    """A face also counts as seen within this distance (mm) of a seen face's centroid (0: the counts as they are)."""
     density_per_mm2: float = 16.0
     """Samples per mm^2 of the reconstruction used for the distance."""
 

@@ -50,8 +50,8 @@ class FusionConfig:
     device: str = "auto"
     """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or any torch device string."""
     cpu_threads: int | None = None
-    """torch intra-op threads while fusing on the CPU (restored afterwards); None keeps torch's setting.
-    1 is much faster on a small, shared machine where the other threads wait for busy cores."""
+    # 1 is much faster on a small, shared machine where the other threads wait for busy cores
+    """torch intra-op threads while fusing on the CPU (restored afterwards); None keeps torch's setting."""
 
     def __post_init__(self):
         for name in ("voxel_mm", "trunc_mm", "max_depth_mm", "max_weight"):

@@ -89,10 +89,9 @@ class TrainConfig:
     out: Path = Path("runs/normdepth")
     """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
-    """The defaults the networks and loss start from (explicit flags win): normdepth: L_init; normdepth-no-lnorm:
-    lambda_1 = 0; monodepth2: Monodepth2's objective exactly, no normal decoder."""
+    """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
     folds: Path | None = None
-    """Fold file (``colonorm folds``): train on the fold's training split of the data root, validate on its test split."""
+    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
     val_data: tuple[Path, ...] = ()
@@ -134,15 +133,16 @@ class TrainConfig:
     threads: int | None = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
     amp: bool = True
-    """Mixed precision: bfloat16 autocast of the networks where the device has bfloat16 units (the losses and
-    the geometry stay float32: colonorm.precision); False: float32 everywhere."""
+    # the losses and the geometry stay float32 either way (colonorm.precision)
+    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
     amp_cpu: bool = True
     """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
     channels_last: bool = True
     """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
     compile_loss: bool = False
-    """torch.compile L_init (inductor): the same loss ~1.9x faster at 320x256 on the CPU after ~25 s of compiling
-    (benchmarks/precision.py); little gain at 160x128. Results differ from eager only by float rounding."""
+    # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
+    # (benchmarks/precision.py); the values differ from eager only by float rounding
+    """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
     num_workers: int = 2
     """DataLoader worker processes per training process."""
     log_every: int = 10

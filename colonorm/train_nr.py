@@ -150,8 +150,8 @@ class TrainNRConfig:
     init: str = "flat"
     """Initial depth: 'flat', 'precomputed:DIR' or 'normdepth:CKPT' (see the module docstring)."""
     light: str = "assumed"
-    """The light NR assumes: 'assumed' (model.mu / profile / light_offset as given), 'sequence' (the training
-    sequences' meta.json light) or the path of simlab calibrate's calibration.json."""
+    # 'assumed': model.mu / profile / light_offset as given; 'sequence': the training sequences' meta.json light
+    """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
     seed: int = 0
     """Seed of the weights and the data order."""
     num_workers: int = 0
@@ -177,8 +177,8 @@ class TrainNRConfig:
     """Global steps between TensorBoard pictures (target, depth, normals, error) of a fixed tuple, and at each
     phase end; 0: none."""
     amp: bool = True
-    """bfloat16 autocast of the normal net's and the neural integrator's convolutions where the device has
-    bfloat16 units (light field, rays, losses and the analytic solve stay float32: colonorm.precision)."""
+    # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)
+    """bfloat16 autocast of the normal net and the neural integrator where the device has bfloat16 units."""
     amp_cpu: bool = True
     """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
     channels_last: bool = True
@@ -710,8 +710,9 @@ class _NRRun:
 
 
 def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
-    """Train NR (normal-depth refinement) in three phases on sequences with ground truth, and write
-    config.json, log.jsonl, checkpoint.pt and model.pt into the output folder.
+    """Train NR (normal-depth refinement) in its three phases on sequences with ground truth.
+
+    Writes config.json, log.jsonl, checkpoint.pt, model.pt and loss_curves.png into the output folder.
 
     --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
     sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""

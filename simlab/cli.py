@@ -269,10 +269,8 @@ def dataset(
         spec: Dataset spec TOML file.
         out: Data set folder (empty, or written by an earlier run of simlab dataset).
         workers: Worker processes (default: the number of cores); 1 renders in this process.
-        threads: drjit threads of every sequence (default: for a power-of-two spp, cores serially, cores / workers in a
-            pool, 1 per Ray task; for any other spp 1, so that every mode writes the same bytes).
-        ray: Run the sequences as Ray tasks: `--ray` alone (Ray's default: RAY_ADDRESS, a running local
-            cluster, or a new local instance) or `--ray ADDRESS` (auto, ray://HOST:10001, HOST:6379).
+        threads: drjit threads per sequence (default: the cores, shared by pool workers; 1 per Ray task or for a spp not a power of 2).
+        ray: Run the sequences as Ray tasks: --ray alone (RAY_ADDRESS, a running local cluster or a new one) or --ray ADDRESS.
         gpus_per_task: GPUs each Ray task asks for (default: 1 when simlab renders with CUDA here, else 0).
         retries: Further attempts for a sequence whose worker died or crashed (they resume per frame).
         prune: Remove the sequence folders OUT holds that the spec no longer names (only files simlab wrote).

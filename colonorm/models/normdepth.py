@@ -46,17 +46,19 @@ class ModelConfig:
     num_scales: int = 4
     """Depth output scales 0..num_scales-1 (scale s at 1/2^s of the input size)."""
     normal_scales: int = 1
-    """Normal output scales 0..normal_scales-1. L_init uses full-resolution normals only (colonorm.losses), so
-    coarser normal heads would stay untrained (and DistributedDataParallel would find unused parameters)."""
+    # L_init uses full-resolution normals only (colonorm.losses): coarser normal heads would stay untrained
+    # (and DistributedDataParallel would find unused parameters)
+    """Normal output scales 0..normal_scales-1."""
     normal_head: str = "decoder"
-    """How the normals are predicted: 'decoder' (the paper's separate normal decoder, a second full Monodepth2
-    decoder on the shared encoder) or 'shared' (a 3x3 convolution on the depth decoder's full-resolution
-    features: the same trunk for both, ~no extra inference time; scale 0 only)."""
+    # 'decoder': a second full Monodepth2 decoder on the shared encoder; 'shared': a 3x3 convolution on the
+    # depth decoder's full-resolution features (the same trunk for both, ~no extra inference time; scale 0 only)
+    """Normal head: 'decoder' (the paper's separate normal decoder) or 'shared' (a convolution on the depth decoder)."""
     pose_translation_mm: float = 30.0
-    """mm of translation per unit of the pose head's (x0.01) output. **(choice)** 30, not Monodepth2's 1 (its
-    metres read as mm): with 1 the initial translations (~1e-3 mm) give the depth network almost no gradient
-    (~100x less than the pose network's), rotation alone explains the flow, and smoothness collapses the
-    depth to a constant; 30 avoided that on simulated colons (benchmarks/enface_vs_barrel.py)."""
+    # (choice) 30, not Monodepth2's 1 (its metres read as mm): with 1 the initial translations (~1e-3 mm) give
+    # the depth network almost no gradient (~100x less than the pose network's), rotation alone explains the
+    # flow, and smoothness collapses the depth to a constant; 30 avoided that on simulated colons
+    # (benchmarks/enface_vs_barrel.py)
+    """mm of translation per unit of the pose head's (x0.01) output (Monodepth2: 1; see the README)."""
 
     def __post_init__(self):
         if not (0 < self.min_depth_mm < self.max_depth_mm):

@@ -1,0 +1,85 @@
+"""The help of every ``simlab`` and ``colonorm`` subcommand is short plain text: each flag's help is at
+most :data:`MAX_HELP` characters, without reST markup (the reasons behind a field are in the source and
+the README, not in ``--help``), and the top-level help lists each subcommand with one line.
+
+Oracle: the tools' own ``--help`` output (tyro's plain layout, as printed to a pipe), cut into one
+entry per flag; the cutter is checked on a hand-written help text first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+
+import pytest
+
+from tests.lab.test_readme_commands import parse
+
+MAX_HELP = 160
+MARKUP = re.compile(r"``|:func:|:class:|:data:|:mod:|:meth:|\*\*")
+SUBCOMMANDS = [("colonorm", s) for s in ("train-nd", "train-nr", "evaluate", "predict", "predict-nr", "folds", "inspect", "view")] + \
+              [("simlab", s) for s in ("render", "calibrate", "dataset")]
+
+
+def flag_helps(text: str) -> dict[str, str]:
+    """Flag -> help text (without "(default: ...)" / "(required)") of a tyro help printed to a pipe."""
+    entries, cur = [], None
+    for line in text.splitlines():
+        if re.match(r"^  -", line):
+            cur = [line.strip()]
+            entries.append(cur)
+        elif cur is not None and re.match(r"^\s{4,}\S", line):
+            cur.append(line.strip())
+        else:
+            cur = None
+    out = {}
+    for e in entries:
+        first = re.split(r"\s{2,}", e[0], maxsplit=1)
+        text = " ".join(first[1:] + e[1:])
+        out[first[0]] = re.sub(r"\((default: [^)]*|required)\)\s*$", "", text).strip()
+    return out
+
+
+def help_of(argv: list[str], monkeypatch) -> str:
+    monkeypatch.setenv("COLUMNS", "80")  # one column: tyro lays wide help out side by side
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf), pytest.raises(SystemExit) as e:
+        parse([*argv, "--help"])
+    assert e.value.code == 0
+    return buf.getvalue()
+
+
+def test_the_cutter_on_a_hand_written_help():
+    """Oracle: a help text written by hand, cut as expected (so the checks below see every flag)."""
+    text = ("usage: x [-h]\n\n options\n ------\n  -h, --help  show this help message and exit\n"
+            "  --k INT     Number of folds. (default: 5)\n  --out {None}|PATH\n              Output JSON\n"
+            "              (default: None)\n\n other\n  --a, --no-a  A flag, over\n              two lines. (default: True)\n")
+    assert flag_helps(text) == {"-h, --help": "show this help message and exit", "--k INT": "Number of folds.",
+                                "--out {None}|PATH": "Output JSON", "--a, --no-a": "A flag, over two lines."}
+
+
+@pytest.mark.parametrize("argv", SUBCOMMANDS, ids=[" ".join(a) for a in SUBCOMMANDS])
+def test_flag_help_is_short_plain_text(argv, monkeypatch):
+    """Oracle: every flag of the subcommand, cut from its --help, is short and unmarked."""
+    helps = flag_helps(help_of(list(argv), monkeypatch))
+    assert len(helps) >= 4, "the help was not cut into flags"
+    long = {f: len(t) for f, t in helps.items() if len(t) > MAX_HELP}
+    marked = [f for f, t in helps.items() if MARKUP.search(t)]
+    assert not long and not marked, f"too long: {long}; reST markup: {marked}"
+
+
+@pytest.mark.parametrize("tool", ["colonorm", "simlab"])
+def test_subcommands_are_listed_with_one_short_line(tool):
+    """Oracle: the line the top-level help lists for each subcommand (clitools.summary, the first paragraph
+    of its docstring) is one sentence of at most 160 characters, without markup or a "Returns" clause."""
+    from colonorm.clitools import summary
+
+    if tool == "colonorm":
+        from colonorm.cli import commands
+    else:
+        from simlab.cli import commands
+    lines = {name: summary(fn) for name, fn in commands().items()}
+    assert set(lines) == {s for t, s in SUBCOMMANDS if t == tool}
+    bad = {n: t for n, t in lines.items() if len(t) > MAX_HELP or MARKUP.search(t) or "Returns" in t or t.count(". ") > 0}
+    assert not bad, bad
