@@ -109,6 +109,7 @@ from pathlib import Path
 
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
+from simlab.config import ConfigError, preset_names, preset_path
 from simlab.validation import is_int
 
 TOOL = "simlab dataset"
@@ -116,7 +117,6 @@ FORMAT = "simlab-dataset"
 FORMAT_VERSION = 1
 MAX_REPLACEMENTS = 10
 CONTACT_FRAMES = 4
-SCENES = Path(__file__).resolve().parent.parent / "scenes"
 SPEC_KEYS = ("name", "presets", "seeds", "frames", "resolution", "spp", "override", "sweep")
 SWEEP_KEYS = ("mu", "light_offset_mm", "camera_model")
 SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render")
@@ -285,18 +285,18 @@ def _parse_seeds(value) -> tuple[tuple[int, ...], tuple[int, ...]]:
 
 
 def _resolve_preset(entry, k: int, base: Path) -> PresetRef:
-    known = ", ".join(sorted(p.stem for p in SCENES.glob("*.toml")))
+    """A spec's preset entry (:func:`simlab.config.preset_path`'s name-or-path rule; a relative path is
+    read against the spec's folder) as a :class:`PresetRef`."""
+    known = ", ".join(preset_names())
     if not isinstance(entry, str) or not entry.strip():
         raise SpecError(f"presets[{k}]: expected a preset name ({known}) or a path to a TOML preset, got {_short(entry)}")
-    if entry.endswith(".toml") or "/" in entry or os.sep in entry:
-        path = Path(entry).expanduser()
-        path = path if path.is_absolute() else base / path
-        if not path.is_file():
-            raise SpecError(f"presets[{k}]: {entry!r}: no such preset file ({path})")
-    else:
-        path = SCENES / f"{entry}.toml"
-        if not path.is_file():
-            raise SpecError(f"presets[{k}]: unknown preset {entry!r} (known: {known}; or a path to a TOML preset)")
+    try:
+        path = preset_path(entry)
+    except ConfigError:
+        raise SpecError(f"presets[{k}]: unknown preset {entry!r} (known: {known}; or a path to a TOML preset)") from None
+    path = path if path.is_absolute() else base / path
+    if not path.is_file():
+        raise SpecError(f"presets[{k}]: {entry!r}: no such preset file ({path})")
     path = path.resolve()
     return PresetRef(path.stem, str(path), hashlib.sha256(path.read_bytes()).hexdigest())
 

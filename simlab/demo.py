@@ -14,11 +14,9 @@ import tyro
 
 from colonorm.files import OwnedFolder
 from simlab.c3vd import read_frame
-from simlab.config import apply_overrides, load_scene, override
+from simlab.config import SCENES, apply_overrides, load_scene, override
 from simlab.pictures import write_strip
 from simlab.sequence import render_sequence
-
-SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
 def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: int = 16, scenes: Path = SCENES,
