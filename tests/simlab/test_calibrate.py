@@ -19,6 +19,7 @@ from simlab.cli import main
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
 from simlab.render import Renderer
 from simlab.shapes import cylinder
+from tests.simlab.test_cli import run_error
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -52,13 +53,6 @@ max_depth = 2
 """
 
 
-def run_error(argv, capsys):
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("simlab: error: ") and "\n" not in err, err
-    return err
 
 
 @pytest.fixture(scope="module")

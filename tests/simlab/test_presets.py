@@ -17,6 +17,7 @@ import pytest
 
 from simlab.cli import HELP_WIDTH, _field_docs, help_line, main, render_config
 from simlab.config import SCENES, ConfigError, LightConfig, SceneConfig, load_preset, load_scene, preset_names, presets, scene_from_dict
+from tests.simlab.test_cli import run_error
 
 ROOT = Path(__file__).resolve().parents[2]
 FOUR = {"barrel", "enface", "transition", "c3vd_like"}
@@ -90,13 +91,6 @@ def test_the_shortcuts_override_their_fields():
                                       camera=dataclasses.replace(base.camera, width=64, height=48, model="pinhole"))
 
 
-def run_error(argv, capsys) -> str:
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("simlab: error: ") and "\n" not in err, err
-    return err
 
 
 def test_an_unknown_preset_is_one_line_naming_the_known_ones(tmp_path, capsys):
