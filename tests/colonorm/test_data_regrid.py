@@ -1,8 +1,8 @@
-"""Cameras and re-gridding (undistortion, resizing, cropping) against hand-computed cases.
+"""Re-gridding (undistortion, resizing, cropping) against hand-computed cases (the camera models: test_cameras.py).
 
-Oracles: the Scaramuzza formula written out for one pixel; project(rays(p)) == p; a tilted plane whose
-z-depth through any ray is known in closed form; colour and masks defined as functions of the ray
-direction (so the expected undistorted image is that function of the pinhole's rays).
+Oracles: a tilted plane whose z-depth through any ray is known in closed form; colour and masks
+defined as functions of the ray direction (so the expected undistorted image is that function of
+the pinhole's rays).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from colonorm.cameras import CameraError, OmniCamera, PinholeCamera, c3vd_camera, camera_from_meta
-from colonorm.data import DataError, Frame, Regrid, View, ViewConfig, undistort
+from colonorm.cameras import PinholeCamera, c3vd_camera
+from colonorm.data import DataError, Frame, View, ViewConfig, undistort
 
 PLANE_POINT = np.array([0.0, 0.0, 40.0])
 PLANE_NORMAL = np.array([0.35, -0.25, -1.0]) / np.linalg.norm([0.35, -0.25, -1.0])  # faces a forward camera
@@ -39,69 +39,6 @@ def plane_frame(cam) -> Frame:
     rgb = np.where(inside[..., None], colour_of(d), 0.0).astype(np.float32)
     return Frame(0, rgb, inside, np.where(valid, z, 0).astype(np.float32), valid, n.astype(np.float32), valid,
                  occlusion=inside & (d[..., 0] > 0.1), specular=np.zeros_like(inside))
-
-
-# -- camera models ------------------------------------------------------------------------------------
-
-
-def test_omni_ray_formula_by_hand():
-    cam = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.0, 0.0, 0.0), math.radians(85))
-    r = 20.0
-    expected = np.array([r, 0.0, 60.0 - 0.002 * r * r])
-    assert np.allclose(cam.rays(50.0 + r, 40.0), expected / np.linalg.norm(expected))
-    assert np.allclose(cam.rays(50.0, 40.0), [0, 0, 1])
-    # the affine matrix A maps (x', y') to (u - cx, v - cy): python loader A = [[c, d], [e, 1]],
-    # C3VD's renderer (the default) A = [[c, e], [d, 1]]
-    x, y = 8.0, -5.0
-    rho = math.hypot(x, y)
-    expected = np.array([x, y, 60.0 - 0.002 * rho**2])
-    cam2 = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.1, 0.2, -0.1), math.radians(85), "c3vd-python-loader")
-    u, v = 1.1 * x + 0.2 * y + 50.0, -0.1 * x + y + 40.0
-    assert np.allclose(cam2.rays(u, v), expected / np.linalg.norm(expected))
-    cam3 = OmniCamera(100, 80, 50.0, 40.0, (60.0, 0.0, -0.002), (1.1, 0.2, -0.1), math.radians(85))
-    u, v = 1.1 * x - 0.1 * y + 50.0, 0.2 * x + y + 40.0
-    assert np.allclose(cam3.rays(u, v), expected / np.linalg.norm(expected))
-
-
-@pytest.mark.parametrize("cam", [c3vd_camera(), c3vd_camera(270, 216), c3vd_camera(300, 200)])
-def test_omni_project_inverts_rays(cam):
-    d, inside = cam.pixel_rays()
-    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(float)
-    pu, pv, ok = cam.project(d * 7.0)  # any point on the ray
-    assert np.array_equal(ok, inside)
-    assert np.max(np.abs(pu[inside] - u[inside])) < 1e-6 and np.max(np.abs(pv[inside] - v[inside])) < 1e-6
-
-
-@pytest.mark.parametrize("size", [(270, 216), (200, 100)])
-def test_omni_resize_keeps_rays(size):
-    cam = c3vd_camera()
-    small = cam.resized(*size)
-    sx, sy = size[0] / cam.width, size[1] / cam.height
-    rng = np.random.default_rng(0)
-    u, v = rng.uniform(300, 1000, 50), rng.uniform(200, 850, 50)
-    assert np.allclose(small.rays(sx * (u + 0.5) - 0.5, sy * (v + 0.5) - 0.5), cam.rays(u, v), atol=1e-12)
-
-
-def test_pinhole_resize_and_crop_by_hand():
-    cam = PinholeCamera(160, 120, 100.0, 90.0, 79.5, 59.5)
-    half = cam.resized(80, 60)
-    assert np.allclose(half.K, [[50.0, 0, 39.5], [0, 45.0, 29.5], [0, 0, 1]])  # pixel centres at integers
-    crop = cam.cropped(10, 20, 100, 80)
-    assert np.allclose(crop.K, [[100.0, 0, 69.5], [0, 90.0, 39.5], [0, 0, 1]])
-    # output pixel (0, 0) of the half-size image covers source pixels 0..1: it samples at 0.5
-    rg = Regrid(cam, half)
-    assert rg.map_x[0, 0] == pytest.approx(0.5) and rg.map_y[0, 0] == pytest.approx(0.5)
-
-
-def test_camera_from_meta_errors_name_the_field():
-    with pytest.raises(CameraError, match="unknown camera model 'fisheye'"):
-        camera_from_meta({"model": "fisheye"})
-    with pytest.raises(CameraError, match="intrinsics of a omni camera lack poly, affine"):
-        camera_from_meta({"model": "omni", "width": 10, "height": 8, "center": [5, 4]})
-    with pytest.raises(CameraError, match="fx, fy > 0"):
-        camera_from_meta({"model": "pinhole", "width": 10, "height": 8, "K": [[-1, 0, 5], [0, 1, 4], [0, 0, 1]]})
-    cam = c3vd_camera(135, 108)
-    assert camera_from_meta(cam.to_meta()) == cam
 
 
 # -- undistortion ---------------------------------------------------------------------------------------
