@@ -1,7 +1,8 @@
-"""train_nd: presets, resolved config, bit-for-bit resume after a kill, DDP with 2 gloo processes, validation, predict.
+"""train_nd: presets, resolved config, bit-for-bit resume after a kill, DDP with 2 gloo processes, validation.
 
 The data is a textured plane seen by a translating pinhole camera, written in the C3VD layout by
-the test itself (colonorm's tests do not import the simulator).
+the test itself (colonorm's tests do not import the simulator): :func:`write_plane_sequence`, the
+``plane`` and ``full_run`` fixtures of ``tests/colonorm/conftest.py`` (shared with test_predict.py).
 """
 
 import dataclasses
@@ -19,10 +20,9 @@ import tifffile
 import torch
 
 import colonorm.train as train_mod
-from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name, parse_poses, read_depth, read_normals
+from colonorm.data.c3vd import encode_depth, encode_normals, format_poses, frame_name
 from colonorm.losses import MONODEPTH2, InitLossWeights
 from colonorm.models.resnet import ResNet18Encoder
-from colonorm.predict import predict
 from colonorm.run import read_log
 from colonorm.train import TrainConfig, config_from_cli, load_checkpoint, preset_config, train_nd
 
@@ -60,11 +60,6 @@ def write_plane_sequence(root: Path, n_frames: int = 6, step_mm=(1.0, 0.3, 1.0))
     meta = {"intrinsics": {"model": "pinhole", "width": W, "height": H, "K": K.tolist()}, "view_type": ["enface"] * n_frames}
     (root / "meta.json").write_text(json.dumps(meta))
     return root
-
-
-@pytest.fixture(scope="module")
-def plane(tmp_path_factory):
-    return write_plane_sequence(tmp_path_factory.mktemp("data") / "plane")
 
 
 def config(plane, out, **kw):
@@ -129,15 +124,6 @@ def test_config_errors():
         TrainConfig(batch_size=0)
     with pytest.raises(ValueError, match="data: expected at least one sequence folder"):
         train_nd(TrainConfig(data=(), out=Path("/nonexistent/never-written")))
-
-
-@pytest.fixture(scope="module")
-def full_run(plane, tmp_path_factory):
-    """Five uninterrupted steps (two epochs and a half of 2 batches), with augmentation."""
-    out = tmp_path_factory.mktemp("full")
-    cfg = config(plane, out, augment=True, val_data=(plane,), val_every=5)
-    res = train_nd(cfg)
-    return cfg, res
 
 
 def test_run_outputs(full_run):
@@ -300,83 +286,6 @@ def test_ddp_two_gloo_processes(plane, tmp_path):
     assert step == 2
     recs = [r for r in read_log(out / "log.jsonl") if "loss" in r]
     assert [r["step"] for r in recs] == [1, 2]  # one record per step: rank 0 writes, the loss is the mean over ranks
-
-
-def test_predict_writes_c3vd_outputs(full_run, plane, tmp_path):
-    cfg, _ = full_run
-    out = tmp_path / "pred"
-    res = predict(cfg.out / "checkpoint.pt", plane, out, batch_size=4, strip_frames=3, amp=False)  # float32: exact oracles below
-    assert res.frames == 6
-    model, _, _ = load_checkpoint(cfg.out / "checkpoint.pt")
-    K = torch.tensor(res.K, dtype=torch.float32)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
-    ray = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], -1).numpy()
-    for i in range(6):
-        depth, valid = read_depth(out / frame_name(i, "depth"))
-        assert depth.shape == (H, W) and valid.all()
-        assert depth.min() >= model.cfg.min_depth_mm - 0.01 and depth.max() <= model.cfg.max_depth_mm
-        n, nvalid = read_normals(out / frame_name(i, "normals"))
-        assert nvalid.all() and np.allclose(np.linalg.norm(n, axis=-1), 1, atol=1e-4)
-        assert (np.sum(n * ray, -1) <= 1e-3).all()  # facing the camera (up to the 16-bit quantisation)
-    poses = parse_poses((out / "pose.txt").read_text())
-    assert poses.shape == (6, 4, 4) and np.allclose(poses[0], np.eye(4))
-    # chaining: world_T_cam[i] = world_T_cam[i-1] @ prev_T_cur, prev_T_cur from the pose network
-    from colonorm.data.c3vd import open_sequence
-    from colonorm.data.regrid import View, ViewConfig
-
-    seq = open_sequence(plane)
-    view = View(seq.camera, ViewConfig(resolution=(W, H)))
-    imgs = [torch.from_numpy(view.apply(seq.read_frame(i, gt=False)).rgb).permute(2, 0, 1)[None] for i in (2, 3)]
-    with torch.no_grad():
-        prev_T_cur = model.predict_pose(imgs[1], imgs[0], -1)[0].double().numpy()
-    assert np.allclose(poses[3], poses[2] @ prev_T_cur, atol=1e-5)
-    strip = cv2.imread(str(out / "strip.png"))
-    assert strip.shape == (3 * H, 3 * W, 3)
-    info = json.loads((out / "predict.json").read_text())
-    assert info["frames"] == 6 and info["normals"] == "predicted" and info["precision"]["networks"] == "float32"
-
-
-def test_predict_in_bfloat16_is_close_to_float32(full_run, plane, tmp_path):
-    """Where the CPU has bfloat16 units, predict runs the networks in bfloat16: the depth differs from
-    float32's by well under the 1 % that median-scaled metrics resolve here; elsewhere it is float32."""
-    from colonorm.precision import cpu_has_bf16
-
-    cfg, _ = full_run
-    predict(cfg.out / "checkpoint.pt", plane, tmp_path / "f32", amp=False)
-    predict(cfg.out / "checkpoint.pt", plane, tmp_path / "auto")
-    info = json.loads((tmp_path / "auto" / "predict.json").read_text())
-    assert info["precision"]["networks"] == ("bfloat16" if cpu_has_bf16() else "float32")
-    for i in range(6):
-        a, _ = read_depth(tmp_path / "f32" / frame_name(i, "depth"))
-        b, _ = read_depth(tmp_path / "auto" / frame_name(i, "depth"))
-        assert np.median(np.abs(b - a) / a) < 0.01
-
-
-def test_predict_errors(full_run, tmp_path):
-    cfg, _ = full_run
-    with pytest.raises(FileNotFoundError, match="checkpoint: .*nope.pt does not exist"):
-        predict(tmp_path / "nope.pt", tmp_path, tmp_path / "o")
-    video = tmp_path / "clip.mp4"
-    video.write_bytes(b"")
-    with pytest.raises(ValueError, match="a video needs the intrinsics"):
-        predict(cfg.out / "checkpoint.pt", video, tmp_path / "o")
-    with pytest.raises(ValueError, match="missing"):
-        predict(cfg.out / "checkpoint.pt", tmp_path / "absent", tmp_path / "o")
-
-
-def test_predict_video(full_run, plane, tmp_path):
-    """A clinical-video input (no ground truth, intrinsics given): one depth map per kept frame, chained poses."""
-    cfg, _ = full_run
-    video = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
-    for i in range(6):
-        writer.write(cv2.imread(str(plane / frame_name(i, "color"))))
-    writer.release()
-    out = tmp_path / "pred_video"
-    res = predict(cfg.out / "checkpoint.pt", video, out, fx=F_PX, fy=F_PX, cx=(W - 1) / 2, cy=(H - 1) / 2, every=2)
-    assert res.frames == 3
-    assert sorted(p.name for p in out.glob("*_depth.tiff")) == [frame_name(i, "depth") for i in range(3)]
-    assert parse_poses((out / "pose.txt").read_text()).shape == (3, 4, 4)
 
 
 def test_train_on_clinical_video(plane, tmp_path):
