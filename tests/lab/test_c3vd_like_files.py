@@ -24,7 +24,6 @@ from simlab.config import apply_overrides, load_scene, override
 from simlab.colon import build_colon
 from simlab.render import Renderer
 from simlab.scene import Surface
-from simlab.sequence import render_sequence
 
 from colonorm.cameras import OmniCamera, c3vd_camera, camera_from_meta
 from colonorm.data import open_sequence
@@ -59,12 +58,12 @@ def test_old_simlab_meta_reads_as_the_python_loader():
 
 
 @pytest.mark.parametrize("convention", AFFINE_CONVENTIONS)
-def test_rendered_sequence_camera_matches_simlab(tmp_path, convention):
+def test_rendered_sequence_camera_matches_simlab(tiny_sequence, convention):
     cfg = c3vd_like(convention)
-    render_sequence(cfg, tmp_path / "seq", progress=False)
-    meta = json.loads((tmp_path / "seq" / "meta.json").read_text())
+    out = tiny_sequence(cfg)
+    meta = json.loads((out / "meta.json").read_text())
     assert meta["intrinsics"]["affine_convention"] == convention
-    seq = open_sequence(tmp_path / "seq")
+    seq = open_sequence(out)
     assert isinstance(seq.camera, OmniCamera) and seq.camera.affine_convention == convention
     d_sim, in_sim = make_camera(cfg.camera).pixel_rays()
     d, inside = seq.camera.pixel_rays()
@@ -74,11 +73,10 @@ def test_rendered_sequence_camera_matches_simlab(tmp_path, convention):
     assert seq.camera == make_camera(cfg.camera) == c3vd_camera(135, 108, affine_convention=convention)
 
 
-def test_c3vd_like_files_hold_truncated_face_normal_ground_truth(tmp_path):
+def test_c3vd_like_files_hold_truncated_face_normal_ground_truth(tiny_sequence):
     cfg = c3vd_like("c3vd-renderer")
     assert cfg.render.normals == "face" and cfg.render.quantize == "truncate"
-    out = tmp_path / "seq"
-    render_sequence(cfg, out, progress=False)
+    out = tiny_sequence(cfg)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["depth_encoding"].startswith("uint16 floor(") and "flat face normals" in meta["normal_encoding"]
     pose = open_sequence(out).world_T_cam[0]

@@ -93,10 +93,12 @@ def test_dataset_item_at_native_resolution_is_the_ground_truth(rendered):
     assert np.allclose(item["src_T_tgt"][1].numpy(), rel, atol=1e-4)
 
 
-def test_omni_sequence_camera_matches_simlab(tmp_path):
-    cfg = small("c3vd_like.toml", 1, (135, 108))
-    render_sequence(cfg, tmp_path / "omni", progress=False)
-    seq = open_sequence(tmp_path / "omni")
+def test_omni_sequence_camera_matches_simlab(tiny_sequence):
+    # 1 spp: nothing checked here depends on the samples (cameras, masks and ground truth are cast by
+    # ray, the colour outside the field of view is 0 at any spp), and test_c3vd_like_files.py reads this render too
+    cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=1, resolution=(135, 108), spp=1)
+    out = tiny_sequence(cfg)
+    seq = open_sequence(out)
     sim = make_camera(cfg.camera)
     assert isinstance(seq.camera, OmniCamera)
     d_sim, in_sim = sim.pixel_rays()
@@ -106,5 +108,5 @@ def test_omni_sequence_camera_matches_simlab(tmp_path):
     assert np.array_equal(f.fov_mask, in_sim) and not f.depth_valid[~in_sim].any()
     far_out = d_sim[..., 2] < np.cos(np.radians(82))  # pixels wholly outside (samples are jittered within a pixel)
     assert far_out.sum() > 50 and np.all(f.rgb[far_out] == 0)  # the black corners
-    rep = inspect_sequence(tmp_path / "omni")
+    rep = inspect_sequence(out)
     assert rep.ok and rep.camera_model == "omni" and rep.normals_facing_fraction > 0.99
