@@ -1,0 +1,214 @@
+"""The README's map "Where things are, and what each part may import", checked over the tree.
+
+Every ``import`` and ``from ... import`` of every ``.py`` file under ``simlab/`` and ``colonorm/`` is read
+with :mod:`ast`, those inside functions (lazy imports) included, relative imports resolved, and each
+rule of the table is checked against them; a failure names the file, the line and the import.
+
+Oracles: hand-written sources that break (and keep) each kind of rule, which the checker must flag
+(and pass); the number of modules read and of modules each rule applies to (a rule whose scope is
+misspelled applies to none and would pass for nothing).
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("simlab", "colonorm")
+
+SHARED = ("colonorm.layout", "colonorm.files", "colonorm.clitools")  # the rows simlab may import
+MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonorm.integrate", "colonorm.metrics",
+         "colonorm.recon")
+MODELS_DATA = ("colonorm.models", "colonorm.data")
+RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.predict", "colonorm.evaluate",
+             "colonorm.view", "colonorm.cli")
+MITSUBA = ("mitsuba", "drjit")
+STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
+
+
+def under(name: str, *prefixes: str) -> bool:
+    """``name`` is one of the modules ``prefixes`` or inside one of them."""
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+@dataclass(frozen=True)
+class Import:
+    path: str
+    """The importing file, relative to the repository."""
+    line: int
+    name: str
+    """The imported module, absolute and dotted."""
+    lazy: bool
+    """Inside a function (runs when it is called, not when the module is imported)."""
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}: imports {self.name}{' (inside a function)' if self.lazy else ''}"
+
+
+def module_name(path: Path) -> str:
+    """``colonorm/data/c3vd.py`` -> ``colonorm.data.c3vd``; a package's ``__init__.py`` is the package."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports_of(source: str, module: str, path: str, is_package: bool = False, known: frozenset = frozenset()) -> list[Import]:
+    """Every import in ``source`` (the module ``module``), in functions too. ``from a import b`` imports
+    ``a.b`` where that is a module in ``known``, else ``a``; a relative import is resolved from ``module``."""
+    tree = ast.parse(source, filename=path)
+    lazy_nodes = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+                  for n in ast.walk(f)}
+    found = []
+    for node in ast.walk(tree):
+        lazy = id(node) in lazy_nodes
+        if isinstance(node, ast.Import):
+            found += [Import(path, node.lineno, alias.name, lazy) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                package = module.split(".") if is_package else module.split(".")[:-1]
+                package = package[:len(package) - (node.level - 1)]
+                base = ".".join(package + ([node.module] if node.module else []))
+            else:
+                base = node.module
+            subs = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in known]
+            found += [Import(path, node.lineno, name, lazy) for name in (subs or [base])]
+        elif (isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str) and ast.unparse(node.func) in ("importlib.import_module", "__import__")):
+            found.append(Import(path, node.lineno, node.args[0].value, lazy))
+    return sorted(found, key=lambda imp: imp.line)
+
+
+@dataclass(frozen=True)
+class Rule:
+    text: str
+    """The rule, as the README's table states it."""
+    applies: Callable[[str], bool]
+    """Whether the rule binds the importing module."""
+    forbidden: Callable[[str], bool]
+    """Whether the rule forbids importing this module."""
+    lazy_too: bool = True
+    """False: only the imports that run when the module is imported."""
+
+    def violations(self, found: list[Import], modules: dict[str, str]) -> list[str]:
+        return [f"{imp}: {self.text}" for imp in found if self.applies(modules[imp.path]) and self.forbidden(imp.name)
+                and (self.lazy_too or not imp.lazy)]
+
+
+RULES = {
+    "simlab-no-torch": Rule("simlab never imports torch or kornia",
+                            lambda m: under(m, "simlab"), lambda n: under(n, "torch", "kornia")),
+    "simlab-colonorm": Rule("simlab imports of colonorm are colonorm.layout, colonorm.files and colonorm.clitools only",
+                            lambda m: under(m, "simlab"), lambda n: under(n, "colonorm") and n != "colonorm" and not under(n, *SHARED)),
+    "colonorm-package": Rule("colonorm/__init__.py (run by every import of colonorm, simlab's too) imports the standard library only",
+                             lambda m: m == "colonorm", lambda n: n.split(".")[0] not in STDLIB),
+    "colonorm-no-mitsuba": Rule("colonorm never imports mitsuba, drjit or simlab",
+                                lambda m: under(m, "colonorm"), lambda n: under(n, *MITSUBA, "simlab")),
+    "layout-numpy-only": Rule("colonorm/layout/ imports numpy and the standard library only",
+                              lambda m: under(m, "colonorm.layout"),
+                              lambda n: not (n.split(".")[0] in STDLIB or under(n, "numpy", "colonorm.layout"))),
+    "layout-numpy-only-on-import": Rule("colonorm/layout/ imports numpy and the standard library only (what importing it loads)",
+                                        lambda m: under(m, "colonorm.layout"),
+                                        lambda n: not (n.split(".")[0] in STDLIB or under(n, "numpy", "colonorm.layout")),
+                                        lazy_too=False),
+    "layout-no-torch": Rule("colonorm/layout/ never imports torch, kornia or another part of colonorm",
+                            lambda m: under(m, "colonorm.layout"),
+                            lambda n: under(n, "torch", "kornia") or (under(n, "colonorm") and n != "colonorm" and not under(n, "colonorm.layout"))),
+    "files-no-torch": Rule("colonorm/files.py and colonorm/clitools.py import neither torch nor mitsuba/drjit",
+                           lambda m: m in ("colonorm.files", "colonorm.clitools"), lambda n: under(n, "torch", "kornia", *MITSUBA)),
+    "files-no-torch-on-import": Rule("colonorm/files.py and colonorm/clitools.py import neither torch nor mitsuba/drjit "
+                                     "(what importing them loads)",
+                                     lambda m: m in ("colonorm.files", "colonorm.clitools"), lambda n: under(n, "torch", "kornia", *MITSUBA),
+                                     lazy_too=False),
+    "files-colonorm": Rule("colonorm/files.py and colonorm/clitools.py import of colonorm only the rows simlab may import "
+                           "(what they import, simlab imports)",
+                           lambda m: m in ("colonorm.files", "colonorm.clitools"),
+                           lambda n: under(n, "colonorm") and n != "colonorm" and not under(n, *SHARED)),
+    "maths-below-models": Rule("the maths modules (geometry, lightfield, losses, integrate, metrics, recon) never import "
+                               "colonorm.models, colonorm.data or the run layer",
+                               lambda m: under(m, *MATHS), lambda n: under(n, *MODELS_DATA, *RUN_LAYER)),
+    "models-data-below-run": Rule("colonorm/models/ and colonorm/data/ never import the run layer "
+                                  "(run, train, train_nr, predict, evaluate, view, cli)",
+                                  lambda m: under(m, *MODELS_DATA), lambda n: under(n, *RUN_LAYER)),
+}
+
+# Rules the tree breaks: they still run, and show as xfail (strict: once the tree keeps one, it fails until listed no more).
+BROKEN = {
+    "layout-numpy-only": "colonorm/layout/codecs.py imports cv2, tifffile and trimesh, and predictions.py cv2, inside the "
+                         "functions that encode and read PNG, TIFF and mesh files (importing the layer loads none of them)",
+    "files-no-torch": "colonorm/files.py imports torch inside torch_bytes and load_torch_file (importing it does not)",
+}
+
+
+@pytest.fixture(scope="module")
+def tree():
+    """(every import of the tree, module name of each file)."""
+    paths = sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+    modules = {str(p.relative_to(ROOT)): module_name(p) for p in paths}
+    known = frozenset(modules.values())
+    found = [imp for p in paths for imp in imports_of(p.read_text(), module_name(p), str(p.relative_to(ROOT)),
+                                                      p.name == "__init__.py", known)]
+    return found, modules
+
+
+def check(rule: Rule, source: str, module: str, is_package: bool = False, known=()) -> list[str]:
+    """The violations of ``rule`` in a hand-written ``source`` standing for the module ``module``."""
+    path = module.replace(".", "/") + ("/__init__.py" if is_package else ".py")
+    return rule.violations(imports_of(source, module, path, is_package, frozenset(known)), {path: module})
+
+
+def test_the_checker_flags_what_the_rules_forbid():
+    lazy_torch = "import numpy as np\n\n\ndef f():\n    import torch.nn as nn\n    return nn\n"
+    assert check(RULES["simlab-no-torch"], lazy_torch, "simlab.fake") == [
+        "simlab/fake.py:5: imports torch.nn (inside a function): simlab never imports torch or kornia"]
+    assert check(RULES["files-no-torch-on-import"], lazy_torch, "colonorm.files") == []  # only when called
+    assert len(check(RULES["files-no-torch"], lazy_torch, "colonorm.files")) == 1
+    # relative imports are resolved from the importing module, or package
+    up = "from ..train import train_nd\nfrom . import normdepth\n"
+    assert [v.split(": ")[1] for v in check(RULES["models-data-below-run"], up, "colonorm.models.fake")] == ["imports colonorm.train"]
+    known = {"colonorm.train", "colonorm.data.train", "colonorm.models.train"}
+    assert check(RULES["models-data-below-run"], "from . import train\n", "colonorm.data", is_package=True,
+                 known=known) == []  # in colonorm/data/__init__.py `.` is colonorm.data
+    assert check(RULES["models-data-below-run"], "from . import train\n", "colonorm.models.fake", known=known) == []
+    assert len(check(RULES["maths-below-models"], "from . import train\n", "colonorm.losses", known=known)) == 1
+    assert len(check(RULES["models-data-below-run"], "from ..cli import main\n", "colonorm.data.fake")) == 1
+    # `from package import module` imports the module; `from module import name` the module
+    assert len(check(RULES["maths-below-models"], "from colonorm import train_nr\n", "colonorm.losses",
+                     known={"colonorm.train_nr", "colonorm.train"})) == 1
+    assert check(RULES["maths-below-models"], "from colonorm import geometry\n", "colonorm.losses",
+                 known={"colonorm.geometry"}) == []
+    assert check(RULES["simlab-colonorm"], "from colonorm.layout import codecs\nimport colonorm.files\n", "simlab.fake") == []
+    assert len(check(RULES["simlab-colonorm"], "from colonorm.data.c3vd import read_depth\n", "simlab.fake")) == 1
+    assert len(check(RULES["colonorm-no-mitsuba"], "import importlib\nimportlib.import_module('drjit')\n", "colonorm.view")) == 1
+    assert len(check(RULES["layout-numpy-only"], "import json, tifffile\n", "colonorm.layout.fake")) == 1
+    assert check(RULES["layout-numpy-only"], "import json\nimport numpy.linalg\nfrom .codecs import DataError\n",
+                 "colonorm.layout.fake") == []
+    assert len(check(RULES["colonorm-package"], "import numpy\n", "colonorm", is_package=True)) == 1
+    assert check(RULES["simlab-no-torch"], "import torchvision_like_name\n", "simlab.fake") == []  # a prefix is not a package
+
+
+def test_the_tree_is_read_whole(tree):
+    found, modules = tree
+    assert len(modules) >= 50 and len(found) > 500, (len(modules), len(found))
+    for name in ("simlab.render", "simlab.sequence", "colonorm.layout.codecs", "colonorm.files", "colonorm.clitools",
+                 "colonorm.data", "colonorm.models.normdepth", *MATHS, *RUN_LAYER):
+        assert name in modules.values(), name
+    assert any(imp.lazy for imp in found) and any(not imp.lazy for imp in found)
+    for key, rule in RULES.items():
+        bound = [m for m in modules.values() if rule.applies(m)]
+        assert bound, f"{key}: applies to no module"
+    counts = {key: sum(rule.applies(m) for m in modules.values()) for key, rule in RULES.items()}
+    assert counts["maths-below-models"] == len(MATHS) and counts["files-colonorm"] == 2 and counts["colonorm-package"] == 1
+    assert counts["simlab-no-torch"] >= 15 and counts["models-data-below-run"] >= 8 and counts["layout-no-torch"] >= 5
+
+
+@pytest.mark.parametrize("key", [pytest.param(k, marks=pytest.mark.xfail(strict=True, reason=BROKEN[k])) if k in BROKEN else k
+                                 for k in RULES])
+def test_the_tree_keeps_the_import_map(tree, key):
+    found, modules = tree
+    bad = RULES[key].violations(found, modules)
+    assert not bad, "\n".join(bad)
