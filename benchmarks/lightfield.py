@@ -35,13 +35,12 @@ from colonorm.files import atomic_write_text
 from colonorm.lightfield import lambertian_shading, light_field
 from colonorm.losses import InitLossWeights, init_loss, specular_mask
 from simlab.backend import versions
-from simlab.cameras import CameraConfig, make_camera
-from simlab.colon import build_colon
+from simlab.cameras import CameraConfig
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
 from simlab.render import Renderer
 from simlab.scene import Surface
 from simlab.sequence import git_revision
-from simlab.trajectory import make_trajectory
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 MU_TRUE = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
@@ -56,9 +55,8 @@ def _torch(x, dtype=torch.float64):
 
 def shading_sweep(preset: str, frames: tuple[int, ...], size: tuple[int, int], spp: int) -> dict:
     cfg = load_scene(ROOT / "scenes" / f"{preset}.toml")
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    cam = make_camera(CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
+    sim = Simulation.from_config(cfg, camera=CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
+    colon, traj, cam = sim.colon, sim.trajectory, sim.camera
     K = torch.tensor(cam.K, dtype=torch.float64)[None]
     albedo = torch.tensor(ALBEDO, dtype=torch.float64).view(1, 3, 1, 1)
     surface = Surface.from_mesh(colon)
@@ -88,9 +86,8 @@ def shading_sweep(preset: str, frames: tuple[int, ...], size: tuple[int, int], s
 
 def specular_detection(preset: str, frames: tuple[int, ...], size: tuple[int, int], spp: int) -> dict:
     cfg = load_scene(ROOT / "scenes" / f"{preset}.toml")
-    colon = build_colon(cfg.colon, cfg.seed)
-    traj = make_trajectory(cfg.trajectory, colon, cfg.seed)
-    cam = make_camera(CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
+    sim = Simulation.from_config(cfg, camera=CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
+    colon, traj, cam = sim.colon, sim.trajectory, sim.camera
     r = Renderer(Surface.from_mesh(colon), cam, cfg.material, cfg.light, RenderConfig(spp=spp, max_depth=cfg.render.max_depth))
     tp = pos = fp = neg = 0
     frames = tuple(i for i in frames if i < len(traj.world_T_cam))

@@ -21,9 +21,7 @@ import trimesh
 
 from simlab.cameras import AFFINE_CONVENTIONS, CameraConfig, make_camera
 from simlab.config import apply_overrides, load_scene, override
-from simlab.colon import build_colon
-from simlab.render import Renderer
-from simlab.scene import Surface
+from simlab.simulation import Simulation
 
 from colonorm.cameras import OmniCamera, c3vd_camera, camera_from_meta
 from colonorm.data import open_sequence
@@ -80,8 +78,7 @@ def test_c3vd_like_files_hold_truncated_face_normal_ground_truth(tiny_sequence):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["depth_encoding"].startswith("uint16 floor(") and "flat face normals" in meta["normal_encoding"]
     pose = open_sequence(out).world_T_cam[0]
-    colon = build_colon(cfg.colon, cfg.seed)
-    renderer = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    renderer = Simulation.from_config(cfg).renderer
     renderer.set_pose(pose)
     gt = renderer.ground_truth(extras=False)
     assert gt.valid.mean() > 0.5

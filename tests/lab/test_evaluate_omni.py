@@ -22,12 +22,9 @@ from colonorm.data.regrid import ViewConfig
 from colonorm.evaluate import EvalSettings, evaluate
 from colonorm.metrics import ChamferConfig
 from colonorm.recon import FusionConfig
-from simlab.cameras import make_camera
 from simlab.config import apply_overrides, load_scene, override
-from simlab.colon import build_colon
-from simlab.render import Renderer
-from simlab.scene import Surface
 from simlab.sequence import render_sequence
+from simlab.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[2]
 PIN_W, PIN_H, PIN_FOV, VOXEL = 128, 96, 90.0, 1.0
@@ -37,8 +34,7 @@ def test_omni_sequence_is_evaluated_in_the_undistorted_view(tmp_path):
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=6, resolution=(270, 216), spp=1)
     render_sequence(cfg, tmp_path / "data" / "omni", progress=False)
     pin_cfg = override(cfg, "camera", model="pinhole", width=PIN_W, height=PIN_H, fov_deg=PIN_FOV)
-    pinhole = Renderer(Surface.from_mesh(build_colon(cfg.colon, cfg.seed)), make_camera(pin_cfg.camera), cfg.material, cfg.light,
-                       cfg.render, cfg.seed)
+    pinhole = Simulation.from_config(cfg, camera=pin_cfg.camera).renderer
     poses = np.loadtxt(tmp_path / "data" / "omni" / "pose.txt", delimiter=",").reshape(-1, 4, 4).transpose(0, 2, 1)
     pred = tmp_path / "pred" / "omni"
     pred.mkdir(parents=True)

@@ -11,9 +11,6 @@ import trimesh
 from simlab import c3vd
 from simlab.cli import main
 from simlab.config import apply_overrides, load_scene
-from simlab.colon import build_colon
-from simlab.render import Renderer
-from simlab.scene import Surface
 from simlab.cameras import make_camera
 from simlab.sequence import render_sequence
 from simlab.simulation import Simulation
@@ -76,8 +73,7 @@ def test_coverage_counts_faces_seen(sequence):
     assert len(counts) == len(full.faces)
     assert counts.max() <= 4 and (counts > 0).sum() == len(cover.faces) > 0
     # every face hit by a pixel of frame 0 within 100 mm is counted at least once
-    colon = build_colon(cfg.colon, cfg.seed)
-    r = Renderer(Surface.from_mesh(colon), make_camera(cfg.camera), cfg.material, cfg.light, cfg.render, cfg.seed)
+    r = Simulation.from_config(cfg).renderer
     r.set_pose(c3vd.parse_poses((out / "pose.txt").read_text())[0])
     gt = r.ground_truth()
     ids = np.unique(gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < 100)])
