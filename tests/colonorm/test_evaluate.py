@@ -12,7 +12,7 @@ import trimesh
 from colonorm.data import encode_depth, encode_normals, format_poses
 from colonorm.evaluate import EvalSettings, EvaluationError, decode_prediction, evaluate
 from colonorm.metrics import ChamferConfig
-from colonorm.pictures import PictureError, depth_error_figure, mesh_pair_picture
+from colonorm.pictures import PictureError, mesh_pair_picture
 from colonorm.recon import FusionConfig
 
 H, W, N = 24, 32, 4
@@ -141,22 +141,6 @@ def test_picture_failure_is_a_clear_error_and_evaluate_carries_on(root, monkeypa
     seq = rep["methods"]["pred"]["sequences"]["plane"]
     assert any("no OpenGL context" in e for e in seq["figure_errors"])
     assert (root / "out" / "figures" / "pred" / "plane_0000_depth.png").is_file()  # matplotlib pictures still drawn
-
-
-def test_depth_error_figure_and_mesh_picture_draw_something(tmp_path):
-    gt = np.full((H, W), 30.0)
-    pred = gt * (1 + 0.1 * np.arange(W) / W)
-    p = depth_error_figure(tmp_path / "d.png", gt, pred, title="t")
-    img = cv2.imread(str(p))
-    assert img is not None and img.shape[1] > 2 * img.shape[0] and img.std() > 10
-    with pytest.raises(PictureError, match=r"d2.png: could not draw the depth/error figure \(ValueError: gt_mm and pred_mm"):
-        depth_error_figure(tmp_path / "d2.png", gt, pred.T)
-    box = trimesh.creation.box((10, 20, 30))
-    q = mesh_pair_picture(tmp_path / "m.png", box, box, size=(400, 200))
-    img = cv2.imread(str(q))
-    assert img.shape == (200, 400, 3)
-    left, right = img[:, :200].astype(float), img[:, 200:].astype(float)
-    assert left.std() > 5 and right.std() > 5  # both views show the mesh, not a blank canvas
 
 
 def test_checkpoints_are_predicted_then_evaluated_like_prediction_folders(root):

@@ -1,0 +1,30 @@
+"""The figures of colonorm.pictures: the depth / error figure and the two-view mesh picture.
+
+Oracles: a prediction with a known horizontal error ramp draws a non-blank figure wider than high; a
+box mesh is visible in both views; mismatched shapes give one line naming the file.
+"""
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from colonorm.pictures import PictureError, depth_error_figure, mesh_pair_picture
+
+H, W = 24, 32
+
+
+def test_depth_error_figure_and_mesh_picture_draw_something(tmp_path):
+    gt = np.full((H, W), 30.0)
+    pred = gt * (1 + 0.1 * np.arange(W) / W)
+    p = depth_error_figure(tmp_path / "d.png", gt, pred, title="t")
+    img = cv2.imread(str(p))
+    assert img is not None and img.shape[1] > 2 * img.shape[0] and img.std() > 10
+    with pytest.raises(PictureError, match=r"d2.png: could not draw the depth/error figure \(ValueError: gt_mm and pred_mm"):
+        depth_error_figure(tmp_path / "d2.png", gt, pred.T)
+    box = trimesh.creation.box((10, 20, 30))
+    q = mesh_pair_picture(tmp_path / "m.png", box, box, size=(400, 200))
+    img = cv2.imread(str(q))
+    assert img.shape == (200, 400, 3)
+    left, right = img[:, :200].astype(float), img[:, 200:].astype(float)
+    assert left.std() > 5 and right.std() > 5  # both views show the mesh, not a blank canvas
