@@ -301,6 +301,116 @@ def scale_disparity(depth: torch.Tensor, depth_range_mm: tuple[float, float]) ->
     return (1.0 / depth - lo) / (hi - lo)
 
 
+def _check_same_size(name: str, x: torch.Tensor, channels: int, batch: int, size: tuple[int, int],
+                     what: str = "at the target's") -> None:
+    """``x`` has ``channels`` channels, batch ``batch`` and spatial size ``size`` ``(h, w)``; ``what`` names that size."""
+    check_tensor(name, x, channels=channels)
+    if x.shape[0] != batch or tuple(x.shape[-2:]) != tuple(size):
+        raise ValueError(f"{name}: expected batch {batch} {what} {size[0]}x{size[1]}, got shape {tuple(x.shape)}")
+
+
+def _check_init_loss_inputs(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src,
+                            weights: InitLossWeights, depth_range_mm: tuple[float, float]) -> None:
+    """The argument checks of :func:`init_loss` (shapes as its docstring says); a ``ValueError`` names the argument."""
+    check_tensor("target", target, channels=3)
+    check_intrinsics(K, target)
+    if len(sources) != len(src_T_tgt) or not sources:
+        raise ValueError(f"sources: expected one pose per source and at least one source, got {len(sources)} sources and {len(src_T_tgt)} poses")
+    for i, (s, T) in enumerate(zip(sources, src_T_tgt)):
+        check_tensor(f"sources[{i}]", s, channels=3)
+        if s.shape != target.shape:
+            raise ValueError(f"sources[{i}]: expected shape {tuple(target.shape)} like the target, got {tuple(s.shape)}")
+        check_pose(f"src_T_tgt[{i}]", T, target.shape[0])
+    H, W = target.shape[-2:]
+    B = target.shape[0]
+    if not depths_tgt:
+        raise ValueError("depths_tgt: expected the target depth at one or more scales, got none")
+    for s_, d in enumerate(depths_tgt):
+        if H % 2**s_ or W % 2**s_:
+            raise ValueError(f"depths_tgt: scale {s_} needs a target size divisible by {2**s_}, got {H}x{W}")
+        _check_same_size(f"depths_tgt[{s_}]", d, 1, B, (H // 2**s_, W // 2**s_), f"at scale {s_}'s own resolution")
+    if normals_tgt is not None:
+        _check_same_size("normals_tgt", normals_tgt, 3, B, (H, W))
+    for name, maps, c in (("depths_src", depths_src, 1), ("normals_src", normals_src, 3)):
+        if maps is not None:
+            if len(maps) != len(sources):
+                raise ValueError(f"{name}: expected one map per source ({len(sources)}), got {len(maps)}")
+            for i, m in enumerate(maps):
+                _check_same_size(f"{name}[{i}]", m, c, B, (H, W))
+    if weights.smoothness_of == "disparity" and not (0 < depth_range_mm[0] < depth_range_mm[1]):
+        raise ValueError(f"depth_range_mm: expected 0 < min < max, got {depth_range_mm}")
+
+
+def _warp_sources(target, sources, src_T_tgt, depth, K, weights: InitLossWeights, normals_tgt, depths_src, normals_src,
+                  use_norm: bool, use_depth: bool):
+    """Per-source maps of one scale, each a list with one ``(B, 1, H, W)`` map per source: the photometric error of
+    the source warped into the target by ``depth`` ``(B, 1, H, W)`` mm, its valid-projection mask (empty unless
+    ``weights.invalid_projections == 'mask'``), Eq. 2's L_norm (empty unless ``use_norm``) and Eq. 5's L_depth
+    (empty unless ``use_depth``). The consistency terms reproject with a detached pose unless
+    ``weights.consistency_to_pose``."""
+    errors, valids, norm_terms, depth_terms = [], [], [], []
+    for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
+        pix, computed = reproject(depth, K, T)
+        warped, inside = sample(src, pix)
+        errors.append(photometric_error(warped, target, weights.ssim_alpha))
+        if weights.invalid_projections == "mask":
+            valids.append(projection_mask(inside, computed))
+        if (use_norm or use_depth) and not weights.consistency_to_pose:
+            pix, computed = reproject(depth, K, T.detach())
+        if use_norm:
+            n_s, _ = sample(normals_src[i], pix)
+            norm_terms.append(normal_consistency(unit(n_s), normals_tgt,
+                                                 T if weights.consistency_to_pose else T.detach()))
+        if use_depth:
+            d_s, _ = sample(depths_src[i], pix)
+            depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
+    return errors, valids, norm_terms, depth_terms
+
+
+def _photo_minimum(errors: list[torch.Tensor], valids: list[torch.Tensor], spec: torch.Tensor | None,
+                   identity: torch.Tensor | None, weights: InitLossWeights):
+    """The per-pixel minimum over the sources' errors and the masks of Eq. 6, all ``(B, 1, H, W)``.
+
+    Returns ``photo`` (the minimum warped error), ``best`` (the index of the source attaining it),
+    ``keep`` (its valid projection x (1 - specular)), ``mask`` (M: ``keep`` x the auto-mask) and ``photo_value``
+    (with the auto-mask, Monodepth2's minimum over ``[un-warped - margin, warped]``; else ``photo``).
+    ``identity``: the un-warped sources' minimum error (None: no auto-mask); ``spec``: 1 - specular mask or None.
+    """
+    err = torch.cat(errors, 1)
+    if valids:  # invalid projections must not win the minimum
+        valid_all = torch.cat(valids, 1)
+        err = torch.where(valid_all > 0, err, err.detach().max() + 1.0)
+        photo, best = err.min(1, keepdim=True)
+        keep = valid_all.gather(1, best)
+    else:
+        photo, best = err.min(1, keepdim=True)
+        keep = torch.ones_like(photo)
+    if spec is not None:
+        keep = keep * spec
+    mask = keep
+    if identity is not None:  # Monodepth2: the minimum over [un-warped - margin, warped]
+        auto = (photo < identity - weights.automask_margin).to(photo.dtype)
+        mask = keep * auto
+        photo_value = torch.minimum(photo, identity - weights.automask_margin)
+    else:
+        photo_value = photo
+    return photo, best, keep, mask, photo_value
+
+
+def _reduce(x: torch.Tensor, m: torch.Tensor, photo_mean: str) -> torch.Tensor:
+    """``x (.) m`` to a scalar: the mean over all pixels ("all") or over the mask ("masked"; see ``InitLossWeights.photo_mean``)."""
+    return (x * m).mean() if photo_mean == "all" else (x * m).sum() / m.sum().clamp(min=1.0)
+
+
+def _smoothness_term(depth_native: torch.Tensor, depth: torch.Tensor, target: torch.Tensor, weights: InitLossWeights,
+                     depth_range_mm: tuple[float, float]) -> torch.Tensor:
+    """L_sm of one scale: of its own output ``depth_native`` against the target area-resized to it, or of ``depth``
+    (upsampled to the target's size) against the target (``weights.smoothness_scale``, ``weights.smoothness_of``)."""
+    d_sm, img = (depth_native, F.interpolate(target, size=depth_native.shape[-2:], mode="area")) \
+        if weights.smoothness_scale == "native" else (depth, target)
+    return smoothness(d_sm, img, depth_range_mm if weights.smoothness_of == "disparity" else None)
+
+
 def init_loss(
     target: torch.Tensor,
     sources: list[torch.Tensor],
@@ -332,42 +442,10 @@ def init_loss(
     ``weights.invalid_projections``) x auto-mask x (1 - specular mask); ``weights.photo_mean`` says how the
     masked terms are averaged.
     """
-    check_tensor("target", target, channels=3)
-    check_intrinsics(K, target)
-    if len(sources) != len(src_T_tgt) or not sources:
-        raise ValueError(f"sources: expected one pose per source and at least one source, got {len(sources)} sources and {len(src_T_tgt)} poses")
-    for i, (s, T) in enumerate(zip(sources, src_T_tgt)):
-        check_tensor(f"sources[{i}]", s, channels=3)
-        if s.shape != target.shape:
-            raise ValueError(f"sources[{i}]: expected shape {tuple(target.shape)} like the target, got {tuple(s.shape)}")
-        check_pose(f"src_T_tgt[{i}]", T, target.shape[0])
+    _check_init_loss_inputs(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, weights, depth_range_mm)
     use_norm = weights.normal > 0 and normals_tgt is not None and normals_src is not None
     use_depth = weights.depth > 0 and depths_src is not None
     H, W = target.shape[-2:]
-    B = target.shape[0]
-
-    def same_size(name, x, channels, size=(H, W), what="at the target's"):
-        check_tensor(name, x, channels=channels)
-        if x.shape[0] != B or tuple(x.shape[-2:]) != tuple(size):
-            raise ValueError(f"{name}: expected batch {B} {what} {size[0]}x{size[1]}, got shape {tuple(x.shape)}")
-
-    if not depths_tgt:
-        raise ValueError("depths_tgt: expected the target depth at one or more scales, got none")
-    for s_, d in enumerate(depths_tgt):
-        if H % 2**s_ or W % 2**s_:
-            raise ValueError(f"depths_tgt: scale {s_} needs a target size divisible by {2**s_}, got {H}x{W}")
-        same_size(f"depths_tgt[{s_}]", d, 1, (H // 2**s_, W // 2**s_), f"at scale {s_}'s own resolution")
-    if normals_tgt is not None:
-        same_size("normals_tgt", normals_tgt, 3)
-    for name, maps, c in (("depths_src", depths_src, 1), ("normals_src", normals_src, 3)):
-        if maps is not None:
-            if len(maps) != len(sources):
-                raise ValueError(f"{name}: expected one map per source ({len(sources)}), got {len(maps)}")
-            for i, m in enumerate(maps):
-                same_size(f"{name}[{i}]", m, c)
-    if weights.smoothness_of == "disparity" and not (0 < depth_range_mm[0] < depth_range_mm[1]):
-        raise ValueError(f"depth_range_mm: expected 0 < min < max, got {depth_range_mm}")
-
     identity = None
     if weights.automask:
         identity = torch.cat([photometric_error(s, target, weights.ssim_alpha) for s in sources], 1).min(1, keepdim=True).values
@@ -377,52 +455,16 @@ def init_loss(
     for scale, depth_native in enumerate(depths_tgt):
         check_depth(f"depths_tgt[{scale}]", depth_native)
         depth = upsample_depth(depth_native, (H, W))
-        errors, valids, norm_terms, depth_terms = [], [], [], []
-        for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
-            pix, computed = reproject(depth, K, T)
-            warped, inside = sample(src, pix)
-            errors.append(photometric_error(warped, target, weights.ssim_alpha))
-            if weights.invalid_projections == "mask":
-                valids.append(projection_mask(inside, computed))
-            if (use_norm or use_depth) and not weights.consistency_to_pose:
-                pix, computed = reproject(depth, K, T.detach())
-            if use_norm:
-                n_s, _ = sample(normals_src[i], pix)
-                norm_terms.append(normal_consistency(unit(n_s), normals_tgt,
-                                                     T if weights.consistency_to_pose else T.detach()))
-            if use_depth:
-                d_s, _ = sample(depths_src[i], pix)
-                depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
-        err = torch.cat(errors, 1)
-        if valids:  # invalid projections must not win the minimum
-            valid_all = torch.cat(valids, 1)
-            err = torch.where(valid_all > 0, err, err.detach().max() + 1.0)
-            photo, best = err.min(1, keepdim=True)
-            keep = valid_all.gather(1, best)
-        else:
-            photo, best = err.min(1, keepdim=True)
-            keep = torch.ones_like(photo)
-        if spec is not None:
-            keep = keep * spec
-        mask = keep
-        if identity is not None:  # Monodepth2: the minimum over [un-warped - margin, warped]
-            auto = (photo < identity - weights.automask_margin).to(photo.dtype)
-            mask = keep * auto
-            photo_value = torch.minimum(photo, identity - weights.automask_margin)
-        else:
-            photo_value = photo
-
-        def reduce(x, m):
-            return (x * m).mean() if weights.photo_mean == "all" else (x * m).sum() / m.sum().clamp(min=1.0)
-
-        l_photo = reduce(photo_value, keep) if weights.photo_mean == "all" else reduce(photo, mask)
-        l_norm = reduce(torch.cat(norm_terms, 1).gather(1, best), mask) if use_norm else zero
-        l_depth = reduce(torch.cat(depth_terms, 1).gather(1, best), mask) if use_depth else zero
+        errors, valids, norm_terms, depth_terms = _warp_sources(target, sources, src_T_tgt, depth, K, weights, normals_tgt,
+                                                                depths_src, normals_src, use_norm, use_depth)
+        photo, best, keep, mask, photo_value = _photo_minimum(errors, valids, spec, identity, weights)
+        how = weights.photo_mean
+        l_photo = _reduce(photo_value, keep, how) if how == "all" else _reduce(photo, mask, how)
+        l_norm = _reduce(torch.cat(norm_terms, 1).gather(1, best), mask, how) if use_norm else zero
+        l_depth = _reduce(torch.cat(depth_terms, 1).gather(1, best), mask, how) if use_depth else zero
         d_orth = depth if weights.orthogonality_to_depth else depth.detach()
         l_orth = orthogonality(normals_tgt, d_orth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
-        d_sm, img = (depth_native, F.interpolate(target, size=depth_native.shape[-2:], mode="area")) \
-            if weights.smoothness_scale == "native" else (depth, target)
-        l_sm = smoothness(d_sm, img, depth_range_mm if weights.smoothness_of == "disparity" else None)
+        l_sm = _smoothness_term(depth_native, depth, target, weights, depth_range_mm)
         total = l_photo + weights.normal * l_norm + weights.depth * l_depth + weights.orthogonality * l_orth + weights.smoothness / (2**scale) * l_sm
         for k, v in (("total", total), ("photo", l_photo), ("normal", l_norm), ("depth", l_depth), ("orthogonality", l_orth),
                      ("smoothness", l_sm), ("mask_fraction", mask.mean().detach())):
