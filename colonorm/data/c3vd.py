@@ -124,14 +124,8 @@ def _list_names(names: list[str], limit: int = 6) -> str:
     return ", ".join(names[:limit]) + (f" (and {len(names) - limit} more)" if len(names) > limit else "")
 
 
-def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
-    """Look at a sequence folder without decoding its images; every problem found is listed."""
-    root = Path(root)
-    s = _Scan(root=root)
-    if not root.is_dir():
-        s.problems.append(f"{root}: not a folder" if root.exists() else f"{root}: no such folder")
-        return s
-    names = sorted(p.name for p in root.iterdir())
+def _scan_files(s: _Scan, names: list[str]) -> None:
+    """Record the frame files among ``names`` (sorted) in ``s.files[index, kind]``; wrong extensions and duplicates are problems."""
     for name in names:
         parsed = parse_frame_name(name)
         if parsed is None:
@@ -145,15 +139,19 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
             continue
         s.files[idx, kind] = name
 
-    # meta.json (simlab) -- optional
-    if (root / "meta.json").is_file():
+
+def _scan_meta(s: _Scan) -> None:
+    """Read simlab's optional ``meta.json`` into ``s.meta``."""
+    if (s.root / "meta.json").is_file():
         try:
-            s.meta = read_meta(root / "meta.json")
+            s.meta = read_meta(s.root / "meta.json")
         except DataError as e:
             s.problems.append(str(e))
 
-    # pose.txt
-    pose_path = root / "pose.txt"
+
+def _scan_poses(s: _Scan) -> int | None:
+    """Read ``pose.txt`` into ``s.poses``; returns its number of pose lines (None when missing or unreadable)."""
+    pose_path = s.root / "pose.txt"
     n_pose_lines = None
     if pose_path.is_file():
         try:
@@ -164,19 +162,25 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
             s.problems.append(str(e))
     else:
         s.problems.append("pose.txt: missing (the C3VD layout has one world_T_cam line per frame)")
+    return n_pose_lines
 
+
+def _scan_frame_count(s: _Scan, names: list[str], n_pose_lines: int | None) -> None:
+    """Set ``s.n_frames``: frames are numbered from 0000 up to the highest number found (else as many as pose.txt
+    has lines), and pose.txt must have one line each."""
     indices = sorted({i for i, _ in s.files})
     if not any(k == "color" for _, k in s.files):
         s.problems.append("no NNNN_color.png frames found" + (f" (the folder holds {len(names)} entries)" if names else " (empty folder)"))
-    # Frames are numbered from 0000 up to the highest number found; pose.txt must have one line each.
     n_files = (indices[-1] + 1) if indices else 0
     s.n_frames = n_files if n_files else (n_pose_lines or 0)
-    N = s.n_frames
     if n_pose_lines is not None and n_files and n_pose_lines != n_files:
         s.problems.append(f"pose.txt: {n_pose_lines} pose{'s' if n_pose_lines != 1 else ''}, expected {n_files} "
                           f"(one line per frame, the frames are numbered 0000-{n_files - 1:04d})")
 
-    # missing files: required kinds per frame; optional kinds all or none
+
+def _scan_missing(s: _Scan) -> None:
+    """List missing files (the required kinds for every frame, an optional kind for all frames or none) and set ``s.kinds``."""
+    N = s.n_frames
     present = {k for _, k in s.files}
     for kind in REQUIRED_KINDS + OPTIONAL_KINDS:
         if kind in OPTIONAL_KINDS and kind not in present:
@@ -192,18 +196,24 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
                 s.problems.append(f"... and {len(missing) - 10} more {kind} files missing")
     s.kinds = tuple(k for k in REQUIRED_KINDS + OPTIONAL_KINDS if k in present)
 
-    # image size from the first colour frame's header
-    first = next((s.files[i, "color"] for i in range(N) if (i, "color") in s.files), None)
+
+def _scan_size(s: _Scan) -> str | None:
+    """Set ``s.size`` ``(W, H)`` from the first colour frame's PNG header; returns that file's name (None if no frame)."""
+    first = next((s.files[i, "color"] for i in range(s.n_frames) if (i, "color") in s.files), None)
     if first is not None:
         try:
-            w, h, depth, ctype = png_size(root / first)
+            w, h, depth, ctype = png_size(s.root / first)
             s.size = (w, h)
             if depth != 8 or ctype not in (2, 6):
                 s.problems.append(f"{first}: expected an 8-bit RGB PNG, got bit depth {depth}, colour type {ctype}")
         except (DataError, OSError) as e:
             s.problems.append(str(e))
+    return first
 
-    # camera: given > meta.json > C3VD calibration
+
+def _scan_camera(s: _Scan, camera: Camera | None, first: str | None) -> None:
+    """Set ``s.camera`` and ``s.camera_source``: the given camera, else meta.json's, else the C3VD calibration scaled
+    to the frames; a camera for another image size than the frames' (``first``, the first colour frame) is a problem."""
     if camera is not None:
         s.camera, s.camera_source = camera, "given"
     elif s.meta is not None:
@@ -223,17 +233,37 @@ def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
         src = "meta.json: intrinsics are" if s.camera_source == "meta.json" else "the given camera is"
         s.problems.append(f"{src} for {s.camera.width}x{s.camera.height} images, the frames are {s.size[0]}x{s.size[1]} ({first})")
 
-    # per-frame view type and colour encoding (simlab)
-    s.view_types = ("unknown",) * N
+
+def _scan_frame_labels(s: _Scan) -> None:
+    """Set the per-frame ``s.view_types`` ('unknown' without meta.json) and ``s.color_encoding`` from meta.json (simlab)."""
+    s.view_types = ("unknown",) * s.n_frames
     if s.meta is not None:
         try:
-            s.view_types = meta_view_types(s.meta, N)
+            s.view_types = meta_view_types(s.meta, s.n_frames)
         except DataError as e:
             s.problems.append(str(e))
         try:
             s.color_encoding = meta_color_encoding(s.meta)
         except DataError as e:
             s.problems.append(str(e))
+
+
+def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
+    """Look at a sequence folder without decoding its images; every problem found is listed."""
+    root = Path(root)
+    s = _Scan(root=root)
+    if not root.is_dir():
+        s.problems.append(f"{root}: not a folder" if root.exists() else f"{root}: no such folder")
+        return s
+    names = sorted(p.name for p in root.iterdir())
+    _scan_files(s, names)
+    _scan_meta(s)
+    n_pose_lines = _scan_poses(s)
+    _scan_frame_count(s, names, n_pose_lines)
+    _scan_missing(s)
+    first = _scan_size(s)
+    _scan_camera(s, camera, first)
+    _scan_frame_labels(s)
     return s
 
 
