@@ -383,6 +383,98 @@ def _check_inputs(rgb, K, mask, depth, normals) -> torch.Tensor:
     return mask
 
 
+def _check_networks(normal_net, integrator, cfg: RefineConfig) -> None:
+    """The integrator is a network or ``'analytic'``, and each network is a :class:`StepNets` pair exactly when
+    ``cfg.separate_first_scale``."""
+    if not (integrator == "analytic" or isinstance(integrator, nn.Module)):
+        raise ValueError(f"integrator: expected a NeuralIntegrator or 'analytic', got {integrator!r}")
+    for name, net in (("normal_net", normal_net), ("integrator", integrator)):
+        if isinstance(net, nn.Module) and isinstance(net, StepNets) != cfg.separate_first_scale:
+            raise ValueError(f"{name}: cfg.separate_first_scale is {cfg.separate_first_scale} but got "
+                             f"{'a StepNets pair' if isinstance(net, StepNets) else 'one network'}; pass the refiner's own networks")
+
+
+def _initial_state(rgb: torch.Tensor, K: torch.Tensor, mask: torch.Tensor, depth: torch.Tensor | None,
+                   normals: torch.Tensor | None, cfg: RefineConfig, size: tuple[int, int]):
+    """The recursion's start at the coarsest ``size`` ``(h, w)``: ``s0`` ``(B, 1, 1, 1)`` (the initial depth's
+    masked mean in mm, or ``cfg.flat_depth``), the depth ``D`` ``(B, 1, h, w)`` divided by ``s0`` (area-downsampled;
+    ones for the flat init) and, with ``cfg.normal_input == 'previous'``, the normals ``N`` ``(B, 3, h, w)`` (the
+    given ones area-downsampled and facing the camera, or the flat init's (0, 0, -1)); else ``N`` is None."""
+    B, _, H, W = rgb.shape
+    dtype = rgb.dtype
+    if depth is None:
+        s0 = torch.full((B, 1, 1, 1), cfg.flat_depth, dtype=dtype, device=rgb.device)
+        D = torch.ones(B, 1, *size, dtype=dtype, device=rgb.device)
+    else:
+        s0 = masked_mean(depth, mask)
+        D = _resize(depth / s0, size, "area")
+    N = None
+    if normals is not None and cfg.normal_input == "previous":
+        N = face_camera(unit(_resize(normals, size, "area")), rays(resize_intrinsics(K, size[1] / W, size[0] / H), *size))
+    elif depth is None and cfg.normal_input == "previous":
+        N = torch.zeros(B, 3, *size, dtype=dtype, device=rgb.device)
+        N[:, 2] = -1.0
+    return s0, D, N
+
+
+def _scale_inputs(rgb: torch.Tensor, K: torch.Tensor, mask: torch.Tensor, mask_f: torch.Tensor, size: tuple[int, int]):
+    """What a scale of size ``(h, w)`` sees: its intrinsics ``K_s`` ``(B, 3, 3)``, unit rays ``(B, 3, h, w)``, mask
+    ``(B, 1, h, w)`` bool (area-resized, > 0.5; > 0 where that would leave an image without pixels) and the image
+    area-resized and divided by its masked mean. ``mask_f``: ``mask`` as a float map."""
+    H, W = rgb.shape[-2:]
+    h, w = size
+    K_s = resize_intrinsics(K, w / W, h / H)
+    r_s = rays(K_s, h, w)
+    m_s = _resize(mask_f, (h, w), "area") > 0.5 if (h, w) != (H, W) else mask
+    if not m_s.flatten(1).any(1).all():
+        m_s = _resize(mask_f, (h, w), "area") > 0  # a thin mask must not vanish at coarse scales
+    rgb_s = _resize(rgb, (h, w), "area")
+    rgb_s = rgb_s / masked_mean(rgb_s, m_s).clamp(min=1e-6)
+    return K_s, r_s, m_s, rgb_s
+
+
+def _to_next_scale(D: torch.Tensor, N: torch.Tensor | None, size: tuple[int, int], r_s: torch.Tensor, detach: bool):
+    """The previous scale's depth and normals upsampled (bilinear) to ``size``, the normals renormalised to face
+    the camera along the rays ``r_s``; detached first with ``detach`` (``cfg.detach_between_scales``)."""
+    if detach:
+        D = D.detach()
+        N = N.detach() if N is not None else None
+    D = _resize(D, size, "bilinear")
+    if N is not None:
+        N = face_camera(unit(_resize(N, size, "bilinear")), r_s)
+    return D, N
+
+
+def _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_net, integrator, step: int,
+                 cfg: RefineConfig, cache, precision: Precision):
+    """One NR step (the module docstring's 1-3) at one scale: ``D`` ``(B, 1, h, w)`` renormalised to masked mean 1,
+    the light field at it, the normal net's refined normals and the integrator's new depth.
+
+    ``N``: the previous refined normals or None; ``mm_per_unit`` ``(B, 1, 1, 1)``: mm per unit of ``D`` (up to the
+    initial depth's own scale); ``light_offset`` ``(3,)`` mm or None; ``step``: the index of this step over all
+    scales (which :class:`StepNets` network runs). Returns the new depth, the refined normals ``(B, 3, h, w)`` and
+    the updated ``mm_per_unit``.
+    """
+    mean = masked_mean(D, m_s)
+    D = D / mean
+    mm_per_unit = mm_per_unit * mean
+    n_depth = normals_from_depth(D, K_s)
+    n_in = N if (cfg.normal_input == "previous" and N is not None) else n_depth
+    # the offset is in mm; D is scale-normalised, so the offset is expressed in D's unit
+    offset = None if light_offset is None else light_offset.view(1, 3) / mm_per_unit.view(-1, 1)
+    Fdir, A = light_field(D, K_s, cfg.mu, offset, cfg.profile)
+    parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(rgb_s.dtype)] if cfg.mask_channel else [])
+    with precision.context():
+        N = _step_net(normal_net, step)(precision.images(torch.cat(parts, 1)), n_in, r_s)
+    N_int = N.detach() if cfg.detach_integration else N
+    if integrator == "analytic":
+        D = integrate_normals(N_int, K_s, m_s, reference=D, cache=cache)
+    else:
+        with precision.context():
+            D = _step_net(integrator, step)(N_int, D, K_s, m_s)
+    return D, N, mm_per_unit
+
+
 def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator, cfg: RefineConfig,
            mask: torch.Tensor | None = None, depth: torch.Tensor | None = None, normals: torch.Tensor | None = None,
            cache: FactorCache | None = None, precision: Precision = FLOAT32) -> Refinement:
@@ -404,67 +496,22 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
             integrator's convolutions run in it; the light field, rays and the analytic solve stay float32.
     """
     mask = _check_inputs(rgb, K, mask, depth, normals)
-    if not (integrator == "analytic" or isinstance(integrator, nn.Module)):
-        raise ValueError(f"integrator: expected a NeuralIntegrator or 'analytic', got {integrator!r}")
-    for name, net in (("normal_net", normal_net), ("integrator", integrator)):
-        if isinstance(net, nn.Module) and isinstance(net, StepNets) != cfg.separate_first_scale:
-            raise ValueError(f"{name}: cfg.separate_first_scale is {cfg.separate_first_scale} but got "
-                             f"{'a StepNets pair' if isinstance(net, StepNets) else 'one network'}; pass the refiner's own networks")
-    B, _, H, W = rgb.shape
-    dtype = rgb.dtype
-    mask_f = mask.to(dtype)
+    _check_networks(normal_net, integrator, cfg)
+    H, W = rgb.shape[-2:]
+    mask_f = mask.to(rgb.dtype)
     sizes = scale_sizes(H, W, cfg.coarsest)
-
-    if depth is None:
-        s0 = torch.full((B, 1, 1, 1), cfg.flat_depth, dtype=dtype, device=rgb.device)
-        D = torch.ones(B, 1, *sizes[0], dtype=dtype, device=rgb.device)
-    else:
-        s0 = masked_mean(depth, mask)
-        D = _resize(depth / s0, sizes[0], "area")
-    N = None
-    if normals is not None and cfg.normal_input == "previous":
-        N = face_camera(unit(_resize(normals, sizes[0], "area")), rays(resize_intrinsics(K, sizes[0][1] / W, sizes[0][0] / H), *sizes[0]))
-    elif depth is None and cfg.normal_input == "previous":
-        N = torch.zeros(B, 3, *sizes[0], dtype=dtype, device=rgb.device)
-        N[:, 2] = -1.0
+    s0, D, N = _initial_state(rgb, K, mask, depth, normals, cfg, sizes[0])
 
     out = Refinement()
-    light_offset = None if cfg.light_offset is None else torch.tensor(cfg.light_offset, dtype=dtype, device=rgb.device)
+    light_offset = None if cfg.light_offset is None else torch.tensor(cfg.light_offset, dtype=rgb.dtype, device=rgb.device)
     mm_per_unit = s0.detach().clone()
     for k, (h, w) in enumerate(sizes):
-        K_s = resize_intrinsics(K, w / W, h / H)
-        r_s = rays(K_s, h, w)
-        m_s = _resize(mask_f, (h, w), "area") > 0.5 if (h, w) != (H, W) else mask
-        if not m_s.flatten(1).any(1).all():
-            m_s = _resize(mask_f, (h, w), "area") > 0  # a thin mask must not vanish at coarse scales
-        rgb_s = _resize(rgb, (h, w), "area")
-        rgb_s = rgb_s / masked_mean(rgb_s, m_s).clamp(min=1e-6)
+        K_s, r_s, m_s, rgb_s = _scale_inputs(rgb, K, mask, mask_f, (h, w))
         if k > 0:
-            if cfg.detach_between_scales:
-                D = D.detach()
-                N = N.detach() if N is not None else None
-            D = _resize(D, (h, w), "bilinear")
-            if N is not None:
-                N = face_camera(unit(_resize(N, (h, w), "bilinear")), r_s)
+            D, N = _to_next_scale(D, N, (h, w), r_s, cfg.detach_between_scales)
         for it in range(cfg.iterations):
-            mean = masked_mean(D, m_s)
-            D = D / mean
-            mm_per_unit = mm_per_unit * mean  # mm per unit of D (up to the initial depth's own scale)
-            n_depth = normals_from_depth(D, K_s)
-            n_in = N if (cfg.normal_input == "previous" and N is not None) else n_depth
-            # the offset is in mm; D is scale-normalised, so the offset is expressed in D's unit
-            offset = None if light_offset is None else light_offset.view(1, 3) / mm_per_unit.view(-1, 1)
-            Fdir, A = light_field(D, K_s, cfg.mu, offset, cfg.profile)
-            parts = [rgb_s, Fdir, A, n_in] + ([m_s.to(dtype)] if cfg.mask_channel else [])
-            step = len(out.depths)
-            with precision.context():
-                N = _step_net(normal_net, step)(precision.images(torch.cat(parts, 1)), n_in, r_s)
-            N_int = N.detach() if cfg.detach_integration else N
-            if integrator == "analytic":
-                D = integrate_normals(N_int, K_s, m_s, reference=D, cache=cache)
-            else:
-                with precision.context():
-                    D = _step_net(integrator, step)(N_int, D, K_s, m_s)
+            D, N, mm_per_unit = _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_net, integrator,
+                                             len(out.depths), cfg, cache, precision)
             out.depths.append(D * s0)
             out.normals.append(N)
             out.K.append(K_s)
