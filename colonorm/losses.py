@@ -212,38 +212,43 @@ class InitLossWeights:
     automask: bool = True
     """Mask stationary pixels (Monodepth2's auto-masking: the minimum also runs over the un-warped sources)."""
     automask_margin: float = 1e-5
-    """Tie-break of the auto-mask: the un-warped errors enter the minimum lowered by this constant. Monodepth2
-    adds ``1e-5 N(0, 1)`` noise to them instead; a constant of the same size breaks ties the same way
-    deterministically (identical frames count as stationary), and moves the loss's value by at most 1e-5."""
+    # Monodepth2 adds 1e-5 N(0, 1) noise to the un-warped errors instead; a constant of the same size breaks ties
+    # the same way deterministically (identical frames count as stationary) and moves the loss by at most 1e-5
+    """Tie-break of the auto-mask: the un-warped errors enter the minimum lowered by this constant."""
     specular: bool = True
-    """Mask specular highlights of the target (see :func:`specular_mask`); the paper's M. Monodepth2: False."""
+    """Mask specular highlights of the target (specular_mask); the paper's M. Monodepth2: False."""
     invalid_projections: Literal["mask", "border"] = "mask"
-    """Target pixels whose projection leaves a source image (or falls behind its camera). "mask": the paper's M
-    masks invalid projected pixels: such a source does not compete in the per-pixel minimum, and a pixel with
-    no valid source is masked. "border": Monodepth2: every source competes, sampled with border padding."""
+    # "mask": the paper's M masks invalid projected pixels: such a source does not compete in the per-pixel
+    # minimum, and a pixel with no valid source is masked. "border": Monodepth2: every source competes,
+    # sampled with border padding
+    """Sources projecting out of view or behind the camera: 'mask' (the paper's M) or 'border' (Monodepth2)."""
     photo_mean: Literal["all", "masked"] = "all"
-    """How the masked terms become a scalar. "all": Monodepth2's mean over all pixels of the per-pixel minimum
-    (so stationary pixels count with their un-warped error, which carries no gradient), the paper's other mask
-    factors (specular, invalid) zeroing their pixels: Eq. 6's ``(.) M`` then Monodepth2's mean. "masked": the
-    mean over the pixels where M is 1 (the photometric gradient grows as 1 / mask fraction)."""
+    # "all": Monodepth2's mean over all pixels of the per-pixel minimum (stationary pixels count with their
+    # un-warped error, which carries no gradient), the paper's other mask factors (specular, invalid) zeroing
+    # their pixels: Eq. 6's (.) M, then Monodepth2's mean. "masked": the mean over the pixels where M is 1 (the
+    # photometric gradient then grows as 1 / mask fraction)
+    """How the masked terms become a scalar: 'all' (the mean over all pixels, Monodepth2) or 'masked' (over M)."""
     smoothness_scale: Literal["native", "full"] = "native"
-    """Where L_sm of scale s is evaluated. "native": Monodepth2: on the scale's own H/2^s x W/2^s output against
-    the target resized to that size (area average; Monodepth2's data loader resizes with PIL's antialiasing
-    filter, which torch lacks). "full": on the output upsampled to full resolution (coarse scales then weigh
-    0.09-0.42 of Monodepth2's)."""
+    # "native": on the scale's own H/2^s x W/2^s output against the target resized to that size (area average;
+    # Monodepth2's data loader resizes with PIL's antialiasing filter, which torch lacks). "full": on the output
+    # upsampled to full resolution (coarse scales then weigh 0.09-0.42 of Monodepth2's)
+    """Where L_sm of scale s is evaluated: 'native' (its own resolution, Monodepth2) or 'full' (upsampled)."""
     smoothness_of: Literal["disparity", "inverse_depth"] = "disparity"
-    """What L_sm smooths (mean-normalised). "disparity": Monodepth2's sigmoid output, recovered exactly from the
-    depth and the network's depth range. "inverse_depth": 1 / depth (differs by the range's offset 1/max_d)."""
+    # "disparity" is recovered exactly from the depth and the network's depth range; "inverse_depth" differs from
+    # it by the range's offset 1/max_d
+    """What L_sm smooths, mean-normalised: 'disparity' (the sigmoid output, Monodepth2) or 'inverse_depth'."""
     ssim_alpha: float = 0.85
     """Weight of SSIM in the photometric error."""
     orthogonality_to_depth: bool = False
-    """Let L_orth's gradient reach the depth. **(choice, measured)** False: only the normal decoder (and the encoder
-    it shares with the depth) learns from it; with True, NormDepth trained from scratch flattens its depth to a
-    plane facing the camera (``benchmarks/normdepth_coupling.py``)."""
+    # (choice, measured) False: only the normal decoder (and the encoder it shares with the depth) learns from
+    # it; with True, NormDepth trained from scratch flattens its depth to a plane facing the camera
+    # (benchmarks/normdepth_coupling.py)
+    """Let L_orth's gradient reach the depth (off: measured, see the README)."""
     consistency_to_pose: bool = False
-    """Let L_norm's and L_depth's gradients reach the pose. **(choice, measured)** False: the pose learns from
-    L_photo only; with True the pose network shrinks its translations (both terms vanish without motion), the
-    depth shrinks with them to the minimum depth and the network stops learning."""
+    # (choice, measured) False: the pose learns from L_photo only; with True the pose network shrinks its
+    # translations (both terms vanish without motion), the depth shrinks with them to the minimum depth and
+    # the network stops learning
+    """Let L_norm's and L_depth's gradients reach the pose (off: measured, see the README)."""
 
     def __post_init__(self):
         for name, allowed in (("invalid_projections", ("mask", "border")), ("photo_mean", ("all", "masked")),

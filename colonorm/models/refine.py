@@ -115,14 +115,15 @@ class RefineConfig:
     detach_steps: bool = False
     """Stop gradients between refinement steps (truncated back-propagation)."""
     detach_between_scales: bool = False
-    """Stop gradients between scales: the upsampled depth and normals start each scale detached
-    (FastNFPS's default); False lets a later scale's loss reach the earlier scales' outputs."""
+    # False lets a later scale's loss reach the earlier scales' outputs
+    """Stop gradients between scales: the upsampled depth and normals start each scale detached (FastNFPS)."""
     separate_first_scale: bool = False
-    """Own normal net and integrator for the first step (coarsest scale, first iteration: FastNFPS's
-    'base' networks, from the initial depth), another pair shared by every later step ('rec')."""
+    # the first step is the coarsest scale's first iteration, from the initial depth (FastNFPS's 'base'
+    # networks); another pair serves every later step ('rec')
+    """Own normal net and integrator for the first step (FastNFPS's 'base' / 'rec' networks)."""
     detach_integration: bool = False
-    """Integrate detached normals, so depth losses train only the integrator (FastNFPS's default);
-    False lets the depth terms train the normal net too (phase 1 relies on it)."""
+    # False lets the depth terms train the normal net too (phase 1 relies on it)
+    """Integrate detached normals, so depth losses train only the integrator (FastNFPS)."""
 
     def __post_init__(self):
         for name in ("iterations", "coarsest", "width", "resblocks", "integrator_width"):
