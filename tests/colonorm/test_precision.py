@@ -117,8 +117,8 @@ def test_compiled_loss_has_the_eager_value_and_gradient():
     base = 20.0 + 10.0 * torch.rand(B, 1, H, W, generator=g)
     normals = unit(torch.randn(B, 3, H, W, generator=g) + torch.tensor([0, 0, -3.0]).view(1, 3, 1, 1))
 
-    def run(fn):
-        d = [base.clone().requires_grad_(True) for _ in range(2)]
+    def run(fn):  # scale 1's depth at its own resolution, as NormDepth gives it
+        d = [base.clone().requires_grad_(True), torch.nn.functional.avg_pool2d(base, 2).requires_grad_(True)]
         total = fn(target, sources, d, [T, T.clone()], K, normals, [base, base], [normals, normals], InitLossWeights()).total
         total.backward()
         return total.detach(), d[0].grad
