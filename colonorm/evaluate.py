@@ -588,10 +588,11 @@ class _Cache:
         self.folder, self.settings, self.figures, self.figure_frames = folder, settings, figures, figure_frames
         self.settings_d = _jsonable(asdict(settings))
 
-    def result(self, name: str, gt_dir: Path, pred_dir: Path) -> dict:
-        """:func:`evaluate_sequence` of one method on one sequence, from the cache when its key matches."""
+    def result(self, name: str, seq: str, gt_dir: Path, pred_dir: Path) -> dict:
+        """:func:`evaluate_sequence` of method ``name`` on sequence ``seq`` (its name in the folds file, which
+        may hold folders: ``patient1/seq``), from the cache when its key matches."""
         out = self.folder.path
-        cache_name = f"cache/{_safe(name)}/{_safe(gt_dir.name)}.json"
+        cache_name = f"cache/{_safe(name)}/{_safe(seq)}.json"
         key = {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
                "gt": _fingerprint(sorted(gt_dir.iterdir())),
                "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
@@ -602,7 +603,7 @@ class _Cache:
                     return c["result"]
             except (OSError, ValueError, KeyError):
                 pass
-        r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(gt_dir.name),
+        r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(seq),
                               fig_dir=(out / "figures" / _safe(name)) if self.figures else None,
                               figure_frames=self.figure_frames, progress=False, label=name, claim=self.folder.claim)
         r = _jsonable(r)
@@ -614,7 +615,7 @@ def _score_method(name: str, pred_root: Path, data_root: Path, tests, cache: _Ca
     """One method's per-sequence results on every test sequence and their :func:`summaries`."""
     per_seq = {}
     for fold, s in tests:
-        r = cache.result(name, data_root / s, pred_root / s)
+        r = cache.result(name, s, data_root / s, pred_root / s)
         r["fold"] = fold
         per_seq[s] = r
         bar.update(1)

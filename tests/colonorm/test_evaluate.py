@@ -85,6 +85,29 @@ def test_plane_prediction_is_exact_after_median_scaling(root):
     assert list(m["by_view_type"]) == ["enface"]
 
 
+def test_nested_sequences_with_one_last_name_keep_their_own_results(tmp_path):
+    """Reproduction: the cache and mesh of p2/plane were written over p1/plane's (both end in 'plane').
+    Oracle: p1's prediction is exact after median scaling, p2's has a known error ramp; each keeps its
+    own numbers, cache file and mesh folder, also when read back from the cache."""
+    for seq, ramp in (("p1/plane", 0.0), ("p2/plane", 0.5)):
+        write_sequence(tmp_path / "data" / seq)
+        pred = tmp_path / "pred" / seq
+        pred.mkdir(parents=True)
+        for i in range(N):
+            d = (Z / 3) * (1 + ramp * np.arange(W) / W) * np.ones((H, 1))
+            tifffile.imwrite(pred / f"{i:04d}_depth.tiff", encode_depth(d.astype(np.float32)))
+    folds = {"format": "colonorm-folds", "seed": 0, "test_per_fold": 2, "sequences": ["p1/plane", "p2/plane"],
+             "folds": [{"fold": 0, "train": [], "test": ["p1/plane", "p2/plane"]}]}
+    (tmp_path / "folds.json").write_text(json.dumps(folds))
+    for _ in range(2):  # scored, then from the cache
+        seqs = run(tmp_path)["methods"]["pred"]["sequences"]
+        p1, p2 = (np.mean([f["depth"]["abs_rel"] for f in seqs[s]["frames"]]) for s in ("p1/plane", "p2/plane"))
+        assert p1 < 1e-4 and p2 > 0.05
+    assert {f.name for f in (tmp_path / "out" / "cache" / "pred").iterdir()} == {"p1__plane.json", "p2__plane.json"}
+    meshes = {f.name for f in (tmp_path / "out" / "meshes" / "pred").iterdir()}
+    assert {"p1__plane_recon.ply", "p2__plane_recon.ply"} <= meshes and not any(m.startswith("plane") for m in meshes)
+
+
 def test_missing_or_mismatched_predictions_give_clear_errors(root):
     pred = root / "pred" / "plane"
     (pred / "0002_depth.tiff").unlink()
