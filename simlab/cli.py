@@ -30,7 +30,7 @@ import tyro
 from colonorm.clitools import parse_only, run_subcommands
 from colonorm.files import one_line_errors
 from simlab.backend import BackendError
-from simlab.config import SceneConfig, apply_overrides, load_preset, preset_names, scene_from_dict, to_dict
+from simlab.config import ConfigError, SceneConfig, apply_overrides, load_preset, preset_names, scene_from_dict, to_dict
 
 HELP_WIDTH = 90
 """Longest help line of a scene flag (characters): see :func:`help_line`."""
@@ -39,7 +39,7 @@ HELP_WIDTH = 90
 def render(
     preset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="PRESET")],
     out: Path,
-    config: SceneConfig = SceneConfig(),
+    config: SceneConfig | None = None,
     frames: int | None = None,
     resolution: tuple[int, int] | None = None,
     spp: int | None = None,
@@ -57,7 +57,7 @@ def render(
     Args:
         preset: A registered preset or a TOML preset path.
         out: Output folder; an interrupted run of the same config resumes, anything else needs --overwrite.
-        config: The scene, starting from the preset's values.
+        config: The scene, starting from the preset's values (None: the preset's config).
         frames: Number of frames (overrides trajectory.n_frames).
         resolution: Image width and height in pixels (overrides camera.width/height).
         spp: Samples per pixel of the RGB image (overrides render.spp).
@@ -68,7 +68,7 @@ def render(
     """
     from simlab.sequence import render_sequence
 
-    cfg = scene_config(config, frames, resolution, spp, camera_model, mu)
+    cfg = scene_config(load_preset(preset) if config is None else config, frames, resolution, spp, camera_model, mu)
     stats = render_sequence(cfg, out, overwrite=overwrite, progress=progress)
     t = stats.times
     print(f"wrote {out}: {stats.frames_rendered} frames rendered, {stats.frames_resumed} already there; "
@@ -163,6 +163,10 @@ def render_command(defaults: SceneConfig, preset: str | None = None) -> Callable
     params = [p.replace(annotation=hints[p.name], default=flags() if p.name == "config" else p.default) for p in signature.parameters.values()]
 
     def command(*args, **kwargs):
+        given = signature.bind(*args, **kwargs).arguments["preset"]
+        if given != preset:  # the flags' defaults are another preset's values
+            raise ConfigError(f"render: the scene flags start from {preset or 'simlab'!r}'s defaults, not {given!r}'s; "
+                              "build the command line with simlab.cli.commands(argv)")
         return render(*args, **kwargs)
 
     command.__name__, command.__qualname__, command.__doc__ = render.__name__, render.__qualname__, render.__doc__

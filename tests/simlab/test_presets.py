@@ -167,3 +167,25 @@ def test_meta_json_records_the_flags(tmp_path):
     assert meta["config"]["light"]["mu"] == 4.0 and meta["config"]["colon"]["length_mm"] == 120.0
     assert scene_from_dict(meta["config"]) == want
     assert meta["preset"] == "barrel" and meta["light"]["mu"] == 4.0
+
+
+def test_render_from_python_renders_the_named_preset(tmp_path, monkeypatch):
+    """Oracle: the config handed to render_sequence (captured) is the preset's, with the shortcut
+    applied; a command line parsed against another preset's defaults is refused, never rendered."""
+    import simlab.sequence
+    from colonorm.clitools import run_subcommands
+    from simlab.cli import commands, render
+
+    seen = []
+
+    class Stats:
+        frames_rendered = frames_resumed = 0
+        times = {k: 0.0 for k in ("total", "setup", "ground_truth", "rgb", "write")}
+
+    monkeypatch.setattr(simlab.sequence, "render_sequence", lambda cfg, out, **kw: seen.append(cfg) or Stats())
+    render("enface", tmp_path / "o", frames=3)
+    want = load_preset("enface")
+    assert seen == [dataclasses.replace(want, trajectory=dataclasses.replace(want.trajectory, n_frames=3))]
+    with pytest.raises(ConfigError, match="start from 'simlab''s defaults, not 'barrel''s"):
+        run_subcommands(commands(), "simlab", "", ["render", "barrel", "--out", str(tmp_path / "p")])
+    assert len(seen) == 1 and not (tmp_path / "p").exists()
