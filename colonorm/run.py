@@ -207,7 +207,8 @@ def resume_guard(ck: dict, path: Path, saved_config: dict, config: dict, allowed
     process) where the check or a bit-for-bit continuation is not possible."""
     details = config_changes(saved_config, config, allowed)
     if details:
-        raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same settings")
+        raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same "
+                         f"settings (checkpoint: {path})")
     if "data" in ck:
         saved = json.loads(ck["data"]) if isinstance(ck["data"], str) else ck["data"]
         changed = data_changes(saved, data)

@@ -8,8 +8,8 @@ Presets (:data:`PRESET_DEFAULTS`): ``normdepth`` (the full L_init), ``normdepth-
 networks and the loss (:func:`preset_config`, ``--preset``); explicit flags win over them, and
 ``config.json`` records the values the run used.
 
-Outputs in ``--out``: ``config.json`` (the resolved config, world size, device, versions, git
-revision), ``checkpoint.pt`` (model, optimizer, scheduler, RNG states, step; written atomically
+Outputs in ``--out``: ``config.json`` (:func:`colonorm.run.write_run_config`: the resolved config, world size,
+device, data record, precision, provenance), ``checkpoint.pt`` (model, optimizer, scheduler, RNG states, step; written atomically
 every ``checkpoint_every`` steps and at the end), ``log.jsonl`` (one record per ``log_every`` steps,
 and the validation records), ``loss_curves.png``.
 
@@ -512,7 +512,7 @@ def _train(cfg: TrainConfig, ctx: _Dist, t_start: float) -> TrainResult:
 @dataclass
 class _Optimisation:
     """What one train-nd process optimises: the model (``net`` is its DistributedDataParallel wrapper in
-    a multi-process job), Adam, the step schedule, the precision and the loss function."""
+    a multi-process job, :func:`_wrap`), Adam, the step schedule, the precision and the loss function."""
 
     model: NormDepth
     net: torch.nn.Module
@@ -536,13 +536,18 @@ def _optimisation(cfg: TrainConfig, ctx: _Dist) -> _Optimisation:
     precision.model(model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, [max(1, int(cfg.lr_decay_at * cfg.steps))], gamma=cfg.lr_gamma)
-    net = model
+    return _Optimisation(model, model, opt, sched, precision, init_loss)
+
+
+def _wrap(cfg: TrainConfig, ctx: _Dist, run: _Optimisation) -> None:
+    """The model of a multi-process job in DistributedDataParallel (after a resume loaded its state, which
+    DDP then broadcasts from process 0), and L_init compiled with ``--compile-loss``."""
     if ctx.world > 1:
         unused = cfg.model.normals and cfg.model.normal_scales > 1  # coarse normal heads get no gradient from L_init
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                                        find_unused_parameters=unused)
-    loss_fn = torch.compile(init_loss, dynamic=False) if cfg.compile_loss else init_loss
-    return _Optimisation(model, net, opt, sched, precision, loss_fn)
+        run.net = torch.nn.parallel.DistributedDataParallel(
+            run.model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None, find_unused_parameters=unused)
+    if cfg.compile_loss:
+        run.loss_fn = torch.compile(init_loss, dynamic=False)
 
 
 def _resume(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, data: dict) -> int:
@@ -598,6 +603,8 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
         write_run_config(folder, TOOL, config_to_dict(cfg), world_size=ctx.world, device=str(ctx.device),
                          train_tuples=len(train_set), val_tuples=len(val_set) if val_set else 0, data=data,
                          resumed_from_step=start, precision=run.precision.to_dict())
+    _wrap(cfg, ctx, run)
+    if ctx.main:
         print(f"{cfg.preset}: networks in {run.precision.name}{', channels_last' if run.precision.channels_last else ''} "
               f"({run.precision.reason})", file=sys.stderr)
     events = EventLog(folder, first_step=start + 1) if (ctx.main and cfg.tensorboard) else None

@@ -31,12 +31,12 @@ sequence's ``meta.json`` light and refuses sequences that disagree or record non
 reads ``simlab calibrate``'s ``calibration.json`` (its mu, and its profile when recorded; the offset,
 which the file does not record, from ``model.light_offset``). A light value also set differently in
 ``model`` is refused. The resolved :class:`colonorm.lightfield.LightModel` (with its ``source``) is
-written into the model's config (``light_model`` in config.json, checkpoint.pt, model.pt) and
+written into the model's config (``config.light_model`` of config.json; ``light_model`` of checkpoint.pt and model.pt) and
 :func:`load_refiner` uses it; models saved before this record load with the light of their model
 config (mu 2.0 unless it was set), the light they were trained with. An offset light with the flat
 init needs ``model.flat_depth`` set to the scene's depth in mm (the offset is read against it).
 
-Outputs in ``out``: ``config.json`` (resolved config), ``log.jsonl`` (one line per ``log_every``
+Outputs in ``out``: ``config.json`` (:func:`colonorm.run.write_run_config`: the resolved config under ``config``), ``log.jsonl`` (one line per ``log_every``
 steps), ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at each phase end, with the steps
 done in each phase and the optimiser; resumed from when ``resume``, continuing the last phase that
 made progress, so a finished run given more steps in its last phase trains on; earlier phases are not
@@ -68,8 +68,10 @@ from colonorm.files import (
     CheckpointError,
     Interruptible,
     Interrupted,
+    OwnedFolder,
     ignore_interrupts,
     load_torch_file,
+    torch_bytes,
 )
 from colonorm.events import EventLog
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
@@ -78,6 +80,7 @@ from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
+    CHECKPOINT_VERSION,
     Device,
     ValidationScore,
     checkpoint_bytes,
@@ -134,7 +137,7 @@ class TrainNRConfig:
     fold: int = 0
     """Which fold of --folds."""
     out: Path = Path("runs/nr")
-    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt."""
+    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
     model: RefineConfig = field(default_factory=RefineConfig)
     """NR networks and recursion."""
     tuples: TupleConfig = field(default_factory=TupleConfig)
@@ -498,7 +501,7 @@ def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, int
 NR_LOSS_TERMS = ("total", "gt", "norm", "dfn")
 
 
-def plot_nr_curves(records: list[dict], path: Path | None = None, folder=None) -> bytes:
+def plot_nr_curves(records: list[dict], path: Path | None = None, folder: OwnedFolder | None = None) -> bytes:
     """:func:`colonorm.run.plot_curves` of a train-nr ``log.jsonl``: the NR losses (grey lines at the
     phase starts) and the training / validation Abs Rel against the global step."""
     train = [r for r in records if "total" in r]
@@ -642,7 +645,8 @@ class _NRRun:
                 self.events.close()
         plot_nr_curves(read_log(self.folder.path / "log.jsonl"), folder=self.folder)
         set_phase(self.model, 3)
-        self.folder.write_bytes("model.pt", checkpoint_bytes(model=self.model.state_dict(), config=self.resolved, data=self.data))
+        self.folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": self.model.state_dict(),
+                                                         "config": self.resolved, "data": self.data}))
         return self.summary()
 
     def _phase(self, stop: Interruptible, bar, t0: float) -> None:

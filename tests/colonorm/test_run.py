@@ -57,7 +57,7 @@ def test_resume_guard_refuses_other_config_and_data(capsys):
     data = {"train": [["a", 6]], "val": [], "folds_sha256": None}
     ck = {"data": json.dumps(data), "threads": torch.get_num_threads()}
     resume_guard(ck, "ck.pt", {"lr": 0.1, "steps": 5}, {"lr": 0.1, "steps": 9}, {"steps"}, data)
-    with pytest.raises(ValueError, match=r"trained with another config \(lr: 0.1 -> 0.2\)"):
+    with pytest.raises(ValueError, match=r"trained with another config \(lr: 0.1 -> 0.2\); .*\(checkpoint: ck.pt\)"):
         resume_guard(ck, "ck.pt", {"lr": 0.1}, {"lr": 0.2}, {"steps"}, data)
     other = {**data, "train": [["b", 6]]}
     with pytest.raises(ValueError, match=r"ck.pt was trained on other data \(train sequences: 1 -> 1, no longer a, now also b\)"):

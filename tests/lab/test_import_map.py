@@ -27,7 +27,7 @@ MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonor
          "colonorm.recon")
 MODELS_DATA = ("colonorm.models", "colonorm.data")
 RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.predict", "colonorm.evaluate",
-             "colonorm.view", "colonorm.cli")
+             "colonorm.report", "colonorm.view", "colonorm.cli")
 MITSUBA = ("mitsuba", "drjit")
 FILE_CODECS = ("cv2", "tifffile", "trimesh")  # what the layout's PNG, TIFF and mesh codecs load when called
 STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
@@ -135,7 +135,7 @@ RULES = {
                                "colonorm.models, colonorm.data or the run layer",
                                lambda m: under(m, *MATHS), lambda n: under(n, *MODELS_DATA, *RUN_LAYER)),
     "models-data-below-run": Rule("colonorm/models/ and colonorm/data/ never import the run layer "
-                                  "(run, train, train_nr, predict, evaluate, view, cli)",
+                                  "(run, train, train_nr, predict, evaluate, report, view, cli)",
                                   lambda m: under(m, *MODELS_DATA), lambda n: under(n, *RUN_LAYER)),
 }
 
