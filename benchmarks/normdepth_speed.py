@@ -27,10 +27,10 @@ from pathlib import Path
 import torch
 import tyro
 
-from colonorm.files import atomic_write_text
+from colonorm.files import atomic_write_text, git_revision, versions
 from colonorm.models import NormDepth
 from colonorm.run import pick_device
-from colonorm.train import batch_loss, git_revision, preset_config, versions
+from colonorm.train import batch_loss, preset_config
 
 
 def _sync(device):
