@@ -45,7 +45,9 @@ def run_suite(tree: Path) -> dict:
                           capture_output=True, text=True)
     seconds = time.perf_counter() - t
     lines = [x for x in proc.stdout.splitlines() if re.search(r"\d+ (passed|failed|error)", x)]
-    return {"seconds": round(seconds, 1), "returncode": proc.returncode, "summary": lines[-1] if lines else proc.stdout[-300:]}
+    failed = [x for x in proc.stdout.splitlines() if x.startswith(("FAILED ", "ERROR "))]
+    return {"seconds": round(seconds, 1), "returncode": proc.returncode, "summary": lines[-1] if lines else proc.stdout[-300:],
+            "failed": failed, "output_tail": proc.stdout[-6000:] if proc.returncode else ""}
 
 
 def main(base: str, out: Path = Path("benchmarks/results"), rounds: int = 1, head: str = "HEAD") -> None:
@@ -63,7 +65,7 @@ def main(base: str, out: Path = Path("benchmarks/results"), rounds: int = 1, hea
         for r in range(rounds):
             for name in (("base", "head") if r % 2 == 0 else ("head", "base")):
                 res = run_suite(Path(tmp) / name)
-                print(f"round {r + 1} {name}: {res['seconds']} s, {res['summary']}", file=sys.stderr)
+                print(f"round {r + 1} {name}: {res['seconds']} s, {res['summary']}", *res["failed"], sep="\n  ", file=sys.stderr)
                 runs[name].append(res)
     ok = all(x["returncode"] == 0 for v in runs.values() for x in v)
     med = {k: statistics.median(x["seconds"] for x in v) for k, v in runs.items()}
