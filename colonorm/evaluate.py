@@ -509,17 +509,16 @@ class _Method:
     """'predictions', 'checkpoint' or 'refiner'."""
     path: Path
     iterations: int = 0
+    light: dict | None = None
+    """A refiner's recorded light (:meth:`colonorm.lightfield.LightModel.to_dict`)."""
 
     def record(self) -> dict:
         """The provenance entry of a checkpoint or refiner row: its file, its run's config.json (and the light NR assumed)."""
-        from colonorm.train_nr import load_refiner
-
         cfg_file = self.path.parent / "config.json"
         config = json.loads(cfg_file.read_text()) if cfg_file.is_file() else None
         if self.kind == "checkpoint":
             return {"checkpoint": str(self.path), "config": config}
-        return {"refiner": str(self.path), "iterations": self.iterations, "light": load_refiner(self.path).light.to_dict(),
-                "config": config}
+        return {"refiner": str(self.path), "iterations": self.iterations, "light": self.light, "config": config}
 
     def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool) -> Path:
         """The folder of this row's predictions (predicted into OUT/predictions/<name>/ first, for a checkpoint or refiner)."""
@@ -545,8 +544,7 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
             raise EvaluationError(f"{r}: refiner model does not exist (expected OUT/model.pt of colonorm train-nr)")
     for c in checkpoints:  # a corrupt or code-carrying file stops the run here, before anything is written
         load_checkpoint(c)
-    for r in refiners:
-        load_refiner(r)
+    lights = {r: load_refiner(r).light.to_dict() for r in refiners}  # the same check; the light goes into the provenance
     if refiners and (not refiner_iterations or any(int(n) < 1 for n in refiner_iterations)):
         raise EvaluationError(f"refiner_iterations: expected counts >= 1, got {list(refiner_iterations)}")
     rows = ([("predictions", p, 0, p.name) for p in predictions] + [("checkpoint", c, 0, c.parent.name) for c in checkpoints]
@@ -561,7 +559,7 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
     for p in predictions:
         if not p.is_dir():
             raise EvaluationError(f"{p}: prediction folder does not exist")
-    return [_Method(n, kind, path, it) for n, (kind, path, it, _) in zip(names, rows)]
+    return [_Method(n, kind, path, it, lights.get(path)) for n, (kind, path, it, _) in zip(names, rows)]
 
 
 def _test_sequences(data_root: Path, folds: Path):
