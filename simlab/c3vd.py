@@ -41,11 +41,11 @@ FRAME_FILES = FRAME_KINDS
 
 
 def write_frame(folder, index: int, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding="linear",
-                quantize="round") -> None:
-    """Write one frame's five files (:func:`colonorm.layout.frame_files`) atomically, the colour image
-    last. ``folder``: a path, or an :class:`colonorm.files.OwnedFolder` (which records them in its
-    manifest first)."""
-    files = frame_files(index, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding, quantize)
+                quantize="round", objects=None) -> None:
+    """Write one frame's five files (six with ``objects``, the uint8 object-id mask) atomically
+    (:func:`colonorm.layout.frame_files`), the colour image last. ``folder``: a path, or an
+    :class:`colonorm.files.OwnedFolder` (which records them in its manifest first)."""
+    files = frame_files(index, rgb, depth_mm, normals_cam, occlusion, specular, color_encoding, quantize, objects)
     if hasattr(folder, "write_many"):
         folder.write_many(files)
         return

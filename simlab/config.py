@@ -10,6 +10,9 @@ A preset (``scenes/*.toml``) has one table per section::
     [camera]       # simlab.cameras.CameraConfig
     [trajectory]   # simlab.trajectory.TrajectoryConfig
     [render]       # RenderConfig
+    [fluid]        # FluidConfig (optional: pools of liquid)
+    [bubbles]      # BubblesConfig (optional: bubbles on the wall)
+    [mucus]        # MucusConfig (optional: a mucus film of varying strength)
 
 Angles are in degrees in TOML (fields named ``*_deg``), lengths in millimetres. Unknown keys and bad
 values raise :class:`ConfigError` with a one-line message naming ``section.field``.
@@ -162,6 +165,97 @@ class RenderConfig:
         _check(self.quantize in QUANTIZERS, "quantize", f"one of {QUANTIZERS}", self.quantize)
 
 
+FLUID_MODELS = ("glossy", "dielectric")
+BUBBLE_MODELS = ("glossy", "thin")
+
+
+def _check_rgb(name: str, v) -> None:
+    _check(isinstance(v, tuple) and len(v) == 3 and all(_finite(c) and 0 <= c <= 1 for c in v), name, "3 values in [0, 1]", v)
+
+
+@dataclass(frozen=True)
+class FluidConfig:
+    """Pools of liquid: a flat top at a fill height along gravity, in the lower part of the lumen (off by default)."""
+
+    fill_mm: float = 0.0
+    """Depth of each pool above the lowest wall point of its stretch of colon, mm (0 = no fluid)."""
+    segments: tuple[float, ...] = (0.0, 1.0)
+    """Stretches of colon holding a pool, as pairs of arclength fractions (start, end, start, end, ...)."""
+    model: str = "glossy"
+    """Liquid surface: 'glossy' (murky liquid, a rough plastic with ``albedo``: shows the light's highlight) or
+    'dielectric' (clear water, a smooth refracting surface; a spot light casts no light through it)."""
+    albedo: tuple[float, float, float] = (0.30, 0.22, 0.10)
+    """Linear RGB diffuse albedo of the 'glossy' liquid."""
+    roughness: float = 0.04
+    """GGX roughness (alpha) of the 'glossy' liquid's surface."""
+    ior: float = 1.33
+    """Refractive index of the liquid."""
+
+    def __post_init__(self):
+        _check(_finite(self.fill_mm) and 0 <= self.fill_mm <= 100, "fill_mm", "a value in [0, 100] mm", self.fill_mm)
+        seg = self.segments
+        ok = (isinstance(seg, tuple) and len(seg) >= 2 and len(seg) % 2 == 0 and all(_finite(x) and 0 <= x <= 1 for x in seg)
+              and all(seg[i] < seg[i + 1] for i in range(0, len(seg), 2)))
+        _check(ok, "segments", "pairs (start, end) of fractions in [0, 1] with start < end", seg)
+        _check(self.model in FLUID_MODELS, "model", f"one of {FLUID_MODELS}", self.model)
+        _check_rgb("albedo", self.albedo)
+        _check(_finite(self.roughness) and 0.001 <= self.roughness <= 1, "roughness", "a value in [0.001, 1]", self.roughness)
+        _check(_finite(self.ior) and 1.0 < self.ior < 3.0, "ior", "a value in (1, 3)", self.ior)
+
+    @property
+    def enabled(self) -> bool:
+        return self.fill_mm > 0
+
+
+@dataclass(frozen=True)
+class BubblesConfig:
+    """Small bubbles on the wall: spheres centred on it, so a hemisphere shows (off by default)."""
+
+    count: int = 0
+    """Number of bubbles drawn on the wall (0 = none); those within their radius + 1 mm of a camera position are left out."""
+    radius_mm: tuple[float, float] = (0.3, 1.5)
+    """Smallest and largest bubble radius, mm (uniform in between; > 0)."""
+    model: str = "glossy"
+    """Bubble film: 'glossy' (a clear rough plastic with ``albedo``: shows the light's highlight) or 'thin'
+    (a thin dielectric film, Mitsuba's thindielectric; a spot light casts no light through it)."""
+    albedo: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    """Linear RGB diffuse albedo of a 'glossy' bubble."""
+    roughness: float = 0.02
+    """GGX roughness (alpha) of a 'glossy' bubble."""
+    ior: float = 1.33
+    """Refractive index of the bubble's film."""
+
+    def __post_init__(self):
+        _check(isinstance(self.count, int) and not isinstance(self.count, bool) and 0 <= self.count <= 10000, "count",
+               "an integer in [0, 10000]", self.count)
+        r = self.radius_mm
+        _check(isinstance(r, tuple) and len(r) == 2 and all(_finite(x) for x in r) and 0 < r[0] <= r[1] <= 20, "radius_mm",
+               "(min, max) with 0 < min <= max <= 20 mm", r)
+        _check(self.model in BUBBLE_MODELS, "model", f"one of {BUBBLE_MODELS}", self.model)
+        _check_rgb("albedo", self.albedo)
+        _check(_finite(self.roughness) and 0.001 <= self.roughness <= 1, "roughness", "a value in [0.001, 1]", self.roughness)
+        _check(_finite(self.ior) and 1.0 < self.ior < 3.0, "ior", "a value in (1, 3)", self.ior)
+
+    @property
+    def enabled(self) -> bool:
+        return self.count > 0
+
+
+@dataclass(frozen=True)
+class MucusConfig:
+    """How the mucus film's strength varies over the wall (uniform by default)."""
+
+    film_variation: float = 0.0
+    """Variation of the mucus layer's specular weight over the wall: 0 = uniform (as before), 1 = from none to full."""
+    scale_mm: float = 6.0
+    """Size of the patches of thicker and thinner film, mm."""
+
+    def __post_init__(self):
+        _check(_finite(self.film_variation) and 0 <= self.film_variation <= 1, "film_variation", "a value in [0, 1]",
+               self.film_variation)
+        _check(_finite(self.scale_mm) and self.scale_mm > 0, "scale_mm", "> 0", self.scale_mm)
+
+
 @dataclass(frozen=True)
 class SceneConfig:
     """A whole simulated sequence: colon, material, light, camera, trajectory, rendering."""
@@ -176,6 +270,9 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+    fluid: FluidConfig = field(default_factory=FluidConfig)
+    bubbles: BubblesConfig = field(default_factory=BubblesConfig)
+    mucus: MucusConfig = field(default_factory=MucusConfig)
 
     def __post_init__(self):
         _check(isinstance(self.seed, int) and self.seed >= 0, "seed", "an integer >= 0", self.seed)

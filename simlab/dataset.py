@@ -119,7 +119,7 @@ MAX_REPLACEMENTS = 10
 CONTACT_FRAMES = 4
 SPEC_KEYS = ("name", "presets", "seeds", "frames", "resolution", "spp", "override", "sweep")
 SWEEP_KEYS = ("mu", "light_offset_mm", "camera_model")
-SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render")
+SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render", "fluid", "bubbles", "mucus")
 # fields that a top-level key or a sweep sets; the override table may not set them as well
 _CONFLICTS = {("trajectory", "n_frames"): "frames", ("camera", "width"): "resolution", ("camera", "height"): "resolution",
               ("render", "spp"): "spp", ("light", "mu"): "sweep.mu", ("light", "offset_mm"): "sweep.light_offset_mm",
@@ -574,6 +574,7 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
     file the manifest lists, every frame's included, has the size and SHA-256 recorded."""
     from simlab.c3vd import FRAME_FILES, frame_name
     from simlab.sequence import TOOL as RENDER_TOOL
+    from simlab.sequence import with_legacy_sections
 
     path = Path(path)
     if not (path / MANIFEST).is_file():
@@ -592,7 +593,7 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
             return ["meta.json unreadable"]
         if not isinstance(meta, dict) or meta.get("complete") is not True:
             return ["incomplete (meta.json)"]
-        if config is not None and meta.get("config") != config:
+        if config is not None and with_legacy_sections(meta.get("config")) != config:
             return ["another config than the spec's"]
         n = meta.get("n_frames")
         problems = [f"{name} missing or changed" for name, e in sorted(folder.entries.items())
@@ -1314,6 +1315,7 @@ def _difference(job: SequenceJob, previous: dict | None) -> str | None:
     """Why the existing folder of ``job`` cannot be kept or resumed by this run (None: it can); a
     :class:`FolderError` when nothing may touch it (files simlab render did not write)."""
     from simlab.sequence import TOOL as RENDER_TOOL
+    from simlab.sequence import with_legacy_sections
 
     path = Path(job.path)
     with OwnedFolder(path, RENDER_TOOL) as sub:  # the lock: a render running there is refused (FolderError)
@@ -1331,8 +1333,9 @@ def _difference(job: SequenceJob, previous: dict | None) -> str | None:
     if not isinstance(meta, dict):
         return "meta.json unreadable"
     want = config_json(job.cfg)
-    if meta.get("config") != want:
-        return f"another config ({_first_difference(meta.get('config'), want)})"
+    saved = with_legacy_sections(meta.get("config"))
+    if saved != want:
+        return f"another config ({_first_difference(saved, want)})"
     have = meta.get("versions") if isinstance(meta.get("versions"), dict) else {}
     diff = [k for k, v in job.renderer if have.get(k) != v]
     if diff:

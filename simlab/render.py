@@ -4,9 +4,12 @@ The scene is built once (:func:`simlab.scene.scene_dict`). Each frame only chang
 (opaque drjit variables in :class:`SimlabSensor`) and the light's ``to_world`` (through
 ``mi.traverse``), so drjit reuses its compiled kernels from the second frame on.
 
-Ground truth comes from one ray per pixel *centre* (exact, no jitter): z-depth, camera-frame
+The scene holds a list of :class:`simlab.scene.Shape` (the colon first; fluid and bubbles may follow).
+Ground truth comes from one ray per pixel *centre* (exact, no jitter), for the first surface the ray
+hits, whichever shape it is: z-depth, camera-frame
 normals facing the camera (``render.normals``: the interpolated shading normal ``si.sh_frame.n``, or
-the flat face normal ``si.n`` that C3VD's renderer writes), face ids, occlusion (the ray continued
+the flat face normal ``si.n`` that C3VD's renderer writes), the object id of the shape hit, face ids
+of the colon (the first shape), occlusion (the ray continued
 behind the surface meets another surface within ``occlusion_range_mm`` of depth), and the direct
 specular radiance of the mucus layer (the BSDF's glossy component evaluated towards the light, with a
 shadow ray), which thresholded gives the specular mask. RGB is path traced with the same camera model through the Python sensor;
@@ -26,7 +29,7 @@ import numpy as np
 from simlab.backend import mitsuba
 from simlab.cameras import Camera
 from simlab.config import DENOISE_QUALITIES, DENOISERS, ConfigError, LightConfig, MaterialConfig, RenderConfig
-from simlab.scene import Surface, light_profile, scene_dict
+from simlab.scene import Shape, Surface, light_profile, scene_dict, tissue_shape
 
 SENSOR_PLUGIN = "simlab_camera"
 
@@ -89,7 +92,11 @@ class GroundTruth:
     specular: np.ndarray
     """(H, W) float32 direct specular radiance of the mucus layer (image units, grey)."""
     valid: np.ndarray
-    """(H, W) bool: inside the field of view and hitting the surface."""
+    """(H, W) bool: inside the field of view and hitting a surface."""
+    object_id: np.ndarray | None = None
+    """(H, W) uint8 object id of the shape hit (:attr:`simlab.scene.Shape.object_id`), 0 where none."""
+    tissue: np.ndarray | None = None
+    """(H, W) bool: the shape hit is tissue."""
 
 
 def sampler_seed(seed: int) -> int:
@@ -101,21 +108,31 @@ def sampler_seed(seed: int) -> int:
 
 
 class Renderer:
-    """Renders frames of one surface under a co-located spot light, for any sequence of poses.
+    """Renders frames of a scene of shapes under a co-located spot light, for any sequence of poses.
 
-    Parameters mirror the config sections; ``camera`` comes from :func:`simlab.cameras.make_camera`.
+    ``shapes``: a list of :class:`simlab.scene.Shape` whose first is a tissue mesh (the colon: face ids
+    and coverage are its faces), or a single :class:`simlab.scene.Surface`, which becomes that tissue
+    shape with ``material`` (textured from ``seed``). ``material`` also says whether the specular ground
+    truth is computed (the 'mucus' model). Other parameters mirror the config sections; ``camera``
+    comes from :func:`simlab.cameras.make_camera`.
     """
 
-    def __init__(self, surface: Surface, camera: Camera, material: MaterialConfig, light: LightConfig,
+    def __init__(self, shapes: Surface | list[Shape], camera: Camera, material: MaterialConfig, light: LightConfig,
                  render: RenderConfig, seed: int = 0):
+        shapes = [tissue_shape(shapes, material, seed)] if isinstance(shapes, Surface) else list(shapes)
+        if not shapes or not shapes[0].tissue or not isinstance(shapes[0].geometry, Surface):
+            raise ValueError("shapes: expected a list whose first shape is a tissue mesh (the colon)")
         self.mi = mi = mitsuba()
         _define_sensor(mi)
         self.camera, self.material, self.light, self.render_cfg = camera, material, light, render
-        self.scene = mi.load_dict(scene_dict(mi, surface, material, light, render, camera.width, camera.height, seed))
+        self.shapes = tuple(shapes)
+        self.scene = mi.load_dict(scene_dict(mi, shapes, light, render, camera.width, camera.height))
         self.sensor = self.scene.sensors()[0]
         self.sensor.camera = camera
         self.params = mi.traverse(self.scene)
-        self.n_faces = len(surface.faces)
+        self.n_faces = len(shapes[0].geometry.faces)
+        by_name = {s.id(): s for s in self.scene.shapes()}
+        self._mi_shapes = [(mi.ShapePtr(by_name[s.name]), s.object_id, s.tissue) for s in shapes]
         dirs, inside = camera.pixel_rays()
         self._dirs_cam = dirs.reshape(-1, 3)
         self._inside = inside.reshape(-1)
@@ -184,8 +201,9 @@ class Renderer:
         else:
             occl = dr.zeros(mi.Bool, dr.width(z))
             spec = dr.zeros(mi.Float, dr.width(z))
-        face = dr.select(hit, mi.Int32(pi.prim_index), -1)
-        dr.eval(z, nw, occl, spec, face)
+        oid, tissue, colon = self._object_ids(pi.shape, hit)
+        face = dr.select(colon, mi.Int32(pi.prim_index), -1)
+        dr.eval(z, nw, occl, spec, face, oid, tissue)
 
         zn = np.array(z)
         valid = (zn > 0) & self._inside
@@ -198,7 +216,26 @@ class Renderer:
             occlusion=(np.array(occl) & valid).reshape(H, W),
             specular=np.where(valid, np.array(spec), 0.0).astype(np.float32).reshape(H, W),
             valid=valid.reshape(H, W),
+            object_id=np.where(valid, np.array(oid), 0).astype(np.uint8).reshape(H, W),
+            tissue=(np.array(tissue) & valid).reshape(H, W),
         )
+
+    def _object_ids(self, shape, hit):
+        """Per ray: the object id of the shape hit (0 where none), whether it is tissue, whether it is the colon."""
+        import drjit as dr
+
+        mi = self.mi
+        ptr0, id0, _ = self._mi_shapes[0]
+        if len(self._mi_shapes) == 1:
+            return dr.select(hit, mi.UInt32(id0), mi.UInt32(0)), mi.Bool(hit), mi.Bool(hit)
+        oid = dr.zeros(mi.UInt32, dr.width(hit))
+        tissue = dr.zeros(mi.Bool, dr.width(hit))
+        for ptr, object_id, is_tissue in self._mi_shapes:
+            on = hit & (shape == ptr)
+            oid = dr.select(on, mi.UInt32(object_id), oid)
+            if is_tissue:
+                tissue |= on
+        return oid, tissue, hit & (shape == ptr0)
 
     def _direct_specular(self, si, hit):
         """Radiance that reaches the camera directly from the light through the glossy lobe."""

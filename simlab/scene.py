@@ -1,7 +1,12 @@
 """The one place where a configuration becomes a Mitsuba scene.
 
-Everything before this module is plain numpy data (meshes, textures, profiles); everything after
-it (:mod:`simlab.render`) only moves the camera and light of the scene built here.
+Everything before this module is plain numpy data (meshes, textures, profiles, :class:`Shape` lists);
+everything after it (:mod:`simlab.render`) only moves the camera and light of the scene built here.
+
+A scene is a list of :class:`Shape`: the colon wall first (object id 1, tissue), then whatever else
+lies in the lumen (fluid, bubbles: :mod:`simlab.objects`). Each shape has its geometry (a triangle
+:class:`Surface` or an exact :class:`Sphere`), its BSDF as a plain Mitsuba dict, an object id (the
+value of the ``NNNN_objects.png`` mask) and whether it is tissue.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simlab.config import LightConfig, MaterialConfig, RenderConfig
+from simlab.config import LightConfig, MaterialConfig, MucusConfig, RenderConfig
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,48 @@ class Surface:
         normals = getattr(mesh, "vertex_normals", None)
         return Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), getattr(mesh, "uv", None),
                        tuple(getattr(mesh, "uv_scale_mm", (100.0, 100.0))), None if normals is None else np.asarray(normals))
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """An exact sphere (Mitsuba's ``sphere`` shape, not a mesh): a bubble, or a test object."""
+
+    center_mm: tuple[float, float, float]
+    """Centre in the world frame (mm)."""
+    radius_mm: float
+    """Radius (mm, > 0)."""
+
+
+@dataclass(frozen=True)
+class Shape:
+    """One surface of a scene: its geometry, its BSDF, its object id and its role.
+
+    ``bsdf`` is a Mitsuba BSDF dict of plain data: any numpy array in it (a texture) becomes a
+    ``mi.Bitmap`` when the scene is built. ``emitter`` likewise (an area emitter dict, or None).
+    """
+
+    name: str
+    """Key of the shape in the scene dict (unique in a scene)."""
+    geometry: Surface | Sphere
+    """A triangle mesh, or an exact sphere."""
+    bsdf: dict
+    """Mitsuba BSDF dict (numpy arrays for bitmaps)."""
+    object_id: int
+    """Value of the object-id mask where this shape is seen first (1..255; 0 = no hit)."""
+    tissue: bool
+    """True for the colon wall (and polyps): depth, normals and coverage of tissue are scored on these."""
+    emitter: dict | None = None
+    """An area emitter on the shape (the 'emissive' material), or None."""
+
+    def __post_init__(self):
+        if not (isinstance(self.object_id, int) and 1 <= self.object_id <= 255):
+            raise ValueError(f"object_id: expected an integer in [1, 255], got {self.object_id!r}")
+        if not isinstance(self.geometry, (Surface, Sphere)):
+            raise ValueError(f"geometry: expected a Surface or a Sphere, got {type(self.geometry).__name__}")
+
+
+COLON_ID = 1
+"""Object id of the colon wall (with its polyps) in the object-id mask."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -190,21 +237,32 @@ def mitsuba_mesh(mi, surface: Surface, bsdf, name: str = "surface", emitter=None
 
 
 def texture_dict(mi, albedo_texture: np.ndarray) -> dict:
-    """A constant ``rgb`` for a uniform texture, else a repeating linear ``bitmap``."""
+    """A constant ``rgb`` for a uniform texture, else a repeating linear ``bitmap`` (a ``mi.Bitmap``)."""
+    return _mitsuba_values(mi, _texture(albedo_texture))
+
+
+def _texture(albedo_texture: np.ndarray) -> dict:
+    """:func:`texture_dict` as plain data (the bitmap as its numpy array)."""
     if albedo_texture.shape[:2] == (4, 4) and np.ptp(albedo_texture) == 0:
         return {"type": "rgb", "value": [float(c) for c in albedo_texture[0, 0]]}
-    return {"type": "bitmap", "bitmap": mi.Bitmap(albedo_texture), "raw": True, "wrap_mode": "repeat"}
+    return {"type": "bitmap", "bitmap": albedo_texture, "raw": True, "wrap_mode": "repeat"}
 
 
 def bsdf_dict(mi, material: MaterialConfig, albedo_texture: np.ndarray) -> dict:
     """Mitsuba BSDF of the wall: ``roughplastic`` (mucus over tissue), ``diffuse``, or black for
-    the ``emissive`` model (whose radiance comes from :func:`emitter_dict`)."""
-    reflectance = texture_dict(mi, albedo_texture)
+    the ``emissive`` model (whose radiance comes from its area emitter)."""
+    return _mitsuba_values(mi, tissue_bsdf(material, albedo_texture))
+
+
+def tissue_bsdf(material: MaterialConfig, albedo_texture: np.ndarray, film: np.ndarray | None = None) -> dict:
+    """:func:`bsdf_dict` as plain data; ``film`` (a texture of the mucus layer's specular weight,
+    :func:`film_texture`) goes into the ``mucus`` model's ``specular_reflectance``."""
+    reflectance = _texture(albedo_texture)
     if material.model == "emissive":
         return {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
     if material.model == "diffuse":
         return {"type": "diffuse", "reflectance": reflectance}
-    return {
+    out = {
         "type": "roughplastic",
         "distribution": "ggx",
         "alpha": material.roughness,
@@ -213,24 +271,79 @@ def bsdf_dict(mi, material: MaterialConfig, albedo_texture: np.ndarray) -> dict:
         "nonlinear": False,
         "diffuse_reflectance": reflectance,
     }
+    if film is not None:
+        out["specular_reflectance"] = {"type": "bitmap", "bitmap": film, "raw": True, "wrap_mode": "repeat"}
+    return out
 
 
-def scene_dict(mi, surface: Surface, material: MaterialConfig, light: LightConfig, render: RenderConfig,
-               width: int, height: int, seed: int) -> dict:
-    """The Mitsuba scene: mesh + BSDF, spot light with the cos^mu / exp profile, simlab camera.
+def film_texture(mucus: MucusConfig, uv_scale_mm: tuple[float, float], seed: int) -> np.ndarray | None:
+    """The mucus film's specular weight over the wall's uv square, ``(H, W, 3)`` float32 in [0, 1], or
+    None when ``mucus.film_variation`` is 0 (a uniform film: the BSDF is then exactly as without it).
 
-    The camera and light start at the origin looking along +z; :class:`simlab.render.Renderer`
+    ``1 - film_variation * s`` with ``s`` in [0, 1] a smooth periodic random field with patches of
+    about ``mucus.scale_mm`` (drawn from its own stream of ``seed``)."""
+    if mucus.film_variation <= 0:
+        return None
+    px_mm = max(mucus.scale_mm / 8.0, 0.25)
+    w = int(np.clip(round(uv_scale_mm[0] / px_mm), 16, 1024))
+    h = int(np.clip(round(uv_scale_mm[1] / px_mm), 16, 1024))
+    px = 0.5 * (uv_scale_mm[0] / w + uv_scale_mm[1] / h)
+    rng = np.random.default_rng([seed, 0x3C0C05])
+    s = np.clip(0.5 + 0.3 * _band_noise(rng, (h, w), mucus.scale_mm / px), 0.0, 1.0)
+    weight = 1.0 - mucus.film_variation * s
+    return np.repeat(weight[..., None], 3, axis=-1).astype(np.float32)
+
+
+def tissue_shape(surface: Surface, material: MaterialConfig, seed: int, mucus: MucusConfig | None = None,
+                 name: str = "surface", object_id: int = COLON_ID) -> Shape:
+    """The colon wall (or a test surface) as a tissue :class:`Shape` with the material's BSDF: the vessel
+    texture when it has uvs, the mucus film of ``mucus`` (None: uniform), an emitter for 'emissive'."""
+    albedo = vessel_texture(material, surface.uv_scale_mm, seed) if surface.uv is not None else np.broadcast_to(
+        np.asarray(material.albedo, dtype=np.float32), (4, 4, 3)).copy()
+    film = film_texture(mucus, surface.uv_scale_mm, seed) if (mucus is not None and surface.uv is not None
+                                                              and material.model == "mucus") else None
+    emitter = {"type": "area", "radiance": _texture(albedo)} if material.model == "emissive" else None
+    return Shape(name, surface, tissue_bsdf(material, albedo, film), object_id, True, emitter)
+
+
+def _mitsuba_values(mi, d):
+    """A copy of the plain dict ``d`` with numpy arrays as ``mi.Bitmap``."""
+    if isinstance(d, dict):
+        return {k: _mitsuba_values(mi, v) for k, v in d.items()}
+    if isinstance(d, np.ndarray):
+        return mi.Bitmap(d)
+    return d
+
+
+def shape_object(mi, shape: Shape):
+    """The Mitsuba object (a ``mi.Mesh``) or dict (a ``sphere``) of ``shape``, with its BSDF and emitter."""
+    bsdf = mi.load_dict(_mitsuba_values(mi, shape.bsdf))
+    emitter = None if shape.emitter is None else mi.load_dict(_mitsuba_values(mi, shape.emitter))
+    g = shape.geometry
+    if isinstance(g, Sphere):
+        out = {"type": "sphere", "center": [float(c) for c in g.center_mm], "radius": float(g.radius_mm), "bsdf": bsdf}
+        if emitter is not None:
+            out["emitter"] = emitter
+        return out
+    return mitsuba_mesh(mi, g, bsdf, name=shape.name, emitter=emitter)
+
+
+def scene_dict(mi, shapes: list[Shape], light: LightConfig, render: RenderConfig, width: int, height: int) -> dict:
+    """The Mitsuba scene: the shapes (each with its BSDF), spot light with the cos^mu / exp profile, simlab camera.
+
+    The first shape is the colon (a tissue mesh; its key is ``surface``), the others follow under their
+    names. The camera and light start at the origin looking along +z; :class:`simlab.render.Renderer`
     moves both every frame without rebuilding anything. Mitsuba's ``spot`` ramp is disabled
     (``beam_width = cutoff_angle``) so the texture alone sets the angular profile.
     """
-    albedo = vessel_texture(material, surface.uv_scale_mm, seed) if surface.uv is not None else np.broadcast_to(
-        np.asarray(material.albedo, dtype=np.float32), (4, 4, 3)).copy()
-    bsdf = mi.load_dict(bsdf_dict(mi, material, albedo))
-    emitter = mi.load_dict({"type": "area", "radiance": texture_dict(mi, albedo)}) if material.model == "emissive" else None
-    return {
+    names = [s.name for s in shapes]
+    if len(set(names)) != len(names) or {"type", "integrator", "sensor", "light"} & set(names):
+        raise ValueError(f"shapes: expected distinct names other than type, integrator, sensor and light, got {names}")
+    emissive = any(s.emitter is not None for s in shapes)
+    out = {
         "type": "scene",
         # emitters stay hidden from camera rays unless the wall itself is the emitter
-        "integrator": {"type": "path", "max_depth": render.max_depth, "hide_emitters": emitter is None},
+        "integrator": {"type": "path", "max_depth": render.max_depth, "hide_emitters": not emissive},
         "sensor": {
             "type": "simlab_camera",
             "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
@@ -244,5 +357,7 @@ def scene_dict(mi, surface: Surface, material: MaterialConfig, light: LightConfi
             "texture": {"type": "bitmap", "bitmap": mi.Bitmap(profile_texture(light)), "raw": True,
                         "wrap_mode": "clamp", "filter_type": "bilinear"},
         },
-        "surface": mitsuba_mesh(mi, surface, bsdf, emitter=emitter),
     }
+    for shape in shapes:
+        out[shape.name] = shape_object(mi, shape)
+    return out

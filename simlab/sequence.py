@@ -4,7 +4,10 @@ The folder gets, besides the C3VD files of :mod:`simlab.c3vd`: ``meta.json`` (in
 model, light incl. mu, view type per frame, seed, preset, resolved config, versions, units),
 ``colon.ply`` (the full procedural mesh, world frame = pose frame), ``coverage_mesh.obj`` (the faces
 seen within 100 mm in at least one frame) and ``face_seen_count.npy`` (per face of ``colon.ply``,
-in how many frames it was seen).
+in how many frames it was seen). A scene with fluid or bubbles also gets ``NNNN_objects.png`` per
+frame (uint8 object ids of the first surface hit, 0 = none; meta.json's ``objects`` names them and
+says which are tissue); coverage counts the colon's faces seen first, never those behind fluid or a
+bubble.
 
 Safety: nothing is written until the whole configuration has been validated. The folder is locked
 while simlab writes it, and every file simlab writes is first recorded in its ``manifest.jsonl``
@@ -32,6 +35,7 @@ from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, to_dict
+from simlab.objects import has_extras, object_table
 from simlab.simulation import Simulation
 
 META_VERSION = 1
@@ -68,6 +72,17 @@ def _config_json(cfg: SceneConfig) -> dict:
 # config fields added after sequences were first rendered, with the value those renders had
 _LEGACY_CONFIG = {"camera": {"omni_affine_convention": "c3vd-python-loader"},
                   "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high"}}
+# config sections added after sequences were first rendered: absent, they had their defaults (off)
+_LEGACY_SECTIONS = ("fluid", "bubbles", "mucus")
+
+
+def with_legacy_sections(saved):
+    """A meta.json ``config`` with the sections it predates (:data:`_LEGACY_SECTIONS`) at their defaults
+    (anything but a dict comes back as it is)."""
+    if not isinstance(saved, dict):
+        return saved
+    defaults = _config_json(SceneConfig())
+    return {**{k: defaults[k] for k in _LEGACY_SECTIONS}, **saved}
 
 
 def same_config(saved, cfg: SceneConfig) -> bool:
@@ -76,6 +91,7 @@ def same_config(saved, cfg: SceneConfig) -> bool:
     if not isinstance(saved, dict):
         return False
     now = _config_json(cfg)
+    saved = with_legacy_sections(saved)
     saved = {k: ({**_LEGACY_CONFIG[k], **v} if k in _LEGACY_CONFIG and isinstance(v, dict) else v) for k, v in saved.items()}
     if now["camera"].get("model") == "pinhole" and isinstance(saved.get("camera"), dict):
         saved["camera"] = {k: v for k, v in saved["camera"].items() if not k.startswith("omni_")}
@@ -110,9 +126,14 @@ def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bo
     raise OutputError(f"out: {out} holds another sequence (different config); pass --overwrite to replace it")
 
 
-def frame_verified(folder: OwnedFolder, index: int) -> bool:
-    """True when every file of frame ``index`` is on disk exactly as simlab wrote it (size and SHA-256)."""
-    return all(folder.verified(frame_name(index, k)) for k in FRAME_FILES)
+def frame_kinds(cfg: SceneConfig) -> tuple[str, ...]:
+    """The per-frame files of ``cfg``'s sequences: the five of every scene, plus ``objects`` when it has fluid or bubbles."""
+    return FRAME_FILES + ("objects",) if has_extras(cfg) else FRAME_FILES
+
+
+def frame_verified(folder: OwnedFolder, index: int, kinds: tuple[str, ...] = FRAME_FILES) -> bool:
+    """True when every file of frame ``index`` (of ``kinds``) is on disk exactly as simlab wrote it (size and SHA-256)."""
+    return all(folder.verified(frame_name(index, k)) for k in kinds)
 
 
 def frame_seed(seed: int, index: int) -> int:
@@ -133,6 +154,7 @@ def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: b
         "seed": cfg.seed,
         **meta_entries(camera, len(trajectory.view_type), cfg.render.color_encoding, trajectory.view_type,
                        cfg.render.quantize, normals, light),
+        **({"objects": object_table(cfg)} if has_extras(cfg) else {}),
         "config": _config_json(cfg),
         "versions": {"simlab": __version__, **versions},
         "git_revision": git_revision(),
@@ -256,14 +278,15 @@ def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, pose:
     stats.times["ground_truth"] += t1 - t0
     faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
     seen[np.unique(faces)] += 1
-    if resume and frame_verified(folder, i):
+    extras = has_extras(cfg)
+    if resume and frame_verified(folder, i, frame_kinds(cfg)):
         stats.frames_resumed += 1
         return
     rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
     t2 = time.perf_counter()
     stats.times["rgb"] += t2 - t1
     writer.write(folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
-                 cfg.render.color_encoding, cfg.render.quantize)
+                 cfg.render.color_encoding, cfg.render.quantize, gt.object_id if extras else None)
     stats.times["write"] += time.perf_counter() - t2
     stats.frame_s.append(time.perf_counter() - t0)
     stats.frames_rendered += 1

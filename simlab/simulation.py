@@ -1,8 +1,9 @@
-"""One scene config made real: the colon, the camera path, the camera and the renderer.
+"""One scene config made real: the colon, the camera path, the shapes, the camera and the renderer.
 
 Every caller that renders or plans from a :class:`~simlab.config.SceneConfig` (``simlab render``,
 ``simlab calibrate``, ``simlab dataset``'s planning check, the benchmarks, the tests) builds the chain
-preset -> colon -> trajectory -> camera -> renderer here, in one way:
+preset -> colon -> trajectory -> shapes (the colon, then fluid and bubbles: :mod:`simlab.objects`)
+-> camera -> renderer here, in one way:
 
     sim = Simulation.from_config(load_scene("scenes/barrel.toml"))
     sim.renderer.set_pose(sim.trajectory.world_T_cam[0])
@@ -19,6 +20,8 @@ from typing import TYPE_CHECKING
 from simlab.cameras import Camera, make_camera
 from simlab.colon import ColonMesh, build_colon
 from simlab.config import CameraConfig, SceneConfig
+from simlab.objects import scene_shapes
+from simlab.scene import Shape
 from simlab.trajectory import Trajectory, make_trajectory
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -33,25 +36,28 @@ class Simulation:
     colon: ColonMesh
     trajectory: Trajectory
     camera: Camera
+    shapes: list[Shape] = field(default_factory=list)
+    """The scene's shapes, the colon first (:func:`simlab.objects.scene_shapes`)."""
     _renderer: Renderer | None = field(default=None, repr=False)
 
     @classmethod
     def from_config(cls, cfg: SceneConfig, camera: CameraConfig | None = None) -> Simulation:
-        """Build the colon and trajectory of ``cfg`` (``ValueError`` when the trajectory cannot be planned in
-        the colon) and its camera (``camera`` replaces ``cfg.camera``, e.g. a downscaled one)."""
+        """Build the colon, trajectory and shapes of ``cfg`` (``ValueError`` when the trajectory cannot be planned
+        in the colon, or a pool of fluid would reach it) and its camera (``camera`` replaces ``cfg.camera``,
+        e.g. a downscaled one)."""
         colon = build_colon(cfg.colon, cfg.seed)
-        return cls(cfg, colon, make_trajectory(cfg.trajectory, colon, cfg.seed), make_camera(camera or cfg.camera))
+        trajectory = make_trajectory(cfg.trajectory, colon, cfg.seed)
+        return cls(cfg, colon, trajectory, make_camera(camera or cfg.camera), scene_shapes(cfg, colon, trajectory.world_T_cam))
 
     @property
     def renderer(self) -> Renderer:
-        """The Mitsuba renderer of the colon seen by the camera, with the config's material, light and
+        """The Mitsuba renderer of the shapes seen by the camera, with the config's material, light and
         render settings (built on first use)."""
         if self._renderer is None:
             from simlab.render import Renderer
-            from simlab.scene import Surface
 
             cfg = self.cfg
-            self._renderer = Renderer(Surface.from_mesh(self.colon), self.camera, cfg.material, cfg.light, cfg.render, cfg.seed)
+            self._renderer = Renderer(self.shapes, self.camera, cfg.material, cfg.light, cfg.render, cfg.seed)
         return self._renderer
 
 

@@ -7,6 +7,7 @@
 | NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera            |
 | NNNN_occlusion.png   | 8-bit mask, > 0 where the surface hides another surface within 100 mm           |
 | NNNN_specular.png    | (simlab only, optional) 8-bit mask of the ground-truth specular highlight       |
+| NNNN_objects.png     | (simlab only, optional) uint8 id of the shape seen first; 0 = no hit (meta.json ``objects``) |
 | NNNN_flow.tiff       | (optional, not read) uint16 x3 optical flow                                     |
 
 Frame numbers ``NNNN`` start at 0000; :func:`frame_name` takes the *kind* (``'depth'``) and adds
@@ -45,15 +46,18 @@ QUANTIZERS = ("round", "truncate")
 """How depth and normals are quantised to uint16: nearest step, or ``floor`` (C3VD's renderer)."""
 COLOR_ENCODINGS = ("linear", "srgb")
 """What the 8-bit colour values are: linear radiance, or the sRGB curve of it."""
-KIND_EXT = {"color": "png", "depth": "tiff", "normals": "tiff", "occlusion": "png", "specular": "png", "flow": "tiff"}
+KIND_EXT = {"color": "png", "depth": "tiff", "normals": "tiff", "occlusion": "png", "specular": "png", "objects": "png",
+            "flow": "tiff"}
 """The file format of each per-frame kind."""
 REQUIRED_KINDS = ("color", "depth", "normals", "occlusion")
 """The per-frame files of every C3VD-layout sequence."""
-OPTIONAL_KINDS = ("specular",)
-"""Per-frame files a sequence has for every frame or for none (simlab writes them)."""
-FRAME_KINDS = REQUIRED_KINDS + OPTIONAL_KINDS
-"""Every per-frame file simlab writes, in this order (the colour image is written last: it marks a complete frame)."""
-FRAME_RE = re.compile(r"^(\d+)_(color|depth|normals|occlusion|specular|flow)\.(png|tiff|tif)$")
+OPTIONAL_KINDS = ("specular", "objects")
+"""Per-frame files a sequence has for every frame or for none (simlab writes them; ``objects`` only for
+scenes with shapes besides the colon)."""
+FRAME_KINDS = REQUIRED_KINDS + ("specular",)
+"""Every per-frame file simlab writes for every scene, in this order (the colour image is written last: it
+marks a complete frame); a scene with fluid or bubbles adds ``objects``."""
+FRAME_RE = re.compile(r"^(\d+)_(color|depth|normals|occlusion|specular|objects|flow)\.(png|tiff|tif)$")
 """``NNNN_<kind>.<ext>``: a per-frame file name (any extension of PNG or TIFF; :func:`parse_frame_name`)."""
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _Q_SCALE = 65535.0
@@ -206,6 +210,13 @@ def encode_mask(mask: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
 
 
+def decode_objects(raw: np.ndarray, source: str = "objects") -> np.ndarray:
+    """8-bit ``(H, W)`` object-id mask -> uint8 ``(H, W)`` ids as stored (0 = no hit)."""
+    if raw.dtype != np.uint8 or raw.ndim != 2:
+        raise DataError(f"{source}: expected an 8-bit (uint8) single-channel (H, W) object-id mask, got {_describe(raw)}")
+    return raw
+
+
 def decode_mask(raw: np.ndarray, source: str = "mask") -> np.ndarray:
     """8-bit ``(H, W)`` mask (or identical channels) -> bool ``(H, W)``, True where > 0."""
     if raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype == np.uint8 and np.array_equal(raw[..., 0], raw[..., 1]):
@@ -240,11 +251,11 @@ def tiff_bytes(image: np.ndarray) -> bytes:
 
 
 def frame_files(index: int, rgb, depth_mm=None, normals_cam=None, occlusion=None, specular=None,
-                color_encoding: str = "linear", quantize: str = "round") -> dict[str, bytes]:
+                color_encoding: str = "linear", quantize: str = "round", objects=None) -> dict[str, bytes]:
     """One frame's encoded files, ``{file name: bytes}``, the colour image last (written last, it marks
     a complete frame). ``rgb`` ``(H, W, 3)`` linear radiance (:func:`encode_color` with ``color_encoding``);
     ``depth_mm`` / ``normals_cam`` (:func:`encode_depth` / :func:`encode_normals` with ``quantize``),
-    ``occlusion`` / ``specular`` bool masks: each left out when None."""
+    ``occlusion`` / ``specular`` bool masks, ``objects`` uint8 object ids: each left out when None."""
     files = {}
     if depth_mm is not None:
         files["depth"] = tiff_bytes(encode_depth(depth_mm, quantize))
@@ -254,6 +265,11 @@ def frame_files(index: int, rgb, depth_mm=None, normals_cam=None, occlusion=None
         files["occlusion"] = png_bytes(encode_mask(occlusion))
     if specular is not None:
         files["specular"] = png_bytes(encode_mask(specular))
+    if objects is not None:
+        ids = np.asarray(objects)
+        if ids.dtype != np.uint8 or ids.ndim != 2:
+            raise ValueError(f"objects: expected a (H, W) uint8 array of object ids, got {ids.dtype} {ids.shape}")
+        files["objects"] = png_bytes(ids)
     files["color"] = png_bytes(encode_color(rgb, color_encoding))
     return {frame_name(index, kind): data for kind, data in files.items()}
 
@@ -391,3 +407,8 @@ def read_normals(path: Path, source: str | None = None) -> tuple[np.ndarray, np.
 def read_mask(path: Path, source: str | None = None) -> np.ndarray:
     """``NNNN_occlusion.png`` / ``NNNN_specular.png`` -> bool ``(H, W)``."""
     return decode_mask(read_png(path, source), source or Path(path).name)
+
+
+def read_objects(path: Path, source: str | None = None) -> np.ndarray:
+    """``NNNN_objects.png`` -> uint8 ``(H, W)`` object ids (0 = no hit; meta.json ``objects`` names them)."""
+    return decode_objects(read_png(path, source), source or Path(path).name)

@@ -9,6 +9,7 @@ The entries every reader relies on (:func:`meta_entries` writes them, the ``meta
 | ``color_encoding``| 'linear' or 'srgb': what the 8-bit colour values are (default 'linear')            |
 | ``view_type``     | (optional) one label per frame from :data:`VIEW_TYPES`                               |
 | ``light``         | (optional) :func:`light_entry`: profile, mu, intensity, offset_mm, cutoff_deg        |
+| ``objects``       | (optional, with ``NNNN_objects.png``) id -> ``{"name", "tissue"}`` of each class of shape |
 | ``units``, ``camera_frame``, ``pose_format``, ``depth_encoding``, ``normal_encoding`` | for people  |
 
 A writer adds its own entries (simlab: ``format``, ``complete``, ``config``, ``seed``, versions, ...);
@@ -113,3 +114,22 @@ def meta_camera(meta: dict, source: str = META_FILE) -> Camera:
         return camera_from_meta(meta["intrinsics"], source)
     except CameraError as e:
         raise DataError(str(e)) from None
+
+
+COLON_OBJECT_ID = 1
+"""The colon wall's id in ``NNNN_objects.png``: the tissue when meta.json has no ``objects`` entry."""
+
+
+def meta_tissue_ids(meta: dict | None, source: str = META_FILE) -> tuple[int, ...]:
+    """The object ids that are tissue: the ``objects`` entries with ``"tissue": true`` (without the entry,
+    or without meta.json: the colon's id 1 alone); DataError naming ``source`` when the entry is malformed."""
+    objects = (meta or {}).get("objects")
+    if objects is None:
+        return (COLON_OBJECT_ID,)
+    ok = isinstance(objects, dict) and all(
+        isinstance(k, str) and k.isdigit() and 1 <= int(k) <= 255 and isinstance(v, dict) and isinstance(v.get("tissue"), bool)
+        for k, v in objects.items())
+    if not ok:
+        raise DataError(f"{source}: objects: expected {{id (1-255): {{\"name\": ..., \"tissue\": true or false}}}}, got "
+                        f"{json.dumps(objects)[:120]}")
+    return tuple(sorted(int(k) for k, v in objects.items() if v["tissue"]))
