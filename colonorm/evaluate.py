@@ -33,7 +33,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +96,10 @@ class EvalSettings:
     resize_predictions: bool = False
     # valid only when the prediction's view is a plain resize of the ground-truth image
     """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
+    score_on: Literal["all", "tissue"] = "all"
+    # 'tissue' uses the sequence's object-id mask (NNNN_objects.png): fluid and bubbles are left out of the depth
+    # metrics and of the fused surface; a sequence without that mask is all tissue.
+    """Pixels scored: all valid ground truth (default) or tissue only (by the object-id mask)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -130,35 +134,52 @@ def read_prediction(path: Path, shape: tuple[int, int], resize: bool = False) ->
 class _LazyDepth:
     """Depth maps read on demand (fusion reads each frame twice), each multiplied by its scale."""
 
-    def __init__(self, paths, scales, shape, resize):
+    def __init__(self, paths, scales, shape, resize, keep=None):
         self.paths, self.scales, self.shape, self.resize = list(paths), list(scales), shape, resize
+        self.keep = keep
+        """None, or ``keep(i)``: the (H, W) bool pixels of depth map ``i`` that are fused (the others are 0)."""
 
     def __len__(self):
         return len(self.paths)
 
     def __getitem__(self, i):
-        return read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
+        d = read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
+        return d if self.keep is None else np.where(self.keep(i), d, 0.0).astype(np.float32)
 
 
 class _GroundTruth:
     """The sequence's ground truth in the evaluation's view: its own camera, or ``settings.view``."""
 
-    def __init__(self, seq, view_cfg):
+    def __init__(self, seq, view_cfg, score_on: str = "all"):
         from colonorm.data.regrid import View
 
         self.seq = seq
+        self.tissue_only = score_on == "tissue" and seq.has_objects
         self.view = View(seq.camera, view_cfg) if view_cfg is not None else None
         self.camera = self.view.camera if self.view is not None else seq.camera
         self.shape = (self.camera.height, self.camera.width)
 
     def depth(self, i):
+        """Ground-truth z-depth (0 where invalid, and off tissue when scoring tissue only)."""
         from colonorm.layout import read_depth
 
         seq = self.seq
         if self.view is not None:
             f = self.view.apply(seq.read_frame(i, gt=True))
-            return np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
-        return _as_evaluation_error(read_depth, seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+            d = np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
+        else:
+            d = _as_evaluation_error(read_depth, seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+        return np.where(self.tissue(i), d, 0.0).astype(np.float32) if self.tissue_only else d
+
+    def tissue(self, i):
+        """(H, W) bool: the first surface hit is tissue (the sequence's object-id mask, in the evaluation's view)."""
+        from colonorm.layout import read_objects
+
+        seq = self.seq
+        if self.view is not None:
+            return self.view.apply(seq.read_frame(i, gt=True)).tissue
+        ids = _as_evaluation_error(read_objects, seq.path(i, "objects"), f"{seq.name}/{seq.path(i, 'objects').name}")
+        return np.isin(ids, seq.tissue_ids)
 
     def rgb(self, i):
         if self.view is not None:
@@ -201,10 +222,12 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     from colonorm.data import open_sequence, parse_poses
 
     seq = open_sequence(gt_dir)
-    gtv = _GroundTruth(seq, settings.view)
+    gtv = _GroundTruth(seq, settings.view, settings.score_on)
     n = len(seq)
     files = prediction_frames(pred_dir, n)
     res: dict = {"sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir), "n_frames": n, "notes": [], "figure_errors": []}
+    if settings.score_on == "tissue":
+        res["scored_on"] = "tissue" if seq.has_objects else "all (no object-id mask: every pixel is tissue)"
     view_types = list(seq.view_types) if len(seq.view_types) == n else ["unknown"] * n
 
     frames, scales = [], []
@@ -290,13 +313,14 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
             res["notes"].append(f"no Chamfer distance: the predicted trajectory cannot be aligned ({e})")
             return
         poses = pre.apply_poses(pred_poses)
-        depths = _LazyDepth(files, [pre.scale] * n, gtv.shape, settings.resize_predictions)
+        depths = _LazyDepth(files, [pre.scale] * n, gtv.shape, settings.resize_predictions, gtv.tissue if gtv.tissue_only else None)
         res["pre_alignment"] = pre.to_dict()
         res["fusion_poses"] = "predicted, Procrustes-aligned to the ground truth"
     else:
         keep = [i for i in range(n) if scales[i] > 0]
         poses = gt_T[keep]
-        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], gtv.shape, settings.resize_predictions)
+        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], gtv.shape, settings.resize_predictions,
+                            (lambda j: gtv.tissue(keep[j])) if gtv.tissue_only else None)
         res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
     try:
         fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())

@@ -88,6 +88,14 @@ def summaries(per_seq: dict) -> dict:
     }
 
 
+def _scored_on(report: dict) -> str:
+    """The sentence saying which pixels were scored (``settings.score_on``; none before the setting existed)."""
+    score_on = report.get("provenance", {}).get("settings", {}).get("score_on")
+    if score_on == "tissue":
+        return " Scored on tissue pixels only (the object-id mask; fluid and bubbles left out)."
+    return " Scored on all pixels." if score_on == "all" else ""
+
+
 def markdown(report: dict) -> list[str]:
     """The Markdown report (Table 1, by view type, per fold, poses, coverage, provenance)."""
     methods = report["methods"]
@@ -96,7 +104,7 @@ def markdown(report: dict) -> list[str]:
     md = [f"# Table 1: depth and reconstruction ({k} fold{'s' if k != 1 else ''}, {n_seq} test sequence{'s' if n_seq != 1 else ''})", "",
           "Depth: per-image median scaling, valid ground truth in (0, 100) mm; mean over folds of the per-fold frame means. "
           "Chamfer: ground truth -> reconstruction after Procrustes (camera points) and a 1-D scale search, mm, "
-          "mean +- std over test sequences.", ""]
+          "mean +- std over test sequences." + _scored_on(report), ""]
     md += _table([(m, v["overall"]["depth"], v["overall"]["chamfer_mm"], v["overall"].get("failed_frames", 0))
                   for m, v in methods.items()])
     for m, v in methods.items():

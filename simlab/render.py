@@ -131,8 +131,7 @@ class Renderer:
         self.sensor.camera = camera
         self.params = mi.traverse(self.scene)
         self.n_faces = len(shapes[0].geometry.faces)
-        by_name = {s.id(): s for s in self.scene.shapes()}
-        self._mi_shapes = [(mi.ShapePtr(by_name[s.name]), s.object_id, s.tissue) for s in shapes]
+        self._object_tables = self._shape_tables(shapes)
         dirs, inside = camera.pixel_rays()
         self._dirs_cam = dirs.reshape(-1, 3)
         self._inside = inside.reshape(-1)
@@ -220,22 +219,31 @@ class Renderer:
             tissue=(np.array(tissue) & valid).reshape(H, W),
         )
 
+    def _shape_tables(self, shapes):
+        """Lookup tables indexed by drjit's registry index of a Mitsuba shape: its object id, whether it is
+        tissue (1) and whether it is the colon (1); 0 for every other index. None with the colon alone."""
+        import drjit as dr
+
+        mi = self.mi
+        if len(shapes) == 1:
+            return None
+        by_name = {s.id(): s for s in self.scene.shapes()}
+        index = [int(np.array(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(by_name[s.name])))[0]) for s in shapes]
+        tables = np.zeros((3, max(index) + 1), dtype=np.uint32)
+        for k, (i, s) in enumerate(zip(index, shapes)):
+            tables[:, i] = (s.object_id, s.tissue, k == 0)
+        return tuple(mi.UInt32(t) for t in tables)
+
     def _object_ids(self, shape, hit):
         """Per ray: the object id of the shape hit (0 where none), whether it is tissue, whether it is the colon."""
         import drjit as dr
 
         mi = self.mi
-        ptr0, id0, _ = self._mi_shapes[0]
-        if len(self._mi_shapes) == 1:
-            return dr.select(hit, mi.UInt32(id0), mi.UInt32(0)), mi.Bool(hit), mi.Bool(hit)
-        oid = dr.zeros(mi.UInt32, dr.width(hit))
-        tissue = dr.zeros(mi.Bool, dr.width(hit))
-        for ptr, object_id, is_tissue in self._mi_shapes:
-            on = hit & (shape == ptr)
-            oid = dr.select(on, mi.UInt32(object_id), oid)
-            if is_tissue:
-                tissue |= on
-        return oid, tissue, hit & (shape == ptr0)
+        if self._object_tables is None:
+            return dr.select(hit, mi.UInt32(self.shapes[0].object_id), mi.UInt32(0)), mi.Bool(hit), mi.Bool(hit)
+        index = dr.select(hit, dr.reinterpret_array(mi.UInt32, shape), 0)
+        oid, tissue, colon = (dr.gather(mi.UInt32, t, index, hit) for t in self._object_tables)
+        return oid, hit & (tissue > 0), hit & (colon > 0)
 
     def _direct_specular(self, si, hit):
         """Radiance that reaches the camera directly from the light through the glossy lobe."""

@@ -315,9 +315,10 @@ def _mitsuba_values(mi, d):
     return d
 
 
-def shape_object(mi, shape: Shape):
-    """The Mitsuba object (a ``mi.Mesh``) or dict (a ``sphere``) of ``shape``, with its BSDF and emitter."""
-    bsdf = mi.load_dict(_mitsuba_values(mi, shape.bsdf))
+def shape_object(mi, shape: Shape, bsdf=None):
+    """The Mitsuba object (a ``mi.Mesh``) or dict (a ``sphere``) of ``shape``, with its BSDF (``bsdf``: an already
+    loaded one, shared by shapes of the same BSDF dict) and emitter."""
+    bsdf = mi.load_dict(_mitsuba_values(mi, shape.bsdf)) if bsdf is None else bsdf
     emitter = None if shape.emitter is None else mi.load_dict(_mitsuba_values(mi, shape.emitter))
     g = shape.geometry
     if isinstance(g, Sphere):
@@ -358,6 +359,10 @@ def scene_dict(mi, shapes: list[Shape], light: LightConfig, render: RenderConfig
                         "wrap_mode": "clamp", "filter_type": "bilinear"},
         },
     }
+    loaded = {}  # one Mitsuba BSDF per BSDF dict (a hundred bubbles share one)
     for shape in shapes:
-        out[shape.name] = shape_object(mi, shape)
+        key = id(shape.bsdf)
+        if key not in loaded:
+            loaded[key] = mi.load_dict(_mitsuba_values(mi, shape.bsdf))
+        out[shape.name] = shape_object(mi, shape, loaded[key])
     return out

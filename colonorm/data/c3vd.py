@@ -1,8 +1,10 @@
 """Reading sequences in the C3VD layout (post 05/2023 revision): real C3VD and simlab output alike.
 
 One flat folder per sequence: ``NNNN_color.png``, ``NNNN_depth.tiff``, ``NNNN_normals.tiff``,
-``NNNN_occlusion.png`` (and simlab's optional ``NNNN_specular.png``), ``pose.txt`` and simlab's
-optional ``meta.json``. The files, their encodings, naming, the codecs and readers, ``pose.txt``,
+``NNNN_occlusion.png`` (and simlab's optional ``NNNN_specular.png`` and ``NNNN_objects.png``),
+``pose.txt`` and simlab's optional ``meta.json``. A sequence with ``NNNN_objects.png`` (a scene with
+fluid or bubbles) gives each frame its object ids and a tissue mask (the ids that meta.json's
+``objects`` marks as tissue; the colon's id 1 without it); without the file every hit is tissue. The files, their encodings, naming, the codecs and readers, ``pose.txt``,
 ``meta.json`` and the cameras are the format layer's (:mod:`colonorm.layout`, the one implementation
 simlab writes with); this module re-exports those names and adds the sequence reader
 (:func:`scan_sequence`, :func:`open_sequence`, :class:`Sequence`, :class:`Frame`) and a writer
@@ -49,6 +51,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     meta_camera,
     meta_color_encoding,
     meta_entries,
+    meta_tissue_ids,
     meta_view_types,
     parse_frame_name,
     parse_poses,
@@ -58,6 +61,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     read_mask,
     read_meta,
     read_normals,
+    read_objects,
     read_png,
     read_pose_lines,
     read_text,
@@ -91,6 +95,10 @@ class Frame:
     """(H, W) bool: the surface here hides another one within 100 mm."""
     specular: np.ndarray | None = None
     """(H, W) bool ground-truth specular mask (simlab only)."""
+    objects: np.ndarray | None = None
+    """(H, W) uint8 object id of the first surface hit, 0 = none (simlab scenes with fluid or bubbles only)."""
+    tissue: np.ndarray | None = None
+    """(H, W) bool: the first surface hit is tissue (with ``objects``; None: every hit is tissue)."""
     world_T_cam: np.ndarray | None = None
     """(4, 4) float64 camera-to-world pose (mm)."""
     view_type: str = "unknown"
@@ -246,6 +254,11 @@ def _scan_frame_labels(s: _Scan) -> None:
             s.color_encoding = meta_color_encoding(s.meta)
         except DataError as e:
             s.problems.append(str(e))
+        if "objects" in s.kinds:
+            try:
+                meta_tissue_ids(s.meta)
+            except DataError as e:
+                s.problems.append(str(e))
 
 
 def scan_sequence(root: str | Path, camera: Camera | None = None) -> _Scan:
@@ -287,6 +300,7 @@ class Sequence:
         self.kinds = scan.kinds
         self.meta = scan.meta
         self.light = scan.meta.get("light") if scan.meta else None
+        self.tissue_ids = meta_tissue_ids(scan.meta) if self.has_objects else None
         self.size = scan.size
         self.warnings = list(scan.warnings)
         self._files = dict(scan.files)
@@ -302,6 +316,11 @@ class Sequence:
     @property
     def has_specular(self) -> bool:
         return "specular" in self.kinds
+
+    @property
+    def has_objects(self) -> bool:
+        """True when every frame has an object-id mask (``NNNN_objects.png``)."""
+        return "objects" in self.kinds
 
     def path(self, index: int, kind: str) -> Path:
         return self.root / self._files[index, kind]
@@ -336,6 +355,9 @@ class Sequence:
                        normals_valid=nvalid, occlusion=check("occlusion", read_mask(self.path(index, "occlusion"), src("occlusion"))))
             if self.has_specular:
                 out["specular"] = check("specular", read_mask(self.path(index, "specular"), src("specular")))
+            if self.has_objects:
+                out["objects"] = check("objects", read_objects(self.path(index, "objects"), src("objects")))
+                out["tissue"] = np.isin(out["objects"], self.tissue_ids)
         return Frame(**out)
 
 

@@ -12,6 +12,7 @@ Each item is a dict of tensors in the project's conventions (S = 2 sources, H x 
 | ``depth_mm``, ``depth_valid`` | (1, H, W) float32 / bool | target z-depth (0 where invalid or without ground truth) |
 | ``normals_cam``, ``normals_valid`` | (3, H, W) float32 / (1, H, W) bool | target unit normals, camera frame |
 | ``occlusion``, ``specular`` | (1, H, W) bool | target masks (all False where absent) |
+| ``tissue`` | (1, H, W) bool | the first surface hit is tissue (all True without an object-id mask: no other shapes) |
 | ``world_T_cam`` | (4, 4) float32 | target pose, camera to world, mm (identity without poses) |
 | ``src_world_T_cam``, ``src_T_tgt`` | (S, 4, 4) float32 | source poses; target-to-source transforms |
 | ``has_gt``, ``has_pose``, ``has_specular`` | () bool | what the ground-truth entries hold |
@@ -155,6 +156,7 @@ class FrameTupleDataset(Dataset):
             "normals_valid": mask(tgt.normals_valid),
             "occlusion": mask(tgt.occlusion),
             "specular": mask(tgt.specular),
+            "tissue": mask(tgt.tissue) if tgt.tissue is not None else torch.ones(1, H, W, dtype=torch.bool),
             "has_gt": torch.tensor(has_gt),
             "has_specular": torch.tensor(tgt.specular is not None),
             "view_type": tgt.view_type if tgt.view_type in VIEW_TYPES else "unknown",

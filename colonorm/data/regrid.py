@@ -19,7 +19,7 @@ for every output pixel, the output camera's ray is projected into the source cam
   neighbour's point keeps its z);
 * normals: camera frame, so unchanged by re-gridding; bilinear, then renormalised (valid where the
   nearest source normal is valid);
-* masks (occlusion, specular, field of view, validity): nearest.
+* masks (occlusion, specular, tissue, field of view, validity) and object ids: nearest.
 
 Output pixels whose ray leaves the source image or field of view get ``fov_mask = False``, colour 0,
 and invalid depth and normals.
@@ -157,9 +157,11 @@ class Regrid:
                                                                      frame.normals_valid)
         if frame.normals_cam is not None:
             changes["normals_cam"], changes["normals_valid"] = self.normals(frame.normals_cam, frame.normals_valid)
-        for name in ("occlusion", "specular"):
+        for name in ("occlusion", "specular", "tissue"):
             if getattr(frame, name) is not None:
                 changes[name] = self.mask(getattr(frame, name))
+        if frame.objects is not None:
+            changes["objects"] = np.where(self.inside, self._gather(frame.objects), 0).astype(np.uint8)
         return dataclasses.replace(frame, **changes)
 
 

@@ -30,7 +30,7 @@ from colonorm.data import (
 
 PLANE_Z = 60.0
 KEYS = {"rgb", "rgb_aug", "src_rgb", "src_rgb_aug", "K", "fov_mask", "depth_mm", "depth_valid", "normals_cam",
-        "normals_valid", "occlusion", "specular", "world_T_cam", "src_world_T_cam", "src_T_tgt", "has_gt", "has_pose",
+        "normals_valid", "occlusion", "specular", "tissue", "world_T_cam", "src_world_T_cam", "src_T_tgt", "has_gt", "has_pose",
         "has_specular", "view_type", "view_type_id", "sequence", "frame", "src_frames"}
 
 
