@@ -184,8 +184,8 @@ class FluidConfig:
     model: str = "glossy"
     """Liquid surface: 'glossy' (murky liquid, a rough plastic with ``albedo``: shows the light's highlight) or
     'dielectric' (clear water, a smooth refracting surface; a spot light casts no light through it)."""
-    albedo: tuple[float, float, float] = (0.30, 0.22, 0.10)
-    """Linear RGB diffuse albedo of the 'glossy' liquid."""
+    albedo: tuple[float, float, float] = (0.50, 0.38, 0.16)
+    """Linear RGB diffuse albedo of the 'glossy' liquid (a yellowish, bile-stained fluid)."""
     roughness: float = 0.04
     """GGX roughness (alpha) of the 'glossy' liquid's surface."""
     ior: float = 1.33
@@ -216,11 +216,12 @@ class BubblesConfig:
     radius_mm: tuple[float, float] = (0.3, 1.5)
     """Smallest and largest bubble radius, mm (uniform in between; > 0)."""
     model: str = "glossy"
-    """Bubble film: 'glossy' (a clear rough plastic with ``albedo``: shows the light's highlight) or 'thin'
-    (a thin dielectric film, Mitsuba's thindielectric; a spot light casts no light through it)."""
-    albedo: tuple[float, float, float] = (0.05, 0.05, 0.05)
-    """Linear RGB diffuse albedo of a 'glossy' bubble."""
-    roughness: float = 0.02
+    """Bubble film: 'glossy' (an opaque rough plastic with ``albedo``: shows the light's highlight) or 'thin'
+    (a thin dielectric film, Mitsuba's thindielectric; a spot light casts no light through it, so the wall seen
+    through a bubble is in its shadow)."""
+    albedo: tuple[float, float, float] = (0.60, 0.58, 0.55)
+    """Linear RGB diffuse albedo of a 'glossy' bubble (whitish, as foam looks under the scope's light)."""
+    roughness: float = 0.05
     """GGX roughness (alpha) of a 'glossy' bubble."""
     ior: float = 1.33
     """Refractive index of the bubble's film."""

@@ -27,6 +27,7 @@ from colonorm.data.c3vd import (
     read_tiff,
     scan_sequence,
 )
+from colonorm.layout import decode_objects
 
 
 @dataclass
@@ -50,7 +51,7 @@ class SequenceReport:
     color_encoding: str = "unknown"
     """'linear', 'srgb' (simlab) or 'unknown' (real C3VD)."""
     kinds: list = field(default_factory=list)
-    """Per-frame files present (color, depth, normals, occlusion, specular)."""
+    """Per-frame files present (color, depth, normals, occlusion, specular, objects)."""
     depth_min_mm: float | None = None
     """Smallest valid depth over all frames (mm)."""
     depth_median_mm: float | None = None
@@ -151,6 +152,7 @@ def _decode_all(scan, rep: SequenceReport, progress: bool) -> None:
         "normals": lambda name: decode_normals(read_tiff(scan.root / name), name),
         "occlusion": lambda name: decode_mask(read_png(scan.root / name), name),
         "specular": lambda name: decode_mask(read_png(scan.root / name), name),
+        "objects": lambda name: decode_objects(read_png(scan.root / name), name),
     }
     reported = {p.split(":", 1)[0] for p in rep.problems}  # one problem per file is enough
     for i in tqdm(range(scan.n_frames), desc=f"inspect {scan.root.name}", unit="frame", disable=not progress, dynamic_ncols=True):

@@ -281,3 +281,35 @@ def test_evaluate_records_the_light_each_refiner_assumed(root):
         at = {mu: refine(rgb, K_t, model.normal_net, model.integrator, dataclasses.replace(cfg, mu=mu)).depth[0, 0].numpy() for mu in (3.5, 2.0)}
     written = tifffile.imread(pred / "0000_depth.tiff")
     assert np.abs(written - at[3.5]).max() < 0.01 * np.abs(at[2.0] - at[3.5]).max()
+
+
+def test_score_on_tissue_leaves_out_the_pixels_of_other_shapes(root):
+    """Oracle: the left half of every frame is marked fluid (object id 2) and predicted 5x too far; scored on
+    tissue only, the prediction is exact (the plane case above), scored on all pixels it is not."""
+    import dataclasses
+
+    seq, pred = root / "data" / "plane", root / "pred" / "plane"
+    ids = np.ones((H, W), np.uint8)
+    ids[:, : W // 2] = 2
+    for i in range(N):
+        cv2.imwrite(str(seq / f"{i:04d}_objects.png"), ids)
+        depth = np.full((H, W), Z / 3, np.float32)
+        depth[:, : W // 2] *= 5
+        tifffile.imwrite(pred / f"{i:04d}_depth.tiff", encode_depth(depth))
+    meta = json.loads((seq / "meta.json").read_text())
+    meta["objects"] = {"1": {"name": "colon", "tissue": True}, "2": {"name": "fluid", "tissue": False}}
+    (seq / "meta.json").write_text(json.dumps(meta))
+    scores = {}
+    for score_on in ("all", "tissue"):
+        settings = dataclasses.replace(SETTINGS, score_on=score_on, surfaces=score_on == "tissue")  # fusion of tissue only
+        rep = evaluate(root / "data", root / "folds.json", (root / "pred",), root / f"out_{score_on}", settings=settings,
+                       progress=False, figures=False)
+        scores[score_on] = rep["methods"]["pred"]["overall"]["depth"]["abs_rel"]["mean"]
+        assert rep["provenance"]["settings"]["score_on"] == score_on
+        table = (root / f"out_{score_on}" / "table1.md").read_text()
+        assert ("Scored on tissue pixels only" in table) == (score_on == "tissue")
+    assert scores["tissue"] < 1e-4 < 0.1 < scores["all"]
+    assert rep["methods"]["pred"]["sequences"]["plane"]["scored_on"] == "tissue"
+    # only the right halves (tissue) are fused: camera i at x = 3i sees them at x >= 3i, so nothing left of x = 0
+    recon = trimesh.load(root / "out_tissue" / "meshes" / "pred" / "plane_recon.ply")
+    assert len(recon.vertices) > 100 and recon.vertices[:, 0].min() > -2.0
