@@ -396,3 +396,48 @@ def test_inspect_lists_every_problem(bad):
         assert sum(piece in p for p in rep.problems) == 1, (piece, rep.problems)
     assert len(rep.problems) == len(expected), rep.problems
     assert f"problems   {len(expected)}:" in rep.format()
+
+
+# -- the object-id mask of scenes with several shapes ------------------------------------------------------
+
+
+def write_objects(folder: Path) -> np.ndarray:
+    """An object-id mask per frame (0 none, 1 colon, 2 fluid, 3 bubbles in vertical bands), written with cv2."""
+    ids = np.repeat(np.arange(W, dtype=np.uint8)[None, :] * 4 // W, H, axis=0)
+    for i in range(N):
+        cv2.imwrite(str(folder / f"{i:04d}_objects.png"), ids)
+    return ids
+
+
+def test_an_object_mask_gives_each_frame_its_ids_and_tissue(bad):
+    from colonorm.data.regrid import undistort
+
+    ids = write_objects(bad)
+    seq = open_sequence(bad)
+    assert seq.has_objects and seq.tissue_ids == (1,)  # without meta.json: the colon's id alone is tissue
+    f = seq.read_frame(1)
+    assert np.array_equal(f.objects, ids) and np.array_equal(f.tissue, ids == 1)
+    assert seq.read_frame(1, gt=False).tissue is None
+    g, _ = undistort(f, seq.camera, resolution=(64, 48))  # nearest: ids stay ids, tissue stays their mask
+    assert set(np.unique(g.objects)) <= {0, 1, 2, 3} and np.array_equal(g.tissue, g.objects == 1)
+    assert g.tissue.any() and not g.objects[~g.fov_mask].any()
+    assert inspect_sequence(bad).ok and "objects" in inspect_sequence(bad).kinds
+
+
+def test_an_object_mask_is_all_frames_or_none(bad):
+    write_objects(bad)
+    (bad / "0002_objects.png").unlink()
+    with pytest.raises(DataError, match=r"0002_objects\.png: missing"):
+        open_sequence(bad)
+
+
+def test_meta_names_the_tissue_ids_and_a_bad_table_is_one_line():
+    from colonorm.layout import meta_tissue_ids
+
+    assert meta_tissue_ids(None) == (1,) and meta_tissue_ids({}) == (1,)
+    table = {"1": {"name": "colon", "tissue": True}, "2": {"name": "fluid", "tissue": False}, "7": {"name": "x", "tissue": True}}
+    assert meta_tissue_ids({"objects": table}) == (1, 7)
+    for bad_table in ({"0": {"tissue": True}}, {"1": {"name": "colon"}}, ["colon"], {"one": {"tissue": True}}):
+        with pytest.raises(DataError, match=r"^meta\.json: objects: expected \{id \(1-255\)") as e:
+            meta_tissue_ids({"objects": bad_table})
+        assert "\n" not in str(e.value)

@@ -427,6 +427,8 @@ def _replace_line(key: str, line: str | None) -> str:
         (_replace_line("override", 'override = {render = {spp = 4}}'), "override.render.spp: also set by spp; set it in one place"),
         (_replace_line("override", 'override = {render = {sppp = 4}}'), "preset barrel: render.sppp: unknown key"),
         (_replace_line("override", 'override = {lights = {mu = 1.0}}'), "override.lights: unknown section"),
+        (_replace_line("override", 'override = {bubbles = {radius_mm = [0.0, 1.0]}}'),
+         "preset barrel: bubbles.radius_mm: expected (min, max) with 0 < min <= max <= 20 mm, got (0.0, 1.0)"),
         ("presets = [\n", "tiny.toml: invalid TOML"),
     ],
 )
@@ -795,3 +797,14 @@ def test_command_line_passes_prune_and_overwrite(spec_file, tmp_path, monkeypatc
         with pytest.raises(SystemExit):
             main(["dataset", str(spec_file), "--out", str(tmp_path / "d"), *argv])
         assert (seen["prune"], seen["overwrite"]) == want
+
+
+def test_a_spec_may_set_fluid_bubbles_and_mucus_for_every_preset(tmp_path):
+    """Oracle: the override table as written, and the jobs' configs (every preset gets the three sections' values)."""
+    spec = tmp_path / "wet.toml"
+    spec.write_text(_replace_line("override", 'override = {render = {denoise = "off"}, fluid = {fill_mm = 4.0}, '
+                                              'bubbles = {count = 5}, mucus = {film_variation = 0.5}}'))
+    loaded = load_spec(spec)
+    assert dict(loaded.override)["fluid"] == (("fill_mm", 4.0),)
+    jobs = plan_jobs(loaded, tmp_path / "out")
+    assert {(j.cfg.fluid.fill_mm, j.cfg.bubbles.count, j.cfg.mucus.film_variation) for j in jobs} == {(4.0, 5, 0.5)}
