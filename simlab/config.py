@@ -39,6 +39,7 @@ MATERIAL_MODELS = ("mucus", "diffuse", "emissive")
 DENOISERS = ("off", "oidn")
 DENOISE_QUALITIES = ("high", "balanced", "fast")
 NORMAL_KINDS = ("shading", "face")
+NO_HIT_NORMALS = ("zero-vector", "c3vd")
 
 
 class ConfigError(ValueError):
@@ -148,6 +149,9 @@ class RenderConfig:
     """Encoding of depth and normal TIFFs: 'round' (``round(65535 x)``, error <= half a step, unbiased;
     the default) or 'truncate' (``floor(65535 x)``, what C3VD's renderer does by assigning the float to a
     uint16: biased by half a step, 0.76 um of depth; the c3vd_like preset)."""
+    no_hit_normals: Literal["zero-vector", "c3vd"] = "zero-vector"
+    """Normal TIFF where a ray hits nothing: 'zero-vector' (the zero vector encoded, 32768 rounded / 32767 truncated;
+    the default) or 'c3vd' (C3VD's renderer's vec3(-1), 0 on all channels; the c3vd_like preset); both read as no normal."""
 
     def __post_init__(self):
         _check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
@@ -160,6 +164,7 @@ class RenderConfig:
         _check(self.denoise_quality in DENOISE_QUALITIES, "denoise_quality", f"one of {DENOISE_QUALITIES}", self.denoise_quality)
         _check(self.normals in NORMAL_KINDS, "normals", f"one of {NORMAL_KINDS}", self.normals)
         _check(self.quantize in QUANTIZERS, "quantize", f"one of {QUANTIZERS}", self.quantize)
+        _check(self.no_hit_normals in NO_HIT_NORMALS, "no_hit_normals", f"one of {NO_HIT_NORMALS}", self.no_hit_normals)
 
 
 @dataclass(frozen=True)

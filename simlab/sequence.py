@@ -67,7 +67,8 @@ def _config_json(cfg: SceneConfig) -> dict:
 
 # config fields added after sequences were first rendered, with the value those renders had
 _LEGACY_CONFIG = {"camera": {"omni_affine_convention": "c3vd-python-loader"},
-                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high"}}
+                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high",
+                             "no_hit_normals": "zero-vector"}}
 
 
 def same_config(saved, cfg: SceneConfig) -> bool:
@@ -262,7 +263,10 @@ def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, pose:
     rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
     t2 = time.perf_counter()
     stats.times["rgb"] += t2 - t1
-    writer.write(folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
+    normals = gt.normals_cam
+    if cfg.render.no_hit_normals == "c3vd":  # C3VD's renderer writes vec3(-1) where a ray misses: 0 on all channels
+        normals = np.where(gt.valid[..., None], normals, np.float32(-1.0))
+    writer.write(folder, i, rgb, gt.depth_mm, normals, gt.occlusion, gt.specular > cfg.render.specular_threshold,
                  cfg.render.color_encoding, cfg.render.quantize)
     stats.times["write"] += time.perf_counter() - t2
     stats.frame_s.append(time.perf_counter() - t0)

@@ -8,12 +8,17 @@ simlab writes with); this module re-exports those names and adds the sequence re
 (:func:`scan_sequence`, :func:`open_sequence`, :class:`Sequence`, :class:`Frame`) and a writer
 (:func:`write_sequence`, e.g. for predictions).
 
-Real C3VD has no ``meta.json``: its camera is then the Olympus CF-HQ190L calibration of METHOD.md
-section 4 (1350 x 1080), rescaled to the images' size, with the stretch matrix read as C3VD's
-ground-truth renderer reads it (``affine_convention='c3vd-renderer'``, see :mod:`colonorm.layout.cameras`).
+Real C3VD has no ``meta.json``: its camera is then the Olympus CF-HQ190L calibration (docs/METHOD.md
+section 6; 1350 x 1080), rescaled to the images' size, with the stretch matrix read as C3VD's
+ground-truth renderer reads it (``affine_convention='c3vd-renderer'``, see :mod:`colonorm.layout.cameras`):
+read from C3VD's published values file when the sequence folder, its parent (the data root) or
+``cfhq190l_omnidirectional_params/`` beside it holds one (:func:`c3vd_calibration_path`), else the same
+values built in.
 That renderer (DurrLab/C3VD ``render/Render.cu``) stores flat face normals and truncates depth and
 normals to uint16 (``floor``, not ``round``); the decoders are the same for both, the truncated values
-lie half a step (0.76 um of depth) low on average, far below the data's own accuracy.
+lie half a step (0.76 um of depth) low on average, far below the data's own accuracy (the
+``'half-code'`` depth reading of :func:`colonorm.layout.codecs.decode_depth` adds it back). Where a ray
+hits nothing it writes the normal ``vec3(-1)`` (0 on all channels), which reads as "no normal".
 
 Depth is decoded to z-depth in mm with 0 and 65535 marked invalid (and 0 there); normals to unit
 vectors in the OpenCV camera frame (0 where the stored vector is not unit). Every error names the
@@ -63,7 +68,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     read_text,
     read_tiff,
 )
-from colonorm.layout.cameras import C3VD_SIZE, Camera, c3vd_camera
+from colonorm.layout.cameras import C3VD_CALIBRATION_FILE, Camera, c3vd_camera, parse_c3vd_calibration
 
 
 # -- frames and sequences -------------------------------------------------------------------------
@@ -222,16 +227,42 @@ def _scan_camera(s: _Scan, camera: Camera | None, first: str | None) -> None:
         except DataError as e:
             s.problems.append(str(e))
     elif s.size is not None:
-        s.camera = c3vd_camera(*s.size)
-        s.camera_source = "C3VD calibration (Olympus CF-HQ190L, METHOD.md section 4; C3VD renderer's affine convention)"
-        if s.size != C3VD_SIZE:
-            s.camera_source += f", scaled from {C3VD_SIZE[0]}x{C3VD_SIZE[1]}"
-            if abs(s.size[0] / s.size[1] - C3VD_SIZE[0] / C3VD_SIZE[1]) > 0.01:
+        calib = c3vd_calibration_path(s.root)
+        if calib is None:
+            native = c3vd_camera()
+            s.camera_source = ("C3VD calibration (Olympus CF-HQ190L, built in: docs/METHOD.md section 6; "
+                               "C3VD renderer's affine convention)")
+        else:
+            try:
+                native = parse_c3vd_calibration(read_text(calib, str(calib)), str(calib))
+            except (DataError, ValueError) as e:
+                s.problems.append(str(e))
+                return
+            s.camera_source = f"C3VD calibration file {calib} (C3VD renderer's affine convention, a1 dropped)"
+        s.camera = native if (native.width, native.height) == s.size else native.resized(*s.size)
+        if s.size != (native.width, native.height):
+            s.camera_source += f", scaled from {native.width}x{native.height}"
+            if abs(s.size[0] / s.size[1] - native.width / native.height) > 0.01:
                 s.warnings.append(f"no meta.json and the frames are {s.size[0]}x{s.size[1]}, not the aspect of C3VD's "
-                                  f"{C3VD_SIZE[0]}x{C3VD_SIZE[1]}: the calibration was scaled anisotropically")
+                                  f"{native.width}x{native.height}: the calibration was scaled anisotropically")
     if s.camera is not None and s.size is not None and (s.camera.width, s.camera.height) != s.size:
         src = "meta.json: intrinsics are" if s.camera_source == "meta.json" else "the given camera is"
         s.problems.append(f"{src} for {s.camera.width}x{s.camera.height} images, the frames are {s.size[0]}x{s.size[1]} ({first})")
+
+
+C3VD_CALIBRATION_FOLDER = "cfhq190l_omnidirectional_params"
+"""The folder C3VD's calibration download (``cfhq190l_omnidirectional_params.zip``) unpacks to."""
+
+
+def c3vd_calibration_path(root: Path) -> Path | None:
+    """C3VD's calibration values file for the sequence folder ``root`` (which has no meta.json): the first of
+    ``root/``, ``root/../`` and ``root/../cfhq190l_omnidirectional_params/`` that holds
+    :data:`~colonorm.layout.cameras.C3VD_CALIBRATION_FILE`, else None (the built-in calibration is used)."""
+    root = Path(root)
+    for folder in (root, root.parent, root.parent / C3VD_CALIBRATION_FOLDER):
+        if (folder / C3VD_CALIBRATION_FILE).is_file():
+            return folder / C3VD_CALIBRATION_FILE
+    return None
 
 
 def _scan_frame_labels(s: _Scan) -> None:

@@ -35,8 +35,10 @@ at integer coordinates, z-depth, unit camera-frame normals facing the camera, ``
 """
 
 from colonorm.layout.cameras import (
+    A1_READINGS,
     AFFINE_CONVENTIONS,
     C3VD_AFFINE,
+    C3VD_CALIBRATION_FILE,
     C3VD_CENTER,
     C3VD_MAX_HALF_ANGLE_DEG,
     C3VD_PINHOLE_FIT,
@@ -55,6 +57,7 @@ from colonorm.layout.cameras import (
     camera_from_meta,
     camera_to_meta,
     focal_from_fov,
+    parse_c3vd_calibration,
 )
 from colonorm.layout.codecs import (
     COLOR_ENCODINGS,
@@ -63,6 +66,7 @@ from colonorm.layout.codecs import (
     FRAME_RE,
     KIND_EXT,
     OPTIONAL_KINDS,
+    DEPTH_READINGS,
     QUANTIZERS,
     REQUIRED_KINDS,
     DataError,
@@ -116,7 +120,7 @@ from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pos
 from colonorm.layout.predictions import decode_prediction, prediction_frames, read_prediction
 
 __all__ = [
-    "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
+    "A1_READINGS", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CALIBRATION_FILE", "C3VD_CENTER", "DEPTH_READINGS", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
     "C3VD_SIZE", "CAMERA_FRAME", "CAMERA_MODELS", "COLOR_ENCODINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
     "FRAME_RE", "KIND_EXT", "KNOWN_VIEW_TYPES", "LEGACY_AFFINE_CONVENTION", "LIGHT_FORMULAS", "LIGHT_PROFILES",
     "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "UNITS", "VIEW_TYPES",
@@ -124,7 +128,7 @@ __all__ = [
     "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "decode_color", "decode_depth", "decode_mask",
     "decode_normals", "decode_prediction", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
     "frame_files", "frame_name", "light_entry", "meta_camera", "meta_color_encoding", "meta_entries", "meta_view_types",
-    "one_line", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
+    "one_line", "parse_c3vd_calibration", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
     "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_prediction", "read_text", "read_tiff", "relative_pose",
     "srgb_decode", "srgb_encode", "tiff_bytes",
 ]

@@ -45,6 +45,16 @@ With C3VD's calibration the two differ by up to 0.33 degrees in ray direction (a
 of the 1350 x 1080 image, ~4.5 px); real C3VD ground truth follows the renderer, so
 :func:`c3vd_camera` uses ``'c3vd-renderer'``.
 
+The polynomial's linear term a1: OCamCalib's model has one, and :class:`OmniCamera` evaluates every
+coefficient it is given (a1 included). C3VD's renderer does not: ``render/Intrinsics.h`` takes
+``a0, a1, a2, a3, a4`` and packs ``polyCoeff = glm::vec4(a0,a2,a3,a4)``, so a1 never reaches a ray, and
+the published values file has no a1 at all. For C3VD files the project follows the renderer
+(:data:`A1_READINGS`: ``'drop'``, the default of :func:`parse_c3vd_calibration`; ``'keep'`` is the
+general model). With C3VD's a1 = 0 the two readings give the same rays.
+
+Calibration precision: the constants below are the published values to their last digit (15
+significant digits); a 5-digit rounding of them moves rays by up to 6e-4 degrees.
+
 numpy only at import; ``rays`` takes any array module with ``sqrt``.
 """
 
@@ -57,9 +67,10 @@ from typing import Literal
 import numpy as np
 
 __all__ = [
-    "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
+    "A1_READINGS", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CALIBRATION_FILE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
     "C3VD_SIZE", "CAMERA_MODELS", "LEGACY_AFFINE_CONVENTION", "AffineConvention", "Camera", "CameraError", "OmniCamera",
     "PinholeCamera", "affine_matrix", "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "focal_from_fov",
+    "parse_c3vd_calibration",
 ]
 
 CAMERA_MODELS = ("pinhole", "omni")
@@ -70,11 +81,19 @@ AffineConvention = Literal["c3vd-renderer", "c3vd-python-loader"]
 LEGACY_AFFINE_CONVENTION = "c3vd-python-loader"
 """The reading of a ``meta.json`` omni camera that has no ``affine_convention`` (written before it existed)."""
 
-# Olympus CF-HQ190L as calibrated by C3VD (METHOD.md section 4), at 1350 x 1080.
+# Olympus CF-HQ190L as calibrated by C3VD (docs/METHOD.md section 6), at 1350 x 1080, at the full precision
+# of C3VD's published values (cfhq190l_omnidirectional_values.txt; the same digits as its example loader).
+# The centre is 0-based (pixel centres at integers): the values file states it 1-based, one more.
 C3VD_SIZE = (1350, 1080)
-C3VD_CENTER = (678.5448, 542.9759)
-C3VD_POLY = (769.2436, 0.0, -8.1277e-4, 6.2567e-7, -1.1966e-9)
-C3VD_AFFINE = (0.99998688, 0.0028827, -0.0029632)
+C3VD_CENTER = (678.544839263292, 542.975887548343)
+C3VD_POLY = (769.243600037458, 0.0, -0.000812770624150226, 6.25674244578925e-07, -1.19662182144280e-09)
+C3VD_AFFINE = (0.999986882249990, 0.00288273829525059, -0.00296316513429569)
+C3VD_CALIBRATION_FILE = "cfhq190l_omnidirectional_values.txt"
+"""The name of C3VD's published calibration values (in ``cfhq190l_omnidirectional_params.zip``): 11 numbers,
+``width height cx cy a0 a2 a3 a4 c d e``, centre 1-based (:func:`parse_c3vd_calibration`)."""
+A1_READINGS = ("drop", "keep")
+"""What a C3VD calibration's a1 (the polynomial's linear term) becomes: ``'drop'`` (C3VD's renderer packs
+``vec4(a0, a2, a3, a4)`` and never reads a1; the reading for C3VD files) or ``'keep'`` (OCamCalib's general model)."""
 C3VD_MAX_HALF_ANGLE_DEG = 80.0
 """Field of view assumed for real C3VD (the same as simlab's c3vd_like preset)."""
 C3VD_PINHOLE_FIT = {"fx": 802.319, "fy": 801.885, "cx": 668.286, "cy": 547.733}
@@ -391,7 +410,7 @@ class OmniCamera(Camera):
 def c3vd_camera(width: int = C3VD_SIZE[0], height: int = C3VD_SIZE[1],
                 max_half_angle_deg: float = C3VD_MAX_HALF_ANGLE_DEG,
                 affine_convention: AffineConvention = "c3vd-renderer") -> OmniCamera:
-    """The C3VD calibration (METHOD.md section 4), rescaled to images of ``width x height``.
+    """The C3VD calibration (docs/METHOD.md section 6), rescaled to images of ``width x height``.
 
     ``affine_convention`` defaults to 'c3vd-renderer', the reading of C3VD's ground-truth renderer,
     which rendered the data set's depth and normals (module docstring); 'c3vd-python-loader' gives
@@ -399,6 +418,49 @@ def c3vd_camera(width: int = C3VD_SIZE[0], height: int = C3VD_SIZE[1],
     """
     cam = OmniCamera(*C3VD_SIZE, *C3VD_CENTER, C3VD_POLY, C3VD_AFFINE, math.radians(max_half_angle_deg), affine_convention)
     return cam if (width, height) == C3VD_SIZE else cam.resized(width, height)
+
+
+def parse_c3vd_calibration(text: str, source: str = C3VD_CALIBRATION_FILE, a1: str = "drop",
+                           max_half_angle_deg: float = C3VD_MAX_HALF_ANGLE_DEG,
+                           affine_convention: AffineConvention = "c3vd-renderer") -> OmniCamera:
+    """The camera of C3VD's calibration values file (:data:`C3VD_CALIBRATION_FILE`), at its own size.
+
+    The file holds whitespace-separated numbers: the published 11, ``width height cx cy a0 a2 a3 a4 c d e``,
+    or 12 with a1 after a0 (the order of C3VD's renderer's ``Intrinsics``). The centre is 1-based
+    (OCamCalib's MATLAB pixels) and becomes ``(cx - 1, cy - 1)``, as C3VD's example loader uses it. ``a1``
+    (:data:`A1_READINGS`): ``'drop'`` sets the linear term to 0 as C3VD's renderer does, ``'keep'`` keeps it.
+    Errors name ``source`` and say what came.
+    """
+    if a1 not in A1_READINGS:
+        raise CameraError(f"a1: expected one of {A1_READINGS}, got {a1!r}")
+    words = text.split()
+    if len(words) not in (11, 12):
+        raise CameraError(f"{source}: expected 11 numbers (width height cx cy a0 a2 a3 a4 c d e) or 12 (with a1 "
+                          f"after a0), got {len(words)}")
+    try:
+        values = [float(w) for w in words]
+    except ValueError:
+        bad = next(w for w in words if not _is_number(w))
+        raise CameraError(f"{source}: {bad[:40]!r} is not a number") from None
+    if len(values) == 11:
+        values.insert(5, 0.0)
+    w, h, cx, cy, a0, a1_value, a2, a3, a4, c, d, e = values
+    if w != int(w) or h != int(h) or w < 1 or h < 1:
+        raise CameraError(f"{source}: width, height: expected positive integers, got {words[0]} {words[1]}")
+    poly = (a0, a1_value if a1 == "keep" else 0.0, a2, a3, a4)
+    try:
+        return OmniCamera(int(w), int(h), cx - 1.0, cy - 1.0, poly, (c, d, e), math.radians(max_half_angle_deg),
+                          affine_convention)
+    except CameraError as err:
+        raise CameraError(f"{source}: {err}") from None
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+        return True
+    except ValueError:
+        return False
 
 
 def camera_from_meta(intr, source: str = "meta.json") -> Camera:

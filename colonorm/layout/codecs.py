@@ -18,7 +18,14 @@ which is what C3VD's ground-truth renderer does: in DurrLab/C3VD ``render/Render
 depth buffer, and each normal channel is cast ``(uint16_t)(65535.f*owl::clamp((normals.x + 1.f)/2.f,0.f,1.f))``;
 a float-to-unsigned conversion drops the fraction. Both decode the same way (``raw * 100 / 65535``);
 truncated values lie half a step (0.76 um of depth, 1.5e-5 per normal component) below the rounded
-ones on average, far below the data's own accuracy.
+ones on average, far below the data's own accuracy. Both decode as stored by default, as C3VD's own
+loader does (so truncated depth reads 0.5 code low on average); ``decode_depth(..., reading='half-code')``
+adds the half step back (:data:`DEPTH_READINGS`).
+
+Where a ray hits nothing, C3VD's renderer writes the normal ``vec3(-1)``, which encodes as 0 on all three
+channels; simlab writes the zero vector there (32768 rounded, 32767 truncated) unless
+``render.no_hit_normals = "c3vd"`` (the c3vd_like preset). Neither is a unit vector, so both decode as
+"no normal" (0, invalid).
 
 Decoding: depth to z-depth in mm with 0 and 65535 marked invalid and **set to 0** there (a reader
 that ignores the mask sees "no depth", not a false 100 mm); normals to unit vectors, **renormalised**,
@@ -43,6 +50,9 @@ DEPTH_RANGE_MM = 100.0
 """Depth is stored as a fraction of this range: 65535 = at or beyond 100 mm."""
 QUANTIZERS = ("round", "truncate")
 """How depth and normals are quantised to uint16: nearest step, or ``floor`` (C3VD's renderer)."""
+DEPTH_READINGS = ("as-stored", "half-code")
+"""How stored depth codes become mm: as stored (``raw * 100 / 65535``, the default) or with the half-code
+correction of truncated depth (``(raw + 0.5) * 100 / 65535``; :func:`decode_depth`)."""
 COLOR_ENCODINGS = ("linear", "srgb")
 """What the 8-bit colour values are: linear radiance, or the sRGB curve of it."""
 KIND_EXT = {"color": "png", "depth": "tiff", "normals": "tiff", "occlusion": "png", "specular": "png", "flow": "tiff"}
@@ -121,15 +131,23 @@ def raw_depth_mm(raw: np.ndarray) -> np.ndarray:
     return raw.astype(np.float32) * np.float32(DEPTH_RANGE_MM / _Q_SCALE)
 
 
-def decode_depth(raw: np.ndarray, source: str = "depth") -> tuple[np.ndarray, np.ndarray]:
+def decode_depth(raw: np.ndarray, source: str = "depth", reading: str = "as-stored") -> tuple[np.ndarray, np.ndarray]:
     """uint16 ``(H, W)`` C3VD depth -> (z-depth in mm ``(H, W)`` float32, 0 where invalid; valid mask).
 
-    Valid means not 0 (no hit) and not 65535 (at or beyond 100 mm).
+    Valid means not 0 (no hit) and not 65535 (at or beyond 100 mm). ``reading`` (:data:`DEPTH_READINGS`):
+    ``'as-stored'`` (the default, ``raw * 100 / 65535``, as C3VD's own loader reads it) or ``'half-code'``
+    (``(raw + 0.5) * 100 / 65535``: the unbiased reading of *truncated* depth, whose stored code lies
+    half a step, 0.76 um, below the true depth on average; for real C3VD and ``render.quantize = "truncate"``).
     """
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise DataError(f"{source}: expected a 16-bit (uint16) single-channel (H, W) depth image, got {_describe(raw)}")
+    if reading not in DEPTH_READINGS:
+        raise ValueError(f"reading: expected one of {DEPTH_READINGS}, got {reading!r}")
     valid = (raw > 0) & (raw < 65535)
-    return np.where(valid, raw_depth_mm(raw), np.float32(0.0)), valid
+    depth = raw_depth_mm(raw)
+    if reading == "half-code":
+        depth += np.float32(0.5 * DEPTH_RANGE_MM / _Q_SCALE)
+    return np.where(valid, depth, np.float32(0.0)), valid
 
 
 def encode_normals(normals: np.ndarray, quantize: str = "round") -> np.ndarray:
@@ -378,9 +396,9 @@ def read_color(path: Path, source: str | None = None, encoding: str | None = Non
     return decode_color(read_png(path, source), source or Path(path).name, encoding)
 
 
-def read_depth(path: Path, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``NNNN_depth.tiff`` -> (z-depth mm ``(H, W)`` float32, valid ``(H, W)`` bool)."""
-    return decode_depth(read_tiff(path, source), source or Path(path).name)
+def read_depth(path: Path, source: str | None = None, reading: str = "as-stored") -> tuple[np.ndarray, np.ndarray]:
+    """``NNNN_depth.tiff`` -> (z-depth mm ``(H, W)`` float32, valid ``(H, W)`` bool); ``reading``: :func:`decode_depth`."""
+    return decode_depth(read_tiff(path, source), source or Path(path).name, reading)
 
 
 def read_normals(path: Path, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -88,6 +88,10 @@ def test_c3vd_like_files_hold_truncated_face_normal_ground_truth(tiny_sequence):
     assert depth.ravel().tolist() == want
 
     raw = tifffile.imread(out / "0000_normals.tiff")
+    # where a ray misses (or leaves the field of view), C3VD's renderer writes vec3(-1): 0 on every channel
+    assert cfg.render.no_hit_normals == "c3vd" and (~gt.valid).sum() > 100
+    assert np.all(raw[~gt.valid] == 0)
+    assert not open_sequence(out).read_frame(0).normals_valid[~gt.valid].any()
     n = gt.normals_cam[gt.valid]
     want = np.array([(65535 * (Fraction(float(x)) + 1) / 2).__floor__() for x in n.ravel()]).reshape(n.shape)
     assert np.array_equal(raw[gt.valid], want)

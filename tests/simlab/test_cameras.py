@@ -38,14 +38,16 @@ def test_omni_matches_c3vd_calibration_formula():
     """Hand-computed ray of one pixel with the published C3VD coefficients; the default stretch matrix
     is C3VD's renderer's glm::mat2(c, d, e, 1), filled by columns: [[c, e], [d, 1]]."""
     u, v = 1000.0, 300.0
-    c, d, e = 0.99998688, 0.0028827, -0.0029632
-    xy = np.linalg.solve([[c, e], [d, 1.0]], [u - 678.5448, v - 542.9759])
+    # the published values to their last digit (C3VD's example loader; its values file states the centre 1-based)
+    c, d, e = 0.999986882249990, 0.00288273829525059, -0.00296316513429569
+    cx, cy = 678.544839263292, 542.975887548343
+    xy = np.linalg.solve([[c, e], [d, 1.0]], [u - cx, v - cy])
     rho = np.hypot(*xy)
-    zc = 769.2436 - 8.1277e-4 * rho**2 + 6.2567e-7 * rho**3 - 1.1966e-9 * rho**4
+    zc = 769.243600037458 - 0.000812770624150226 * rho**2 + 6.25674244578925e-07 * rho**3 - 1.19662182144280e-09 * rho**4
     ref = np.array([xy[0], xy[1], zc]) / np.linalg.norm([xy[0], xy[1], zc])
     assert np.allclose(np.array(OMNI_FULL.rays(u, v)).ravel(), ref, atol=1e-12)
     # the centre of distortion looks straight ahead; rays right of it point to +x (OpenCV)
-    x0, y0, z0 = OMNI_FULL.rays(678.5448, 542.9759)
+    x0, y0, z0 = OMNI_FULL.rays(cx, cy)
     assert abs(x0) < 1e-12 and abs(y0) < 1e-12 and z0 == pytest.approx(1.0)
     assert ref[0] > 0 and ref[1] < 0
 
