@@ -1,8 +1,8 @@
 """Safe writing shared by every command that writes files (simlab and colonorm alike).
 
 * **Atomic writes.** Every file goes to a temporary name beside its target, is flushed to disk, and
-  is renamed into place, so a killed run leaves either the old file or the new one (DESIGN.md, style
-  rule 8). The file gets the permissions a plain ``open()`` would give (``0666 & ~umask``).
+  is renamed into place, so a killed run leaves either the old file or the new one (the project's
+  style rule: writes are atomic). The file gets the permissions a plain ``open()`` would give (``0666 & ~umask``).
 * **Owned folders** (:class:`OwnedFolder`). A command that writes into a folder locks it for its
   lifetime (an advisory ``flock`` on ``.colonorm.lock``; the kernel drops it when the process dies, so
   a stale lock never blocks) and records every file it writes, before writing it, in the folder's

@@ -12,7 +12,7 @@ The normal is orthogonal to both tangents ``dX/dx = D_x r + D (1/f1, 0, 0)`` and
     d log D / dx = u = -f2 n1 / den,   d log D / dy = v = -f1 n2 / den,
     den = f1 f2 (n . r) = f2 n1 (x - a) + f1 n2 (y - b) + f1 f2 n3          (< 0 for facing normals)
 
-in units of 1/pixel (:func:`log_depth_gradients`; METHOD.md's formula, here in pixel rather than
+in units of 1/pixel (:func:`log_depth_gradients`; docs/METHOD.md section 3's formula, here in pixel rather than
 normalised coordinates: both give the same per-pixel gradient). The sign is checked in the tests on
 rendered planes, spheres and colons (OpenCV frame, integer pixel centres).
 

@@ -4,7 +4,7 @@ Conventions: lengths in mm, angles in radians, z-depth, poses ``world_T_cam`` (c
 Every metric returns named values (dataclasses with ``to_dict``); bad input raises :class:`MetricError`
 with a message that says what was expected and what came.
 
-Depth (METHOD.md section 3, Monodepth2's protocol): valid pixels are those with ground truth in
+Depth (docs/METHOD.md section 4, Monodepth2's protocol): valid pixels are those with ground truth in
 ``(0, 100)`` mm (and a positive prediction); the prediction is scaled per image by
 ``median(gt) / median(pred)`` over them, clipped to ``[min_mm, max_mm]``, then
 

@@ -1,4 +1,4 @@
-"""Supervised training of NR (the normal-depth refinement) in three phases (METHOD.md section 2).
+"""Supervised training of NR (the normal-depth refinement) in three phases (docs/METHOD.md section 2).
 
 1. the normal net, with the analytic integrator (:func:`colonorm.integrate.integrate_normals`,
    differentiable, so L_gt on depth also reaches the normal net): ``L_gt + l1 L_norm``;

@@ -53,7 +53,7 @@ SEGMENTS: tuple[str, ...] = ("ascending", "transverse", "descending")
 """Colon segments with anatomical defaults."""
 
 # Segment defaults: (lumen radius mm, haustral fold height mm, relative taenia pull).
-# Diameters and fold heights from the anatomy literature (METHOD.md section 4); the transverse colon
+# Diameters and fold heights from the anatomy literature (docs/METHOD.md section 7); the transverse colon
 # gets the deepest taenia pull, which together with the crescent folds gives its triangular lumen.
 _SEGMENT_DEFAULTS = MappingProxyType(
     {

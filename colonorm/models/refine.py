@@ -1,4 +1,4 @@
-"""NR, the normal-depth refinement stage (METHOD.md section 2; Lichy et al.'s FastNFPS layout).
+"""NR, the normal-depth refinement stage (docs/METHOD.md section 2; Lichy et al.'s FastNFPS layout).
 
 Conventions: as :mod:`colonorm.geometry` (OpenCV camera frame, pixel centres at integers, z-depth in
 mm, unit normals facing the camera, ``(B, C, H, W)`` tensors, ``K`` ``(B, 3, 3)`` in pixels of the
@@ -25,7 +25,7 @@ Depth is scale-free inside (divided by the masked mean of the initial depth, and
 masked mean 1 before each step, since ``A`` depends on scale); the outputs are multiplied back by the
 initial depth's masked mean (so a flat init's outputs have masked mean ``flat_depth``).
 
-``normal_input`` picks ``N_in``: ``'depth'`` (default; METHOD.md, the paper: normals computed from the
+``normal_input`` picks ``N_in``: ``'depth'`` (default; docs/METHOD.md section 2, the paper: normals computed from the
 current depth) or ``'previous'`` (the previous step's refined normals, upsampled between scales; the
 given initial normals on the first step).
 
@@ -54,7 +54,7 @@ is ``flat_depth`` mm); a co-located light is scale-free.
   ``requires_grad``, which would not stop BatchNorm from updating its running statistics; and a
   bit-for-bit resume is simpler without buffers. The near-identity start (small last layer, residual
   added to the input normal) gives the stable start instead. Not measured against BatchNorm.
-* Fixed choices of the layout (METHOD.md's description): residual blocks end with a ReLU after the
+* Fixed choices of the layout (docs/METHOD.md section 2's description): residual blocks end with a ReLU after the
   sum (FastNFPS: no ReLU after the sum), the normal net has additive skips between levels (FastNFPS:
   none), the integrator is a 16-wide plain U-net (FastNFPS: 32-wide, residual blocks, bicubic
   upsampling); ``iterations`` passes per scale (FastNFPS: one); three training phases (FastNFPS: one

@@ -1,7 +1,7 @@
 """The value of L_init on a fixed input, against independent implementations.
 
 Monodepth2's objective is written here again from its published equations (Godard et al., ICCV 2019, and
-its ``trainer.py`` / ``layers.py`` with default options, as restated in METHOD.md): average-pooled SSIM,
+its ``trainer.py`` / ``layers.py`` with default options, as restated in docs/METHOD.md section 1): average-pooled SSIM,
 back-projection and ``grid_sample(padding_mode="border", align_corners=True)`` warps of every scale's
 upsampled disparity, the per-pixel minimum over [identity errors - 1e-5, warped errors] averaged over all
 pixels, and ``1e-3 / 2^s`` times the edge-aware smoothness of each scale's own mean-normalised disparity.

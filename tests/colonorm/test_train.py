@@ -74,7 +74,7 @@ def params(model):
 
 
 def test_presets_set_their_defaults():
-    """Oracle: the presets' definitions (METHOD.md): normdepth is the default L_init; the ablation differs by
+    """Oracle: the presets' definitions (docs/METHOD.md section 1): normdepth is the default L_init; the ablation differs by
     lambda_1 = 0 only; monodepth2 is Monodepth2's objective, field by field."""
     w = InitLossWeights()
     nd = preset_config("normdepth")

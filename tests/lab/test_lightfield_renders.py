@@ -177,7 +177,7 @@ def test_each_loss_grows_monotonically_with_the_perturbation(frame_pair, kind, v
         seq = [r[term] for r in runs]
         assert all(a < b for a, b in zip(seq, seq[1:])), (kind, term, seq)
     if kind == "depth_scale":
-        # L_orth uses unit chords: it does not see a global depth scale (by design, METHOD.md)
+        # L_orth uses unit chords: it does not see a global depth scale (by design, docs/METHOD.md section 1)
         assert runs[-1]["orth"] == pytest.approx(runs[0]["orth"], rel=1e-4)
 
 

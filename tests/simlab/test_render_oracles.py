@@ -69,7 +69,7 @@ def test_lambertian_plane_radiance_matches_spot_model(mu, profile):
     dirs, _ = PINHOLE.pixel_rays()
     cos_t = dirs[..., 2]
     dist = d / cos_t
-    # the profile written out (METHOD.md), not simlab's own light_profile
+    # the profile written out (docs/METHOD.md section 2), not simlab's own light_profile
     prof = (lambda c, m: c**m) if profile == "cos" else (lambda c, m: np.exp(-m * (1.0 - c)))
     expected = intensity * rho / np.pi * prof(cos_t, mu) * cos_t / dist**2
     rel = np.abs(img[..., 1] - expected) / expected
