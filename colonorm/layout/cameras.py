@@ -53,7 +53,8 @@ the published values file has no a1 at all. For C3VD files the project follows t
 general model). With C3VD's a1 = 0 the two readings give the same rays.
 
 Calibration precision: the constants below are the published values to their last digit (15
-significant digits); a 5-digit rounding of them moves rays by up to 6e-4 degrees.
+significant digits); a 5-digit rounding of them moves rays by up to 4.6e-4 degrees inside the 80-degree
+field of view (6.6e-4 at the image's corners).
 
 numpy only at import; ``rays`` takes any array module with ``sqrt``.
 """

@@ -154,3 +154,29 @@ def test_a_bad_values_file_is_one_problem_naming_it(tmp_path, capsys, text, mess
     with pytest.raises(SystemExit) as e:
         main(["inspect", str(root / "cecum_t1_a")])
     assert e.value.code == 1 and message in capsys.readouterr().out
+
+
+def test_the_five_digit_rounding_moved_rays_by_under_a_thousandth_of_a_degree():
+    """What full precision changes: the constants as the project held them before, rounded to ~5 significant
+    digits, against the published values (the numbers docs/METHOD.md section 6 states)."""
+    full = c3vd_camera()
+    rounded = type(full)(1350, 1080, 678.5448, 542.9759, (769.2436, 0.0, -8.1277e-4, 6.2567e-7, -1.1966e-9),
+                         (0.99998688, 0.0028827, -0.0029632), full.max_half_angle)
+    d1, inside = full.pixel_rays()
+    d2, _ = rounded.pixel_rays()
+    angle = np.degrees(2 * np.arcsin(np.linalg.norm(d1 - d2, axis=-1) / 2))
+    assert 4.5e-4 < angle[inside].max() < 4.8e-4 and 6.5e-4 < angle.max() < 6.8e-4
+    assert full != rounded
+
+
+def test_half_code_reading_by_hand():
+    raw = np.array([[0, 1, 2], [65534, 65535, 1000]], dtype=np.uint16)
+    stored, valid = decode_depth(raw)
+    half, valid_half = decode_depth(raw, reading="half-code")
+    step = np.float32(100 / 65535)
+    assert np.array_equal(valid, valid_half) and valid.tolist() == [[False, True, True], [True, False, True]]
+    assert np.allclose(stored[valid], np.array([1, 2, 65534, 1000]) * step, rtol=1e-6)
+    assert np.allclose(half[valid], (np.array([1, 2, 65534, 1000]) + 0.5) * step, rtol=1e-6)
+    assert half[0, 0] == 0 and half[1, 1] == 0  # no hit and at-or-beyond stay 0 (invalid)
+    with pytest.raises(ValueError, match="reading: expected one of"):
+        decode_depth(raw, reading="round")
