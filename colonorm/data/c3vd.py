@@ -36,6 +36,7 @@ import numpy as np
 from colonorm.files import atomic_write_bytes
 from colonorm.layout import (  # noqa: F401  (the format layer; re-exported under colonorm.data's names)
     DEPTH_RANGE_MM,
+    DEPTH_READINGS,
     FRAME_RE,
     KIND_EXT,
     OPTIONAL_KINDS,
@@ -307,7 +308,10 @@ class Sequence:
     (meta.json's light entry or None).
     """
 
-    def __init__(self, scan: _Scan):
+    def __init__(self, scan: _Scan, depth_reading: str = "as-stored"):
+        if depth_reading not in DEPTH_READINGS:
+            raise ValueError(f"depth_reading: expected one of {DEPTH_READINGS}, got {depth_reading!r}")
+        self.depth_reading = depth_reading
         self.root = scan.root
         self.name = scan.root.name
         self.camera = scan.camera
@@ -361,7 +365,7 @@ class Sequence:
         out = {"index": index, "rgb": rgb, "fov_mask": self.fov_mask(), "world_T_cam": self.world_T_cam[index].copy(),
                "view_type": self.view_types[index]}
         if gt:
-            depth, valid = read_depth(self.path(index, "depth"), src("depth"))
+            depth, valid = read_depth(self.path(index, "depth"), src("depth"), self.depth_reading)
             normals, nvalid = read_normals(self.path(index, "normals"), src("normals"))
             out.update(depth_mm=check("depth", depth), depth_valid=valid, normals_cam=check("normals", normals),
                        normals_valid=nvalid, occlusion=check("occlusion", read_mask(self.path(index, "occlusion"), src("occlusion"))))
@@ -404,19 +408,21 @@ def write_sequence(root: str | Path, rgb, world_T_cam, depth_mm=None, normals_ca
     return root
 
 
-def open_sequence(root: str | Path, camera: Camera | None = None) -> Sequence:
+def open_sequence(root: str | Path, camera: Camera | None = None, depth_reading: str = "as-stored") -> Sequence:
     """Open a C3VD-layout sequence folder; raises :class:`DataError` listing the problems found.
 
     The camera comes from ``camera`` if given, else from ``meta.json`` (simlab), else the C3VD
     calibration rescaled to the images. Images are decoded lazily by :meth:`Sequence.read_frame`;
-    ``colonorm inspect`` decodes every file.
+    ``colonorm inspect`` decodes every file. ``depth_reading``: how depth codes become mm
+    (:func:`colonorm.layout.codecs.decode_depth`: ``'as-stored'``, the default, or ``'half-code'``,
+    the unbiased reading of truncated depth such as real C3VD's).
     """
     scan = scan_sequence(root, camera)
     if scan.problems:
         n = len(scan.problems)
         shown = "; ".join(scan.problems[:8]) + (f"; ... ({n - 8} more)" if n > 8 else "")
         raise DataError(f"{scan.root}: {n} problem{'s' if n > 1 else ''}: {shown} (colonorm inspect {scan.root} lists all)")
-    return Sequence(scan)
+    return Sequence(scan, depth_reading)
 
 
 __all__ = [

@@ -103,6 +103,7 @@ def test_the_values_file_is_the_built_in_calibration_at_full_precision(tmp_path)
 
 def test_frames_decode_to_the_plane(tmp_path):
     seq = open_sequence(c3vd_root(tmp_path) / "cecum_t1_a")
+    half_seq = open_sequence(seq.root, depth_reading="half-code")
     rays, inside = seq.camera.pixel_rays()
     step = 100 / 65535
     for i in range(N):
@@ -115,6 +116,7 @@ def test_frames_decode_to_the_plane(tmp_path):
         assert -0.6 * step < err.mean() < -0.4 * step  # about half a code low on average, as stored
         raw = tifffile.imread(seq.path(i, "depth"))
         half = decode_depth(raw, reading="half-code")[0][ok] - z[ok]
+        assert np.array_equal(half_seq.read_frame(i).depth_mm[ok] - z[ok], half)  # the reading, through the reader
         assert abs(half.mean()) < 0.1 * step and np.abs(half).max() < 0.5 * step + 1e-4
         hit = ok | (raw == 65535)  # a hit at or beyond 100 mm has a normal but no valid depth
         assert np.array_equal(f.normals_valid, hit) and np.abs(f.normals_cam[hit] - PLANE_N).max() < 3e-5
