@@ -264,7 +264,8 @@ class MucusConfig:
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """A whole simulated sequence: colon, material, light, camera, trajectory, rendering."""
+    """A whole simulated sequence: colon, material, light, camera, trajectory, rendering, and what else lies in
+    the lumen (fluid, bubbles) or on the wall (a mucus film of varying strength)."""
 
     name: str = "custom"
     """Preset name, recorded in meta.json."""
