@@ -193,3 +193,18 @@ def test_a_bad_value_of_a_new_field_is_one_line_naming_it(tmp_path, capsys, args
     err = run_error(["render", "barrel", "--out", str(out), "--frames", "2", "--resolution", "32", "24", *args], capsys)
     assert err == f"simlab: error: {message}"
     assert not out.exists()
+
+
+def test_a_sequence_rendered_before_the_new_sections_resumes_and_one_with_them_does_not_match_without():
+    """Oracle: meta.json configs written by hand: without the three sections (as every sequence rendered before
+    they existed), they read as off; a sequence with fluid is another config than one without."""
+    from simlab.config import SceneConfig, to_dict
+    from simlab.sequence import same_config, with_legacy_sections
+
+    cfg = tiny()
+    old = {k: v for k, v in json.loads(json.dumps(to_dict(cfg))).items() if k not in ("fluid", "bubbles", "mucus")}
+    assert same_config(old, cfg)
+    assert with_legacy_sections(old)["bubbles"] == json.loads(json.dumps(to_dict(SceneConfig())))["bubbles"]
+    assert not same_config(old, override(cfg, "fluid", fill_mm=4.0))
+    wet = json.loads(json.dumps(to_dict(override(cfg, "bubbles", count=3))))
+    assert not same_config(wet, cfg) and same_config(wet, override(cfg, "bubbles", count=3))
