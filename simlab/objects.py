@@ -1,16 +1,20 @@
 """What lies in the lumen besides the wall: fluid pools and bubbles, as :class:`simlab.scene.Shape` lists.
 
-Plain numpy (no Mitsuba): each builder takes its config section, the colon, the camera positions of
-the trajectory and the scene seed, and returns shapes with their BSDFs as plain Mitsuba dicts.
+Plain numpy (no Mitsuba): each builder takes its config section, the colon (and its ``n_around``), the
+camera poses of the trajectory and the scene seed, and returns shapes with their BSDFs as plain Mitsuba
+dicts.
 :func:`scene_shapes` puts the colon first (object id 1, tissue), then the shapes of every builder of
 :data:`BUILDERS` in order. Object ids are per class: 1 colon, 2 fluid, 3 bubbles (:data:`OBJECT_IDS`).
 
 Gravity points along the first camera's +y axis (the image's "down" at frame 0): the patient lies so
 that the liquid collects at the bottom of the first view.
 
-Adding a class of shape is one builder here (a function ``(cfg, colon, camera_positions, seed) ->
-list[Shape]``, added to :data:`BUILDERS` with its id in :data:`OBJECT_IDS`) and its config section
-(a frozen dataclass in :mod:`simlab.config`, a field of ``SceneConfig``, off by default).
+Adding a class of shape is one builder here (a function ``(section, colon, n_around, world_T_cam, seed)
+-> list[Shape]``, added to :data:`BUILDERS` with its id in :data:`OBJECT_IDS`) and its config section
+(a frozen dataclass in :mod:`simlab.config` with an ``enabled`` property, a field of ``SceneConfig``,
+off by default; listed in ``simlab.sequence._LEGACY_SECTIONS`` and ``simlab.dataset.SECTIONS``).
+Random draws use their own stream of the seed (``default_rng([seed, <class constant>])``), so adding a
+class changes no other shape.
 """
 
 from __future__ import annotations
