@@ -21,7 +21,15 @@ WORK/seed<k>/eval/ (meshes; figures for seed 0). The default size fits 2 CPU cor
 minutes: per seed ~4 minutes of Monodepth2, ~7 per NormDepth network, ~6 of NR); ``--full`` is the size
 for a GPU. A run cut short continues where it stopped with the same command (add ``--resume``).
 
+The report is rebuilt from committed numbers alone: a run also writes OUT/enface_vs_barrel_frames.json
+(:func:`frame_records`: the Abs Rel of every test frame per method x seed x sequence, each sequence's Chamfer
+distance, each evaluation's overall RMSE and Chamfer, the run's settings and seed 0's table), and the report
+of a run is the one ``--report-from`` builds from that file (:func:`report_from_records`), so the two are the
+same text and numbers. Each row carries the training budget (``nd_steps``), so files of several budgets can
+be judged one budget at a time (``--budget``).
+
     python benchmarks/enface_vs_barrel.py --out benchmarks/results [--work out/enface_vs_barrel] [--seeds 3] [--full]
+    python benchmarks/enface_vs_barrel.py --report-from benchmarks/results/enface_vs_barrel_frames.json [--out DIR]
 """
 
 from __future__ import annotations
@@ -281,10 +289,120 @@ def fmt(values: list, digits: int = 3) -> str:
     return f"{np.mean(v):.{digits}f} +- {np.std(v, ddof=1):.{digits}f}" if len(v) > 1 else f"{v[0]:.{digits}f}"
 
 
+FRAMES_FORMAT = "enface-vs-barrel-frames"
+FRAME_COLUMNS = ("budget", "method", "seed", "sequence", "frame", "view_type", "abs_rel", "failed")
+"""Columns of a per-frame record (``abs_rel`` None for a failed frame; frames without usable ground truth are left out)."""
+
+
+def frame_records(results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str) -> dict:
+    """The compact, committed form of a run: every scored or failed test frame of every method in every seed's
+    evaluation (``results[k]`` is seed k's), each sequence's Chamfer distance, each evaluation's overall RMSE and
+    Chamfer (the table's columns), the run's ``info`` and seed 0's table1.md. JSON-able."""
+    rows, sequences, overall = [], [], []
+    for k, res in enumerate(results):
+        for m in names:
+            meth = res["methods"][m]
+            for seq, r in sorted(meth["sequences"].items()):
+                for f in r["frames"]:
+                    d = f.get("depth") or {}
+                    if f.get("failed") or d.get("abs_rel") is not None:
+                        rows.append([budget, m, k, seq, int(f["frame"]), f.get("view_type", "unknown"),
+                                     None if f.get("failed") else float(d["abs_rel"]), bool(f.get("failed"))])
+                sequences.append([budget, m, k, seq, r.get("fold"), r.get("chamfer_mm")])
+            overall.append([budget, m, k, meth["overall"]["depth"]["rmse_mm"]["mean"], meth["overall"]["chamfer_mm"]["mean"]])
+    return {"format": FRAMES_FORMAT, "version": 1, "methods": list(names), "seeds": len(results), "columns": list(FRAME_COLUMNS),
+            "frames": rows, "sequence_columns": ["budget", "method", "seed", "sequence", "fold", "chamfer_mm"], "sequences": sequences,
+            "overall_columns": ["budget", "method", "seed", "rmse_mm", "chamfer_mm"], "overall": overall,
+            "info": info, "table1_seed0": table1_seed0}
+
+
+def read_frame_records(path: Path) -> dict:
+    """A file of :func:`frame_records`, checked (one line naming the file and the field when it is not one)."""
+    try:
+        rec = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({e})") from None
+    if not isinstance(rec, dict) or rec.get("format") != FRAMES_FORMAT or rec.get("version") != 1:
+        raise ValueError(f"{path}: format: expected {FRAMES_FORMAT!r} version 1 (written by enface_vs_barrel.py)")
+    for key in ("methods", "frames", "sequences", "overall", "info", "table1_seed0"):
+        if key not in rec:
+            raise ValueError(f"{path}: {key}: missing")
+    if rec.get("columns") != list(FRAME_COLUMNS):
+        raise ValueError(f"{path}: columns: expected {list(FRAME_COLUMNS)}, got {rec.get('columns')}")
+    if any(not isinstance(r, list) or len(r) != len(FRAME_COLUMNS) for r in rec["frames"]):
+        raise ValueError(f"{path}: frames: expected rows of {len(FRAME_COLUMNS)} values")
+    return rec
+
+
+def budgets(records: dict) -> list[int]:
+    """The training budgets (ND steps) a file of :func:`frame_records` holds."""
+    return sorted({r[0] for r in records["frames"]})
+
+
+def results_from_records(records: dict, budget: int | None = None) -> list[dict]:
+    """Per seed, the part of an evaluation result that :func:`judge_claims` and :func:`summarise` read, rebuilt from
+    :func:`frame_records` (``budget``: that budget's rows; None: the file's only budget)."""
+    have = budgets(records)
+    if budget is None:
+        if len(have) != 1:
+            raise ValueError(f"budget: the file holds budgets {have}; name one")
+        budget = have[0]
+    elif budget not in have:
+        raise ValueError(f"budget: {budget} is not in the file (it holds {have})")
+    results = [{"methods": {m: {"sequences": {}, "overall": {}} for m in records["methods"]}} for _ in range(records["seeds"])]
+    for b, m, k, seq, fold, ch in records["sequences"]:
+        if b == budget:
+            results[k]["methods"][m]["sequences"][seq] = {"fold": fold, "chamfer_mm": ch, "frames": []}
+    for b, m, k, seq, frame, vt, x, failed in records["frames"]:
+        if b == budget:
+            results[k]["methods"][m]["sequences"][seq]["frames"].append(
+                {"frame": frame, "view_type": vt, "depth": None if failed else {"abs_rel": x}, "failed": failed})
+    for b, m, k, rmse, ch in records["overall"]:
+        if b == budget:
+            results[k]["methods"][m]["overall"] = {"depth": {"rmse_mm": {"mean": rmse}}, "chamfer_mm": {"mean": ch}}
+    return results
+
+
+def report_from_records(records: dict, out: Path, bootstrap: int | None = None, budget: int | None = None) -> tuple[dict, str]:
+    """The whole report (the JSON of OUT/enface_vs_barrel.json and the Markdown) from :func:`frame_records` alone:
+    the table, every claim's intervals and verdicts (``bootstrap`` replicates; None: the run's own count)."""
+    info = records["info"]
+    n_boot = info["bootstrap"] if bootstrap is None else bootstrap
+    results = results_from_records(records, budget)
+    names = tuple(records["methods"])
+    claims = judge_claims(results, n_boot)
+    table = summarise(results, names)
+    pictures = info.get("pictures", {})
+    # the command line in the report is the run's (its --out), wherever the report is rebuilt
+    md = report(Path(info.get("out", out)), {**info, "bootstrap": n_boot}, table, claims, pictures, records["table1_seed0"])
+    return {**info, "bootstrap": n_boot, "table": table, "claims": claims}, md
+
+
+def write_report(out: Path, records: dict, bootstrap: int | None = None, budget: int | None = None) -> str:
+    """OUT/enface_vs_barrel.{json,md} from :func:`frame_records`; returns the Markdown."""
+    data, md = report_from_records(records, out, bootstrap, budget)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "enface_vs_barrel.json", json.dumps(data, indent=2, default=str))
+    atomic_write_text(out / "enface_vs_barrel.md", md + "\n")
+    return md
+
+
+def finish(out: Path, results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str) -> str:
+    """A run's last stage: OUT/enface_vs_barrel_frames.json (:func:`frame_records`, one frame per line), then the
+    report built from that file's content as read back (so ``--report-from`` rebuilds it exactly); the Markdown."""
+    records = frame_records(results, names, budget, json.loads(json.dumps(info, default=str)), table1_seed0)
+    rows = records.pop("frames")
+    head = json.dumps(records, separators=(",", ":"), default=str)
+    text = head[:-1] + ',"frames":[\n' + ",\n".join(json.dumps(r, separators=(",", ":")) for r in rows) + "\n]}\n"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "enface_vs_barrel_frames.json", text)
+    return write_report(out, json.loads(text))
+
+
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), full: bool = False,
          size: Size = SMALL, seeds: int = 3, threads: int = 2, bootstrap: int = 5000, resume: bool = True,
-         only_seeds: tuple[int, ...] = ()) -> None:
-    """Render, train every seed, predict and evaluate; write OUT/enface_vs_barrel.{md,json}.
+         only_seeds: tuple[int, ...] = (), report_from: Path | None = None, budget: int | None = None) -> None:
+    """Render, train every seed, predict and evaluate; write OUT/enface_vs_barrel.{md,json} and OUT/enface_vs_barrel_frames.json.
 
     Args:
         out: Folder for the report.
@@ -297,7 +415,13 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         resume: Continue what WORK holds (every stage skips what is complete); --no-resume refuses a WORK that holds runs.
         only_seeds: Train, predict and evaluate only these seeds, and write no report: one process per seed runs
             seeds in parallel (each with --threads 1); a last run without it (everything done) writes the report.
+        report_from: Rebuild the report from this per-frame file (OUT/enface_vs_barrel_frames.json of a run) alone, into OUT.
+        budget: With --report-from, the training budget (ND steps) to report when the file holds several.
     """
+    if report_from is not None:
+        md = write_report(out, read_frame_records(report_from), None, budget)
+        print(md)
+        return
     if seeds < 1:
         raise ValueError(f"seeds: expected >= 1, got {seeds}")
     if not resume and (work / "seed0").exists():
@@ -332,18 +456,14 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         print(f"seeds {sorted(set(only_seeds))} done in {times['total_s'] / 60:.1f} min; the same command without "
               "--only-seeds writes the report once every seed is done", file=sys.stderr)
         return
-    claims = judge_claims(results, bootstrap)
-    table = summarise(results, names)
     out.mkdir(parents=True, exist_ok=True)
     pictures = copy_headline_pictures(work / "seed0" / "eval" / "figures", out)
     info = {"size": dataclasses.asdict(size), "full": full, "seeds": seeds, "threads": threads, "bootstrap": bootstrap,
             "simset": sim_info, "times": times, "checkpoints": ckpts_all,
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
-            "evaluations": [str(work / f"seed{k}" / "eval" / "results.json") for k in range(seeds)]}
-    atomic_write_text(out / "enface_vs_barrel.json", json.dumps({**info, "table": table, "claims": claims}, indent=2, default=str))
-    md = report(out, info, table, claims, pictures, (work / "seed0" / "eval" / "table1.md").read_text())
-    atomic_write_text(out / "enface_vs_barrel.md", md + "\n")
-    print(md)
+            "evaluations": [str(work / f"seed{k}" / "eval" / "results.json") for k in range(seeds)], "pictures": pictures,
+            "out": str(out)}
+    print(finish(out, results, names, size.nd_steps, info, (work / "seed0" / "eval" / "table1.md").read_text()))
 
 
 def report(out: Path, info: dict, table: dict, claims: list[dict], pictures: dict, table1_seed0: str) -> str:
