@@ -32,8 +32,8 @@ import math
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Annotated, Union
+from dataclasses import asdict, dataclass, field, replace
+from typing import Annotated, Literal, Union
 from pathlib import Path
 
 import numpy as np
@@ -64,16 +64,21 @@ TOOL = "colonorm evaluate"
 
 
 PROTOCOL = (
-    "With predicted poses, the predicted trajectory is first aligned to the ground truth by "
-    "the Procrustes similarity on the camera points, the depth scaled by its scale, and the fusion runs in "
-    "the ground-truth frame (so the voxel size is in mm); the 1-D scale search follows. Without predicted "
-    "poses, each depth map is median-scaled to the ground truth (the same factor as its depth metrics) and "
-    "fused with the ground-truth poses. Aggregation: depth metrics are averaged over the frames of a fold, "
+    "One pose source fuses every row (settings.poses, named in the table). 'ground-truth' (default): each depth "
+    "map is median-scaled to the ground truth (the same factor as its depth metrics) and fused with the "
+    "ground-truth poses, whether or not the method predicts poses. 'predicted': the method's pose.txt is first "
+    "aligned to the ground truth by the Procrustes similarity on the camera points, the depth scaled by its "
+    "scale, and the fusion runs in the ground-truth frame (so the voxel size is in mm); a row without pose.txt "
+    "gets no Chamfer distance. The 1-D scale search follows either way. Aggregation: depth metrics are averaged over the frames of a fold, "
     "then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences "
     "(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of "
     "that type and the Chamfer distance uses the sequences whose frames are all of that type."
 )
 """How poses, scale and aggregation are handled (the **(choices)** of this evaluation)."""
+
+
+POSE_SOURCES = ("ground-truth", "predicted")
+"""Where the poses that fuse every row's depth come from (:data:`PROTOCOL`)."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +101,14 @@ class EvalSettings:
     resize_predictions: bool = False
     # valid only when the prediction's view is a plain resize of the ground-truth image
     """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
+    poses: Annotated[Literal["ground-truth", "predicted"], tyro.conf.Suppress] = "ground-truth"
+    # set by evaluate's --poses; 'ground-truth' as benchmarks/enface_vs_barrel.py fuses, so a depth-only row
+    # and a row with poses are fused alike
+    """Poses that fuse every row's depth: 'ground-truth' or 'predicted' (the method's pose.txt; see PROTOCOL)."""
+
+    def __post_init__(self):
+        if self.poses not in POSE_SOURCES:
+            raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {self.poses!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,7 +296,10 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         res["notes"].append(f"no Chamfer distance: pose.txt has {len(gt_T)} poses for {n} frames")
         return
     K = gtv.camera.K
-    if pred_poses is not None:
+    if settings.poses == "predicted" and pred_poses is None:
+        res["notes"].append("no Chamfer distance: poses 'predicted' and the prediction has no pose.txt")
+        return
+    if settings.poses == "predicted":
         try:
             pre = align_trajectories(pred_poses, gt_T, settings.align)
         except MetricError as e:
@@ -452,6 +468,7 @@ def evaluate(
     refiner_iterations: tuple[int, ...] = (1,),
     names: tuple[str, ...] = (),
     settings: EvalSettings = EvalSettings(),
+    poses: Literal["ground-truth", "predicted"] = "ground-truth",
     figures: bool = True,
     figure_frames: int = 3,
     progress: bool = True,
@@ -472,6 +489,7 @@ def evaluate(
         refiner_iterations: NR iterations per refiner row ("n x NR").
         names: Method names, per prediction folder, checkpoint, then refiner and count (default: the folder names).
         settings: Metric, fusion, Chamfer and coverage settings.
+        poses: Poses that fuse every row for the Chamfer distance: ground-truth (default) or predicted (the rows' pose.txt).
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
         progress: Show progress bars.
@@ -481,6 +499,9 @@ def evaluate(
 
     t_start = time.perf_counter()
     data_root, out = Path(data_root), Path(out)
+    if poses not in POSE_SOURCES:
+        raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {poses!r}")
+    settings = replace(settings, poses=poses)
     methods = _methods(tuple(Path(p) for p in predictions), tuple(Path(c) for c in checkpoints), tuple(Path(r) for r in refiners),
                        refiner_iterations, names)
     fold_obj, tests = _test_sequences(data_root, Path(folds))
@@ -628,6 +649,7 @@ def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: 
         "data_root": str(data_root),
         "folds": {"path": str(folds), "sha256": file_sha256(folds), "k": fold_obj.k, "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
+        "poses": cache.settings.poses,
         "protocol": PROTOCOL,
         "provenance": {"checkpoints": run_configs, "settings": cache.settings_d, "figures": cache.figures,
                        "figure_frames": cache.figure_frames, "predictions": {n: str(p) for n, p in zip(methods, roots)},
@@ -637,5 +659,5 @@ def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: 
     return _jsonable(report)
 
 
-__all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",
+__all__ = ["POSE_SOURCES", "EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",
            "read_prediction"]

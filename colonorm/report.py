@@ -24,12 +24,20 @@ def _fmt(s: Summary | dict | None, digits: int = 3, std: bool = False) -> str:
     d = s.to_dict() if isinstance(s, Summary) else s
     if d.get("n", 0) == 0 or d.get("mean") is None or not math.isfinite(d["mean"]):
         return "-"
+    if std and d.get("n") == 1:  # a spread over one value says nothing: name the count instead
+        return f"{d['mean']:.{digits}f} (n = 1)"
     return f"{d['mean']:.{digits}f}" + (f" +- {d['std']:.{digits}f}" if std and d.get("std") is not None else "")
 
 
-def _table(rows: list[tuple[str, dict, dict | None, int]], chamfer_digits: int = 3) -> list[str]:
-    """Markdown rows ``(method, depth summaries, Chamfer summary, failed frames)``."""
-    head = "| Method | " + " | ".join(_TABLE_NAMES.values()) + " | Chamfer (mm) | failed frames |"
+POSE_NAMES = {"ground-truth": "ground-truth poses", "predicted": "predicted poses"}
+"""How the table's Chamfer column names the pose source of the fusion (results.json ``poses``)."""
+
+
+def _table(rows: list[tuple[str, dict, dict | None, int]], chamfer_digits: int = 3, poses: str | None = None) -> list[str]:
+    """Markdown rows ``(method, depth summaries, Chamfer summary, failed frames)``; ``poses``: the fusion's pose
+    source, named in the Chamfer column's head (None, a report older than the setting: not named)."""
+    chamfer = "Chamfer (mm)" if poses is None else f"Chamfer (mm, {POSE_NAMES.get(poses, poses)})"
+    head = "| Method | " + " | ".join(_TABLE_NAMES.values()) + f" | {chamfer} | failed frames |"
     lines = [head, "|" + "---|" * (len(_TABLE_NAMES) + 3)]
     for name, depth, ch, failed in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(depth.get(k)) for k in _TABLE_NAMES) + f" | {_fmt(ch, chamfer_digits, True)} | "
@@ -96,9 +104,11 @@ def markdown(report: dict) -> list[str]:
     md = [f"# Table 1: depth and reconstruction ({k} fold{'s' if k != 1 else ''}, {n_seq} test sequence{'s' if n_seq != 1 else ''})", "",
           "Depth: per-image median scaling, valid ground truth in (0, 100) mm; mean over folds of the per-fold frame means. "
           "Chamfer: ground truth -> reconstruction after Procrustes (camera points) and a 1-D scale search, mm, "
-          "mean +- std over test sequences.", ""]
+          "mean +- std over test sequences" + ("." if report.get("poses") is None else
+                                                f"; every row fused through the {POSE_NAMES.get(report['poses'], report['poses'])}."), ""]
+    poses = report.get("poses")
     md += _table([(m, v["overall"]["depth"], v["overall"]["chamfer_mm"], v["overall"].get("failed_frames", 0))
-                  for m, v in methods.items()])
+                  for m, v in methods.items()], poses=poses)
     for m, v in methods.items():
         nf = v["overall"].get("failed_frames", 0)
         if nf:
@@ -111,7 +121,7 @@ def markdown(report: dict) -> list[str]:
             n = max((v["by_view_type"].get(vt, {}).get("frames", 0) for v in methods.values()), default=0)
             md += [f"### {vt} ({n} frames)", ""]
             md += _table([(m, v["by_view_type"].get(vt, {}).get("depth", {}), v["by_view_type"].get(vt, {}).get("chamfer_mm"),
-                           v["by_view_type"].get(vt, {}).get("failed_frames", 0)) for m, v in methods.items()])
+                           v["by_view_type"].get(vt, {}).get("failed_frames", 0)) for m, v in methods.items()], poses=poses)
             md.append("")
     if k > 1:
         md += ["## Per fold", ""]
@@ -119,9 +129,10 @@ def markdown(report: dict) -> list[str]:
             md += [f"### fold {f}: {', '.join(report['folds']['test'][f])}", ""]
             md += _table([(m, v["by_fold"].get(str(f), {}).get("depth", {}), v["by_fold"].get(str(f), {}).get("chamfer_mm"),
                            v["by_fold"].get(str(f), {}).get("failed_frames", 0))
-                          for m, v in methods.items()])
+                          for m, v in methods.items()], poses=poses)
             md.append("")
-    md += ["## Per sequence", "", "| Method | Sequence | Abs Rel | RMSE (mm) | Chamfer (mm) | symmetric (mm) | F@2mm | hole recall | hole precision | notes |",
+    ch_head = "Chamfer (mm)" if poses is None else f"Chamfer (mm, {POSE_NAMES.get(poses, poses)})"
+    md += ["## Per sequence", "", f"| Method | Sequence | Abs Rel | RMSE (mm) | {ch_head} | symmetric (mm) | F@2mm | hole recall | hole precision | notes |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for m, v in methods.items():
         for s, r in v["sequences"].items():
@@ -153,4 +164,4 @@ def markdown(report: dict) -> list[str]:
     return md
 
 
-__all__ = ["EvaluationError", "markdown", "summaries"]
+__all__ = ["POSE_NAMES", "EvaluationError", "markdown", "summaries"]

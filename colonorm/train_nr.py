@@ -45,6 +45,13 @@ extended), ``model.pt`` (final weights and config), ``loss_curves.png``
 seeded function of (seed, phase, epoch), and the RNG state is checkpointed, so a resumed run continues
 bit-for-bit where it stopped. Validation (at every phase end, on ``val_data`` or the fold's test split
 when it has ground truth): Abs Rel of the refined depth (median-scaled) and the mean normal angle.
+
+Integration spikes: every log line's ``integration_spikes`` counts the refinement steps (per image, of the
+training forwards, target and source) since the previous log line whose depth left its input depth by more
+than :data:`colonorm.models.refine.SPIKE_FACTOR` at some pixel (:attr:`colonorm.models.refine.Refinement.jumps`);
+TensorBoard plots it as ``phase<k>/integration_spikes``. A run's count is the sum of the field over its
+``log.jsonl`` (a resume restarts the interval it was in). :attr:`colonorm.models.refine.RefineConfig.grazing_eps`
+is the guard against them.
 """
 
 from __future__ import annotations
@@ -335,6 +342,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
     depth0 = depth0.to(dev) if depth0 is not None else None
     normals0 = normals0.to(dev) if normals0 is not None else None
     out = model(rgb, K, mask, depth0, normals0, integrator=kind, precision=precision)
+    spikes = out.spikes()
     zero = rgb.new_zeros(())
     parts = {"gt": zero, "norm": zero, "dfn": zero}
 
@@ -352,6 +360,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
             d_s, n_s = init_fn(batch, True)
             src = model(batch["src_rgb"][:, 0], K, mask, d_s.to(dev) if d_s is not None else None,
                         n_s.to(dev) if n_s is not None else None, integrator=kind, precision=precision)
+            spikes += src.spikes()
             parts["norm"] = refined_normal_consistency(out.normals, src.normals, out.K, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
     if phase in (2, 3):
         fov = mask if mask is not None else None
@@ -371,7 +380,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
             angle = float(torch.rad2deg(torch.acos(cos))[gt_mask].mean())
         else:
             abs_rel = angle = float("nan")
-    return {"total": total, **parts, "abs_rel": abs_rel, "normal_deg": angle}
+    return {"total": total, **parts, "abs_rel": abs_rel, "normal_deg": angle, "integration_spikes": spikes}
 
 
 def train_step(model: NormalDepthRefiner, optimizer: torch.optim.Optimizer, batch: dict, phase: int,
@@ -598,6 +607,8 @@ class _NRRun:
         self.ckpt_path = folder.path / CHECKPOINT
         self.at = _resume_nr(cfg, self.ckpt_path, self.model, resolved, data, self.device)
         self.last: dict = {}
+        self.spikes = 0
+        """Integration spikes since the last log line (module docstring)."""
         self.last_val: dict = {}
         self.events: EventLog | None = None
         self.panel_item = None
@@ -667,6 +678,7 @@ class _NRRun:
                 self.model.train()
                 self.last = train_step(self.model, optimizer, to_device(batch, self.device), phase, cfg.weights, self.init_fn,
                                        self.precision)
+                self.spikes += self.last["integration_spikes"]
                 at.done[i] += 1
                 at.global_step += 1
                 bar.update(1)
@@ -674,7 +686,8 @@ class _NRRun:
                 step = at.done[i]
                 if step % cfg.log_every == 0 or step == n_steps:
                     self._log({"phase": phase, "step": step, "global_step": at.global_step, "time_s": time.perf_counter() - t0,
-                               **self.last})
+                               **self.last, "integration_spikes": self.spikes})
+                    self.spikes = 0
                 interrupted = stop.requested
                 if step == n_steps or at.global_step % cfg.checkpoint_every == 0 or interrupted:
                     self._save(optimizer)

@@ -124,6 +124,14 @@ class RefineConfig:
     detach_integration: bool = False
     # False lets the depth terms train the normal net too (phase 1 relies on it)
     """Integrate detached normals, so depth losses train only the integrator (FastNFPS)."""
+    grazing_eps: float = 0.05
+    # Safeguard (no counterpart in the paper or FastNFPS, whose integrator is a network). A refined normal
+    # almost in its ray's tangent plane (n.r ~ 0) makes the normal-implied log-depth step ~1 / (eps f) per
+    # pixel, so with colonorm.integrate's own 1e-3 one such pixel moved the integrated depth by 10^4-10^5
+    # and, through the mean anchor, the whole map (tests/colonorm/test_refine.py); its huge gradient then
+    # threw the optimiser off for a few steps. 0.05 (87 deg) bounds that step and leaves the integration of
+    # rendered normals as it was (benchmarks/nr_spikes.py, BENCHMARKS.md). Models saved before it: 1e-3.
+    """Analytic integrator's grazing guard: -n.r/|r| of a refined normal counts as at least this (cosine)."""
 
     def __post_init__(self):
         for name in ("iterations", "coarsest", "width", "resblocks", "integrator_width"):
@@ -138,6 +146,8 @@ class RefineConfig:
             raise ValueError(f"profile: expected one of {PROFILES}, got {self.profile!r}")
         if not (math.isfinite(self.mu) and self.mu >= 0):
             raise ValueError(f"mu: expected a finite angular attenuation >= 0, got {self.mu}")
+        if not (math.isfinite(self.grazing_eps) and 0 < self.grazing_eps < 1):
+            raise ValueError(f"grazing_eps: expected a cosine in (0, 1), got {self.grazing_eps}")
         for name in ("max_log_step", "residual_clip", "flat_depth"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -150,7 +160,13 @@ class RefineConfig:
 
 
 # fields added after the first NR models were saved, with the behaviour those models had
-LEGACY_FIELDS = {"detach_between_scales": False, "separate_first_scale": False, "detach_integration": False}
+LEGACY_FIELDS = {"detach_between_scales": False, "separate_first_scale": False, "detach_integration": False,
+                 "grazing_eps": 1e-3}
+
+SPIKE_FACTOR = 10.0
+"""A refinement step whose depth leaves its input depth by more than this factor at some masked pixel
+is an integration spike (:attr:`Refinement.jumps`; counted by train-nr). A healthy step moves a pixel by
+well under 3x (the neural integrator cannot move it by more than ``exp(max_log_step)``)."""
 
 
 def upgrade_config_dict(d: dict) -> dict:
@@ -170,6 +186,9 @@ class Refinement:
     ``depths[i]`` ``(B, 1, h, w)`` mm (up to the scale of the initial depth), ``normals[i]``
     ``(B, 3, h, w)`` the refined normals that produced it, ``K[i]`` and ``masks[i]`` (bool) at that
     resolution, ``scale[i]`` the scale index (0 = coarsest), ``iteration[i]`` the step at that scale.
+    ``jumps[i]`` ``(B,)`` (detached) is that step's largest ``|log(D_out / D_in)|`` over the mask, the
+    new depth against the depth the step started from (both at masked mean 1): the spike diagnostic
+    (:data:`SPIKE_FACTOR`, :meth:`spikes`).
     """
 
     depths: list[torch.Tensor] = field(default_factory=list)
@@ -178,6 +197,11 @@ class Refinement:
     masks: list[torch.Tensor] = field(default_factory=list)
     scale: list[int] = field(default_factory=list)
     iteration: list[int] = field(default_factory=list)
+    jumps: list[torch.Tensor] = field(default_factory=list)
+
+    def spikes(self, factor: float = SPIKE_FACTOR) -> int:
+        """How many (step, image) pairs moved some pixel by more than ``factor`` (integration spikes)."""
+        return int(sum(int((j > math.log(factor)).sum()) for j in self.jumps))
 
     @property
     def depth(self) -> torch.Tensor:
@@ -454,7 +478,7 @@ def _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_n
     ``N``: the previous refined normals or None; ``mm_per_unit`` ``(B, 1, 1, 1)``: mm per unit of ``D`` (up to the
     initial depth's own scale); ``light_offset`` ``(3,)`` mm or None; ``step``: the index of this step over all
     scales (which :class:`StepNets` network runs). Returns the new depth, the refined normals ``(B, 3, h, w)`` and
-    the updated ``mm_per_unit``.
+    the updated ``mm_per_unit`` and the step's jump (:attr:`Refinement.jumps`).
     """
     mean = masked_mean(D, m_s)
     D = D / mean
@@ -468,12 +492,16 @@ def _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_n
     with precision.context():
         N = _step_net(normal_net, step)(precision.images(torch.cat(parts, 1)), n_in, r_s)
     N_int = N.detach() if cfg.detach_integration else N
+    D_in = D
     if integrator == "analytic":
-        D = integrate_normals(N_int, K_s, m_s, reference=D, cache=cache)
+        D = integrate_normals(N_int, K_s, m_s, reference=D, eps=cfg.grazing_eps, cache=cache)
     else:
         with precision.context():
             D = _step_net(integrator, step)(N_int, D, K_s, m_s)
-    return D, N, mm_per_unit
+    with torch.no_grad():
+        ratio = (D.float() / D_in.float()).clamp(min=1e-30).log().abs()
+        jump = torch.where(m_s, ratio, torch.zeros_like(ratio)).flatten(1).max(1).values
+    return D, N, mm_per_unit, jump
 
 
 def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator, cfg: RefineConfig,
@@ -511,8 +539,9 @@ def refine(rgb: torch.Tensor, K: torch.Tensor, normal_net: NormalNet, integrator
         if k > 0:
             D, N = _to_next_scale(D, N, (h, w), r_s, cfg.detach_between_scales)
         for it in range(cfg.iterations):
-            D, N, mm_per_unit = _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_net, integrator,
-                                             len(out.depths), cfg, cache, precision)
+            D, N, mm_per_unit, jump = _refine_step(D, N, rgb_s, K_s, r_s, m_s, mm_per_unit, light_offset, normal_net, integrator,
+                                                   len(out.depths), cfg, cache, precision)
+            out.jumps.append(jump)
             out.depths.append(D * s0)
             out.normals.append(N)
             out.K.append(K_s)
@@ -565,5 +594,5 @@ class NormalDepthRefiner(nn.Module):
                       mask, depth, normals, self.cache, precision)
 
 
-__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
+__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "SPIKE_FACTOR", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
            "StepNets", "config_from_dict", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]

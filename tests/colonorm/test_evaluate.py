@@ -281,3 +281,43 @@ def test_evaluate_records_the_light_each_refiner_assumed(root):
         at = {mu: refine(rgb, K_t, model.normal_net, model.integrator, dataclasses.replace(cfg, mu=mu)).depth[0, 0].numpy() for mu in (3.5, 2.0)}
     written = tifffile.imread(pred / "0000_depth.tiff")
     assert np.abs(written - at[3.5]).max() < 0.01 * np.abs(at[2.0] - at[3.5]).max()
+
+
+def test_one_pose_source_fuses_every_row_and_the_table_names_it(root):
+    """Oracle: the ground-truth depth as prediction. Fused through the ground-truth poses it gives back the
+    plane (Chamfer ~0) whatever pose.txt says; through a predicted trajectory that no similarity maps onto the
+    true one (cameras pushed 5 mm in and out along their axis) the Chamfer grows; a predicted trajectory equal to
+    the truth up to scale (depth at the same scale) gives the plane again; and a row without pose.txt gets no Chamfer with 'predicted'."""
+    preds = {}
+    for name, shift in (("exact", None), ("twisted", [0.0, 5.0, -5.0, 5.0]), ("scaled", [0.0] * N)):
+        d = root / name / "plane"
+        d.mkdir(parents=True)
+        for i in range(N):
+            # the scaled row predicts depth and trajectory at one (twice the true) scale, as a monocular method does
+            tifffile.imwrite(d / f"{i:04d}_depth.tiff", encode_depth(np.full((H, W), Z * (2 if name == "scaled" else 1), np.float32)))
+        if shift is not None:
+            T = poses()
+            T[:, 2, 3] += shift
+            T[:, :3, 3] *= 2.0 if name == "scaled" else 1.0
+            (d / "pose.txt").write_text(format_poses(T))
+        preds[name] = root / name
+    rows = tuple(preds.values())
+    gt_rep = evaluate(root / "data", root / "folds.json", rows, root / "out_gt", settings=SETTINGS, progress=False, figures=False)
+    pr_rep = evaluate(root / "data", root / "folds.json", rows, root / "out_pred", settings=SETTINGS, progress=False, figures=False,
+                      poses="predicted")
+    gt_ch = {m: v["sequences"]["plane"].get("chamfer_mm") for m, v in gt_rep["methods"].items()}
+    pr_ch = {m: v["sequences"]["plane"].get("chamfer_mm") for m, v in pr_rep["methods"].items()}
+    assert all(c < 0.3 for c in gt_ch.values()), gt_ch
+    assert pr_ch["scaled"] < 0.3 and pr_ch["twisted"] > 1.0 and pr_ch["exact"] is None, pr_ch
+    assert any("poses 'predicted' and the prediction has no pose.txt" in n for n in pr_rep["methods"]["exact"]["sequences"]["plane"]["notes"])
+    assert {v["sequences"]["plane"]["fusion_poses"].split()[0] for v in gt_rep["methods"].values()} == {"ground"}
+    assert gt_rep["poses"] == "ground-truth" and pr_rep["poses"] == "predicted"
+    assert json.loads((root / "out_pred" / "results.json").read_text())["provenance"]["settings"]["poses"] == "predicted"
+    gt_md, pr_md = ((root / o / "table1.md").read_text() for o in ("out_gt", "out_pred"))
+    assert "| Chamfer (mm, ground-truth poses) |" in gt_md and "| Chamfer (mm, predicted poses) |" in pr_md
+    assert "every row fused through the ground-truth poses" in gt_md
+    # one test sequence: the Chamfer cells name n instead of a spread over one value
+    assert "+- 0.000" not in gt_md and f"{gt_ch['exact']:.3f} (n = 1)" in gt_md
+    with pytest.raises(EvaluationError, match="poses: expected one of ground-truth, predicted, got 'aligned'"):
+        evaluate(root / "data", root / "folds.json", rows, root / "out_bad", settings=SETTINGS, progress=False, poses="aligned")
+    assert not (root / "out_bad").exists()

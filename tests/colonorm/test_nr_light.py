@@ -241,7 +241,7 @@ def test_models_saved_before_the_record_load_with_the_light_they_had(tmp_path):
     its model config - mu 2.0 by default, or the mu it was given - and the same outputs as its networks."""
     torch.manual_seed(0)
     for mu in (2.0, 3.0):
-        net = NormalDepthRefiner(dataclasses.replace(SMALL, mu=mu))
+        net = NormalDepthRefiner(dataclasses.replace(SMALL, mu=mu, grazing_eps=LEGACY_FIELDS["grazing_eps"]))  # as they were
         model_cfg = {k: v for k, v in dataclasses.asdict(net.cfg).items() if k not in LEGACY_FIELDS}
         path = tmp_path / f"old{mu:g}" / "model.pt"
         path.parent.mkdir()
@@ -270,7 +270,8 @@ def test_a_record_that_contradicts_the_model_config_is_refused(tmp_path):
 def test_a_run_from_before_the_record_resumes_as_it_was(tmp_path):
     """Oracle: a saved config stripped of the light fields and the FastNFPS fields, upgraded, shows no
     change against the config of the same run today (so a resume goes on), while another light does."""
-    fit_nr(short_run(tmp_path), dataset=[item()])
+    # a run of before had the legacy value of every later model field (a run of today with another one is refused)
+    fit_nr(short_run(tmp_path, model=dataclasses.replace(SMALL, grazing_eps=LEGACY_FIELDS["grazing_eps"])), dataset=[item()])
     now = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     old = {k: v for k, v in now.items() if k not in ("light", "light_model")}
     old["model"] = {k: v for k, v in now["model"].items() if k not in LEGACY_FIELDS}

@@ -5,9 +5,12 @@ integrator, which must return the flat init unchanged and an ND init up to discr
 camera-facing outputs at every step; gradients reaching every parameter; L_dfn decreasing when only
 the neural integrator trains; checked messages for bad input; the FastNFPS options: a detached path
 carries exactly no gradient (None) where the attached one carries a non-zero one, separate first-step
-networks share no parameter and a perturbation of one set changes only the steps that run it.
+networks share no parameter and a perturbation of one set changes only the steps that run it; one
+refined normal turned into its ray's tangent plane, which the analytic integration turns into a spike
+of 10^5 without the grazing guard and into a bounded step with it.
 """
 
+import math
 import re
 
 import pytest
@@ -346,6 +349,43 @@ def test_config_saved_before_the_fastnfps_fields_loads_as_it_behaved():
     old = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(RefineConfig(light_offset=(1.0, 0.0, 0.5))).items()
            if k not in LEGACY_FIELDS}
     cfg = config_from_dict(old)
-    assert cfg == RefineConfig(light_offset=(1.0, 0.0, 0.5))
+    assert cfg == RefineConfig(light_offset=(1.0, 0.0, 0.5), grazing_eps=1e-3)
     assert not (cfg.detach_between_scales or cfg.separate_first_scale or cfg.detach_integration)
-    assert set(LEGACY_FIELDS) == {"detach_between_scales", "separate_first_scale", "detach_integration"}
+    assert set(LEGACY_FIELDS) == {"detach_between_scales", "separate_first_scale", "detach_integration", "grazing_eps"}
+    assert cfg.grazing_eps == 1e-3  # the analytic integrator's guard those models were trained with
+
+
+class _PlaneNormals(torch.nn.Module):
+    """A stand-in normal net: the normals of the current depth (exact for a plane), with one pixel's normal
+    turned almost into the tangent plane of its ray (``n . r / |r| = -1e-4``) when ``grazing``."""
+
+    def __init__(self, grazing: bool):
+        super().__init__()
+        self.grazing = grazing
+
+    def forward(self, x, n_in, r):
+        n = n_in.clone()
+        if self.grazing:
+            ray = r[0, :, 12, 16] / r[0, :, 12, 16].norm()
+            t = torch.tensor([1.0, 0.0, 0.0]) - ray[0] * ray
+            n[0, :, 12, 16] = t / t.norm() - 1e-4 * ray
+        return n
+
+
+def test_one_grazing_normal_spikes_the_analytic_integration_unless_guarded():
+    """Oracle: a fronto-parallel plane and its own normals integrate to the same depth (jump 0, no spike);
+    one grazing normal makes the plane-exact / midpoint edge target ~1 / (eps f) per pixel, so with the
+    integrator's own guard (1e-3) that pixel's depth moves by > 10^4 (a spike) and the whole map is off
+    (its median moved by the mean anchor); RefineConfig.grazing_eps (default) bounds the same step to under 1.5x."""
+    H, W = 24, 32
+    K = camera(H, W, f=20.0)
+    rgb = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(0))
+    depth = torch.full((1, 1, H, W), 40.0)
+    for grazing, eps, lo, hi in ((False, 1e-3, 0.0, 1e-5), (True, 1e-3, math.log(1e4), math.inf),
+                                 (True, RefineConfig().grazing_eps, 0.0, math.log(1.5))):
+        out = refine(rgb, K, _PlaneNormals(grazing), "analytic", RefineConfig(coarsest=64, grazing_eps=eps), depth=depth)
+        assert len(out.jumps) == 1 and out.jumps[0].shape == (1,)
+        assert lo <= float(out.jumps[0]) <= hi, (grazing, eps, float(out.jumps[0]))
+        assert out.spikes() == (1 if eps == 1e-3 and grazing else 0)
+    with pytest.raises(ValueError, match="grazing_eps: expected a cosine in"):
+        RefineConfig(grazing_eps=0.0)

@@ -316,3 +316,24 @@ def test_killed_run_resumes_bit_for_bit(tmp_path):
     # a resume with another experiment's settings is refused
     with pytest.raises(ValueError, match="trained with another config .*batch_size: 1 -> 2"):
         fit_nr(TrainNRConfig(out=tmp_path / "killed", **{**base, "batch_size": 2}), dataset=data)
+
+
+def test_integration_spikes_are_counted_per_log_interval(tmp_path, monkeypatch):
+    """Oracle: with every refinement forward made to report one spike, each log line's integration_spikes
+    is the number of forwards since the previous line (one per step here: no source forward with
+    weights.normal = 0), in log.jsonl and in TensorBoard."""
+    from colonorm.models.refine import Refinement
+
+    monkeypatch.setattr(Refinement, "spikes", lambda self, factor=10.0: 1)
+    data = [item(frame=5), item(src_offset=(-1.0, 2.0, 2.0), frame=6)]
+    cfg = TrainNRConfig(out=tmp_path / "run", model=SMALL, steps=(3, 2, 1), batch_size=2, log_every=2, checkpoint_every=10,
+                        progress=False, weights=NRLossWeights(normal=0.0), image_every=0)
+    fit_nr(cfg, dataset=data)
+    lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines() if '"total"' in x]
+    assert [(x["phase"], x["step"], x["integration_spikes"]) for x in lines] == [(1, 2, 2), (1, 3, 1), (2, 2, 2), (3, 1, 1)]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (f,) = (tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*")
+    ea = EventAccumulator(str(f), size_guidance={"scalars": 0})
+    ea.Reload()
+    assert [(e.step, e.value) for e in ea.Scalars("phase1/integration_spikes")] == [(2, 2.0), (3, 1.0)]

@@ -4,7 +4,7 @@ Integrating the rendered ground-truth normals must give back the rendered z-dept
 factor: on a tilted plane, on a sphere cap and on a colon frame (away from occlusions). Any error in
 the sign convention (OpenCV frame), in the pixel-centre convention or in the discretisation shows up
 as a shape error far above the 1 % bound. NR overfitted to one rendered colon frame must beat the
-depth it started from.
+depth it started from, read once at its last step, with no integration spike on the way.
 """
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
@@ -134,21 +134,21 @@ def test_nr_overfits_a_rendered_colon_frame(colon_frame):
         return float(((alpha * d - depth_gt).abs() / depth_gt.clamp(min=1e-6))[m].mean())
 
     e0 = depth_error(init)
-    # The error is read every 10 steps from step 50 on and the best reading is kept (early stopping on the
-    # frame itself): the analytic integration occasionally blows up for one step (the integrated depth
-    # ~100x off, recovered a few steps later), which a single reading at step 100 would hit by chance.
-    best = (float("inf"), None)
-    for step in range(1, 101):
+    # One reading, at the last step. With the analytic integrator's own grazing guard (grazing_eps 1e-3) this
+    # run spiked at step 48 (one pixel's depth moved 16x, the error doubled for a few steps); RefineConfig's
+    # grazing_eps keeps every step of it under the spike factor (benchmarks/nr_spikes.py).
+    spikes = 0
+    for _ in range(100):
         out = model(rgb, Kf, mask=m, depth=init)
+        spikes += out.spikes()
         loss = gt_loss(out.normals, out.depths, normals_gt, depth_rel, m)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if step >= 50 and step % 10 == 0:
-            with torch.no_grad():
-                now = model(rgb, Kf, mask=m, depth=init)
-            best = min(best, (depth_error(now.depth), now), key=lambda b: b[0])
-    e1, out = best
+    with torch.no_grad():
+        out = model(rgb, Kf, mask=m, depth=init)
+    e1 = depth_error(out.depth)
+    assert spikes == 0
     assert e1 < 0.6 * e0, (e0, e1)
     # and the refined normals are closer to the truth than the initial depth's normals
     n0 = normals_from_depth(init, Kf)
