@@ -448,7 +448,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         dirs = predict_all(run, data, ckpts)
         t1 = time.perf_counter()
         res = evaluate(data, data / "folds.json", tuple(dirs[n] for n in names), run / "eval", names=names,
-                       settings=EvalSettings(chamfer=chamfer), figures=(k == 0), progress=True)
+                       settings=EvalSettings(chamfer=chamfer), poses="ground-truth", figures=(k == 0), progress=True)
         times["evaluate_s"][k] = time.perf_counter() - t1
         results.append(res)
     times["total_s"] = time.perf_counter() - t0
