@@ -74,10 +74,10 @@ def eval_root(tmp_path_factory):
                     z = raw * (100 / 65535) * 0.5 * (1 + 0.05 * rng.standard_normal(raw.shape))
                     raw = np.where(raw > 0, np.round(65535 * np.clip(z / 100, 0, 1)), 0).astype(np.uint16)
                 tifffile.imwrite(d / p.name, raw)
-            if method == "perturbed":  # poses at the same half scale
-                P = parse_poses((root / "data" / s / "pose.txt").read_text())
-                P[:, :3, 3] *= 0.5
-                (d / "pose.txt").write_text(format_poses(P))
+            # predicted poses: the true ones, and for the perturbed row at the same half scale as its depth
+            P = parse_poses((root / "data" / s / "pose.txt").read_text())
+            P[:, :3, 3] *= 0.5 if method == "perturbed" else 1.0
+            (d / "pose.txt").write_text(format_poses(P))
     folds = {"format": "colonorm-folds", "seed": 0, "test_per_fold": 1, "sequences": ["seqA", "seqB"],
              "folds": [{"fold": 0, "train": ["seqB"], "test": ["seqA"]}, {"fold": 1, "train": ["seqA"], "test": ["seqB"]}]}
     (root / "folds.json").write_text(json.dumps(folds))
@@ -91,7 +91,7 @@ SETTINGS = EvalSettings(fusion=FusionConfig(voxel_mm=VOXEL, trunc_mm=3 * VOXEL, 
 def test_evaluate_end_to_end(eval_root):
     out = eval_root / "out"
     rep = evaluate(eval_root / "data", eval_root / "folds.json", (eval_root / "pred" / "gt", eval_root / "pred" / "perturbed"),
-                   out, settings=SETTINGS, figure_frames=1, progress=False)
+                   out, settings=SETTINGS, figure_frames=1, progress=False, poses="predicted")  # each row's pose.txt
     gt, pert = rep["methods"]["gt"]["overall"], rep["methods"]["perturbed"]["overall"]
     assert gt["depth"]["abs_rel"]["mean"] < 1e-4 and gt["depth"]["rmse_mm"]["mean"] < 0.01  # uint16 rounding only
     assert gt["frames"] == 18 and gt["depth"]["abs_rel"]["n"] == 2  # two folds
@@ -122,7 +122,7 @@ def test_evaluate_end_to_end(eval_root):
     cache = out / "cache" / "gt" / "seqA.json"
     stamp = cache.stat().st_mtime_ns
     rep2 = evaluate(eval_root / "data", eval_root / "folds.json", (eval_root / "pred" / "gt",), out, settings=SETTINGS,
-                    figure_frames=1, progress=False)
+                    figure_frames=1, progress=False, poses="predicted")
     assert cache.stat().st_mtime_ns == stamp
     assert rep2["methods"]["gt"]["overall"]["chamfer_mm"] == gt["chamfer_mm"]
 
