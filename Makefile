@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/loader_speed.py --out benchmarks/results
 	$(PY) benchmarks/normdepth_speed.py --out benchmarks/results --threads 1
 	$(PY) benchmarks/nr_speed.py --out benchmarks/results
+	$(PY) benchmarks/nr_spikes.py --out benchmarks/results
 	$(PY) benchmarks/recon.py --out benchmarks/results
 	$(PY) benchmarks/speed.py --out benchmarks/results
 	$(PY) benchmarks/precision.py --out benchmarks/results

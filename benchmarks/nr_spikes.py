@@ -144,12 +144,23 @@ def summary_rows(runs: list[dict], gt_err: dict[float, float]) -> list[dict]:
     return rows
 
 
-def markdown(rows: list[dict], args: Args, seconds: float) -> str:
+def cpu_model() -> str:
+    """The CPU's model name (Linux), else the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def markdown(rows: list[dict], args: Args, seconds: float, cpu: str) -> str:
     lines = [
         "# NR integration spikes against the grazing guard",
         "",
         f"`python benchmarks/nr_spikes.py --out {args.out}` - seeds {list(args.seeds)}, {args.steps} steps each, "
-        f"{args.threads} torch thread(s), {platform.processor() or platform.machine()}, {seconds:.0f} s in all.",
+        f"{args.threads} torch thread(s), {cpu}, torch {torch.__version__}, {seconds:.0f} s in all (shared machine).",
         f"A spike: a refinement step moved some pixel's depth by more than {SPIKE_FACTOR:g}x.",
         "",
         "| grazing_eps | runs | spikes / steps | largest jump | worst Abs Rel, 2nd half | median last reading | runs passing | GT normals integrated, median rel |",
@@ -171,8 +182,11 @@ def main(args: Args) -> None:
     rows = summary_rows(runs, gt_err)
     seconds = time.perf_counter() - t0
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / "nr_spikes.json", json.dumps({"summary": rows, "runs": runs}, indent=1) + "\n")
-    text = markdown(rows, args, seconds)
+    cpu = cpu_model()
+    meta = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()}, "seconds": seconds, "cpu": cpu,
+            "torch": torch.__version__, "spike_factor": SPIKE_FACTOR}
+    atomic_write_text(args.out / "nr_spikes.json", json.dumps({**meta, "summary": rows, "runs": runs}, indent=1) + "\n")
+    text = markdown(rows, args, seconds, cpu)
     atomic_write_text(args.out / "nr_spikes.md", text)
     print(text)
 
