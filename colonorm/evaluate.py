@@ -69,7 +69,8 @@ PROTOCOL = (
     "ground-truth poses, whether or not the method predicts poses. 'predicted': the method's pose.txt is first "
     "aligned to the ground truth by the Procrustes similarity on the camera points, the depth scaled by its "
     "scale, and the fusion runs in the ground-truth frame (so the voxel size is in mm); a row without pose.txt "
-    "gets no Chamfer distance. The 1-D scale search follows either way. Aggregation: depth metrics are averaged over the frames of a fold, "
+    "gets no Chamfer distance. The 1-D scale search follows either way. Aggregation: depth metrics are averaged "
+    "over the frames of a fold, "
     "then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences "
     "(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of "
     "that type and the Chamfer distance uses the sequences whose frames are all of that type."
@@ -659,5 +660,5 @@ def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: 
     return _jsonable(report)
 
 
-__all__ = ["POSE_SOURCES", "EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",
-           "read_prediction"]
+__all__ = ["POSE_SOURCES", "EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown",
+           "prediction_frames", "read_prediction"]

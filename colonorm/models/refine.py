@@ -594,5 +594,5 @@ class NormalDepthRefiner(nn.Module):
                       mask, depth, normals, self.cache, precision)
 
 
-__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "SPIKE_FACTOR", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig", "Refinement",
-           "StepNets", "config_from_dict", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]
+__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "SPIKE_FACTOR", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig",
+           "Refinement", "StepNets", "config_from_dict", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]
