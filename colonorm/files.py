@@ -25,7 +25,9 @@ import json
 import os
 import platform
 import re
+import secrets
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -38,7 +40,11 @@ MANIFEST = "manifest.jsonl"
 LOCK = ".colonorm.lock"
 MANIFEST_FORMAT = "colonorm-lab manifest"
 MANIFEST_VERSION = 1
-_TMP = re.compile(r"^\.(?P<target>.+)\.[A-Za-z0-9_]{6,}\.tmp$")
+TEMP_TOKEN = secrets.token_hex(8)
+"""This process's mark on the temporaries of its atomic writes (``.NAME.<token>XXXXXXXX.tmp``). An owned folder
+records it in its manifest before the first file is written, so a later run removes only temporaries that a
+recorded run made, never a user's file that merely looks like one."""
+_TMP = re.compile(r"^\.(?P<target>.+)\.(?P<token>[0-9a-f]{16})[a-z0-9_]{8}\.tmp$")
 
 
 class FolderError(ValueError):
@@ -62,12 +68,27 @@ def file_mode() -> int:
     return 0o666 & ~mask
 
 
+def _mount_point(path: Path) -> Path:
+    """The mount point of the file system that holds ``path`` (or its nearest existing parent)."""
+    p = Path(os.path.abspath(path))
+    while not os.path.lexists(p) and p != p.parent:
+        p = p.parent
+    try:
+        dev = os.lstat(p).st_dev
+        while p != p.parent and os.lstat(p.parent).st_dev == dev:
+            p = p.parent
+    except OSError:
+        pass
+    return p
+
+
 def _os_error(path: Path, e: OSError) -> OSError:
     """``e`` with a message that names ``path`` (disk full, read-only folder, ...)."""
-    reason = e.strerror or str(e)
     if e.errno == errno.ENOSPC:
-        reason = "no space left on the device"
-    return type(e)(e.errno, f"{path}: cannot write ({reason})") if e.errno is not None else OSError(f"{path}: cannot write ({reason})")
+        message = f"no space left on {_mount_point(path)} writing {path}"
+    else:
+        message = f"{path}: cannot write ({e.strerror or e})"
+    return type(e)(e.errno, message) if e.errno is not None else OSError(message)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, exclusive: bool = False) -> None:
@@ -81,7 +102,7 @@ def atomic_write_bytes(path: str | Path, data: bytes, exclusive: bool = False) -
     if path.is_dir():
         raise IsADirectoryError(errno.EISDIR, f"{path}: is a folder, expected a file name")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{TEMP_TOKEN}", suffix=".tmp", dir=path.parent)
     except OSError as e:
         raise _os_error(path, e) from None
     try:
@@ -233,6 +254,7 @@ class OwnedFolder:
         self._unsealed: set[str] = set()
         self._mutex = threading.Lock()
         self._manifest_tool: str | None = None
+        self._tokens: set[str] = set()
 
     # -- opening and closing -------------------------------------------------------------------------
 
@@ -283,11 +305,19 @@ class OwnedFolder:
 
         lock_path = self.path / LOCK
         for _ in range(10):
-            try:
-                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, file_mode())
+            self.refuse_link(LOCK)
+            try:  # O_NOFOLLOW: a symbolic link planted at the lock's name is never followed (nor created through)
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, file_mode())
                 writable = True
             except PermissionError:  # a lock file another user left: locking needs only read access
-                fd, writable = os.open(lock_path, os.O_RDONLY), False
+                fd, writable = self._open_nofollow(lock_path, os.O_RDONLY | os.O_NONBLOCK), False
+            except OSError as e:
+                self._refuse_open_error(lock_path, e)
+            try:
+                self._refuse_not_plain(fd, lock_path)
+            except BaseException:
+                os.close(fd)
+                raise
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
@@ -303,7 +333,7 @@ class OwnedFolder:
                 raise FolderError(f"out: cannot lock {self.path} ({e.strerror or e}: the file system may not support "
                                   "flock); choose a folder on a local disk") from None
             try:  # the lock file may have been removed (and made anew) by its last holder meanwhile
-                same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
+                same = os.fstat(fd).st_ino == os.lstat(lock_path).st_ino
             except FileNotFoundError:
                 same = False
             if same:
@@ -317,6 +347,41 @@ class OwnedFolder:
             os.ftruncate(fd, 0)
             os.pwrite(fd, stamp.encode(), 0)
         self._fd = fd
+
+    # -- symbolic links -------------------------------------------------------------------------------
+
+    def refuse_link(self, name: str) -> None:
+        """:class:`FolderError` when ``name`` (relative to the folder) or a folder on its way is a symbolic
+        link: nothing is opened, written or removed through one."""
+        p = self.path
+        for part in Path(name).parts:
+            p = p / part
+            if p.is_symlink():
+                what = "bookkeeping file" if name in (LOCK, MANIFEST) else "file" if p == self.path / name else "folder"
+                raise FolderError(f"out: {p} is a symbolic link; refusing to follow it (this {what} must be a plain "
+                                  f"{'folder' if what == 'folder' else 'file'} inside {self.path}: remove the link by hand)")
+
+    def _open_nofollow(self, path: Path, flags: int, mode: int = 0o666) -> int:
+        try:
+            return os.open(path, flags | os.O_NOFOLLOW, mode)
+        except OSError as e:
+            self._refuse_open_error(path, e)
+
+    def _refuse_open_error(self, path: Path, e: OSError):
+        if e.errno == errno.ELOOP or path.is_symlink():
+            raise FolderError(f"out: {path} is a symbolic link; refusing to follow it (remove the link by hand)") from None
+        raise _os_error(path, e) from None
+
+    @staticmethod
+    def _refuse_not_plain(fd: int, path: Path) -> None:
+        """A bookkeeping file must be a plain file with one name (a hard link would let a write reach a file
+        outside the folder)."""
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise FolderError(f"out: {path} is not a plain file; remove it by hand")
+        if st.st_nlink > 1:
+            raise FolderError(f"out: {path} has {st.st_nlink} names (a hard link to a file elsewhere); refusing to "
+                              "write it: remove it by hand")
 
     def close(self) -> None:
         if self._fd is None:
@@ -368,10 +433,21 @@ class OwnedFolder:
     def _read_manifest(self) -> None:
         path = self.path / MANIFEST
         self.entries = {}
+        self._tokens = set()
+        self.refuse_link(MANIFEST)
         if not path.exists():
             return
+        fd = self._open_nofollow(path, os.O_RDONLY | os.O_NONBLOCK)
         try:
-            raw = path.read_bytes().decode()
+            self._refuse_not_plain(fd, path)
+            with os.fdopen(fd, "rb") as f:
+                fd = None
+                raw = f.read()
+        finally:
+            if fd is not None:
+                os.close(fd)
+        try:
+            raw = raw.decode()
             lines = raw.splitlines()
             if len(lines) == 1 and not raw.endswith("\n") and raw.startswith('{"format": "' + MANIFEST_FORMAT):
                 return  # the very first record was cut short: nothing was written after it
@@ -392,6 +468,9 @@ class OwnedFolder:
                 if k == len(lines) - 2:
                     break  # the last record was cut short by a crash: its file was never written
                 raise FolderError(f"out: {path}: line {k + 2} is not JSON; choose another folder") from None
+            if isinstance(rec, dict) and set(rec) == {"temporaries"} and isinstance(rec["temporaries"], str):
+                self._tokens.add(rec["temporaries"])  # a run that wrote here: its temporaries may be removed
+                continue
             if not isinstance(rec, dict) or self._bad_name(rec.get("path")):
                 raise FolderError(f"out: {path}: line {k + 2} is not a manifest record of a file inside the folder; "
                                   "choose another folder")
@@ -409,8 +488,17 @@ class OwnedFolder:
         path = self.path / MANIFEST
         head = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "tool": self._manifest_tool or self.tool,
                 "note": "files written by colonorm-lab commands into this folder; only these are ever replaced or removed"}
+        if TEMP_TOKEN not in self._tokens:  # recorded before the first temporary of this process exists
+            records = [{"temporaries": TEMP_TOKEN}] + records
+        self.refuse_link(MANIFEST)
+        fd = self._open_nofollow(path, os.O_RDWR | os.O_CREAT | os.O_NONBLOCK, file_mode())
         try:
-            with open(path, "r+b" if path.exists() else "w+b") as f:
+            self._refuse_not_plain(fd, path)
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            with os.fdopen(fd, "r+b") as f:
                 end = f.seek(0, os.SEEK_END)
                 if end:  # drop a record cut short by a crash (or a full disk) before appending
                     f.seek(end - 1)
@@ -429,6 +517,7 @@ class OwnedFolder:
                 os.fsync(f.fileno())
         except OSError as e:
             raise _os_error(path, e) from None
+        self._tokens.add(TEMP_TOKEN)
         self._wrote = True
 
     def _register(self, items: dict[str, dict]) -> None:
@@ -455,6 +544,7 @@ class OwnedFolder:
 
     def _check_writable(self, name: str) -> Path:
         target = self.path / name
+        self.refuse_link(name)
         if target.exists() and name not in self.entries:
             raise FolderError(f"out: {target} exists and was not written by {self.tool}; refusing to replace it")
         return target
@@ -501,11 +591,17 @@ class OwnedFolder:
             if not self.entries.get(name, {}).get("log"):
                 self._register({name: {**self.entries.get(name, {}), "log": True}})
             self._unsealed.add(name)
+        fd = self._open_nofollow(target, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK, file_mode())
         try:
-            with open(target, "a") as f:
+            self._refuse_not_plain(fd, target)
+            with os.fdopen(fd, "a") as f:
+                fd = None
                 f.write(text)
         except OSError as e:
             raise _os_error(target, e) from None
+        finally:
+            if fd is not None:
+                os.close(fd)
 
     def claim(self, path: str | Path) -> Path:
         """Record a file that a helper will write itself (by its own atomic write) at ``path``: absolute
@@ -545,7 +641,11 @@ class OwnedFolder:
         """True when ``name`` exists with the size and SHA-256 the manifest recorded for it."""
         e = self.entries.get(name)
         p = self.path / name
-        if not e or "sha256" not in e or not p.is_file() or p.is_symlink():
+        if not e or "sha256" not in e or not p.is_file():
+            return False
+        try:
+            self.refuse_link(name)
+        except FolderError:
             return False
         try:
             return p.stat().st_size == e["size"] and file_sha256(p) == e["sha256"]
@@ -623,7 +723,8 @@ class OwnedFolder:
         return removed
 
     def _remove_stale_temporaries(self) -> None:
-        """Remove ``.NAME.XXXXXX.tmp`` files left by killed atomic writes of files the manifest lists."""
+        """Remove ``.NAME.<token>XXXXXXXX.tmp`` files left by killed atomic writes of files the manifest lists,
+        made by a run whose token (:data:`TEMP_TOKEN`) the manifest recorded."""
         for root, _, files in os.walk(self.path):
             rel_root = Path(root).relative_to(self.path)
             for f in files:
@@ -631,6 +732,8 @@ class OwnedFolder:
                 if not m:
                     continue
                 target = (rel_root / m["target"]).as_posix()
+                if m["token"] not in self._tokens or (Path(root) / f).is_symlink():
+                    continue  # not made by a run recorded here: a user's file that looks like a temporary
                 if target in self.entries or (rel_root == Path(".") and m["target"] == MANIFEST):
                     try:
                         os.unlink(Path(root) / f)
@@ -678,7 +781,8 @@ def one_line_errors(prog: str):
     try:
         yield
     except (ValueError, OSError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+        plain = isinstance(e, OSError) and e.errno is not None and e.strerror and e.filename is None
+        print(f"{prog}: error: {e.strerror if plain else e}", file=sys.stderr)  # no '[Errno N]' prefix
         raise SystemExit(2) from None
     except Interrupted as e:
         print(f"{prog}: interrupted: {e}", file=sys.stderr)

@@ -171,7 +171,9 @@ def test_resume_removes_its_own_stale_temporaries(data, tmp_path):
     root, _ = data
     cfg = config(root / "data" / "a", tmp_path / "r", steps=3, stop_after=1, checkpoint_every=1)
     train_nd(cfg)
-    stale = tmp_path / "r" / ".checkpoint.pt.k1ll3d00.tmp"
+    from colonorm.files import TEMP_TOKEN
+
+    stale = tmp_path / "r" / f".checkpoint.pt.{TEMP_TOKEN}k1ll3d00.tmp"  # a kill's temporary carries the run's mark
     stale.write_bytes(b"\0" * 1000)
     train_nd(dataclasses.replace(cfg, resume=True, stop_after=None))
     assert not stale.exists()

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import colonorm.files as files
 from colonorm.files import (
     LOCK,
     MANIFEST,
@@ -60,7 +61,7 @@ def test_atomic_write_errors_name_the_target(tmp_path):
 
 
 
-def test_a_full_disk_names_the_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+def test_a_full_disk_names_the_file_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
     import errno
 
     import colonorm.files as files
@@ -69,9 +70,14 @@ def test_a_full_disk_names_the_file_and_leaves_no_temporary(tmp_path, monkeypatc
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(files.os, "fsync", full)
-    with pytest.raises(OSError, match=r"full.txt: cannot write \(no space left on the device\)"):
+    with pytest.raises(OSError, match=r"^\[Errno 28\] no space left on /\S* writing \S+/full.txt$"):
         atomic_write_bytes(tmp_path / "full.txt", b"x" * 100000)
     assert list(tmp_path.iterdir()) == []
+    with pytest.raises(SystemExit) as e, files.one_line_errors("colonorm"):  # what a command prints: no '[Errno 28]'
+        atomic_write_bytes(tmp_path / "full.txt", b"x")
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("colonorm: error: no space left on /") and err.rstrip().endswith("full.txt") and "Errno" not in err
 
 
 def test_owned_folder_records_before_writing_and_refuses_others_files(tmp_path):
@@ -85,7 +91,8 @@ def test_owned_folder_records_before_writing_and_refuses_others_files(tmp_path):
     assert not (out / LOCK).exists()  # released and removed
     lines = [json.loads(x) for x in (out / MANIFEST).read_text().splitlines()]
     assert lines[0]["format"] == "colonorm-lab manifest" and lines[0]["tool"] == "colonorm predict"
-    assert {r["path"] for r in lines[1:]} == {"0000_depth.tiff", "sub/x.bin", "log.jsonl"}
+    assert lines[1] == {"temporaries": files.TEMP_TOKEN}  # recorded before the first file, with the records
+    assert {r["path"] for r in lines[2:]} == {"0000_depth.tiff", "sub/x.bin", "log.jsonl"}
     (out / "pose.txt").write_text("the user's")
     (out / "notes").mkdir()
     with OwnedFolder(out, "colonorm predict") as f:
@@ -182,13 +189,14 @@ def test_stale_temporaries_of_own_files_are_removed_others_kept(tmp_path):
     out = tmp_path / "run"
     with OwnedFolder(out, "colonorm train-nd") as f:
         f.write_bytes("checkpoint.pt", b"ck")
-    (out / ".checkpoint.pt.abc123xy.tmp").write_bytes(b"half a checkpoint")  # a kill during a write leaves this
-    (out / ".thesis.docx.abc123xy.tmp").write_bytes(b"not ours")
-    (out / f".{MANIFEST}.q1w2e3r4.tmp").write_bytes(b"")
+    tok = files.TEMP_TOKEN  # the run's mark, recorded in the manifest
+    (out / f".checkpoint.pt.{tok}abc123xy.tmp").write_bytes(b"half a checkpoint")  # a kill during a write leaves this
+    (out / f".thesis.docx.{tok}abc123xy.tmp").write_bytes(b"not ours")
+    (out / f".{MANIFEST}.{tok}q1w2e3r4.tmp").write_bytes(b"")
     with OwnedFolder(out, "colonorm train-nd") as f:
-        assert f.foreign() == [".thesis.docx.abc123xy.tmp"]
-    assert not (out / ".checkpoint.pt.abc123xy.tmp").exists() and not (out / f".{MANIFEST}.q1w2e3r4.tmp").exists()
-    assert (out / ".thesis.docx.abc123xy.tmp").read_bytes() == b"not ours"
+        assert f.foreign() == [f".thesis.docx.{tok}abc123xy.tmp"]
+    assert not (out / f".checkpoint.pt.{tok}abc123xy.tmp").exists() and not (out / f".{MANIFEST}.{tok}q1w2e3r4.tmp").exists()
+    assert (out / f".thesis.docx.{tok}abc123xy.tmp").read_bytes() == b"not ours"
 
 
 def test_a_cut_manifest_line_is_ignored_a_foreign_manifest_refused(tmp_path):
@@ -257,3 +265,109 @@ def test_importing_the_layer_loads_neither_torch_nor_mitsuba():
     code = "import sys, colonorm.files; print(sorted(m for m in ('torch', 'mitsuba', 'drjit') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout.strip()
     assert out == "[]"
+
+
+# -- symbolic and hard links inside an owned folder --------------------------------------------------
+# Oracle: the SHA-256 of the file outside the folder before and after, and which paths exist outside.
+
+
+def _digest(p: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def test_a_symlinked_lock_is_refused_and_nothing_outside_changes(tmp_path):
+    """Reproduction: the lock was opened with O_CREAT and truncated through the link, even when the run was refused."""
+    victim = tmp_path / "thesis.txt"
+    victim.write_text("years of work\n")
+    before = _digest(victim)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / LOCK).symlink_to(victim)
+    with pytest.raises(FolderError, match=r"run/\.colonorm\.lock is a symbolic link; refusing to follow it"):
+        OwnedFolder(out, "colonorm predict").open()
+    assert _digest(victim) == before and (out / LOCK).is_symlink()
+    (out / LOCK).unlink()
+    (out / LOCK).symlink_to(tmp_path / "dangling")  # a dangling link: nothing may be created at its target
+    with pytest.raises(FolderError, match=r"\.colonorm\.lock is a symbolic link"):
+        OwnedFolder(out, "colonorm predict").open()
+    assert not (tmp_path / "dangling").exists()
+
+
+def test_a_hard_linked_lock_is_refused(tmp_path):
+    victim = tmp_path / "notes.txt"
+    victim.write_text("mine\n")
+    out = tmp_path / "run"
+    out.mkdir()
+    os.link(victim, out / LOCK)
+    with pytest.raises(FolderError, match=r"\.colonorm\.lock has 2 names"):
+        OwnedFolder(out, "t").open()
+    assert victim.read_text() == "mine\n"
+
+
+def test_a_symlinked_manifest_is_refused_and_nothing_outside_changes(tmp_path):
+    """Reproduction: records were appended to the link's target and the run succeeded."""
+    out = tmp_path / "run"
+    with OwnedFolder(out, "colonorm predict") as f:
+        f.write_bytes("a.bin", b"a")
+    outside = tmp_path / "elsewhere.jsonl"
+    outside.write_bytes((out / MANIFEST).read_bytes())
+    before = _digest(outside)
+    (out / MANIFEST).unlink()
+    (out / MANIFEST).symlink_to(outside)
+    with pytest.raises(FolderError, match=r"run/manifest\.jsonl is a symbolic link; refusing to follow it"):
+        with OwnedFolder(out, "colonorm predict") as f:
+            f.write_bytes("b.bin", b"b")
+    assert _digest(outside) == before and not (out / "b.bin").exists()
+
+
+@pytest.mark.parametrize("planted", ["link to a file", "dangling link", "linked folder"])
+def test_a_symlink_at_an_output_name_is_refused_and_nothing_outside_changes(tmp_path, planted):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "data.bin").write_bytes(b"theirs")
+    out = tmp_path / "run"
+    with OwnedFolder(out, "t") as f:
+        f.write_bytes("keep.bin", b"k")
+        f.write_bytes("sub/x.bin", b"x")
+        f.write_bytes("log.txt", b"")
+    name = "sub/x.bin" if planted == "linked folder" else "keep.bin"
+    if planted == "linked folder":
+        for p in (out / "sub").iterdir():
+            p.unlink()
+        (out / "sub").rmdir()
+        (out / "sub").symlink_to(outside)
+    else:
+        (out / name).unlink()
+        (out / name).symlink_to(outside / ("data.bin" if planted == "link to a file" else "new.bin"))
+    before = {p.name: _digest(p) for p in outside.iterdir()}
+    with OwnedFolder(out, "t") as f:
+        with pytest.raises(FolderError, match="is a symbolic link; refusing to follow it"):
+            f.write_bytes(name, b"ours")
+        with pytest.raises(FolderError, match="is a symbolic link"):
+            f.claim(name)
+        (out / "log.txt").unlink()
+        (out / "log.txt").symlink_to(outside / "data.bin")
+        with pytest.raises(FolderError, match="log.txt is a symbolic link"):
+            f.append_text("log.txt", "appended\n")
+        assert not f.verified(name)
+    assert {p.name: _digest(p) for p in outside.iterdir()} == before
+
+
+def test_only_temporaries_of_a_recorded_run_are_removed(tmp_path):
+    """Reproduction: a user's ``.0000_color.png.mydata.tmp`` was deleted by the next resume for its name alone."""
+    out = tmp_path / "run"
+    with OwnedFolder(out, "simlab render") as f:
+        f.write_bytes("0000_color.png", b"png")
+    records = [json.loads(line) for line in (out / MANIFEST).read_text().splitlines()]
+    tokens = [r["temporaries"] for r in records if "temporaries" in r]
+    assert len(tokens) == 1 and len(tokens[0]) == 16
+    ours = out / f".0000_color.png.{tokens[0]}ab12cd34.tmp"  # what a kill in the middle of a write leaves
+    ours.write_bytes(b"half a frame")
+    users = [out / ".0000_color.png.mydata.tmp", out / f".0000_color.png.{'0' * 16}ab12cd34.tmp"]
+    for p in users:
+        p.write_bytes(b"the user's")
+    with OwnedFolder(out, "simlab render") as f:
+        assert f.foreign() == sorted(p.name for p in users)
+    assert not ours.exists() and all(p.read_bytes() == b"the user's" for p in users)

@@ -96,3 +96,30 @@ def test_predict_video(full_run, plane, tmp_path):
     assert res.frames == 3
     assert sorted(p.name for p in out.glob("*_depth.tiff")) == [frame_name(i, "depth") for i in range(3)]
     assert parse_poses((out / "pose.txt").read_text()).shape == (3, 4, 4)
+
+
+@pytest.mark.parametrize("planted", ["lock", "manifest"])
+def test_predict_refuses_a_symlinked_bookkeeping_file_and_changes_nothing_outside(full_run, plane, tmp_path, capsys, planted):
+    """Reproduction: the lock's (manifest's) link target outside the folder was overwritten (appended to).
+    Oracle: the target's SHA-256 before and after."""
+    import hashlib
+
+    from colonorm.cli import main
+    from colonorm.files import LOCK, MANIFEST
+
+    cfg, _ = full_run
+    out = tmp_path / "pg"
+    if planted == "manifest":
+        assert main(["predict", str(cfg.out / "checkpoint.pt"), str(plane), "--out", str(out), "--device", "cpu"]) in (0, None)
+    victim = tmp_path / "victim.jsonl"
+    victim.write_bytes((out / MANIFEST).read_bytes() if planted == "manifest" else b"the user's\n")
+    before = hashlib.sha256(victim.read_bytes()).hexdigest()
+    name = LOCK if planted == "lock" else MANIFEST
+    out.mkdir(exist_ok=True)
+    (out / name).unlink(missing_ok=True)
+    (out / name).symlink_to(victim)
+    with pytest.raises(SystemExit) as e:
+        main(["predict", str(cfg.out / "checkpoint.pt"), str(plane), "--out", str(out), "--overwrite", "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and f"{name} is a symbolic link" in err
+    assert hashlib.sha256(victim.read_bytes()).hexdigest() == before

@@ -82,6 +82,8 @@ def _manifest(path: Path, final_state: bool):
     records = []
     for line in path.read_text().splitlines():
         r = json.loads(line)
+        if "temporaries" in r:
+            continue  # each process's own random token (what lets a later run remove its temporaries)
         if r.get("path") in ("meta.json", "dataset.json"):
             r.pop("size", None)
             r.pop("sha256", None)

@@ -169,3 +169,41 @@ def test_calibrate_and_demo_refuse_folders_with_a_users_files(tmp_path, capsys):
     assert e.value.code == 2 and "holds files simlab demo did not write" in capsys.readouterr().err
     assert sorted(p.name for p in mine.iterdir()) == ["calibration.json"]
     assert (mine / "calibration.json").read_text() == "my calibration"
+
+
+@pytest.mark.parametrize("planted", ["lock", "dangling lock", "manifest"])
+def test_render_refuses_a_symlinked_bookkeeping_file_and_changes_nothing_outside(tmp_path, capsys, planted):
+    """Reproduction: `simlab render barrel --out rL3` with a symlinked lock exited 2 and still overwrote its target.
+    Oracle: the SHA-256 of the link's target before and after (a dangling link's target is never created)."""
+    import hashlib
+
+    from colonorm.files import LOCK
+
+    out = tmp_path / "rL3"
+    out.mkdir()
+    victim = tmp_path / "victim"
+    if planted == "manifest":
+        main(["render", str(PRESET), "--out", str(out), "--frames", "1", *TINY])
+        victim.write_bytes((out / MANIFEST).read_bytes())
+        (out / MANIFEST).unlink()
+    elif planted == "lock":
+        victim.write_bytes(b"the user's\n")
+    name = MANIFEST if planted == "manifest" else LOCK
+    (out / name).symlink_to(victim)
+    before = hashlib.sha256(victim.read_bytes()).hexdigest() if victim.exists() else None
+    with pytest.raises(SystemExit) as e:
+        main(["render", str(PRESET), "--out", str(out), "--frames", "1", *TINY])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and f"{name} is a symbolic link" in err
+    assert (hashlib.sha256(victim.read_bytes()).hexdigest() if victim.exists() else None) == before
+
+
+def test_a_users_file_named_like_a_temporary_survives_a_resume(tmp_path):
+    """Reproduction: a user's `.0000_color.png.mydata.tmp` was deleted by the next resume for its name alone."""
+    out = tmp_path / "r"
+    main(["render", str(PRESET), "--out", str(out), "--frames", "1", *TINY])
+    mine = out / ".0000_color.png.mydata.tmp"
+    mine.write_bytes(b"the user's")
+    with pytest.raises(SystemExit) as e:  # the folder now holds a file simlab did not write: refused, kept
+        main(["render", str(PRESET), "--out", str(out), "--frames", "1", *TINY])
+    assert e.value.code == 2 and mine.read_bytes() == b"the user's"
