@@ -42,6 +42,7 @@ import tyro
 from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
 from colonorm.layout import DataError, predictions, read_mesh
+from colonorm.layout.codecs import read_json
 from colonorm.metrics import (
     DEPTH_METRICS,
     AlignConfig,
@@ -389,7 +390,7 @@ def _stamp_matches(folder, name: str, stamp: dict) -> bool:
     if not folder.verified(name):
         return False
     try:
-        return json.loads((folder.path / name).read_text()) == stamp
+        return read_json(folder.path / name) == stamp
     except (OSError, ValueError):
         return False
 
@@ -515,7 +516,7 @@ class _Method:
     def record(self) -> dict:
         """The provenance entry of a checkpoint or refiner row: its file, its run's config.json (and the light NR assumed)."""
         cfg_file = self.path.parent / "config.json"
-        config = json.loads(cfg_file.read_text()) if cfg_file.is_file() else None
+        config = read_json(cfg_file) if cfg_file.is_file() else None
         if self.kind == "checkpoint":
             return {"checkpoint": str(self.path), "config": config}
         return {"refiner": str(self.path), "iterations": self.iterations, "light": self.light, "config": config}
@@ -596,7 +597,7 @@ class _Cache:
                "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
         if self.folder.verified(cache_name):
             try:
-                c = json.loads((out / cache_name).read_text())
+                c = read_json(out / cache_name)
                 if c.get("key") == key:
                     return c["result"]
             except (OSError, ValueError, KeyError):

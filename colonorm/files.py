@@ -255,6 +255,8 @@ class OwnedFolder:
         self._mutex = threading.Lock()
         self._manifest_tool: str | None = None
         self._tokens: set[str] = set()
+        self.interrupted_writes: set[str] = set()
+        """Files whose write a kill interrupted (their temporaries were removed when the folder was opened)."""
 
     # -- opening and closing -------------------------------------------------------------------------
 
@@ -739,6 +741,7 @@ class OwnedFolder:
                         os.unlink(Path(root) / f)
                     except FileNotFoundError:
                         pass
+                    self.interrupted_writes.add(target)
 
 
 # ----------------------------------------------------------------------------------------------

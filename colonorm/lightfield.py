@@ -23,7 +23,6 @@ scale matters (NR reads it from its initial depth, or ``flat_depth`` for the fla
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 from torch import nn
 
 from colonorm.geometry import backproject, check_depth, check_intrinsics, check_tensor
+from colonorm.layout.codecs import loads_json
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
 
 
@@ -112,6 +112,15 @@ def _finite_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+"""The largest mu or intensity a light can have: the light field is computed in float32."""
+
+
+def _too_large(key: str, v, where: str) -> None:
+    if _finite_number(v) and abs(v) > FLOAT32_MAX:
+        raise LightModelError(f"{where}: {key}: expected at most {FLOAT32_MAX:.3g} (the light field is computed in float32), got {v!r}")
+
+
 @dataclass(frozen=True)
 class LightModel:
     """The scope's spot light as NR's light field assumes it (see the module docstring).
@@ -135,6 +144,7 @@ class LightModel:
         where = f"light ({self.source})"
         if not (_finite_number(self.mu) and self.mu >= 0):
             raise LightModelError(f"{where}: mu: expected a finite angular attenuation >= 0, got {self.mu!r}")
+        _too_large("mu", self.mu, where)
         if self.profile not in PROFILES:
             raise LightModelError(f"{where}: profile: expected one of {PROFILES}, got {self.profile!r}")
         off = tuple(self.offset_mm) if isinstance(self.offset_mm, (list, tuple)) else None
@@ -223,10 +233,13 @@ def calibration_fields(path: str | Path) -> tuple[LightModel, set[str]]:
 def _read_calibration(p: Path) -> tuple[LightModel, set[str]]:
     if p.is_dir() and (p / "calibration.json").is_file():
         p = p / "calibration.json"
+    if p.is_dir():
+        raise LightModelError(f"light: {p} is a folder without a calibration.json (expected calibration.json of simlab calibrate, "
+                              "its output folder, 'sequence' or 'assumed')")
     if not p.is_file():
         raise LightModelError(f"light: {p} does not exist (expected calibration.json of simlab calibrate, 'sequence' or 'assumed')")
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        data = loads_json(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as e:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise LightModelError(f"light: {p} is not a readable JSON file ({first[:120]})") from None
@@ -234,6 +247,8 @@ def _read_calibration(p: Path) -> tuple[LightModel, set[str]]:
         raise LightModelError(f"light: {p}: expected a JSON object (calibration.json of simlab calibrate), got {type(data).__name__}")
     mu = _field(data, "mu", p, "a finite number >= 0", lambda v: _finite_number(v) and v >= 0)
     intensity = _field(data, "intensity", p, "a finite number > 0", lambda v: _finite_number(v) and v > 0)
+    _too_large("mu", mu, f"light: {p}")
+    _too_large("intensity", intensity, f"light: {p}")
     source = data.get("source", {})
     if not isinstance(source, dict):
         raise LightModelError(f"light: {p}: source: expected an object, got {source!r:.80}")

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from colonorm.layout.codecs import parse_json
 from colonorm.files import CheckpointError, FolderError, OwnedFolder, file_sha256, git_revision, load_torch_file, torch_bytes, versions
 
 CHECKPOINT = "checkpoint.pt"
@@ -105,7 +106,7 @@ def to_device(batch: dict, device: torch.device) -> dict:
 def read_log(path: Path) -> list[dict]:
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [parse_json(line, f"{path}: line {k + 1}") for k, line in enumerate(path.read_text().splitlines()) if line.strip()]
 
 
 def data_record(train_set, val_set, folds: Path | None) -> dict:
@@ -149,7 +150,9 @@ def config_changes(saved: dict, now: dict, allowed) -> str:
 def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
     """The locked run folder of a training: empty, or written by ``tool`` before. Without ``resume``,
     a folder holding a checkpoint is refused; one holding only the outputs of a run that never
-    checkpointed is cleared of them. A folder holding any file ``tool`` did not write is refused."""
+    checkpointed, or that was killed while writing its first checkpoint (its temporary is the proof),
+    is cleared of them (with ``resume`` too: there is nothing to continue). A folder holding any file
+    ``tool`` did not write is refused."""
     folder = OwnedFolder(out, tool).open()
     try:
         folder.refuse_foreign("training writes only into an empty folder or its own run folder")
@@ -158,7 +161,11 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
         if (out / CHECKPOINT).exists() and not resume:
             raise FolderError(f"out: {out / CHECKPOINT} exists; pass --resume to continue that run or choose another --out")
         if not (out / CHECKPOINT).exists() and folder.entries:
-            if any(n in folder.entries for n in (CHECKPOINT, "model.pt")):
+            killed = CHECKPOINT in folder.interrupted_writes and "model.pt" not in folder.entries
+            if killed:  # the first checkpoint was being written when the run was killed: nothing to continue
+                print(f"{tool}: {out}: the earlier run was stopped while writing its first {CHECKPOINT}; starting again",
+                      file=sys.stderr)
+            elif any(n in folder.entries for n in (CHECKPOINT, "model.pt")):
                 raise FolderError(f"out: {out} holds a run's outputs whose {CHECKPOINT} is gone; it is not cleared "
                                   "automatically: choose another --out (or delete the folder)")
             folder.remove_owned()  # the outputs of a run that stopped before its first checkpoint
@@ -210,7 +217,7 @@ def resume_guard(ck: dict, path: Path, saved_config: dict, config: dict, allowed
         raise ValueError(f"resume: the checkpoint was trained with another config ({details}); use another --out or the same "
                          f"settings (checkpoint: {path})")
     if "data" in ck:
-        saved = json.loads(ck["data"]) if isinstance(ck["data"], str) else ck["data"]
+        saved = parse_json(ck["data"], f"{path}: data") if isinstance(ck["data"], str) else ck["data"]
         changed = data_changes(saved, data)
         if changed:
             raise ValueError(f"resume: {path} was trained on other data ({changed}); resume with the same data or choose another --out")

@@ -48,6 +48,7 @@ from colonorm.files import (
     one_line_errors,
 )
 from colonorm.events import EventLog
+from colonorm.layout.codecs import parse_json
 from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
 from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
@@ -557,7 +558,7 @@ def _resume(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, data: dict) -> int
     if not (cfg.resume and path.exists()):
         return 0
     ck = load_train_checkpoint(path, ctx.device)
-    resume_guard(ck, path, upgrade_config_dict(json.loads(ck["config"])), config_to_dict(cfg), _RESUMABLE_CHANGES, data, ctx.main)
+    resume_guard(ck, path, upgrade_config_dict(parse_json(ck["config"], f"{path}: config")), config_to_dict(cfg), _RESUMABLE_CHANGES, data, ctx.main)
     run.model.load_state_dict(ck["model"])
     run.opt.load_state_dict(ck["optimizer"])
     run.sched.load_state_dict(ck["scheduler"])
@@ -714,7 +715,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck or "step" not in ck:
         raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model', 'config' and 'step' entries)")
     try:
-        cfg = config_from_dict(json.loads(ck["config"]))
+        cfg = config_from_dict(parse_json(ck["config"], f"{path}: config"))
         model = NormDepth(cfg.model)
         model.load_state_dict(ck["model"])
         step = int(ck["step"])

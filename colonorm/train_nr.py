@@ -273,6 +273,35 @@ def normdepth_init(checkpoint: Path, device: str = "cpu") -> InitFn:
     return predict
 
 
+def _read_precomputed(path: Path, seq: str, fr: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Depth (1, H, W) and normals (3, H, W) or None of one precomputed ``.npz``; ValueError naming the file."""
+    if not path.is_file():
+        raise ValueError(f"init: {str(path)!r} is missing (precomputed depth for sequence {seq!r}, frame {fr})")
+    try:
+        with np.load(path) as z:
+            depth = torch.from_numpy(np.asarray(z["depth_mm"], np.float32))[None]
+            normals = torch.from_numpy(np.asarray(z["normals_cam"], np.float32)).permute(2, 0, 1) if "normals_cam" in z else None
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError, EOFError) as e:  # numpy raises many types on bad files
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"init: {path}: not a precomputed depth .npz with a float 'depth_mm' array ({first[:160]})") from None
+    if depth.ndim != 3 or (normals is not None and normals.shape[0] != 3):
+        raise ValueError(f"init: {path}: expected depth_mm (H, W) and normals_cam (H, W, 3), got {tuple(depth.shape[1:])}"
+                         f"{'' if normals is None else f' and {tuple(normals.shape)}'}")
+    return depth, normals
+
+
+def check_precomputed(spec: str, dataset) -> None:
+    """Read every precomputed ``.npz`` the frames of ``dataset`` need (targets and sources), so a missing
+    or unreadable one stops the run before its folder exists; a no-op for other inits or other datasets."""
+    index, sources, offsets = (getattr(dataset, a, None) for a in ("index", "sources", "offsets"))
+    if not spec.startswith("precomputed:") or index is None or sources is None or offsets is None:
+        return
+    root = Path(spec.split(":", 1)[1])
+    needed = sorted({(sources[j].name, i + o) for j, i in index for o in (0, *offsets)})
+    for seq, fr in needed:
+        _read_precomputed(root / seq / f"{fr:04d}.npz", seq, fr)
+
+
 def make_init(spec: str) -> InitFn:
     """The init callable of a config's ``init`` string (see the module docstring)."""
     if spec == "flat":
@@ -286,12 +315,9 @@ def make_init(spec: str) -> InitFn:
             frames = batch["src_frames"][:, 0] if source else batch["frame"]
             depths, normals = [], []
             for seq, fr in zip(batch["sequence"], frames.tolist()):
-                path = root / seq / f"{fr:04d}.npz"
-                if not path.is_file():
-                    raise ValueError(f"init: {str(path)!r} is missing (precomputed depth for sequence {seq!r}, frame {fr})")
-                with np.load(path) as z:
-                    depths.append(torch.from_numpy(np.asarray(z["depth_mm"], np.float32))[None])
-                    normals.append(torch.from_numpy(np.asarray(z["normals_cam"], np.float32)).permute(2, 0, 1) if "normals_cam" in z else None)
+                depth, normal = _read_precomputed(root / seq / f"{fr:04d}.npz", seq, fr)
+                depths.append(depth)
+                normals.append(normal)
             n = torch.stack(normals) if all(x is not None for x in normals) else None
             return torch.stack(depths), n
 
@@ -535,7 +561,12 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         raise LightModelError(f"light: {light.describe()} is offset from the camera centre, and the flat init's scene is "
                               f"flat_depth = {cfg.model.flat_depth:g} mm deep, against which the offset would be read; set "
                               "--model.flat-depth to the scene's typical depth in mm (or start from an ND init)")
-    init_fn = init_fn if init_fn is not None else make_init(cfg.init)
+    if init_fn is None:
+        init_fn = make_init(cfg.init)
+        check_precomputed(cfg.init, dataset)
+        if val_dataset is not None:
+            check_precomputed(cfg.init, val_dataset)
+    NormalDepthRefiner(cfg.model)  # the networks' own checks, before the run folder exists
     out = Path(cfg.out)
     resolved = run_config(cfg, light)
     data = data_record(dataset, val_dataset, cfg.folds)

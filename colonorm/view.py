@@ -285,7 +285,7 @@ def _gt_source(seq) -> _DepthSource:
 def prediction_camera(pred_dir: Path, seq, size: tuple[int, int], notes: list):
     """The camera a prediction folder's depth was made in: its ``predict.json`` intrinsics; without one,
     the sequence's camera when the sizes agree, else the default network view of the sequence's camera."""
-    import json
+    from colonorm.layout.codecs import read_json
 
     from colonorm.cameras import CameraError, camera_from_meta
     from colonorm.data.regrid import View, ViewConfig
@@ -293,7 +293,7 @@ def prediction_camera(pred_dir: Path, seq, size: tuple[int, int], notes: list):
     info = pred_dir / "predict.json"
     if info.is_file():
         try:
-            intr = json.loads(info.read_text())["intrinsics"]
+            intr = read_json(info)["intrinsics"]
             cam = camera_from_meta(intr, f"{info}")
         except (ValueError, KeyError, TypeError, CameraError) as e:
             raise ViewError(f"{info}: no readable 'intrinsics' entry ({e})") from None

@@ -109,6 +109,7 @@ from pathlib import Path
 
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
+from colonorm.layout.codecs import read_json
 from simlab.config import ConfigError, preset_names, preset_path
 from simlab.validation import is_int
 
@@ -587,8 +588,8 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
         if not folder.verified("meta.json"):
             return ["meta.json missing or changed"]
         try:
-            meta = json.loads((path / "meta.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            meta = read_json(path / "meta.json")
+        except (OSError, ValueError):
             return ["meta.json unreadable"]
         if not isinstance(meta, dict) or meta.get("complete") is not True:
             return ["incomplete (meta.json)"]
@@ -1166,7 +1167,7 @@ def contact_sheet(seq: Path, n: int = CONTACT_FRAMES) -> bytes:
     from simlab.c3vd import png_bytes, read_frame
     from simlab.pictures import frame_strip
 
-    meta = json.loads((Path(seq) / "meta.json").read_text())
+    meta = read_json(Path(seq) / "meta.json")
     frames = int(meta["n_frames"])
     picks = sorted(set(np.linspace(0, frames - 1, min(n, frames)).round().astype(int).tolist()))
     views = meta.get("view_type", [])
@@ -1295,9 +1296,9 @@ def _previous_sequences(folder: OwnedFolder) -> dict[str, dict]:
     if not folder.verified("dataset.json"):
         return {}
     try:
-        doc = json.loads((folder.path / "dataset.json").read_text())
+        doc = read_json(folder.path / "dataset.json")
         return {r["name"]: r for r in doc.get("sequences", []) if isinstance(r, dict) and "name" in r}
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, AttributeError):
+    except (OSError, ValueError, TypeError, AttributeError):
         return {}
 
 
@@ -1325,8 +1326,8 @@ def _difference(job: SequenceJob, previous: dict | None) -> str | None:
         if not sub.verified("meta.json"):
             return "meta.json missing or changed since simlab wrote it"
         try:
-            meta = json.loads((path / "meta.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            meta = read_json(path / "meta.json")
+        except (OSError, ValueError):
             return "meta.json unreadable"
     if not isinstance(meta, dict):
         return "meta.json unreadable"
@@ -1431,8 +1432,8 @@ def _reconcile(spec: DatasetSpec, folder: OwnedFolder, jobs: list[SequenceJob], 
 def _rendered_by(path: Path) -> dict | None:
     """simlab, Mitsuba and drjit versions and the variant from a sequence's meta.json (None: unreadable)."""
     try:
-        v = json.loads((Path(path) / "meta.json").read_text()).get("versions", {})
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        v = read_json(Path(path) / "meta.json").get("versions", {})
+    except (OSError, ValueError, AttributeError):
         return None
     return {k: v.get(k) for k in ("simlab", "mitsuba", "drjit", "variant")} if isinstance(v, dict) else None
 
@@ -1748,8 +1749,8 @@ def verify_dataset(root: str | Path) -> list[str]:
                 problems.append(f"{name} missing or changed")
         if problems:
             return problems
-        doc = json.loads((root / "dataset.json").read_text())
-        folds = json.loads((root / "folds.json").read_text())
+        doc = read_json(root / "dataset.json")
+        folds = read_json(root / "folds.json")
         if not doc.get("complete"):
             problems.append("dataset.json: not complete")
         for r in doc["sequences"]:

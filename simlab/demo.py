@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import numpy as np
 import tyro
 
 from colonorm.files import OwnedFolder
+from colonorm.layout.codecs import read_json
 from simlab.c3vd import read_frame
 from simlab.config import SCENES, apply_overrides, load_scene, override
 from simlab.pictures import write_strip
@@ -51,7 +51,7 @@ def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width
         seq = folder.own_subfolder(cfg.name, "simlab render")
         render_sequence(cfg, seq, overwrite=overwrite)
         picks = sorted(set(np.linspace(0, frames - 1, min(3, frames)).round().astype(int).tolist()))
-        meta = json.loads((seq / "meta.json").read_text())
+        meta = read_json(seq / "meta.json")
         strip = write_strip(folder.claim(f"{cfg.name}_strip.png"), [read_frame(seq, i) for i in picks],
                             [f"#{i} {meta['view_type'][i]}" for i in picks])
         summary[cfg.name] = round(time.perf_counter() - t0, 1)

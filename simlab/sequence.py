@@ -30,6 +30,7 @@ import trimesh
 from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
+from colonorm.layout.codecs import read_json
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, to_dict
 from simlab.simulation import Simulation
@@ -102,8 +103,8 @@ def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bo
         raise OutputError(f"out: {out / 'meta.json'} is missing or was changed since simlab wrote it; pass --overwrite to "
                           "render the sequence afresh")
     try:
-        meta = json.loads((out / "meta.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        meta = read_json(out / "meta.json")
+    except (OSError, ValueError):
         meta = None
     if isinstance(meta, dict) and same_config(meta.get("config"), cfg):
         return True

@@ -23,6 +23,7 @@ import numpy as np
 from colonorm.files import atomic_write_text
 
 from colonorm.layout import FOLDS_FORMAT, DataError, parse_frame_name  # noqa: F401  (FOLDS_FORMAT re-exported)
+from colonorm.layout.codecs import loads_json
 
 
 class FoldRangeError(DataError, IndexError):
@@ -232,15 +233,15 @@ def load_folds(path: str | Path) -> Folds:
     """
     path = Path(path)
     try:
-        d = json.loads(path.read_bytes().decode("utf-8"))
+        d = loads_json(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise DataError(f"{path}: missing") from None
     except OSError as e:
         raise DataError(f"{path}: cannot read ({e.strerror or e})") from None
     except UnicodeDecodeError as e:
         raise DataError(f"{path.name}: not a folds file (not UTF-8 text: {e.reason} at byte {e.start})") from None
-    except (ValueError, RecursionError) as e:
-        raise DataError(f"{path.name}: not readable JSON ({e or 'nested too deeply'})") from None
+    except ValueError as e:
+        raise DataError(f"{path.name}: not readable JSON ({e})") from None
     if not isinstance(d, dict):
         raise DataError(f"{path.name}: expected a JSON object, got {type(d).__name__}")
     return Folds.from_dict(d, path.name)

@@ -286,6 +286,34 @@ def read_text(path: Path, source: str | None = None) -> str:
         raise DataError(f"{source}: not UTF-8 text ({e.reason} at byte {e.start})") from None
 
 
+def loads_json(text: str):
+    """``json.loads`` that fails only with a one-line ValueError: nesting too deep for Python's parser (a
+    ``[[[[...`` file) is "nested too deeply", never a RecursionError traceback."""
+    import json
+
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    except ValueError as e:
+        raise ValueError(one_line(e)) from None
+
+
+def parse_json(text: str, source: str):
+    """JSON text as Python objects; :class:`DataError` ``"SOURCE: not readable JSON (...)"`` otherwise."""
+    try:
+        return loads_json(text)
+    except ValueError as e:
+        raise DataError(f"{source}: not readable JSON ({e})") from None
+
+
+def read_json(path: str | Path, source: str | None = None):
+    """A JSON file, through the one reader every JSON file of the project goes through: :class:`DataError`
+    naming ``source`` (default: the path) when missing, unreadable, not UTF-8, not JSON or nested too deeply."""
+    source = source or str(path)
+    return parse_json(read_text(Path(path), source), source)
+
+
 def png_size(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's header, without decoding it.
 

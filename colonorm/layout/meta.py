@@ -17,11 +17,10 @@ readers ignore what they do not know. Pure numpy / json; errors are :class:`Data
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from colonorm.layout.cameras import Camera, CameraError, camera_from_meta
-from colonorm.layout.codecs import COLOR_ENCODINGS, DEPTH_RANGE_MM, DataError, one_line, read_text
+from colonorm.layout.codecs import COLOR_ENCODINGS, DEPTH_RANGE_MM, DataError, parse_json, read_text
 
 META_FILE = "meta.json"
 KNOWN_VIEW_TYPES = ("barrel", "enface", "transition")
@@ -73,11 +72,7 @@ def meta_entries(camera: Camera, n_frames: int, color_encoding: str = "linear", 
 def read_meta(path: str | Path, source: str = META_FILE) -> dict:
     """A ``meta.json`` as a dict; :class:`DataError` naming ``source`` when unreadable, not UTF-8, not JSON
     or not a JSON object."""
-    text = read_text(Path(path), source)
-    try:
-        meta = json.loads(text)
-    except (ValueError, RecursionError) as e:
-        raise DataError(f"{source}: not readable JSON ({one_line(e) if str(e) else 'nested too deeply'})") from None
+    meta = parse_json(read_text(Path(path), source), source)
     if not isinstance(meta, dict):
         raise DataError(f"{source}: expected a JSON object, got {type(meta).__name__}")
     return meta

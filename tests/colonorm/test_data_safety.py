@@ -417,3 +417,43 @@ def test_both_trainings_read_data_root_and_folds_alike(data, tmp_path):
     now = nr_info["config"]
     old = {**{k: v for k, v in now.items() if k != "data"}, "data": [], "data_root": str(root / "data")}
     assert config_changes(_upgrade_run_config(old), now, _RESUMABLE_CHANGES) == ""
+
+
+def _killed_during_the_first_checkpoint(folder: Path) -> None:
+    """What a kill in the middle of the first checkpoint write leaves: the manifest lists checkpoint.pt (recorded
+    before it is written), the temporary of the write carries the run's recorded mark, no checkpoint.pt."""
+    from colonorm.files import TEMP_TOKEN
+
+    (folder / "checkpoint.pt").unlink()
+    (folder / f".checkpoint.pt.{TEMP_TOKEN}k1ll3d00.tmp").write_bytes(b"\0" * 1000)
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nd(data, tmp_path, resume):
+    """Reproduction: neither a rerun nor --resume continued ("holds a run's outputs whose checkpoint.pt is gone").
+    Oracle: the rerun finishes every step, and its log holds each step once."""
+    from colonorm.files import load_torch_file
+
+    root, _ = data
+    cfg = config(root / "data" / "a", tmp_path / "r", steps=3, stop_after=1, checkpoint_every=1)
+    train_nd(cfg)
+    _killed_during_the_first_checkpoint(tmp_path / "r")
+    train_nd(dataclasses.replace(cfg, resume=resume, stop_after=None))
+    assert load_torch_file(tmp_path / "r" / "checkpoint.pt")["step"] == 3
+    steps = [r["step"] for r in map(json.loads, (tmp_path / "r" / "log.jsonl").read_text().splitlines()) if "loss" in r]
+    assert steps == [1, 2, 3]
+    assert not [p.name for p in (tmp_path / "r").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nr(tmp_path):
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 0, 0), batch_size=1, progress=False, tensorboard=False)
+    fit_nr(cfg, dataset=[item(frame=5)])
+    (tmp_path / "nr" / "model.pt").unlink()  # the kill came before the run got that far
+    with open(tmp_path / "nr" / "manifest.jsonl", "a") as f:
+        f.write(json.dumps({"path": "model.pt", "removed": True}) + "\n")
+    _killed_during_the_first_checkpoint(tmp_path / "nr")
+    res = fit_nr(dataclasses.replace(cfg, steps=(2, 0, 0)), dataset=[item(frame=5)])
+    assert res["global_step"] == 2 and (tmp_path / "nr" / "model.pt").is_file()

@@ -127,6 +127,7 @@ BAD_CALIBRATIONS = [
     ("missing", None, "does not exist"),
     ("not json", "{mu: 2", "is not a readable JSON file"),
     ("a list", "[1, 2]", "expected a JSON object"),
+    ("nested too deeply", "[" * 100_000 + "]" * 100_000, "is not a readable JSON file (nested too deeply)"),
     ("no mu", calibration(mu=None), "no 'mu' entry"),
     ("negative mu", calibration(mu=-0.5), "mu: expected a finite number >= 0, got -0.5"),
     ("mu as text", calibration(mu="2"), "mu: expected a finite number >= 0, got '2'"),
@@ -163,6 +164,43 @@ def test_bad_calibration_through_the_command_line_is_one_line_and_writes_nothing
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err == f"colonorm: error: light: {bad}: mu: expected a finite number >= 0, got -1.0"
+    assert not (tmp_path / "run").exists()
+
+
+def test_light_that_is_a_folder_without_a_calibration_says_so(tmp_path):
+    (tmp_path / "calib").mkdir()
+    with pytest.raises(LightModelError, match=r"calib is a folder without a calibration\.json"):
+        read_calibration(tmp_path / "calib")
+
+
+@pytest.mark.parametrize("case", ["huge mu", "deep light", "missing npz", "object npz"])
+def test_bad_light_or_init_through_the_command_line_leaves_no_run_folder(tmp_path, capsys, case):
+    """Reproduction: these failed in one line but left config.json and tensorboard/ behind (and a deep --light
+    printed a RecursionError traceback; an object-array .npz's message did not name the file)."""
+    import numpy as np
+
+    write_sequence(tmp_path / "data" / "plane")
+    light, init = "assumed", "flat"
+    if case == "huge mu":
+        light = str(write_json(tmp_path / "calibration.json", calibration(mu=1e308)))
+    elif case == "deep light":
+        light = str(tmp_path / "deep.json")
+        (tmp_path / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
+    else:
+        pre = tmp_path / "pre" / "plane"
+        pre.mkdir(parents=True)
+        if case == "object npz":
+            for i in range(4):
+                np.savez(pre / f"{i:04d}.npz", depth_mm=np.array([{"a": 1}], dtype=object))
+        init = f"precomputed:{tmp_path / 'pre'}"
+    with pytest.raises(SystemExit) as e:
+        main(["train-nr", "--data", str(tmp_path / "data" / "plane"), "--light", light, "--init", init, "--out",
+              str(tmp_path / "run"), "--no-progress", "--steps", "1", "1", "1", "--device", "cpu"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and err[0].startswith("colonorm: error: "), err
+    expected = {"huge mu": "mu: expected", "deep light": "deep.json is not a readable JSON file (nested too deeply)",
+                "missing npz": "0000.npz' is missing", "object npz": "0000.npz"}[case]
+    assert expected in err[0], err
     assert not (tmp_path / "run").exists()
 
 
