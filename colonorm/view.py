@@ -426,6 +426,16 @@ def _fused_mesh(seq, gt: _DepthSource, frames, poses, voxel_mm: float, notes: li
     return res.mesh, what
 
 
+def _refuse_broken_depth(seq) -> None:
+    """:class:`ViewError` naming the first depth frame ``colonorm inspect`` reports (a frame not shown is checked too)."""
+    from colonorm.data.report import depth_frame_problems
+
+    problems = depth_frame_problems(seq.root)
+    if problems:
+        more = f" (and {len(problems) - 1} more: colonorm inspect {seq.root} lists them)" if len(problems) > 1 else ""
+        raise ViewError(f"{seq.name}/{problems[0]}{more}")
+
+
 def build_view(sequence, every: int = 10, points_per_frame: int = 4000, prediction: Path | None = None, mesh: str = "auto",
                pose_reading: str = "as-stored", compare_poses: bool = False, voxel_mm: float = 1.0,
                frustum_mm: float | None = None, min_points: int = MIN_POINTS) -> ViewGeometry:
@@ -461,6 +471,7 @@ def build_view(sequence, every: int = 10, points_per_frame: int = 4000, predicti
     if not (math.isfinite(voxel_mm) and voxel_mm > 0):
         raise ViewError(f"voxel_mm: expected a size > 0 mm, got {voxel_mm!r}")
     seq = sequence if isinstance(sequence, Sequence) else open_sequence(sequence)
+    _refuse_broken_depth(seq)
     n = len(seq)
     if n == 0 or len(seq.world_T_cam) != n:
         raise ViewError(f"{seq.root}: expected one pose per frame, got {len(seq.world_T_cam)} poses for {n} frames")

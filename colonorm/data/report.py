@@ -117,8 +117,10 @@ def _camera_text(c: dict | None) -> str:
             f"{len(c['poly'])} coefficients, max half angle {c['max_half_angle_deg']:.1f} deg")
 
 
-def inspect_sequence(root: str | Path, camera: Camera | None = None, decode: bool = True, progress: bool = False) -> SequenceReport:
-    """Check a sequence folder and summarise it; ``decode=False`` skips decoding the images."""
+def inspect_sequence(root: str | Path, camera: Camera | None = None, decode: bool = True, progress: bool = False,
+                     kinds: tuple[str, ...] | None = None) -> SequenceReport:
+    """Check a sequence folder and summarise it; ``decode=False`` skips decoding the images, ``kinds`` decodes
+    only the frames of those kinds (e.g. ``("depth",)``)."""
     scan = scan_sequence(root, camera)
     rep = SequenceReport(path=str(root), n_frames=scan.n_frames, problems=list(scan.problems), warnings=list(scan.warnings),
                          color_encoding=scan.color_encoding, kinds=list(scan.kinds))
@@ -134,11 +136,18 @@ def inspect_sequence(root: str | Path, camera: Camera | None = None, decode: boo
         if np.median(steps) < 1e-3:
             rep.warnings.append(f"the camera barely moves (median step {np.median(steps):.2g} mm): poses in metres?")
     if decode and scan.size is not None:
-        _decode_all(scan, rep, progress)
+        _decode_all(scan, rep, progress, kinds)
     return rep
 
 
-def _decode_all(scan, rep: SequenceReport, progress: bool) -> None:
+def depth_frame_problems(root: str | Path) -> list[str]:
+    """What :func:`inspect_sequence` reports about the depth frames of a sequence folder (each decoded, its
+    size compared with the colour frames'): one line per broken frame, empty when all read."""
+    rep = inspect_sequence(root, decode=True, kinds=("depth",))
+    return [p for p in rep.problems if "_depth." in p.split(":", 1)[0]]
+
+
+def _decode_all(scan, rep: SequenceReport, progress: bool, kinds: tuple[str, ...] | None = None) -> None:
     from tqdm import tqdm
 
     W, H = scan.size
@@ -156,6 +165,8 @@ def _decode_all(scan, rep: SequenceReport, progress: bool) -> None:
     for i in tqdm(range(scan.n_frames), desc=f"inspect {scan.root.name}", unit="frame", disable=not progress, dynamic_ncols=True):
         depth_valid = None
         for kind in scan.kinds:
+            if kinds is not None and kind not in kinds:
+                continue
             name = scan.files.get((i, kind))
             if name is None or name in reported:
                 continue  # already reported (missing, or a bad header)

@@ -429,3 +429,32 @@ def test_bad_input_gets_one_line(tube, tmp_path, capsys, monkeypatch, args, mess
     assert message.format(tmp=tmp_path) in err
     assert not (tmp_path / "v.png").exists()
     assert sorted(p.name for p in (tmp_path / "owned").rglob("*")) == ["manifest.jsonl", "sub"]
+
+
+@pytest.mark.parametrize("broken, message", [
+    ("wrong size", "0001_depth.tiff: 12x10 pixels, expected"),
+    ("all-NaN float", "0001_depth.tiff: expected a 16-bit (uint16) single-channel (H, W) depth image, got 32-bit float32"),
+])
+def test_a_broken_depth_frame_is_refused_as_inspect_reports_it(tmp_path, capsys, broken, message):
+    """Reproduction: a depth frame between the shown ones (--every 10 shows frame 0 only) was never read and the
+    view was drawn with exit 0. Oracle: inspect's own report of the same frame."""
+    import shutil
+
+    import tifffile
+
+    from colonorm.data.report import inspect_sequence
+
+    seq = write_tilted(tmp_path / "tilted")
+    f = seq / "0001_depth.tiff"
+    if broken == "wrong size":
+        tifffile.imwrite(f, np.full((10, 12), 1000, np.uint16))
+    else:
+        tifffile.imwrite(f, np.full((TH, TW), np.nan, np.float32))
+    expected = [p for p in inspect_sequence(seq).problems if p.startswith("0001_depth.tiff")]
+    assert len(expected) == 1 and message in expected[0]
+    with pytest.raises(SystemExit) as e:
+        main(["view", str(seq), "--screenshot", str(tmp_path / "v.png")])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err == f"colonorm: error: tilted/{expected[0]}"
+    assert not (tmp_path / "v.png").exists()
+    shutil.rmtree(seq)
