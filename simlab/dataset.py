@@ -111,7 +111,7 @@ from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, Ow
 from colonorm.layout import FOLDS_FORMAT
 from colonorm.layout.codecs import read_json
 from simlab.config import ConfigError, preset_names, preset_path
-from simlab.validation import is_int
+from simlab.validation import check_fits, is_int
 
 TOOL = "simlab dataset"
 FORMAT = "simlab-dataset"
@@ -1260,6 +1260,10 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     root = Path(root).absolute()
     renderer = renderer_here(variant)
     jobs = [with_run(j, threads, mode_threads, renderer) for j in plan_jobs(spec, root)]
+    try:  # before anything is written: a spec this machine cannot render leaves no ROOT behind
+        check_fits([(j.cfg.camera.width, j.cfg.camera.height, j.n_frames) for j in jobs], root)
+    except ValueError as e:
+        raise SpecError(f"{Path(spec.source).name if spec.source else 'spec'}: {e}") from None
     settings = _RunSettings(mode, n_workers, threads or mode_threads, gpus, ray, variant, started, t_start)
 
     # the runner first (Ray connects here): a Ray that is missing or cannot be reached leaves no folder behind

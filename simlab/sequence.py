@@ -34,6 +34,7 @@ from colonorm.layout.codecs import read_json
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, to_dict
 from simlab.simulation import Simulation
+from simlab.validation import check_fits
 
 META_VERSION = 1
 TOOL = "simlab render"
@@ -151,6 +152,7 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
     Ctrl-C stops after the frame being rendered (:class:`colonorm.files.Interrupted`; a rerun resumes).
     """
     out = Path(out)
+    check_fits([(cfg.camera.width, cfg.camera.height, cfg.trajectory.n_frames)], out)  # before anything is written
     try:
         with OwnedFolder(out, TOOL) as folder, Interruptible() as stop:
             return _render_into(folder, cfg, overwrite, progress, stop)

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -797,3 +798,42 @@ def test_command_line_passes_prune_and_overwrite(spec_file, tmp_path, monkeypatc
         with pytest.raises(SystemExit):
             main(["dataset", str(spec_file), "--out", str(tmp_path / "d"), *argv])
         assert (seen["prune"], seen["overwrite"]) == want
+
+
+@pytest.mark.parametrize("line, message", [
+    ("frames = 100000000000", r"frames: a sequence of 100000000000 frames at 64x48 needs at least [\d.]+ GiB of memory"),
+    ("resolution = [100000, 100000]", r"resolution: a sequence of 4 frames at 100000x100000 needs at least [\d.]+ GiB of memory"),
+    ("frames = 2000000", r"frames: 4 sequences of 2000000 frames at 64x48 need at least [\d.]+ GiB of disk"),
+])
+def test_sizes_this_machine_cannot_hold_are_refused_before_anything_is_written(tmp_path, capsys, monkeypatch, line, message):
+    """Reproduction: the workers failed allocating 745 (149) GiB and ROOT was left holding manifest.jsonl,
+    folds.json and dataset.json. Oracle: the estimate's own formula against a machine of 64 GiB memory and
+    1 GiB of free disk (monkeypatched, so the test does not depend on this machine)."""
+    import simlab.validation as validation
+
+    monkeypatch.setattr(validation, "machine_memory", lambda: 64 * 2**30)
+    monkeypatch.setattr(validation, "free_disk", lambda path: 2**30)
+    key = line.split(" =")[0]
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(_replace_line(key, line))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        main(["dataset", str(spec), "--out", str(out), "--workers", "1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "\n" not in err and re.search(message, err), err
+    assert not out.exists()
+    w, h, n = (64, 48, int(line.split("= ")[1])) if key == "frames" else (100000, 100000, 4)
+    memory, disk = validation.render_estimate(w, h, n)
+    assert f"{(memory if 'memory' in message else 4 * disk) / 2**30:.1f} GiB" in err
+
+
+def test_render_refuses_a_resolution_this_machine_cannot_hold(tmp_path, capsys, monkeypatch):
+    import simlab.validation as validation
+
+    monkeypatch.setattr(validation, "machine_memory", lambda: 64 * 2**30)
+    with pytest.raises(SystemExit) as e:
+        main(["render", str(ROOT / "scenes" / "barrel.toml"), "--out", str(tmp_path / "r"), "--resolution", "100000", "100000",
+              "--frames", "1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "\n" not in err and "resolution: a sequence of 1 frames at 100000x100000 needs at least" in err
+    assert not (tmp_path / "r").exists()
