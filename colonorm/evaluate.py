@@ -33,7 +33,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 from pathlib import Path
 
 import numpy as np
@@ -395,7 +395,8 @@ def _stamp_matches(folder, name: str, stamp: dict) -> bool:
         return False
 
 
-def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool, amp: bool = True) -> Path:
+def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool, amp: bool = True,
+                        device: str = "auto") -> Path:
     """Predict every test sequence of ``folds`` with a train-nd checkpoint into OUT/predictions/<name>/
     (skipping sequences already predicted by the same checkpoint); returns that folder."""
     from colonorm.data.folds import load_folds
@@ -410,13 +411,13 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
             continue
         if progress:
             print(f"evaluate: predicting {s} with {checkpoint}", file=sys.stderr)
-        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True, amp=amp)
+        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True, amp=amp, device=device)
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
 
 def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool,
-                     amp: bool = True) -> Path:
+                     amp: bool = True, device: str = "auto") -> Path:
     """Predict every test sequence of ``folds`` with a ``colonorm train-nr`` model (:func:`colonorm.predict.load_nr_predictor`,
     ``iterations`` x NR, loaded once) into OUT/predictions/<name>/ (skipping sequences already predicted by the same
     model); returns that folder."""
@@ -424,7 +425,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     from colonorm.predict import TOOL as PREDICT_TOOL, load_nr_predictor
 
     try:
-        predictor = load_nr_predictor(model_path, iterations, amp)
+        predictor = load_nr_predictor(model_path, iterations, amp, device)
     except (FileNotFoundError, ValueError) as e:
         raise EvaluationError(str(e)) from None
     fold_obj = load_folds(folds)
@@ -457,6 +458,7 @@ def evaluate(
     figure_frames: int = 3,
     progress: bool = True,
     amp: bool = True,
+    device: Literal["auto", "cpu", "cuda"] = "auto",
 ) -> dict:
     """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
 
@@ -477,6 +479,7 @@ def evaluate(
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
         progress: Show progress bars.
         amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
+        device: Device the checkpoints and refiners run on: 'auto' (CUDA when present), 'cpu' or 'cuda'.
     """
     from tqdm import tqdm
 
@@ -490,7 +493,7 @@ def evaluate(
         if folder.manifest_tool not in (None, TOOL):
             raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
         run_configs = {m.name: m.record() for m in methods if m.kind != "predictions"}
-        roots = [m.predictions_in(folder, data_root, folds, progress, amp) for m in methods]
+        roots = [m.predictions_in(folder, data_root, folds, progress, amp, device) for m in methods]
         cache = _Cache(folder, settings, figures, figure_frames)
         with tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True) as bar:
             scored = {m.name: _score_method(m.name, root, data_root, tests, cache, bar) for m, root in zip(methods, roots)}
@@ -521,12 +524,12 @@ class _Method:
             return {"checkpoint": str(self.path), "config": config}
         return {"refiner": str(self.path), "iterations": self.iterations, "light": self.light, "config": config}
 
-    def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool) -> Path:
+    def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool, device: str = "auto") -> Path:
         """The folder of this row's predictions (predicted into OUT/predictions/<name>/ first, for a checkpoint or refiner)."""
         if self.kind == "checkpoint":
-            return _predict_checkpoint(self.path, self.name, data_root, folds, folder, progress, amp)
+            return _predict_checkpoint(self.path, self.name, data_root, folds, folder, progress, amp, device)
         if self.kind == "refiner":
-            return _predict_refiner(self.path, self.iterations, self.name, data_root, folds, folder, progress, amp)
+            return _predict_refiner(self.path, self.iterations, self.name, data_root, folds, folder, progress, amp, device)
         return self.path
 
 

@@ -208,6 +208,7 @@ class NRPredictor:
     nd: NormDepth | None
     view_cfg: ViewConfig
     precision: Precision
+    device: torch.device = torch.device("cpu")
 
     @torch.no_grad()
     def predict(self, sequence: Path, out: Path, overwrite: bool = False) -> Path:
@@ -220,13 +221,14 @@ class NRPredictor:
 
         seq = open_sequence(sequence)
         view = View(seq.camera, self.view_cfg)
-        K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
+        dev = self.device
+        K = torch.from_numpy(view.camera.K.astype(np.float32))[None].to(dev)
         precision, refiner = self.precision, self.refiner
         with open_output(Path(out), Path(sequence), overwrite) as folder:
             for i in range(len(seq)):
                 f = view.apply(seq.read_frame(i, gt=False))
-                rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
-                mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
+                rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None].to(dev)
+                mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None].to(dev) if f.fov_mask is not None else None
                 d0 = n0 = None
                 if self.nd is not None:
                     with precision.context():
@@ -234,7 +236,7 @@ class NRPredictor:
                     d0, n0 = d[0], (n[0] if n else None)
                 depth = refine(rgb, K, refiner.normal_net, refiner.integrator, self.cfg, mask=mask, depth=d0, normals=n0,
                                precision=precision).depth
-                folder.write_bytes(frame_name(i, "depth"), tiff_bytes(depth[0, 0].numpy().astype(np.float32)))
+                folder.write_bytes(frame_name(i, "depth"), tiff_bytes(depth[0, 0].float().cpu().numpy().astype(np.float32)))
             info = {"model": str(self.model), "iterations": self.iterations, "init": self.init, "light": refiner.light.to_dict(),
                     "precision": precision.to_dict(), "intrinsics": view.camera.to_meta(), "frames": len(seq),
                     "units": "mm; OpenCV camera frame; z-depth in the intrinsics' view"}
@@ -242,7 +244,7 @@ class NRPredictor:
             return folder.path
 
 
-def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True) -> NRPredictor:
+def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True, device: Device = "cpu") -> NRPredictor:
     """Load a train-nr model (and the NormDepth checkpoint it was initialised from, ``--init normdepth:CKPT``;
     or a flat init) to refine with ``iterations`` x NR in its training's view. A missing ND checkpoint is a
     ``FileNotFoundError``, an init that cannot be reproduced a ``ValueError``."""
@@ -253,30 +255,31 @@ def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True) -> NRP
 
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations: expected an integer >= 1, got {iterations!r}")
+    dev = pick_device(device)
     run = load_refiner_file(model)["config"]
     init = str(run.get("init", "flat"))
     nd = None
-    precision = choose_precision("cpu", amp, amp, True)
+    precision = choose_precision(dev, amp, amp, True)
     if init.startswith("normdepth:"):
         nd_path = Path(init.split(":", 1)[1])
         if not nd_path.is_file():
             raise FileNotFoundError(f"{model}: its ND init checkpoint {nd_path} does not exist")
-        nd = load_checkpoint(nd_path)[0]
+        nd = load_checkpoint(nd_path, dev)[0]
         precision.model(nd)
     elif init != "flat":
         raise ValueError(f"{model}: init {init!r} cannot be reproduced here (expected 'flat' or 'normdepth:CKPT')")
-    refiner = load_refiner(model).eval()
+    refiner = load_refiner(model, dev).eval()
     precision.model(refiner)
     v = dict(run["tuples"]["view"])
     view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
                           crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
     return NRPredictor(Path(model), iterations, refiner, dataclasses.replace(refiner.cfg, iterations=iterations), init, nd,
-                       view_cfg, precision)
+                       view_cfg, precision, dev)
 
 
 def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],
                sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], out: Path,
-               iterations: int = 1, overwrite: bool = False, amp: bool = True) -> Path:
+               iterations: int = 1, overwrite: bool = False, amp: bool = True, device: Device = "auto") -> Path:
     """Predict the depth of every frame of a sequence folder with a train-nr model (ITERATIONS x NR).
 
     The refinement starts as the model was trained: from its NormDepth checkpoint (``--init normdepth:CKPT``)
@@ -290,7 +293,8 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
         out: Output folder (created).
         iterations: NR iterations at every scale.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
-        amp: bfloat16 autocast of the networks where the CPU has bfloat16 units (--no-amp: float32).
+        amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
+        device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
     """
-    return load_nr_predictor(model, iterations, amp).predict(sequence, out, overwrite)
+    return load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
 

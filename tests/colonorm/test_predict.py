@@ -123,3 +123,27 @@ def test_predict_refuses_a_symlinked_bookkeeping_file_and_changes_nothing_outsid
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and f"{name} is a symbolic link" in err
     assert hashlib.sha256(victim.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.parametrize("command", [["predict-nr", "model.pt", "seq", "--out", "o"], ["evaluate", "data", "--folds", "f.json"]])
+def test_predict_nr_and_evaluate_take_a_device(command):
+    """The README promises --device (auto | cpu | cuda) to every command that runs a network."""
+    from colonorm.cli import commands
+    from colonorm.clitools import parse_only
+
+    name, args = parse_only(commands(), "colonorm", command + ["--device", "cpu"])
+    assert name == command[0] and args["device"] == "cpu"
+    assert parse_only(commands(), "colonorm", command)[1].get("device", "auto") == "auto"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_predict_nr_on_a_missing_cuda_is_one_line_and_writes_nothing(tmp_path):
+    from colonorm.predict import predict_nr
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 0, 0), batch_size=1, progress=False, tensorboard=False)
+    fit_nr(cfg, dataset=[item(frame=5)])
+    with pytest.raises(ValueError, match="device: 'cuda' asked for, but torch sees no CUDA device"):
+        predict_nr(tmp_path / "nr" / "model.pt", tmp_path, tmp_path / "o", device="cuda")
+    assert not (tmp_path / "o").exists()
