@@ -784,6 +784,14 @@ class _StopWatcher(threading.Thread):
             time.sleep(0.02)
 
 
+def _no_process_locks() -> None:
+    """tqdm's bars take a thread lock in a worker, not the multiprocessing lock they create by default: a named
+    semaphore that the resource tracker (shared with the parent) reports as leaked when the worker is killed."""
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+
+
 def _pool_worker(conn, stop, parent_pid: int) -> None:
     """A worker process: render the jobs it is sent until None; once ``stop`` is set, the sequence being
     rendered stops after its frame (:class:`_StopWatcher`) and no other one starts."""
@@ -797,6 +805,7 @@ def _pool_worker(conn, stop, parent_pid: int) -> None:
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _no_process_locks()
     watcher = _StopWatcher(stop)
     watcher.start()
     while True:

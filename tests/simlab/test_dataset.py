@@ -837,3 +837,41 @@ def test_render_refuses_a_resolution_this_machine_cannot_hold(tmp_path, capsys, 
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and "\n" not in err and "resolution: a sequence of 1 frames at 100000x100000 needs at least" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_a_workers_progress_bars_create_no_named_semaphore():
+    """Reproduction: after a killed worker, the command ended with "resource_tracker: There appear to be 1 leaked
+    semaphore objects": tqdm's default multiprocessing lock, created in the worker. Oracle: in a fresh interpreter
+    set up as a worker, a bar starts no resource tracker (nothing registered that a kill could leak); without the
+    set-up it does (the check can fail)."""
+    code = ("import sys, multiprocessing, multiprocessing.resource_tracker as rt\n"
+            "multiprocessing.set_start_method('spawn')\n"  # as in a pool worker
+            "from simlab.dataset import _no_process_locks\n"
+            "if sys.argv[1] == 'worker':\n    _no_process_locks()\n"
+            "from tqdm import tqdm\n"
+            "with tqdm(total=2, disable=False, file=open('/dev/null', 'w')) as bar:\n    bar.update(1)\n"
+            "print(rt._resource_tracker._fd is not None)")
+    runs = {k: subprocess.run([sys.executable, "-c", code, k], capture_output=True, text=True, cwd=ROOT, timeout=120)
+            for k in ("worker", "plain")}
+    assert all(r.returncode == 0 for r in runs.values()), {k: r.stderr for k, r in runs.items()}
+    assert runs["worker"].stdout.strip() == "False" and runs["plain"].stdout.strip() == "True"
+
+
+@pytest.mark.slow
+def test_a_killed_worker_leaves_no_leaked_semaphore_warning(tmp_path):
+    spec = tmp_path / "two.toml"
+    spec.write_text('presets = ["barrel"]\nseeds = {first = 100, count = 2, test = 1}\nframes = 6\nresolution = [32, 24]\n'
+                    'spp = 1\noverride = {render = {denoise = "off"}}\n')
+    root = tmp_path / "d"
+    cmd = [sys.executable, "-m", "simlab.cli", "dataset", str(spec), "--out", str(root), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done, killed = threading.Event(), []
+    killer = threading.Thread(target=_kill_when_rendering, args=(root / "barrel_s100", 1, done, killed), daemon=True)
+    killer.start()
+    try:
+        _, err = proc.communicate(timeout=300)
+    finally:
+        done.set()
+        killer.join()
+    assert proc.returncode == 0 and len(killed) == 1, err
+    assert "leaked semaphore" not in err and "resource_tracker" not in err, err
