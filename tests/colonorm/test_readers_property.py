@@ -416,3 +416,78 @@ def test_binary_folds_file_is_one_cli_line(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith("colonorm: error: ") and err.count("\n") == 1 and "binary_folds.json" in err, err
+
+
+# -- every JSON reader: one reader, one line naming the file --------------------------------------------
+
+DEEP = "[" * 100_000 + "]" * 100_000
+"""Nested too deeply for Python's JSON parser (a RecursionError, not a ValueError, from json.loads)."""
+
+CALIBRATION = json.dumps({"mu": 2.5, "intensity": 300.0, "source": {"sequence": "s", "true_light": {"profile": "cos"}}}).encode()
+
+
+def _json_readers():
+    """``name -> (file name, reader, error type)`` of every JSON file colonorm and simlab read."""
+    from colonorm.layout import read_meta
+    from colonorm.layout.codecs import read_json
+    from colonorm.lightfield import LightModelError, read_calibration
+    from colonorm.run import read_log
+
+    return {
+        "read_json": ("any.json", read_json, DataError),
+        "meta.json": ("meta.json", read_meta, DataError),
+        "folds.json": ("folds.json", load_folds, DataError),
+        "calibration.json": ("calibration.json", read_calibration, LightModelError),
+        "log.jsonl": ("log.jsonl", read_log, DataError),
+    }
+
+
+@pytest.mark.parametrize("reader", list(_json_readers()))
+def test_json_nested_too_deeply_is_one_line_naming_the_file(tmp_path, reader):
+    """Reproduction: train-nr --light deep.json printed a 43-line RecursionError traceback."""
+    name, read, error = _json_readers()[reader]
+    path = tmp_path / name
+    path.write_text(DEEP)
+    with pytest.raises(error) as e:
+        read(path)
+    msg = str(e.value)
+    assert name in msg and "nested too deeply" in msg and "\n" not in msg, msg
+
+
+def test_a_checkpoints_config_nested_too_deeply_names_the_checkpoint(tmp_path):
+    import torch
+
+    from colonorm.files import CheckpointError
+    from colonorm.train import load_checkpoint
+
+    torch.save({"model": {}, "config": DEEP, "step": 1}, tmp_path / "deep.pt")
+    with pytest.raises(CheckpointError, match=r"deep\.pt"):
+        load_checkpoint(tmp_path / "deep.pt")
+
+
+@FAST
+@given(data=st.data())
+def test_any_json_reads_or_names_the_file(work, data):
+    from colonorm.layout.codecs import read_json
+
+    raw = data.draw(st.one_of(mutations(CALIBRATION), st.integers(1, 3000).map(lambda n: (b"[" * n + b"]" * n) * 40)),
+                    label="bytes")
+    path = work / "any.json"
+    path.write_bytes(raw)
+    try:
+        read_json(path)
+    except DataError as e:
+        assert str(e).startswith(f"{path}: ") and "\n" not in str(e)
+
+
+@FAST
+@given(data=st.data())
+def test_calibration_json_reads_or_names_the_file(work, data):
+    from colonorm.lightfield import LightModel, LightModelError, read_calibration
+
+    path = work / "calibration.json"
+    path.write_bytes(data.draw(mutations(CALIBRATION), label="bytes"))
+    try:
+        assert isinstance(read_calibration(path), LightModel)
+    except LightModelError as e:
+        assert str(e).startswith(f"light: {path}") and "\n" not in str(e), str(e)
