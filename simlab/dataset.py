@@ -784,6 +784,9 @@ class _StopWatcher(threading.Thread):
             time.sleep(0.02)
 
 
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
 def _no_process_locks() -> None:
     """tqdm's bars take a thread lock in a worker, not the multiprocessing lock they create by default: a named
     semaphore that the resource tracker (shared with the parent) reports as leaked when the worker is killed."""
@@ -805,6 +808,7 @@ def _pool_worker(conn, stop, parent_pid: int) -> None:
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # held since the start (_PoolRunner._start): now ignored
     _no_process_locks()
     watcher = _StopWatcher(stop)
     watcher.start()
@@ -845,7 +849,14 @@ class _PoolRunner:
         parent, child = self.ctx.Pipe()
         proc = self.ctx.Process(target=_pool_worker, args=(child, self.stop_event, os.getpid()),
                                 name=f"simlab-dataset-worker-{k}", daemon=True)
-        proc.start()
+        # the worker starts with Ctrl-C and SIGTERM blocked (the mask survives exec): one sent to the command's process
+        # group while the new interpreter is still importing, before the worker has left the group and ignores them,
+        # stays pending and is dropped, instead of killing the worker with the default action
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            proc.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         child.close()
         return {"proc": proc, "conn": parent, "job": None}
 

@@ -875,3 +875,22 @@ def test_a_killed_worker_leaves_no_leaked_semaphore_warning(tmp_path):
         killer.join()
     assert proc.returncode == 0 and len(killed) == 1, err
     assert "leaked semaphore" not in err and "resource_tracker" not in err, err
+
+
+def test_a_group_sigterm_while_a_worker_starts_does_not_kill_it(tmp_path):
+    """Reproduction of a rare failure of the SIGTERM-to-the-group test under load: a worker still importing (not yet
+    in its own process group, SIGTERM not yet ignored) was killed by the group's SIGTERM and its job came back as a
+    crash. Oracle: the worker, signalled at once after its start, still ends normally (exit status 0) when told to."""
+    code = ("import os, signal, sys\n"
+            "from simlab.dataset import _PoolRunner\n"
+            "signal.signal(signal.SIGTERM, lambda *a: None)\n"  # this process survives it (a handler is not inherited by exec)
+            "runner = _PoolRunner(1)\n"
+            "slot = runner._start(0)\n"
+            "os.killpg(0, signal.SIGTERM)\n"  # at once: the worker's interpreter is still starting
+            "slot['conn'].send(None)\n"
+            "slot['proc'].join(120)\n"
+            "print(slot['proc'].exitcode)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180,
+                         start_new_session=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "0", (out.stdout, out.stderr)
