@@ -757,14 +757,18 @@ class Interruptible:
     def __init__(self):
         self.requested = False
         self._old = None
+        self._pid = os.getpid()
 
     def _handler(self, signum, frame):
+        if os.getpid() != self._pid:
+            return  # a forked child (a DataLoader worker before its worker_init_fn): the parent stops the run
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
         print("\ninterrupt: stopping at the next clean boundary (Ctrl-C again to stop at once)", file=sys.stderr)
 
     def __enter__(self) -> "Interruptible":
+        self._pid = os.getpid()
         if threading.current_thread() is threading.main_thread():
             self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         return self
@@ -797,7 +801,9 @@ def one_line_errors(prog: str):
 
 def ignore_interrupts(*_) -> None:
     """``worker_init_fn`` of DataLoader workers: Ctrl-C (sent to the whole process group) is the main
-    process's to handle, at its next clean boundary."""
+    process's to handle, at its next clean boundary. (Until this runs, the :class:`Interruptible` handler a
+    forked worker inherits does nothing in it; SIGTERM stays torch's worker handler, which ends the worker
+    quietly when the DataLoader itself sends it.)"""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

@@ -8,6 +8,7 @@ run code if it were unpickled.
 import json
 import os
 import pickle
+import signal
 import stat
 import subprocess
 import sys
@@ -371,3 +372,30 @@ def test_only_temporaries_of_a_recorded_run_are_removed(tmp_path):
     with OwnedFolder(out, "simlab render") as f:
         assert f.foreign() == sorted(p.name for p in users)
     assert not ours.exists() and all(p.read_bytes() == b"the user's" for p in users)
+
+
+def _signal_myself_twice():
+    import signal
+    import time
+
+    for _ in range(2):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+
+
+def test_a_forked_child_does_not_run_the_parents_interrupt_handler(capfd):
+    """A DataLoader worker is forked inside the training's :class:`Interruptible`; a Ctrl-C that reaches it
+    before its worker_init_fn printed a second "interrupt:" line, and a second one raised KeyboardInterrupt in it.
+    Oracle: the child's exit status and what it printed; the parent still gets its own request."""
+    import multiprocessing as mp
+
+    from colonorm.files import Interruptible
+
+    with Interruptible() as stop:
+        child = mp.get_context("fork").Process(target=_signal_myself_twice)
+        child.start()
+        child.join(60)
+        assert child.exitcode == 0 and not stop.requested
+        assert "interrupt" not in capfd.readouterr().err
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested
