@@ -627,6 +627,7 @@ class OwnedFolder:
         """Record ``name`` as a sub-folder written by ``tool`` (which keeps its own manifest there)."""
         self._require_open()
         with self._mutex:
+            self.refuse_link(name)
             if (self.path / name).exists() and self.entries.get(name) != {"folder": tool}:
                 raise FolderError(f"out: {self.path / name} exists and is not {tool}'s folder recorded by {self.tool}; "
                                   "refusing to use it")
