@@ -567,6 +567,7 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         if val_dataset is not None:
             check_precomputed(cfg.init, val_dataset)
     NormalDepthRefiner(cfg.model)  # the networks' own checks, before the run folder exists
+    pick_device(cfg.device)
     out = Path(cfg.out)
     resolved = run_config(cfg, light)
     data = data_record(dataset, val_dataset, cfg.folds)
