@@ -34,7 +34,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from colonorm.layout.codecs import tiff_bytes  # noqa: F401  (re-exported: the TIFF codec is the format layer's)
+from colonorm.layout.codecs import loads_json, tiff_bytes  # noqa: F401  (tiff_bytes re-exported: the TIFF codec is the format layer's)
 
 MANIFEST = "manifest.jsonl"
 LOCK = ".colonorm.lock"
@@ -453,9 +453,10 @@ class OwnedFolder:
             lines = raw.splitlines()
             if len(lines) == 1 and not raw.endswith("\n") and raw.startswith('{"format": "' + MANIFEST_FORMAT):
                 return  # the very first record was cut short: nothing was written after it
-            head = json.loads(lines[0]) if lines else None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-            raise FolderError(f"out: {path} is not a readable manifest ({type(e).__name__}); this folder's files cannot be "
+            head = loads_json(lines[0]) if lines else None
+        except (OSError, ValueError) as e:  # UnicodeDecodeError, not JSON, nested too deeply
+            why = e.reason if isinstance(e, UnicodeDecodeError) else e.strerror if isinstance(e, OSError) else str(e)
+            raise FolderError(f"out: {path} is not a readable manifest ({why}); this folder's files cannot be "
                               "told apart from a user's: choose another folder") from None
         if not isinstance(head, dict) or head.get("format") != MANIFEST_FORMAT:
             raise FolderError(f"out: {path} is not a colonorm-lab manifest; choose another folder")
@@ -465,8 +466,8 @@ class OwnedFolder:
         self._manifest_tool = head.get("tool")
         for k, line in enumerate(lines[1:]):
             try:
-                rec = json.loads(line)
-            except (json.JSONDecodeError, RecursionError):
+                rec = loads_json(line)
+            except ValueError:
                 if k == len(lines) - 2:
                     break  # the last record was cut short by a crash: its file was never written
                 raise FolderError(f"out: {path}: line {k + 2} is not JSON; choose another folder") from None

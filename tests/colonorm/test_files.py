@@ -399,3 +399,17 @@ def test_a_forked_child_does_not_run_the_parents_interrupt_handler(capfd):
         assert "interrupt" not in capfd.readouterr().err
         os.kill(os.getpid(), signal.SIGINT)
         assert stop.requested
+
+
+@pytest.mark.parametrize("line", ["head", "record"])
+def test_a_manifest_nested_too_deeply_is_one_line(tmp_path, line):
+    out = tmp_path / "run"
+    with OwnedFolder(out, "t") as f:
+        f.write_bytes("a.bin", b"a")
+    lines = (out / MANIFEST).read_text().splitlines()
+    deep = "[" * 100_000 + "]" * 100_000
+    lines = [deep] + lines[1:] if line == "head" else lines + [deep, lines[-1]]
+    (out / MANIFEST).write_text("\n".join(lines) + "\n")
+    with pytest.raises(FolderError, match="nested too deeply" if line == "head" else "is not JSON") as e:
+        OwnedFolder(out, "t").open()
+    assert "\n" not in str(e.value)
