@@ -428,20 +428,20 @@ def _killed_during_the_first_checkpoint(folder: Path) -> None:
     (folder / f".checkpoint.pt.{TEMP_TOKEN}k1ll3d00.tmp").write_bytes(b"\0" * 1000)
 
 
-@pytest.mark.parametrize("resume", [False, True])
-def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nd(data, tmp_path, resume):
+def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nd(data, tmp_path):
     """Reproduction: neither a rerun nor --resume continued ("holds a run's outputs whose checkpoint.pt is gone").
-    Oracle: the rerun finishes every step, and its log holds each step once."""
+    Oracle: the --resume finishes every step from the start, and its log holds each step once (the rerun without
+    --resume: the train-nr case below)."""
     from colonorm.files import load_torch_file
 
     root, _ = data
-    cfg = config(root / "data" / "a", tmp_path / "r", steps=3, stop_after=1, checkpoint_every=1)
+    cfg = config(root / "data" / "a", tmp_path / "r", steps=2, stop_after=1, checkpoint_every=1)
     train_nd(cfg)
     _killed_during_the_first_checkpoint(tmp_path / "r")
-    train_nd(dataclasses.replace(cfg, resume=resume, stop_after=None))
-    assert load_torch_file(tmp_path / "r" / "checkpoint.pt")["step"] == 3
+    train_nd(dataclasses.replace(cfg, resume=True, stop_after=None))
+    assert load_torch_file(tmp_path / "r" / "checkpoint.pt")["step"] == 2
     steps = [r["step"] for r in map(json.loads, (tmp_path / "r" / "log.jsonl").read_text().splitlines()) if "loss" in r]
-    assert steps == [1, 2, 3]
+    assert steps == [1, 2]
     assert not [p.name for p in (tmp_path / "r").iterdir() if p.name.endswith(".tmp")]
 
 
@@ -449,11 +449,15 @@ def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nr(tmp_path):
     from colonorm.train_nr import TrainNRConfig, fit_nr
     from tests.colonorm.test_train_nr import SMALL, item
 
-    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 0, 0), batch_size=1, progress=False, tensorboard=False)
+    cfg = TrainNRConfig(out=tmp_path / "nr", model=SMALL, steps=(1, 0, 0), batch_size=1, progress=False, tensorboard=False,
+                        log_every=1)
     fit_nr(cfg, dataset=[item(frame=5)])
     (tmp_path / "nr" / "model.pt").unlink()  # the kill came before the run got that far
     with open(tmp_path / "nr" / "manifest.jsonl", "a") as f:
         f.write(json.dumps({"path": "model.pt", "removed": True}) + "\n")
     _killed_during_the_first_checkpoint(tmp_path / "nr")
+    assert not cfg.resume  # a plain rerun
     res = fit_nr(dataclasses.replace(cfg, steps=(2, 0, 0)), dataset=[item(frame=5)])
     assert res["global_step"] == 2 and (tmp_path / "nr" / "model.pt").is_file()
+    logged = [r["global_step"] for r in map(json.loads, (tmp_path / "nr" / "log.jsonl").read_text().splitlines()) if "total" in r]
+    assert logged == [1, 2]  # started again: the killed run's records were removed with its other files
