@@ -109,8 +109,9 @@ from pathlib import Path
 
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
+from colonorm.layout.codecs import read_json
 from simlab.config import ConfigError, preset_names, preset_path
-from simlab.validation import is_int
+from simlab.validation import check_fits, is_int
 
 TOOL = "simlab dataset"
 FORMAT = "simlab-dataset"
@@ -588,8 +589,8 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
         if not folder.verified("meta.json"):
             return ["meta.json missing or changed"]
         try:
-            meta = json.loads((path / "meta.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            meta = read_json(path / "meta.json")
+        except (OSError, ValueError):
             return ["meta.json unreadable"]
         if not isinstance(meta, dict) or meta.get("complete") is not True:
             return ["incomplete (meta.json)"]
@@ -784,6 +785,17 @@ class _StopWatcher(threading.Thread):
             time.sleep(0.02)
 
 
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _no_process_locks() -> None:
+    """tqdm's bars take a thread lock in a worker, not the multiprocessing lock they create by default: a named
+    semaphore that the resource tracker (shared with the parent) reports as leaked when the worker is killed."""
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+
+
 def _pool_worker(conn, stop, parent_pid: int) -> None:
     """A worker process: render the jobs it is sent until None; once ``stop`` is set, the sequence being
     rendered stops after its frame (:class:`_StopWatcher`) and no other one starts."""
@@ -797,6 +809,8 @@ def _pool_worker(conn, stop, parent_pid: int) -> None:
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # held since the start (_PoolRunner._start): now ignored
+    _no_process_locks()
     watcher = _StopWatcher(stop)
     watcher.start()
     while True:
@@ -836,7 +850,14 @@ class _PoolRunner:
         parent, child = self.ctx.Pipe()
         proc = self.ctx.Process(target=_pool_worker, args=(child, self.stop_event, os.getpid()),
                                 name=f"simlab-dataset-worker-{k}", daemon=True)
-        proc.start()
+        # the worker starts with Ctrl-C and SIGTERM blocked (the mask survives exec): one sent to the command's process
+        # group while the new interpreter is still importing, before the worker has left the group and ignores them,
+        # stays pending and is dropped, instead of killing the worker with the default action
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            proc.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         child.close()
         return {"proc": proc, "conn": parent, "job": None}
 
@@ -1167,7 +1188,7 @@ def contact_sheet(seq: Path, n: int = CONTACT_FRAMES) -> bytes:
     from simlab.c3vd import png_bytes, read_frame
     from simlab.pictures import frame_strip
 
-    meta = json.loads((Path(seq) / "meta.json").read_text())
+    meta = read_json(Path(seq) / "meta.json")
     frames = int(meta["n_frames"])
     picks = sorted(set(np.linspace(0, frames - 1, min(n, frames)).round().astype(int).tolist()))
     views = meta.get("view_type", [])
@@ -1260,6 +1281,10 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     root = Path(root).absolute()
     renderer = renderer_here(variant)
     jobs = [with_run(j, threads, mode_threads, renderer) for j in plan_jobs(spec, root)]
+    try:  # before anything is written: a spec this machine cannot render leaves no ROOT behind
+        check_fits([(j.cfg.camera.width, j.cfg.camera.height, j.n_frames) for j in jobs], root)
+    except ValueError as e:
+        raise SpecError(f"{Path(spec.source).name if spec.source else 'spec'}: {e}") from None
     settings = _RunSettings(mode, n_workers, threads or mode_threads, gpus, ray, variant, started, t_start)
 
     # the runner first (Ray connects here): a Ray that is missing or cannot be reached leaves no folder behind
@@ -1296,9 +1321,9 @@ def _previous_sequences(folder: OwnedFolder) -> dict[str, dict]:
     if not folder.verified("dataset.json"):
         return {}
     try:
-        doc = json.loads((folder.path / "dataset.json").read_text())
+        doc = read_json(folder.path / "dataset.json")
         return {r["name"]: r for r in doc.get("sequences", []) if isinstance(r, dict) and "name" in r}
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, AttributeError):
+    except (OSError, ValueError, TypeError, AttributeError):
         return {}
 
 
@@ -1327,8 +1352,8 @@ def _difference(job: SequenceJob, previous: dict | None) -> str | None:
         if not sub.verified("meta.json"):
             return "meta.json missing or changed since simlab wrote it"
         try:
-            meta = json.loads((path / "meta.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            meta = read_json(path / "meta.json")
+        except (OSError, ValueError):
             return "meta.json unreadable"
     if not isinstance(meta, dict):
         return "meta.json unreadable"
@@ -1434,8 +1459,8 @@ def _reconcile(spec: DatasetSpec, folder: OwnedFolder, jobs: list[SequenceJob], 
 def _rendered_by(path: Path) -> dict | None:
     """simlab, Mitsuba and drjit versions and the variant from a sequence's meta.json (None: unreadable)."""
     try:
-        v = json.loads((Path(path) / "meta.json").read_text()).get("versions", {})
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        v = read_json(Path(path) / "meta.json").get("versions", {})
+    except (OSError, ValueError, AttributeError):
         return None
     return {k: v.get(k) for k in ("simlab", "mitsuba", "drjit", "variant")} if isinstance(v, dict) else None
 
@@ -1751,8 +1776,8 @@ def verify_dataset(root: str | Path) -> list[str]:
                 problems.append(f"{name} missing or changed")
         if problems:
             return problems
-        doc = json.loads((root / "dataset.json").read_text())
-        folds = json.loads((root / "folds.json").read_text())
+        doc = read_json(root / "dataset.json")
+        folds = read_json(root / "folds.json")
         if not doc.get("complete"):
             problems.append("dataset.json: not complete")
         for r in doc["sequences"]:

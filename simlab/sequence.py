@@ -33,10 +33,12 @@ import trimesh
 from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
+from colonorm.layout.codecs import read_json
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, to_dict
 from simlab.objects import has_extras, object_table
 from simlab.simulation import Simulation
+from simlab.validation import check_fits
 
 META_VERSION = 1
 TOOL = "simlab render"
@@ -119,8 +121,8 @@ def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bo
         raise OutputError(f"out: {out / 'meta.json'} is missing or was changed since simlab wrote it; pass --overwrite to "
                           "render the sequence afresh")
     try:
-        meta = json.loads((out / "meta.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        meta = read_json(out / "meta.json")
+    except (OSError, ValueError):
         meta = None
     if isinstance(meta, dict) and same_config(meta.get("config"), cfg):
         return True
@@ -173,6 +175,7 @@ def render_sequence(cfg: SceneConfig, out: str | Path, overwrite: bool = False, 
     Ctrl-C stops after the frame being rendered (:class:`colonorm.files.Interrupted`; a rerun resumes).
     """
     out = Path(out)
+    check_fits([(cfg.camera.width, cfg.camera.height, cfg.trajectory.n_frames)], out)  # before anything is written
     try:
         with OwnedFolder(out, TOOL) as folder, Interruptible() as stop:
             return _render_into(folder, cfg, overwrite, progress, stop)

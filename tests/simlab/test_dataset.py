@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -82,6 +83,8 @@ def _manifest(path: Path, final_state: bool):
     records = []
     for line in path.read_text().splitlines():
         r = json.loads(line)
+        if "temporaries" in r:
+            continue  # each process's own random token (what lets a later run remove its temporaries)
         if r.get("path") in ("meta.json", "dataset.json"):
             r.pop("size", None)
             r.pop("sha256", None)
@@ -808,3 +811,99 @@ def test_a_spec_may_set_fluid_bubbles_and_mucus_for_every_preset(tmp_path):
     assert dict(loaded.override)["fluid"] == (("fill_mm", 4.0),)
     jobs = plan_jobs(loaded, tmp_path / "out")
     assert {(j.cfg.fluid.fill_mm, j.cfg.bubbles.count, j.cfg.mucus.film_variation) for j in jobs} == {(4.0, 5, 0.5)}
+
+
+@pytest.mark.parametrize("line, message", [
+    ("frames = 100000000000", r"frames: a sequence of 100000000000 frames at 64x48 needs at least [\d.]+ GiB of memory"),
+    ("resolution = [100000, 100000]", r"resolution: a sequence of 4 frames at 100000x100000 needs at least [\d.]+ GiB of memory"),
+    ("frames = 2000000", r"frames: 4 sequences of 2000000 frames at 64x48 need at least [\d.]+ GiB of disk"),
+])
+def test_sizes_this_machine_cannot_hold_are_refused_before_anything_is_written(tmp_path, capsys, monkeypatch, line, message):
+    """Reproduction: the workers failed allocating 745 (149) GiB and ROOT was left holding manifest.jsonl,
+    folds.json and dataset.json. Oracle: the estimate's own formula against a machine of 64 GiB memory and
+    1 GiB of free disk (monkeypatched, so the test does not depend on this machine)."""
+    import simlab.validation as validation
+
+    monkeypatch.setattr(validation, "machine_memory", lambda: 64 * 2**30)
+    monkeypatch.setattr(validation, "free_disk", lambda path: 2**30)
+    key = line.split(" =")[0]
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(_replace_line(key, line))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        main(["dataset", str(spec), "--out", str(out), "--workers", "1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "\n" not in err and re.search(message, err), err
+    assert not out.exists()
+    w, h, n = (64, 48, int(line.split("= ")[1])) if key == "frames" else (100000, 100000, 4)
+    memory, disk = validation.render_estimate(w, h, n)
+    assert f"{(memory if 'memory' in message else 4 * disk) / 2**30:.1f} GiB" in err
+
+
+def test_render_refuses_a_resolution_this_machine_cannot_hold(tmp_path, capsys, monkeypatch):
+    import simlab.validation as validation
+
+    monkeypatch.setattr(validation, "machine_memory", lambda: 64 * 2**30)
+    with pytest.raises(SystemExit) as e:
+        main(["render", str(ROOT / "scenes" / "barrel.toml"), "--out", str(tmp_path / "r"), "--resolution", "100000", "100000",
+              "--frames", "1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "\n" not in err and "resolution: a sequence of 1 frames at 100000x100000 needs at least" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_workers_progress_bars_create_no_named_semaphore():
+    """Reproduction: after a killed worker, the command ended with "resource_tracker: There appear to be 1 leaked
+    semaphore objects": tqdm's default multiprocessing lock, created in the worker. Oracle: in a fresh interpreter
+    set up as a worker, a bar starts no resource tracker (nothing registered that a kill could leak); without the
+    set-up it does (the check can fail)."""
+    code = ("import sys, multiprocessing, multiprocessing.resource_tracker as rt\n"
+            "multiprocessing.set_start_method('spawn')\n"  # as in a pool worker
+            "from simlab.dataset import _no_process_locks\n"
+            "if sys.argv[1] == 'worker':\n    _no_process_locks()\n"
+            "from tqdm import tqdm\n"
+            "with tqdm(total=2, disable=False, file=open('/dev/null', 'w')) as bar:\n    bar.update(1)\n"
+            "print(rt._resource_tracker._fd is not None)")
+    runs = {k: subprocess.run([sys.executable, "-c", code, k], capture_output=True, text=True, cwd=ROOT, timeout=120)
+            for k in ("worker", "plain")}
+    assert all(r.returncode == 0 for r in runs.values()), {k: r.stderr for k, r in runs.items()}
+    assert runs["worker"].stdout.strip() == "False" and runs["plain"].stdout.strip() == "True"
+
+
+@pytest.mark.slow
+def test_a_killed_worker_leaves_no_leaked_semaphore_warning(tmp_path):
+    spec = tmp_path / "two.toml"
+    spec.write_text('presets = ["barrel"]\nseeds = {first = 100, count = 2, test = 1}\nframes = 6\nresolution = [32, 24]\n'
+                    'spp = 1\noverride = {render = {denoise = "off"}}\n')
+    root = tmp_path / "d"
+    cmd = [sys.executable, "-m", "simlab.cli", "dataset", str(spec), "--out", str(root), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done, killed = threading.Event(), []
+    killer = threading.Thread(target=_kill_when_rendering, args=(root / "barrel_s100", 1, done, killed), daemon=True)
+    killer.start()
+    try:
+        _, err = proc.communicate(timeout=300)
+    finally:
+        done.set()
+        killer.join()
+    assert proc.returncode == 0 and len(killed) == 1, err
+    assert "leaked semaphore" not in err and "resource_tracker" not in err, err
+
+
+def test_a_group_sigterm_while_a_worker_starts_does_not_kill_it(tmp_path):
+    """Reproduction of a rare failure of the SIGTERM-to-the-group test under load: a worker still importing (not yet
+    in its own process group, SIGTERM not yet ignored) was killed by the group's SIGTERM and its job came back as a
+    crash. Oracle: the worker, signalled at once after its start, still ends normally (exit status 0) when told to."""
+    code = ("import os, signal, sys\n"
+            "from simlab.dataset import _PoolRunner\n"
+            "signal.signal(signal.SIGTERM, lambda *a: None)\n"  # this process survives it (a handler is not inherited by exec)
+            "runner = _PoolRunner(1)\n"
+            "slot = runner._start(0)\n"
+            "os.killpg(0, signal.SIGTERM)\n"  # at once: the worker's interpreter is still starting
+            "slot['conn'].send(None)\n"
+            "slot['proc'].join(120)\n"
+            "print(slot['proc'].exitcode)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=180,
+                         start_new_session=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "0", (out.stdout, out.stderr)
