@@ -10,6 +10,7 @@ A preset (``scenes/*.toml``) has one table per section::
     [camera]       # simlab.cameras.CameraConfig
     [trajectory]   # simlab.trajectory.TrajectoryConfig
     [render]       # RenderConfig
+    [sensor]       # SensorConfig (the camera pipeline, simlab.sensor)
 
 Angles are in degrees in TOML (fields named ``*_deg``), lengths in millimetres. Unknown keys and bad
 values raise :class:`ConfigError` with a one-line message naming ``section.field``.
@@ -162,6 +163,91 @@ class RenderConfig:
         _check(self.quantize in QUANTIZERS, "quantize", f"one of {QUANTIZERS}", self.quantize)
 
 
+RESPONSES = ("linear", "srgb", "gamma", "table")
+EXPOSURES = ("fixed", "auto")
+AGC_METRICS = ("mean", "percentile")
+VIGNETTINGS = ("none", "cos4", "poly")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """The camera pipeline on the converged linear radiance (simlab.sensor); the defaults change nothing."""
+
+    response: str = "linear"
+    """Response curve before the 8-bit quantisation: 'linear' (none), 'srgb', 'gamma' or 'table'."""
+    gamma: float = 2.2
+    """Exponent g of response 'gamma': encoded = linear^(1/g)."""
+    response_table: tuple[float, ...] = ()
+    """Response 'table': strictly increasing encoded values in [0, 1] at equally spaced linear inputs 0..1."""
+    exposure: str = "fixed"
+    """'fixed' (the gain below on every frame) or 'auto' (a scope's AGC steering the gain to agc_target)."""
+    gain: float = 1.0
+    """Exposure gain on the radiance (fixed exposure), or the AGC's gain before the first frame."""
+    agc_metric: str = "mean"
+    """Brightness the AGC measures over the field of view: 'mean' or 'percentile' of the luminance."""
+    agc_percentile: float = 95.0
+    """Percentile (0-100) measured when agc_metric = 'percentile'."""
+    agc_target: float = 0.35
+    """Linear brightness (before the curve) that the AGC steers the measured brightness to."""
+    agc_time_constant_frames: float = 0.0
+    """Time constant of the AGC in frames (0 = it reaches its target within the frame)."""
+    agc_gain_min: float = 0.25
+    """Lowest gain the AGC may set."""
+    agc_gain_max: float = 8.0
+    """Highest gain the AGC may set."""
+    full_well_e: float = 0.0
+    """Electrons of a full-scale linear value: Poisson shot noise on raw values (0 = no sensor noise)."""
+    read_noise_e: float = 0.0
+    """Standard deviation of the Gaussian read noise in electrons (needs full_well_e > 0; 0 = none)."""
+    vignetting: str = "none"
+    """Lens fall-off: 'none', 'cos4' (cos^4 of the pixel ray's angle to the axis) or 'poly'."""
+    vignetting_poly: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Vignetting 'poly': factor 1 + a1 r^2 + a2 r^4 + a3 r^6, r = radius / half image diagonal."""
+    shutter: float = 0.0
+    """Shutter as a fraction (0-1) of the frame interval; motion blur costs blur_samples renders a frame."""
+    blur_samples: int = 1
+    """Sub-frame renders k averaged for motion blur (>= 2 when shutter > 0)."""
+    light_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Colour of the light as per-channel factors on the radiance (a warm LED: below 1 in blue), uncorrected."""
+    flicker: float = 0.0
+    """Light flicker: each frame's intensity factor is drawn uniformly in [1 - flicker, 1 + flicker]."""
+
+    def __post_init__(self):
+        _check(self.response in RESPONSES, "response", f"one of {RESPONSES}", self.response)
+        _check(_finite(self.gamma) and 0.1 <= self.gamma <= 10, "gamma", "a value in [0.1, 10]", self.gamma)
+        t = self.response_table
+        _check(all(_finite(v) and 0 <= v <= 1 for v in t), "response_table", "values in [0, 1]", t)
+        _check(all(b > a for a, b in zip(t, t[1:])), "response_table", "strictly increasing values (a monotone curve)", t)
+        _check(self.response != "table" or len(t) >= 2, "response_table", "at least 2 values for response 'table'", t)
+        _check(self.exposure in EXPOSURES, "exposure", f"one of {EXPOSURES}", self.exposure)
+        _check(_finite(self.gain) and self.gain > 0, "gain", "> 0", self.gain)
+        _check(self.agc_metric in AGC_METRICS, "agc_metric", f"one of {AGC_METRICS}", self.agc_metric)
+        _check(_finite(self.agc_percentile) and 0 <= self.agc_percentile <= 100, "agc_percentile", "a value in [0, 100]", self.agc_percentile)
+        _check(_finite(self.agc_target) and 0 < self.agc_target <= 1, "agc_target", "a value in (0, 1]", self.agc_target)
+        _check(_finite(self.agc_time_constant_frames) and self.agc_time_constant_frames >= 0, "agc_time_constant_frames", ">= 0",
+               self.agc_time_constant_frames)
+        _check(_finite(self.agc_gain_min) and self.agc_gain_min > 0, "agc_gain_min", "> 0", self.agc_gain_min)
+        _check(_finite(self.agc_gain_max) and self.agc_gain_max >= self.agc_gain_min, "agc_gain_max", ">= agc_gain_min",
+               self.agc_gain_max)
+        _check(_finite(self.full_well_e) and self.full_well_e >= 0, "full_well_e", "a value >= 0 (0 = no noise)", self.full_well_e)
+        _check(_finite(self.read_noise_e) and self.read_noise_e >= 0, "read_noise_e", "a value >= 0", self.read_noise_e)
+        _check(self.read_noise_e == 0 or self.full_well_e > 0, "read_noise_e", "0 while full_well_e is 0 (no sensor noise)",
+               self.read_noise_e)
+        _check(self.vignetting in VIGNETTINGS, "vignetting", f"one of {VIGNETTINGS}", self.vignetting)
+        _check(len(self.vignetting_poly) == 3 and all(_finite(a) for a in self.vignetting_poly), "vignetting_poly",
+               "3 finite values", self.vignetting_poly)
+        a1, a2, a3 = self.vignetting_poly
+        r2 = [i / 100 for i in range(101)]  # the factor stays positive out to the image corners
+        _check(all(1 + a1 * r + a2 * r * r + a3 * r ** 3 > 0 for r in r2), "vignetting_poly",
+               "a factor > 0 for every radius up to the corners", self.vignetting_poly)
+        _check(_finite(self.shutter) and 0 <= self.shutter <= 1, "shutter", "a fraction in [0, 1]", self.shutter)
+        _check(isinstance(self.blur_samples, int) and self.blur_samples >= 1, "blur_samples", "an integer >= 1", self.blur_samples)
+        _check(self.shutter == 0 or self.blur_samples >= 2, "blur_samples", ">= 2 sub-frames when shutter > 0", self.blur_samples)
+        _check(len(self.light_rgb) == 3 and all(_finite(c) and 0 < c <= 1 for c in self.light_rgb), "light_rgb",
+               "3 values in (0, 1]", self.light_rgb)
+        _check(_finite(self.flicker) and 0 <= self.flicker < 1, "flicker", "a value in [0, 1)", self.flicker)
+
+
 @dataclass(frozen=True)
 class SceneConfig:
     """A whole simulated sequence: colon, material, light, camera, trajectory, rendering."""
@@ -176,9 +262,13 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self):
         _check(isinstance(self.seed, int) and self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        _check(self.render.color_encoding == "linear" or self.sensor.response in ("linear", "srgb"), "sensor.response",
+               f"'linear' or 'srgb' while render.color_encoding is {self.render.color_encoding!r} (set the curve in one place)",
+               self.sensor.response)
 
 
 def _section_types() -> dict[str, type]:

@@ -4,7 +4,8 @@ The folder gets, besides the C3VD files of :mod:`simlab.c3vd`: ``meta.json`` (in
 model, light incl. mu, view type per frame, seed, preset, resolved config, versions, units),
 ``colon.ply`` (the full procedural mesh, world frame = pose frame), ``coverage_mesh.obj`` (the faces
 seen within 100 mm in at least one frame) and ``face_seen_count.npy`` (per face of ``colon.ply``,
-in how many frames it was seen).
+in how many frames it was seen). With an active camera pipeline (``[sensor]``, :mod:`simlab.sensor`)
+it also gets ``sensor_frames.jsonl``: per frame its gain, brightness, flicker factor and noise seed.
 
 Safety: nothing is written until the whole configuration has been validated. The folder is locked
 while simlab writes it, and every file simlab writes is first recorded in its ``manifest.jsonl``
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -31,7 +33,9 @@ from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
-from simlab.config import SceneConfig, to_dict
+from simlab.config import SceneConfig, SensorConfig, to_dict
+from simlab.sensor import SENSOR_FRAMES_FILE, Sensor, effective_response
+from simlab.sensor import meta_entry as sensor_entry
 from simlab.simulation import Simulation
 
 META_VERSION = 1
@@ -77,6 +81,8 @@ def same_config(saved, cfg: SceneConfig) -> bool:
         return False
     now = _config_json(cfg)
     saved = {k: ({**_LEGACY_CONFIG[k], **v} if k in _LEGACY_CONFIG and isinstance(v, dict) else v) for k, v in saved.items()}
+    if "sensor" not in saved:  # rendered before the camera pipeline existed: the identity pipeline
+        saved["sensor"] = _config_json(SceneConfig())["sensor"]
     if now["camera"].get("model") == "pinhole" and isinstance(saved.get("camera"), dict):
         saved["camera"] = {k: v for k, v in saved["camera"].items() if not k.startswith("omni_")}
         now["camera"] = {k: v for k, v in now["camera"].items() if not k.startswith("omni_")}
@@ -131,8 +137,9 @@ def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: b
         "complete": complete,
         "preset": cfg.name,
         "seed": cfg.seed,
-        **meta_entries(camera, len(trajectory.view_type), cfg.render.color_encoding, trajectory.view_type,
+        **meta_entries(camera, len(trajectory.view_type), effective_response(cfg), trajectory.view_type,
                        cfg.render.quantize, normals, light),
+        "sensor": sensor_entry(cfg, Sensor.is_active(cfg)),
         "config": _config_json(cfg),
         "versions": {"simlab": __version__, **versions},
         "git_revision": git_revision(),
@@ -171,7 +178,8 @@ def _render_into(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool, progres
     _write_scene(folder, cfg, sim, vers, resume)
     stats.times["setup"] = time.perf_counter() - t_start
 
-    seen = _render_frames(folder, cfg, sim, resume, stats, progress, stop)
+    log = _SensorLog(folder, Sensor(cfg, sim.camera), resume, cfg.sensor.gain)
+    seen = _render_frames(folder, cfg, sim, resume, stats, progress, stop, log)
     if stop.requested:
         done = stats.frames_rendered + stats.frames_resumed
         raise Interrupted(f"{folder.path}: interrupted after {done} of {len(sim.trajectory.view_type)} frames (each "
@@ -218,7 +226,7 @@ class _FrameWriter:
 
 
 def _render_frames(folder: OwnedFolder, cfg: SceneConfig, sim: Simulation, resume: bool, stats: SequenceStats,
-                   progress: bool, stop: Interruptible) -> np.ndarray:
+                   progress: bool, stop: Interruptible, log: "_SensorLog") -> np.ndarray:
     """Every frame of ``sim``'s trajectory into ``folder``, in order, until ``stop`` is requested.
 
     Returns per face of the mesh in how many frames it was seen within ``DEPTH_RANGE_MM`` ((n_faces,)
@@ -234,7 +242,7 @@ def _render_frames(folder: OwnedFolder, cfg: SceneConfig, sim: Simulation, resum
         for i, pose in enumerate(sim.trajectory.world_T_cam):
             if stop.requested:
                 break
-            _render_frame(folder, cfg, sim.renderer, i, pose, resume, seen, stats, writer)
+            _render_frame(folder, cfg, sim.renderer, i, sim.trajectory.world_T_cam, resume, seen, stats, writer, log)
             bar.update(1)
         t3 = time.perf_counter()
         writer.wait()
@@ -245,28 +253,107 @@ def _render_frames(folder: OwnedFolder, cfg: SceneConfig, sim: Simulation, resum
     return seen
 
 
-def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, pose: np.ndarray, resume: bool,
-                  seen: np.ndarray, stats: SequenceStats, writer: _FrameWriter) -> None:
-    """Frame ``i`` at ``pose`` (4, 4): its ground truth adds to ``seen``; its files are kept when resuming
-    and they verify, else its RGB is rendered and the frame handed to ``writer``."""
+def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, poses: np.ndarray, resume: bool,
+                  seen: np.ndarray, stats: SequenceStats, writer: _FrameWriter, log: "_SensorLog") -> None:
+    """Frame ``i`` at ``poses[i]`` (4, 4): its ground truth adds to ``seen``; its files are kept when resuming
+    and they verify (and so does its sensor record), else its RGB is rendered (:func:`frame_rgb`), put through
+    the camera pipeline and the frame handed to ``writer``."""
     t0 = time.perf_counter()
-    renderer.set_pose(pose)
+    renderer.set_pose(poses[i])
     gt = renderer.ground_truth()
     t1 = time.perf_counter()
     stats.times["ground_truth"] += t1 - t0
     faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
     seen[np.unique(faces)] += 1
-    if resume and frame_verified(folder, i):
+    if resume and frame_verified(folder, i) and log.kept(i):
         stats.frames_resumed += 1
         return
-    rgb = renderer.rgb(seed=frame_seed(cfg.seed, i))
+    rgb = frame_rgb(renderer, poses, i, cfg.seed, cfg.sensor)
     t2 = time.perf_counter()
     stats.times["rgb"] += t2 - t1
+    rgb, encoding = log.process(rgb, i, frame_seed(cfg.seed, i), cfg.render.color_encoding)
     writer.write(folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
-                 cfg.render.color_encoding, cfg.render.quantize)
+                 encoding, cfg.render.quantize)
     stats.times["write"] += time.perf_counter() - t2
     stats.frame_s.append(time.perf_counter() - t0)
     stats.frames_rendered += 1
+
+
+def subframe_times(i: int, shutter: float, k: int) -> np.ndarray:
+    """Times (in frames) of frame ``i``'s ``k`` sub-frames: spread evenly over the open shutter, centred on ``i``
+    (their mean is ``i``: the mid-exposure pose is the frame's own pose, where its ground truth is)."""
+    return i + shutter * ((np.arange(k) + 0.5) / k - 0.5)
+
+
+def pose_at(poses: np.ndarray, t: float) -> np.ndarray:
+    """The pose at time ``t`` (frames) along ``poses`` ``(N, 4, 4)``: position linear and rotation geodesic between
+    the two frames around ``t``, continued from the first or last pair before 0 or after N - 1."""
+    from scipy.spatial.transform import Rotation
+
+    n = len(poses)
+    if n == 1:
+        return poses[0].copy()
+    a = int(min(max(math.floor(t), 0), n - 2))
+    f = t - a
+    A, B = poses[a], poses[a + 1]
+    rel = Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).as_rotvec()
+    out = np.eye(4)
+    out[:3, :3] = A[:3, :3] @ Rotation.from_rotvec(f * rel).as_matrix()
+    out[:3, 3] = A[:3, 3] + f * (B[:3, 3] - A[:3, 3])
+    return out
+
+
+def subframe_poses(poses: np.ndarray, i: int, shutter: float, k: int) -> list[np.ndarray]:
+    """The poses of frame ``i``'s ``k`` sub-frame renders (:func:`subframe_times`, :func:`pose_at`)."""
+    return [pose_at(poses, t) for t in subframe_times(i, shutter, k)]
+
+
+def subframe_seed(seed: int, i: int, j: int, k: int) -> int:
+    """Seed of sub-frame ``j`` of ``k`` of frame ``i``'s motion-blurred RGB."""
+    return frame_seed(seed, i) * k + j
+
+
+def frame_rgb(renderer, poses: np.ndarray, i: int, seed: int, sensor: SensorConfig) -> np.ndarray:
+    """Frame ``i``'s linear radiance: one render at ``poses[i]`` (the current pose), or with an open shutter
+    (``sensor.shutter`` > 0) the mean of ``sensor.blur_samples`` renders at the sub-frame poses (k renders'
+    cost); the renderer is left at ``poses[i]``."""
+    if sensor.shutter == 0:
+        return renderer.rgb(seed=frame_seed(seed, i))
+    k = sensor.blur_samples
+    total = None
+    for j, pose in enumerate(subframe_poses(poses, i, sensor.shutter, k)):
+        renderer.set_pose(pose)
+        img = renderer.rgb(seed=subframe_seed(seed, i, j, k)).astype(np.float64)
+        total = img if total is None else total + img
+    renderer.set_pose(poses[i])
+    return (total / k).astype(np.float32)
+
+
+class _SensorLog:
+    """The camera pipeline of a render run and its per-frame record (``sensor_frames.jsonl``, rewritten
+    after each frame): the AGC's gain carries from frame to frame, and a resumed run keeps a frame only when
+    its record is there too (so the gain chain continues as it was)."""
+
+    def __init__(self, folder: OwnedFolder, sensor: Sensor, resume: bool, first_gain: float):
+        self.folder, self.sensor, self.first_gain = folder, sensor, first_gain
+        self.records: dict[int, dict] = {}
+        if sensor.active and resume and folder.verified(SENSOR_FRAMES_FILE):
+            for line in (folder.path / SENSOR_FRAMES_FILE).read_text().splitlines():
+                rec = json.loads(line)
+                self.records[int(rec["frame"])] = rec
+
+    def kept(self, i: int) -> bool:
+        return not self.sensor.active or i in self.records
+
+    def process(self, rgb: np.ndarray, i: int, noise_seed: int, encoding: str) -> tuple[np.ndarray, str]:
+        """Frame ``i``'s radiance -> (what the writer encodes, with which colour encoding); records the frame."""
+        if not self.sensor.active:
+            return rgb, encoding
+        previous = self.records[i - 1]["gain"] if i > 0 and i - 1 in self.records else self.first_gain
+        out, rec = self.sensor.process(rgb, noise_seed, previous)
+        self.records[i] = {"frame": i, **rec}
+        self.folder.write_text(SENSOR_FRAMES_FILE, "".join(json.dumps(self.records[j]) + "\n" for j in sorted(self.records)))
+        return out, "linear"  # the curve is applied: the writer only quantises
 
 
 def _write_coverage(folder: OwnedFolder, colon, seen: np.ndarray) -> None:

@@ -172,6 +172,44 @@ def srgb_decode(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
+RESPONSE_CURVES = ("linear", "srgb", "gamma", "table")
+"""A camera's response curves (simlab's ``sensor.response``; meta.json's ``color_encoding``): the identity,
+the sRGB curve, a power law ``x^(1/gamma)``, or a monotone table of values at equally spaced inputs."""
+
+
+def response_encode(x: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=()) -> np.ndarray:
+    """Linear values in [0, 1] -> encoded values in [0, 1] (float64) by the response ``curve``
+    (:data:`RESPONSE_CURVES`): 'table' interpolates ``table`` (strictly increasing, its values at
+    ``linspace(0, 1, len(table))``) linearly."""
+    x = np.asarray(x, dtype=np.float64)
+    if curve == "linear":
+        return x
+    if curve == "srgb":
+        return srgb_encode(x)
+    if curve == "gamma":
+        return np.power(np.maximum(x, 0.0), 1.0 / gamma)
+    if curve == "table":
+        t = np.asarray(table, dtype=np.float64)
+        return np.interp(x, np.linspace(0.0, 1.0, len(t)), t)
+    raise ValueError(f"response: expected one of {RESPONSE_CURVES}, got {curve!r}")
+
+
+def response_decode(y: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=()) -> np.ndarray:
+    """Inverse of :func:`response_encode`: encoded values -> linear values in [0, 1] (float64); a table's
+    inverse clips to the table's range first."""
+    y = np.asarray(y, dtype=np.float64)
+    if curve == "linear":
+        return y
+    if curve == "srgb":
+        return srgb_decode(y)
+    if curve == "gamma":
+        return np.power(np.maximum(y, 0.0), gamma)
+    if curve == "table":
+        t = np.asarray(table, dtype=np.float64)
+        return np.interp(y, t, np.linspace(0.0, 1.0, len(t)))
+    raise ValueError(f"response: expected one of {RESPONSE_CURVES}, got {curve!r}")
+
+
 def _check_color_encoding(encoding: str, source: str = "color_encoding") -> None:
     if encoding not in COLOR_ENCODINGS:
         raise ValueError(f"{source}: expected 'linear' or 'srgb', got {encoding!r}")
