@@ -120,6 +120,12 @@ class TrainConfig:
     """Adam weight decay."""
     augment: bool = True
     """Colour augmentation of the network inputs (the losses see the original colours)."""
+    linearize: bool = True
+    """Decode each sequence's colour encoding (meta.json) to linear values before the networks and losses see them."""
+    unknown_encoding: Literal["linear", "srgb", "gamma"] = "linear"
+    """Curve of frames of unknown encoding (real C3VD, clinical video): 'linear' reads them as stored, as the paper does."""
+    gain_normalize: bool = False
+    """Divide each frame by its recorded exposure gain (simlab's sensor_frames.jsonl); off, as in the paper."""
     model: ModelConfig = ModelConfig()
     """Networks (default: the preset's)."""
     weights: InitLossWeights = InitLossWeights()
@@ -249,7 +255,8 @@ def config_to_dict(cfg) -> dict:
 
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False}
+_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False,
+                    "linearize": False, "unknown_encoding": "linear", "gain_normalize": False}
 _LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True, "automask_margin": 1e-5,
                    "invalid_projections": "mask", "photo_mean": "masked", "smoothness_scale": "full",
                    "smoothness_of": "inverse_depth"}
@@ -294,8 +301,9 @@ def build_datasets(cfg: TrainConfig):
     if not cfg.data:
         raise ValueError("data: expected at least one sequence folder (or, with --folds, the data root), got none")
     view = ViewConfig(resolution=(cfg.width, cfg.height))
-    train_t = TupleConfig(k=cfg.k, view=view, ground_truth=False, augment=cfg.augment)
-    val_t = TupleConfig(k=cfg.k, view=view, ground_truth=True, augment=False)
+    colour = {"linearize": cfg.linearize, "unknown_encoding": cfg.unknown_encoding, "gain_normalize": cfg.gain_normalize}
+    train_t = TupleConfig(k=cfg.k, view=view, ground_truth=False, augment=cfg.augment, **colour)
+    val_t = TupleConfig(k=cfg.k, view=view, ground_truth=True, augment=False, **colour)
     if cfg.folds is not None:
         if len(cfg.data) != 1:
             raise ValueError(f"data: with --folds, expected the one data root, got {len(cfg.data)} paths")

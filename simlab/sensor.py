@@ -33,13 +33,11 @@ import math
 
 import numpy as np
 
-from colonorm.layout import RESPONSE_CURVES, response_decode, response_encode
+from colonorm.layout import RESPONSE_CURVES, SENSOR_FRAMES_FILE, response_decode, response_encode
 from simlab.config import SceneConfig, SensorConfig
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 """Rec. 709 luminance weights of linear RGB (what the AGC measures)."""
-SENSOR_FRAMES_FILE = "sensor_frames.jsonl"
-"""The per-frame record of a sequence rendered with an active pipeline, one JSON object per line."""
 
 
 def is_identity(cfg: SensorConfig) -> bool:
@@ -98,7 +96,7 @@ def principal_point(camera) -> tuple[float, float]:
     """The pixel the optical axis goes through: a pinhole's ``K``, an omni camera's centre."""
     if hasattr(camera, "K"):
         return float(camera.K[0, 2]), float(camera.K[1, 2])
-    return float(camera.center[0]), float(camera.center[1])
+    return float(camera.cx), float(camera.cy)
 
 
 def brightness(x: np.ndarray, fov: np.ndarray, cfg: SensorConfig) -> float:

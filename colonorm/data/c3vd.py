@@ -35,6 +35,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     KIND_EXT,
     OPTIONAL_KINDS,
     REQUIRED_KINDS,
+    SENSOR_FRAMES_FILE,
     VIEW_TYPES,
     DataError,
     decode_color,
@@ -49,6 +50,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     meta_camera,
     meta_color_encoding,
     meta_entries,
+    meta_response,
     meta_view_types,
     parse_frame_name,
     parse_poses,
@@ -60,6 +62,7 @@ from colonorm.layout import (  # noqa: F401  (the format layer; re-exported unde
     read_normals,
     read_png,
     read_pose_lines,
+    read_sensor_frames,
     read_text,
     read_tiff,
 )
@@ -116,6 +119,7 @@ class _Scan:
     camera_source: str | None = None
     view_types: tuple = ()
     color_encoding: str = "unknown"
+    response: dict = field(default_factory=lambda: {"curve": "unknown"})
     problems: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
 
@@ -244,6 +248,7 @@ def _scan_frame_labels(s: _Scan) -> None:
             s.problems.append(str(e))
         try:
             s.color_encoding = meta_color_encoding(s.meta)
+            s.response = meta_response(s.meta)
         except DataError as e:
             s.problems.append(str(e))
 
@@ -284,6 +289,8 @@ class Sequence:
         self.world_T_cam = np.stack(scan.poses) if scan.poses else np.zeros((0, 4, 4))
         self.view_types = scan.view_types
         self.color_encoding = scan.color_encoding
+        self.response = scan.response
+        self.sensor = scan.meta.get("sensor") if scan.meta else None
         self.kinds = scan.kinds
         self.meta = scan.meta
         self.light = scan.meta.get("light") if scan.meta else None
@@ -298,6 +305,19 @@ class Sequence:
 
     def __repr__(self) -> str:
         return f"Sequence({str(self.root)!r}, {self._n} frames, {self.size[0]}x{self.size[1]}, {self.camera.model})"
+
+    def sensor_frames(self) -> list[dict] | None:
+        """simlab's per-frame camera records (gain, brightness, flicker, noise seed; ``sensor_frames.jsonl``), or
+        None when the sequence has none (an inactive pipeline, real C3VD, older renders: gain 1 throughout)."""
+        entry = self.sensor if isinstance(self.sensor, dict) else {}
+        if not entry.get("active") or not (self.root / SENSOR_FRAMES_FILE).is_file():
+            return None
+        return read_sensor_frames(self.root / SENSOR_FRAMES_FILE, self._n, f"{self.name}/{SENSOR_FRAMES_FILE}")
+
+    def frame_gains(self) -> np.ndarray:
+        """``(N,)`` float64: the exposure gain each frame was taken with (1 where none was recorded)."""
+        recs = self.sensor_frames()
+        return np.ones(self._n) if recs is None else np.array([r["gain"] for r in recs], dtype=np.float64)
 
     @property
     def has_specular(self) -> bool:

@@ -18,12 +18,19 @@ Each item is a dict of tensors in the project's conventions (S = 2 sources, H x 
 | ``view_type``, ``view_type_id`` | str / () int64 | 'barrel', 'enface', 'transition' or 'unknown'; its index in VIEW_TYPES |
 | ``sequence``, ``frame``, ``src_frames`` | str / () int64 / (S,) int64 | where the tuple comes from |
 
+Colour: each sequence's frames are linearised by its ``color_encoding`` (meta.json: the sRGB, gamma or
+table curve simlab wrote) before anything sees them, so the light field compares radiance with radiance
+(``linearize``); a sequence of unknown encoding (real C3VD, clinical video) is read by ``unknown_encoding``,
+'linear' by default: the values as stored, as the paper reads C3VD. ``gain_normalize`` (off by default,
+as in the paper) divides each frame by the exposure gain recorded with it (``sensor_frames.jsonl``).
+
 Sources are ``k`` frames away on both sides: near-static neighbours carry no parallax and break
 self-supervision, so ``k`` is configurable. Targets are the frames with both sources present.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +41,34 @@ from torch.utils.data import Dataset
 
 from colonorm.data.c3vd import VIEW_TYPES, DataError, Sequence, open_sequence
 from colonorm.data.regrid import View, ViewConfig
+from colonorm.layout.meta import linearize_color
 from colonorm.layout.poses import relative_pose
+
+
+UNKNOWN_ENCODINGS = ("linear", "srgb", "gamma")
+"""How :class:`TupleConfig` may read frames of unknown colour encoding ('gamma': 2.2)."""
+
+
+class _Colour:
+    """The colour reading of one source: its curve (meta.json) and per-frame gains (:class:`TupleConfig`)."""
+
+    def __init__(self, source, cfg: "TupleConfig"):
+        self.response = getattr(source, "response", None) or {"curve": getattr(source, "color_encoding", "unknown")}
+        self.cfg = cfg
+        self.gains = source.frame_gains() if cfg.gain_normalize and hasattr(source, "frame_gains") else None
+        curve = self.response["curve"] if self.response["curve"] != "unknown" else cfg.unknown_encoding
+        self.identity = (not cfg.linearize or curve == "linear") and self.gains is None
+
+    def apply(self, frame, index: int):
+        """``frame`` with its colour linearised (and divided by its gain); the same frame when nothing changes."""
+        if self.identity:
+            return frame
+        rgb = frame.rgb
+        if self.cfg.linearize:
+            rgb = linearize_color(rgb, self.response, self.cfg.unknown_encoding)
+        if self.gains is not None:
+            rgb = (rgb / np.float32(self.gains[index])).astype(np.float32)
+        return dataclasses.replace(frame, rgb=rgb)
 
 
 @dataclass(frozen=True)
@@ -53,6 +87,12 @@ class TupleConfig:
     """Brightness, contrast, saturation (factors in 1 +- x) and hue (shift in +- x of a turn), as Monodepth2."""
     jitter_prob: float = 0.5
     """Probability that a tuple is colour-augmented (when augment is on)."""
+    linearize: bool = True
+    """Decode each sequence's colour encoding (meta.json) to linear values; off: the values as stored."""
+    unknown_encoding: str = "linear"
+    """Curve of frames of unknown encoding (real C3VD, clinical video): 'linear' (as stored, as the paper), 'srgb' or 'gamma'."""
+    gain_normalize: bool = False
+    """Divide each frame by its recorded exposure gain (off, as in the paper; needs linearize)."""
 
     def __post_init__(self):
         if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
@@ -61,6 +101,10 @@ class TupleConfig:
             raise ValueError(f"jitter: expected (brightness, contrast, saturation) in [0, 1) and hue in [0, 0.5], got {self.jitter}")
         if not 0 <= self.jitter_prob <= 1:
             raise ValueError(f"jitter_prob: expected a probability in [0, 1], got {self.jitter_prob}")
+        if self.unknown_encoding not in UNKNOWN_ENCODINGS:
+            raise ValueError(f"unknown_encoding: expected one of {', '.join(UNKNOWN_ENCODINGS)}, got {self.unknown_encoding!r}")
+        if self.gain_normalize and not self.linearize:
+            raise ValueError("gain_normalize: expected linearize on (a gain divides linear values, not encoded ones)")
 
 
 def color_jitter(images: torch.Tensor, brightness: float, contrast: float, saturation: float, hue: float) -> torch.Tensor:
@@ -105,6 +149,7 @@ class FrameTupleDataset(Dataset):
         if not self.sources:
             raise DataError("sources: expected at least one sequence, got none")
         self.views = [View(s.camera, cfg.view) for s in self.sources]
+        self.colours = [_Colour(s, cfg) for s in self.sources]
         self.index = [(j, i) for j, s in enumerate(self.sources) for i in range(cfg.k, len(s) - cfg.k)]
         if not self.index:
             lens = ", ".join(f"{s.name}: {len(s)}" for s in self.sources)
@@ -130,8 +175,9 @@ class FrameTupleDataset(Dataset):
     def __getitem__(self, item: int) -> dict:
         j, i = self.index[item]
         seq, view, cfg = self.sources[j], self.views[j], self.cfg
-        tgt = view.apply(seq.read_frame(i, gt=cfg.ground_truth))
-        srcs = [view.apply(seq.read_frame(i + o, gt=False)) for o in self.offsets]
+        colour = self.colours[j]
+        tgt = view.apply(colour.apply(seq.read_frame(i, gt=cfg.ground_truth), i))
+        srcs = [view.apply(colour.apply(seq.read_frame(i + o, gt=False), i + o)) for o in self.offsets]
         H, W = tgt.rgb.shape[:2]
 
         rgb = torch.from_numpy(np.stack([tgt.rgb] + [s.rgb for s in srcs])).permute(0, 3, 1, 2).contiguous()

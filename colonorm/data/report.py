@@ -18,12 +18,14 @@ import numpy as np
 from colonorm.cameras import Camera
 from colonorm.data.c3vd import (
     DEPTH_RANGE_MM,
+    SENSOR_FRAMES_FILE,
     DataError,
     decode_color,
     decode_depth,
     decode_mask,
     decode_normals,
     read_png,
+    read_sensor_frames,
     read_tiff,
     scan_sequence,
 )
@@ -48,7 +50,11 @@ class SequenceReport:
     camera: dict | None = None
     """The intrinsics as meta.json would hold them."""
     color_encoding: str = "unknown"
-    """'linear', 'srgb' (simlab) or 'unknown' (real C3VD)."""
+    """'linear', 'srgb', 'gamma', 'table' (simlab) or 'unknown' (real C3VD)."""
+    sensor: dict | None = None
+    """simlab's camera pipeline (meta.json's ``sensor``): active, response, settings; None where none is recorded."""
+    sensor_gain_range: list | None = None
+    """Smallest and largest exposure gain recorded per frame (sensor_frames.jsonl)."""
     kinds: list = field(default_factory=list)
     """Per-frame files present (color, depth, normals, occlusion, specular)."""
     depth_min_mm: float | None = None
@@ -88,6 +94,7 @@ class SequenceReport:
         if self.camera_model:
             lines.append(f"camera     {self.camera_model} ({self.camera_source}): {_camera_text(self.camera)}")
         lines.append(f"files      {', '.join(self.kinds) or 'none'}")
+        lines.append(f"sensor     {sensor_text(self.sensor, self.sensor_gain_range)}")
         if self.depth_median_mm is not None:
             lines.append(f"depth      {self.depth_min_mm:.2f}-{self.depth_max_mm:.2f} mm (median {self.depth_median_mm:.2f}), "
                          f"valid {100 * self.depth_valid_fraction:.1f} % of pixels")
@@ -105,6 +112,53 @@ class SequenceReport:
         else:
             lines.append("problems   none")
         return "\n".join(lines)
+
+
+def sensor_text(sensor: dict | None, gains: list | None = None) -> str:
+    """One line of a sequence's camera pipeline: the settings that change anything, and the recorded gains."""
+    if not isinstance(sensor, dict):
+        return "none recorded (values as stored)"
+    s = sensor.get("settings") if isinstance(sensor.get("settings"), dict) else {}
+    resp = sensor.get("response") if isinstance(sensor.get("response"), dict) else {}
+    parts = [f"response {resp.get('curve', s.get('response', '?'))}" + (f" {resp['gamma']:g}" if "gamma" in resp else "")]
+    if s.get("exposure") == "auto":
+        parts.append(f"auto exposure ({s.get('agc_metric')} to {s.get('agc_target')}, time constant {s.get('agc_time_constant_frames')} "
+                     f"frames, gain {s.get('agc_gain_min')}-{s.get('agc_gain_max')})")
+    elif s.get("gain", 1.0) != 1.0:
+        parts.append(f"gain {s.get('gain')}")
+    if s.get("full_well_e"):
+        parts.append(f"noise (full well {s['full_well_e']:g} e-, read {s.get('read_noise_e', 0):g} e-)")
+    if s.get("vignetting", "none") != "none":
+        parts.append(f"vignetting {s['vignetting']}" + (f" {s.get('vignetting_poly')}" if s["vignetting"] == "poly" else ""))
+    if s.get("shutter"):
+        parts.append(f"motion blur (shutter {s['shutter']:g}, {s.get('blur_samples')} sub-frames)")
+    if s.get("light_rgb", [1, 1, 1]) != [1.0, 1.0, 1.0]:
+        parts.append(f"light rgb {s['light_rgb']}")
+    if s.get("flicker"):
+        parts.append(f"flicker {s['flicker']:g}")
+    text = ("active: " if sensor.get("active") else "off: ") + ", ".join(parts)
+    if gains:
+        text += f"; recorded gain {gains[0]:.3g}-{gains[1]:.3g}"
+    return text
+
+
+def _sensor_summary(scan, rep: "SequenceReport") -> None:
+    """``rep.sensor`` and ``rep.sensor_gain_range`` from the scan's meta.json and sensor_frames.jsonl (problems named)."""
+    sensor = scan.meta.get("sensor") if isinstance(scan.meta, dict) else None
+    rep.sensor = sensor if isinstance(sensor, dict) else None
+    if rep.sensor is None or not rep.sensor.get("active"):
+        return
+    path = scan.root / SENSOR_FRAMES_FILE
+    if not path.is_file():
+        rep.problems.append(f"{SENSOR_FRAMES_FILE}: missing (meta.json says the camera pipeline was active)")
+        return
+    try:
+        gains = [r["gain"] for r in read_sensor_frames(path, scan.n_frames)]
+    except DataError as e:
+        rep.problems.append(str(e))
+        return
+    if gains:
+        rep.sensor_gain_range = [float(min(gains)), float(max(gains))]
 
 
 def _camera_text(c: dict | None) -> str:
@@ -127,6 +181,7 @@ def inspect_sequence(root: str | Path, camera: Camera | None = None, decode: boo
     if scan.camera is not None:
         rep.camera_model, rep.camera_source, rep.camera = scan.camera.model, scan.camera_source, scan.camera.to_meta()
     rep.view_types = dict(Counter(scan.view_types))
+    _sensor_summary(scan, rep)
     good = [p for p in scan.poses if p is not None]
     if len(good) >= 2 and len(good) == len(scan.poses):
         steps = np.linalg.norm(np.diff(np.stack(good)[:, :3, 3], axis=0), axis=1)

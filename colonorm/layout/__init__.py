@@ -99,20 +99,25 @@ from colonorm.layout.codecs import (
 )
 from colonorm.layout.meta import (
     CAMERA_FRAME,
+    COLOR_READINGS,
     FOLDS_FORMAT,
     KNOWN_VIEW_TYPES,
     LIGHT_FORMULAS,
     LIGHT_PROFILES,
     META_FILE,
     POSE_FORMAT,
+    SENSOR_FRAMES_FILE,
     UNITS,
     VIEW_TYPES,
     light_entry,
+    linearize_color,
     meta_camera,
     meta_color_encoding,
     meta_entries,
+    meta_response,
     meta_view_types,
     read_meta,
+    read_sensor_frames,
 )
 from colonorm.layout import predictions
 from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pose_lines, relative_pose
@@ -120,13 +125,14 @@ from colonorm.layout.predictions import decode_prediction, prediction_frames, re
 
 __all__ = [
     "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
-    "C3VD_SIZE", "CAMERA_FRAME", "CAMERA_MODELS", "COLOR_ENCODINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
+    "C3VD_SIZE", "CAMERA_FRAME", "CAMERA_MODELS", "COLOR_ENCODINGS", "COLOR_READINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
     "FRAME_RE", "KIND_EXT", "KNOWN_VIEW_TYPES", "LEGACY_AFFINE_CONVENTION", "LIGHT_FORMULAS", "LIGHT_PROFILES",
-    "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "RESPONSE_CURVES", "UNITS", "VIEW_TYPES",
+    "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "RESPONSE_CURVES", "SENSOR_FRAMES_FILE", "UNITS", "VIEW_TYPES",
     "AffineConvention", "Camera", "CameraError", "DataError", "OmniCamera", "PinholeCamera", "affine_matrix",
     "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "decode_color", "decode_depth", "decode_mask",
     "decode_normals", "decode_prediction", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
-    "frame_files", "frame_name", "light_entry", "meta_camera", "meta_color_encoding", "meta_entries", "meta_view_types",
+    "frame_files", "frame_name", "light_entry", "linearize_color", "meta_camera", "meta_color_encoding", "meta_entries", "meta_response",
+    "meta_view_types", "read_sensor_frames",
     "one_line", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
     "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_png", "read_pose_lines", "read_prediction", "read_text", "read_tiff", "relative_pose",
     "response_decode", "response_encode", "srgb_decode", "srgb_encode", "tiff_bytes",

@@ -6,7 +6,8 @@ The entries every reader relies on (:func:`meta_entries` writes them, the ``meta
 |-------------------|-------------------------------------------------------------------------------------|
 | ``n_frames``      | number of frames                                                                    |
 | ``intrinsics``    | the camera, :meth:`colonorm.layout.cameras.Camera.to_meta` (``camera_from_meta``)    |
-| ``color_encoding``| 'linear' or 'srgb': what the 8-bit colour values are (default 'linear')            |
+| ``color_encoding``| what the 8-bit colour values are: a curve of :data:`RESPONSE_CURVES` or 'unknown' (default 'linear') |
+| ``sensor``        | (optional) simlab's camera pipeline: ``active``, ``response`` (the curve and its parameters), ``settings``, ``frames_file`` |
 | ``view_type``     | (optional) one label per frame from :data:`VIEW_TYPES`                               |
 | ``light``         | (optional) :func:`light_entry`: profile, mu, intensity, offset_mm, cutoff_deg        |
 | ``units``, ``camera_frame``, ``pose_format``, ``depth_encoding``, ``normal_encoding`` | for people  |
@@ -20,8 +21,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from colonorm.layout.cameras import Camera, CameraError, camera_from_meta
-from colonorm.layout.codecs import COLOR_ENCODINGS, DEPTH_RANGE_MM, DataError, one_line, read_text
+from colonorm.layout.codecs import DEPTH_RANGE_MM, RESPONSE_CURVES, DataError, one_line, read_text, response_decode
 
 META_FILE = "meta.json"
 KNOWN_VIEW_TYPES = ("barrel", "enface", "transition")
@@ -83,12 +86,67 @@ def read_meta(path: str | Path, source: str = META_FILE) -> dict:
     return meta
 
 
+COLOR_READINGS = RESPONSE_CURVES + ("unknown",)
+"""Every ``color_encoding`` a reader accepts: a response curve, or 'unknown' (real C3VD, clinical video)."""
+SENSOR_FRAMES_FILE = "sensor_frames.jsonl"
+"""simlab's per-frame camera record (``sensor.frames_file``): one JSON object a line, ``frame``, ``gain``, ..."""
+
+
 def meta_color_encoding(meta: dict, source: str = META_FILE, default: str = "linear") -> str:
-    """``color_encoding`` ('linear' or 'srgb'; ``default`` when absent); DataError naming ``source`` otherwise."""
+    """``color_encoding`` (one of :data:`COLOR_READINGS`; ``default`` when absent); DataError naming ``source`` otherwise."""
     enc = meta.get("color_encoding", default)
-    if enc not in COLOR_ENCODINGS:
-        raise DataError(f"{source}: color_encoding: expected 'linear' or 'srgb', got {enc!r}")
+    if enc not in COLOR_READINGS:
+        raise DataError(f"{source}: color_encoding: expected one of {', '.join(COLOR_READINGS)}, got {enc!r}")
     return enc
+
+
+def meta_response(meta: dict, source: str = META_FILE, default: str = "linear") -> dict:
+    """The curve of the colour values, ``{"curve": ..., "gamma": ..., "table": [...]}`` (the parameters a curve
+    needs, from ``sensor.response``); ``curve`` is :func:`meta_color_encoding`'s; DataError when a parameter is bad."""
+    enc = meta_color_encoding(meta, source, default)
+    out = {"curve": enc}
+    if enc not in ("gamma", "table"):
+        return out
+    entry = meta.get("sensor", {}).get("response", {}) if isinstance(meta.get("sensor"), dict) else {}
+    key = enc
+    value = entry.get(key) if isinstance(entry, dict) else None
+    if enc == "gamma" and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0):
+        raise DataError(f"{source}: sensor.response.gamma: expected a number > 0 for color_encoding 'gamma', got {value!r}")
+    if enc == "table" and not (isinstance(value, list) and len(value) >= 2 and all(isinstance(v, (int, float)) for v in value)
+                               and all(b > a for a, b in zip(value, value[1:]))):
+        raise DataError(f"{source}: sensor.response.table: expected a strictly increasing list of >= 2 numbers, got {value!r}")
+    out[key] = value
+    return out
+
+
+def linearize_color(rgb, response: dict, unknown: str = "linear"):
+    """Colour values in [0, 1] (``(..., 3)``, as stored) -> linear values (float32) by ``response``
+    (:func:`meta_response`); 'unknown' is read as the curve ``unknown`` (its parameters' defaults)."""
+    curve = response["curve"] if response["curve"] != "unknown" else unknown
+    if curve == "linear":
+        return np.asarray(rgb, dtype=np.float32)
+    return response_decode(rgb, curve, response.get("gamma", 2.2), response.get("table", ())).astype(np.float32)
+
+
+def read_sensor_frames(path: str | Path, n_frames: int, source: str = SENSOR_FRAMES_FILE) -> list[dict]:
+    """The per-frame camera records of ``path`` (``sensor_frames.jsonl``), one dict per frame in order;
+    DataError naming ``source`` when unreadable, a frame is missing, or a ``gain`` is not a number > 0."""
+    recs = {}
+    for k, line in enumerate(read_text(Path(path), source).splitlines()):
+        try:
+            rec = json.loads(line)
+        except ValueError as e:
+            raise DataError(f"{source}: line {k + 1}: not JSON ({one_line(e)})") from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("frame"), int):
+            raise DataError(f"{source}: line {k + 1}: expected an object with an integer 'frame'")
+        g = rec.get("gain")
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not g > 0:
+            raise DataError(f"{source}: line {k + 1}: gain: expected a number > 0, got {g!r}")
+        recs[rec["frame"]] = rec
+    missing = [i for i in range(n_frames) if i not in recs]
+    if missing:
+        raise DataError(f"{source}: no record of frame {missing[0]} ({len(missing)} of {n_frames} frames missing)")
+    return [recs[i] for i in range(n_frames)]
 
 
 def meta_view_types(meta: dict, n_frames: int, source: str = META_FILE) -> tuple[str, ...]:
