@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonorm.layout import DataError, frame_name, meta_color_encoding, parse_poses, read_color, read_meta, read_text
+from colonorm.layout import DataError, frame_name, linearize_color, meta_response, parse_poses, read_color, read_meta, read_text
 
 
 class CalibrationError(ValueError):
@@ -365,14 +365,14 @@ def read_sequence_folder(folder: str | Path, frames=(0,), downscale: int = 1, sa
             raise CalibrationError(f"frames: {frame_name(i, 'color')} is missing in {str(folder)!r}")
 
     try:
-        encoding = meta_color_encoding(meta, str(meta_path), default=cfg.render.color_encoding)
+        response = meta_response(meta, str(meta_path), default=cfg.render.color_encoding)
     except DataError as e:
         raise CalibrationError(str(e)) from None
     targets, saturated = [], []
     for i in frames:
         path = folder / frame_name(i, "color")
         try:
-            lin = read_color(path, str(path), encoding)  # linear radiance (the inverse of the sRGB curve if 'srgb')
+            lin = linearize_color(read_color(path, str(path)), response)  # linear radiance (the inverse of the curve written)
         except DataError as e:
             raise CalibrationError(str(e)) from None
         if lin.shape[:2] != (cfg.camera.height, cfg.camera.width):

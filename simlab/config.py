@@ -178,13 +178,13 @@ class SensorConfig:
     gamma: float = 2.2
     """Exponent g of response 'gamma': encoded = linear^(1/g)."""
     response_table: tuple[float, ...] = ()
-    """Response 'table': strictly increasing encoded values in [0, 1] at equally spaced linear inputs 0..1."""
+    """Response 'table': strictly increasing values in [0, 1] at equally spaced inputs 0..1."""
     exposure: str = "fixed"
-    """'fixed' (the gain below on every frame) or 'auto' (a scope's AGC steering the gain to agc_target)."""
+    """'fixed' (gain on every frame) or 'auto' (an AGC steering the gain to agc_target)."""
     gain: float = 1.0
     """Exposure gain on the radiance (fixed exposure), or the AGC's gain before the first frame."""
     agc_metric: str = "mean"
-    """Brightness the AGC measures over the field of view: 'mean' or 'percentile' of the luminance."""
+    """What the AGC measures in the field of view: 'mean' or 'percentile' of the luminance."""
     agc_percentile: float = 95.0
     """Percentile (0-100) measured when agc_metric = 'percentile'."""
     agc_target: float = 0.35
@@ -196,21 +196,21 @@ class SensorConfig:
     agc_gain_max: float = 8.0
     """Highest gain the AGC may set."""
     full_well_e: float = 0.0
-    """Electrons of a full-scale linear value: Poisson shot noise on raw values (0 = no sensor noise)."""
+    """Electrons of a full-scale raw value, for Poisson shot noise (0 = no sensor noise)."""
     read_noise_e: float = 0.0
-    """Standard deviation of the Gaussian read noise in electrons (needs full_well_e > 0; 0 = none)."""
+    """Gaussian read noise in electrons, standard deviation (needs full_well_e > 0; 0 = none)."""
     vignetting: str = "none"
     """Lens fall-off: 'none', 'cos4' (cos^4 of the pixel ray's angle to the axis) or 'poly'."""
     vignetting_poly: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Vignetting 'poly': factor 1 + a1 r^2 + a2 r^4 + a3 r^6, r = radius / half image diagonal."""
     shutter: float = 0.0
-    """Shutter as a fraction (0-1) of the frame interval; motion blur costs blur_samples renders a frame."""
+    """Shutter time / frame interval (0-1); motion blur costs blur_samples renders a frame."""
     blur_samples: int = 1
     """Sub-frame renders k averaged for motion blur (>= 2 when shutter > 0)."""
     light_rgb: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    """Colour of the light as per-channel factors on the radiance (a warm LED: below 1 in blue), uncorrected."""
+    """Light colour: per-channel factors on the radiance, uncorrected (warm LED: blue < 1)."""
     flicker: float = 0.0
-    """Light flicker: each frame's intensity factor is drawn uniformly in [1 - flicker, 1 + flicker]."""
+    """Light flicker: per-frame intensity factor uniform in [1 - flicker, 1 + flicker]."""
 
     def __post_init__(self):
         _check(self.response in RESPONSES, "response", f"one of {RESPONSES}", self.response)

@@ -137,8 +137,8 @@ def test_meta_errors_name_the_file_and_field(tmp_path):
         meta_view_types({"view_type": ["barrel"]}, 2)
     with pytest.raises(DataError, match=r"^meta.json: view_type: unknown labels \['side'\]"):
         meta_view_types({"view_type": ["barrel", "side"]}, 2)
-    with pytest.raises(DataError, match=r"^x: color_encoding: expected 'linear' or 'srgb', got 'gamma'"):
-        meta_color_encoding({"color_encoding": "gamma"}, "x")
+    with pytest.raises(DataError, match=r"^x: color_encoding: expected one of linear, srgb, gamma, table, unknown, got 'log'"):
+        meta_color_encoding({"color_encoding": "log"}, "x")
     with pytest.raises(DataError, match=r"^meta.json: no 'intrinsics' entry"):
         meta_camera({})
     with pytest.raises(DataError, match=r"^meta.json: unknown camera model 'fisheye'"):

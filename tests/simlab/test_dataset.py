@@ -405,7 +405,7 @@ def _replace_line(key: str, line: str | None) -> str:
 @pytest.mark.parametrize(
     "text, message",
     [
-        (_replace_line("presets", 'presets = ["barel"]'), "tiny.toml: presets[0]: unknown preset 'barel' (known: barrel, c3vd_like, enface, transition"),
+        (_replace_line("presets", 'presets = ["barel"]'), "tiny.toml: presets[0]: unknown preset 'barel' (known: barrel, c3vd_like, clinical_like, enface, transition"),
         (_replace_line("presets", 'presets = ["barrel", "barrel"]'), "presets[1]: 'barrel': a second preset named 'barrel'"),
         (_replace_line("presets", 'presets = ["nowhere/x.toml"]'), "presets[0]: 'nowhere/x.toml': no such preset file"),
         (_replace_line("seeds", 'seeds = {train = [100, "101-103"], test = [102, 200]}'),

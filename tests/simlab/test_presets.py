@@ -20,16 +20,16 @@ from simlab.config import SCENES, ConfigError, LightConfig, SceneConfig, load_pr
 from tests.simlab.test_cli import run_error
 
 ROOT = Path(__file__).resolve().parents[2]
-FOUR = {"barrel", "enface", "transition", "c3vd_like"}
+PRESETS = {"barrel", "enface", "transition", "c3vd_like", "clinical_like"}
 
 
 def barrel() -> SceneConfig:
     return load_scene(ROOT / "scenes" / "barrel.toml")
 
 
-def test_the_registry_holds_the_four_scenes():
+def test_the_registry_holds_the_five_scenes():
     registry = presets()
-    assert set(registry) == set(preset_names()) == FOUR
+    assert set(registry) == set(preset_names()) == PRESETS
     for name, cfg in registry.items():
         assert cfg == load_scene(ROOT / "scenes" / f"{name}.toml")
         assert cfg.name == name  # each file's own name is its registry name
@@ -97,9 +97,9 @@ def test_an_unknown_preset_is_one_line_naming_the_known_ones(tmp_path, capsys):
     out = tmp_path / "out"
     err = run_error(["render", "barel", "--out", str(out)], capsys)
     assert "unknown preset 'barel'" in err
-    assert all(name in err for name in FOUR)
+    assert all(name in err for name in PRESETS)
     assert not out.exists()
-    with pytest.raises(ConfigError, match="known presets: barrel, c3vd_like, enface, transition"):
+    with pytest.raises(ConfigError, match="known presets: barrel, c3vd_like, clinical_like, enface, transition"):
         load_preset("nosuch")
 
 

@@ -302,7 +302,7 @@ def test_non_numeric_pose_txt_in_calibrate_names_the_file_and_line(sequence, wor
     (b"\xff\xfe{\x00", "not UTF-8 text"),  # was a UnicodeDecodeError (its message names no file)
     (b"[" * 100_000, "not readable JSON"),  # was a RecursionError
     (b'{"config": null}', "config: expected an object"),  # was an AttributeError
-    (b'{"config": {}, "color_encoding": 3}', "color_encoding: expected 'linear' or 'srgb', got 3"),
+    (b'{"config": {}, "color_encoding": 3}', "color_encoding: expected one of linear, srgb, gamma, table, unknown, got 3"),
 ])
 def test_bad_meta_json_in_calibrate_names_the_file(sequence, work, raw, message):
     root = fresh_copy(sequence, work)
