@@ -65,8 +65,9 @@ def response_entry(cfg: SceneConfig) -> dict:
 
 
 def encode(x: np.ndarray, curve: str, cfg: SensorConfig) -> np.ndarray:
-    """Linear values in [0, 1] -> encoded values (float64) by ``curve`` (:data:`RESPONSE_CURVES`) with ``cfg``'s parameters."""
-    return response_encode(x, curve, cfg.gamma, cfg.response_table)
+    """Linear values in [0, 1] -> encoded values (float32: an 8-bit frame needs no more, and the curve is several
+    times faster) by ``curve`` (:data:`RESPONSE_CURVES`) with ``cfg``'s parameters."""
+    return response_encode(x, curve, cfg.gamma, cfg.response_table, dtype=np.float32)
 
 
 def decode(y: np.ndarray, curve: str, cfg: SensorConfig) -> np.ndarray:
@@ -101,7 +102,8 @@ def principal_point(camera) -> tuple[float, float]:
 
 def brightness(x: np.ndarray, fov: np.ndarray, cfg: SensorConfig) -> float:
     """What the AGC measures of ``x`` ``(H, W, 3)`` linear: the mean or ``agc_percentile`` of its luminance in ``fov``."""
-    luma = np.asarray(x, dtype=np.float64)[fov] @ LUMA
+    luma = np.asarray(x) @ LUMA.astype(np.asarray(x).dtype)
+    luma = luma.astype(np.float64)[fov]
     if luma.size == 0:
         return 0.0
     return float(luma.mean() if cfg.agc_metric == "mean" else np.percentile(luma, cfg.agc_percentile))
@@ -124,16 +126,50 @@ def flicker_factor(cfg: SensorConfig, noise_seed: int) -> float:
     return float(1.0 + cfg.flicker * (2.0 * u - 1.0))
 
 
+POISSON_EXACT_BELOW_E = 100.0
+"""Shot noise is drawn from the Poisson law below this many electrons, above it from its normal approximation
+(same mean and variance; the Poisson skewness ``1 / sqrt(n)`` is below 0.1 there), which is several times faster."""
+
+
+def standard_normal32(rng: np.random.Generator, shape) -> np.ndarray:
+    """Standard normal float32 samples by the Box-Muller transform of uniform ones (exact in law; vectorised,
+    several times faster than ``rng.standard_normal``)."""
+    size = int(np.prod(shape))
+    half = (size + 1) // 2
+    r = rng.random(half, dtype=np.float32)
+    np.subtract(np.float32(1.0), r, out=r)  # in (0, 1]: the log stays finite
+    np.log(r, out=r)
+    r *= np.float32(-2.0)
+    np.sqrt(r, out=r)
+    a = rng.random(half, dtype=np.float32)
+    a *= np.float32(2 * np.pi)
+    z = np.empty(2 * half, dtype=np.float32)
+    np.cos(a, out=z[:half])
+    np.sin(a, out=z[half:])
+    z[:half] *= r
+    z[half:] *= r
+    return z[:size].reshape(shape)
+
+
 def add_noise(x: np.ndarray, cfg: SensorConfig, rng: np.random.Generator) -> np.ndarray:
-    """Poisson-Gaussian sensor noise on linear raw values ``x`` (float64, >= 0): ``x`` is ``x * full_well_e``
-    electrons, shot noise is Poisson, read noise Gaussian; back in raw units (variance ``x / fw + (rn / fw)^2``)."""
+    """Poisson-Gaussian sensor noise on linear raw values ``x`` (float32): ``x`` holds ``n = x * full_well_e``
+    electrons, shot noise is Poisson (see :data:`POISSON_EXACT_BELOW_E`), read noise Gaussian; back in raw
+    units, with variance ``x / fw + (rn / fw)^2``."""
     if cfg.full_well_e == 0:
         return x
-    fw = cfg.full_well_e
-    e = rng.poisson(np.maximum(x, 0.0) * fw).astype(np.float64)
-    if cfg.read_noise_e > 0:
-        e += rng.normal(0.0, cfg.read_noise_e, size=e.shape)
-    return e / fw
+    fw, rn = np.float32(cfg.full_well_e), np.float32(cfg.read_noise_e)
+    n = np.maximum(x, 0, dtype=np.float32)
+    n *= fw
+    z = standard_normal32(rng, n.shape)
+    e = n + rn * rn
+    np.sqrt(e, out=e)
+    e *= z
+    e += n
+    dark = n < POISSON_EXACT_BELOW_E
+    if dark.any():
+        e[dark] = rng.poisson(n[dark]).astype(np.float32) + rn * z[dark]
+    e /= fw
+    return e
 
 
 class Sensor:
@@ -147,8 +183,10 @@ class Sensor:
         self.cfg = cfg.sensor
         self.curve = effective_response(cfg)
         self.active = not is_identity(cfg.sensor)
-        self.vignette = vignette_map(self.cfg, camera)
+        v = vignette_map(self.cfg, camera)
+        self.vignette = None if v is None else v.astype(np.float32)
         self.fov = camera.pixel_rays()[1]
+        self.all_in_view = bool(self.fov.all())
         if self.curve not in RESPONSE_CURVES:
             raise ValueError(f"sensor.response: expected one of {RESPONSE_CURVES}, got {self.curve!r}")
 
@@ -158,8 +196,9 @@ class Sensor:
         return not is_identity(cfg.sensor)
 
     def raw(self, radiance: np.ndarray, gain: float, flicker: float) -> np.ndarray:
-        """Linear raw values before noise: ``radiance x light_rgb x flicker x vignetting x gain`` (float64)."""
-        x = np.nan_to_num(np.asarray(radiance, dtype=np.float64), nan=0.0) * (np.asarray(self.cfg.light_rgb) * (flicker * gain))
+        """Linear raw values before noise: ``radiance x light_rgb x flicker x vignetting x gain`` (float32)."""
+        x = np.nan_to_num(np.asarray(radiance, dtype=np.float32), nan=0.0, copy=True)
+        x *= (np.asarray(self.cfg.light_rgb) * (flicker * gain)).astype(np.float32)
         if self.vignette is not None:
             x *= self.vignette[..., None]
         return x
@@ -172,11 +211,12 @@ class Sensor:
         before = self.raw(radiance, 1.0, flicker)
         measured = brightness(before, self.fov, self.cfg)
         gain = agc_step(previous_gain, measured, self.cfg) if self.cfg.exposure == "auto" else self.cfg.gain
-        x = before * gain
+        x = before * np.float32(gain) if gain != 1.0 else before
         x = add_noise(x, self.cfg, np.random.default_rng(noise_seed))
-        x = np.clip(x, 0.0, 1.0)
-        x[~self.fov] = 0.0
-        y = encode(x, self.curve, self.cfg)
+        np.clip(x, 0.0, 1.0, out=x)
+        if not self.all_in_view:
+            x[~self.fov] = 0.0
+        y = encode(x, self.curve, self.cfg) if self.curve != "linear" else x
         return y, {"gain": gain, "brightness": measured, "flicker": flicker, "noise_seed": int(noise_seed)}
 
 

@@ -160,10 +160,11 @@ def decode_normals(raw: np.ndarray, source: str = "normals") -> tuple[np.ndarray
     return n, valid
 
 
-def srgb_encode(x: np.ndarray) -> np.ndarray:
-    """The sRGB curve of linear values in [0, 1] (float64)."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+def srgb_encode(x: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """The sRGB curve of linear values in [0, 1] (float64, or ``dtype``)."""
+    x = np.asarray(x, dtype=dtype)
+    return np.where(x <= 0.0031308, x * x.dtype.type(12.92),
+                    x.dtype.type(1.055) * np.power(x, x.dtype.type(1 / 2.4)) - x.dtype.type(0.055))
 
 
 def srgb_decode(x: np.ndarray) -> np.ndarray:
@@ -177,20 +178,20 @@ RESPONSE_CURVES = ("linear", "srgb", "gamma", "table")
 the sRGB curve, a power law ``x^(1/gamma)``, or a monotone table of values at equally spaced inputs."""
 
 
-def response_encode(x: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=()) -> np.ndarray:
-    """Linear values in [0, 1] -> encoded values in [0, 1] (float64) by the response ``curve``
+def response_encode(x: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=(), dtype=np.float64) -> np.ndarray:
+    """Linear values in [0, 1] -> encoded values in [0, 1] (float64, or ``dtype``) by the response ``curve``
     (:data:`RESPONSE_CURVES`): 'table' interpolates ``table`` (strictly increasing, its values at
     ``linspace(0, 1, len(table))``) linearly."""
-    x = np.asarray(x, dtype=np.float64)
+    x = np.asarray(x, dtype=dtype)
     if curve == "linear":
         return x
     if curve == "srgb":
-        return srgb_encode(x)
+        return srgb_encode(x, dtype)
     if curve == "gamma":
-        return np.power(np.maximum(x, 0.0), 1.0 / gamma)
+        return np.power(np.maximum(x, 0), x.dtype.type(1.0 / gamma))
     if curve == "table":
         t = np.asarray(table, dtype=np.float64)
-        return np.interp(x, np.linspace(0.0, 1.0, len(t)), t)
+        return np.interp(x, np.linspace(0.0, 1.0, len(t)), t).astype(dtype, copy=False)
     raise ValueError(f"response: expected one of {RESPONSE_CURVES}, got {curve!r}")
 
 
