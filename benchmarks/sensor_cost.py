@@ -50,10 +50,14 @@ def _machine() -> dict:
     return info
 
 
-def _clock(fn):
-    t = time.perf_counter()
+def _clock(fn, cpu: dict | None = None, key: str = ""):
+    """``fn()`` and its wall time; its CPU time (every thread of this process) is added to ``cpu[key]``."""
+    c, t = time.process_time(), time.perf_counter()
     out = fn()
-    return out, time.perf_counter() - t
+    wall = time.perf_counter() - t
+    if cpu is not None:
+        cpu.setdefault(key, []).append(time.process_time() - c)
+    return out, wall
 
 
 def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: int = 6,
@@ -77,12 +81,13 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
     s_basic, s_agc = Sensor(basic, sim.camera), Sensor(agc, sim.camera)
     rows = {"rgb_encode": [], "response_noise_vignetting": [], "with_auto_exposure": []}
     gain = agc.sensor.gain
+    cpu: dict = {}
     for i in range(frames):
         r.set_pose(poses[i])
-        rgb, t_rgb = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i)))
-        _, t_enc = _clock(lambda: encode_color(rgb, "linear"))
-        (y, _), t_basic = _clock(lambda: s_basic.process(rgb, frame_seed(cfg.seed, i), 1.0))
-        (y2, rec), t_agc = _clock(lambda: s_agc.process(rgb, frame_seed(cfg.seed, i), gain))
+        rgb, t_rgb = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i)), cpu, "rgb")
+        _, t_enc = _clock(lambda: encode_color(rgb, "linear"), cpu, "encode")
+        (y, _), t_basic = _clock(lambda: s_basic.process(rgb, frame_seed(cfg.seed, i), 1.0), cpu, "response_noise_vignetting")
+        (y2, rec), t_agc = _clock(lambda: s_agc.process(rgb, frame_seed(cfg.seed, i), gain), cpu, "with_auto_exposure")
         gain = rec["gain"]
         rows["rgb_encode"].append(t_rgb + t_enc)
         rows["response_noise_vignetting"].append(t_basic)
@@ -99,6 +104,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
         return statistics.median(xs[1:] or xs)
 
     base = med(rows["rgb_encode"])
+    cpu_frame = [a + b for a, b in zip(cpu["rgb"], cpu["encode"])]
     result = {
         "settings": {"preset": preset.name, "resolution": [width, height], "spp": cfg.render.spp, "denoise": cfg.render.denoise,
                      "denoise_quality": cfg.render.denoise_quality, "frames": frames, "blur_frames": blur_frames,
@@ -108,6 +114,9 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
                                "with_auto_exposure": round(med(rows["with_auto_exposure"]) / base, 4)},
         "per_frame_ratio_median": {k: round(statistics.median([a / b for a, b in zip(rows[k][1:], rows["rgb_encode"][1:])]), 4)
                                    for k in ("response_noise_vignetting", "with_auto_exposure")},
+        "cpu_median_s": {"rgb_encode": round(med(cpu_frame), 5),
+                         **{k: round(med(cpu[k]), 5) for k in ("response_noise_vignetting", "with_auto_exposure")}},
+        "cpu_ratio_to_rgb_frame": {k: round(med(cpu[k]) / med(cpu_frame), 4) for k in ("response_noise_vignetting", "with_auto_exposure")},
         "blur_k3_over_one_render": round(med(blur_rows["blur_k3"]) / med(blur_rows["one_render"]), 3),
         "machine": _machine(),
         "versions": versions(),
@@ -116,6 +125,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "sensor_cost.json", json.dumps(result, indent=2))
     m, q = result["median_s"], result["ratio_to_rgb_frame"]
+    cm, cq = result["cpu_median_s"], result["cpu_ratio_to_rgb_frame"]
     md = "\n".join([
         "# Camera pipeline cost",
         "",
@@ -124,12 +134,16 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
         f"interleaved per frame. Machine: {result['machine'].get('cpu')} ({', '.join(result['machine'].get('vector_units', [])) or 'no AVX'}), "
         f"{result['machine']['cpu_count']} cores, load at start {result['machine'].get('load_average_at_start')}.",
         "",
-        "| part | median s | x RGB frame |",
-        "|---|---|---|",
-        f"| RGB frame (path tracing + OIDN + 8-bit encoding) | {m['rgb_encode']:.4f} | 1 |",
+        "| part | median wall s | x RGB frame | median CPU s (all threads) | x RGB frame |",
+        "|---|---|---|---|---|",
+        f"| RGB frame (path tracing + OIDN + 8-bit encoding) | {m['rgb_encode']:.4f} | 1 | {cm['rgb_encode']:.4f} | 1 |",
         f"| + response (sRGB) + noise (5000 e-, 3 e-) + cos^4 vignetting | {m['response_noise_vignetting']:.4f} | "
-        f"{q['response_noise_vignetting']:.3f} |",
-        f"| + the same with automatic exposure | {m['with_auto_exposure']:.4f} | {q['with_auto_exposure']:.3f} |",
+        f"{q['response_noise_vignetting']:.3f} | {cm['response_noise_vignetting']:.4f} | {cq['response_noise_vignetting']:.3f} |",
+        f"| + the same with automatic exposure | {m['with_auto_exposure']:.4f} | {q['with_auto_exposure']:.3f} | "
+        f"{cm['with_auto_exposure']:.4f} | {cq['with_auto_exposure']:.3f} |",
+        "",
+        "Wall time is what a render waits; CPU time (this process, every thread) is the work, less moved by the other",
+        "jobs on the shared machine. The pipeline runs on one thread, the path tracer and OIDN on all cores.",
         "",
         f"Motion blur (shutter 0.5, k = 3 sub-frames): {m['blur_k3']:.4f} s against {m['one_render']:.4f} s for one render, "
         f"x {result['blur_k3_over_one_render']:.2f} (k renders), over {blur_frames} frames.",
