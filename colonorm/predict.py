@@ -18,7 +18,7 @@ what predict wrote there.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -146,8 +146,12 @@ def _predict_into(folder: OwnedFolder, model, cfg, step: int, seq, view, K1, dev
 
     out, n = folder.path, len(seq)
 
+    from colonorm.data.dataset import ColourReading
+
+    colour = ColourReading(seq, cfg.linearize, cfg.unknown_encoding, cfg.gain_normalize)  # as the network was trained
+
     def frame(i):
-        return torch.from_numpy(np.ascontiguousarray(view.apply(seq.read_frame(i, gt=False)).rgb)).permute(2, 0, 1)
+        return torch.from_numpy(np.ascontiguousarray(view.apply(colour.apply(seq.read_frame(i, gt=False), i)).rgb)).permute(2, 0, 1)
 
     shown = set(np.linspace(0, n - 1, min(n, strip_frames)).round().astype(int).tolist())
     pics = {"rgb": [], "depth": [], "normals": []}
@@ -208,6 +212,8 @@ class NRPredictor:
     nd: NormDepth | None
     view_cfg: ViewConfig
     precision: Precision
+    colour: dict = field(default_factory=lambda: {"linearize": False, "unknown_encoding": "linear", "gain_normalize": False})
+    """How the training read colour (:class:`colonorm.data.dataset.ColourReading`); runs saved before it: as stored."""
 
     @torch.no_grad()
     def predict(self, sequence: Path, out: Path, overwrite: bool = False) -> Path:
@@ -218,13 +224,16 @@ class NRPredictor:
         from colonorm.layout import frame_name
         from colonorm.models.refine import refine
 
+        from colonorm.data.dataset import ColourReading
+
         seq = open_sequence(sequence)
+        colour = ColourReading(seq, **self.colour)
         view = View(seq.camera, self.view_cfg)
         K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
         precision, refiner = self.precision, self.refiner
         with open_output(Path(out), Path(sequence), overwrite) as folder:
             for i in range(len(seq)):
-                f = view.apply(seq.read_frame(i, gt=False))
+                f = view.apply(colour.apply(seq.read_frame(i, gt=False), i))
                 rgb = torch.from_numpy(np.ascontiguousarray(f.rgb)).permute(2, 0, 1)[None]
                 mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
                 d0 = n0 = None
@@ -270,8 +279,11 @@ def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True) -> NRP
     v = dict(run["tuples"]["view"])
     view_cfg = ViewConfig(resolution=tuple(v["resolution"]) if v.get("resolution") else None, fov_deg=v["fov_deg"],
                           crop=tuple(v["crop"]) if v.get("crop") else None, depth_mode=v["depth_mode"])
+    t = run["tuples"]
+    colour = {"linearize": bool(t.get("linearize", False)), "unknown_encoding": t.get("unknown_encoding", "linear"),
+              "gain_normalize": bool(t.get("gain_normalize", False))}
     return NRPredictor(Path(model), iterations, refiner, dataclasses.replace(refiner.cfg, iterations=iterations), init, nd,
-                       view_cfg, precision)
+                       view_cfg, precision, colour)
 
 
 def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],

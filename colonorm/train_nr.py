@@ -423,6 +423,8 @@ def _upgrade_run_config(saved: dict) -> dict:
     """A saved run config with the fields it predates filled in as that run behaved (the model's new
     fields, the light it assumed), for comparison with a resolved config."""
     out = {**_LEGACY, **saved}
+    if isinstance(out.get("tuples"), dict):  # runs from before the colour reading: the values as stored
+        out["tuples"] = {"linearize": False, "unknown_encoding": "linear", "gain_normalize": False, **out["tuples"]}
     if "data_root" in out:  # runs from before --data named the data root of --folds, as train-nd's does
         root = out.pop("data_root")
         if root is not None and out.get("folds") is not None:

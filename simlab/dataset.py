@@ -119,7 +119,7 @@ MAX_REPLACEMENTS = 10
 CONTACT_FRAMES = 4
 SPEC_KEYS = ("name", "presets", "seeds", "frames", "resolution", "spp", "override", "sweep")
 SWEEP_KEYS = ("mu", "light_offset_mm", "camera_model")
-SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render")
+SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render", "sensor")
 # fields that a top-level key or a sweep sets; the override table may not set them as well
 _CONFLICTS = {("trajectory", "n_frames"): "frames", ("camera", "width"): "resolution", ("camera", "height"): "resolution",
               ("render", "spp"): "spp", ("light", "mu"): "sweep.mu", ("light", "offset_mm"): "sweep.light_offset_mm",

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from colonorm.layout import RESPONSE_CURVES, SENSOR_FRAMES_FILE, response_decode, response_encode
+from colonorm.layout import RESPONSE_CURVES, SENSOR_FRAMES_FILE, response_decode, response_encode  # noqa: F401
 from simlab.config import SceneConfig, SensorConfig
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -187,8 +187,6 @@ class Sensor:
         self.vignette = None if v is None else v.astype(np.float32)
         self.fov = camera.pixel_rays()[1]
         self.all_in_view = bool(self.fov.all())
-        if self.curve not in RESPONSE_CURVES:
-            raise ValueError(f"sensor.response: expected one of {RESPONSE_CURVES}, got {self.curve!r}")
 
     @staticmethod
     def is_active(cfg: SceneConfig) -> bool:
@@ -204,7 +202,7 @@ class Sensor:
         return x
 
     def process(self, radiance: np.ndarray, noise_seed: int, previous_gain: float) -> tuple[np.ndarray, dict]:
-        """One frame: ``radiance`` ``(H, W, 3)`` linear -> encoded values in [0, 1] ``(H, W, 3)`` float64 (the
+        """One frame: ``radiance`` ``(H, W, 3)`` linear -> encoded values in [0, 1] ``(H, W, 3)`` float32 (the
         8-bit quantisation is the writer's) and the frame's record (module docstring). ``previous_gain``: the
         gain of the frame before (``cfg.gain`` before the first)."""
         flicker = flicker_factor(self.cfg, noise_seed)

@@ -49,23 +49,26 @@ UNKNOWN_ENCODINGS = ("linear", "srgb", "gamma")
 """How :class:`TupleConfig` may read frames of unknown colour encoding ('gamma': 2.2)."""
 
 
-class _Colour:
-    """The colour reading of one source: its curve (meta.json) and per-frame gains (:class:`TupleConfig`)."""
+class ColourReading:
+    """How the colour of one source's frames is read (see the module docstring): its curve (meta.json's
+    ``color_encoding``, ``unknown`` for real C3VD and video) decoded when ``linearize``, ``unknown`` frames
+    read by ``unknown_encoding``, and with ``gain_normalize`` each frame divided by its recorded gain."""
 
-    def __init__(self, source, cfg: "TupleConfig"):
+    def __init__(self, source, linearize: bool = True, unknown_encoding: str = "linear", gain_normalize: bool = False):
         self.response = getattr(source, "response", None) or {"curve": getattr(source, "color_encoding", "unknown")}
-        self.cfg = cfg
-        self.gains = source.frame_gains() if cfg.gain_normalize and hasattr(source, "frame_gains") else None
-        curve = self.response["curve"] if self.response["curve"] != "unknown" else cfg.unknown_encoding
-        self.identity = (not cfg.linearize or curve == "linear") and self.gains is None
+        self.linearize, self.unknown_encoding = linearize, unknown_encoding
+        self.gains = source.frame_gains() if gain_normalize and hasattr(source, "frame_gains") else None
+        curve = self.response["curve"] if self.response["curve"] != "unknown" else unknown_encoding
+        self.identity = (not linearize or curve == "linear") and self.gains is None
 
     def apply(self, frame, index: int):
-        """``frame`` with its colour linearised (and divided by its gain); the same frame when nothing changes."""
+        """``frame`` (number ``index``) with its colour linearised (and divided by its gain); the same frame when
+        nothing changes."""
         if self.identity:
             return frame
         rgb = frame.rgb
-        if self.cfg.linearize:
-            rgb = linearize_color(rgb, self.response, self.cfg.unknown_encoding)
+        if self.linearize:
+            rgb = linearize_color(rgb, self.response, self.unknown_encoding)
         if self.gains is not None:
             rgb = (rgb / np.float32(self.gains[index])).astype(np.float32)
         return dataclasses.replace(frame, rgb=rgb)
@@ -149,7 +152,7 @@ class FrameTupleDataset(Dataset):
         if not self.sources:
             raise DataError("sources: expected at least one sequence, got none")
         self.views = [View(s.camera, cfg.view) for s in self.sources]
-        self.colours = [_Colour(s, cfg) for s in self.sources]
+        self.colours = [ColourReading(s, cfg.linearize, cfg.unknown_encoding, cfg.gain_normalize) for s in self.sources]
         self.index = [(j, i) for j, s in enumerate(self.sources) for i in range(cfg.k, len(s) - cfg.k)]
         if not self.index:
             lens = ", ".join(f"{s.name}: {len(s)}" for s in self.sources)
