@@ -568,6 +568,17 @@ def config_json(cfg) -> dict:
     return json.loads(json.dumps(to_dict(cfg)))
 
 
+def saved_config(meta: dict):
+    """meta.json's ``config`` as a render of today would record it: one rendered before the camera pipeline
+    existed (no ``sensor``) had the identity pipeline, the default ``sensor`` section."""
+    saved = meta.get("config")
+    if isinstance(saved, dict) and "sensor" not in saved:
+        from simlab.config import SceneConfig
+
+        saved = {**saved, "sensor": config_json(SceneConfig())["sensor"]}
+    return saved
+
+
 def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
     """Why the sequence folder ``path`` is not complete and verified (empty list: it is): its manifest is
     simlab render's, nothing else is in it, meta.json says complete (with ``config``, if given), and every
@@ -592,7 +603,7 @@ def sequence_problems(path: Path, config: dict | None = None) -> list[str]:
             return ["meta.json unreadable"]
         if not isinstance(meta, dict) or meta.get("complete") is not True:
             return ["incomplete (meta.json)"]
-        if config is not None and meta.get("config") != config:
+        if config is not None and saved_config(meta) != config:
             return ["another config than the spec's"]
         n = meta.get("n_frames")
         problems = [f"{name} missing or changed" for name, e in sorted(folder.entries.items())
@@ -1331,8 +1342,8 @@ def _difference(job: SequenceJob, previous: dict | None) -> str | None:
     if not isinstance(meta, dict):
         return "meta.json unreadable"
     want = config_json(job.cfg)
-    if meta.get("config") != want:
-        return f"another config ({_first_difference(meta.get('config'), want)})"
+    if saved_config(meta) != want:
+        return f"another config ({_first_difference(saved_config(meta), want)})"
     have = meta.get("versions") if isinstance(meta.get("versions"), dict) else {}
     diff = [k for k, v in job.renderer if have.get(k) != v]
     if diff:

@@ -276,9 +276,10 @@ class Sequence:
     """A sequence folder in the C3VD layout, opened with :func:`open_sequence`; frames decode on demand.
 
     Attributes: ``root``, ``name``, ``camera`` (native intrinsics), ``camera_source``, ``world_T_cam``
-    ``(N, 4, 4)``, ``view_types`` (N labels), ``color_encoding`` ('linear', 'srgb' or 'unknown' for
-    real C3VD), ``kinds`` (the per-frame files present), ``meta`` (meta.json or None), ``light``
-    (meta.json's light entry or None).
+    ``(N, 4, 4)``, ``view_types`` (N labels), ``color_encoding`` ('linear', 'srgb', 'gamma', 'table' or
+    'unknown' for real C3VD) with ``response`` (the curve and its parameters, :func:`meta_response`),
+    ``kinds`` (the per-frame files present), ``meta`` (meta.json or None), ``light`` (meta.json's light
+    entry or None), ``sensor`` (meta.json's camera pipeline entry or None; :meth:`frame_gains`).
     """
 
     def __init__(self, scan: _Scan):

@@ -4,7 +4,7 @@ Each item is a dict of tensors in the project's conventions (S = 2 sources, H x 
 
 | key | shape, dtype | content |
 |---|---|---|
-| ``rgb`` | (3, H, W) float32 | target colour in [0, 1], not augmented (for the losses) |
+| ``rgb`` | (3, H, W) float32 | target colour in [0, 1] (linear, see Colour below; above 1 where a gain was divided out), not augmented (for the losses) |
 | ``rgb_aug`` | (3, H, W) float32 | target colour after colour augmentation (for the networks) |
 | ``src_rgb``, ``src_rgb_aug`` | (S, 3, H, W) float32 | the sources, same augmentation as the target |
 | ``K`` | (3, 3) float32 | pinhole intrinsics in pixels of this resolution (a batch gives (B, 3, 3)) |

@@ -2,7 +2,7 @@
 
 | file                 | encoding                                                                        |
 |----------------------|---------------------------------------------------------------------------------|
-| NNNN_color.png       | 8-bit RGB (``color_encoding`` in meta.json: 'linear' or 'srgb'; real C3VD: unknown) |
+| NNNN_color.png       | 8-bit RGB (``color_encoding`` in meta.json: a curve of :data:`RESPONSE_CURVES`; real C3VD: unknown) |
 | NNNN_depth.tiff      | uint16 ``Q(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm      |
 | NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera            |
 | NNNN_occlusion.png   | 8-bit mask, > 0 where the surface hides another surface within 100 mm           |

@@ -198,6 +198,11 @@ def test_an_older_render_without_a_sensor_reads_as_the_identity_pipeline():
     saved.pop("sensor")
     assert same_config(saved, cfg)
     assert not same_config(saved, override(cfg, "sensor", full_well_e=1000.0))
+    # simlab dataset compares meta.json's config the same way
+    from simlab.dataset import config_json, saved_config
+
+    assert saved_config({"config": saved}) == config_json(cfg) != saved
+    assert saved_config({"config": saved}) != config_json(override(cfg, "sensor", full_well_e=1000.0))
 
 
 def test_a_resumed_render_continues_the_gain_chain(tmp_path):
