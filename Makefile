@@ -26,6 +26,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out benchmarks/results
 	$(PY) benchmarks/dataset_speed.py --out benchmarks/results
 	$(PY) benchmarks/denoise.py --out benchmarks/results
+	$(PY) benchmarks/sensor_cost.py --out benchmarks/results
 	$(PY) benchmarks/lightfield.py --out benchmarks/results
 	$(PY) benchmarks/loader_speed.py --out benchmarks/results
 	$(PY) benchmarks/normdepth_speed.py --out benchmarks/results --threads 1
