@@ -237,8 +237,8 @@ class SensorConfig:
         _check(len(self.vignetting_poly) == 3 and all(_finite(a) for a in self.vignetting_poly), "vignetting_poly",
                "3 finite values", self.vignetting_poly)
         a1, a2, a3 = self.vignetting_poly
-        r2 = [i / 100 for i in range(101)]  # the factor stays positive out to the image corners
-        _check(all(1 + a1 * r + a2 * r * r + a3 * r ** 3 > 0 for r in r2), "vignetting_poly",
+        squares = [i / 100 for i in range(101)]  # r^2 from the centre (0) to the image corners (1)
+        _check(all(1 + a1 * q + a2 * q * q + a3 * q ** 3 > 0 for q in squares), "vignetting_poly",
                "a factor > 0 for every radius up to the corners", self.vignetting_poly)
         _check(_finite(self.shutter) and 0 <= self.shutter <= 1, "shutter", "a fraction in [0, 1]", self.shutter)
         _check(isinstance(self.blur_samples, int) and self.blur_samples >= 1, "blur_samples", "an integer >= 1", self.blur_samples)
