@@ -4,8 +4,11 @@ The folder gets, besides the C3VD files of :mod:`simlab.c3vd`: ``meta.json`` (in
 model, light incl. mu, view type per frame, seed, preset, resolved config, versions, units),
 ``colon.ply`` (the full procedural mesh, world frame = pose frame), ``coverage_mesh.obj`` (the faces
 seen within 100 mm in at least one frame) and ``face_seen_count.npy`` (per face of ``colon.ply``,
-in how many frames it was seen). With an active camera pipeline (``[sensor]``, :mod:`simlab.sensor`)
-it also gets ``sensor_frames.jsonl``: per frame its gain, brightness, flicker factor and noise seed.
+in how many frames it was seen). A scene with fluid or bubbles also gets ``NNNN_objects.png`` per
+frame (uint8 object ids of the first surface hit, 0 = none; meta.json's ``objects`` names them and
+says which are tissue); coverage counts the colon's faces seen first, never those behind fluid or a
+bubble. With an active camera pipeline (``[sensor]``, :mod:`simlab.sensor`) it also gets
+``sensor_frames.jsonl``: per frame its gain, brightness, flicker factor and noise seed.
 
 Safety: nothing is written until the whole configuration has been validated. The folder is locked
 while simlab writes it, and every file simlab writes is first recorded in its ``manifest.jsonl``
@@ -34,6 +37,7 @@ from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, SensorConfig, to_dict
+from simlab.objects import has_extras, object_table
 from simlab.sensor import SENSOR_FRAMES_FILE, Sensor, effective_response
 from simlab.sensor import meta_entry as sensor_entry
 from simlab.simulation import Simulation
@@ -71,7 +75,19 @@ def _config_json(cfg: SceneConfig) -> dict:
 
 # config fields added after sequences were first rendered, with the value those renders had
 _LEGACY_CONFIG = {"camera": {"omni_affine_convention": "c3vd-python-loader"},
-                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high"}}
+                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high",
+                             "no_hit_normals": "zero-vector"}}
+# config sections added after sequences were first rendered: absent, they had their defaults (off)
+_LEGACY_SECTIONS = ("fluid", "bubbles", "mucus", "sensor")
+
+
+def with_legacy_sections(saved):
+    """A meta.json ``config`` with the sections it predates (:data:`_LEGACY_SECTIONS`) at their defaults
+    (anything but a dict comes back as it is)."""
+    if not isinstance(saved, dict):
+        return saved
+    defaults = _config_json(SceneConfig())
+    return {**{k: defaults[k] for k in _LEGACY_SECTIONS}, **saved}
 
 
 def same_config(saved, cfg: SceneConfig) -> bool:
@@ -80,9 +96,8 @@ def same_config(saved, cfg: SceneConfig) -> bool:
     if not isinstance(saved, dict):
         return False
     now = _config_json(cfg)
+    saved = with_legacy_sections(saved)
     saved = {k: ({**_LEGACY_CONFIG[k], **v} if k in _LEGACY_CONFIG and isinstance(v, dict) else v) for k, v in saved.items()}
-    if "sensor" not in saved:  # rendered before the camera pipeline existed: the identity pipeline
-        saved["sensor"] = _config_json(SceneConfig())["sensor"]
     if now["camera"].get("model") == "pinhole" and isinstance(saved.get("camera"), dict):
         saved["camera"] = {k: v for k, v in saved["camera"].items() if not k.startswith("omni_")}
         now["camera"] = {k: v for k, v in now["camera"].items() if not k.startswith("omni_")}
@@ -116,9 +131,14 @@ def prepare_output(folder: OwnedFolder, cfg: SceneConfig, overwrite: bool) -> bo
     raise OutputError(f"out: {out} holds another sequence (different config); pass --overwrite to replace it")
 
 
-def frame_verified(folder: OwnedFolder, index: int) -> bool:
-    """True when every file of frame ``index`` is on disk exactly as simlab wrote it (size and SHA-256)."""
-    return all(folder.verified(frame_name(index, k)) for k in FRAME_FILES)
+def frame_kinds(cfg: SceneConfig) -> tuple[str, ...]:
+    """The per-frame files of ``cfg``'s sequences: the five of every scene, plus ``objects`` when it has fluid or bubbles."""
+    return FRAME_FILES + ("objects",) if has_extras(cfg) else FRAME_FILES
+
+
+def frame_verified(folder: OwnedFolder, index: int, kinds: tuple[str, ...] = FRAME_FILES) -> bool:
+    """True when every file of frame ``index`` (of ``kinds``) is on disk exactly as simlab wrote it (size and SHA-256)."""
+    return all(folder.verified(frame_name(index, k)) for k in kinds)
 
 
 def frame_seed(seed: int, index: int) -> int:
@@ -140,6 +160,7 @@ def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: b
         **meta_entries(camera, len(trajectory.view_type), effective_response(cfg), trajectory.view_type,
                        cfg.render.quantize, normals, light),
         "sensor": sensor_entry(cfg, Sensor.is_active(cfg)),
+        **({"objects": object_table(cfg)} if has_extras(cfg) else {}),
         "config": _config_json(cfg),
         "versions": {"simlab": __version__, **versions},
         "git_revision": git_revision(),
@@ -265,15 +286,19 @@ def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, poses
     stats.times["ground_truth"] += t1 - t0
     faces = gt.face_id[(gt.face_id >= 0) & (gt.depth_mm < DEPTH_RANGE_MM)]
     seen[np.unique(faces)] += 1
-    if resume and frame_verified(folder, i) and log.kept(i):
+    extras = has_extras(cfg)
+    if resume and frame_verified(folder, i, frame_kinds(cfg)) and log.kept(i):
         stats.frames_resumed += 1
         return
     rgb = frame_rgb(renderer, poses, i, cfg.seed, cfg.sensor)
     t2 = time.perf_counter()
     stats.times["rgb"] += t2 - t1
+    normals = gt.normals_cam
+    if cfg.render.no_hit_normals == "c3vd":  # C3VD's renderer writes vec3(-1) where a ray misses: 0 on all channels
+        normals = np.where(gt.valid[..., None], normals, np.float32(-1.0))
     rgb, encoding = log.process(rgb, i, frame_seed(cfg.seed, i), cfg.render.color_encoding)
-    writer.write(folder, i, rgb, gt.depth_mm, gt.normals_cam, gt.occlusion, gt.specular > cfg.render.specular_threshold,
-                 encoding, cfg.render.quantize)
+    writer.write(folder, i, rgb, gt.depth_mm, normals, gt.occlusion, gt.specular > cfg.render.specular_threshold,
+                 encoding, cfg.render.quantize, gt.object_id if extras else None)
     stats.times["write"] += time.perf_counter() - t2
     stats.frame_s.append(time.perf_counter() - t0)
     stats.frames_rendered += 1

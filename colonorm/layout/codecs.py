@@ -7,6 +7,7 @@
 | NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera            |
 | NNNN_occlusion.png   | 8-bit mask, > 0 where the surface hides another surface within 100 mm           |
 | NNNN_specular.png    | (simlab only, optional) 8-bit mask of the ground-truth specular highlight       |
+| NNNN_objects.png     | (simlab only, optional) uint8 id of the shape seen first; 0 = no hit (meta.json ``objects``) |
 | NNNN_flow.tiff       | (optional, not read) uint16 x3 optical flow                                     |
 
 Frame numbers ``NNNN`` start at 0000; :func:`frame_name` takes the *kind* (``'depth'``) and adds
@@ -18,7 +19,14 @@ which is what C3VD's ground-truth renderer does: in DurrLab/C3VD ``render/Render
 depth buffer, and each normal channel is cast ``(uint16_t)(65535.f*owl::clamp((normals.x + 1.f)/2.f,0.f,1.f))``;
 a float-to-unsigned conversion drops the fraction. Both decode the same way (``raw * 100 / 65535``);
 truncated values lie half a step (0.76 um of depth, 1.5e-5 per normal component) below the rounded
-ones on average, far below the data's own accuracy.
+ones on average, far below the data's own accuracy. Both decode as stored by default, as C3VD's own
+loader does (so truncated depth reads 0.5 code low on average); ``decode_depth(..., reading='half-code')``
+adds the half step back (:data:`DEPTH_READINGS`).
+
+Where a ray hits nothing, C3VD's renderer writes the normal ``vec3(-1)``, which encodes as 0 on all three
+channels; simlab writes the zero vector there (32768 rounded, 32767 truncated) unless
+``render.no_hit_normals = "c3vd"`` (the c3vd_like preset). Neither is a unit vector, so both decode as
+"no normal" (0, invalid).
 
 Decoding: depth to z-depth in mm with 0 and 65535 marked invalid and **set to 0** there (a reader
 that ignores the mask sees "no depth", not a false 100 mm); normals to unit vectors, **renormalised**,
@@ -43,17 +51,23 @@ DEPTH_RANGE_MM = 100.0
 """Depth is stored as a fraction of this range: 65535 = at or beyond 100 mm."""
 QUANTIZERS = ("round", "truncate")
 """How depth and normals are quantised to uint16: nearest step, or ``floor`` (C3VD's renderer)."""
+DEPTH_READINGS = ("as-stored", "half-code")
+"""How stored depth codes become mm: as stored (``raw * 100 / 65535``, the default) or with the half-code
+correction of truncated depth (``(raw + 0.5) * 100 / 65535``; :func:`decode_depth`)."""
 COLOR_ENCODINGS = ("linear", "srgb")
 """What the 8-bit colour values are: linear radiance, or the sRGB curve of it."""
-KIND_EXT = {"color": "png", "depth": "tiff", "normals": "tiff", "occlusion": "png", "specular": "png", "flow": "tiff"}
+KIND_EXT = {"color": "png", "depth": "tiff", "normals": "tiff", "occlusion": "png", "specular": "png", "objects": "png",
+            "flow": "tiff"}
 """The file format of each per-frame kind."""
 REQUIRED_KINDS = ("color", "depth", "normals", "occlusion")
 """The per-frame files of every C3VD-layout sequence."""
-OPTIONAL_KINDS = ("specular",)
-"""Per-frame files a sequence has for every frame or for none (simlab writes them)."""
-FRAME_KINDS = REQUIRED_KINDS + OPTIONAL_KINDS
-"""Every per-frame file simlab writes, in this order (the colour image is written last: it marks a complete frame)."""
-FRAME_RE = re.compile(r"^(\d+)_(color|depth|normals|occlusion|specular|flow)\.(png|tiff|tif)$")
+OPTIONAL_KINDS = ("specular", "objects")
+"""Per-frame files a sequence has for every frame or for none (simlab writes them; ``objects`` only for
+scenes with shapes besides the colon)."""
+FRAME_KINDS = REQUIRED_KINDS + ("specular",)
+"""Every per-frame file simlab writes for every scene, in this order (the colour image is written last: it
+marks a complete frame); a scene with fluid or bubbles adds ``objects``."""
+FRAME_RE = re.compile(r"^(\d+)_(color|depth|normals|occlusion|specular|objects|flow)\.(png|tiff|tif)$")
 """``NNNN_<kind>.<ext>``: a per-frame file name (any extension of PNG or TIFF; :func:`parse_frame_name`)."""
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _Q_SCALE = 65535.0
@@ -121,15 +135,23 @@ def raw_depth_mm(raw: np.ndarray) -> np.ndarray:
     return raw.astype(np.float32) * np.float32(DEPTH_RANGE_MM / _Q_SCALE)
 
 
-def decode_depth(raw: np.ndarray, source: str = "depth") -> tuple[np.ndarray, np.ndarray]:
+def decode_depth(raw: np.ndarray, source: str = "depth", reading: str = "as-stored") -> tuple[np.ndarray, np.ndarray]:
     """uint16 ``(H, W)`` C3VD depth -> (z-depth in mm ``(H, W)`` float32, 0 where invalid; valid mask).
 
-    Valid means not 0 (no hit) and not 65535 (at or beyond 100 mm).
+    Valid means not 0 (no hit) and not 65535 (at or beyond 100 mm). ``reading`` (:data:`DEPTH_READINGS`):
+    ``'as-stored'`` (the default, ``raw * 100 / 65535``, as C3VD's own loader reads it) or ``'half-code'``
+    (``(raw + 0.5) * 100 / 65535``: the unbiased reading of *truncated* depth, whose stored code lies
+    half a step, 0.76 um, below the true depth on average; for real C3VD and ``render.quantize = "truncate"``).
     """
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise DataError(f"{source}: expected a 16-bit (uint16) single-channel (H, W) depth image, got {_describe(raw)}")
+    if reading not in DEPTH_READINGS:
+        raise ValueError(f"reading: expected one of {DEPTH_READINGS}, got {reading!r}")
     valid = (raw > 0) & (raw < 65535)
-    return np.where(valid, raw_depth_mm(raw), np.float32(0.0)), valid
+    depth = raw_depth_mm(raw)
+    if reading == "half-code":
+        depth += np.float32(0.5 * DEPTH_RANGE_MM / _Q_SCALE)
+    return np.where(valid, depth, np.float32(0.0)), valid
 
 
 def encode_normals(normals: np.ndarray, quantize: str = "round") -> np.ndarray:
@@ -245,6 +267,13 @@ def encode_mask(mask: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
 
 
+def decode_objects(raw: np.ndarray, source: str = "objects") -> np.ndarray:
+    """8-bit ``(H, W)`` object-id mask -> uint8 ``(H, W)`` ids as stored (0 = no hit)."""
+    if raw.dtype != np.uint8 or raw.ndim != 2:
+        raise DataError(f"{source}: expected an 8-bit (uint8) single-channel (H, W) object-id mask, got {_describe(raw)}")
+    return raw
+
+
 def decode_mask(raw: np.ndarray, source: str = "mask") -> np.ndarray:
     """8-bit ``(H, W)`` mask (or identical channels) -> bool ``(H, W)``, True where > 0."""
     if raw.ndim == 3 and raw.shape[2] in (3, 4) and raw.dtype == np.uint8 and np.array_equal(raw[..., 0], raw[..., 1]):
@@ -279,11 +308,11 @@ def tiff_bytes(image: np.ndarray) -> bytes:
 
 
 def frame_files(index: int, rgb, depth_mm=None, normals_cam=None, occlusion=None, specular=None,
-                color_encoding: str = "linear", quantize: str = "round") -> dict[str, bytes]:
+                color_encoding: str = "linear", quantize: str = "round", objects=None) -> dict[str, bytes]:
     """One frame's encoded files, ``{file name: bytes}``, the colour image last (written last, it marks
     a complete frame). ``rgb`` ``(H, W, 3)`` linear radiance (:func:`encode_color` with ``color_encoding``);
     ``depth_mm`` / ``normals_cam`` (:func:`encode_depth` / :func:`encode_normals` with ``quantize``),
-    ``occlusion`` / ``specular`` bool masks: each left out when None."""
+    ``occlusion`` / ``specular`` bool masks, ``objects`` uint8 object ids: each left out when None."""
     files = {}
     if depth_mm is not None:
         files["depth"] = tiff_bytes(encode_depth(depth_mm, quantize))
@@ -293,6 +322,11 @@ def frame_files(index: int, rgb, depth_mm=None, normals_cam=None, occlusion=None
         files["occlusion"] = png_bytes(encode_mask(occlusion))
     if specular is not None:
         files["specular"] = png_bytes(encode_mask(specular))
+    if objects is not None:
+        ids = np.asarray(objects)
+        if ids.dtype != np.uint8 or ids.ndim != 2:
+            raise ValueError(f"objects: expected a (H, W) uint8 array of object ids, got {ids.dtype} {ids.shape}")
+        files["objects"] = png_bytes(ids)
     files["color"] = png_bytes(encode_color(rgb, color_encoding))
     return {frame_name(index, kind): data for kind, data in files.items()}
 
@@ -417,9 +451,9 @@ def read_color(path: Path, source: str | None = None, encoding: str | None = Non
     return decode_color(read_png(path, source), source or Path(path).name, encoding)
 
 
-def read_depth(path: Path, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``NNNN_depth.tiff`` -> (z-depth mm ``(H, W)`` float32, valid ``(H, W)`` bool)."""
-    return decode_depth(read_tiff(path, source), source or Path(path).name)
+def read_depth(path: Path, source: str | None = None, reading: str = "as-stored") -> tuple[np.ndarray, np.ndarray]:
+    """``NNNN_depth.tiff`` -> (z-depth mm ``(H, W)`` float32, valid ``(H, W)`` bool); ``reading``: :func:`decode_depth`."""
+    return decode_depth(read_tiff(path, source), source or Path(path).name, reading)
 
 
 def read_normals(path: Path, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -430,3 +464,8 @@ def read_normals(path: Path, source: str | None = None) -> tuple[np.ndarray, np.
 def read_mask(path: Path, source: str | None = None) -> np.ndarray:
     """``NNNN_occlusion.png`` / ``NNNN_specular.png`` -> bool ``(H, W)``."""
     return decode_mask(read_png(path, source), source or Path(path).name)
+
+
+def read_objects(path: Path, source: str | None = None) -> np.ndarray:
+    """``NNNN_objects.png`` -> uint8 ``(H, W)`` object ids (0 = no hit; meta.json ``objects`` names them)."""
+    return decode_objects(read_png(path, source), source or Path(path).name)
