@@ -350,8 +350,8 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """A whole simulated sequence: colon, material, light, camera, trajectory, rendering, and what else lies in
-    the lumen (fluid, bubbles) or on the wall (a mucus film of varying strength)."""
+    """A whole simulated sequence: colon, material, light, camera, trajectory, rendering, what else lies in
+    the lumen (fluid, bubbles) or on the wall (a mucus film of varying strength), and the camera pipeline (sensor)."""
 
     name: str = "custom"
     """Preset name, recorded in meta.json."""
