@@ -69,6 +69,7 @@ from colonorm.layout.codecs import (
     DEPTH_READINGS,
     QUANTIZERS,
     REQUIRED_KINDS,
+    RESPONSE_CURVES,
     DataError,
     decode_color,
     decode_depth,
@@ -96,12 +97,15 @@ from colonorm.layout.codecs import (
     read_png,
     read_text,
     read_tiff,
+    response_decode,
+    response_encode,
     srgb_decode,
     srgb_encode,
     tiff_bytes,
 )
 from colonorm.layout.meta import (
     CAMERA_FRAME,
+    COLOR_READINGS,
     COLON_OBJECT_ID,
     FOLDS_FORMAT,
     KNOWN_VIEW_TYPES,
@@ -109,15 +113,19 @@ from colonorm.layout.meta import (
     LIGHT_PROFILES,
     META_FILE,
     POSE_FORMAT,
+    SENSOR_FRAMES_FILE,
     UNITS,
     VIEW_TYPES,
     light_entry,
+    linearize_color,
     meta_camera,
     meta_color_encoding,
     meta_entries,
+    meta_response,
     meta_tissue_ids,
     meta_view_types,
     read_meta,
+    read_sensor_frames,
 )
 from colonorm.layout import predictions
 from colonorm.layout.poses import POSE_FILE, format_poses, parse_poses, read_pose_lines, relative_pose
@@ -125,14 +133,15 @@ from colonorm.layout.predictions import decode_prediction, prediction_frames, re
 
 __all__ = [
     "A1_READINGS", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CALIBRATION_FILE", "C3VD_CENTER", "DEPTH_READINGS", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
-    "C3VD_SIZE", "CAMERA_FRAME", "COLON_OBJECT_ID", "CAMERA_MODELS", "COLOR_ENCODINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
+    "C3VD_SIZE", "CAMERA_FRAME", "COLON_OBJECT_ID", "CAMERA_MODELS", "COLOR_ENCODINGS", "COLOR_READINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
     "FRAME_RE", "KIND_EXT", "KNOWN_VIEW_TYPES", "LEGACY_AFFINE_CONVENTION", "LIGHT_FORMULAS", "LIGHT_PROFILES",
-    "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "UNITS", "VIEW_TYPES",
+    "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "RESPONSE_CURVES", "SENSOR_FRAMES_FILE", "UNITS", "VIEW_TYPES",
     "AffineConvention", "Camera", "CameraError", "DataError", "OmniCamera", "PinholeCamera", "affine_matrix",
     "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "decode_color", "decode_depth", "decode_mask",
     "decode_normals", "decode_objects", "decode_prediction", "encode_color", "encode_depth", "encode_mask", "encode_normals", "focal_from_fov", "format_poses",
-    "frame_files", "frame_name", "light_entry", "meta_camera", "meta_color_encoding", "meta_entries", "meta_tissue_ids", "meta_view_types",
+    "frame_files", "frame_name", "light_entry", "linearize_color", "meta_camera", "meta_color_encoding", "meta_entries", "meta_response",
+    "meta_tissue_ids", "meta_view_types", "read_sensor_frames",
     "one_line", "parse_c3vd_calibration", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
     "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_objects", "read_png", "read_pose_lines", "read_prediction", "read_text", "read_tiff", "relative_pose",
-    "srgb_decode", "srgb_encode", "tiff_bytes",
+    "response_decode", "response_encode", "srgb_decode", "srgb_encode", "tiff_bytes",
 ]
