@@ -83,11 +83,15 @@ FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320,
             nd_steps=20000, nr_steps=(4000, 2000, 2000), batch_size=8, lr=1e-4)
 
 
-def train_all(work: Path, data: Path, size: Size, threads: int, seed: int) -> tuple[dict[str, Path], dict[str, float]]:
-    """Train the three networks and NR for one seed under WORK/train (resuming); (checkpoints, seconds)."""
+def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
+              presets: tuple[str, ...] = ND_PRESETS) -> tuple[dict[str, Path], dict[str, float]]:
+    """Train the networks of ``presets`` (the three of Table 1; "normdepth" among them) and NR on NormDepth for
+    one seed under WORK/train (resuming); (checkpoints, seconds)."""
+    if "normdepth" not in presets:
+        raise ValueError(f"presets: NR refines NormDepth, so 'normdepth' must be one of them, got {list(presets)}")
     ckpts, secs = {}, {}
     folds = data / "folds.json"
-    for preset in ND_PRESETS:
+    for preset in presets:
         out = work / "train" / preset
         cfg = preset_config(preset, data=(data,), folds=folds, out=out, width=size.sim.width, height=size.sim.height,
                             batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,

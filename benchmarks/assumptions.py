@@ -1,0 +1,636 @@
+"""The atlas of the light model's assumptions: how far each can be violated before each method's gain is gone.
+
+The light-field model and NR assume linear frames, a light of constant intensity and known shape at the
+camera, no sensor noise, no blur and one Lambertian-plus-mucus tissue. Each row of :data:`NUISANCES`
+violates one assumption at three or more levels, from none to clinical-like; a level is a set of scene
+overrides (``section.field = value``) applied to the held-out test colons, so every level is an ordinary
+simlab render that anyone can repeat with ``simlab render ... --section.field value``.
+
+For every level:
+  (a) ``lightfield``: the light-field model's error against the render: frames of the first held-out barrel
+      colon with a uniform diffuse wall lit by direct light only (where the model is exact), the level's
+      overrides on top, read back through colonorm's reader; the prediction
+      ``I0 rho / pi * A * max(0, N . F)`` from the ground-truth depth and normals with the light NR assumes
+      (mu 2, cos profile, co-located); median relative error over the usable pixels (hit within 100 mm, not
+      occluding, tissue), raw and after refitting one brightness factor per frame;
+  (b) ``calibration``: ``simlab calibrate`` on two frames of that render: its error in mu and intensity
+      against the light the render used;
+  (c) ``test`` (train ideal, test real): Monodepth2, NormDepth and ND init + 1xNR of the Table 1 runs
+      (``benchmarks/enface_vs_barrel.py``, every seed) on the held-out test colons re-rendered with the
+      level; Abs Rel (median scaling) per frame, its change against the level the networks were trained on,
+      paired (same seed, sequence and frame), with a bootstrap 95 % interval that resamples seeds and whole
+      sequences; and per level whether NR's gain over NormDepth (and NormDepth's over Monodepth2) holds;
+  (d) ``train`` (train with it): for the two nuisances whose strongest level raised ND init + 1xNR's Abs Rel
+      most in (c), NormDepth and NR trained again (seed 0) on the training colons rendered at that level,
+      then tested as in (c) beside the seed-0 networks trained on the ideal renders.
+
+Writes OUT/assumptions.{json,md}, OUT/assumptions.png ((c): nuisance x level x method, the change in Abs Rel
+with its interval) and OUT/assumptions_model.png ((a) and (b)). Everything is cached under WORK/atlas/
+(renders by their config's hash, scores per level and seed): the same command continues where it stopped.
+The Table 1 data and networks are those of enface_vs_barrel's work folder; when it has none they are
+rendered and trained first (resumable; the time is printed before it starts).
+
+    python benchmarks/assumptions.py --out benchmarks/results [--work out/enface_vs_barrel] [--parts lightfield calibration test]
+"""
+
+from __future__ import annotations
+
+import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from enface_vs_barrel import SMALL, Size, paired_bootstrap, train_all, verdict  # noqa: E402
+from simset import build  # noqa: E402
+from machine import describe, one_line  # noqa: E402
+
+from colonorm.data import open_sequence  # noqa: E402
+from colonorm.data.folds import load_folds, write_folds  # noqa: E402
+from colonorm.data.regrid import View, ViewConfig  # noqa: E402
+from colonorm.files import atomic_write_text  # noqa: E402
+from colonorm.lightfield import LightModel, lambertian_shading, light_field  # noqa: E402
+from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
+from simlab.calibrate import CalibrationConfig, calibrate_sequence  # noqa: E402
+from simlab.config import override, scene_from_dict, to_dict  # noqa: E402
+from simlab.sequence import git_revision, render_sequence  # noqa: E402
+
+PARTS = ("lightfield", "calibration", "test", "train")
+METHODS = ("Monodepth2", "NormDepth", "ND init + 1xNR")
+GAINS = (("NR over NormDepth", "ND init + 1xNR", "NormDepth"), ("NormDepth over Monodepth2", "NormDepth", "Monodepth2"))
+ALBEDO = (0.7, 0.4, 0.35)
+ASSUMED = LightModel()  # what NR and the light-field terms assume: mu 2, cos profile, co-located
+
+
+@dataclass(frozen=True)
+class Level:
+    """One degree of a nuisance: a label and the scene overrides that produce it."""
+
+    label: str
+    overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+    """((section, ((field, value), ...)), ...): applied with simlab.config.override, validated like the TOML."""
+
+
+def level(label: str, **sections: dict) -> Level:
+    """``level("gamma 2.2", sensor={"response": "gamma"})``: a :class:`Level` from plain dicts."""
+    return Level(label, tuple((s, tuple(f.items())) for s, f in sections.items()))
+
+
+@dataclass(frozen=True)
+class Nuisance:
+    """One assumption of the light model, violated at increasing levels."""
+
+    name: str
+    assumption: str
+    """What the model assumes, in words."""
+    levels: tuple[Level, ...]
+    """From none to clinical-like; ``levels[trained]`` is the condition the Table 1 networks were trained in."""
+    trained: int = 0
+    """Index of the Table 1 condition, the reference of part (c)."""
+
+
+NUISANCES: tuple[Nuisance, ...] = (
+    Nuisance("mu mismatch", "the light's angular attenuation is the assumed mu = 2",
+             (level("mu 2", light={"mu": 2.0}), level("mu 1", light={"mu": 1.0}), level("mu 4", light={"mu": 4.0}),
+              level("mu 8", light={"mu": 8.0}))),
+    Nuisance("light offset", "the light sits at the camera centre",
+             (level("0 mm", light={"offset_mm": (0.0, 0.0, 0.0)}), level("2 mm", light={"offset_mm": (2.0, 0.0, 0.0)}),
+              level("3.5 mm", light={"offset_mm": (3.5, 0.0, 0.0)}), level("6 mm", light={"offset_mm": (6.0, 0.0, 0.0)}))),
+    Nuisance("profile", "the angular profile is cos(theta)^mu",
+             (level("cos^2", light={"profile": "cos", "mu": 2.0}), level("exp, mu 2", light={"profile": "exp", "mu": 2.0}),
+              level("exp, mu 2.8", light={"profile": "exp", "mu": 2.8}))),
+    Nuisance("specular strength", "the wall is Lambertian (specular pixels are masked)",
+             (level("none", material={"model": "diffuse"}), level("mucus, ior 1.37", material={"model": "mucus", "ior": 1.37}),
+              level("ior 1.6", material={"model": "mucus", "ior": 1.6}),
+              level("ior 2.0, smooth", material={"model": "mucus", "ior": 2.0, "roughness": 0.06})), trained=1),
+    Nuisance("texture contrast", "the albedo varies little (one tissue)",
+             (level("uniform", material={"vessel_density": 0.0}), level("vessels x1", material={"vessel_density": 1.0}),
+              level("vessels x2", material={"vessel_density": 2.0}), level("vessels x3", material={"vessel_density": 3.0})),
+             trained=1),
+)
+"""The atlas's rows. Each level's overrides are checked against every preset by the tests."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Configs and renders
+# ----------------------------------------------------------------------------------------------
+
+
+def apply_level(cfg, lv: Level):
+    """``cfg`` with the level's overrides (each section validated like the TOML)."""
+    for section, fields in lv.overrides:
+        cfg = override(cfg, section, **dict(fields))
+    return cfg
+
+
+def config_key(cfg) -> str:
+    """A short name for a scene config: the SHA-256 of its resolved dict (equal configs share renders)."""
+    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True, default=list).encode()).hexdigest()[:12]
+
+
+def model_base(cfg, spp: int = 16):
+    """Part (a)'s world, where the light-field model is exact: a uniform diffuse wall, direct light only."""
+    cfg = override(cfg, "material", model="diffuse", albedo=ALBEDO, vessel_density=0.0)
+    return override(cfg, "render", max_depth=2, spp=spp, denoise="off")
+
+
+def render_level(cfg, renders: Path, name: str) -> Path:
+    """The render of ``cfg`` in RENDERS/<config hash>/<name> (resumes; equal configs are rendered once)."""
+    folder = renders / config_key(cfg) / name
+    render_sequence(cfg, folder, progress=False)
+    return folder
+
+
+# ----------------------------------------------------------------------------------------------
+# (a) the light-field model against the render, (b) calibration
+# ----------------------------------------------------------------------------------------------
+
+
+def _chw(x: np.ndarray) -> torch.Tensor:
+    t = torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float64)
+    return t[None, None] if t.ndim == 2 else t.permute(2, 0, 1)[None]
+
+
+def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED, albedo=ALBEDO) -> dict:
+    """Per frame of ``folder``: the median relative error of the Lambertian light-field prediction (from the
+    ground-truth depth and normals, with ``light``) against the frame as colonorm reads it, raw and after the
+    best brightness factor of the frame (robust: the median ratio)."""
+    seq = open_sequence(folder)
+    if seq.camera.model != "pinhole":
+        raise ValueError(f"{folder}: the light-field check needs a pinhole sequence, got {seq.camera.model}")
+    K = torch.tensor(seq.camera.K, dtype=torch.float64)[None]
+    rho = torch.tensor(albedo, dtype=torch.float64).view(1, 3, 1, 1)
+    raw, refit = [], []
+    for i in range(len(seq)):
+        f = seq.read_frame(i, gt=True)
+        use = f.depth_valid & f.normals_valid & (f.depth_mm < 100) & f.fov_mask
+        if f.occlusion is not None:
+            use &= ~f.occlusion
+        tissue = getattr(f, "tissue", None)
+        if tissue is not None:
+            use &= tissue
+        if use.sum() < 16:
+            continue
+        Fdir, A = light_field(_chw(np.where(f.depth_valid, f.depth_mm, 1.0)), K, light.mu,
+                              light_offset=light.light_offset, profile=light.profile)
+        pred = lambertian_shading(_chw(f.normals_cam), Fdir, A, rho, intensity)[0].permute(1, 2, 0).numpy()
+        p, t = pred[use], np.asarray(f.rgb, dtype=np.float64)[use]
+        ok = (p > 1e-6) & (t > 1e-6)
+        if ok.sum() < 16:
+            continue
+        p, t = p[ok], t[ok]
+        raw.append(float(np.median(np.abs(p - t) / t)))
+        s = float(np.median(t / p))
+        refit.append(float(np.median(np.abs(s * p - t) / t)))
+    if not raw:
+        raise ValueError(f"{folder}: no frame with usable pixels")
+    return {"frames": len(raw), "median_rel_error": float(np.median(raw)), "median_rel_error_refit": float(np.median(refit)),
+            "per_frame": raw, "per_frame_refit": refit}
+
+
+def calibration_error(folder: Path, iterations: int, downscale: int) -> dict:
+    """``simlab calibrate`` on frames 0 and 1 of ``folder`` (start mu = the true mu + 1): its errors in mu and intensity."""
+    meta = json.loads((folder / "meta.json").read_text())
+    true_mu, true_i = float(meta["light"]["mu"]), float(meta["light"]["intensity"])
+    t = time.perf_counter()
+    res, _ = calibrate_sequence(folder, frames=(0, 1), downscale=downscale,
+                                config=CalibrationConfig(init_mu=true_mu + 1.0, iterations=iterations))
+    return {"true_mu": true_mu, "recovered_mu": res.mu, "mu_error": res.mu - true_mu,
+            "intensity_rel_error": res.intensity / true_i - 1.0, "seconds": time.perf_counter() - t}
+
+
+# ----------------------------------------------------------------------------------------------
+# (c) train ideal, test real
+# ----------------------------------------------------------------------------------------------
+
+Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], dict]
+"""``(rgb (1, 3, H, W), K (1, 3, 3), fov mask (1, 1, H, W) or None) -> {method: (H, W) depth}``."""
+
+
+def network_predictor(ckpts: dict[str, Path]) -> Predictor:
+    """Monodepth2, NormDepth and ND init + 1xNR of one Table 1 seed (checkpoints as ``train_all`` returns them)."""
+    from colonorm.models.refine import refine
+    from colonorm.train import load_checkpoint
+    from colonorm.train_nr import load_refiner
+
+    md2, nd = load_checkpoint(ckpts["monodepth2"])[0], load_checkpoint(ckpts["normdepth"])[0]
+    refiner = load_refiner(ckpts["nr"]).eval()
+    cfg1 = dataclasses.replace(refiner.cfg, iterations=1)
+
+    @torch.no_grad()
+    def predict(rgb, K, mask):
+        d, n = nd.predict_depth(rgb, K)
+        r = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg1, mask=mask, depth=d[0], normals=n[0] if n else None)
+        return {"Monodepth2": md2.predict_depth(rgb, K)[0][0][0, 0].numpy(), "NormDepth": d[0][0, 0].numpy(),
+                "ND init + 1xNR": r.depth[0, 0].numpy()}
+
+    return predict
+
+
+def score_folder(folder: Path, predict: Predictor, frame_step: int) -> dict:
+    """``{method: {frame: Abs Rel}}`` (median scaling, the evaluation's depth metric) of every ``frame_step``-th
+    frame of ``folder``; a frame a method cannot be scored on (no valid pixel) is left out."""
+    seq = open_sequence(folder)
+    view = View(seq.camera, ViewConfig(resolution=(seq.camera.width, seq.camera.height)))
+    K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
+    out: dict[str, dict[int, float]] = {}
+    for i in range(0, len(seq), frame_step):
+        f = view.apply(seq.read_frame(i, gt=True))
+        rgb = torch.from_numpy(np.ascontiguousarray(f.rgb, dtype=np.float32)).permute(2, 0, 1)[None]
+        mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
+        tissue = getattr(f, "tissue", None)
+        for method, depth in predict(rgb, K, mask).items():
+            try:
+                out.setdefault(method, {})[i] = depth_metrics(depth, f.depth_mm, mask=tissue).abs_rel
+            except MetricError:
+                continue
+    return out
+
+
+def paired(scores_a: list[dict], scores_b: list[dict], a: str, b: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(seeds x frames) differences ``a - b`` over the (sequence, frame) pairs both have in every seed, and each
+    column's sequence; ``scores_*[seed][sequence][method][frame]``. None when no pair is shared."""
+    keys = None
+    for sa, sb in zip(scores_a, scores_b):
+        common = {(q, f) for q in sa for f in sa[q].get(a, {}) if f in sb.get(q, {}).get(b, {})}
+        keys = common if keys is None else keys & common
+    if not keys:
+        return None
+    keys = sorted(keys)
+    diff = np.array([[sa[q][a][f] - sb[q][b][f] for q, f in keys] for sa, sb in zip(scores_a, scores_b)])
+    return diff, np.array([q for q, _ in keys])
+
+
+def compare(scores_a: list[dict], scores_b: list[dict], a: str, b: str, n_boot: int, seed: int = 0) -> dict | None:
+    """Mean paired difference ``a - b`` (Abs Rel) and its 95 % interval over seeds x sequences."""
+    pair = paired(scores_a, scores_b, a, b)
+    if pair is None:
+        return None
+    diff, seqs = pair
+    _, ci = paired_bootstrap(diff, seqs, n_boot, np.random.default_rng(seed))
+    return {"mean_diff": float(diff.mean()), "ci95": list(ci), "frames": diff.shape[1], "sequences": len(set(seqs.tolist())),
+            "seeds": diff.shape[0], "verdict": verdict(ci)}
+
+
+def holds_up_to(gains: list[dict | None], labels: list[str]) -> str:
+    """The plain sentence of a gain across levels: up to which level (in order) its interval stays below 0."""
+    last = None
+    for g, label in zip(gains, labels):
+        if g is None or g["verdict"] != "holds":
+            break
+        last = label
+    if last is None:
+        return "does not hold even at the first level"
+    return "holds at every level" if last == labels[-1] else f"holds up to {last}"
+
+
+def nuisance_table(nu: Nuisance, scores: list[list[dict]], n_boot: int) -> dict:
+    """Part (c) of one nuisance from ``scores[level][seed][sequence][method][frame]``: per level and method the
+    change in Abs Rel against the trained level, and per level each gain of :data:`GAINS`."""
+    ref = scores[nu.trained]
+    rows = []
+    for lv, sc in zip(nu.levels, scores):
+        row = {"level": lv.label, "abs_rel": {}, "change": {}, "gains": {}}
+        for m in METHODS:
+            vals = [x for s in sc for q in s for x in s[q].get(m, {}).values()]
+            row["abs_rel"][m] = float(np.mean(vals)) if vals else None
+            row["change"][m] = compare(sc, ref, m, m, n_boot)
+        for gname, a, b in GAINS:
+            row["gains"][gname] = compare(sc, sc, a, b, n_boot)
+        rows.append(row)
+    labels = [lv.label for lv in nu.levels]
+    return {"name": nu.name, "assumption": nu.assumption, "trained": nu.levels[nu.trained].label, "levels": rows,
+            "verdicts": {g: holds_up_to([r["gains"][g] for r in rows], labels) for g, _, _ in GAINS}}
+
+
+# ----------------------------------------------------------------------------------------------
+# The run: caches, parts, report
+# ----------------------------------------------------------------------------------------------
+
+
+class Cache:
+    """JSON results under WORK/atlas/cache/, one file per key (written atomically: a killed run loses one entry at most)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+
+    def get(self, key: str, compute: Callable[[], object]):
+        path = self.root / f"{key}.json"
+        if path.is_file():
+            return json.loads(path.read_text())
+        value = json.loads(json.dumps(compute()))  # as a later run reads it back (frame numbers become strings)
+        atomic_write_text(path, json.dumps(value))
+        return value
+
+
+def _test_split(data: Path, which: str = "test") -> list[str]:
+    folds = load_folds(data / "folds.json")
+    return [s for f in range(folds.k) for s in folds.split(f, which)]
+
+
+def _configs(data: Path, names: list[str]) -> dict:
+    return {n: scene_from_dict(json.loads((data / n / "meta.json").read_text())["config"]) for n in names}
+
+
+def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_iterations: int, downscale: int, frames: int) -> dict:
+    """Parts (a) and (b) for every level of ``nuisances``, on the first held-out barrel colon."""
+    barrel = next(n for n in _test_split(data) if n.startswith("barrel"))
+    base = model_base(override(_configs(data, [barrel])[barrel], "trajectory", n_frames=frames))
+    cache = Cache(atlas / "cache")
+    out = {}
+    for nu in tqdm(nuisances, desc="(a, b) light model", file=sys.stderr):
+        rows = []
+        for lv in nu.levels:
+            cfg = apply_level(base, lv)
+            folder = render_level(cfg, atlas / "renders", barrel)
+            row = {"level": lv.label, "config": config_key(cfg)}
+            if "lightfield" in parts:
+                row["lightfield"] = cache.get(f"a_{config_key(cfg)}", lambda: lightfield_error(folder, cfg.light.intensity))
+            if "calibration" in parts:
+                row["calibration"] = cache.get(f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}",
+                                               lambda: calibration_error(folder, calibration_iterations, downscale))
+            rows.append(row)
+        out[nu.name] = rows
+    return out
+
+
+def run_test_part(nuisances, data: Path, atlas: Path, predictors: dict[int, Predictor], frame_step: int,
+                  n_boot: int) -> list[dict]:
+    """Part (c): every level's re-rendered test colons scored with every seed's networks."""
+    tests = _test_split(data)
+    configs = _configs(data, tests)
+    cache = Cache(atlas / "cache")
+    tables = []
+    for nu in tqdm(nuisances, desc="(c) train ideal, test real", file=sys.stderr):
+        scores = []
+        for lv in nu.levels:
+            per_seed = []
+            for seed, predict in predictors.items():
+                per_seq = {}
+                for name in tests:
+                    cfg = apply_level(configs[name], lv)
+                    key = f"c_{config_key(cfg)}_seed{seed}_step{frame_step}"
+                    per_seq[name] = cache.get(key, lambda: score_folder(render_level(cfg, atlas / "renders", name), predict, frame_step))
+                per_seed.append(per_seq)
+            scores.append(per_seed)
+        tables.append(nuisance_table(nu, scores, n_boot))
+    return tables
+
+
+def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
+    """The ``n`` nuisances whose strongest level raised ND init + 1xNR's Abs Rel most (part (c)'s mean change)."""
+    def harm(t):
+        ch = [r["change"]["ND init + 1xNR"] for r in t["levels"]]
+        return max((c["mean_diff"] for c in ch if c is not None), default=float("-inf"))
+
+    return [t["name"] for t in sorted(tables, key=harm, reverse=True)[:n]]
+
+
+def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, threads: int, ideal: Predictor, n_boot: int,
+                   frame_step: int) -> list[dict]:
+    """Part (d): for each nuisance in ``names``, NormDepth and NR (seed 0) trained on the training colons rendered at
+    its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal renders."""
+    by_name = {nu.name: nu for nu in NUISANCES}
+    train, tests = _test_split(data, "train"), _test_split(data)
+    configs = _configs(data, train + tests)
+    cache = Cache(atlas / "cache")
+    rows = []
+    for name in names:
+        lv = by_name[name].levels[-1]
+        key = config_key(apply_level(configs[train[0]], lv))
+        root = atlas / "train" / key
+        for q in train + tests:  # the same colons and trajectories, rendered at the level, in one data root
+            render_sequence(apply_level(configs[q], lv), root / q, progress=False)
+        if not (root / "folds.json").is_file():
+            write_folds(root / "folds.json", load_folds(data / "folds.json"), data_root=str(root))
+        ckpts, secs = train_all(atlas / "train" / f"nets_{key}", root, size, threads, seed=0, presets=("monodepth2", "normdepth"))
+        trained = network_predictor(ckpts)
+        scores = {arm: [{q: cache.get(f"d_{key}_{arm}_{q}_step{frame_step}", lambda: score_folder(root / q, p, frame_step))
+                         for q in tests}]
+                  for arm, p in (("ideal", ideal), ("with it", trained))}
+        row = {"nuisance": name, "level": lv.label, "train_s": secs, "abs_rel": {}, "recovered": {}}
+        for m in METHODS:
+            for arm in scores:
+                vals = [x for q in scores[arm][0].values() for x in q.get(m, {}).values()]
+                row["abs_rel"][f"{m}, trained {arm}"] = float(np.mean(vals)) if vals else None
+            row["recovered"][m] = compare(scores["with it"], scores["ideal"], m, m, n_boot)
+        rows.append(row)
+        print(f"(d) {name}: {row['abs_rel']}", file=sys.stderr)
+    return rows
+
+
+def _fmt_change(c: dict | None) -> str:
+    if c is None:
+        return "-"
+    lo, hi = c["ci95"]
+    return f"{c['mean_diff']:+.4f} [{lo:+.4f}, {hi:+.4f}]"
+
+
+def report(result: dict) -> str:
+    """The Markdown report of whatever parts ran."""
+    md = ["# The atlas of the light model's assumptions", "",
+          f"Command: `{result['command']}`. Machine: {one_line(result['machine'])}, {result['machine']['platform']}; "
+          f"{result['elapsed_s'] / 60:.1f} min for this invocation; git {result['git']}.", ""]
+    model = result.get("model")
+    if model:
+        md += ["## (a) The light-field model against the render, (b) light calibration", "",
+               "First held-out barrel colon, uniform diffuse wall, direct light only (where the model is exact), the level on "
+               "top. (a): median relative error of the prediction with the assumed light (mu 2, cos, co-located), raw and "
+               "after one brightness factor per frame. (b): `simlab calibrate` on frames 0-1 (start: true mu + 1).", "",
+               "| nuisance | level | (a) raw | (a) refit | (b) mu error | (b) intensity error |", "|---|---|---|---|---|---|"]
+        for name, rows in model.items():
+            for r in rows:
+                a, b = r.get("lightfield"), r.get("calibration")
+                md.append(f"| {name} | {r['level']} | " + (f"{100 * a['median_rel_error']:.1f} % | {100 * a['median_rel_error_refit']:.1f} % | "
+                                                            if a else "- | - | ")
+                          + (f"{b['mu_error']:+.3f} | {100 * b['intensity_rel_error']:+.1f} % |" if b else "- | - |"))
+        md += ["", "![light model and calibration per nuisance](assumptions_model.png)", ""]
+    tables = result.get("test")
+    if tables:
+        info = result["test_info"]
+        md += ["## (c) Train ideal, test real", "",
+               f"The Table 1 networks ({info['seeds']} seeds) on {info['sequences']} held-out colons re-rendered at each level, every "
+               f"{info['frame_step']}th frame. Change in Abs Rel against the level the networks were trained on (paired over "
+               f"seed, sequence and frame; 95 % bootstrap interval over seeds x sequences, {result['bootstrap']} replicates).", "",
+               "| nuisance | level | " + " | ".join(f"{m}: Abs Rel, change" for m in METHODS) + " | NR gain over ND | verdict |",
+               "|---|---|" + "---|" * (len(METHODS) + 2)]
+        for t in tables:
+            for r in t["levels"]:
+                g = r["gains"]["NR over NormDepth"]
+                cells = [f"{r['abs_rel'][m]:.4f}, {_fmt_change(r['change'][m])}" if r["abs_rel"][m] is not None else "-" for m in METHODS]
+                md.append(f"| {t['name']} | {r['level']}{' (trained)' if r['level'] == t['trained'] else ''} | " + " | ".join(cells)
+                          + f" | {_fmt_change(g)} | {g['verdict'] if g else '-'} |")
+        md += ["", "Verdicts (a gain holds where its interval lies below 0, i.e. the refined depth is better):", ""]
+        for t in tables:
+            md.append(f"- {t['name']}: NR's gain over NormDepth {t['verdicts']['NR over NormDepth']}; NormDepth's gain over "
+                      f"Monodepth2 {t['verdicts']['NormDepth over Monodepth2']}.")
+        md += ["", "![change in Abs Rel per nuisance, level and method](assumptions.png)", ""]
+    train = result.get("train")
+    if train:
+        md += ["## (d) Train with it", "", "NormDepth and NR (seed 0) trained on the training colons rendered at the nuisance's "
+               "strongest level, tested on its test renders beside the seed-0 networks trained on the ideal renders "
+               "(change: trained with it minus trained ideal).", "",
+               "| nuisance | level | method | trained ideal | trained with it | change |", "|---|---|---|---|---|---|"]
+        for r in train:
+            for m in METHODS:
+                md.append(f"| {r['nuisance']} | {r['level']} | {m} | {r['abs_rel'].get(f'{m}, trained ideal') or float('nan'):.4f} | "
+                          f"{r['abs_rel'].get(f'{m}, trained with it') or float('nan'):.4f} | {_fmt_change(r['recovered'][m])} |")
+        md.append("")
+    return "\n".join(md)
+
+
+def _grid(n: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(4, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return plt, fig, list(axes.flat[:n])
+
+
+def plot_test(tables: list[dict], path: Path) -> None:
+    """Part (c) at a glance: one panel per nuisance, the change in Abs Rel per level and method with its interval;
+    a filled marker where NR's gain over NormDepth holds at that level, hollow where it does not."""
+    plt, fig, axes = _grid(len(tables))
+    colours = dict(zip(METHODS, ("tab:grey", "tab:blue", "tab:red")))
+    for ax, t in zip(axes, tables):
+        x = np.arange(len(t["levels"]))
+        for k, m in enumerate(METHODS):
+            ch = [r["change"][m] for r in t["levels"]]
+            y = np.array([c["mean_diff"] if c else np.nan for c in ch])
+            lo = np.array([c["mean_diff"] - c["ci95"][0] if c else 0 for c in ch])
+            hi = np.array([c["ci95"][1] - c["mean_diff"] if c else 0 for c in ch])
+            ax.errorbar(x + (k - 1) * 0.08, y, yerr=[lo, hi], marker="o", ms=4, capsize=2, color=colours[m], label=m)
+        ax.axhline(0, color="k", lw=0.6)
+        top = ax.get_ylim()[1]
+        for i, r in enumerate(t["levels"]):
+            g = r["gains"]["NR over NormDepth"]
+            holds = g is not None and g["verdict"] == "holds"
+            ax.plot(i, top, marker="*", ms=9, color="tab:red", mfc="tab:red" if holds else "none", clip_on=False)
+        ax.set_xticks(x, [r["level"] for r in t["levels"]], rotation=25, ha="right", fontsize=7)
+        ax.set_title(t["name"], fontsize=9)
+        ax.set_ylabel("change in Abs Rel", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=6, loc="upper left")
+    fig.suptitle("Train ideal, test real: change in Abs Rel against the trained level (95 % interval over seeds x sequences); "
+                 "star: NR's gain over NormDepth holds (filled) or not (hollow)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_model(model: dict, path: Path) -> None:
+    """Parts (a) and (b): one panel per nuisance, the light-field error (%) and calibration's mu error per level."""
+    plt, fig, axes = _grid(len(model))
+    for ax, (name, rows) in zip(axes, model.items()):
+        x = np.arange(len(rows))
+        if all("lightfield" in r for r in rows):
+            ax.plot(x, [100 * r["lightfield"]["median_rel_error"] for r in rows], "o-", color="tab:blue", label="(a) raw")
+            ax.plot(x, [100 * r["lightfield"]["median_rel_error_refit"] for r in rows], "s--", color="tab:blue", label="(a) refit")
+        ax.set_ylabel("light-field error (%)", fontsize=8, color="tab:blue")
+        if all("calibration" in r for r in rows):
+            ax2 = ax.twinx()
+            ax2.plot(x, [r["calibration"]["mu_error"] for r in rows], "^-", color="tab:orange", label="(b) mu error")
+            ax2.axhline(0, color="tab:orange", lw=0.5, ls=":")
+            ax2.set_ylabel("calibrated mu - true mu", fontsize=8, color="tab:orange")
+            ax2.tick_params(labelsize=7)
+        ax.set_xticks(x, [r["level"] for r in rows], rotation=25, ha="right", fontsize=7)
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=6, loc="upper left")
+    fig.suptitle("(a) the light-field model against the render; (b) simlab calibrate's mu error", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def training_minutes(size: Size, seeds: int) -> float:
+    """What training the Table 1 networks costs at ``size`` on 2 CPU cores, from enface_vs_barrel's measured rates
+    (per seed at the default size: ~4 min Monodepth2, ~7 per NormDepth network, ~6 NR)."""
+    scale = size.nd_steps / SMALL.nd_steps
+    return seeds * (scale * (4 + 2 * 7) + 6 * sum(size.nr_steps) / sum(SMALL.nr_steps))
+
+
+def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), parts: tuple[str, ...] = PARTS[:3],
+         nuisances: tuple[str, ...] = (), seeds: int = 3, frame_step: int = 2, model_frames: int = 6,
+         calibration_iterations: int = 60, downscale: int = 2, bootstrap: int = 2000, threads: int = 2, size: Size = SMALL) -> None:
+    """Run the parts of the atlas and write OUT/assumptions.{md,json,png} and OUT/assumptions_model.png.
+
+    Args:
+        out: Report folder.
+        work: Work folder of benchmarks/enface_vs_barrel.py (its data and networks are reused; made here when missing).
+        parts: Which parts: lightfield (a), calibration (b), test (c), train (d; needs test).
+        nuisances: Only these rows of the atlas (default: all).
+        seeds: Table 1 seeds whose networks are tested (trained first when missing).
+        frame_step: Part (c) scores every frame_step-th frame of each test sequence.
+        model_frames: Frames of the short barrel render of parts (a) and (b).
+        calibration_iterations: Adam steps of each calibration in part (b).
+        downscale: Part (b) calibrates on frames downscaled by this factor.
+        bootstrap: Bootstrap replicates of each interval.
+        threads: torch CPU threads.
+        size: Size of the Table 1 experiment (must match the enface_vs_barrel run whose networks are reused).
+    """
+    bad = [p for p in parts if p not in PARTS]
+    if bad or not parts:
+        raise ValueError(f"parts: expected some of {PARTS}, got {list(parts)}")
+    if "train" in parts and "test" not in parts:
+        raise ValueError("parts: train (d) picks its nuisances from test (c); add test")
+    names = {nu.name for nu in NUISANCES}
+    if set(nuisances) - names:
+        raise ValueError(f"nuisances: expected some of {sorted(names)}, got {sorted(set(nuisances) - names)}")
+    chosen = [nu for nu in NUISANCES if not nuisances or nu.name in nuisances]
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    data, atlas = work / "data", work / "atlas"
+    build(data, size.sim, progress=True)  # resumes: nothing to do after enface_vs_barrel
+    result = {"parts": list(parts), "nuisances": [dataclasses.asdict(nu) for nu in chosen], "bootstrap": bootstrap,
+              "size": dataclasses.asdict(size), "machine": describe(), "git": git_revision(),
+              "command": "python benchmarks/assumptions.py " + " ".join(sys.argv[1:])}
+    if {"lightfield", "calibration"} & set(parts):
+        result["model"] = run_model_parts(chosen, data, atlas, parts, calibration_iterations, downscale, model_frames)
+    if "test" in parts:
+        missing = [k for k in range(seeds) if not (work / f"seed{k}" / "train" / "nr" / "model.pt").is_file()]
+        if missing:
+            print(f"the Table 1 networks of seeds {missing} are not in {work}: training them first, about "
+                  f"{training_minutes(size, len(missing)):.0f} min on 2 CPU cores (resumable: run the same command again)", file=sys.stderr)
+        ckpts = {k: train_all(work / f"seed{k}", data, size, threads, seed=k)[0] for k in range(seeds)}
+        predictors = {k: network_predictor(c) for k, c in ckpts.items()}
+        result["test"] = run_test_part(chosen, data, atlas, predictors, frame_step, bootstrap)
+        result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
+        if "train" in parts:
+            result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, predictors[0], bootstrap,
+                                             frame_step)
+    result["elapsed_s"] = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "assumptions.json", json.dumps(result, indent=2, default=str))
+    if result.get("model"):
+        plot_model(result["model"], out / "assumptions_model.png")
+    if result.get("test"):
+        plot_test(result["test"], out / "assumptions.png")
+    md = report(result)
+    atomic_write_text(out / "assumptions.md", md + "\n")
+    print(md)
+    print(f"wrote {out / 'assumptions.md'}, {out / 'assumptions.json'} and the figures", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    tyro.cli(main)

@@ -1,0 +1,116 @@
+"""The atlas of assumptions (benchmarks/assumptions.py): its rows are valid simlab overrides, its light-field
+check is exact where the model is, and its paired statistics and verdicts are the hand-computed ones.
+
+Oracles: simlab's own config validation (every level of every row builds on every preset); the light-field
+model, exact for a diffuse wall in direct light (error at the quantisation's level) and far off at mu 8
+against the assumed mu 2 (the mu sweep measured ~57 % after a brightness refit); the ground-truth depth as
+a prediction (Abs Rel 0 under median scaling); hand-made score tables for the paired differences, the
+bootstrap interval and the "holds up to" sentence.
+"""
+
+import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simlab.config import load_preset, override, preset_names
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import assumptions as A  # noqa: E402
+
+
+def test_every_level_of_every_row_is_a_valid_override_of_every_preset():
+    for name in preset_names():
+        base = load_preset(name)
+        for nu in A.NUISANCES:
+            keys = [A.config_key(A.apply_level(base, lv)) for lv in nu.levels]
+            assert len(set(keys)) == len(keys), f"{nu.name}: two levels render the same scene on {name}"
+            assert 0 <= nu.trained < len(nu.levels) and len(nu.levels) >= 3
+
+
+def test_a_misspelt_override_is_refused_by_simlab():
+    with pytest.raises(Exception, match="mu_typo|unknown|unexpected"):
+        A.apply_level(load_preset("barrel"), A.level("bad", light={"mu_typo": 1.0}))
+
+
+@pytest.fixture(scope="module")
+def model_renders(tmp_path_factory):
+    """Part (a)'s world (diffuse wall, direct light) at the ideal level and at mu 8, three small frames each."""
+    cfg = load_preset("barrel")
+    cfg = override(cfg, "camera", width=64, height=48)
+    cfg = override(cfg, "trajectory", n_frames=3)
+    base = A.model_base(cfg, spp=64)
+    root = tmp_path_factory.mktemp("atlas")
+    mu = next(nu for nu in A.NUISANCES if nu.name == "mu mismatch")
+    return {lv.label: (A.render_level(A.apply_level(base, lv), root, "barrel"), A.apply_level(base, lv))
+            for lv in (mu.levels[0], mu.levels[-1])}
+
+
+def test_the_light_field_check_is_exact_at_the_ideal_level_and_far_off_at_mu_8(model_renders):
+    folder, cfg = model_renders["mu 2"]
+    ideal = A.lightfield_error(folder, cfg.light.intensity)
+    assert ideal["frames"] == 3 and ideal["median_rel_error"] < 0.03, ideal
+    folder, cfg = model_renders["mu 8"]
+    off = A.lightfield_error(folder, cfg.light.intensity)
+    assert off["median_rel_error_refit"] > 0.2, off
+
+
+def test_scoring_the_ground_truth_gives_zero_abs_rel(model_renders):
+    from colonorm.data import open_sequence
+
+    folder, _ = model_renders["mu 2"]
+    seq = open_sequence(folder)
+    frames = iter(range(len(seq)))
+
+    def truth_times_three(rgb, K, mask):
+        f = seq.read_frame(next(frames), gt=True)
+        return {"truth": 3.0 * f.depth_mm}
+
+    scores = A.score_folder(folder, truth_times_three, frame_step=1)
+    assert sorted(scores["truth"]) == [0, 1, 2]
+    assert max(scores["truth"].values()) < 1e-6
+
+
+def _scores(values: dict) -> dict:
+    """One seed's ``{sequence: {method: {frame: value}}}`` from ``{(sequence, method): [values per frame]}``."""
+    out = {}
+    for (q, m), v in values.items():
+        out.setdefault(q, {})[m] = {str(i): x for i, x in enumerate(v)}
+    return out
+
+
+def test_paired_differences_and_the_verdicts_are_the_hand_computed_ones():
+    lvl0 = [_scores({("s1", "NormDepth"): [0.20, 0.22], ("s1", "ND init + 1xNR"): [0.15, 0.17],
+                     ("s2", "NormDepth"): [0.30, 0.30], ("s2", "ND init + 1xNR"): [0.26, 0.24]})]
+    same = A.compare(lvl0, lvl0, "NormDepth", "NormDepth", 200)
+    assert same["mean_diff"] == 0 and same["ci95"] == [0.0, 0.0] and same["verdict"] == "not resolved at this budget"
+    gain = A.compare(lvl0, lvl0, "ND init + 1xNR", "NormDepth", 500)
+    assert gain["mean_diff"] == pytest.approx(np.mean([-0.05, -0.05, -0.04, -0.06]))
+    assert gain["verdict"] == "holds" and gain["sequences"] == 2 and gain["frames"] == 4
+    # a level where NR is worse than NormDepth on every frame ends the run of levels where the gain holds
+    lvl2 = [_scores({("s1", "NormDepth"): [0.20, 0.22], ("s1", "ND init + 1xNR"): [0.25, 0.27],
+                     ("s2", "NormDepth"): [0.30, 0.30], ("s2", "ND init + 1xNR"): [0.31, 0.33]})]
+    gains = [A.compare(s, s, "ND init + 1xNR", "NormDepth", 500) for s in (lvl0, lvl0, lvl2, lvl0)]
+    assert A.holds_up_to(gains, ["none", "low", "high", "higher"]) == "holds up to low"
+    assert A.holds_up_to(gains[:2], ["none", "low"]) == "holds at every level"
+    assert A.holds_up_to(gains[2:], ["high", "higher"]) == "does not hold even at the first level"
+
+
+def test_the_change_against_the_trained_level_is_paired_per_frame():
+    nu = A.Nuisance("toy", "nothing", (A.level("a"), A.level("b"), A.level("c")), trained=1)
+    base = {("s1", m): [0.2, 0.3] for m in A.METHODS}
+    worse = {("s1", m): [0.25, 0.4] for m in A.METHODS}
+    table = A.nuisance_table(nu, [[_scores(base)], [_scores(base)], [_scores(worse)]], 100)
+    change = table["levels"][2]["change"]["NormDepth"]
+    assert change["mean_diff"] == pytest.approx(0.075) and table["levels"][1]["change"]["NormDepth"]["mean_diff"] == 0
+    assert table["trained"] == "b"
+
+
+def test_the_machine_line_names_the_cpu_and_its_vector_units():
+    import machine
+
+    info = machine.cpu_info("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx2 avx512f amx_bf16\n")
+    assert info == {"model": "Test CPU 9000", "units": ["AVX2", "AVX-512", "AMX"]}
