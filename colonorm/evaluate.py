@@ -41,6 +41,7 @@ import tyro
 
 from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
+from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
 from colonorm.metrics import (
     DEPTH_METRICS,
@@ -460,7 +461,8 @@ def evaluate(
     """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
 
     Every test sequence of every fold is evaluated for every method. Writes OUT/table1.md,
-    OUT/results.json (all numbers and provenance), OUT/meshes/ and OUT/figures/. Returns the results.
+    OUT/results.json (all numbers and provenance), OUT/report.html (both, the figures and a 3-D view, for a
+    browser), OUT/meshes/ and OUT/figures/. Returns the results.
 
     Args:
         data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
@@ -496,6 +498,7 @@ def evaluate(
         report = _report(data_root, Path(folds), fold_obj, scored, run_configs, cache, roots, t_start)
         folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
         folder.write_text("table1.md", "\n".join(markdown(report)) + "\n")
+        folder.write_text("report.html", report_html(folder.path))  # the same evaluation as one page for a browser
     return report
 
 
