@@ -146,6 +146,12 @@ NUISANCES: tuple[Nuisance, ...] = (
               level("warm LED", sensor={"light_rgb": (1.0, 0.9, 0.75), "flicker": 0.0}),
               level("warm, flicker 5 %", sensor={"light_rgb": (1.0, 0.9, 0.75), "flicker": 0.05}),
               level("warm, flicker 15 %", sensor={"light_rgb": (1.0, 0.9, 0.75), "flicker": 0.15}))),
+    Nuisance("fluid", "every pixel sees tissue",
+             (level("none", fluid={"fill_mm": 0.0}), level("pools 2 mm", fluid={"fill_mm": 2.0}),
+              level("pools 4 mm", fluid={"fill_mm": 4.0}), level("pools 7 mm", fluid={"fill_mm": 7.0}))),
+    Nuisance("bubbles", "every pixel sees tissue",
+             (level("none", bubbles={"count": 0}), level("20", bubbles={"count": 20}), level("60", bubbles={"count": 60}),
+              level("150", bubbles={"count": 150}))),
 )
 """The atlas's rows. Each level's overrides are checked against every preset by the tests."""
 

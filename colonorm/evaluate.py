@@ -32,8 +32,8 @@ import math
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Annotated, Union
+from dataclasses import asdict, dataclass, field, replace
+from typing import Annotated, Literal, Union
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +43,7 @@ from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
+from colonorm.layout.codecs import read_json
 from colonorm.metrics import (
     DEPTH_METRICS,
     AlignConfig,
@@ -65,16 +66,22 @@ TOOL = "colonorm evaluate"
 
 
 PROTOCOL = (
-    "With predicted poses, the predicted trajectory is first aligned to the ground truth by "
-    "the Procrustes similarity on the camera points, the depth scaled by its scale, and the fusion runs in "
-    "the ground-truth frame (so the voxel size is in mm); the 1-D scale search follows. Without predicted "
-    "poses, each depth map is median-scaled to the ground truth (the same factor as its depth metrics) and "
-    "fused with the ground-truth poses. Aggregation: depth metrics are averaged over the frames of a fold, "
+    "One pose source fuses every row (settings.poses, named in the table). 'ground-truth' (default): each depth "
+    "map is median-scaled to the ground truth (the same factor as its depth metrics) and fused with the "
+    "ground-truth poses, whether or not the method predicts poses. 'predicted': the method's pose.txt is first "
+    "aligned to the ground truth by the Procrustes similarity on the camera points, the depth scaled by its "
+    "scale, and the fusion runs in the ground-truth frame (so the voxel size is in mm); a row without pose.txt "
+    "gets no Chamfer distance. The 1-D scale search follows either way. Aggregation: depth metrics are averaged "
+    "over the frames of a fold, "
     "then over folds (``+-`` = std over folds); the Chamfer distance is averaged over all test sequences "
     "(``+-`` = std over sequences, as in the paper's table); by view type, depth metrics pool the frames of "
     "that type and the Chamfer distance uses the sequences whose frames are all of that type."
 )
 """How poses, scale and aggregation are handled (the **(choices)** of this evaluation)."""
+
+
+POSE_SOURCES = ("ground-truth", "predicted")
+"""Where the poses that fuse every row's depth come from (:data:`PROTOCOL`)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +104,18 @@ class EvalSettings:
     resize_predictions: bool = False
     # valid only when the prediction's view is a plain resize of the ground-truth image
     """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
+    score_on: Literal["all", "tissue"] = "all"
+    # 'tissue' uses the sequence's object-id mask (NNNN_objects.png): fluid and bubbles are left out of the depth
+    # metrics and of the fused surface; a sequence without that mask is all tissue.
+    """Pixels scored: all valid ground truth (default) or tissue only (by the object-id mask)."""
+    poses: Annotated[Literal["ground-truth", "predicted"], tyro.conf.Suppress] = "ground-truth"
+    # set by evaluate's --poses; 'ground-truth' as benchmarks/enface_vs_barrel.py fuses, so a depth-only row
+    # and a row with poses are fused alike
+    """Poses that fuse every row's depth: 'ground-truth' or 'predicted' (the method's pose.txt; see PROTOCOL)."""
+
+    def __post_init__(self):
+        if self.poses not in POSE_SOURCES:
+            raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {self.poses!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -131,35 +150,52 @@ def read_prediction(path: Path, shape: tuple[int, int], resize: bool = False) ->
 class _LazyDepth:
     """Depth maps read on demand (fusion reads each frame twice), each multiplied by its scale."""
 
-    def __init__(self, paths, scales, shape, resize):
+    def __init__(self, paths, scales, shape, resize, keep=None):
         self.paths, self.scales, self.shape, self.resize = list(paths), list(scales), shape, resize
+        self.keep = keep
+        """None, or ``keep(i)``: the (H, W) bool pixels of depth map ``i`` that are fused (the others are 0)."""
 
     def __len__(self):
         return len(self.paths)
 
     def __getitem__(self, i):
-        return read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
+        d = read_prediction(self.paths[i], self.shape, self.resize) * np.float32(self.scales[i])
+        return d if self.keep is None else np.where(self.keep(i), d, 0.0).astype(np.float32)
 
 
 class _GroundTruth:
     """The sequence's ground truth in the evaluation's view: its own camera, or ``settings.view``."""
 
-    def __init__(self, seq, view_cfg):
+    def __init__(self, seq, view_cfg, score_on: str = "all"):
         from colonorm.data.regrid import View
 
         self.seq = seq
+        self.tissue_only = score_on == "tissue" and seq.has_objects
         self.view = View(seq.camera, view_cfg) if view_cfg is not None else None
         self.camera = self.view.camera if self.view is not None else seq.camera
         self.shape = (self.camera.height, self.camera.width)
 
     def depth(self, i):
+        """Ground-truth z-depth (0 where invalid, and off tissue when scoring tissue only)."""
         from colonorm.layout import read_depth
 
         seq = self.seq
         if self.view is not None:
             f = self.view.apply(seq.read_frame(i, gt=True))
-            return np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
-        return _as_evaluation_error(read_depth, seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+            d = np.where(f.depth_valid, f.depth_mm, 0.0).astype(np.float32)
+        else:
+            d = _as_evaluation_error(read_depth, seq.path(i, "depth"), f"{seq.name}/{seq.path(i, 'depth').name}")[0]
+        return np.where(self.tissue(i), d, 0.0).astype(np.float32) if self.tissue_only else d
+
+    def tissue(self, i):
+        """(H, W) bool: the first surface hit is tissue (the sequence's object-id mask, in the evaluation's view)."""
+        from colonorm.layout import read_objects
+
+        seq = self.seq
+        if self.view is not None:
+            return self.view.apply(seq.read_frame(i, gt=True)).tissue
+        ids = _as_evaluation_error(read_objects, seq.path(i, "objects"), f"{seq.name}/{seq.path(i, 'objects').name}")
+        return np.isin(ids, seq.tissue_ids)
 
     def rgb(self, i):
         if self.view is not None:
@@ -202,10 +238,12 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
     from colonorm.data import open_sequence, parse_poses
 
     seq = open_sequence(gt_dir)
-    gtv = _GroundTruth(seq, settings.view)
+    gtv = _GroundTruth(seq, settings.view, settings.score_on)
     n = len(seq)
     files = prediction_frames(pred_dir, n)
     res: dict = {"sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir), "n_frames": n, "notes": [], "figure_errors": []}
+    if settings.score_on == "tissue":
+        res["scored_on"] = "tissue" if seq.has_objects else "all (no object-id mask: every pixel is tissue)"
     view_types = list(seq.view_types) if len(seq.view_types) == n else ["unknown"] * n
 
     frames, scales = [], []
@@ -284,20 +322,24 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         res["notes"].append(f"no Chamfer distance: pose.txt has {len(gt_T)} poses for {n} frames")
         return
     K = gtv.camera.K
-    if pred_poses is not None:
+    if settings.poses == "predicted" and pred_poses is None:
+        res["notes"].append("no Chamfer distance: poses 'predicted' and the prediction has no pose.txt")
+        return
+    if settings.poses == "predicted":
         try:
             pre = align_trajectories(pred_poses, gt_T, settings.align)
         except MetricError as e:
             res["notes"].append(f"no Chamfer distance: the predicted trajectory cannot be aligned ({e})")
             return
         poses = pre.apply_poses(pred_poses)
-        depths = _LazyDepth(files, [pre.scale] * n, gtv.shape, settings.resize_predictions)
+        depths = _LazyDepth(files, [pre.scale] * n, gtv.shape, settings.resize_predictions, gtv.tissue if gtv.tissue_only else None)
         res["pre_alignment"] = pre.to_dict()
         res["fusion_poses"] = "predicted, Procrustes-aligned to the ground truth"
     else:
         keep = [i for i in range(n) if scales[i] > 0]
         poses = gt_T[keep]
-        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], gtv.shape, settings.resize_predictions)
+        depths = _LazyDepth([files[i] for i in keep], [scales[i] for i in keep], gtv.shape, settings.resize_predictions,
+                            (lambda j: gtv.tissue(keep[j])) if gtv.tissue_only else None)
         res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
     try:
         fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
@@ -390,12 +432,13 @@ def _stamp_matches(folder, name: str, stamp: dict) -> bool:
     if not folder.verified(name):
         return False
     try:
-        return json.loads((folder.path / name).read_text()) == stamp
+        return read_json(folder.path / name) == stamp
     except (OSError, ValueError):
         return False
 
 
-def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool, amp: bool = True) -> Path:
+def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Path, folder, progress: bool, amp: bool = True,
+                        device: str = "auto") -> Path:
     """Predict every test sequence of ``folds`` with a train-nd checkpoint into OUT/predictions/<name>/
     (skipping sequences already predicted by the same checkpoint); returns that folder."""
     from colonorm.data.folds import load_folds
@@ -410,13 +453,13 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
             continue
         if progress:
             print(f"evaluate: predicting {s} with {checkpoint}", file=sys.stderr)
-        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True, amp=amp)
+        predict(checkpoint, data_root / s, folder.own_subfolder(rel, PREDICT_TOOL), overwrite=True, amp=amp, device=device)
         folder.write_text(rel + ".source.json", json.dumps(stamp, indent=2) + "\n")
     return root
 
 
 def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Path, folds: Path, folder, progress: bool,
-                     amp: bool = True) -> Path:
+                     amp: bool = True, device: str = "auto") -> Path:
     """Predict every test sequence of ``folds`` with a ``colonorm train-nr`` model (:func:`colonorm.predict.load_nr_predictor`,
     ``iterations`` x NR, loaded once) into OUT/predictions/<name>/ (skipping sequences already predicted by the same
     model); returns that folder."""
@@ -424,7 +467,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     from colonorm.predict import TOOL as PREDICT_TOOL, load_nr_predictor
 
     try:
-        predictor = load_nr_predictor(model_path, iterations, amp)
+        predictor = load_nr_predictor(model_path, iterations, amp, device)
     except (FileNotFoundError, ValueError) as e:
         raise EvaluationError(str(e)) from None
     fold_obj = load_folds(folds)
@@ -453,10 +496,12 @@ def evaluate(
     refiner_iterations: tuple[int, ...] = (1,),
     names: tuple[str, ...] = (),
     settings: EvalSettings = EvalSettings(),
+    poses: Literal["ground-truth", "predicted"] = "ground-truth",
     figures: bool = True,
     figure_frames: int = 3,
     progress: bool = True,
     amp: bool = True,
+    device: Literal["auto", "cpu", "cuda"] = "auto",
 ) -> dict:
     """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
 
@@ -474,15 +519,20 @@ def evaluate(
         refiner_iterations: NR iterations per refiner row ("n x NR").
         names: Method names, per prediction folder, checkpoint, then refiner and count (default: the folder names).
         settings: Metric, fusion, Chamfer and coverage settings.
+        poses: Poses that fuse every row for the Chamfer distance: ground-truth (default) or predicted (the rows' pose.txt).
         figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
         figure_frames: Depth/error figures per sequence (evenly spaced frames).
         progress: Show progress bars.
         amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
+        device: Device the checkpoints and refiners run on: 'auto' (CUDA when present), 'cpu' or 'cuda'.
     """
     from tqdm import tqdm
 
     t_start = time.perf_counter()
     data_root, out = Path(data_root), Path(out)
+    if poses not in POSE_SOURCES:
+        raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {poses!r}")
+    settings = replace(settings, poses=poses)
     methods = _methods(tuple(Path(p) for p in predictions), tuple(Path(c) for c in checkpoints), tuple(Path(r) for r in refiners),
                        refiner_iterations, names)
     fold_obj, tests = _test_sequences(data_root, Path(folds))
@@ -491,7 +541,7 @@ def evaluate(
         if folder.manifest_tool not in (None, TOOL):
             raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
         run_configs = {m.name: m.record() for m in methods if m.kind != "predictions"}
-        roots = [m.predictions_in(folder, data_root, folds, progress, amp) for m in methods]
+        roots = [m.predictions_in(folder, data_root, folds, progress, amp, device) for m in methods]
         cache = _Cache(folder, settings, figures, figure_frames)
         with tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True) as bar:
             scored = {m.name: _score_method(m.name, root, data_root, tests, cache, bar) for m, root in zip(methods, roots)}
@@ -518,17 +568,17 @@ class _Method:
     def record(self) -> dict:
         """The provenance entry of a checkpoint or refiner row: its file, its run's config.json (and the light NR assumed)."""
         cfg_file = self.path.parent / "config.json"
-        config = json.loads(cfg_file.read_text()) if cfg_file.is_file() else None
+        config = read_json(cfg_file) if cfg_file.is_file() else None
         if self.kind == "checkpoint":
             return {"checkpoint": str(self.path), "config": config}
         return {"refiner": str(self.path), "iterations": self.iterations, "light": self.light, "config": config}
 
-    def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool) -> Path:
+    def predictions_in(self, folder, data_root: Path, folds: Path, progress: bool, amp: bool, device: str = "auto") -> Path:
         """The folder of this row's predictions (predicted into OUT/predictions/<name>/ first, for a checkpoint or refiner)."""
         if self.kind == "checkpoint":
-            return _predict_checkpoint(self.path, self.name, data_root, folds, folder, progress, amp)
+            return _predict_checkpoint(self.path, self.name, data_root, folds, folder, progress, amp, device)
         if self.kind == "refiner":
-            return _predict_refiner(self.path, self.iterations, self.name, data_root, folds, folder, progress, amp)
+            return _predict_refiner(self.path, self.iterations, self.name, data_root, folds, folder, progress, amp, device)
         return self.path
 
 
@@ -599,7 +649,7 @@ class _Cache:
                "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
         if self.folder.verified(cache_name):
             try:
-                c = json.loads((out / cache_name).read_text())
+                c = read_json(out / cache_name)
                 if c.get("key") == key:
                     return c["result"]
             except (OSError, ValueError, KeyError):
@@ -631,6 +681,7 @@ def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: 
         "data_root": str(data_root),
         "folds": {"path": str(folds), "sha256": file_sha256(folds), "k": fold_obj.k, "test": [list(t) for t in fold_obj.test]},
         "methods": methods,
+        "poses": cache.settings.poses,
         "protocol": PROTOCOL,
         "provenance": {"checkpoints": run_configs, "settings": cache.settings_d, "figures": cache.figures,
                        "figure_frames": cache.figure_frames, "predictions": {n: str(p) for n, p in zip(methods, roots)},
@@ -640,5 +691,5 @@ def _report(data_root: Path, folds: Path, fold_obj, methods: dict, run_configs: 
     return _jsonable(report)
 
 
-__all__ = ["EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown", "prediction_frames",
-           "read_prediction"]
+__all__ = ["POSE_SOURCES", "EvalSettings", "EvaluationError", "decode_prediction", "evaluate", "evaluate_sequence", "markdown",
+           "prediction_frames", "read_prediction"]

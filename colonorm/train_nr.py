@@ -45,6 +45,13 @@ extended), ``model.pt`` (final weights and config), ``loss_curves.png``
 seeded function of (seed, phase, epoch), and the RNG state is checkpointed, so a resumed run continues
 bit-for-bit where it stopped. Validation (at every phase end, on ``val_data`` or the fold's test split
 when it has ground truth): Abs Rel of the refined depth (median-scaled) and the mean normal angle.
+
+Integration spikes: every log line's ``integration_spikes`` counts the refinement steps (per image, of the
+training forwards, target and source) since the previous log line whose depth left its input depth by more
+than :data:`colonorm.models.refine.SPIKE_FACTOR` at some pixel (:attr:`colonorm.models.refine.Refinement.jumps`);
+TensorBoard plots it as ``phase<k>/integration_spikes``. A run's count is the sum of the field over its
+``log.jsonl`` (a resume restarts the interval it was in). :attr:`colonorm.models.refine.RefineConfig.grazing_eps`
+is the guard against them.
 """
 
 from __future__ import annotations
@@ -273,6 +280,35 @@ def normdepth_init(checkpoint: Path, device: str = "cpu") -> InitFn:
     return predict
 
 
+def _read_precomputed(path: Path, seq: str, fr: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Depth (1, H, W) and normals (3, H, W) or None of one precomputed ``.npz``; ValueError naming the file."""
+    if not path.is_file():
+        raise ValueError(f"init: {str(path)!r} is missing (precomputed depth for sequence {seq!r}, frame {fr})")
+    try:
+        with np.load(path) as z:
+            depth = torch.from_numpy(np.asarray(z["depth_mm"], np.float32))[None]
+            normals = torch.from_numpy(np.asarray(z["normals_cam"], np.float32)).permute(2, 0, 1) if "normals_cam" in z else None
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError, EOFError) as e:  # numpy raises many types on bad files
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"init: {path}: not a precomputed depth .npz with a float 'depth_mm' array ({first[:160]})") from None
+    if depth.ndim != 3 or (normals is not None and normals.shape[0] != 3):
+        raise ValueError(f"init: {path}: expected depth_mm (H, W) and normals_cam (H, W, 3), got {tuple(depth.shape[1:])}"
+                         f"{'' if normals is None else f' and {tuple(normals.shape)}'}")
+    return depth, normals
+
+
+def check_precomputed(spec: str, dataset) -> None:
+    """Read every precomputed ``.npz`` the frames of ``dataset`` need (targets and sources), so a missing
+    or unreadable one stops the run before its folder exists; a no-op for other inits or other datasets."""
+    index, sources, offsets = (getattr(dataset, a, None) for a in ("index", "sources", "offsets"))
+    if not spec.startswith("precomputed:") or index is None or sources is None or offsets is None:
+        return
+    root = Path(spec.split(":", 1)[1])
+    needed = sorted({(sources[j].name, i + o) for j, i in index for o in (0, *offsets)})
+    for seq, fr in needed:
+        _read_precomputed(root / seq / f"{fr:04d}.npz", seq, fr)
+
+
 def make_init(spec: str) -> InitFn:
     """The init callable of a config's ``init`` string (see the module docstring)."""
     if spec == "flat":
@@ -286,12 +322,9 @@ def make_init(spec: str) -> InitFn:
             frames = batch["src_frames"][:, 0] if source else batch["frame"]
             depths, normals = [], []
             for seq, fr in zip(batch["sequence"], frames.tolist()):
-                path = root / seq / f"{fr:04d}.npz"
-                if not path.is_file():
-                    raise ValueError(f"init: {str(path)!r} is missing (precomputed depth for sequence {seq!r}, frame {fr})")
-                with np.load(path) as z:
-                    depths.append(torch.from_numpy(np.asarray(z["depth_mm"], np.float32))[None])
-                    normals.append(torch.from_numpy(np.asarray(z["normals_cam"], np.float32)).permute(2, 0, 1) if "normals_cam" in z else None)
+                depth, normal = _read_precomputed(root / seq / f"{fr:04d}.npz", seq, fr)
+                depths.append(depth)
+                normals.append(normal)
             n = torch.stack(normals) if all(x is not None for x in normals) else None
             return torch.stack(depths), n
 
@@ -335,6 +368,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
     depth0 = depth0.to(dev) if depth0 is not None else None
     normals0 = normals0.to(dev) if normals0 is not None else None
     out = model(rgb, K, mask, depth0, normals0, integrator=kind, precision=precision)
+    spikes = out.spikes()
     zero = rgb.new_zeros(())
     parts = {"gt": zero, "norm": zero, "dfn": zero}
 
@@ -352,6 +386,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
             d_s, n_s = init_fn(batch, True)
             src = model(batch["src_rgb"][:, 0], K, mask, d_s.to(dev) if d_s is not None else None,
                         n_s.to(dev) if n_s is not None else None, integrator=kind, precision=precision)
+            spikes += src.spikes()
             parts["norm"] = refined_normal_consistency(out.normals, src.normals, out.K, depth_gt, gt_mask, batch["src_T_tgt"][:, 0])
     if phase in (2, 3):
         fov = mask if mask is not None else None
@@ -371,7 +406,7 @@ def phase_losses(model: NormalDepthRefiner, batch: dict, phase: int, weights: NR
             angle = float(torch.rad2deg(torch.acos(cos))[gt_mask].mean())
         else:
             abs_rel = angle = float("nan")
-    return {"total": total, **parts, "abs_rel": abs_rel, "normal_deg": angle}
+    return {"total": total, **parts, "abs_rel": abs_rel, "normal_deg": angle, "integration_spikes": spikes}
 
 
 def train_step(model: NormalDepthRefiner, optimizer: torch.optim.Optimizer, batch: dict, phase: int,
@@ -535,7 +570,13 @@ def fit_nr(cfg: TrainNRConfig, dataset: Dataset | None = None, init_fn: InitFn |
         raise LightModelError(f"light: {light.describe()} is offset from the camera centre, and the flat init's scene is "
                               f"flat_depth = {cfg.model.flat_depth:g} mm deep, against which the offset would be read; set "
                               "--model.flat-depth to the scene's typical depth in mm (or start from an ND init)")
-    init_fn = init_fn if init_fn is not None else make_init(cfg.init)
+    if init_fn is None:
+        init_fn = make_init(cfg.init)
+        check_precomputed(cfg.init, dataset)
+        if val_dataset is not None:
+            check_precomputed(cfg.init, val_dataset)
+    NormalDepthRefiner(cfg.model)  # the networks' own checks, before the run folder exists
+    pick_device(cfg.device)
     out = Path(cfg.out)
     resolved = run_config(cfg, light)
     data = data_record(dataset, val_dataset, cfg.folds)
@@ -598,6 +639,8 @@ class _NRRun:
         self.ckpt_path = folder.path / CHECKPOINT
         self.at = _resume_nr(cfg, self.ckpt_path, self.model, resolved, data, self.device)
         self.last: dict = {}
+        self.spikes = 0
+        """Integration spikes since the last log line (module docstring)."""
         self.last_val: dict = {}
         self.events: EventLog | None = None
         self.panel_item = None
@@ -667,6 +710,7 @@ class _NRRun:
                 self.model.train()
                 self.last = train_step(self.model, optimizer, to_device(batch, self.device), phase, cfg.weights, self.init_fn,
                                        self.precision)
+                self.spikes += self.last["integration_spikes"]
                 at.done[i] += 1
                 at.global_step += 1
                 bar.update(1)
@@ -674,7 +718,8 @@ class _NRRun:
                 step = at.done[i]
                 if step % cfg.log_every == 0 or step == n_steps:
                     self._log({"phase": phase, "step": step, "global_step": at.global_step, "time_s": time.perf_counter() - t0,
-                               **self.last})
+                               **self.last, "integration_spikes": self.spikes})
+                    self.spikes = 0
                 interrupted = stop.requested
                 if step == n_steps or at.global_step % cfg.checkpoint_every == 0 or interrupted:
                     self._save(optimizer)
