@@ -59,6 +59,7 @@ from simset import build  # noqa: E402
 from machine import describe, one_line  # noqa: E402
 
 from colonorm.data import open_sequence  # noqa: E402
+from colonorm.data.dataset import ColourReading  # noqa: E402
 from colonorm.data.folds import load_folds, write_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_text  # noqa: E402
@@ -82,11 +83,14 @@ class Level:
     label: str
     overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
     """((section, ((field, value), ...)), ...): applied with simlab.config.override, validated like the TOML."""
+    reading: tuple[tuple[str, object], ...] = ()
+    """How colonorm reads the frames (:class:`colonorm.data.dataset.ColourReading`'s options; default: as training does,
+    each sequence's colour encoding decoded, no gain normalisation)."""
 
 
-def level(label: str, **sections: dict) -> Level:
+def level(label: str, reading: dict | None = None, **sections: dict) -> Level:
     """``level("gamma 2.2", sensor={"response": "gamma"})``: a :class:`Level` from plain dicts."""
-    return Level(label, tuple((s, tuple(f.items())) for s, f in sections.items()))
+    return Level(label, tuple((s, tuple(f.items())) for s, f in sections.items()), tuple((reading or {}).items()))
 
 
 @dataclass(frozen=True)
@@ -103,6 +107,10 @@ class Nuisance:
 
 
 NUISANCES: tuple[Nuisance, ...] = (
+    Nuisance("response", "frames are linear in radiance",
+             (level("linear", sensor={"response": "linear"}), level("sRGB, decoded", sensor={"response": "srgb"}),
+              level("sRGB, read as linear", reading={"linearize": False}, sensor={"response": "srgb"}),
+              level("gamma 2.6, read as linear", reading={"linearize": False}, sensor={"response": "gamma", "gamma": 2.6}))),
     Nuisance("mu mismatch", "the light's angular attenuation is the assumed mu = 2",
              (level("mu 2", light={"mu": 2.0}), level("mu 1", light={"mu": 1.0}), level("mu 4", light={"mu": 4.0}),
               level("mu 8", light={"mu": 8.0}))),
@@ -125,7 +133,10 @@ NUISANCES: tuple[Nuisance, ...] = (
               level("AGC, mean, 3 frames", sensor={"exposure": "auto", "agc_metric": "mean", "agc_time_constant_frames": 3.0}),
               level("AGC, mean, instant", sensor={"exposure": "auto", "agc_metric": "mean", "agc_time_constant_frames": 0.0}),
               level("AGC, p95, instant", sensor={"exposure": "auto", "agc_metric": "percentile", "agc_percentile": 95.0,
-                                                 "agc_target": 0.8, "agc_time_constant_frames": 0.0}))),
+                                                 "agc_target": 0.8, "agc_time_constant_frames": 0.0}),
+              level("AGC, p95, instant, gain-normalised", reading={"gain_normalize": True},
+                    sensor={"exposure": "auto", "agc_metric": "percentile", "agc_percentile": 95.0, "agc_target": 0.8,
+                            "agc_time_constant_frames": 0.0}))),
     Nuisance("sensor noise", "the frame is the radiance, noise-free",
              (level("none", sensor={"full_well_e": 0.0, "read_noise_e": 0.0}),
               level("20000 e-, read 5", sensor={"full_well_e": 20000.0, "read_noise_e": 5.0}),
@@ -173,6 +184,11 @@ def config_key(cfg) -> str:
     return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
+def reading_key(lv: Level) -> str:
+    """The part of a cache key that names a level's colour reading ("" for the default reading)."""
+    return "" if not lv.reading else "_" + hashlib.sha256(json.dumps(sorted(lv.reading)).encode()).hexdigest()[:8]
+
+
 def model_base(cfg, spp: int = 16):
     """Part (a)'s world, where the light-field model is exact: a uniform diffuse wall, direct light only."""
     cfg = override(cfg, "material", model="diffuse", albedo=ALBEDO, vessel_density=0.0)
@@ -196,18 +212,19 @@ def _chw(x: np.ndarray) -> torch.Tensor:
     return t[None, None] if t.ndim == 2 else t.permute(2, 0, 1)[None]
 
 
-def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED, albedo=ALBEDO) -> dict:
+def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED, albedo=ALBEDO, reading: dict | None = None) -> dict:
     """Per frame of ``folder``: the median relative error of the Lambertian light-field prediction (from the
     ground-truth depth and normals, with ``light``) against the frame as colonorm reads it, raw and after the
     best brightness factor of the frame (robust: the median ratio)."""
     seq = open_sequence(folder)
+    colour = ColourReading(seq, **(reading or {}))
     if seq.camera.model != "pinhole":
         raise ValueError(f"{folder}: the light-field check needs a pinhole sequence, got {seq.camera.model}")
     K = torch.tensor(seq.camera.K, dtype=torch.float64)[None]
     rho = torch.tensor(albedo, dtype=torch.float64).view(1, 3, 1, 1)
     raw, refit = [], []
     for i in range(len(seq)):
-        f = seq.read_frame(i, gt=True)
+        f = colour.apply(seq.read_frame(i, gt=True), i)
         use = f.depth_valid & f.normals_valid & (f.depth_mm < 100) & f.fov_mask
         if f.occlusion is not None:
             use &= ~f.occlusion
@@ -272,15 +289,16 @@ def network_predictor(ckpts: dict[str, Path]) -> Predictor:
     return predict
 
 
-def score_folder(folder: Path, predict: Predictor, frame_step: int) -> dict:
+def score_folder(folder: Path, predict: Predictor, frame_step: int, reading: dict | None = None) -> dict:
     """``{method: {frame: Abs Rel}}`` (median scaling, the evaluation's depth metric) of every ``frame_step``-th
     frame of ``folder``; a frame a method cannot be scored on (no valid pixel) is left out."""
     seq = open_sequence(folder)
+    colour = ColourReading(seq, **(reading or {}))
     view = View(seq.camera, ViewConfig(resolution=(seq.camera.width, seq.camera.height)))
     K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
     out: dict[str, dict[int, float]] = {}
     for i in range(0, len(seq), frame_step):
-        f = view.apply(seq.read_frame(i, gt=True))
+        f = view.apply(colour.apply(seq.read_frame(i, gt=True), i))
         rgb = torch.from_numpy(np.ascontiguousarray(f.rgb, dtype=np.float32)).permute(2, 0, 1)[None]
         mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
         tissue = getattr(f, "tissue", None)
@@ -391,7 +409,8 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
             folder = render_level(cfg, atlas / "renders", barrel)
             row = {"level": lv.label, "config": config_key(cfg)}
             if "lightfield" in parts:
-                row["lightfield"] = cache.get(f"a_{config_key(cfg)}", lambda: lightfield_error(folder, cfg.light.intensity))
+                row["lightfield"] = cache.get(f"a_{config_key(cfg)}{reading_key(lv)}",
+                                              lambda: lightfield_error(folder, cfg.light.intensity, reading=dict(lv.reading)))
             if "calibration" in parts:
                 row["calibration"] = cache.get(f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}",
                                                lambda: calibration_error(folder, calibration_iterations, downscale))
@@ -415,8 +434,9 @@ def run_test_part(nuisances, data: Path, atlas: Path, predictors: dict[int, Pred
                 per_seq = {}
                 for name in tests:
                     cfg = apply_level(configs[name], lv)
-                    key = f"c_{config_key(cfg)}_seed{seed}_step{frame_step}"
-                    per_seq[name] = cache.get(key, lambda: score_folder(render_level(cfg, atlas / "renders", name), predict, frame_step))
+                    key = f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
+                    per_seq[name] = cache.get(key, lambda: score_folder(render_level(cfg, atlas / "renders", name), predict, frame_step,
+                                                                        dict(lv.reading)))
                 per_seed.append(per_seq)
             scores.append(per_seed)
         tables.append(nuisance_table(nu, scores, n_boot))
@@ -442,7 +462,8 @@ def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, thread
     cache = Cache(atlas / "cache")
     rows = []
     for name in names:
-        lv = by_name[name].levels[-1]
+        # the strongest level that training reads as it always does (a level read otherwise is a test-time reading)
+        lv = [lv for lv in by_name[name].levels if not lv.reading][-1]
         key = config_key(apply_level(configs[train[0]], lv))
         root = atlas / "train" / key
         for q in train + tests:  # the same colons and trajectories, rendered at the level, in one data root
