@@ -2,7 +2,7 @@
 
 | file                 | encoding                                                                        |
 |----------------------|---------------------------------------------------------------------------------|
-| NNNN_color.png       | 8-bit RGB (``color_encoding`` in meta.json: 'linear' or 'srgb'; real C3VD: unknown) |
+| NNNN_color.png       | 8-bit RGB (``color_encoding`` in meta.json: a curve of :data:`RESPONSE_CURVES`; real C3VD: unknown) |
 | NNNN_depth.tiff      | uint16 ``Q(65535 * clip(z_mm / 100, 0, 1))``; 0 = no hit, 65535 = >= 100 mm      |
 | NNNN_normals.tiff    | uint16 x3 ``Q(65535 * (n + 1) / 2)``, camera frame, facing the camera            |
 | NNNN_occlusion.png   | 8-bit mask, > 0 where the surface hides another surface within 100 mm           |
@@ -182,16 +182,55 @@ def decode_normals(raw: np.ndarray, source: str = "normals") -> tuple[np.ndarray
     return n, valid
 
 
-def srgb_encode(x: np.ndarray) -> np.ndarray:
-    """The sRGB curve of linear values in [0, 1] (float64)."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+def srgb_encode(x: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """The sRGB curve of linear values in [0, 1] (float64, or ``dtype``)."""
+    x = np.asarray(x, dtype=dtype)
+    return np.where(x <= 0.0031308, x * x.dtype.type(12.92),
+                    x.dtype.type(1.055) * np.power(x, x.dtype.type(1 / 2.4)) - x.dtype.type(0.055))
 
 
 def srgb_decode(x: np.ndarray) -> np.ndarray:
     """Inverse of :func:`srgb_encode`: sRGB values in [0, 1] -> linear (float64)."""
     x = np.asarray(x, dtype=np.float64)
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+RESPONSE_CURVES = ("linear", "srgb", "gamma", "table")
+"""A camera's response curves (simlab's ``sensor.response``; meta.json's ``color_encoding``): the identity,
+the sRGB curve, a power law ``x^(1/gamma)``, or a monotone table of values at equally spaced inputs."""
+
+
+def response_encode(x: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=(), dtype=np.float64) -> np.ndarray:
+    """Linear values in [0, 1] -> encoded values in [0, 1] (float64, or ``dtype``) by the response ``curve``
+    (:data:`RESPONSE_CURVES`): 'table' interpolates ``table`` (strictly increasing, its values at
+    ``linspace(0, 1, len(table))``) linearly."""
+    x = np.asarray(x, dtype=dtype)
+    if curve == "linear":
+        return x
+    if curve == "srgb":
+        return srgb_encode(x, dtype)
+    if curve == "gamma":
+        return np.power(np.maximum(x, 0), x.dtype.type(1.0 / gamma))
+    if curve == "table":
+        t = np.asarray(table, dtype=np.float64)
+        return np.interp(x, np.linspace(0.0, 1.0, len(t)), t).astype(dtype, copy=False)
+    raise ValueError(f"response: expected one of {RESPONSE_CURVES}, got {curve!r}")
+
+
+def response_decode(y: np.ndarray, curve: str = "linear", gamma: float = 2.2, table=()) -> np.ndarray:
+    """Inverse of :func:`response_encode`: encoded values -> linear values in [0, 1] (float64); a table's
+    inverse clips to the table's range first."""
+    y = np.asarray(y, dtype=np.float64)
+    if curve == "linear":
+        return y
+    if curve == "srgb":
+        return srgb_decode(y)
+    if curve == "gamma":
+        return np.power(np.maximum(y, 0.0), gamma)
+    if curve == "table":
+        t = np.asarray(table, dtype=np.float64)
+        return np.interp(y, t, np.linspace(0.0, 1.0, len(t)))
+    raise ValueError(f"response: expected one of {RESPONSE_CURVES}, got {curve!r}")
 
 
 def _check_color_encoding(encoding: str, source: str = "color_encoding") -> None:
