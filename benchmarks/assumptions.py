@@ -616,6 +616,27 @@ def plot_model(model: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def table1_networks(work: Path, data: Path, size: Size, threads: int, seeds: int) -> dict[int, dict[str, Path]]:
+    """Monodepth2, NormDepth and NR of each Table 1 seed: the finished runs of enface_vs_barrel's work folder as they
+    are (a run made by an earlier version is not resumed, only read), the others trained or resumed here."""
+    from colonorm.files import CheckpointError
+    from colonorm.train import load_checkpoint
+
+    def finished(ckpts: dict[str, Path]) -> bool:
+        try:
+            return ckpts["nr"].is_file() and all(load_checkpoint(ckpts[p])[2] >= size.nd_steps for p in ("monodepth2", "normdepth"))
+        except (CheckpointError, FileNotFoundError, ValueError):
+            return False
+
+    out = {}
+    for k in range(seeds):
+        train = work / f"seed{k}" / "train"
+        ckpts = {"monodepth2": train / "monodepth2" / "checkpoint.pt", "normdepth": train / "normdepth" / "checkpoint.pt",
+                 "nr": train / "nr" / "model.pt"}
+        out[k] = ckpts if finished(ckpts) else train_all(work / f"seed{k}", data, size, threads, seed=k)[0]
+    return out
+
+
 def training_minutes(size: Size, seeds: int) -> float:
     """What training the Table 1 networks costs at ``size`` on 2 CPU cores, from enface_vs_barrel's measured rates
     (per seed at the default size: ~4 min Monodepth2, ~7 per NormDepth network, ~6 NR)."""
@@ -665,7 +686,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         if missing:
             print(f"the Table 1 networks of seeds {missing} are not in {work}: training them first, about "
                   f"{training_minutes(size, len(missing)):.0f} min on 2 CPU cores (resumable: run the same command again)", file=sys.stderr)
-        ckpts = {k: train_all(work / f"seed{k}", data, size, threads, seed=k)[0] for k in range(seeds)}
+        ckpts = table1_networks(work, data, size, threads, seeds)
         predictors = {k: network_predictor(c) for k, c in ckpts.items()}
         result["test"] = run_test_part(chosen, data, atlas, predictors, frame_step, bootstrap)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}

@@ -26,7 +26,7 @@ def test_every_level_of_every_row_is_a_valid_override_of_every_preset():
     for name in preset_names():
         base = load_preset(name)
         for nu in A.NUISANCES:
-            keys = [A.config_key(A.apply_level(base, lv)) for lv in nu.levels]
+            keys = [A.config_key(A.apply_level(base, lv)) + A.reading_key(lv) for lv in nu.levels]
             assert len(set(keys)) == len(keys), f"{nu.name}: two levels render the same scene on {name}"
             assert 0 <= nu.trained < len(nu.levels) and len(nu.levels) >= 3
 
@@ -114,3 +114,11 @@ def test_the_machine_line_names_the_cpu_and_its_vector_units():
 
     info = machine.cpu_info("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx2 avx512f amx_bf16\n")
     assert info == {"model": "Test CPU 9000", "units": ["AVX2", "AVX-512", "AMX"]}
+
+
+def test_part_d_retrains_on_the_two_nuisances_that_raised_nr_most():
+    def table(name, changes):
+        return {"name": name, "levels": [{"change": {"ND init + 1xNR": None if c is None else {"mean_diff": c}}} for c in changes]}
+
+    tables = [table("small", [0.0, 0.01]), table("large", [0.0, 0.08, 0.02]), table("none", [None, None]), table("mid", [0.0, 0.05])]
+    assert A.worst_nuisances(tables) == ["large", "mid"]
