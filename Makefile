@@ -25,7 +25,7 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m simlab.demo --out out/demo
 
-# The small size of every benchmark (about 5 hours on 2 CPU cores, 3.5 of them the 3-seed Table 1; each script resumes where it stopped); results in benchmarks/results/
+# The small size of every benchmark (about 6 hours on 2 CPU cores, 3.5 of them the 3-seed Table 1, about 1 the atlas; each script resumes where it stopped); results in benchmarks/results/
 bench: $(STAMP)
 	$(PY) benchmarks/render_speed.py --out benchmarks/results
 	$(PY) benchmarks/dataset_speed.py --out benchmarks/results
@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/precision.py --out benchmarks/results
 	$(PY) benchmarks/enface_vs_barrel.py --out benchmarks/results
 	$(PY) benchmarks/mu_sweep.py --out benchmarks/results
+	$(PY) benchmarks/assumptions.py --out benchmarks/results
 	$(PY) benchmarks/normdepth_coupling.py --out benchmarks/results
 
 clean:
