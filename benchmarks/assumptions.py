@@ -106,6 +106,10 @@ class Nuisance:
     """Index of the Table 1 condition, the reference of part (c)."""
 
 
+POOLS = tuple(x for i in range(10) for x in (i / 10, (i + 1) / 10))
+"""Fluid in ten stretches of the colon, each pool at its own level (one level for the whole colon fills only
+its lowest bend, out of most frames' view)."""
+
 NUISANCES: tuple[Nuisance, ...] = (
     Nuisance("response", "frames are linear in radiance",
              (level("linear", sensor={"response": "linear"}), level("sRGB, decoded", sensor={"response": "srgb"}),
@@ -158,11 +162,13 @@ NUISANCES: tuple[Nuisance, ...] = (
               level("warm, flicker 5 %", sensor={"light_rgb": (1.0, 0.9, 0.75), "flicker": 0.05}),
               level("warm, flicker 15 %", sensor={"light_rgb": (1.0, 0.9, 0.75), "flicker": 0.15}))),
     Nuisance("fluid", "every pixel sees tissue",
-             (level("none", fluid={"fill_mm": 0.0}), level("pools 2 mm", fluid={"fill_mm": 2.0}),
-              level("pools 4 mm", fluid={"fill_mm": 4.0}), level("pools 7 mm", fluid={"fill_mm": 7.0}))),
+             (level("none", fluid={"fill_mm": 0.0}), level("pools 2 mm", fluid={"fill_mm": 2.0, "segments": POOLS}),
+              level("pools 4 mm", fluid={"fill_mm": 4.0, "segments": POOLS}),
+              level("pools 7 mm", fluid={"fill_mm": 7.0, "segments": POOLS}))),
     Nuisance("bubbles", "every pixel sees tissue",
-             (level("none", bubbles={"count": 0}), level("20", bubbles={"count": 20}), level("60", bubbles={"count": 60}),
-              level("150", bubbles={"count": 150}))),
+             (level("none", bubbles={"count": 0}), level("100", bubbles={"count": 100, "radius_mm": (0.5, 2.0)}),
+              level("500", bubbles={"count": 500, "radius_mm": (0.5, 2.0)}),
+              level("2000", bubbles={"count": 2000, "radius_mm": (0.5, 2.0)}))),
 )
 """The atlas's rows. Each level's overrides are checked against every preset by the tests."""
 
@@ -215,39 +221,45 @@ def _chw(x: np.ndarray) -> torch.Tensor:
 def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED, albedo=ALBEDO, reading: dict | None = None) -> dict:
     """Per frame of ``folder``: the median relative error of the Lambertian light-field prediction (from the
     ground-truth depth and normals, with ``light``) against the frame as colonorm reads it, raw and after the
-    best brightness factor of the frame (robust: the median ratio)."""
+    best brightness factor of the frame (robust: the median ratio), over every usable pixel (the model applied to
+    whatever the pixel sees) and over the tissue pixels alone; and the fraction of usable pixels that are not tissue."""
     seq = open_sequence(folder)
     colour = ColourReading(seq, **(reading or {}))
     if seq.camera.model != "pinhole":
         raise ValueError(f"{folder}: the light-field check needs a pinhole sequence, got {seq.camera.model}")
     K = torch.tensor(seq.camera.K, dtype=torch.float64)[None]
     rho = torch.tensor(albedo, dtype=torch.float64).view(1, 3, 1, 1)
-    raw, refit = [], []
+    per = {"raw": [], "refit": [], "tissue_refit": [], "non_tissue": []}
     for i in range(len(seq)):
         f = colour.apply(seq.read_frame(i, gt=True), i)
         use = f.depth_valid & f.normals_valid & (f.depth_mm < 100) & f.fov_mask
         if f.occlusion is not None:
             use &= ~f.occlusion
-        tissue = getattr(f, "tissue", None)
-        if tissue is not None:
-            use &= tissue
+        tissue = f.tissue if getattr(f, "tissue", None) is not None else np.ones_like(use)
         if use.sum() < 16:
             continue
         Fdir, A = light_field(_chw(np.where(f.depth_valid, f.depth_mm, 1.0)), K, light.mu,
                               light_offset=light.light_offset, profile=light.profile)
         pred = lambertian_shading(_chw(f.normals_cam), Fdir, A, rho, intensity)[0].permute(1, 2, 0).numpy()
-        p, t = pred[use], np.asarray(f.rgb, dtype=np.float64)[use]
-        ok = (p > 1e-6) & (t > 1e-6)
+        img = np.asarray(f.rgb, dtype=np.float64)
+        ok = use[..., None] & (pred > 1e-6) & (img > 1e-6)
         if ok.sum() < 16:
             continue
-        p, t = p[ok], t[ok]
-        raw.append(float(np.median(np.abs(p - t) / t)))
+        p, t = pred[ok], img[ok]
         s = float(np.median(t / p))
-        refit.append(float(np.median(np.abs(s * p - t) / t)))
-    if not raw:
+        per["raw"].append(float(np.median(np.abs(p - t) / t)))
+        per["refit"].append(float(np.median(np.abs(s * p - t) / t)))
+        okt = ok & tissue[..., None]
+        pt, tt = pred[okt], img[okt]
+        st = float(np.median(tt / pt)) if okt.sum() >= 16 else float("nan")
+        per["tissue_refit"].append(float(np.median(np.abs(st * pt - tt) / tt)) if okt.sum() >= 16 else float("nan"))
+        per["non_tissue"].append(float(1 - (use & tissue).sum() / use.sum()))
+    if not per["raw"]:
         raise ValueError(f"{folder}: no frame with usable pixels")
-    return {"frames": len(raw), "median_rel_error": float(np.median(raw)), "median_rel_error_refit": float(np.median(refit)),
-            "per_frame": raw, "per_frame_refit": refit}
+    return {"frames": len(per["raw"]), "median_rel_error": float(np.median(per["raw"])),
+            "median_rel_error_refit": float(np.median(per["refit"])),
+            "median_rel_error_refit_tissue": float(np.nanmedian(per["tissue_refit"])),
+            "non_tissue_fraction": float(np.mean(per["non_tissue"])), "per_frame": per}
 
 
 def calibration_error(folder: Path, iterations: int, downscale: int) -> dict:
@@ -409,7 +421,7 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
             folder = render_level(cfg, atlas / "renders", barrel)
             row = {"level": lv.label, "config": config_key(cfg)}
             if "lightfield" in parts:
-                row["lightfield"] = cache.get(f"a_{config_key(cfg)}{reading_key(lv)}",
+                row["lightfield"] = cache.get(f"a2_{config_key(cfg)}{reading_key(lv)}",
                                               lambda: lightfield_error(folder, cfg.light.intensity, reading=dict(lv.reading)))
             if "calibration" in parts:
                 row["calibration"] = cache.get(f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}",
@@ -502,14 +514,17 @@ def report(result: dict) -> str:
     if model:
         md += ["## (a) The light-field model against the render, (b) light calibration", "",
                "First held-out barrel colon, uniform diffuse wall, direct light only (where the model is exact), the level on "
-               "top. (a): median relative error of the prediction with the assumed light (mu 2, cos, co-located), raw and "
-               "after one brightness factor per frame. (b): `simlab calibrate` on frames 0-1 (start: true mu + 1).", "",
-               "| nuisance | level | (a) raw | (a) refit | (b) mu error | (b) intensity error |", "|---|---|---|---|---|---|"]
+               "top. (a): median relative error of the prediction with the assumed light (mu 2, cos, co-located) over the "
+               "usable pixels, raw and after one brightness factor per frame, and the latter over the tissue pixels alone (the "
+               "object-id mask: fluid and bubbles left out). (b): `simlab calibrate` on frames 0-1 (start: true mu + 1).", "",
+               "| nuisance | level | (a) raw | (a) refit | (a) refit, tissue only | pixels not tissue | (b) mu error | (b) intensity error |",
+               "|---|---|---|---|---|---|---|---|"]
         for name, rows in model.items():
             for r in rows:
                 a, b = r.get("lightfield"), r.get("calibration")
                 md.append(f"| {name} | {r['level']} | " + (f"{100 * a['median_rel_error']:.1f} % | {100 * a['median_rel_error_refit']:.1f} % | "
-                                                            if a else "- | - | ")
+                                                            f"{100 * a['median_rel_error_refit_tissue']:.1f} % | "
+                                                            f"{100 * a['non_tissue_fraction']:.1f} % | " if a else "- | - | - | - | ")
                           + (f"{b['mu_error']:+.3f} | {100 * b['intensity_rel_error']:+.1f} % |" if b else "- | - |"))
         md += ["", "![light model and calibration per nuisance](assumptions_model.png)", ""]
     tables = result.get("test")
