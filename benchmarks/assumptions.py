@@ -40,8 +40,6 @@ import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 import dataclasses
 import hashlib
 import json
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -632,24 +630,9 @@ def plot_model(model: dict, path: Path) -> None:
 
 
 def table1_networks(work: Path, data: Path, size: Size, threads: int, seeds: int) -> dict[int, dict[str, Path]]:
-    """Monodepth2, NormDepth and NR of each Table 1 seed: the finished runs of enface_vs_barrel's work folder as they
-    are (a run made by an earlier version is not resumed, only read), the others trained or resumed here."""
-    from colonorm.files import CheckpointError
-    from colonorm.train import load_checkpoint
-
-    def finished(ckpts: dict[str, Path]) -> bool:
-        try:
-            return ckpts["nr"].is_file() and all(load_checkpoint(ckpts[p])[2] >= size.nd_steps for p in ("monodepth2", "normdepth"))
-        except (CheckpointError, FileNotFoundError, ValueError):
-            return False
-
-    out = {}
-    for k in range(seeds):
-        train = work / f"seed{k}" / "train"
-        ckpts = {"monodepth2": train / "monodepth2" / "checkpoint.pt", "normdepth": train / "normdepth" / "checkpoint.pt",
-                 "nr": train / "nr" / "model.pt"}
-        out[k] = ckpts if finished(ckpts) else train_all(work / f"seed{k}", data, size, threads, seed=k)[0]
-    return out
+    """Monodepth2, NormDepth and NR of each Table 1 seed from enface_vs_barrel's work folder, trained or resumed
+    there when not finished (the atlas needs no NormDepth - L_norm)."""
+    return {k: train_all(work / f"seed{k}", data, size, threads, seed=k, presets=("monodepth2", "normdepth"))[0] for k in range(seeds)}
 
 
 def training_minutes(size: Size, seeds: int) -> float:

@@ -94,13 +94,18 @@ FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320,
 def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
               presets: tuple[str, ...] = ND_PRESETS) -> tuple[dict[str, Path], dict[str, float]]:
     """Train the networks of ``presets`` (the three of Table 1; "normdepth" among them) and NR on NormDepth for
-    one seed under WORK/train (resuming); (checkpoints, seconds)."""
+    one seed under WORK/train (resuming); (checkpoints, seconds). A run that already reached its steps is read as
+    it is, not resumed (so a finished run of an earlier version, whose config the resume guard may no longer
+    match, is kept)."""
     if "normdepth" not in presets:
         raise ValueError(f"presets: NR refines NormDepth, so 'normdepth' must be one of them, got {list(presets)}")
     ckpts, secs = {}, {}
     folds = data / "folds.json"
     for preset in presets:
         out = work / "train" / preset
+        if (out / "checkpoint.pt").is_file() and load_checkpoint(out / "checkpoint.pt")[2] >= size.nd_steps:
+            ckpts[preset], secs[preset] = out / "checkpoint.pt", 0.0
+            continue
         cfg = preset_config(preset, data=(data,), folds=folds, out=out, width=size.sim.width, height=size.sim.height,
                             batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,
                             val_every=max(size.nd_steps // 4, 1), val_tuples=16, checkpoint_every=100, threads=threads, seed=seed,
@@ -111,6 +116,9 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
         print(f"seed {seed}, {preset}: trained in {secs[preset]:.0f} s", file=sys.stderr)
         ckpts[preset] = out / "checkpoint.pt"
     out = work / "train" / "nr"
+    if (out / "model.pt").is_file():  # written once, when the last phase is done
+        ckpts["nr"], secs["nr"] = out / "model.pt", 0.0
+        return ckpts, secs
     view = ViewConfig(resolution=(size.sim.width, size.sim.height))
     nr = TrainNRConfig(folds=folds, data=(data,), out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
                        batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50, seed=seed,
