@@ -231,9 +231,9 @@ def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED
     for i in range(len(seq)):
         f = colour.apply(seq.read_frame(i, gt=True), i)
         use = f.depth_valid & f.normals_valid & (f.depth_mm < 100) & f.fov_mask
-        if f.occlusion is not None:
-            use &= ~f.occlusion
         tissue = f.tissue if getattr(f, "tissue", None) is not None else np.ones_like(use)
+        if f.occlusion is not None:  # fold edges; a pool or a bubble hides the wall behind it, so all of it occludes
+            use &= ~(f.occlusion & tissue)
         if use.sum() < 16:
             continue
         Fdir, A = light_field(_chw(np.where(f.depth_valid, f.depth_mm, 1.0)), K, light.mu,
@@ -419,7 +419,7 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
             folder = render_level(cfg, atlas / "renders", barrel)
             row = {"level": lv.label, "config": config_key(cfg)}
             if "lightfield" in parts:
-                row["lightfield"] = cache.get(f"a2_{config_key(cfg)}{reading_key(lv)}",
+                row["lightfield"] = cache.get(f"a3_{config_key(cfg)}{reading_key(lv)}",
                                               lambda: lightfield_error(folder, cfg.light.intensity, reading=dict(lv.reading)))
             if "calibration" in parts:
                 row["calibration"] = cache.get(f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}",
@@ -613,9 +613,12 @@ def plot_model(model: dict, path: Path) -> None:
             ax.plot(x, [100 * r["lightfield"]["median_rel_error"] for r in rows], "o-", color="tab:blue", label="(a) raw")
             ax.plot(x, [100 * r["lightfield"]["median_rel_error_refit"] for r in rows], "s--", color="tab:blue", label="(a) refit")
         ax.set_ylabel("light-field error (%)", fontsize=8, color="tab:blue")
+        ax.set_ylim(0, max(5.0, ax.get_ylim()[1]))  # at least 0-5 %: a change within the quantisation's 0.7 % stays flat
         if all("calibration" in r for r in rows):
             ax2 = ax.twinx()
-            ax2.plot(x, [r["calibration"]["mu_error"] for r in rows], "^-", color="tab:orange", label="(b) mu error")
+            mu_err = [r["calibration"]["mu_error"] for r in rows]
+            ax2.plot(x, mu_err, "^-", color="tab:orange", label="(b) mu error")
+            ax2.set_ylim(min(-0.1, 1.2 * min(mu_err)), max(0.1, 1.2 * max(mu_err)))  # at least +-0.1 (calibration's noise is ~0.01)
             ax2.axhline(0, color="tab:orange", lw=0.5, ls=":")
             ax2.set_ylabel("calibrated mu - true mu", fontsize=8, color="tab:orange")
             ax2.tick_params(labelsize=7)
