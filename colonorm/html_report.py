@@ -34,7 +34,7 @@ POINTS = 40_000
 def _inline(text: str) -> str:
     t = html.escape(text, quote=False)
     t = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", t)
-    t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+    t = re.sub(r"``(.+?)``|`([^`]+)`", lambda m: f"<code>{m.group(1) or m.group(2)}</code>", t)
     return re.sub(r"!\[([^\]]*)\]\(([^)]+)\)", r'<img alt="\1" src="\2">', t)
 
 
@@ -202,9 +202,10 @@ def _fmt(x, digits: int = 4) -> str:
 
 def page(results: dict, table_md: list[str], figures: list[str], meshes: dict | None, comparisons: list[dict]) -> str:
     """The HTML text of the page."""
+    first = next((i for i, line in enumerate(table_md) if line.startswith("## ")), len(table_md))  # Table 1 itself ends there
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>colonorm evaluation</title><style>{_STYLE}</style>"
              f"<script>{_ERRORS}</script></head><body>",
-             markdown_to_html(table_md)]
+             markdown_to_html(table_md[:first])]
     if comparisons:
         parts.append("<h2>Paired comparisons (Abs Rel, A - B)</h2><p>Mean over the frames both methods scored; 95 % interval of a "
                      "bootstrap over whole test sequences.</p><table><thead><tr><th>A</th><th>B</th><th>frames (sequences)</th>"
@@ -223,6 +224,7 @@ def page(results: dict, table_md: list[str], figures: list[str], meshes: dict | 
                      "Drag to turn, wheel to zoom.</p><canvas id='view'></canvas>")
     mesh_json = json.dumps(meshes).replace("</", "<\\/")
     parts.append(f"<script type='application/json' id='mesh-data'>{mesh_json}</script><script>{_VIEWER}</script>")
+    parts.append(markdown_to_html(table_md[first:]))
     if figures:
         parts.append("<h2>Figures</h2><div class='gallery'>" + "".join(
             f"<a href='{html.escape(f)}'><img src='{html.escape(f)}' alt='{html.escape(f)}' loading='lazy'></a>" for f in figures) + "</div>")
