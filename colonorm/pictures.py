@@ -110,7 +110,10 @@ def mesh_pair_picture(path, recon_mesh, gt_mesh, title: str = "", camera_centres
     path = Path(path)
     try:
         import pyvista as pv
+        from vtkmodules.vtkCommonCore import vtkLogger
 
+        # off-screen rendering needs no X server: VTK's warning that it found none would land in the progress line
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
         plotter = pv.Plotter(off_screen=True, shape=(1, 2), window_size=list(size))
         try:
             for col, (mesh, name, colour) in enumerate(((recon_mesh, "reconstruction", "tan"), (gt_mesh, "ground truth", "lightsteelblue"))):
