@@ -41,3 +41,24 @@ def test_a_dataset_spec_with_an_spp_beyond_the_samplers_range_leaves_no_root(tmp
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and len(err.splitlines()) == 1 and re.search(r"\bspp: ", err), err[-500:]
     assert not out.exists(), sorted(p.name for p in out.iterdir())
+
+
+def test_a_rerun_keeps_a_folds_file_the_user_edited(tmp_path, capsys):
+    """Reproduction: `simlab dataset ok.toml --out ROOT` (2 seeds, 2 frames, 32x24, 1 spp), then the user edits
+    ROOT/folds.json, then the same command again: exit 0, and the user's folds.json is silently replaced by the
+    generated one (so is an edited dataset.json; `train-nd --resume` likewise replaces an edited config.json). Only a
+    render folder refuses a listed file that changed ("meta.json missing or changed ... pass --overwrite"), and
+    remove_owned refuses one too ("changed since ... wrote it; nothing was removed").
+    Oracle: README: "Nothing is overwritten or deleted that the command did not write"; the edited bytes are the
+    user's: without --overwrite the rerun keeps them (and says so in one line, exit 2, or leaves the file as it is)."""
+    spec = tmp_path / "ok.toml"
+    spec.write_text('presets = ["barrel"]\nseeds = {first = 1, count = 2, test = 1}\nframes = 2\nresolution = [32, 24]\nspp = 1\n')
+    out = tmp_path / "root"
+    main(["dataset", str(spec), "--out", str(out), "--workers", "1", "--no-progress"])
+    edited = b'{"my own protocol": true}\n'
+    (out / "folds.json").write_bytes(edited)
+    try:
+        main(["dataset", str(spec), "--out", str(out), "--workers", "1", "--no-progress"])
+    except SystemExit as e:
+        assert e.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert (out / "folds.json").read_bytes() == edited
