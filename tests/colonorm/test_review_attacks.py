@@ -83,6 +83,46 @@ def _calibration(path: Path, **extra) -> Path:
     return path
 
 
+_KILL_BEFORE_FIRST_CHECKPOINT = """
+import os, signal, sys
+from pathlib import Path
+from colonorm.files import OwnedFolder
+real = OwnedFolder.write_many
+def write_many(self, files):
+    if "checkpoint.pt" in files:  # the run logged and wrote its event file, then is killed before its first checkpoint
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(self, files)
+OwnedFolder.write_many = write_many
+from tests.colonorm.test_train import config
+from colonorm.train import train_nd
+train_nd(config(Path(sys.argv[1]), Path(sys.argv[2]), steps=2, checkpoint_every=2))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_run_killed_before_its_first_checkpoint_can_start_again(plane, tmp_path, resume):
+    """Reproduction: `colonorm train-nd --data S --out K --steps 1000 ...` killed with SIGKILL (kill -9, the OOM
+    killer, a power cut) before its first checkpoint; then the same command (with or without --resume) exits 2:
+    "K: log.jsonl, tensorboard/events... changed since colonorm train-nd wrote them; nothing was removed". The log and
+    the event file are recorded without size and hash until the folder is closed, which a kill never reaches, and
+    remove_owned counts a file without a recorded hash as changed.
+    Oracle: README (run.py open_run_folder): a folder holding only the outputs of a run that never checkpointed is
+    cleared of them and the run starts again; the rerun reaches step 2."""
+    from colonorm.files import load_torch_file
+    from colonorm.train import train_nd
+    from tests.colonorm.test_train import config
+
+    out = tmp_path / "r"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", _KILL_BEFORE_FIRST_CHECKPOINT, str(plane), str(out)], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    assert (out / "log.jsonl").is_file() and not (out / "checkpoint.pt").exists()
+    train_nd(config(plane, out, steps=2, checkpoint_every=2, resume=resume))
+    assert load_torch_file(out / "checkpoint.pt")["step"] == 2
+
+
 @pytest.mark.parametrize("how", ["calibration offset_mm", "model.light_offset"])
 def test_a_light_offset_beyond_float32_is_refused_before_the_run_folder(tmp_path, how):
     """Reproduction: `colonorm train-nr --data S --init flat --model.flat-depth 20 --light cal.json` with
