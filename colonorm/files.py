@@ -244,8 +244,10 @@ class OwnedFolder:
     leaves no empty folders).
     """
 
-    def __init__(self, path: str | Path, tool: str):
+    def __init__(self, path: str | Path, tool: str, keep_temporaries: bool = False):
         self.path = Path(path).absolute()
+        self._keep_temporaries = keep_temporaries
+        self._stale: list[Path] = []
         self.tool = tool
         self.entries: dict[str, dict] = {}
         self._fd: int | None = None
@@ -256,7 +258,9 @@ class OwnedFolder:
         self._manifest_tool: str | None = None
         self._tokens: set[str] = set()
         self.interrupted_writes: set[str] = set()
-        """Files whose write a kill interrupted (their temporaries were removed when the folder was opened)."""
+        """Files whose write a kill interrupted (their temporaries were removed when the folder was opened, or by
+        :meth:`remove_temporaries` when the folder was made with ``keep_temporaries``: the caller keeps the proof of
+        the interrupted write until it has acted on it)."""
 
     # -- opening and closing -------------------------------------------------------------------------
 
@@ -659,6 +663,7 @@ class OwnedFolder:
     def foreign(self) -> list[str]:
         """Paths in the folder (recursively) that the manifest does not list, sorted."""
         owned_dirs = {n for n, e in self.entries.items() if "folder" in e}
+        stale = set(self._stale)  # temporaries of this tool's interrupted writes, kept until removed
         out = []
         for root, dirs, files in os.walk(self.path):
             rel_root = Path(root).relative_to(self.path)
@@ -676,7 +681,7 @@ class OwnedFolder:
                 rel = (rel_root / f).as_posix()
                 if rel in (MANIFEST, LOCK) and rel_root == Path("."):
                     continue
-                if rel not in self.entries or (Path(root) / f).is_symlink():
+                if (rel not in self.entries or (Path(root) / f).is_symlink()) and Path(root) / f not in stale:
                     out.append(rel)
         return sorted(out)
 
@@ -689,15 +694,23 @@ class OwnedFolder:
                                                                 "or by a colonorm-lab version before manifests)")
             raise FolderError(f"out: {self.path} holds files {self.tool} did not write{why}: {shown}; {hint}")
 
-    def remove_owned(self) -> int:
+    def remove_owned(self, unsealed: bool = False) -> int:
         """Remove every file the manifest lists whose size and SHA-256 still match the record (and owned
         sub-folders' files, by their own manifests); returns how many were removed. When any listed file
-        was changed since it was written, nothing is removed (:class:`FolderError` lists them)."""
+        was changed since it was written, nothing is removed (:class:`FolderError` lists them).
+
+        ``unsealed``: a file recorded as an appended log or a claimed file but never given its size and hash (the
+        run that wrote it was killed before it closed the folder) counts as that run's interrupted output and is
+        removed too; without it, such a file counts as changed."""
         self._require_open()
         if self._unsealed:
             self._seal()
         with self._mutex:
-            changed = [n for n, e in self.entries.items() if "folder" not in e and (self.path / n).exists() and not self.verified(n)]
+            def kept(n, e):
+                return unsealed and "sha256" not in e and (e.get("log") or e.get("claimed"))
+
+            changed = [n for n, e in self.entries.items() if "folder" not in e and (self.path / n).exists()
+                       and not self.verified(n) and not kept(n, e)]
             if changed:
                 shown = ", ".join(sorted(changed)[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
                 raise FolderError(f"out: {self.path}: {shown} changed since {self.manifest_tool or self.tool} wrote "
@@ -727,8 +740,9 @@ class OwnedFolder:
         return removed
 
     def _remove_stale_temporaries(self) -> None:
-        """Remove ``.NAME.<token>XXXXXXXX.tmp`` files left by killed atomic writes of files the manifest lists,
-        made by a run whose token (:data:`TEMP_TOKEN`) the manifest recorded."""
+        """Find the ``.NAME.<token>XXXXXXXX.tmp`` files left by killed atomic writes of files the manifest lists,
+        made by a run whose token (:data:`TEMP_TOKEN`) the manifest recorded, and remove them (unless
+        ``keep_temporaries``: then :meth:`remove_temporaries` does)."""
         for root, _, files in os.walk(self.path):
             rel_root = Path(root).relative_to(self.path)
             for f in files:
@@ -739,11 +753,19 @@ class OwnedFolder:
                 if m["token"] not in self._tokens or (Path(root) / f).is_symlink():
                     continue  # not made by a run recorded here: a user's file that looks like a temporary
                 if target in self.entries or (rel_root == Path(".") and m["target"] == MANIFEST):
-                    try:
-                        os.unlink(Path(root) / f)
-                    except FileNotFoundError:
-                        pass
+                    self._stale.append(Path(root) / f)
                     self.interrupted_writes.add(target)
+        if not self._keep_temporaries:
+            self.remove_temporaries()
+
+    def remove_temporaries(self) -> None:
+        """Remove the temporaries of interrupted writes found when the folder was opened."""
+        for p in self._stale:
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+        self._stale = []
 
 
 # ----------------------------------------------------------------------------------------------

@@ -153,7 +153,7 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
     checkpointed, or that was killed while writing its first checkpoint (its temporary is the proof),
     is cleared of them (with ``resume`` too: there is nothing to continue). A folder holding any file
     ``tool`` did not write is refused."""
-    folder = OwnedFolder(out, tool).open()
+    folder = OwnedFolder(out, tool, keep_temporaries=True).open()  # the proof of a killed first checkpoint stays until used
     try:
         folder.refuse_foreign("training writes only into an empty folder or its own run folder")
         if folder.manifest_tool not in (None, tool):
@@ -168,7 +168,10 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
             elif any(n in folder.entries for n in (CHECKPOINT, "model.pt")):
                 raise FolderError(f"out: {out} holds a run's outputs whose {CHECKPOINT} is gone; it is not cleared "
                                   "automatically: choose another --out (or delete the folder)")
-            folder.remove_owned()  # the outputs of a run that stopped before its first checkpoint
+            # the outputs of a run that stopped before its first checkpoint; a log or event file that run appended to
+            # has no recorded hash when it was killed before closing the folder: it is that run's output all the same
+            folder.remove_owned(unsealed=True)
+        folder.remove_temporaries()
     except BaseException:
         folder.close()
         raise
