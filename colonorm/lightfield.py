@@ -113,7 +113,7 @@ def _finite_number(x) -> bool:
 
 
 FLOAT32_MAX = 3.4028234663852886e38
-"""The largest mu or intensity a light can have: the light field is computed in float32."""
+"""The largest mu, intensity or offset coordinate a light can have: the light field is computed in float32."""
 
 
 def _too_large(key: str, v, where: str) -> None:
@@ -150,6 +150,8 @@ class LightModel:
         off = tuple(self.offset_mm) if isinstance(self.offset_mm, (list, tuple)) else None
         if off is None or len(off) != 3 or not all(_finite_number(c) for c in off):
             raise LightModelError(f"{where}: offset_mm: expected 3 finite numbers (mm), got {self.offset_mm!r}")
+        for c in off:
+            _too_large("offset_mm", c, where)
         object.__setattr__(self, "offset_mm", tuple(float(c) for c in off))
         if self.intensity is not None and not (_finite_number(self.intensity) and self.intensity > 0):
             raise LightModelError(f"{where}: intensity: expected a finite intensity > 0 or None, got {self.intensity!r}")
@@ -266,6 +268,8 @@ def _read_calibration(p: Path) -> tuple[LightModel, set[str]]:
     if offset is not None:
         if not (isinstance(offset, list) and len(offset) == 3 and all(_finite_number(c) for c in offset)):
             raise LightModelError(f"light: {p}: offset_mm: expected 3 finite numbers (mm), got {offset!r:.80}")
+        for c in offset:
+            _too_large("offset_mm", c, f"light: {p}")
         given.add("offset_mm")
     model = LightModel(mu=float(mu), profile=profile or "cos", offset_mm=tuple(offset) if offset is not None else (0.0, 0.0, 0.0),
                        intensity=float(intensity), source=f"calibration {p}")
