@@ -50,6 +50,10 @@ class ConfigError(ValueError):
     """A configuration value or key is wrong; the message names ``section.field``."""
 
 
+SPP_MAX = 2**32 - 1
+"""The most samples per pixel Mitsuba's sampler takes (its sample count is an unsigned 32-bit integer)."""
+
+
 def _check(cond: bool, name: str, expected: str, got) -> None:
     if not cond:
         raise ValueError(f"{name}: expected {expected}, got {got!r}")
@@ -159,6 +163,7 @@ class RenderConfig:
 
     def __post_init__(self):
         _check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
+        _check(self.spp <= SPP_MAX, "spp", f"at most {SPP_MAX} (the sampler's range)", self.spp)
         _check(isinstance(self.max_depth, int) and (self.max_depth >= 2 or self.max_depth == -1), "max_depth", "an integer >= 2 (or -1)", self.max_depth)
         _check(self.color_encoding in COLOR_ENCODINGS, "color_encoding", f"one of {COLOR_ENCODINGS}", self.color_encoding)
         _check(_finite(self.specular_threshold) and self.specular_threshold > 0, "specular_threshold", "> 0", self.specular_threshold)

@@ -110,7 +110,7 @@ from pathlib import Path
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
 from colonorm.layout.codecs import read_json
-from simlab.config import ConfigError, preset_names, preset_path
+from simlab.config import SPP_MAX, ConfigError, preset_names, preset_path
 from simlab.validation import check_fits, is_int
 
 TOOL = "simlab dataset"
@@ -388,6 +388,8 @@ def parse_spec(data: dict, base: Path = Path("."), default_name: str = "dataset"
     spp = data.get("spp")
     if spp is not None and not (is_int(spp) and spp >= 1):
         raise SpecError(f"spp: expected an integer >= 1, got {_short(spp)}")
+    if spp is not None and spp > SPP_MAX:
+        raise SpecError(f"spp: expected at most {SPP_MAX} (the sampler's range), got {_short(spp)}")
     sweep_raw = data.get("sweep")
     sweep = _parse_sweep(sweep_raw)
     keys_set = {"frames": frames is not None, "resolution": res is not None, "spp": spp is not None,
