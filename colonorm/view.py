@@ -327,6 +327,8 @@ def _prediction_source(pred_dir: Path, seq, gt: _DepthSource, notes: list) -> _D
     pred_dir = Path(pred_dir)
     files = prediction_frames(pred_dir, len(seq))
     H, W = read_prediction_depth(files[0])[0].shape
+    for f in files[1:]:  # every frame decoded and its size checked, shown or not, as the ground truth's are
+        read_prediction_depth(f, (H, W))
     cam = prediction_camera(pred_dir, seq, (W, H), notes)
     regrid = None if cam == seq.camera else Regrid(seq.camera, cam, "nearest")
 
