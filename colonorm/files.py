@@ -247,6 +247,10 @@ class OwnedFolder:
     def __init__(self, path: str | Path, tool: str, keep_temporaries: bool = False):
         self.path = Path(path).absolute()
         self._keep_temporaries = keep_temporaries
+        self.replace_changed = False
+        """Whether :meth:`write_many` may replace a listed file whose bytes are none that were recorded for it
+        (a user's edit; a command's ``--overwrite``)."""
+        self._written: dict[str, set[tuple]] = {}
         self._stale: list[Path] = []
         self.tool = tool
         self.entries: dict[str, dict] = {}
@@ -439,6 +443,7 @@ class OwnedFolder:
     def _read_manifest(self) -> None:
         path = self.path / MANIFEST
         self.entries = {}
+        self._written = {}
         self._tokens = set()
         self.refuse_link(MANIFEST)
         if not path.exists():
@@ -483,8 +488,10 @@ class OwnedFolder:
                                   "choose another folder")
             if rec.get("removed"):
                 self.entries.pop(rec["path"], None)
+                self._written.pop(rec["path"], None)
             else:
                 self.entries[rec["path"]] = {k2: v for k2, v in rec.items() if k2 != "path"}
+                self._remember(rec["path"], rec)
 
     @property
     def manifest_tool(self) -> str | None:
@@ -533,6 +540,35 @@ class OwnedFolder:
                 raise ValueError(f"{self.path}: cannot record {name!r} (expected a relative path inside the folder)")
         self._append_records([{"path": n, **e} for n, e in items.items()])
         self.entries.update(items)
+        for n, e in items.items():
+            self._remember(n, e)
+
+    def _remember(self, name: str, rec: dict) -> None:
+        """Keep every (size, SHA-256) recorded for ``name`` since it was last removed: a write killed after its
+        record and before its rename leaves the bytes of an earlier record, which are this tool's all the same."""
+        if "sha256" in rec and "size" in rec:
+            self._written.setdefault(name, set()).add((rec["size"], rec["sha256"]))
+
+    def changed(self, name: str) -> bool:
+        """True when ``name`` is a file written whole by a recorded run (not an appended log, a claimed file or a
+        sub-folder) and its bytes are none that were recorded for it: someone else edited it."""
+        e = self.entries.get(name)
+        p = self.path / name
+        if not e or "sha256" not in e or e.get("log") or e.get("claimed") or p.is_symlink() or not p.is_file():
+            return False
+        known = self._written.get(name, set())
+        try:
+            size = p.stat().st_size
+            return not any(size == n for n, _ in known) or (size, file_sha256(p)) not in known
+        except OSError:
+            return False
+
+    def refuse_changed(self, names, hint: str = "move it away first") -> None:
+        """:class:`FolderError` naming the first of ``names`` that :meth:`changed` (``hint``: what the user can do)."""
+        for name in names:
+            if self.changed(name):
+                raise FolderError(f"out: {self.path / name} changed since {self.manifest_tool or self.tool} wrote it; "
+                                  f"refusing to replace it ({hint})")
 
     def _seal(self) -> None:
         """Record size and SHA-256 of the appended logs and claimed files as they are now."""
@@ -556,11 +592,17 @@ class OwnedFolder:
             raise FolderError(f"out: {target} exists and was not written by {self.tool}; refusing to replace it")
         return target
 
+    def _check_replaceable(self, name: str) -> None:
+        if not self.replace_changed:
+            self.refuse_changed([name], "move it away first, or pass --overwrite where the command has it")
+
     def write_many(self, files: dict[str, bytes]) -> None:
         """Record, then atomically write, each ``name -> bytes`` (names relative to the folder)."""
         self._require_open()
         with self._mutex:
             targets = {n: self._check_writable(n) for n in files}
+            for n in files:
+                self._check_replaceable(n)
             before = {n: self.entries.get(n) for n in files}
             self._register({n: {"size": len(d), "sha256": sha256(d)} for n, d in files.items()})
         done = set()
@@ -732,6 +774,7 @@ class OwnedFolder:
             if gone:
                 self._append_records([{"path": n, "removed": True} for n in gone])
             self.entries.clear()
+            self._written.clear()
             for d in sorted({str(Path(n).parent) for n in gone if "/" in n}, key=len, reverse=True):
                 try:
                     (self.path / d).rmdir()
