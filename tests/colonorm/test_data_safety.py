@@ -154,6 +154,20 @@ def test_no_op_resume_keeps_config_json(data, tmp_path):
     assert (tmp_path / "done" / "config.json").read_bytes() == before
 
 
+def test_a_resume_keeps_a_config_json_the_user_edited(data, tmp_path):
+    """Reproduction: train-nd --resume replaced a config.json the user had edited since the run wrote it.
+    Oracle: README "Your data is safe": a listed file whose bytes are not the recorded ones is the user's; the resume
+    is refused naming it, before any step, and the folder's bytes are unchanged."""
+    root, _ = data
+    cfg = config(root / "data" / "a", tmp_path / "run", steps=1, checkpoint_every=1)
+    train_nd(cfg)
+    (tmp_path / "run" / "config.json").write_text('{"my": "notes"}\n')
+    before = snapshot(tmp_path / "run")
+    with pytest.raises(ValueError, match=r"config\.json changed since colonorm train-nd wrote it"):
+        train_nd(dataclasses.replace(cfg, resume=True, steps=2))
+    assert snapshot(tmp_path / "run") == before
+
+
 def test_failed_runs_leave_no_empty_folders(data, tmp_path):
     root, _ = data
     with pytest.raises(ValueError, match="cannot fill one batch"):
