@@ -278,7 +278,7 @@ def dataset(
         gpus_per_task: GPUs each Ray task asks for (default: 1 when simlab renders with CUDA here, else 0).
         retries: Further attempts for a sequence whose worker died or crashed (they resume per frame).
         prune: Remove the sequence folders OUT holds that the spec no longer names (only files simlab wrote).
-        overwrite: Render again the sequences whose config, Mitsuba variant or version differs (only files simlab wrote).
+        overwrite: Render again the sequences whose config, Mitsuba variant or version differs (only files simlab wrote), and replace an edited folds.json or dataset.json.
         progress: Show one progress bar over all frames (with an ETA).
     """
     from simlab.dataset import build_dataset, load_spec

@@ -1270,7 +1270,8 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
             wrote; without it such a folder is refused before anything is written).
         overwrite: Render again the sequences whose folder holds another config, or was rendered by another
             Mitsuba variant or version or drjit thread count (only files simlab wrote are removed; without
-            it such a folder is refused before anything is written).
+            it such a folder is refused before anything is written), and replace a ``folds.json`` or
+            ``dataset.json`` edited since simlab wrote it (without it, such a file is refused, kept).
 
     Raises :class:`DatasetError` (after writing dataset.json) when a sequence fails, and
     :class:`colonorm.files.Interrupted` when Ctrl-C stopped the run (a rerun continues).
