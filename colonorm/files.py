@@ -248,8 +248,9 @@ class OwnedFolder:
         self.path = Path(path).absolute()
         self._keep_temporaries = keep_temporaries
         self.replace_changed = False
-        """Whether :meth:`write_many` may replace a listed file whose bytes are none that were recorded for it
-        (a user's edit; a command's ``--overwrite``)."""
+        """Whether :meth:`write_many` may replace a :meth:`protect` ed file whose bytes are none that were recorded
+        for it (a user's edit; a command's ``--overwrite``)."""
+        self._protected: dict[str, str] = {}
         self._written: dict[str, set[tuple]] = {}
         self._stale: list[Path] = []
         self.tool = tool
@@ -592,9 +593,17 @@ class OwnedFolder:
             raise FolderError(f"out: {target} exists and was not written by {self.tool}; refusing to replace it")
         return target
 
+    def protect(self, names, hint: str) -> None:
+        """Keep the user's edits of ``names`` (files a rerun writes anew, such as a config or an index): each that
+        :meth:`changed` is refused now and at every later write (``hint``: what the user can do), unless
+        ``replace_changed``. Other files (frames a resume renders again when they no longer verify) are not checked."""
+        self._protected.update({n: hint for n in names})
+        for n in names:
+            self._check_replaceable(n)
+
     def _check_replaceable(self, name: str) -> None:
-        if not self.replace_changed:
-            self.refuse_changed([name], "move it away first, or pass --overwrite where the command has it")
+        if name in self._protected and not self.replace_changed:
+            self.refuse_changed([name], self._protected[name])
 
     def write_many(self, files: dict[str, bytes]) -> None:
         """Record, then atomically write, each ``name -> bytes`` (names relative to the folder)."""

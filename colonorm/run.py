@@ -161,7 +161,7 @@ def open_run_folder(out: Path, tool: str, resume: bool) -> OwnedFolder:
         if (out / CHECKPOINT).exists() and not resume:
             raise FolderError(f"out: {out / CHECKPOINT} exists; pass --resume to continue that run or choose another --out")
         if (out / CHECKPOINT).exists():  # a resume rewrites config.json: one the user edited is theirs
-            folder.refuse_changed(["config.json"], "move it away first: --resume writes it anew")
+            folder.protect(["config.json"], "move it away first: --resume writes it anew")
         if not (out / CHECKPOINT).exists() and folder.entries:
             killed = CHECKPOINT in folder.interrupted_writes and "model.pt" not in folder.entries
             if killed:  # the first checkpoint was being written when the run was killed: nothing to continue

@@ -1298,9 +1298,8 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
             folder.refuse_foreign("simlab dataset writes only into an empty folder or one it wrote itself")
             if folder.manifest_tool not in (None, TOOL):
                 raise FolderError(f"out: {root} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
-            folder.replace_changed = overwrite
-            if not overwrite:  # an edited folds.json or dataset.json is the user's: refused before anything is rendered
-                folder.refuse_changed(["folds.json", "dataset.json"], "pass --overwrite to replace it")
+            folder.replace_changed = overwrite  # an edited folds.json or dataset.json is the user's: refused before rendering
+            folder.protect(["folds.json", "dataset.json"], "pass --overwrite to replace it")
             _reconcile(spec, folder, jobs, prune, overwrite)
             return _build(spec, folder, jobs, settings, runner, retries, progress, prune)
         finally:
