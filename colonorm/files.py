@@ -237,6 +237,7 @@ class OwnedFolder:
     unlisted one; a failed write restores the previous record. Files written whole are recorded with
     their size and SHA-256; an appended log and a claimed file (written by a helper) get theirs when the
     folder is closed. :meth:`remove_owned` removes only files whose size and hash match the record.
+    Files given to :meth:`protect` are not replaced when their bytes are none that were recorded for them.
     Nested paths (``a/b.png``) are allowed; a sub-folder that another command owns is recorded with
     :meth:`own_subfolder`.
 
