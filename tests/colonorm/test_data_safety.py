@@ -475,3 +475,38 @@ def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nr(tmp_path):
     assert res["global_step"] == 2 and (tmp_path / "nr" / "model.pt").is_file()
     logged = [r["global_step"] for r in map(json.loads, (tmp_path / "nr" / "log.jsonl").read_text().splitlines()) if "total" in r]
     assert logged == [1, 2]  # started again: the killed run's records were removed with its other files
+
+
+_KILL_NR_IN_FIRST_CHECKPOINT = """
+import os, signal, sys
+from pathlib import Path
+real = os.replace
+def replace(a, b, *args, **kw):
+    if str(b).endswith("checkpoint.pt"):  # the checkpoint's temporary is written and flushed: the kill comes now
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(a, b, *args, **kw)
+os.replace = replace
+from colonorm.train_nr import TrainNRConfig, fit_nr
+from tests.colonorm.test_train_nr import SMALL, item
+fit_nr(TrainNRConfig(out=Path(sys.argv[1]), model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, log_every=1,
+                     checkpoint_every=1), dataset=[item(frame=5)])
+"""
+
+
+@pytest.mark.slow
+def test_a_real_kill_during_the_first_nr_checkpoint_is_not_a_dead_end(tmp_path):
+    """Reproduction: train-nr SIGKILLed while its first checkpoint.pt is written (temporary flushed, not renamed)
+    leaves log.jsonl and the TensorBoard event file recorded without size and hash.
+    Oracle: README "What a resume checks": the same run starts again in its folder and writes its model."""
+    from colonorm.train_nr import TrainNRConfig, fit_nr
+    from tests.colonorm.test_train_nr import SMALL, item
+
+    out = tmp_path / "nr"
+    proc = subprocess.run([sys.executable, "-c", _KILL_NR_IN_FIRST_CHECKPOINT, str(out)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    assert (out / "log.jsonl").is_file() and [p for p in out.iterdir() if p.name.startswith(".checkpoint.pt.")]
+    cfg = TrainNRConfig(out=out, model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, log_every=1, checkpoint_every=1)
+    fit_nr(cfg, dataset=[item(frame=5)])
+    assert (out / "model.pt").is_file()
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
