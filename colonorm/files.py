@@ -237,6 +237,7 @@ class OwnedFolder:
     unlisted one; a failed write restores the previous record. Files written whole are recorded with
     their size and SHA-256; an appended log and a claimed file (written by a helper) get theirs when the
     folder is closed. :meth:`remove_owned` removes only files whose size and hash match the record.
+    Files given to :meth:`protect` are not replaced when their bytes are none that were recorded for them.
     Nested paths (``a/b.png``) are allowed; a sub-folder that another command owns is recorded with
     :meth:`own_subfolder`.
 
@@ -244,8 +245,15 @@ class OwnedFolder:
     leaves no empty folders).
     """
 
-    def __init__(self, path: str | Path, tool: str):
+    def __init__(self, path: str | Path, tool: str, keep_temporaries: bool = False):
         self.path = Path(path).absolute()
+        self._keep_temporaries = keep_temporaries
+        self.replace_changed = False
+        """Whether :meth:`write_many` may replace a :meth:`protect` ed file whose bytes are none that were recorded
+        for it (a user's edit; a command's ``--overwrite``)."""
+        self._protected: dict[str, str] = {}
+        self._written: dict[str, set[tuple]] = {}
+        self._stale: list[Path] = []
         self.tool = tool
         self.entries: dict[str, dict] = {}
         self._fd: int | None = None
@@ -256,7 +264,9 @@ class OwnedFolder:
         self._manifest_tool: str | None = None
         self._tokens: set[str] = set()
         self.interrupted_writes: set[str] = set()
-        """Files whose write a kill interrupted (their temporaries were removed when the folder was opened)."""
+        """Files whose write a kill interrupted (their temporaries were removed when the folder was opened, or by
+        :meth:`remove_temporaries` when the folder was made with ``keep_temporaries``: the caller keeps the proof of
+        the interrupted write until it has acted on it)."""
 
     # -- opening and closing -------------------------------------------------------------------------
 
@@ -435,6 +445,7 @@ class OwnedFolder:
     def _read_manifest(self) -> None:
         path = self.path / MANIFEST
         self.entries = {}
+        self._written = {}
         self._tokens = set()
         self.refuse_link(MANIFEST)
         if not path.exists():
@@ -479,8 +490,10 @@ class OwnedFolder:
                                   "choose another folder")
             if rec.get("removed"):
                 self.entries.pop(rec["path"], None)
+                self._written.pop(rec["path"], None)
             else:
                 self.entries[rec["path"]] = {k2: v for k2, v in rec.items() if k2 != "path"}
+                self._remember(rec["path"], rec)
 
     @property
     def manifest_tool(self) -> str | None:
@@ -529,6 +542,35 @@ class OwnedFolder:
                 raise ValueError(f"{self.path}: cannot record {name!r} (expected a relative path inside the folder)")
         self._append_records([{"path": n, **e} for n, e in items.items()])
         self.entries.update(items)
+        for n, e in items.items():
+            self._remember(n, e)
+
+    def _remember(self, name: str, rec: dict) -> None:
+        """Keep every (size, SHA-256) recorded for ``name`` since it was last removed: a write killed after its
+        record and before its rename leaves the bytes of an earlier record, which are this tool's all the same."""
+        if "sha256" in rec and "size" in rec:
+            self._written.setdefault(name, set()).add((rec["size"], rec["sha256"]))
+
+    def changed(self, name: str) -> bool:
+        """True when ``name`` is a file written whole by a recorded run (not an appended log, a claimed file or a
+        sub-folder) and its bytes are none that were recorded for it: someone else edited it."""
+        e = self.entries.get(name)
+        p = self.path / name
+        if not e or "sha256" not in e or e.get("log") or e.get("claimed") or p.is_symlink() or not p.is_file():
+            return False
+        known = self._written.get(name, set())
+        try:
+            size = p.stat().st_size
+            return not any(size == n for n, _ in known) or (size, file_sha256(p)) not in known
+        except OSError:
+            return False
+
+    def refuse_changed(self, names, hint: str = "move it away first") -> None:
+        """:class:`FolderError` naming the first of ``names`` that :meth:`changed` (``hint``: what the user can do)."""
+        for name in names:
+            if self.changed(name):
+                raise FolderError(f"out: {self.path / name} changed since {self.manifest_tool or self.tool} wrote it; "
+                                  f"refusing to replace it ({hint})")
 
     def _seal(self) -> None:
         """Record size and SHA-256 of the appended logs and claimed files as they are now."""
@@ -552,11 +594,25 @@ class OwnedFolder:
             raise FolderError(f"out: {target} exists and was not written by {self.tool}; refusing to replace it")
         return target
 
+    def protect(self, names, hint: str) -> None:
+        """Keep the user's edits of ``names`` (files a rerun writes anew, such as a config or an index): each that
+        :meth:`changed` is refused now and at every later write (``hint``: what the user can do), unless
+        ``replace_changed``. Other files (frames a resume renders again when they no longer verify) are not checked."""
+        self._protected.update({n: hint for n in names})
+        for n in names:
+            self._check_replaceable(n)
+
+    def _check_replaceable(self, name: str) -> None:
+        if name in self._protected and not self.replace_changed:
+            self.refuse_changed([name], self._protected[name])
+
     def write_many(self, files: dict[str, bytes]) -> None:
         """Record, then atomically write, each ``name -> bytes`` (names relative to the folder)."""
         self._require_open()
         with self._mutex:
             targets = {n: self._check_writable(n) for n in files}
+            for n in files:
+                self._check_replaceable(n)
             before = {n: self.entries.get(n) for n in files}
             self._register({n: {"size": len(d), "sha256": sha256(d)} for n, d in files.items()})
         done = set()
@@ -659,6 +715,7 @@ class OwnedFolder:
     def foreign(self) -> list[str]:
         """Paths in the folder (recursively) that the manifest does not list, sorted."""
         owned_dirs = {n for n, e in self.entries.items() if "folder" in e}
+        stale = set(self._stale)  # temporaries of this tool's interrupted writes, kept until removed
         out = []
         for root, dirs, files in os.walk(self.path):
             rel_root = Path(root).relative_to(self.path)
@@ -676,7 +733,7 @@ class OwnedFolder:
                 rel = (rel_root / f).as_posix()
                 if rel in (MANIFEST, LOCK) and rel_root == Path("."):
                     continue
-                if rel not in self.entries or (Path(root) / f).is_symlink():
+                if (rel not in self.entries or (Path(root) / f).is_symlink()) and Path(root) / f not in stale:
                     out.append(rel)
         return sorted(out)
 
@@ -689,15 +746,23 @@ class OwnedFolder:
                                                                 "or by a colonorm-lab version before manifests)")
             raise FolderError(f"out: {self.path} holds files {self.tool} did not write{why}: {shown}; {hint}")
 
-    def remove_owned(self) -> int:
+    def remove_owned(self, unsealed: bool = False) -> int:
         """Remove every file the manifest lists whose size and SHA-256 still match the record (and owned
         sub-folders' files, by their own manifests); returns how many were removed. When any listed file
-        was changed since it was written, nothing is removed (:class:`FolderError` lists them)."""
+        was changed since it was written, nothing is removed (:class:`FolderError` lists them).
+
+        ``unsealed``: a file recorded as an appended log or a claimed file but never given its size and hash (the
+        run that wrote it was killed before it closed the folder) counts as that run's interrupted output and is
+        removed too; without it, such a file counts as changed."""
         self._require_open()
         if self._unsealed:
             self._seal()
         with self._mutex:
-            changed = [n for n, e in self.entries.items() if "folder" not in e and (self.path / n).exists() and not self.verified(n)]
+            def kept(n, e):
+                return unsealed and "sha256" not in e and (e.get("log") or e.get("claimed"))
+
+            changed = [n for n, e in self.entries.items() if "folder" not in e and (self.path / n).exists()
+                       and not self.verified(n) and not kept(n, e)]
             if changed:
                 shown = ", ".join(sorted(changed)[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
                 raise FolderError(f"out: {self.path}: {shown} changed since {self.manifest_tool or self.tool} wrote "
@@ -719,6 +784,7 @@ class OwnedFolder:
             if gone:
                 self._append_records([{"path": n, "removed": True} for n in gone])
             self.entries.clear()
+            self._written.clear()
             for d in sorted({str(Path(n).parent) for n in gone if "/" in n}, key=len, reverse=True):
                 try:
                     (self.path / d).rmdir()
@@ -727,8 +793,9 @@ class OwnedFolder:
         return removed
 
     def _remove_stale_temporaries(self) -> None:
-        """Remove ``.NAME.<token>XXXXXXXX.tmp`` files left by killed atomic writes of files the manifest lists,
-        made by a run whose token (:data:`TEMP_TOKEN`) the manifest recorded."""
+        """Find the ``.NAME.<token>XXXXXXXX.tmp`` files left by killed atomic writes of files the manifest lists,
+        made by a run whose token (:data:`TEMP_TOKEN`) the manifest recorded, and remove them (unless
+        ``keep_temporaries``: then :meth:`remove_temporaries` does)."""
         for root, _, files in os.walk(self.path):
             rel_root = Path(root).relative_to(self.path)
             for f in files:
@@ -739,11 +806,19 @@ class OwnedFolder:
                 if m["token"] not in self._tokens or (Path(root) / f).is_symlink():
                     continue  # not made by a run recorded here: a user's file that looks like a temporary
                 if target in self.entries or (rel_root == Path(".") and m["target"] == MANIFEST):
-                    try:
-                        os.unlink(Path(root) / f)
-                    except FileNotFoundError:
-                        pass
+                    self._stale.append(Path(root) / f)
                     self.interrupted_writes.add(target)
+        if not self._keep_temporaries:
+            self.remove_temporaries()
+
+    def remove_temporaries(self) -> None:
+        """Remove the temporaries of interrupted writes found when the folder was opened."""
+        for p in self._stale:
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+        self._stale = []
 
 
 # ----------------------------------------------------------------------------------------------

@@ -110,7 +110,7 @@ from pathlib import Path
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
 from colonorm.layout.codecs import read_json
-from simlab.config import ConfigError, preset_names, preset_path
+from simlab.config import SPP_MAX, ConfigError, preset_names, preset_path
 from simlab.validation import check_fits, is_int
 
 TOOL = "simlab dataset"
@@ -388,6 +388,8 @@ def parse_spec(data: dict, base: Path = Path("."), default_name: str = "dataset"
     spp = data.get("spp")
     if spp is not None and not (is_int(spp) and spp >= 1):
         raise SpecError(f"spp: expected an integer >= 1, got {_short(spp)}")
+    if spp is not None and spp > SPP_MAX:
+        raise SpecError(f"spp: expected at most {SPP_MAX} (the sampler's range), got {_short(spp)}")
     sweep_raw = data.get("sweep")
     sweep = _parse_sweep(sweep_raw)
     keys_set = {"frames": frames is not None, "resolution": res is not None, "spp": spp is not None,
@@ -1268,7 +1270,8 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
             wrote; without it such a folder is refused before anything is written).
         overwrite: Render again the sequences whose folder holds another config, or was rendered by another
             Mitsuba variant or version or drjit thread count (only files simlab wrote are removed; without
-            it such a folder is refused before anything is written).
+            it such a folder is refused before anything is written), and replace a ``folds.json`` or
+            ``dataset.json`` edited since simlab wrote it (without it, such a file is refused, kept).
 
     Raises :class:`DatasetError` (after writing dataset.json) when a sequence fails, and
     :class:`colonorm.files.Interrupted` when Ctrl-C stopped the run (a rerun continues).
@@ -1295,6 +1298,8 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
             folder.refuse_foreign("simlab dataset writes only into an empty folder or one it wrote itself")
             if folder.manifest_tool not in (None, TOOL):
                 raise FolderError(f"out: {root} was written by {folder.manifest_tool}, not {TOOL}; choose another folder")
+            folder.replace_changed = overwrite  # an edited folds.json or dataset.json is the user's: refused before rendering
+            folder.protect(["folds.json", "dataset.json"], "pass --overwrite to replace it")
             _reconcile(spec, folder, jobs, prune, overwrite)
             return _build(spec, folder, jobs, settings, runner, retries, progress, prune)
         finally:
