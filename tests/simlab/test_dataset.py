@@ -118,7 +118,7 @@ def _files(root: Path) -> list[str]:
     return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != ".colonorm.lock")
 
 
-def assert_same_dataset(a: Path, b: Path, final_state_manifests: frozenset = frozenset()) -> None:
+def assert_same_dataset(a: Path, b: Path, final_state_manifests: frozenset = frozenset(), frames_expected: int = 16) -> None:
     """Every file of ``a`` and ``b`` is the same (timings removed, see the module docstring); manifests of the
     sequences in ``final_state_manifests`` are compared by the state they record (a retried run appends more)."""
     fa, fb = _files(a), _files(b)
@@ -127,7 +127,7 @@ def assert_same_dataset(a: Path, b: Path, final_state_manifests: frozenset = fro
               != _comparable(b, f, f.split("/")[0] in final_state_manifests)]
     assert not differ, differ
     frames = [f for f in fa if f.endswith("_color.png")]
-    assert len(frames) == 16  # the comparison saw every frame
+    assert len(frames) == frames_expected  # the comparison saw every frame
 
 
 def _dataset_json(root: Path) -> dict:
@@ -481,11 +481,24 @@ def test_simlab_dataset_imports_neither_torch_nor_colonorm_data():
     assert out.stdout.strip() == "[]"
 
 
+@pytest.fixture(scope="module")
+def long_spec(tmp_path_factory):
+    """The tiny spec with 24 frames a sequence, and its serial render: enough work (about 100 frames) that a
+    signal sent after the first frame cannot arrive after the last one, even on a loaded machine (with 4
+    frames the whole set rendered in about a second, and a starved test could signal a finished run)."""
+    path = tmp_path_factory.mktemp("long_spec") / "long.toml"
+    path.write_text(_replace_line("frames", "frames = 24"))
+    root = tmp_path_factory.mktemp("long_serial") / "data"
+    build_dataset(load_spec(path), root, workers=1, progress=False)
+    return path, root
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("to", ["parent", "group"])
-def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(serial, spec_file, tmp_path, to):
+def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(long_spec, tmp_path, to):
     """SIGTERM to the command, or to its whole process group (as a job scheduler sends it): each worker is
     asked once and stops after its frame (a second signal would interrupt the frame: the worker would die)."""
+    spec_file, serial_root = long_spec
     root = tmp_path / "stopped"
     cmd = [sys.executable, "-m", "simlab.cli", "dataset", str(spec_file), "--out", str(root), "--workers", "2", "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -510,7 +523,7 @@ def test_sigterm_stops_the_workers_at_a_frame_boundary_and_a_rerun_finishes(seri
     result = build_dataset(load_spec(spec_file), root, workers=2, progress=False)
     assert result.kept + result.rendered == 4
     assert verify_dataset(root) == []
-    assert_same_dataset(serial[0], root, final_state_manifests=frozenset(NAMES + ["manifest.jsonl"]))
+    assert_same_dataset(serial_root, root, final_state_manifests=frozenset(NAMES + ["manifest.jsonl"]), frames_expected=96)
 
 
 # -- threads: the same bytes in every mode ------------------------------------------------------------
