@@ -135,9 +135,14 @@ def _points(path: Path, limit: int = POINTS) -> dict | None:
             "colours": base64.b64encode(np.ascontiguousarray(c).tobytes()).decode() if c is not None else None, "name": path.name}
 
 
-def mesh_pair(folder: Path) -> dict | None:
-    """The first method's first fused surface and its sequence's coverage-coloured ground truth, from ``meshes/``."""
-    for recon in sorted((folder / "meshes").glob("*/*_recon.ply")):
+def mesh_pair(folder: Path, methods: list[str] = ()) -> dict | None:
+    """The first fused surface of the first of ``methods`` (the table's order) that has one, and its sequence's
+    coverage-coloured ground truth, from ``meshes/``."""
+    from colonorm.evaluate import _safe  # the folder name evaluate gives a method
+
+    order = {_safe(m): i for i, m in enumerate(methods)}
+    recons = sorted((folder / "meshes").glob("*/*_recon.ply"), key=lambda p: (order.get(p.parent.name, len(order)), str(p)))
+    for recon in recons:
         cov = recon.with_name(recon.name.replace("_recon.ply", "_coverage.ply"))
         a, b = _points(recon), _points(cov) if cov.is_file() else None
         if a is not None:
@@ -238,7 +243,7 @@ def report_html(folder: Path) -> str:
     results = json.loads((folder / "results.json").read_text())
     table = (folder / "table1.md").read_text().splitlines() if (folder / "table1.md").is_file() else []
     figures = sorted(str(p.relative_to(folder)) for p in (folder / "figures").glob("*/*.png"))
-    return page(results, table, figures, mesh_pair(folder), pairwise(results))
+    return page(results, table, figures, mesh_pair(folder, list(results["methods"])), pairwise(results))
 
 
 __all__ = ["markdown_to_html", "page", "pairwise", "report_html"]
