@@ -113,7 +113,8 @@ class TrajectoryConfig:
         if not (is_int(self.transition_frames) and self.transition_frames >= 1):
             fail("transition_frames", "an int >= 1", self.transition_frames)
         if self.kind == "transition" and self.n_frames < self.transition_frames + 2:
-            fail("n_frames", f"an int >= transition_frames + 2 = {self.transition_frames + 2} for kind 'transition'", self.n_frames)
+            fail("n_frames", f"an int >= transition_frames + 2 = {self.transition_frames + 2} for kind 'transition' (or "
+                 f"transition_frames, --trajectory.transition-frames, at most {max(self.n_frames - 2, 0)})", self.n_frames)
         if not (is_real(self.end_margin_mm) and self.end_margin_mm >= 0):
             fail("end_margin_mm", "a finite number >= 0", self.end_margin_mm)
         if not is_range(self.jitter_period_frames, lo=1.0):

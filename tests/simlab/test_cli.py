@@ -81,3 +81,13 @@ def test_unwritable_output(tmp_path, capsys):
 def test_missing_preset(tmp_path, capsys):
     err = run_error(["render", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")], capsys)
     assert "nope.toml" in err and "does not exist" in err
+
+
+def test_too_few_frames_for_a_transition_names_the_flag_that_fixes_it(tmp_path, capsys):
+    """Oracle: the transition preset's 20 transition frames need at least 22 frames; the one-line refusal of
+    --frames 6 names --trajectory.transition-frames and the largest value that fits (4), and nothing is written."""
+    out = tmp_path / "out"
+    err = run_error(["render", "transition", "--out", str(out), "--frames", "6"], capsys)
+    assert "trajectory.n_frames: expected an int >= transition_frames + 2 = 22" in err
+    assert "--trajectory.transition-frames, at most 4" in err and err.endswith("got 6")
+    assert not out.exists()
