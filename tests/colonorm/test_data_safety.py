@@ -477,7 +477,7 @@ def test_a_kill_during_the_first_checkpoint_is_not_a_dead_end_nr(tmp_path):
     assert logged == [1, 2]  # started again: the killed run's records were removed with its other files
 
 
-_KILL_NR_IN_FIRST_CHECKPOINT = """
+KILL_AT_CHECKPOINT_RENAME = """
 import os, signal, sys
 from pathlib import Path
 real = os.replace
@@ -486,6 +486,10 @@ def replace(a, b, *args, **kw):
         os.kill(os.getpid(), signal.SIGKILL)
     return real(a, b, *args, **kw)
 os.replace = replace
+"""
+"""The start of a child script whose process SIGKILLs itself when it renames its first checkpoint into place."""
+
+_KILL_NR_IN_FIRST_CHECKPOINT = KILL_AT_CHECKPOINT_RENAME + """
 from colonorm.train_nr import TrainNRConfig, fit_nr
 from tests.colonorm.test_train_nr import SMALL, item
 fit_nr(TrainNRConfig(out=Path(sys.argv[1]), model=SMALL, steps=(2, 0, 0), batch_size=1, progress=False, log_every=1,

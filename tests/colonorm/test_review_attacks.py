@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.colonorm.test_data_safety import KILL_AT_CHECKPOINT_RENAME
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -31,15 +33,7 @@ def tree_hash(root: Path) -> str:
     return h.hexdigest()
 
 
-_KILL_IN_FIRST_CHECKPOINT = """
-import os, signal, sys
-from pathlib import Path
-real = os.replace
-def replace(a, b, *args, **kw):
-    if str(b).endswith("checkpoint.pt"):  # the checkpoint's temporary is written and flushed: the kill comes now
-        os.kill(os.getpid(), signal.SIGKILL)
-    return real(a, b, *args, **kw)
-os.replace = replace
+_KILL_IN_FIRST_CHECKPOINT = KILL_AT_CHECKPOINT_RENAME + """
 from tests.colonorm.test_train import config
 from colonorm.train import train_nd
 train_nd(config(Path(sys.argv[1]), Path(sys.argv[2]), steps=2, checkpoint_every=1))
