@@ -53,6 +53,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from enface_vs_barrel import SMALL, Size, paired_bootstrap, train_all, verdict  # noqa: E402
+from lightfield import _torch  # noqa: E402  ((H, W[, C]) numpy -> (1, C, H, W) float64)
 from simset import build  # noqa: E402
 from machine import describe, one_line  # noqa: E402
 
@@ -211,11 +212,6 @@ def render_level(cfg, renders: Path, name: str) -> Path:
 # ----------------------------------------------------------------------------------------------
 
 
-def _chw(x: np.ndarray) -> torch.Tensor:
-    t = torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float64)
-    return t[None, None] if t.ndim == 2 else t.permute(2, 0, 1)[None]
-
-
 def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED, albedo=ALBEDO, reading: dict | None = None) -> dict:
     """Per frame of ``folder``: the median relative error of the Lambertian light-field prediction (from the
     ground-truth depth and normals, with ``light``) against the frame as colonorm reads it, raw and after the
@@ -236,9 +232,9 @@ def lightfield_error(folder: Path, intensity: float, light: LightModel = ASSUMED
             use &= ~(f.occlusion & tissue)
         if use.sum() < 16:
             continue
-        Fdir, A = light_field(_chw(np.where(f.depth_valid, f.depth_mm, 1.0)), K, light.mu,
+        Fdir, A = light_field(_torch(np.where(f.depth_valid, f.depth_mm, 1.0)), K, light.mu,
                               light_offset=light.light_offset, profile=light.profile)
-        pred = lambertian_shading(_chw(f.normals_cam), Fdir, A, rho, intensity)[0].permute(1, 2, 0).numpy()
+        pred = lambertian_shading(_torch(f.normals_cam), Fdir, A, rho, intensity)[0].permute(1, 2, 0).numpy()
         img = np.asarray(f.rgb, dtype=np.float64)
         ok = use[..., None] & (pred > 1e-6) & (img > 1e-6)
         if ok.sum() < 16:

@@ -546,9 +546,10 @@ def evaluate(
         with tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True) as bar:
             scored = {m.name: _score_method(m.name, root, data_root, tests, cache, bar) for m, root in zip(methods, roots)}
         report = _report(data_root, Path(folds), fold_obj, scored, run_configs, cache, roots, t_start)
+        table = markdown(report)
         folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
-        folder.write_text("table1.md", "\n".join(markdown(report)) + "\n")
-        folder.write_text("report.html", report_html(folder.path))  # the same evaluation as one page for a browser
+        folder.write_text("table1.md", "\n".join(table) + "\n")
+        folder.write_text("report.html", report_html(folder.path, report, table))  # the same evaluation as one page for a browser
     return report
 
 

@@ -237,11 +237,15 @@ def page(results: dict, table_md: list[str], figures: list[str], meshes: dict | 
     return "\n".join(parts)
 
 
-def report_html(folder: Path) -> str:
-    """The page of the evaluation folder ``folder`` (its results.json, table1.md, figures/ and meshes/)."""
+def report_html(folder: Path, results: dict | None = None, table_md: list[str] | None = None) -> str:
+    """The page of the evaluation folder ``folder``: its results.json and table1.md (or ``results`` and ``table_md``,
+    what evaluate has just written there), figures/ and meshes/."""
     folder = Path(folder)
-    results = json.loads((folder / "results.json").read_text())
-    table = (folder / "table1.md").read_text().splitlines() if (folder / "table1.md").is_file() else []
+    results = json.loads((folder / "results.json").read_text()) if results is None else results
+    if table_md is not None:
+        table = table_md
+    else:
+        table = (folder / "table1.md").read_text().splitlines() if (folder / "table1.md").is_file() else []
     figures = sorted(str(p.relative_to(folder)) for p in (folder / "figures").glob("*/*.png"))
     return page(results, table, figures, mesh_pair(folder, list(results["methods"])), pairwise(results))
 
