@@ -59,7 +59,7 @@ from colonorm.data.folds import load_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.evaluate import EvalSettings, evaluate  # noqa: E402
 from colonorm.layout import frame_name  # noqa: E402
-from colonorm.metrics import ChamferConfig  # noqa: E402
+from colonorm.metrics import ChamferConfig, paired_bootstrap  # noqa: E402  (paired_bootstrap: also imported from here)
 from colonorm.models.refine import refine  # noqa: E402
 from colonorm.train import load_checkpoint, preset_config, train_nd  # noqa: E402
 from colonorm.train_nr import TrainNRConfig, fit_nr, load_refiner  # noqa: E402
@@ -218,25 +218,6 @@ def frame_scores(res: dict, method: str) -> list[tuple[str, int, str, float]]:
 
 def in_group(group: str, seq: str, view_type: str) -> bool:
     return group == "all" or (group == "transition" and seq.startswith("transition")) or view_type == group
-
-
-def paired_bootstrap(diff: np.ndarray, clusters: np.ndarray, n: int, rng: np.random.Generator) -> tuple[tuple, tuple]:
-    """95 % percentile intervals of the mean of ``diff`` (seeds x frames, paired within each seed), from
-    replicates that resample the seeds and, crossed with them, (a) the frames, independently, or (b) whole
-    sequences (``clusters``: each frame's sequence), since consecutive frames of one sequence are correlated.
-    Returns ((lo, hi) over frames, (lo, hi) over sequences)."""
-    S, F = diff.shape
-    ids, inverse = np.unique(clusters, return_inverse=True)
-    C = len(ids)
-    sums = np.stack([np.bincount(inverse, weights=diff[s], minlength=C) for s in range(S)])  # seeds x sequences
-    counts = np.bincount(inverse, minlength=C).astype(float)
-    by_frame, by_seq = np.empty(n), np.empty(n)
-    for b in range(n):
-        si = rng.integers(0, S, S)
-        by_frame[b] = diff[np.ix_(si, rng.integers(0, F, F))].mean()
-        ci = rng.integers(0, C, C)
-        by_seq[b] = sums[np.ix_(si, ci)].sum() / (S * counts[ci].sum())
-    return tuple(np.percentile(by_frame, [2.5, 97.5]).tolist()), tuple(np.percentile(by_seq, [2.5, 97.5]).tolist())
 
 
 def verdict(ci: tuple[float, float]) -> str:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from colonorm.metrics import paired_bootstrap
+
 POINTS = 40_000
 """At most this many points per surface in the 3-D view (an even subsample of the mesh's vertices)."""
 
@@ -107,11 +109,7 @@ def pairwise(results: dict, n_boot: int = 2000, seed: int = 0) -> list[dict]:
                 continue
             diff = np.array([scores[a][k] - scores[b][k] for k in keys])
             seqs = sorted({k[0] for k in keys})
-            groups = [np.array([d for d, k in zip(diff, keys) if k[0] == q]) for q in seqs]
-            sums, counts = np.array([g.sum() for g in groups]), np.array([len(g) for g in groups], dtype=float)
-            picks = rng.integers(0, len(seqs), (n_boot, len(seqs)))
-            boot = sums[picks].sum(1) / counts[picks].sum(1)
-            lo, hi = np.percentile(boot, [2.5, 97.5]).tolist()
+            _, (lo, hi) = paired_bootstrap(diff[None], np.array([k[0] for k in keys]), n_boot, rng)  # one "seed": the evaluation
             verdict = f"{a} better" if hi < 0 else f"{b} better" if lo > 0 else "not resolved"
             rows.append({"a": a, "b": b, "mean_diff": float(diff.mean()), "ci95": [lo, hi], "frames": len(keys),
                          "sequences": len(seqs), "verdict": verdict})

@@ -730,10 +730,34 @@ def coverage(gt_mesh, face_seen_count, recon_mesh, world_T_cam=None, cfg: Covera
                     uncovered_area_mm2=unc, status_area_mm2=A, status=status)
 
 
+# ----------------------------------------------------------------------------------------------
+# Paired comparisons
+# ----------------------------------------------------------------------------------------------
+
+
+def paired_bootstrap(diff: np.ndarray, clusters: np.ndarray, n: int, rng: np.random.Generator) -> tuple[tuple, tuple]:
+    """95 % percentile intervals of the mean of ``diff`` (seeds x frames, paired within each seed), from
+    replicates that resample the seeds and, crossed with them, (a) the frames, independently, or (b) whole
+    sequences (``clusters``: each frame's sequence), since consecutive frames of one sequence are correlated.
+    Returns ((lo, hi) over frames, (lo, hi) over sequences)."""
+    S, F = diff.shape
+    ids, inverse = np.unique(clusters, return_inverse=True)
+    C = len(ids)
+    sums = np.stack([np.bincount(inverse, weights=diff[s], minlength=C) for s in range(S)])  # seeds x sequences
+    counts = np.bincount(inverse, minlength=C).astype(float)
+    by_frame, by_seq = np.empty(n), np.empty(n)
+    for b in range(n):
+        si = rng.integers(0, S, S)
+        by_frame[b] = diff[np.ix_(si, rng.integers(0, F, F))].mean()
+        ci = rng.integers(0, C, C)
+        by_seq[b] = sums[np.ix_(si, ci)].sum() / (S * counts[ci].sum())
+    return tuple(np.percentile(by_frame, [2.5, 97.5]).tolist()), tuple(np.percentile(by_seq, [2.5, 97.5]).tolist())
+
+
 __all__ = [
     "DEPTH_METRICS", "STATUS_COLORS", "STATUS_NAMES", "VALID_RANGE_MM", "AlignConfig", "AlignedChamfer", "ChamferConfig",
     "Coverage", "CoverageConfig", "DepthMetricConfig", "DepthMetrics", "MetricError", "PoseMetrics", "Similarity",
     "Summary", "SurfaceDistance", "aggregate", "align_and_chamfer", "align_trajectories", "check_mesh", "check_poses",
-    "coverage", "depth_metrics", "pose_metrics", "sample_surface", "scale_to_gt", "summarize", "surface_distance",
+    "coverage", "depth_metrics", "paired_bootstrap", "pose_metrics", "sample_surface", "scale_to_gt", "summarize", "surface_distance",
     "target_points", "trajectory_points", "umeyama",
 ]
