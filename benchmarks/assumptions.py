@@ -27,8 +27,12 @@ For every level:
 Writes OUT/assumptions.{json,md}, OUT/assumptions.png ((c): nuisance x level x method, the change in Abs Rel
 with its interval) and OUT/assumptions_model.png ((a) and (b)). Everything is cached under WORK/atlas/
 (renders by their config's hash, scores per level and seed): the same command continues where it stopped.
-The Table 1 data and networks are those of enface_vs_barrel's work folder; when it has none they are
-rendered and trained first (resumable; the time is printed before it starts).
+The per-frame scores of (c) and (d) are also kept in OUT/assumptions_frames.json, which is committed: a run on a
+new machine reuses them and computes only what is missing (another seed, another row), so the report is rebuilt
+from that file alone when nothing is missing, and a seed can be added in a later session. The Table 1 data and
+networks are those of enface_vs_barrel's work folder; when a seed's networks are missing and one of its scores is
+needed, they are trained first (resumable; the time is printed before it starts). A run of some parts keeps the
+other parts of an earlier OUT/assumptions.json, with that run's command and revision.
 
     python benchmarks/assumptions.py --out benchmarks/results [--work out/enface_vs_barrel] [--parts lightfield calibration test]
 """
@@ -393,6 +397,65 @@ class Cache:
         return value
 
 
+FRAMES_FORMAT = "colonorm-atlas-frames/1"
+
+
+class FrameScores:
+    """The per-frame scores of parts (c) and (d), kept in OUT/assumptions_frames.json (committed with the report), so
+    that a later run on another machine reuses them and only computes what is missing: another seed, another row.
+
+    An entry is named by what it means, not by a config hash: the part, the nuisance and its level (label and a hash of
+    its overrides and reading), the seed or training arm, the sequence and the frame step. Each records the git revision
+    and the scene-config hash it was computed with; the report lists the revisions that contributed."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.entries: dict[str, dict] = {}
+        if path.is_file():
+            data = json.loads(path.read_text())
+            if data.get("format") != FRAMES_FORMAT:
+                raise ValueError(f"{path}: expected format {FRAMES_FORMAT}, got {data.get('format')!r}")
+            self.entries = data["entries"]
+
+    @staticmethod
+    def key(part: str, nu: "Nuisance", lv: Level, who: str, sequence: str, frame_step: int) -> str:
+        definition = hashlib.sha256(json.dumps([lv.overrides, lv.reading], default=list).encode()).hexdigest()[:8]
+        return f"{part}|{nu.name}|{lv.label}|{definition}|{who}|{sequence}|step{frame_step}"
+
+    def get(self, key: str, config: str, compute: Callable[[], dict]) -> dict:
+        """The scores of ``key``: from the file, else computed (and the file rewritten at once: a killed run keeps them)."""
+        if key not in self.entries:
+            scores = json.loads(json.dumps(compute()))  # as a later run reads it back (frame numbers become strings)
+            self.entries[key] = {"scores": scores, "config": config, "git": git_revision()}
+            self.save()
+        return self.entries[key]["scores"]
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        lines = ",\n".join(f"{json.dumps(k)}: {json.dumps(v, separators=(',', ':'))}" for k, v in sorted(self.entries.items()))
+        atomic_write_text(self.path, f'{{"format": "{FRAMES_FORMAT}", "entries": {{\n{lines}\n}}}}\n')
+
+    def revisions(self) -> list[str]:
+        return sorted({str(e["git"]) for e in self.entries.values()})
+
+
+class Networks:
+    """Each Table 1 seed's predictor, loaded (or trained first, resumably) only when a score is missing."""
+
+    def __init__(self, work: Path, data: Path, size: Size, threads: int):
+        self.work, self.data, self.size, self.threads = work, data, size, threads
+        self.loaded: dict[int, Predictor] = {}
+
+    def __call__(self, seed: int) -> Predictor:
+        if seed not in self.loaded:
+            if not (self.work / f"seed{seed}" / "train" / "nr" / "model.pt").is_file():
+                print(f"the Table 1 networks of seed {seed} are not in {self.work}: training them first, about "
+                      f"{training_minutes(self.size, 1):.0f} min on 2 CPU cores (resumable: run the same command again)",
+                      file=sys.stderr)
+            self.loaded[seed] = network_predictor(table1_networks(self.work, self.data, self.size, self.threads, seed))
+        return self.loaded[seed]
+
+
 def _test_split(data: Path, which: str = "test") -> list[str]:
     folds = load_folds(data / "folds.json")
     return [s for f in range(folds.k) for s in folds.split(f, which)]
@@ -425,9 +488,10 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
     return out
 
 
-def run_test_part(nuisances, data: Path, atlas: Path, predictors: dict[int, Predictor], frame_step: int,
-                  n_boot: int) -> list[dict]:
-    """Part (c): every level's re-rendered test colons scored with every seed's networks."""
+def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], Predictor], seeds: int, frame_step: int,
+                  n_boot: int, store: FrameScores) -> list[dict]:
+    """Part (c): every level's re-rendered test colons scored with every seed's networks (scores already in ``store``
+    are reused; the networks are loaded only for a missing one)."""
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
@@ -436,13 +500,14 @@ def run_test_part(nuisances, data: Path, atlas: Path, predictors: dict[int, Pred
         scores = []
         for lv in nu.levels:
             per_seed = []
-            for seed, predict in predictors.items():
+            for seed in range(seeds):
                 per_seq = {}
                 for name in tests:
                     cfg = apply_level(configs[name], lv)
-                    key = f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
-                    per_seq[name] = cache.get(key, lambda: score_folder(render_level(cfg, atlas / "renders", name), predict, frame_step,
-                                                                        dict(lv.reading)))
+                    local = f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
+                    compute = lambda: cache.get(local, lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
+                                                                           networks(seed), frame_step, dict(lv.reading)))
+                    per_seq[name] = store.get(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg), compute)
                 per_seed.append(per_seq)
             scores.append(per_seed)
         tables.append(nuisance_table(nu, scores, n_boot))
@@ -458,10 +523,11 @@ def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
     return [t["name"] for t in sorted(tables, key=harm, reverse=True)[:n]]
 
 
-def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, threads: int, ideal: Predictor, n_boot: int,
-                   frame_step: int) -> list[dict]:
+def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, threads: int, ideal: Callable[[], Predictor],
+                   n_boot: int, frame_step: int, store: FrameScores) -> list[dict]:
     """Part (d): for each nuisance in ``names``, NormDepth and NR (seed 0) trained on the training colons rendered at
-    its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal renders."""
+    its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal renders
+    (``ideal()`` loads those); the renders and the training happen only for scores missing from ``store``."""
     by_name = {nu.name: nu for nu in NUISANCES}
     train, tests = _test_split(data, "train"), _test_split(data)
     configs = _configs(data, train + tests)
@@ -472,16 +538,33 @@ def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, thread
         lv = [lv for lv in by_name[name].levels if not lv.reading][-1]
         key = config_key(apply_level(configs[train[0]], lv))
         root = atlas / "train" / key
-        for q in train + tests:  # the same colons and trajectories, rendered at the level, in one data root
-            render_sequence(apply_level(configs[q], lv), root / q, progress=False)
-        if not (root / "folds.json").is_file():
-            write_folds(root / "folds.json", load_folds(data / "folds.json"), data_root=str(root))
-        ckpts, secs = train_all(atlas / "train" / f"nets_{key}", root, size, threads, seed=0, presets=("monodepth2", "normdepth"))
-        trained = network_predictor(ckpts)
-        scores = {arm: [{q: cache.get(f"d_{key}_{arm}_{q}_step{frame_step}", lambda: score_folder(root / q, p, frame_step))
-                         for q in tests}]
-                  for arm, p in (("ideal", ideal), ("with it", trained))}
-        row = {"nuisance": name, "level": lv.label, "train_s": secs, "abs_rel": {}, "recovered": {}}
+        trained: dict[str, object] = {}
+
+        def rendered() -> Path:
+            if "root" not in trained:
+                for q in train + tests:  # the same colons and trajectories, rendered at the level, in one data root
+                    render_sequence(apply_level(configs[q], lv), root / q, progress=False)
+                if not (root / "folds.json").is_file():
+                    write_folds(root / "folds.json", load_folds(data / "folds.json"), data_root=str(root))
+                trained["root"] = root
+            return root
+
+        def with_it() -> Predictor:
+            if "predict" not in trained:
+                ckpts, trained["secs"] = train_all(atlas / "train" / f"nets_{key}", rendered(), size, threads, seed=0,
+                                                   presets=("monodepth2", "normdepth"))
+                trained["predict"] = network_predictor(ckpts)
+            return trained["predict"]
+
+        scores = {}
+        for arm, predictor in (("ideal", ideal), ("with it", with_it)):
+            per_seq = {}
+            for q in tests:
+                local = f"d_{key}_{arm}_{q}_step{frame_step}"
+                compute = lambda: cache.get(local, lambda: score_folder(rendered() / q, predictor(), frame_step))  # noqa: E731
+                per_seq[q] = store.get(store.key("d", by_name[name], lv, arm, q, frame_step), key, compute)
+            scores[arm] = [per_seq]
+        row = {"nuisance": name, "level": lv.label, "train_s": trained.get("secs"), "abs_rel": {}, "recovered": {}}
         for m in METHODS:
             for arm in scores:
                 vals = [x for q in scores[arm][0].values() for x in q.get(m, {}).values()]
@@ -504,9 +587,15 @@ def report(result: dict) -> str:
     md = ["# The atlas of the light model's assumptions", "",
           f"Command: `{result['command']}`. Machine: {one_line(result['machine'])}, {result['machine']['platform']}; "
           f"{result['elapsed_s'] / 60:.1f} min for this invocation; git {result['git']}.", ""]
+
+    def origin(part: str) -> list[str]:
+        e = result.get("earlier", {}).get(part)
+        machine = one_line(e["machine"]) if e and e.get("machine") else "?"
+        return [f"From an earlier run: `{e.get('command')}`, git {e.get('git')}, {machine}.", ""] if e else []
+
     model = result.get("model")
     if model:
-        md += ["## (a) The light-field model against the render, (b) light calibration", "",
+        md += ["## (a) The light-field model against the render, (b) light calibration", ""] + origin("model") + [
                "First held-out barrel colon, uniform diffuse wall, direct light only (where the model is exact), the level on "
                "top. (a): median relative error of the prediction with the assumed light (mu 2, cos, co-located) over the "
                "usable pixels, raw and after one brightness factor per frame, and the latter over the tissue pixels alone (the "
@@ -524,7 +613,8 @@ def report(result: dict) -> str:
     tables = result.get("test")
     if tables:
         info = result["test_info"]
-        md += ["## (c) Train ideal, test real", "",
+        md += ["## (c) Train ideal, test real", ""] + origin("test") + [
+               f"Per-frame scores: `assumptions_frames.json` (computed at git {', '.join(result.get('frames_git', [])) or '?'}). "
                f"The Table 1 networks ({info['seeds']} seeds) on {info['sequences']} held-out colons re-rendered at each level, every "
                f"{info['frame_step']}th frame. Change in Abs Rel against the level the networks were trained on (paired over "
                f"seed, sequence and frame; 95 % bootstrap interval over seeds x sequences, {result['bootstrap']} replicates).", "",
@@ -628,10 +718,10 @@ def plot_model(model: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def table1_networks(work: Path, data: Path, size: Size, threads: int, seeds: int) -> dict[int, dict[str, Path]]:
-    """Monodepth2, NormDepth and NR of each Table 1 seed from enface_vs_barrel's work folder, trained or resumed
-    there when not finished (the atlas needs no NormDepth - L_norm)."""
-    return {k: train_all(work / f"seed{k}", data, size, threads, seed=k, presets=("monodepth2", "normdepth"))[0] for k in range(seeds)}
+def table1_networks(work: Path, data: Path, size: Size, threads: int, seed: int) -> dict[str, Path]:
+    """Monodepth2, NormDepth and NR of one Table 1 seed from enface_vs_barrel's work folder, trained or resumed there
+    when not finished (the atlas needs no NormDepth - L_norm)."""
+    return train_all(work / f"seed{seed}", data, size, threads, seed=seed, presets=("monodepth2", "normdepth"))[0]
 
 
 def training_minutes(size: Size, seeds: int) -> float:
@@ -639,6 +729,22 @@ def training_minutes(size: Size, seeds: int) -> float:
     (per seed at the default size: ~4 min Monodepth2, ~7 per NormDepth network, ~6 NR)."""
     scale = size.nd_steps / SMALL.nd_steps
     return seeds * (scale * (4 + 2 * 7) + 6 * sum(size.nr_steps) / sum(SMALL.nr_steps))
+
+
+def keep_earlier_parts(result: dict, path: Path) -> None:
+    """Carry the parts an earlier report at ``path`` has and this run did not compute into ``result``, each with the
+    command, revision and machine of the run that computed it (``result["earlier"][part]``)."""
+    if not path.is_file():
+        return
+    earlier = json.loads(path.read_text())
+    for part, keys in (("model", ("model",)), ("test", ("test", "test_info", "frames_git")), ("train", ("train",))):
+        if part in result or part not in earlier:
+            continue
+        for k in keys:
+            if k in earlier:
+                result[k] = earlier[k]
+        origin = earlier.get("earlier", {}).get(part) or {k: earlier.get(k) for k in ("command", "git", "machine")}
+        result.setdefault("earlier", {})[part] = origin
 
 
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), parts: tuple[str, ...] = PARTS[:3],
@@ -679,19 +785,17 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     if {"lightfield", "calibration"} & set(parts):
         result["model"] = run_model_parts(chosen, data, atlas, parts, calibration_iterations, downscale, model_frames)
     if "test" in parts:
-        missing = [k for k in range(seeds) if not (work / f"seed{k}" / "train" / "nr" / "model.pt").is_file()]
-        if missing:
-            print(f"the Table 1 networks of seeds {missing} are not in {work}: training them first, about "
-                  f"{training_minutes(size, len(missing)):.0f} min on 2 CPU cores (resumable: run the same command again)", file=sys.stderr)
-        ckpts = table1_networks(work, data, size, threads, seeds)
-        predictors = {k: network_predictor(c) for k, c in ckpts.items()}
-        result["test"] = run_test_part(chosen, data, atlas, predictors, frame_step, bootstrap)
+        store = FrameScores(out / "assumptions_frames.json")
+        networks = Networks(work, data, size, threads)
+        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
         if "train" in parts:
-            result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, predictors[0], bootstrap,
-                                             frame_step)
+            result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
+                                             bootstrap, frame_step, store)
+        result["frames_git"] = store.revisions()
     result["elapsed_s"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
+    keep_earlier_parts(result, out / "assumptions.json")
     atomic_write_text(out / "assumptions.json", json.dumps(result, indent=2, default=str))
     if result.get("model"):
         plot_model(result["model"], out / "assumptions_model.png")

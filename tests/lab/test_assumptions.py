@@ -122,3 +122,56 @@ def test_part_d_retrains_on_the_two_nuisances_that_raised_nr_most():
 
     tables = [table("small", [0.0, 0.01]), table("large", [0.0, 0.08, 0.02]), table("none", [None, None]), table("mid", [0.0, 0.05])]
     assert A.worst_nuisances(tables) == ["large", "mid"]
+
+
+def test_committed_frame_scores_are_reused_and_name_what_they_mean(tmp_path):
+    path = tmp_path / "assumptions_frames.json"
+    nu = A.NUISANCES[0]
+    key = A.FrameScores.key("c", nu, nu.levels[1], "seed0", "barrel_s103", 2)
+    store = A.FrameScores(path)
+    assert store.get(key, "cfg", lambda: {"NormDepth": {0: 0.125}}) == {"NormDepth": {"0": 0.125}}
+
+    def must_not_run():
+        raise AssertionError("a committed score was computed again")
+
+    again = A.FrameScores(path)  # as a new machine reads the committed file
+    assert again.get(key, "cfg", must_not_run) == {"NormDepth": {"0": 0.125}}
+    assert again.entries[key]["config"] == "cfg" and len(again.revisions()) == 1
+    # a level redefined under the same label is a new entry, and so is another seed
+    moved = A.Level(nu.levels[1].label, nu.levels[3].overrides, nu.levels[1].reading)
+    assert A.FrameScores.key("c", nu, moved, "seed0", "barrel_s103", 2) != key
+    assert A.FrameScores.key("c", nu, nu.levels[1], "seed1", "barrel_s103", 2) != key
+    path.write_text('{"format": "something else", "entries": {}}')
+    with pytest.raises(ValueError, match="expected format"):
+        A.FrameScores(path)
+
+
+def test_part_c_from_committed_scores_alone_needs_no_network_and_no_render(tmp_path, monkeypatch):
+    nu = next(n for n in A.NUISANCES if n.name == "mu mismatch")
+    tests = ["barrel_s103", "enface_s103"]
+    monkeypatch.setattr(A, "_test_split", lambda data, which="test": tests)
+    monkeypatch.setattr(A, "_configs", lambda data, names: {n: load_preset(n.split("_")[0]) for n in names})
+    store = A.FrameScores(tmp_path / "frames.json")
+    for k, lv in enumerate(nu.levels):
+        for q in tests:
+            value = {m: {"0": 0.1 + 0.01 * k, "2": 0.2 + 0.01 * k} for m in A.METHODS}
+            store.entries[store.key("c", nu, lv, "seed0", q, 2)] = {"scores": value, "config": "-", "git": "abc"}
+
+    def no_network(seed):
+        raise AssertionError("a network was loaded although every score was committed")
+
+    monkeypatch.setattr(A, "render_level", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
+    (table,) = A.run_test_part([nu], tmp_path, tmp_path / "atlas", no_network, 1, 2, 200, store)
+    assert [r["abs_rel"]["NormDepth"] for r in table["levels"]] == pytest.approx([0.15, 0.16, 0.17, 0.18])
+    assert table["levels"][3]["change"]["NormDepth"]["mean_diff"] == pytest.approx(0.03)
+
+
+def test_a_run_of_some_parts_keeps_the_earlier_parts_with_their_origin(tmp_path):
+    path = tmp_path / "assumptions.json"
+    earlier = {"model": {"mu": []}, "command": "python benchmarks/assumptions.py --parts lightfield", "git": "old1",
+               "machine": {"model": "CPU X", "units": ["AVX2"]}}
+    path.write_text(__import__("json").dumps(earlier))
+    result = {"test": [{"name": "t"}], "test_info": {}, "command": "new", "git": "new2"}
+    A.keep_earlier_parts(result, path)
+    assert result["model"] == {"mu": []} and result["earlier"]["model"]["git"] == "old1"
+    assert "test" not in result["earlier"]  # computed by this run
