@@ -28,7 +28,9 @@ pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available()
               pytest.mark.usefixtures("one_torch_thread", "ieee_float32")]
 
 LOSS_RTOL = 2e-3
-"""Training losses of the same steps on the two devices (the first step: same weights, forward only)."""
+"""Training losses of the same steps on the two devices (the first step: same weights, forward only). Measured
+on the CPU: the weights of the five train-nd steps perturbed by 1e-6 (relative) move the losses by 6e-8, 8e-6,
+1e-4, 2e-4 and 4e-4 and the trained network's depth by 1e-5 (relative), a fifth of this tolerance at most."""
 FIRST_LOSS_RTOL = 1e-4
 DEPTH_RTOL = 1e-4
 """Depth of the same network on the two devices (forward only)."""
