@@ -91,6 +91,10 @@ def choose_precision(device: torch.device | str, amp: bool = True, amp_cpu: bool
     """
     dev = torch.device(device)
     if not amp:
+        if dev.type == "cuda":  # cuDNN and cuBLAS round float32 to TF32 by default: float32 means float32
+            torch.backends.cudnn.allow_tf32 = False
+            torch.backends.cuda.matmul.allow_tf32 = False
+            return Precision(False, channels_last, "cuda", "float32 asked for (amp off; TF32 off)")
         return Precision(False, channels_last, dev.type, "float32 asked for (amp off)")
     if dev.type == "cuda":
         if torch.cuda.is_available() and torch.cuda.is_bf16_supported():
