@@ -40,7 +40,7 @@ import numpy as np
 import tyro
 
 from colonorm.data.regrid import ViewConfig
-from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
+from colonorm.files import MANIFEST, OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
 from colonorm.layout.codecs import read_json
@@ -61,7 +61,7 @@ from colonorm.metrics import (
 from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
 from colonorm.report import EvaluationError, markdown, summaries
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 TOOL = "colonorm evaluate"
 
 
@@ -220,12 +220,14 @@ def _load_mesh(path: Path):
 
 def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = EvalSettings(), out_mesh: Path | None = None,
                       fig_dir: Path | None = None, figure_frames: int = 3, progress: bool = False, label: str = "",
-                      claim=None) -> dict:
+                      claim=None, pictures: "_Pictures | None" = None) -> dict:
     """Metrics of one predicted sequence against its ground truth (see the module docstring). JSON-able dict.
 
     ``out_mesh``: prefix for ``<prefix>_recon.ply`` / ``<prefix>_coverage.ply``; ``fig_dir``: folder for
     pictures (None: none). Picture failures are recorded under ``figure_errors``, not raised. ``claim``:
     called with each output path before it is written (:meth:`colonorm.files.OwnedFolder.claim`).
+    ``pictures``: draw the pictures on its background thread (their failures are recorded when
+    :meth:`_Pictures.settle` waits for them); None: here, before returning.
 
     A frame whose ground truth is usable but whose prediction is not (all zero, say) is a *failed*
     frame of the method: ``frames[i]["failed"]`` and a note; it is counted in the summaries' ``failed_frames``.
@@ -262,7 +264,7 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
         frames.append({"frame": i, "view_type": view_types[i], "depth": m.to_dict()})
         scales.append(m.scale)
         if i in fig_idx:
-            _figure(res, "depth", lambda i=i, gt=gt, pred=pred, m=m: _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim))
+            _figure(res, "depth", _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim), pictures)
     res["frames"] = frames
     used = [f for f in frames if f["depth"] is not None]
     res["depth"] = {k: summarize(f["depth"][k] for f in used).to_dict() for k in DEPTH_METRICS}
@@ -280,13 +282,17 @@ def evaluate_sequence(gt_dir: Path, pred_dir: Path, settings: EvalSettings = Eva
             res["notes"].append(f"no pose metrics: {e}")
 
     if settings.surfaces:
-        _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim)
+        _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim, pictures)
     return res
 
 
-def _figure(res, kind, fn):
+def _figure(res, kind, fn, pictures=None):
+    """Draw a picture with ``fn()`` (on ``pictures``' thread when given); a :class:`PictureError` is recorded, not raised."""
     from colonorm.pictures import PictureError
 
+    if pictures is not None:
+        pictures.draw(res, fn)
+        return
     try:
         fn()
     except PictureError as e:
@@ -294,7 +300,41 @@ def _figure(res, kind, fn):
         print(f"colonorm evaluate: warning: {e}", file=sys.stderr)
 
 
+class _Pictures:
+    """Draws an evaluation's pictures on one background thread while the scoring goes on (matplotlib and VTK
+    run on that thread alone; the fusion's and the nearest-neighbour queries' native code runs beside them).
+    :meth:`settle` waits for a result's pictures and records their failures as drawing them in place would."""
+
+    def __init__(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colonorm-pictures")
+        self.jobs: list = []
+        """(result dict, future) of every picture not settled yet, in the order they were asked for."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.pool.shutdown(wait=True, cancel_futures=exc[0] is not None)
+
+    def draw(self, res: dict, fn) -> None:
+        self.jobs.append((res, self.pool.submit(fn)))
+
+    def done(self, res: dict) -> bool:
+        """Whether every picture of ``res`` is drawn (or failed)."""
+        return all(f.done() for r, f in self.jobs if r is res)
+
+    def settle(self, res: dict | None = None) -> None:
+        """Wait for the pictures of ``res`` (None: of every result); a failure goes into its result's ``figure_errors``."""
+        mine = [(r, f) for r, f in self.jobs if res is None or r is res]
+        self.jobs = [(r, f) for r, f in self.jobs if not (res is None or r is res)]
+        for r, f in mine:
+            _figure(r, "", f.result)
+
+
 def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim):
+    """The drawing of frame ``i``'s depth/error figure, to call later: its file is claimed and its image read here."""
     from colonorm.pictures import depth_error_figure
 
     rgb = None
@@ -303,11 +343,12 @@ def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim):
     except Exception:  # noqa: BLE001 - the picture is still useful without the image
         rgb = None
     scaled = np.where(pred > 0, pred * m.scale, 0)
-    depth_error_figure(claim(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png"), gt, scaled, rgb=rgb,
-                       title=f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm")
+    path = claim(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png")
+    title = f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm"
+    return lambda: depth_error_figure(path, gt, scaled, rgb=rgb, title=title)
 
 
-def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim):
+def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_dir, label, progress, claim, pictures=None):
     gt_T = seq.world_T_cam
     n = len(files)
     if getattr(gtv.camera, "model", None) != "pinhole":
@@ -383,9 +424,9 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         from colonorm.pictures import mesh_pair_picture
 
         shown = full if full is not None else gt_mesh
-        title = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm"
-        _figure(res, "mesh", lambda: mesh_pair_picture(claim(fig_dir / f"{_safe(seq.name)}_mesh.png"), recon, shown, title=title,
-                                                       camera_centres=gt_T[:, :3, 3], face_colors=status_colors))
+        title, path = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm", claim(fig_dir / f"{_safe(seq.name)}_mesh.png")
+        _figure(res, "mesh", lambda: mesh_pair_picture(path, recon, shown, title=title, camera_centres=gt_T[:, :3, 3],
+                                                       face_colors=status_colors), pictures)
 
 
 def _safe(name: str) -> str:
@@ -409,6 +450,33 @@ def _jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+META_PROVENANCE = ("git_revision", "timing_s", "versions")
+"""meta.json entries that record how and when a sequence was written, not what it holds (a resumed render rewrites them)."""
+
+
+def _content_fingerprint(paths) -> str:
+    """SHA-256 over the names and contents of ``paths``: the files an evaluation reads, as they are, except the
+    folder's manifest (bookkeeping of the tool that wrote it) and meta.json's :data:`META_PROVENANCE` entries;
+    a folder among ``paths`` counts by its name alone."""
+    h = hashlib.sha256()
+    for p in paths:
+        p = Path(p)
+        if p.name == MANIFEST:
+            continue
+        if p.is_file() and p.name == "meta.json":
+            try:
+                meta = json.loads(p.read_text())
+                digest = json.dumps({k: v for k, v in meta.items() if k not in META_PROVENANCE}, sort_keys=True)
+            except (OSError, ValueError, AttributeError):
+                digest = file_sha256(p)  # not a JSON object: its bytes decide, as any other file's
+            h.update(f"{p.name}:{hashlib.sha256(digest.encode()).hexdigest()};".encode())
+        elif p.is_file():
+            h.update(f"{p.name}:{file_sha256(p)};".encode())
+        else:
+            h.update(f"{p.name}:{'folder' if p.is_dir() else 'missing'};".encode())
+    return h.hexdigest()[:32]
 
 
 def _fingerprint(paths) -> str:
@@ -542,9 +610,11 @@ def evaluate(
             raise EvaluationError(f"out: {out} was written by {folder.manifest_tool}, not {TOOL}; choose another --out")
         run_configs = {m.name: m.record() for m in methods if m.kind != "predictions"}
         roots = [m.predictions_in(folder, data_root, folds, progress, amp, device) for m in methods]
-        cache = _Cache(folder, settings, figures, figure_frames)
-        with tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress, dynamic_ncols=True) as bar:
+        with _Pictures() as pictures, tqdm(total=len(methods) * len(tests), desc="evaluate", unit="seq", disable=not progress,
+                                           dynamic_ncols=True) as bar:
+            cache = _Cache(folder, settings, figures, figure_frames, pictures)
             scored = {m.name: _score_method(m.name, root, data_root, tests, cache, bar) for m, root in zip(methods, roots)}
+            cache.flush(wait=True)  # every picture drawn, its failures in the results, every result cached
         report = _report(data_root, Path(folds), fold_obj, scored, run_configs, cache, roots, t_start)
         table = markdown(report)
         folder.write_text("results.json", json.dumps(report, indent=2) + "\n")
@@ -634,20 +704,36 @@ def _test_sequences(data_root: Path, folds: Path):
 
 class _Cache:
     """Per-sequence results in OUT/cache/<method>/<sequence>.json, keyed by the settings and the
-    fingerprints of the ground truth and the prediction (a changed input is scored again)."""
+    content of the ground truth's and the prediction's files (a changed input is scored again)."""
 
-    def __init__(self, folder, settings: EvalSettings, figures: bool, figure_frames: int):
+    def __init__(self, folder, settings: EvalSettings, figures: bool, figure_frames: int, pictures: _Pictures | None = None):
         self.folder, self.settings, self.figures, self.figure_frames = folder, settings, figures, figure_frames
+        self.pictures = pictures
+        """Draws the pictures in the background (None: each result's pictures are drawn before it is returned)."""
+        self.pending: list = []
+        """(cache file, key, result as scored, its JSON-able form) of results whose pictures are still being drawn."""
         self.settings_d = _jsonable(asdict(settings))
+        self._hashes: dict = {}
+        """folder -> :func:`_content_fingerprint` of its files (a ground-truth folder is hashed once per run)."""
+
+    def key(self, gt_dir: Path, pred_dir: Path) -> dict:
+        """What a cached result must match: the settings and the content of the ground truth's and the
+        prediction's files (not their times or the code's revision: a copied or touched folder still matches)."""
+        def content(d: Path):
+            d = Path(d)
+            if d not in self._hashes:
+                self._hashes[d] = _content_fingerprint(sorted(d.iterdir())) if d.is_dir() else None
+            return self._hashes[d]
+
+        return {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
+                "gt": content(gt_dir), "pred": content(pred_dir)}
 
     def result(self, name: str, seq: str, gt_dir: Path, pred_dir: Path) -> dict:
         """:func:`evaluate_sequence` of method ``name`` on sequence ``seq`` (its name in the folds file, which
         may hold folders: ``patient1/seq``), from the cache when its key matches."""
         out = self.folder.path
         cache_name = f"cache/{_safe(name)}/{_safe(seq)}.json"
-        key = {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
-               "gt": _fingerprint(sorted(gt_dir.iterdir())),
-               "pred": _fingerprint(sorted(pred_dir.iterdir())) if pred_dir.is_dir() else None}
+        key = self.key(gt_dir, pred_dir)
         if self.folder.verified(cache_name):
             try:
                 c = read_json(out / cache_name)
@@ -657,10 +743,26 @@ class _Cache:
                 pass
         r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(seq),
                               fig_dir=(out / "figures" / _safe(name)) if self.figures else None,
-                              figure_frames=self.figure_frames, progress=False, label=name, claim=self.folder.claim)
-        r = _jsonable(r)
-        self.folder.write_text(cache_name, json.dumps({"key": key, "result": r}))
-        return r
+                              figure_frames=self.figure_frames, progress=False, label=name, claim=self.folder.claim,
+                              pictures=self.pictures)
+        rj = _jsonable(r)
+        self.pending.append((cache_name, key, r, rj))
+        self.flush(wait=self.pictures is None)
+        return dict(rj)  # a copy: the caller adds its fold, the cache file holds the result alone
+
+    def flush(self, wait: bool = False) -> None:
+        """Write the cache file of every pending result whose pictures are drawn (``wait``: of every one, once
+        drawn), their failures recorded in its ``figure_errors`` (the list the returned copy shares)."""
+        keep = []
+        for cache_name, key, r, rj in self.pending:
+            if not wait and self.pictures is not None and not self.pictures.done(r):
+                keep.append((cache_name, key, r, rj))
+                continue
+            if self.pictures is not None:
+                self.pictures.settle(r)
+            rj["figure_errors"][:] = _jsonable(r["figure_errors"])
+            self.folder.write_text(cache_name, json.dumps({"key": key, "result": rj}))
+        self.pending = keep
 
 
 def _score_method(name: str, pred_root: Path, data_root: Path, tests, cache: _Cache, bar) -> dict:
