@@ -77,7 +77,11 @@ def child(out: Path, timings: Path, argv: list[str]) -> None:
     t1 = time.perf_counter()
     cli(["evaluate", *argv])
     t_eval = time.perf_counter() - t1
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
     timings.write_text(json.dumps({"process_s": time.time() - t_process, "import_s": t_import, "evaluate_s": t_eval,
+                                   "cpu_s": ru.ru_utime + ru.ru_stime,
                                    "stages_s": spent, "other_s": t_eval - sum(spent.values())}))
 
 
@@ -91,6 +95,11 @@ def scores(path: Path):
         return x
 
     return strip(json.loads(path.read_text()))
+
+
+def table(path: Path) -> list[str]:
+    """table1.md without its provenance line (the git revision of the code that wrote it)."""
+    return [line for line in path.read_text().splitlines() if not line.startswith("- git revision")]
 
 
 def pictures(folder: Path) -> dict:
@@ -153,9 +162,10 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate
     for i, n in enumerate(names[1:], 1):
         other = work / f"eval_{i}"
         same[n] = {"results_json": scores(base / "results.json") == scores(other / "results.json"),
-                   "table1_md": (base / "table1.md").read_text() == (other / "table1.md").read_text(),
+                   "table1_md": table(base / "table1.md") == table(other / "table1.md"),
                    "pictures": pictures(base) == pictures(other)}
     summary = {n: {"evaluate_s": median([t["evaluate_s"] for t in v]), "process_s": median([t["process_s"] for t in v]),
+                   "cpu_s": median([t["cpu_s"] for t in v]),
                    "stages_s": {s: median([t["stages_s"][s] for t in v]) for s in STAGES},
                    "other_s": median([t["other_s"] for t in v])} for n, v in runs.items()}
     m = describe()
@@ -173,9 +183,11 @@ def markdown(report: dict) -> str:
     head = "| stage | " + " | ".join(names) + (" | ratio |" if len(names) > 1 else "")
     md = ["# colonorm evaluate: time end to end and per stage", "",
           f"{report['evaluation']}. Machine: {report['machine_line']}; load average {report['load_before']} before, "
-          f"{report['load_after']} after. Medians of {report['repeats']} runs per tree, the trees alternating.", "",
+          f"{report['load_after']} after. Medians of {report['repeats']} runs per tree, the trees alternating. Stages are "
+          "wall time in the functions named in STAGE_FUNCTIONS (pictures drawn in the background show as the time to "
+          "hand them off; the wait for the last ones is in 'other').", "",
           head, "|---" * (len(names) + 1 + (len(names) > 1)) + "|"]
-    rows = [("process (import + evaluate + exit)", "process_s"), ("evaluate()", "evaluate_s")]
+    rows = [("process (import + evaluate + exit)", "process_s"), ("evaluate()", "evaluate_s"), ("CPU time of the process", "cpu_s")]
     rows += [(s, ("stages_s", s)) for s in STAGES] + [("other (reading, depth I/O, writing)", "other_s")]
     for label, key in rows:
         vals = [report["median"][n][key] if isinstance(key, str) else report["median"][n][key[0]][key[1]] for n in names]

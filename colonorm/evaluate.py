@@ -32,6 +32,7 @@ import math
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from typing import Annotated, Literal, Union
 from pathlib import Path
@@ -383,7 +384,8 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
                             (lambda j: gtv.tissue(keep[j])) if gtv.tissue_only else None)
         res["fusion_poses"] = "ground truth (depth median-scaled per frame)"
     try:
-        fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
+        with _fusion_threads(settings.fusion):
+            fr = fuse(depths, poses, K, settings.fusion, progress=progress, desc=f"fusion {label} {seq.name}".strip())
     except ReconError as e:
         res["notes"].append(f"no Chamfer distance: fusion failed ({e})")
         return
@@ -427,6 +429,22 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         title, path = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm", claim(fig_dir / f"{_safe(seq.name)}_mesh.png")
         _figure(res, "mesh", lambda: mesh_pair_picture(path, recon, shown, title=title, camera_centres=gt_T[:, :3, 3],
                                                        face_colors=status_colors), pictures)
+
+
+@contextmanager
+def _fusion_threads(cfg: FusionConfig):
+    """One torch thread while fusing unless ``cfg.cpu_threads`` names a count: the fusion's many small element-wise
+    passes wait for busy cores with more (four times slower on two shared cores), the pictures' thread takes the
+    other core, and the fused surface is the same with any count (each voxel is updated by itself)."""
+    import torch
+
+    old = torch.get_num_threads()
+    if cfg.cpu_threads is None:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _safe(name: str) -> str:

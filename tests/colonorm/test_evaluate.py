@@ -353,3 +353,112 @@ def test_one_pose_source_fuses_every_row_and_the_table_names_it(root):
     with pytest.raises(EvaluationError, match="poses: expected one of ground-truth, predicted, got 'aligned'"):
         evaluate(root / "data", root / "folds.json", rows, root / "out_bad", settings=SETTINGS, progress=False, poses="aligned")
     assert not (root / "out_bad").exists()
+
+
+def _scores(x):
+    """A result without its wall-clock timings (integrate_s_total, extract_s)."""
+    if isinstance(x, dict):
+        return {k: _scores(v) for k, v in x.items() if k not in ("integrate_s_total", "extract_s")}
+    if isinstance(x, list):
+        return [_scores(v) for v in x]
+    return x
+
+
+@pytest.mark.slow
+def test_pictures_drawn_in_the_background_leave_results_and_pictures_as_drawn_in_place(root):
+    """Oracle: the same sequence evaluated with the pictures drawn in place (no background thread): the same
+    numbers, byte-identical pictures, and the same recorded failure when the mesh picture cannot be drawn."""
+    from colonorm.evaluate import _jsonable, _Pictures, evaluate_sequence
+
+    def once(folder, pictures):
+        r = evaluate_sequence(root / "data" / "plane", root / "pred" / "plane", SETTINGS, out_mesh=folder / "m",
+                              fig_dir=folder / "fig", figure_frames=1, label="x", pictures=pictures)
+        if pictures is not None:
+            assert r["figure_errors"] == []  # failures are recorded when settled, not before
+            pictures.settle(r)
+        return _scores(_jsonable(r)), {p.name: p.read_bytes() for p in sorted((folder / "fig").iterdir())}
+
+    in_place = once(root / "a", None)
+    with _Pictures() as pictures:
+        background = once(root / "b", pictures)
+    assert background == in_place
+    assert sorted(in_place[1]) == ["plane_0000_depth.png", "plane_mesh.png"]
+
+
+def test_a_failed_background_picture_is_recorded_like_one_drawn_in_place(root, monkeypatch):
+    import pyvista
+
+    from colonorm.evaluate import _Pictures, evaluate_sequence
+
+    monkeypatch.setattr(pyvista, "Plotter", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no OpenGL context")))
+    errors = []
+    for pictures in (None, _Pictures()):
+        r = evaluate_sequence(root / "data" / "plane", root / "pred" / "plane", SETTINGS, fig_dir=root / "fig", figure_frames=0,
+                              pictures=pictures)
+        if pictures is not None:
+            pictures.settle()
+            pictures.pool.shutdown()
+        errors.append(r["figure_errors"])
+    assert errors[0] == errors[1] and len(errors[0]) == 1 and "no OpenGL context" in errors[0][0]
+
+
+def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
+    """Oracle: the key of the folders as written; touched files, a copied folder and a meta.json rewritten with
+    another git revision and timing keep it; one changed depth value (same file size) changes it."""
+    import os
+    import shutil
+
+    from colonorm.evaluate import _Cache
+
+    def key(gt, pred):
+        return _Cache(None, SETTINGS, False, 0).key(gt, pred)
+
+    gt, pred = root / "data" / "plane", root / "pred" / "plane"
+    k0 = key(gt, pred)
+    for p in [*gt.iterdir(), *pred.iterdir()]:
+        os.utime(p, ns=(10**18, 10**18))
+    meta = json.loads((gt / "meta.json").read_text())
+    (gt / "meta.json").write_text(json.dumps({**meta, "git_revision": "0123abcd", "timing_s": {"render": 9.5}}))
+    (gt / "manifest.jsonl").write_text('{"format": "colonorm-lab manifest"}\n')  # the writing tool's bookkeeping
+    shutil.copytree(gt, root / "copy" / "plane")
+    assert key(gt, pred) == k0 == key(root / "copy" / "plane", pred)
+    d = tifffile.imread(pred / "0002_depth.tiff")
+    d[3, 4] += 1
+    tifffile.imwrite(pred / "0002_depth.tiff", d)
+    assert key(gt, pred) != k0
+    (gt / "meta.json").write_text(json.dumps({**meta, "view_type": ["barrel"] * N}))  # what is scored changed
+    assert key(gt, root / "copy" / "plane") != k0
+
+
+def test_a_rerun_on_touched_files_is_read_from_the_cache(root, monkeypatch):
+    import os
+
+    import colonorm.evaluate as ev
+
+    first = run(root)
+    for p in (root / "data" / "plane").iterdir():
+        os.utime(p, ns=(10**18, 10**18))
+    monkeypatch.setattr(ev, "evaluate_sequence", lambda *a, **k: pytest.fail("scored again"))
+    again = run(root)
+    assert again["methods"] == first["methods"]
+
+
+def test_fusion_gives_the_same_surface_with_any_torch_thread_count():
+    """Oracle: the same fusion with 1 and 2 torch threads (evaluate fuses with one); the thread count is restored."""
+    import torch
+
+    from colonorm.evaluate import _fusion_threads
+    from colonorm.recon import fuse
+
+    depth = np.full((N, H, W), Z, np.float32) + np.linspace(0, 2, W, dtype=np.float32)
+    meshes = []
+    old = torch.get_num_threads()
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        meshes.append(fuse(depth, poses(), K, SETTINGS.fusion.__class__(voxel_mm=1.0, trunc_mm=3.0), progress=False).mesh)
+    torch.set_num_threads(2)
+    with _fusion_threads(FusionConfig()):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    torch.set_num_threads(old)
+    assert np.array_equal(meshes[0].vertices, meshes[1].vertices) and np.array_equal(meshes[0].faces, meshes[1].faces)

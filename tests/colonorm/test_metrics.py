@@ -353,3 +353,54 @@ def test_seen_dilation_closes_pixel_sized_gaps_only():
     assert (cov.status[ring == 25] == 1).all()  # the speckle is closed ...
     inner = band & (ring > 10) & (ring < 14)
     assert (cov.status[inner] == 3).all()  # ... the real hole (away from its rim) stays a hole
+
+
+def _align_and_chamfer_by_every_query(gt_mesh, recon_mesh, gt_T, cfg, optimise_scale=True):
+    """The Chamfer protocol with the ground-truth poses, every distance queried afresh (the scale search's
+    start value and the distances at factor 1 too): the oracle of the distances align_and_chamfer reuses."""
+    from scipy.optimize import minimize_scalar
+    from scipy.spatial import cKDTree
+
+    from colonorm.metrics import sample_surface, target_points
+
+    centre = gt_T[:, :3, 3].mean(0)
+    g = sample_surface(gt_mesh, cfg.gt_points, cfg.seed) - centre
+    rec_pts, _ = target_points(recon_mesh, cfg)
+    tree = cKDTree(rec_pts - centre)
+    rng = np.random.default_rng(cfg.seed + 11)
+    g_search = g[rng.choice(len(g), cfg.search_points, replace=False)] if cfg.search_points < len(g) else g
+
+    def chamfer_at(log_a):
+        a = math.exp(log_a)
+        return a * float(tree.query(g_search / a)[0].mean())
+
+    c0, factor = float(tree.query(g)[0].mean()), 1.0
+    if optimise_scale:
+        lim = math.log(cfg.scale_range)
+        res = minimize_scalar(chamfer_at, bounds=(-lim, lim), method="bounded", options={"xatol": cfg.scale_tol})
+        if res.fun < chamfer_at(0.0):
+            factor = math.exp(res.x)
+    d_gt = factor * tree.query(g / factor)[0]
+    r = centre + factor * (sample_surface(recon_mesh, cfg.gt_points, cfg.seed + 3) - centre)
+    d_rec = cKDTree(target_points(gt_mesh, cfg, seed_offset=7)[0]).query(r)[0]
+    return c0, factor, d_gt, d_rec
+
+
+@pytest.mark.parametrize("scale, search_points, optimise", [(1.0, 20_000, True), (1.04, 500, True),
+                                                           (1.04, 500, False)])
+def test_align_and_chamfer_equals_every_distance_queried_afresh(scale, search_points, optimise):
+    """Exact equality (not approximate) with :func:`_align_and_chamfer_by_every_query`, with and without a scale
+    found by the search, with the search on all or on a subset of the ground-truth samples."""
+    gt_mesh, _ = tube()
+    gt_T = trajectory()
+    recon = gt_mesh.copy()
+    c = gt_T[:, :3, 3].mean(0)
+    recon.vertices = c + scale * (gt_mesh.vertices - c) + 0.05 * np.sin(gt_mesh.vertices)
+    cfg = ChamferConfig(gt_points=4000, density_per_mm2=4.0, search_points=search_points)
+    got = align_and_chamfer(gt_mesh, recon, gt_T, None, cfg, optimise_scale=optimise)
+    c0, factor, d_gt, d_rec = _align_and_chamfer_by_every_query(gt_mesh, recon, gt_T, cfg, optimise)
+    assert got.scale_factor == 1.0 if not optimise else scale == 1.0 or got.scale_factor != 1.0
+    assert got.procrustes_chamfer_mm == c0 and got.scale_factor == factor
+    assert got.distance.chamfer_mm == float(d_gt.mean()) and got.distance.recon_to_gt_mm == float(d_rec.mean())
+    assert got.distance.gt_to_recon_median_mm == float(np.median(d_gt))
+    assert got.distance.recall == {f"{t:g}": float(np.mean(d_gt <= t)) for t in cfg.thresholds_mm}
