@@ -116,6 +116,22 @@ def run_once(tree: Path, data: Path, preds, out: Path, timings: Path) -> dict:
     return json.loads(timings.read_text())
 
 
+def touch_and_rerun(trees, names, data: Path, preds, work: Path) -> dict:
+    """A rerun of the last tree's evaluation into its own folder after what a resumed render does to the ground truth:
+    every file touched and meta.json rewritten with another git revision (its scored content unchanged). A cache
+    keyed by content reads every result back; one keyed by times scores everything again. Seconds, by name."""
+    i, n, tree = len(trees) - 1, names[-1], trees[-1]
+    for q in data.iterdir():
+        if q.is_dir():
+            meta = json.loads((q / "meta.json").read_text())
+            (q / "meta.json").write_text(json.dumps({**meta, "git_revision": f"rerun-{time.time_ns()}"}, indent=2))
+            for f in q.iterdir():
+                os.utime(f)
+    t = run_once(tree, data, preds, work / f"eval_{i}", work / f"timings_rerun_{i}.json")["evaluate_s"]
+    print(f"{n}: rerun on touched ground truth {t:.1f} s", file=sys.stderr)
+    return {n: t}
+
+
 def median(v):
     v = sorted(v)
     return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
@@ -126,7 +142,7 @@ def load() -> str:
 
 
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate_speed"), repeats: int = 3,
-         trees: tuple[Path, ...] = (Path("."),), names: tuple[str, ...] = ()) -> None:
+         trees: tuple[Path, ...] = (Path("."),), names: tuple[str, ...] = (), rerun_touched: bool = True) -> None:
     """Time ``colonorm evaluate`` on the fixed evaluation ``repeats`` times per source tree (alternating); write
     OUT/evaluate_speed.{json,md}.
 
@@ -136,6 +152,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate
         repeats: Timed runs per tree (medians are reported).
         trees: Source trees to time (each one's colonorm is imported via PYTHONPATH); the first is the baseline.
         names: A label per tree (default: the paths).
+        rerun_touched: Then rerun the last tree's evaluation on its cache after touching the ground truth (:func:`touch_and_rerun`).
     """
     import shutil
 
@@ -157,6 +174,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate
             runs[n].append(t)
             print(f"{n} run {r}: evaluate {t['evaluate_s']:.1f} s, process {t['process_s']:.1f} s, load {t['load']}",
                   file=sys.stderr)
+    rerun = touch_and_rerun(trees, names, data, preds, work) if rerun_touched else {}
     same = {}
     base = work / "eval_0"
     for i, n in enumerate(names[1:], 1):
@@ -171,6 +189,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate
     m = describe()
     report = {"machine": m, "machine_line": one_line(m), "load_before": load_before, "load_after": load(), "repeats": repeats,
               "trees": dict(zip(names, map(str, trees))), "runs": runs, "median": summary, "identical_scores": same,
+              "rerun_touched_s": rerun,
               "evaluation": "3 sequences (barrel, en face, transition) x 8 frames at 160x128, 2 methods, default settings"}
     out.mkdir(parents=True, exist_ok=True)
     (out / "evaluate_speed.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -193,6 +212,10 @@ def markdown(report: dict) -> str:
         vals = [report["median"][n][key] if isinstance(key, str) else report["median"][n][key[0]][key[1]] for n in names]
         ratio = f" | {vals[0] / vals[-1]:.1f}x |" if len(names) > 1 and vals[-1] > 0 else (" | - |" if len(names) > 1 else "")
         md.append(f"| {label} | " + " | ".join(f"{v:.2f} s" for v in vals) + (ratio or " |"))
+    if report.get("rerun_touched_s"):
+        md += ["", "Rerun into the same folder after every ground-truth file was touched and meta.json rewritten with "
+               "another git revision (what a resumed render does): " + ", ".join(
+                   f"{n} {v:.1f} s" for n, v in report["rerun_touched_s"].items()) + "."]
     for n, s in report["identical_scores"].items():
         md += ["", f"Scores of {n} vs {names[0]}: results.json numbers identical: {s['results_json']}; "
                f"table1.md identical: {s['table1_md']}; pictures byte for byte identical: {s['pictures']}."]
