@@ -60,6 +60,7 @@ from colonorm.metrics import (
 )
 from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
 from colonorm.report import EvaluationError, markdown, summaries
+from colonorm.configs import EvalSettings, POSE_SOURCES  # noqa: F401  (defined there, torch-free)
 
 CACHE_VERSION = 2
 TOOL = "colonorm evaluate"
@@ -78,44 +79,6 @@ PROTOCOL = (
     "that type and the Chamfer distance uses the sequences whose frames are all of that type."
 )
 """How poses, scale and aggregation are handled (the **(choices)** of this evaluation)."""
-
-
-POSE_SOURCES = ("ground-truth", "predicted")
-"""Where the poses that fuse every row's depth come from (:data:`PROTOCOL`)."""
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """Everything that decides the numbers (recorded in results.json; a change invalidates the cache)."""
-
-    depth: DepthMetricConfig = field(default_factory=DepthMetricConfig)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
-    chamfer: ChamferConfig = field(default_factory=ChamferConfig)
-    align: AlignConfig = field(default_factory=AlignConfig)
-    coverage: CoverageConfig = field(default_factory=CoverageConfig)
-    surfaces: bool = True
-    """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
-    view: Union[Annotated[ViewConfig, tyro.conf.subcommand("pinhole-view", prefix_name=False)],
-                Annotated[None, tyro.conf.subcommand("own-camera", prefix_name=False)]] = None
-    """Compare in this pinhole view: the ground truth (depth, colour) is re-gridded to it as the networks
-    see the frames (:class:`colonorm.data.View`; an omnidirectional camera is undistorted), and fusion
-    uses its intrinsics. Needed for omnidirectional sequences such as real C3VD, whose predictions are
-    made in an undistorted view. None: the sequence's own camera (pinhole for the Chamfer distance)."""
-    resize_predictions: bool = False
-    # valid only when the prediction's view is a plain resize of the ground-truth image
-    """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
-    score_on: Literal["all", "tissue"] = "all"
-    # 'tissue' uses the sequence's object-id mask (NNNN_objects.png): fluid and bubbles are left out of the depth
-    # metrics and of the fused surface; a sequence without that mask is all tissue.
-    """Pixels scored: all valid ground truth (default) or tissue only (by the object-id mask)."""
-    poses: Annotated[Literal["ground-truth", "predicted"], tyro.conf.Suppress] = "ground-truth"
-    # set by evaluate's --poses; 'ground-truth' as benchmarks/enface_vs_barrel.py fuses, so a depth-only row
-    # and a row with poses are fused alike
-    """Poses that fuse every row's depth: 'ground-truth' or 'predicted' (the method's pose.txt; see PROTOCOL)."""
-
-    def __post_init__(self):
-        if self.poses not in POSE_SOURCES:
-            raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {self.poses!r}")
 
 
 # ----------------------------------------------------------------------------------------------

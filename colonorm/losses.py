@@ -27,6 +27,7 @@ from colonorm.geometry import (
     sample,
     unit,
 )
+from colonorm.configs import InitLossWeights, MONODEPTH2  # noqa: F401  (defined there, torch-free)
 
 # ----------------------------------------------------------------------------------------------
 # Photometric
@@ -189,90 +190,6 @@ def refined_normal_consistency(normals_tgt: list[torch.Tensor], normals_src: lis
 # ----------------------------------------------------------------------------------------------
 # Eq. 6
 # ----------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class InitLossWeights:
-    """Weights and reading choices of L_init (Eq. 6). The paper does not publish its lambdas: these are
-    this project's. Each way this objective can be read is a named field below; the defaults are the
-    paper's reading where the paper is explicit (the mask M of stationary, invalid-projected and specular
-    pixels), Monodepth2's where the paper defers to it ("their implementation of L_photo and L_sm":
-    smoothness of the disparity at each scale's own resolution, the mean over all pixels), and a measured
-    choice where neither says (the gradient routing). :data:`MONODEPTH2` is Monodepth2's objective exactly.
-    """
-
-    normal: float = 0.2
-    """lambda_1: normal consistency L_norm (0 gives the 'NormDepth - L_norm' ablation)."""
-    depth: float = 0.5
-    """lambda_2: depth consistency L_depth (SC-SfMLearner's geometry-consistency weight)."""
-    orthogonality: float = 0.1
-    """lambda_3: normal-depth orthogonality L_orth."""
-    smoothness: float = 1e-3
-    """lambda_4: edge-aware smoothness, divided by 2^scale at each scale (Monodepth2)."""
-    automask: bool = True
-    """Mask stationary pixels (Monodepth2's auto-masking: the minimum also runs over the un-warped sources)."""
-    automask_margin: float = 1e-5
-    # Monodepth2 adds 1e-5 N(0, 1) noise to the un-warped errors instead; a constant of the same size breaks ties
-    # the same way deterministically (identical frames count as stationary) and moves the loss by at most 1e-5
-    """Tie-break of the auto-mask: the un-warped errors enter the minimum lowered by this constant."""
-    specular: bool = True
-    """Mask specular highlights of the target (specular_mask); the paper's M. Monodepth2: False."""
-    invalid_projections: Literal["mask", "border"] = "mask"
-    # "mask": the paper's M masks invalid projected pixels: such a source does not compete in the per-pixel
-    # minimum, and a pixel with no valid source is masked. "border": Monodepth2: every source competes,
-    # sampled with border padding
-    """Sources projecting out of view or behind the camera: 'mask' (the paper's M) or 'border' (Monodepth2)."""
-    photo_mean: Literal["all", "masked"] = "all"
-    # "all": Monodepth2's mean over all pixels of the per-pixel minimum (stationary pixels count with their
-    # un-warped error, which carries no gradient), the paper's other mask factors (specular, invalid) zeroing
-    # their pixels: Eq. 6's (.) M, then Monodepth2's mean. "masked": the mean over the pixels where M is 1 (the
-    # photometric gradient then grows as 1 / mask fraction)
-    """How the masked terms become a scalar: 'all' (the mean over all pixels, Monodepth2) or 'masked' (over M)."""
-    smoothness_scale: Literal["native", "full"] = "native"
-    # "native": on the scale's own H/2^s x W/2^s output against the target resized to that size (area average;
-    # Monodepth2's data loader resizes with PIL's antialiasing filter, which torch lacks). "full": on the output
-    # upsampled to full resolution (coarse scales then weigh 0.09-0.42 of Monodepth2's)
-    """Where L_sm of scale s is evaluated: 'native' (its own resolution, Monodepth2) or 'full' (upsampled)."""
-    smoothness_of: Literal["disparity", "inverse_depth"] = "disparity"
-    # "disparity" is recovered exactly from the depth and the network's depth range; "inverse_depth" differs from
-    # it by the range's offset 1/max_d
-    """What L_sm smooths, mean-normalised: 'disparity' (the sigmoid output, Monodepth2) or 'inverse_depth'."""
-    ssim_alpha: float = 0.85
-    """Weight of SSIM in the photometric error."""
-    orthogonality_to_depth: bool = False
-    # (choice, measured) False: only the normal decoder (and the encoder it shares with the depth) learns from
-    # it; with True, NormDepth trained from scratch flattens its depth to a plane facing the camera
-    # (benchmarks/normdepth_coupling.py)
-    """Let L_orth's gradient reach the depth (off: measured, see the README)."""
-    consistency_to_pose: bool = False
-    # (choice, measured) False: the pose learns from L_photo only; with True the pose network shrinks its
-    # translations (both terms vanish without motion), the depth shrinks with them to the minimum depth and
-    # the network stops learning
-    """Let L_norm's and L_depth's gradients reach the pose (off: measured, see the README)."""
-
-    def __post_init__(self):
-        for name, allowed in (("invalid_projections", ("mask", "border")), ("photo_mean", ("all", "masked")),
-                              ("smoothness_scale", ("native", "full")), ("smoothness_of", ("disparity", "inverse_depth"))):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("normal", "depth", "orthogonality", "smoothness", "automask_margin"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
-                raise ValueError(f"{name}: expected a finite weight >= 0, got {v!r}")
-
-
-MONODEPTH2 = InitLossWeights(normal=0.0, depth=0.0, orthogonality=0.0, smoothness=1e-3, automask=True, specular=False,
-                             invalid_projections="border", photo_mean="all", smoothness_scale="native",
-                             smoothness_of="disparity")
-"""Monodepth2's training objective (its ``trainer.py`` ``compute_losses`` with default options): photometric
-minimum with auto-masking averaged over all pixels, border-padded warps, smoothness of each scale's own
-disparity. What remains different, each below float noise in the loss or a documented field above:
-``automask_margin`` (a constant for its random tie-break, the value moves by < 1e-5); the image at scale s for
-the smoothness weight (area average of the float target; Monodepth2 resizes the uint8 frame with PIL's
-antialiasing filter); the projection divides by z (Monodepth2 by z + 1e-7). The warp samples with
-``align_corners=True``, the grid Monodepth2 builds (``(u / (W - 1) - 0.5) * 2``) and the behaviour of the torch
-0.4.1 it was published with; on torch >= 1.3 its unchanged ``grid_sample`` call defaults to
-``align_corners=False``, half a pixel off its own grid."""
 
 
 @dataclass

@@ -34,8 +34,6 @@ import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.optimize import minimize_scalar
-from scipy.spatial import cKDTree
 
 VALID_RANGE_MM = (0.0, 100.0)
 """Ground-truth depth counts as valid strictly inside this range (C3VD's depth encoding stops at 100 mm)."""
@@ -521,6 +519,7 @@ def _fscores(d_gt, d_rec, thresholds):
 
 def surface_distance(gt_mesh, recon_mesh, cfg: ChamferConfig = ChamferConfig()) -> SurfaceDistance:
     """Chamfer distances and F-scores between two meshes already in the same frame (no alignment)."""
+    from scipy.spatial import cKDTree
     check_mesh("gt_mesh", gt_mesh)
     check_mesh("recon_mesh", recon_mesh)
     g = sample_surface(gt_mesh, cfg.gt_points, cfg.seed)
@@ -574,6 +573,8 @@ def align_and_chamfer(gt_mesh, recon_mesh, gt_world_T_cam, recon_world_T_cam=Non
     Chamfer distance over a factor ``a`` in ``[1/scale_range, scale_range]`` applied about the mean
     ground-truth camera centre (bounded Brent search on ``log a``).
     """
+    from scipy.optimize import minimize_scalar
+    from scipy.spatial import cKDTree
     check_mesh("gt_mesh", gt_mesh)
     check_mesh("recon_mesh", recon_mesh)
     gt_T = check_poses("gt_world_T_cam", gt_world_T_cam)
@@ -685,6 +686,7 @@ def coverage(gt_mesh, face_seen_count, recon_mesh, world_T_cam=None, cfg: Covera
     the ground-truth frame (an empty reconstruction is allowed: it covers nothing); ``world_T_cam``:
     the ground-truth poses that define the region of interest (needed unless ``cfg.roi_mm`` is None).
     """
+    from scipy.spatial import cKDTree
     import trimesh
 
     check_mesh("gt_mesh", gt_mesh)

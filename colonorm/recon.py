@@ -23,63 +23,7 @@ import numpy as np
 import torch
 
 from colonorm.files import atomic_write_bytes
-
-
-class ReconError(ValueError):
-    """Input fusion cannot use (shapes, NaN, frame counts, empty depth, volume too large); the message says which."""
-
-
-@dataclass(frozen=True)
-class FusionConfig:
-    """TSDF fusion settings (mm)."""
-
-    voxel_mm: float = 1.0
-    """Edge of a voxel."""
-    trunc_mm: float = 4.0
-    """Truncation distance of the signed distance (at least one voxel; 3-5 voxels is usual)."""
-    max_depth_mm: float = 100.0
-    """Depth at or beyond this is ignored (C3VD's encoding saturates at 100 mm)."""
-    max_weight: float = 64.0
-    """Cap on a voxel's accumulated weight (lets late frames still move the surface)."""
-    margin_mm: float | None = None
-    """Margin added around the bounds of all back-projected points (None: trunc_mm + 2 voxels)."""
-    bounds_stride: int = 4
-    """Pixel stride of the pass over all frames that finds the volume's bounds."""
-    max_voxels: int = 200_000_000
-    """Refuse volumes larger than this (memory: 8 bytes per voxel); raise voxel_mm instead."""
-    device: str = "auto"
-    """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or any torch device string."""
-    cpu_threads: int | None = None
-    # 1 is much faster on a small, shared machine where the other threads wait for busy cores
-    """torch intra-op threads while fusing on the CPU (restored afterwards); None keeps torch's setting."""
-
-    def __post_init__(self):
-        for name in ("voxel_mm", "trunc_mm", "max_depth_mm", "max_weight"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ReconError(f"{name}: expected a finite value > 0, got {v!r}")
-        if self.trunc_mm < self.voxel_mm:
-            raise ReconError(f"trunc_mm: expected >= voxel_mm ({self.voxel_mm}), got {self.trunc_mm}")
-        if self.margin_mm is not None and not (math.isfinite(self.margin_mm) and self.margin_mm >= 0):
-            raise ReconError(f"margin_mm: expected None or >= 0, got {self.margin_mm!r}")
-        if not (isinstance(self.bounds_stride, int) and self.bounds_stride >= 1):
-            raise ReconError(f"bounds_stride: expected an integer >= 1, got {self.bounds_stride!r}")
-        if self.cpu_threads is not None and not (isinstance(self.cpu_threads, int) and self.cpu_threads >= 1):
-            raise ReconError(f"cpu_threads: expected None or an integer >= 1, got {self.cpu_threads!r}")
-        if not (isinstance(self.max_voxels, int) and self.max_voxels >= 1):
-            raise ReconError(f"max_voxels: expected an integer >= 1, got {self.max_voxels!r}")
-
-    @property
-    def margin(self) -> float:
-        return self.trunc_mm + 2 * self.voxel_mm if self.margin_mm is None else self.margin_mm
-
-    def torch_device(self) -> torch.device:
-        if self.device == "auto":
-            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-        try:
-            return torch.device(self.device)
-        except RuntimeError as e:
-            raise ReconError(f"device: expected 'auto', 'cpu', 'cuda' or a torch device, got {self.device!r} ({e})") from None
+from colonorm.configs import FusionConfig, ReconError  # noqa: F401  (defined there, torch-free)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -8,11 +8,7 @@ import json
 import math
 
 from colonorm.metrics import DEPTH_METRICS, STATUS_NAMES, Summary, aggregate, summarize
-
-
-class EvaluationError(ValueError):
-    """Inputs that cannot be evaluated as asked (missing sequences or frames, mismatched counts); names the path.
-    (Defined here, where the aggregation raises it; :mod:`colonorm.evaluate` raises and exports the same class.)"""
+from colonorm.configs import EvaluationError  # noqa: F401  (defined there, torch-free)
 
 
 _TABLE_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse_mm": "RMSE (mm)", "log_rmse": "log RMSE"}

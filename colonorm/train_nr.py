@@ -105,110 +105,12 @@ from colonorm.run import (
     validation_batches,
     write_run_config,
 )
+from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig  # noqa: F401  (defined there, torch-free)
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
-DEPTH_UNITS = ("relative", "mm")
 LEGACY_LIGHT_SOURCE = "assumed (saved before train-nr recorded its light: the model config's mu, 2.0 unless set)"
 InitFn = Callable[[dict, bool], tuple]
-
-
-@dataclass(frozen=True)
-class NRLossWeights:
-    """Weights of the refinement losses. The paper does not publish lambda_1 and lambda_2."""
-
-    normal: float = 0.1
-    """lambda_1: L_norm on the refined normals of the target and its first source (0 skips the source pass)."""
-    dfn: float = 0.5
-    """lambda_2: L_dfn in phase 3 (phase 2 trains on L_dfn alone)."""
-    depth_unit: str = "relative"
-    """Depth term of L_gt: 'relative' (ground truth over its masked median) or 'mm'."""
-
-    def __post_init__(self):
-        if self.depth_unit not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit: expected one of {DEPTH_UNITS}, got {self.depth_unit!r}")
-        for name in ("normal", "dfn"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: expected a weight >= 0, got {v}")
-
-
-@dataclass(frozen=True)
-class TrainNRConfig:
-    """One NR training run (three phases)."""
-
-    data: tuple[Path, ...] = ()
-    """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
-    folds: Path | None = None
-    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
-    fold: int = 0
-    """Which fold of --folds."""
-    out: Path = Path("runs/nr")
-    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
-    model: RefineConfig = field(default_factory=RefineConfig)
-    """NR networks and recursion."""
-    tuples: TupleConfig = field(default_factory=TupleConfig)
-    """Frame tuples and the view the networks see (resolution, crop, undistortion)."""
-    weights: NRLossWeights = field(default_factory=NRLossWeights)
-    """Loss weights."""
-    steps: tuple[int, int, int] = (2000, 1000, 1000)
-    """Optimiser steps of phases 1, 2 and 3 (0 skips a phase)."""
-    batch_size: int = 4
-    """Tuples per step."""
-    lr: float = 1e-4
-    """Adam learning rate (a new optimiser per phase)."""
-    init: str = "flat"
-    """Initial depth: 'flat', 'precomputed:DIR' or 'normdepth:CKPT' (see the module docstring)."""
-    light: str = "assumed"
-    # 'assumed': model.mu / profile / light_offset as given; 'sequence': the training sequences' meta.json light
-    """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
-    seed: int = 0
-    """Seed of the weights and the data order."""
-    num_workers: int = 0
-    """DataLoader workers."""
-    device: Device = "auto"
-    """Torch device of the networks (the analytic integrator always solves on the CPU)."""
-    log_every: int = 10
-    """Steps between log lines."""
-    checkpoint_every: int = 200
-    """Steps between checkpoints (and one at each phase end)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
-    checkpoint is refused (as train-nd)."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
-    val_tuples: int = 32
-    """At most this many validation targets (spread evenly)."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard (every loss term, validation metrics, pictures)."""
-    image_every: int = 250
-    """Global steps between TensorBoard pictures (target, depth, normals, error) of a fixed tuple, and at each
-    phase end; 0: none."""
-    amp: bool = True
-    # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)
-    """bfloat16 autocast of the normal net and the neural integrator where the device has bfloat16 units."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format."""
-
-    def __post_init__(self):
-        if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
-            raise ValueError(f"steps: expected three step counts >= 0 (phases 1, 2, 3), got {self.steps}")
-        for name in ("batch_size", "log_every", "checkpoint_every", "val_tuples"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr: expected a positive learning rate, got {self.lr}")
-        if not (self.init == "flat" or self.init.startswith("precomputed:") or self.init.startswith("normdepth:")):
-            raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {self.init!r}")
-        if not isinstance(self.light, str) or not self.light.strip():
-            raise ValueError(f"light: expected 'assumed', 'sequence' or the path of a calibration.json, got {self.light!r}")
-        if isinstance(self.image_every, bool) or not isinstance(self.image_every, int) or self.image_every < 0:
-            raise ValueError(f"image_every: expected an integer >= 0, got {self.image_every!r}")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -33,7 +33,6 @@ from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from simlab.validation import fail, is_int, is_real
 
@@ -419,6 +418,7 @@ def _sample_centreline(bends: _Bends, s: np.ndarray) -> tuple[np.ndarray, ...]:
 
 def _self_approach(points: np.ndarray, s: np.ndarray, cfg: ColonConfig) -> bool:
     """True if two parts of the centreline far apart in arclength come closer than 2 r_max + margin."""
+    from scipy.spatial import cKDTree
     reach = 2 * cfg.max_radius_mm + _SELF_CLEARANCE_MM
     pairs = cKDTree(points).query_pairs(reach, output_type="ndarray")
     if pairs.size == 0:
@@ -470,6 +470,7 @@ def _tube_coords(
     points: np.ndarray, arclength: np.ndarray, centre: np.ndarray, tangent: np.ndarray, normal: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(s, phi, rho) of world points: foot of the perpendicular on the centreline, angle, distance."""
+    from scipy.spatial import cKDTree
     p = np.asarray(points, dtype=np.float64)
     shape = p.shape[:-1]
     p = p.reshape(-1, 3)

@@ -24,8 +24,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from colonorm.layout import KNOWN_VIEW_TYPES
 from simlab.colon import ColonMesh
@@ -185,6 +183,7 @@ class _MeshQuery:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, cap: float) -> None:
+        from scipy.spatial import cKDTree
         self.cap = float(cap)
         self.triangles = vertices[faces]
         self.centroids = self.triangles.mean(axis=1)
@@ -490,6 +489,7 @@ def _rate_limited(wanted: np.ndarray, lo: np.ndarray, hi: np.ndarray, rate: floa
 
 def _blend(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Poses (N, 4, 4) lerped / slerped from ``a`` (w = 0) to ``b`` (w = 1)."""
+    from scipy.spatial.transform import Rotation
     ra, rb = Rotation.from_matrix(a[:, :3, :3]), Rotation.from_matrix(b[:, :3, :3])
     rel = (ra.inv() * rb).as_rotvec()
     rot = (ra * Rotation.from_rotvec(w[:, None] * rel)).as_matrix()

@@ -44,10 +44,7 @@ from colonorm.data.c3vd import VIEW_TYPES, DataError, Sequence, open_sequence
 from colonorm.data.regrid import View, ViewConfig
 from colonorm.layout.meta import linearize_color
 from colonorm.layout.poses import relative_pose
-
-
-UNKNOWN_ENCODINGS = ("linear", "srgb", "gamma")
-"""How :class:`TupleConfig` may read frames of unknown colour encoding ('gamma': 2.2)."""
+from colonorm.configs import TupleConfig, UNKNOWN_ENCODINGS  # noqa: F401  (defined there, torch-free)
 
 
 class ColourReading:
@@ -73,42 +70,6 @@ class ColourReading:
         if self.gains is not None:
             rgb = (rgb / np.float32(self.gains[index])).astype(np.float32)
         return dataclasses.replace(frame, rgb=rgb)
-
-
-@dataclass(frozen=True)
-class TupleConfig:
-    """Frame tuples for training and evaluation."""
-
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
-    view: ViewConfig = field(default_factory=ViewConfig)
-    """Crop, undistortion and resizing to the pinhole view the networks see."""
-    ground_truth: bool = True
-    """Load the target's depth, normals and masks (sources: colour only)."""
-    augment: bool = False
-    """Colour augmentation (rgb_aug; rgb stays untouched)."""
-    jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1)
-    """Brightness, contrast, saturation (factors in 1 +- x) and hue (shift in +- x of a turn), as Monodepth2."""
-    jitter_prob: float = 0.5
-    """Probability that a tuple is colour-augmented (when augment is on)."""
-    linearize: bool = True
-    """Decode each sequence's colour encoding (meta.json) to linear values; off: the values as stored."""
-    unknown_encoding: str = "linear"
-    """Curve of frames of unknown encoding (real C3VD, clinical video): 'linear' (as stored, as the paper), 'srgb' or 'gamma'."""
-    gain_normalize: bool = False
-    """Divide each frame by its recorded exposure gain (off, as in the paper; needs linearize)."""
-
-    def __post_init__(self):
-        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
-            raise ValueError(f"k: expected an integer >= 1, got {self.k!r}")
-        if len(self.jitter) != 4 or any(not (0 <= j < 1) for j in self.jitter[:3]) or not 0 <= self.jitter[3] <= 0.5:
-            raise ValueError(f"jitter: expected (brightness, contrast, saturation) in [0, 1) and hue in [0, 0.5], got {self.jitter}")
-        if not 0 <= self.jitter_prob <= 1:
-            raise ValueError(f"jitter_prob: expected a probability in [0, 1], got {self.jitter_prob}")
-        if self.unknown_encoding not in UNKNOWN_ENCODINGS:
-            raise ValueError(f"unknown_encoding: expected one of {', '.join(UNKNOWN_ENCODINGS)}, got {self.unknown_encoding!r}")
-        if self.gain_normalize and not self.linearize:
-            raise ValueError("gain_normalize: expected linearize on (a gain divides linear values, not encoded ones)")
 
 
 def color_jitter(images: torch.Tensor, brightness: float, contrast: float, saturation: float, hue: float) -> torch.Tensor:

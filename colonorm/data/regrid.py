@@ -35,32 +35,7 @@ import numpy as np
 
 from colonorm.cameras import Camera, OmniCamera, PinholeCamera
 from colonorm.data.c3vd import DataError, Frame
-
-DEPTH_MODES = ("tangent", "nearest")
-
-
-@dataclass(frozen=True)
-class ViewConfig:
-    """How frames are re-gridded to the pinhole view the networks see."""
-
-    resolution: tuple[int, int] | None = (320, 256)
-    """Output (width, height) in pixels; None keeps the (cropped) native size."""
-    fov_deg: float = 100.0
-    """Horizontal field of view (degrees) of the pinhole an omnidirectional camera is undistorted to; a pinhole camera keeps its own."""
-    crop: tuple[int, int, int, int] | None = None
-    """(x0, y0, width, height) crop of the native image, applied before undistortion or resizing."""
-    depth_mode: str = "tangent"
-    """Depth re-gridding: 'tangent' (nearest pixel moved along its tangent plane onto the new ray) or 'nearest' (nearest pixel's z as is)."""
-
-    def __post_init__(self):
-        if self.resolution is not None and (len(self.resolution) != 2 or any(int(v) != v or v < 2 for v in self.resolution)):
-            raise ValueError(f"resolution: expected (width, height) integers >= 2, got {self.resolution}")
-        if not (0.0 < self.fov_deg < 180.0):
-            raise ValueError(f"fov_deg: expected 0 < fov_deg < 180, got {self.fov_deg}")
-        if self.crop is not None and (len(self.crop) != 4 or self.crop[2] < 2 or self.crop[3] < 2 or min(self.crop[:2]) < 0):
-            raise ValueError(f"crop: expected (x0, y0, width, height) with x0, y0 >= 0 and a size >= 2, got {self.crop}")
-        if self.depth_mode not in DEPTH_MODES:
-            raise ValueError(f"depth_mode: expected one of {DEPTH_MODES}, got {self.depth_mode!r}")
+from colonorm.configs import DEPTH_MODES, ViewConfig  # noqa: F401  (defined there, torch-free)
 
 
 class Regrid:

@@ -29,50 +29,9 @@ from torch import nn
 
 from colonorm.geometry import check_images, check_intrinsics, face_camera, invert_rigid, rays, resize_intrinsics, unit
 from colonorm.models.resnet import NUM_CH_ENC, ResNet18Encoder
+from colonorm.configs import ModelConfig  # noqa: F401  (defined there, torch-free)
 
 NUM_CH_DEC = (16, 32, 64, 128, 256)
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """The networks' hyper-parameters."""
-
-    min_depth_mm: float = 1.0
-    """Depth at sigmoid 1 (mm)."""
-    max_depth_mm: float = 100.0
-    """Depth at sigmoid 0 (mm); 100 mm is the range of the C3VD depth encoding."""
-    normals: bool = True
-    """Build the normal decoder (False: the Monodepth2 baseline)."""
-    num_scales: int = 4
-    """Depth output scales 0..num_scales-1 (scale s at 1/2^s of the input size)."""
-    normal_scales: int = 1
-    # L_init uses full-resolution normals only (colonorm.losses): coarser normal heads would stay untrained
-    # (and DistributedDataParallel would find unused parameters)
-    """Normal output scales 0..normal_scales-1."""
-    normal_head: str = "decoder"
-    # 'decoder': a second full Monodepth2 decoder on the shared encoder; 'shared': a 3x3 convolution on the
-    # depth decoder's full-resolution features (the same trunk for both, ~no extra inference time; scale 0 only)
-    """Normal head: 'decoder' (the paper's separate normal decoder) or 'shared' (a convolution on the depth decoder)."""
-    pose_translation_mm: float = 30.0
-    # (choice) 30, not Monodepth2's 1 (its metres read as mm): with 1 the initial translations (~1e-3 mm) give
-    # the depth network almost no gradient (~100x less than the pose network's), rotation alone explains the
-    # flow, and smoothness collapses the depth to a constant; 30 avoided that on simulated colons
-    # (benchmarks/enface_vs_barrel.py)
-    """mm of translation per unit of the pose head's (x0.01) output (Monodepth2: 1; see the README)."""
-
-    def __post_init__(self):
-        if not (0 < self.min_depth_mm < self.max_depth_mm):
-            raise ValueError(f"min_depth_mm, max_depth_mm: expected 0 < min < max, got {self.min_depth_mm}, {self.max_depth_mm}")
-        if not 1 <= self.num_scales <= 5:
-            raise ValueError(f"num_scales: expected 1..5, got {self.num_scales}")
-        if not 1 <= self.normal_scales <= 5:
-            raise ValueError(f"normal_scales: expected 1..5, got {self.normal_scales}")
-        if self.normal_head not in ("decoder", "shared"):
-            raise ValueError(f"normal_head: expected 'decoder' or 'shared', got {self.normal_head!r}")
-        if self.normal_head == "shared" and self.normal_scales != 1:
-            raise ValueError(f"normal_scales: the shared normal head predicts scale 0 only, got {self.normal_scales}")
-        if not self.pose_translation_mm > 0:
-            raise ValueError(f"pose_translation_mm: expected > 0, got {self.pose_translation_mm}")
 
 
 # ----------------------------------------------------------------------------------------------
