@@ -550,8 +550,8 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
              refiner_iterations: tuple[int, ...], names: tuple[str, ...]) -> list[_Method]:
     """The table's rows, checked before anything is written: prediction folders, then checkpoints,
     then each refiner with each iteration count, named by ``names`` or by their folders."""
-    from colonorm.train import load_checkpoint
-    from colonorm.train_nr import load_refiner
+    from colonorm.models.io import load_checkpoint
+    from colonorm.models.io import load_refiner
 
     for c in checkpoints:
         if not c.is_file():

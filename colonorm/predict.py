@@ -33,7 +33,7 @@ from colonorm.files import FolderError, OwnedFolder
 from colonorm.layout import tiff_bytes
 from colonorm.precision import choose_precision
 from colonorm.run import Device, pick_device
-from colonorm.train import load_checkpoint
+from colonorm.models.io import load_checkpoint
 
 if TYPE_CHECKING:  # pragma: no cover
     from colonorm.data.regrid import ViewConfig
@@ -260,7 +260,7 @@ def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True, device
     import dataclasses
 
     from colonorm.data.regrid import ViewConfig
-    from colonorm.train_nr import load_refiner, load_refiner_file
+    from colonorm.models.io import load_refiner, load_refiner_file
 
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations: expected an integer >= 1, got {iterations!r}")

@@ -30,10 +30,8 @@ from torch.utils.data import Dataset
 from colonorm.layout.codecs import parse_json
 from colonorm.files import CheckpointError, FolderError, OwnedFolder, file_sha256, git_revision, load_torch_file, torch_bytes, versions
 from colonorm.configs import Device  # noqa: F401  (defined there, torch-free)
+from colonorm.models.io import CHECKPOINT, CHECKPOINT_VERSION  # noqa: F401  (defined there)
 
-CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_VERSION = 1
-"""Format version of every checkpoint and model file a colonorm training writes."""
 UNITS = "mm, radians; OpenCV camera frame; z-depth"
 
 DEVICES: tuple[str, ...] = get_args(Device)

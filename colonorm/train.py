@@ -76,6 +76,7 @@ from colonorm.configs import (  # noqa: F401  (defined there, torch-free)
     _LEGACY_DEFAULTS, _LEGACY_WEIGHTS, CLI_DESCRIPTION, PRESET_DEFAULTS, PRESETS, TrainConfig, _preset_in, config_from_cli,
     config_from_dict, config_to_dict, preset_config, upgrade_config_dict,
 )
+from colonorm.models.io import load_checkpoint  # noqa: F401  (defined there)
 
 TOOL = "colonorm train-nd"
 # fields that may differ between a run and its resumption
@@ -509,27 +510,6 @@ def _train_step(run: _Optimisation, batch: dict, weights: InitLossWeights, offse
     run.opt.step()
     run.sched.step()
     return terms.as_floats()
-
-
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:
-    """(model in eval mode, its resolved training config, step) from a ``checkpoint.pt`` of :func:`train_nd`.
-
-    Loaded with ``weights_only=True``; a missing, corrupt or foreign file is a :class:`CheckpointError` naming it."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint: {path} does not exist (expected OUT/{CHECKPOINT} of colonorm train-nd)")
-    ck = load_torch_file(path, "checkpoint", map_location=device)
-    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck or "step" not in ck:
-        raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model', 'config' and 'step' entries)")
-    try:
-        cfg = config_from_dict(parse_json(ck["config"], f"{path}: config"))
-        model = NormDepth(cfg.model)
-        model.load_state_dict(ck["model"])
-        step = int(ck["step"])
-    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"checkpoint: {path} does not hold a usable train-nd model ({first[:160]})") from None
-    return model.to(device).eval(), cfg, step
 
 
 def _stop_requested(stop: Interruptible, ctx: "_Dist") -> bool:

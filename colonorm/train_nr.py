@@ -106,10 +106,10 @@ from colonorm.run import (
     write_run_config,
 )
 from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig  # noqa: F401  (defined there, torch-free)
+from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
-LEGACY_LIGHT_SOURCE = "assumed (saved before train-nr recorded its light: the model config's mu, 2.0 unless set)"
 InitFn = Callable[[dict, bool], tuple]
 
 
@@ -151,14 +151,6 @@ def resolve_light(spec: str, dataset, model: RefineConfig) -> LightModel:
                       source=light.source)
 
 
-def recorded_light(config: dict, path) -> LightModel:
-    """The light a saved NR model assumed: its ``light_model`` record, or for a model saved before
-    the record, the light of its model config (the behaviour it had; source :data:`LEGACY_LIGHT_SOURCE`)."""
-    if "light_model" in config:
-        return LightModel.from_dict(config["light_model"], f"model: {path}: light_model")
-    return LightModel.of(config_from_dict(config["model"]), LEGACY_LIGHT_SOURCE)
-
-
 # ----------------------------------------------------------------------------------------------
 # Initialisation
 # ----------------------------------------------------------------------------------------------
@@ -167,7 +159,7 @@ def recorded_light(config: dict, path) -> LightModel:
 def normdepth_init(checkpoint: Path, device: str = "cpu") -> InitFn:
     """"ND init": a ``colonorm train-nd`` checkpoint predicts the initial depth (and normals, when it
     has a normal decoder) of each frame at the tuple's own resolution (frozen, no gradients)."""
-    from colonorm.train import load_checkpoint
+    from colonorm.models.io import load_checkpoint
 
     model, _, _ = load_checkpoint(checkpoint, device)
     model.eval()
@@ -592,8 +584,7 @@ class _NRRun:
                 self.events.close()
         plot_nr_curves(read_log(self.folder.path / "log.jsonl"), folder=self.folder)
         set_phase(self.model, 3)
-        self.folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": self.model.state_dict(),
-                                                         "config": self.resolved, "data": self.data}))
+        self.folder.write_bytes("model.pt", refiner_bytes(self.model, self.resolved, self.data))
         return self.summary()
 
     def _phase(self, stop: Interruptible, bar, t0: float) -> None:
@@ -671,30 +662,6 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
     sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
     summary = fit_nr(cfg)
     print(json.dumps(summary, indent=2))
-
-
-def load_refiner_file(path: str | Path, device: str = "cpu") -> dict:
-    """The dict saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`, loaded with
-    ``weights_only=True``; :class:`CheckpointError` naming the file when it is not one."""
-    ckpt = load_torch_file(path, "model", map_location=device)
-    if not isinstance(ckpt, dict) or "model" not in ckpt or not isinstance(ckpt.get("config"), dict) or "model" not in ckpt["config"]:
-        raise CheckpointError(f"model: {path} is not a colonorm train-nr model (expected model.pt of colonorm train-nr)")
-    return ckpt
-
-
-def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
-    """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`,
-    with ``light`` the light it recorded (:func:`recorded_light`); config fields added since it was
-    saved take the values it was trained with (:data:`colonorm.models.refine.LEGACY_FIELDS`)."""
-    ckpt = load_refiner_file(path, device)
-    try:
-        mcfg = config_from_dict(ckpt["config"]["model"])
-        model = NormalDepthRefiner(mcfg, light=recorded_light(ckpt["config"], path)).to(device)
-        model.load_state_dict(ckpt["model"])
-    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"model: {path} does not hold a usable train-nr model ({first[:160]})") from None
-    return model
 
 
 __all__ = ["LEGACY_LIGHT_SOURCE", "NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",
