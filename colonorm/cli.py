@@ -90,12 +90,9 @@ def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
 
 
 def commands() -> dict:
-    """Every subcommand: the data tools here, and the training, prediction and evaluation entry points."""
-    from colonorm.evaluate import evaluate
-    from colonorm.predict import predict, predict_nr
-    from colonorm.train import train_nd
-    from colonorm.train_nr import train_nr
-    from colonorm.view import view
+    """Every subcommand: the data tools here, and the training, prediction and evaluation entry points
+    (:mod:`colonorm.commands`: none of them imports torch before it runs)."""
+    from colonorm.commands import evaluate, predict, predict_nr, train_nd, train_nr, view
 
     return {"folds": folds, "inspect": inspect, "train-nd": train_nd, "train-nr": train_nr, "predict": predict,
             "predict-nr": predict_nr, "evaluate": evaluate, "view": view}
@@ -105,7 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     with one_line_errors("colonorm"):  # json.JSONDecodeError is a ValueError
         if argv[:1] == ["train-nd"]:  # the --preset gives the defaults of every other flag
-            from colonorm.train import config_from_cli, train_nd
+            from colonorm.commands import train_nd
+            from colonorm.configs import config_from_cli
 
             train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
             return

@@ -61,6 +61,7 @@ from colonorm.metrics import (
 from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
 from colonorm.report import EvaluationError, markdown, summaries
 from colonorm.configs import EvalSettings, POSE_SOURCES  # noqa: F401  (defined there, torch-free)
+from colonorm.commands import evaluate  # noqa: F401  (the command; its work is run_evaluate)
 
 CACHE_VERSION = 2
 TOOL = "colonorm evaluate"
@@ -449,7 +450,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     return root
 
 
-def evaluate(
+def run_evaluate(
     data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")],
     folds: Path,
     predictions: tuple[Path, ...] = (),
@@ -466,29 +467,7 @@ def evaluate(
     amp: bool = True,
     device: Literal["auto", "cpu", "cuda"] = "auto",
 ) -> dict:
-    """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
-
-    Every test sequence of every fold is evaluated for every method. Writes OUT/table1.md,
-    OUT/results.json (all numbers and provenance), OUT/report.html (both, the figures and a 3-D view, for a
-    browser), OUT/meshes/ and OUT/figures/. Returns the results.
-
-    Args:
-        data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
-        folds: Folds JSON (colonorm folds); each fold's "test" sequences are evaluated.
-        predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
-        out: Output folder.
-        checkpoints: colonorm train-nd checkpoints, each predicting every test sequence into OUT/predictions/<name>/.
-        refiners: colonorm train-nr models (OUT/model.pt), each run from its training's init with every refiner_iterations.
-        refiner_iterations: NR iterations per refiner row ("n x NR").
-        names: Method names, per prediction folder, checkpoint, then refiner and count (default: the folder names).
-        settings: Metric, fusion, Chamfer and coverage settings.
-        poses: Poses that fuse every row for the Chamfer distance: ground-truth (default) or predicted (the rows' pose.txt).
-        figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
-        figure_frames: Depth/error figures per sequence (evenly spaced frames).
-        progress: Show progress bars.
-        amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
-        device: Device the checkpoints and refiners run on: 'auto' (CUDA when present), 'cpu' or 'cuda'.
-    """
+    """:func:`colonorm.commands.evaluate` (its arguments and help are there)."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()

@@ -34,6 +34,7 @@ from colonorm.layout import tiff_bytes
 from colonorm.precision import choose_precision
 from colonorm.run import Device, pick_device
 from colonorm.models.io import load_checkpoint
+from colonorm.commands import predict, predict_nr  # noqa: F401  (the commands; predict's work is run_predict)
 
 if TYPE_CHECKING:  # pragma: no cover
     from colonorm.data.regrid import ViewConfig
@@ -98,31 +99,11 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
 
 
 @torch.no_grad()
-def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
+def run_predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
             inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
             fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
             batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
-    """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
-
-    Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
-    omnidirectional C3VD camera is undistorted as in training).
-
-    Args:
-        checkpoint: OUT/checkpoint.pt of colonorm train-nd.
-        inputs: A sequence folder (C3VD layout; only NNNN_color.png is needed with meta.json) or a video file.
-        out: Output folder (created).
-        fx: Video only: focal length x of the video's pixels.
-        fy: Video only: focal length y.
-        cx: Video only: principal point x.
-        cy: Video only: principal point y.
-        every: Video only: keep every N-th frame.
-        count: Video only: keep this many frames spread over the video instead.
-        batch_size: Frames per network pass.
-        device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
-        strip_frames: Frames shown in strip.png.
-        overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
-        amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
-    """
+    """:func:`colonorm.commands.predict` (its arguments and help are there)."""
     from colonorm.data.regrid import View, ViewConfig
 
     dev = pick_device(device)
@@ -288,25 +269,4 @@ def load_nr_predictor(model: Path, iterations: int = 1, amp: bool = True, device
     return NRPredictor(Path(model), iterations, refiner, dataclasses.replace(refiner.cfg, iterations=iterations), init, nd,
                        view_cfg, precision, dev, colour)
 
-
-def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],
-               sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], out: Path,
-               iterations: int = 1, overwrite: bool = False, amp: bool = True, device: Device = "auto") -> Path:
-    """Predict the depth of every frame of a sequence folder with a train-nr model (ITERATIONS x NR).
-
-    The refinement starts as the model was trained: from its NormDepth checkpoint (``--init normdepth:CKPT``)
-    or flat; frames are seen in the NR training's view. Writes float32 ``NNNN_depth.tiff`` (mm, in that
-    view) and ``predict.json`` (the model, the iterations, the init, the light the model assumes, the
-    view's intrinsics) into OUT.
-
-    Args:
-        model: OUT/model.pt (or checkpoint.pt) of colonorm train-nr.
-        sequence: A sequence folder (C3VD layout).
-        out: Output folder (created).
-        iterations: NR iterations at every scale.
-        overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
-        amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
-        device: 'auto' (CUDA when present), 'cpu' or 'cuda'.
-    """
-    return load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
 

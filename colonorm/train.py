@@ -77,6 +77,7 @@ from colonorm.configs import (  # noqa: F401  (defined there, torch-free)
     config_from_dict, config_to_dict, preset_config, upgrade_config_dict,
 )
 from colonorm.models.io import load_checkpoint  # noqa: F401  (defined there)
+from colonorm.commands import train_nd  # noqa: F401  (the command; its work is run_train_nd)
 
 TOOL = "colonorm train-nd"
 # fields that may differ between a run and its resumption
@@ -267,15 +268,8 @@ class _Dist:
             dist.destroy_process_group()
 
 
-def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
-    """Train NormDepth, its "- L_norm" ablation or Monodepth2 self-supervised on frame tuples.
-
-    Run it under ``torchrun --nproc_per_node N -m colonorm.train ...`` for DistributedDataParallel
-    (gloo on CPU, nccl on CUDA); --batch-size is per process.
-
-    Args:
-        cfg: The training configuration (see each option).
-    """
+def run_train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
+    """:func:`colonorm.commands.train_nd` (its arguments and help are there)."""
     t_start = time.perf_counter()
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)

@@ -107,6 +107,7 @@ from colonorm.run import (
 )
 from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig  # noqa: F401  (defined there, torch-free)
 from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
+from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
@@ -651,17 +652,6 @@ class _NRRun:
             values = {k: v for k, v in record.items() if k not in ("phase", "step", "global_step", "time_s")}
             self.events.scalars(record["global_step"], {f"phase{record['phase']}": values})
             self.events.flush()
-
-
-def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
-    """Train NR (normal-depth refinement) in its three phases on sequences with ground truth.
-
-    Writes config.json, log.jsonl, checkpoint.pt, model.pt and loss_curves.png into the output folder.
-
-    --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
-    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
-    summary = fit_nr(cfg)
-    print(json.dumps(summary, indent=2))
 
 
 __all__ = ["LEGACY_LIGHT_SOURCE", "NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",

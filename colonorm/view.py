@@ -47,6 +47,7 @@ import numpy as np
 import tyro
 
 from colonorm.metrics import _Named
+from colonorm.commands import MIN_POINTS, view  # noqa: F401  (the command; its work is run_view)
 
 POSE_READINGS = ("as-stored", "row-major", "inverted")
 """How the poses are read: as stored (``world_T_cam``, pose.txt column-major); ``row-major``: each
@@ -55,8 +56,6 @@ lost to the bottom row); ``inverted``: each pose inverted, as if the file held `
 MESH_CHOICES = ("auto", "gt", "fused", "none")
 REFERENCE_POINTS = 250_000
 """At most this many points of frame ``i - 1`` (a regular pixel stride) are searched for frame ``i``'s neighbours."""
-MIN_POINTS = 100
-"""Default least number of depth points in each frame of a measured pair (fewer: the pair is skipped)."""
 
 
 class ViewError(ValueError):
@@ -708,35 +707,13 @@ def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes 
 # ----------------------------------------------------------------------------------------------
 
 
-def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
+def run_view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
          prediction: Path | None = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
          screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
          points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
          compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
          point_size: float = 3.0, min_points: int = MIN_POINTS) -> ViewGeometry:
-    """Show a sequence in 3-D (camera path, frustums, back-projected depth, mesh) and print its frame-to-frame consistency.
-
-    The consistency is the median distance (mm) from each shown frame's back-projected depth to the
-    frame before it (nearest neighbour): a fraction of a mm when poses, camera and depth agree, millimetres
-    when the poses are read wrongly (--compare-poses) or the intrinsics are wrong.
-
-    Args:
-        sequence: A sequence folder (C3VD layout: simlab output or real C3VD).
-        every: Show every N-th frame.
-        prediction: Also show this folder of predicted NNNN_depth.tiff (colonorm predict's output).
-        mesh: Surface shown: auto (ground truth, else fused), gt, fused (TSDF of the shown frames) or none.
-        screenshot: Write the picture to this PNG off-screen instead of opening a window (not inside a folder
-            holding a manifest.jsonl: simlab and colonorm own those).
-        overwrite: Replace an existing SCREENSHOT.
-        size: Picture size (width height) in pixels.
-        points_per_frame: About this many depth points per shown frame.
-        poses: Read the poses as-stored, row-major (transposed) or inverted (to see what a wrong reading looks like).
-        compare_poses: Also print the consistency under every pose reading.
-        voxel_mm: Voxel size of the fused mesh.
-        frustum_mm: Edge length of the frustums in mm; None: a quarter of the median distance to the points.
-        point_size: Size of the depth points in pixels.
-        min_points: Measure a frame pair only when both frames have at least this many depth points (else skip it).
-    """
+    """:func:`colonorm.commands.view` (its arguments and help are there)."""
     if screenshot is not None:
         _check_screenshot(screenshot, overwrite)
     elif not has_display():
