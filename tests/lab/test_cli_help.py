@@ -83,3 +83,64 @@ def test_subcommands_are_listed_with_one_short_line(tool):
     assert set(lines) == {s for t, s in SUBCOMMANDS if t == tool}
     bad = {n: t for n, t in lines.items() if len(t) > MAX_HELP or MARKUP.search(t) or "Returns" in t or t.count(". ") > 0}
     assert not bad, bad
+
+
+HEAVY = ("torch", "kornia", "mitsuba", "drjit", "scipy")
+REFUSED = [("colonorm", "--no-such-flag"), ("colonorm", "predict", "--no-such-flag"), ("colonorm", "train-nd", "--steps", "many"),
+           ("colonorm", "train-nr", "--lr", "fast"), ("colonorm", "evaluate", "d", "--folds", "f", "--figure-frames", "x"),
+           ("colonorm", "view", "s", "--every", "x"), ("simlab", "render", "barrel", "--spp", "x"), ("simlab", "calibrate", "--nope"),
+           ("simlab", "dataset", "s.toml", "--workers", "x"), ("simlab", "--nope")]
+HELPS = [(t,) for t in ("colonorm", "simlab")] + [tuple(a) for a in SUBCOMMANDS] + [("simlab", "render", "barrel"),
+                                                                                    ("colonorm", "train-nd", "--preset", "monodepth2")]
+LOADED = """
+import contextlib, io, json, sys
+out = {}
+for tool, *argv in json.loads(sys.argv[1]):
+    main = __import__(f"{tool}.cli", fromlist=["main"]).main
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+        try:
+            main(argv)
+            code = 0
+        except SystemExit as e:
+            code = e.code
+    out[" ".join([tool, *argv])] = [code, sorted(m for m in %r if m in sys.modules)]
+print(json.dumps(out))
+""" % (HEAVY,)
+
+
+def loaded_after(cases) -> dict:
+    """``"tool argv..."`` -> (exit status, the heavy modules loaded so far) of each case run in one fresh interpreter, in order."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.lab.test_readme_commands import ROOT
+
+    res = subprocess.run([sys.executable, "-c", LOADED, json.dumps(cases)], capture_output=True, text=True, cwd=ROOT,
+                         env={**__import__("os").environ, "PYTHONPATH": str(ROOT), "COLUMNS": "80"}, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.splitlines()[-1])
+
+
+def test_help_and_refusals_load_neither_torch_nor_mitsuba():
+    """Oracle: ``sys.modules`` of a fresh interpreter after each ``--help`` (exit 0) and each refused command
+    line (exit 2): no torch, kornia, mitsuba, drjit or scipy (they load only in the code that computes)."""
+    cases = [[*h, "--help"] for h in HELPS] + [list(r) for r in REFUSED]
+    got = loaded_after(cases)
+    codes = {k: v[0] for k, v in got.items()}
+    assert all(codes[" ".join(c)] == (0 if c[-1] == "--help" else 2) for c in cases), codes
+    heavy = {k: v[1] for k, v in got.items() if v[1]}
+    assert not heavy, heavy
+
+
+def test_every_flag_listed_before_is_still_listed(monkeypatch):
+    """Oracle: the flags each subcommand's --help listed when the commands lived in the torch modules
+    (tests/lab/cli_flags.json, cut from that help with :func:`flag_helps`): the same flags, the same help."""
+    import json
+    from pathlib import Path
+
+    before = json.loads((Path(__file__).with_name("cli_flags.json")).read_text())
+    assert set(before) == {" ".join(a) for a in SUBCOMMANDS}
+    for argv in SUBCOMMANDS:
+        now = flag_helps(help_of(list(argv), monkeypatch))
+        assert now == before[" ".join(argv)], argv

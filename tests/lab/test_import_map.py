@@ -27,7 +27,10 @@ MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonor
          "colonorm.recon")
 MODELS_DATA = ("colonorm.models", "colonorm.data")
 RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.predict", "colonorm.evaluate",
-             "colonorm.report", "colonorm.view", "colonorm.cli")
+             "colonorm.report", "colonorm.view", "colonorm.cli", "colonorm.commands")
+TRAINING = ("colonorm.train", "colonorm.train_nr")
+INFERENCE = ("colonorm.predict", "colonorm.evaluate", "colonorm.view")
+TORCH_FREE = ("colonorm.configs", "colonorm.commands", "colonorm.cli")  # what --help of every command loads
 MITSUBA = ("mitsuba", "drjit")
 FILE_CODECS = ("cv2", "tifffile", "trimesh")  # what the layout's PNG, TIFF and mesh codecs load when called
 STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
@@ -134,6 +137,20 @@ RULES = {
     "maths-below-models": Rule("the maths modules (geometry, lightfield, losses, integrate, metrics, recon) never import "
                                "colonorm.models, colonorm.data or the run layer",
                                lambda m: under(m, *MATHS), lambda n: under(n, *MODELS_DATA, *RUN_LAYER)),
+    "inference-no-training": Rule("colonorm/predict.py, evaluate.py and view.py never import the training modules "
+                                  "(train, train_nr): models are read through colonorm.models.io",
+                                  lambda m: m in INFERENCE, lambda n: under(n, *TRAINING)),
+    "configs-below-everything": Rule("colonorm/configs.py imports the standard library, tyro, colonorm.layout and "
+                                     "colonorm.metrics only",
+                                     lambda m: m == "colonorm.configs",
+                                     lambda n: not (n.split(".")[0] in STDLIB or under(n, "tyro", "colonorm.layout", "colonorm.metrics"))),
+    "cli-torch-free-on-import": Rule("colonorm/configs.py, commands.py and cli.py import neither torch nor the modules "
+                                     "that compute with it (what importing them loads: --help stays instant)",
+                                     lambda m: m in TORCH_FREE,
+                                     lambda n: under(n, "torch", "kornia", "scipy", *MITSUBA, *MODELS_DATA, *TRAINING, *INFERENCE,
+                                                     "colonorm.run", "colonorm.recon", "colonorm.losses", "colonorm.lightfield",
+                                                     "colonorm.geometry", "colonorm.integrate"),
+                                     lazy_too=False),
     "models-data-below-run": Rule("colonorm/models/ and colonorm/data/ never import the run layer "
                                   "(run, train, train_nr, predict, evaluate, report, view, cli)",
                                   lambda m: under(m, *MODELS_DATA), lambda n: under(n, *RUN_LAYER)),
@@ -185,6 +202,12 @@ def test_the_checker_flags_what_the_rules_forbid():
     assert check(RULES["layout-numpy-only"], "import json\nimport numpy.linalg\nfrom .codecs import DataError\n",
                  "colonorm.layout.fake") == []
     assert len(check(RULES["colonorm-package"], "import numpy\n", "colonorm", is_package=True)) == 1
+    assert len(check(RULES["inference-no-training"], "def f():\n    from colonorm.train import load_checkpoint\n",
+                     "colonorm.predict")) == 1
+    assert check(RULES["inference-no-training"], "from colonorm.models.io import load_checkpoint\n", "colonorm.evaluate") == []
+    assert len(check(RULES["cli-torch-free-on-import"], "from colonorm.data.folds import find_sequences\n", "colonorm.cli")) == 1
+    assert check(RULES["cli-torch-free-on-import"], "def f():\n    import torch\n", "colonorm.commands") == []
+    assert len(check(RULES["configs-below-everything"], "import numpy\n", "colonorm.configs")) == 1
     assert check(RULES["simlab-no-torch"], "import torchvision_like_name\n", "simlab.fake") == []  # a prefix is not a package
 
 
@@ -192,6 +215,7 @@ def test_the_tree_is_read_whole(tree):
     found, modules = tree
     assert len(modules) >= 50 and len(found) > 500, (len(modules), len(found))
     for name in ("simlab.render", "simlab.sequence", "colonorm.layout.codecs", "colonorm.files", "colonorm.clitools",
+                 "colonorm.configs", "colonorm.models.io",
                  "colonorm.data", "colonorm.models.normdepth", *MATHS, *RUN_LAYER):
         assert name in modules.values(), name
     assert any(imp.lazy for imp in found) and any(not imp.lazy for imp in found)
@@ -200,6 +224,7 @@ def test_the_tree_is_read_whole(tree):
         assert bound, f"{key}: applies to no module"
     counts = {key: sum(rule.applies(m) for m in modules.values()) for key, rule in RULES.items()}
     assert counts["maths-below-models"] == len(MATHS) and counts["files-colonorm"] == 2 and counts["colonorm-package"] == 1
+    assert counts["inference-no-training"] == len(INFERENCE) and counts["cli-torch-free-on-import"] == len(TORCH_FREE)
     assert counts["simlab-no-torch"] >= 15 and counts["models-data-below-run"] >= 8 and counts["layout-no-torch"] >= 5
 
 
