@@ -355,7 +355,10 @@ class FusionConfig:
     def margin(self) -> float:
         return self.trunc_mm + 2 * self.voxel_mm if self.margin_mm is None else self.margin_mm
 
-    def torch_device(self) -> torch.device:
+    def torch_device(self):
+        """The torch device fusion runs on (torch is loaded here, not when the settings are made)."""
+        import torch
+
         if self.device == "auto":
             return torch.device("cuda" if torch.cuda.is_available() else "cpu")
         try:

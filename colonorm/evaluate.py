@@ -33,23 +33,18 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 from pathlib import Path
 
 import numpy as np
 import tyro
 
-from colonorm.data.regrid import ViewConfig
 from colonorm.files import OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
 from colonorm.layout.codecs import read_json
 from colonorm.metrics import (
     DEPTH_METRICS,
-    AlignConfig,
-    ChamferConfig,
-    CoverageConfig,
-    DepthMetricConfig,
     MetricError,
     align_and_chamfer,
     align_trajectories,
@@ -58,7 +53,7 @@ from colonorm.metrics import (
     pose_metrics,
     summarize,
 )
-from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
+from colonorm.recon import ReconError, coloured_coverage_mesh, fuse, write_ply
 from colonorm.report import EvaluationError, markdown, summaries
 from colonorm.configs import EvalSettings, POSE_SOURCES  # noqa: F401  (defined there, torch-free)
 from colonorm.commands import evaluate  # noqa: F401  (the command; its work is run_evaluate)

@@ -8,7 +8,6 @@ wrappers hold only the weights. Shapes follow :mod:`colonorm.geometry`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import kornia
 import torch

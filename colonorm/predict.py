@@ -100,9 +100,9 @@ def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:
 
 @torch.no_grad()
 def run_predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
-            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
-            fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
-            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
+                inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
+                fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
+                batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True) -> PredictResult:
     """:func:`colonorm.commands.predict` (its arguments and help are there)."""
     from colonorm.data.regrid import View, ViewConfig
 

@@ -15,7 +15,6 @@ through. Runs on CUDA when present (``FusionConfig.device``).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass
 

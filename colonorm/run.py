@@ -21,7 +21,7 @@ import json
 import random
 import sys
 from pathlib import Path
-from typing import Iterator, Literal, get_args
+from typing import Iterator, get_args
 
 import numpy as np
 import torch

@@ -30,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Callable, Literal
+from typing import Annotated, Callable
 
 import numpy as np
 import torch
@@ -44,17 +44,15 @@ from colonorm.files import (
     Interruptible,
     OwnedFolder,
     ignore_interrupts,
-    load_torch_file,
     one_line_errors,
 )
 from colonorm.events import EventLog
 from colonorm.layout.codecs import parse_json
-from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
-from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
+from colonorm.losses import InitLossWeights, init_loss
+from colonorm.models import NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
-    Device,
     SeededItems,
     ValidationScore,
     checkpoint_bytes,

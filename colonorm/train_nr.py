@@ -58,27 +58,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Callable
 
 import numpy as np
 import torch
-import tyro
 from torch.utils.data import DataLoader, Dataset
 
-from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+from colonorm.data.dataset import FrameTupleDataset
 from colonorm.files import (
-    CheckpointError,
     Interruptible,
     Interrupted,
     OwnedFolder,
     ignore_interrupts,
-    load_torch_file,
-    torch_bytes,
 )
 from colonorm.events import EventLog
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
@@ -87,8 +82,6 @@ from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
-    CHECKPOINT_VERSION,
-    Device,
     ValidationScore,
     checkpoint_bytes,
     data_record,

@@ -708,11 +708,11 @@ def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes 
 
 
 def run_view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
-         prediction: Path | None = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
-         screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
-         points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
-         compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
-         point_size: float = 3.0, min_points: int = MIN_POINTS) -> ViewGeometry:
+             prediction: Path | None = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
+             screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
+             points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
+             compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
+             point_size: float = 3.0, min_points: int = MIN_POINTS) -> ViewGeometry:
     """:func:`colonorm.commands.view` (its arguments and help are there)."""
     if screenshot is not None:
         _check_screenshot(screenshot, overwrite)

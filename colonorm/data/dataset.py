@@ -41,7 +41,7 @@ import torch
 from torch.utils.data import Dataset
 
 from colonorm.data.c3vd import VIEW_TYPES, DataError, Sequence, open_sequence
-from colonorm.data.regrid import View, ViewConfig
+from colonorm.data.regrid import View
 from colonorm.layout.meta import linearize_color
 from colonorm.layout.poses import relative_pose
 from colonorm.configs import TupleConfig, UNKNOWN_ENCODINGS  # noqa: F401  (defined there, torch-free)

@@ -72,7 +72,7 @@ from torch import nn
 
 from colonorm.geometry import check_depth, check_intrinsics, check_tensor, face_camera, normals_from_depth, rays, resize_intrinsics, unit
 from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
-from colonorm.lightfield import PROFILES, LightModel, light_field
+from colonorm.lightfield import LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
 from colonorm.configs import INTEGRATORS, NORMAL_INPUTS, RefineConfig  # noqa: F401  (defined there, torch-free)
 
@@ -475,7 +475,7 @@ class NormalDepthRefiner(nn.Module):
     """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator` (each a :class:`StepNets` pair
     with ``cfg.separate_first_scale``), the analytic integrator's factor cache, the
     :class:`RefineConfig` and ``light``, the :class:`colonorm.lightfield.LightModel` it assumes (from
-    ``cfg``; :func:`colonorm.train_nr.load_refiner` sets the recorded one); ``forward`` is :func:`refine`.
+    ``cfg``; :func:`colonorm.models.io.load_refiner` sets the recorded one); ``forward`` is :func:`refine`.
 
     ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None, precision=FLOAT32)``;
     ``integrator`` overrides ``cfg.integrator`` ('neural' or 'analytic').
