@@ -141,9 +141,10 @@ RULES = {
                                   "(train, train_nr): models are read through colonorm.models.io",
                                   lambda m: m in INFERENCE, lambda n: under(n, *TRAINING)),
     "configs-below-everything": Rule("colonorm/configs.py imports the standard library, tyro, colonorm.layout and "
-                                     "colonorm.metrics only",
+                                     "colonorm.metrics only (what importing it loads; FusionConfig.torch_device loads torch)",
                                      lambda m: m == "colonorm.configs",
-                                     lambda n: not (n.split(".")[0] in STDLIB or under(n, "tyro", "colonorm.layout", "colonorm.metrics"))),
+                                     lambda n: not (n.split(".")[0] in STDLIB or under(n, "tyro", "colonorm.layout", "colonorm.metrics")),
+                                     lazy_too=False),
     "cli-torch-free-on-import": Rule("colonorm/configs.py, commands.py and cli.py import neither torch nor the modules "
                                      "that compute with it (what importing them loads: --help stays instant)",
                                      lambda m: m in TORCH_FREE,
@@ -208,6 +209,7 @@ def test_the_checker_flags_what_the_rules_forbid():
     assert len(check(RULES["cli-torch-free-on-import"], "from colonorm.data.folds import find_sequences\n", "colonorm.cli")) == 1
     assert check(RULES["cli-torch-free-on-import"], "def f():\n    import torch\n", "colonorm.commands") == []
     assert len(check(RULES["configs-below-everything"], "import numpy\n", "colonorm.configs")) == 1
+    assert check(RULES["configs-below-everything"], "def f():\n    import torch\n", "colonorm.configs") == []
     assert check(RULES["simlab-no-torch"], "import torchvision_like_name\n", "simlab.fake") == []  # a prefix is not a package
 
 
