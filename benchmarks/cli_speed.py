@@ -43,6 +43,28 @@ def wall(tree: Path, argv: tuple[str, ...]) -> float:
     return dt
 
 
+def write(out: Path, trees: dict, times: dict, rounds: int) -> dict:
+    """Medians and ratios of ``times`` (tree -> command line -> seconds) into OUT/cli_speed.{json,md}; the report."""
+    med = {k: {c: statistics.median(v) for c, v in times[k].items()} for k in trees}
+    report = {"machine": describe(), "python": sys.version.split()[0], "runs": rounds, "trees": {k: str(v) for k, v in trees.items()},
+              "median_s": med, "times_s": times, "worst_head_s": max(med["head"].values()),
+              "ratio_base_over_head": {c: med["base"][c] / med["head"][c] for c in med["head"]}}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "cli_speed.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "cli_speed.md", "\n".join(markdown(report)) + "\n")
+    return report
+
+
+def markdown(report: dict) -> list[str]:
+    """The Markdown table of a report."""
+    med, ratio = report["median_s"], report["ratio_base_over_head"]
+    md = ["# Command-line help, wall time", "", f"Machine: {one_line(report['machine'])}; median of {report['runs']} runs each, "
+          "a fresh interpreter per run, the two trees alternating.", "",
+          "| command line | base (s) | this tree (s) | base / this |", "|---|---|---|---|"]
+    md += [f"| `{c}` | {med['base'][c]:.2f} | {med['head'][c]:.2f} | {ratio[c]:.1f}x |" for c in med["head"]]
+    return md + ["", f"Slowest here: {report['worst_head_s']:.2f} s."]
+
+
 def main(base: Path, out: Path = ROOT / "benchmarks" / "results", runs: int = 5) -> dict:
     """Time each command line ``runs`` times in each tree (alternating); write the medians and ratios.
 
@@ -59,19 +81,8 @@ def main(base: Path, out: Path = ROOT / "benchmarks" / "results", runs: int = 5)
         for c in cases:
             for k in order:
                 times[k][" ".join(c)].append(wall(trees[k], c))
-    med = {k: {c: statistics.median(v) for c, v in times[k].items()} for k in trees}
-    report = {"machine": describe(), "python": sys.version.split()[0], "runs": runs, "trees": {k: str(v) for k, v in trees.items()},
-              "median_s": med, "times_s": times, "worst_head_s": max(med["head"].values()),
-              "ratio_base_over_head": {c: med["base"][c] / med["head"][c] for c in med["head"]}}
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "cli_speed.json", json.dumps(report, indent=2) + "\n")
-    md = ["# Command-line help, wall time", "", f"Machine: {one_line(report['machine'])}; median of {runs} runs each, "
-          "a fresh interpreter per run, the two trees alternating.", "",
-          "| command line | base (s) | this tree (s) | base / this |", "|---|---|---|---|"]
-    md += [f"| `{c}` | {med['base'][c]:.2f} | {med['head'][c]:.2f} | {report['ratio_base_over_head'][c]:.1f}x |" for c in med["head"]]
-    md += ["", f"Slowest here: {report['worst_head_s']:.2f} s."]
-    atomic_write_text(out / "cli_speed.md", "\n".join(md) + "\n")
-    print("\n".join(md))
+        report = write(out, trees, times, r + 1)  # after every round: a cut-short run keeps what it measured
+    print("\n".join(markdown(report)))
     return report
 
 
