@@ -45,10 +45,10 @@ def wall(tree: Path, argv: tuple[str, ...]) -> float:
 
 def write(out: Path, trees: dict, times: dict, rounds: int) -> dict:
     """Medians and ratios of ``times`` (tree -> command line -> seconds) into OUT/cli_speed.{json,md}; the report."""
-    med = {k: {c: statistics.median(v) for c, v in times[k].items()} for k in trees}
+    med = {k: {c: statistics.median(v) for c, v in times[k].items() if v} for k in trees}
     report = {"machine": describe(), "python": sys.version.split()[0], "runs": rounds, "trees": {k: str(v) for k, v in trees.items()},
               "median_s": med, "times_s": times, "worst_head_s": max(med["head"].values()),
-              "ratio_base_over_head": {c: med["base"][c] / med["head"][c] for c in med["head"]}}
+              "ratio_base_over_head": {c: med["base"][c] / med["head"][c] for c in med["head"] if c in med["base"]}}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "cli_speed.json", json.dumps(report, indent=2) + "\n")
     atomic_write_text(out / "cli_speed.md", "\n".join(markdown(report)) + "\n")
@@ -61,17 +61,19 @@ def markdown(report: dict) -> list[str]:
     md = ["# Command-line help, wall time", "", f"Machine: {one_line(report['machine'])}; median of {report['runs']} runs each, "
           "a fresh interpreter per run, the two trees alternating.", "",
           "| command line | base (s) | this tree (s) | base / this |", "|---|---|---|---|"]
-    md += [f"| `{c}` | {med['base'][c]:.2f} | {med['head'][c]:.2f} | {ratio[c]:.1f}x |" for c in med["head"]]
+    md += [f"| `{c}` | {f'{med["base"][c]:.2f}' if c in ratio else '-'} | {med['head'][c]:.2f} | "
+           f"{f'{ratio[c]:.1f}x' if c in ratio else '-'} |" for c in med["head"]]
     return md + ["", f"Slowest here: {report['worst_head_s']:.2f} s."]
 
 
-def main(base: Path, out: Path = ROOT / "benchmarks" / "results", runs: int = 5) -> dict:
+def main(base: Path, out: Path = ROOT / "benchmarks" / "results", runs: int = 5, base_cases: tuple[str, ...] = ()) -> dict:
     """Time each command line ``runs`` times in each tree (alternating); write the medians and ratios.
 
     Args:
         base: The tree to compare against (a checkout of another revision; its own code is imported).
         out: Output folder of cli_speed.json and cli_speed.md.
         runs: Runs per command line and tree (the median counts).
+        base_cases: Time only these command lines (e.g. "colonorm --help") in the base tree too (default: all).
     """
     trees = {"base": Path(base).resolve(), "head": ROOT}
     cases = [(*c, "--help") for c in COMMANDS] + REFUSED
@@ -80,7 +82,8 @@ def main(base: Path, out: Path = ROOT / "benchmarks" / "results", runs: int = 5)
         order = ("base", "head") if r % 2 == 0 else ("head", "base")
         for c in cases:
             for k in order:
-                times[k][" ".join(c)].append(wall(trees[k], c))
+                if k == "head" or not base_cases or " ".join(c) in base_cases:
+                    times[k][" ".join(c)].append(wall(trees[k], c))
         report = write(out, trees, times, r + 1)  # after every round: a cut-short run keeps what it measured
     print("\n".join(markdown(report)))
     return report
