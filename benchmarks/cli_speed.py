@@ -61,8 +61,9 @@ def markdown(report: dict) -> list[str]:
     md = ["# Command-line help, wall time", "", f"Machine: {one_line(report['machine'])}; median of {report['runs']} runs each, "
           "a fresh interpreter per run, the two trees alternating.", "",
           "| command line | base (s) | this tree (s) | base / this |", "|---|---|---|---|"]
-    md += [f"| `{c}` | {f'{med["base"][c]:.2f}' if c in ratio else '-'} | {med['head'][c]:.2f} | "
-           f"{f'{ratio[c]:.1f}x' if c in ratio else '-'} |" for c in med["head"]]
+    for c in med["head"]:
+        base, times = (f"{med['base'][c]:.2f}", f"{ratio[c]:.1f}x") if c in ratio else ("-", "-")
+        md.append(f"| `{c}` | {base} | {med['head'][c]:.2f} | {times} |")
     return md + ["", f"Slowest here: {report['worst_head_s']:.2f} s."]
 
 
