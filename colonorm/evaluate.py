@@ -34,23 +34,18 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 from pathlib import Path
 
 import numpy as np
 import tyro
 
-from colonorm.data.regrid import ViewConfig
 from colonorm.files import MANIFEST, OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
 from colonorm.layout.codecs import read_json
 from colonorm.metrics import (
     DEPTH_METRICS,
-    AlignConfig,
-    ChamferConfig,
-    CoverageConfig,
-    DepthMetricConfig,
     MetricError,
     align_and_chamfer,
     align_trajectories,
@@ -59,8 +54,10 @@ from colonorm.metrics import (
     pose_metrics,
     summarize,
 )
-from colonorm.recon import FusionConfig, ReconError, coloured_coverage_mesh, fuse, write_ply
+from colonorm.recon import ReconError, coloured_coverage_mesh, fuse, write_ply
 from colonorm.report import EvaluationError, markdown, summaries
+from colonorm.configs import EvalSettings, POSE_SOURCES  # noqa: F401  (defined there, torch-free)
+from colonorm.commands import evaluate  # noqa: F401  (the command; its work is run_evaluate)
 
 CACHE_VERSION = 3
 TOOL = "colonorm evaluate"
@@ -79,44 +76,6 @@ PROTOCOL = (
     "that type and the Chamfer distance uses the sequences whose frames are all of that type."
 )
 """How poses, scale and aggregation are handled (the **(choices)** of this evaluation)."""
-
-
-POSE_SOURCES = ("ground-truth", "predicted")
-"""Where the poses that fuse every row's depth come from (:data:`PROTOCOL`)."""
-
-
-@dataclass(frozen=True)
-class EvalSettings:
-    """Everything that decides the numbers (recorded in results.json; a change invalidates the cache)."""
-
-    depth: DepthMetricConfig = field(default_factory=DepthMetricConfig)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
-    chamfer: ChamferConfig = field(default_factory=ChamferConfig)
-    align: AlignConfig = field(default_factory=AlignConfig)
-    coverage: CoverageConfig = field(default_factory=CoverageConfig)
-    surfaces: bool = True
-    """Fuse meshes and compute Chamfer / coverage (False: depth and pose metrics only)."""
-    view: Union[Annotated[ViewConfig, tyro.conf.subcommand("pinhole-view", prefix_name=False)],
-                Annotated[None, tyro.conf.subcommand("own-camera", prefix_name=False)]] = None
-    """Compare in this pinhole view: the ground truth (depth, colour) is re-gridded to it as the networks
-    see the frames (:class:`colonorm.data.View`; an omnidirectional camera is undistorted), and fusion
-    uses its intrinsics. Needed for omnidirectional sequences such as real C3VD, whose predictions are
-    made in an undistorted view. None: the sequence's own camera (pinhole for the Chamfer distance)."""
-    resize_predictions: bool = False
-    # valid only when the prediction's view is a plain resize of the ground-truth image
-    """Resize predicted depth of another size to the ground truth's (nearest neighbour, as Monodepth2's evaluation)."""
-    score_on: Literal["all", "tissue"] = "all"
-    # 'tissue' uses the sequence's object-id mask (NNNN_objects.png): fluid and bubbles are left out of the depth
-    # metrics and of the fused surface; a sequence without that mask is all tissue.
-    """Pixels scored: all valid ground truth (default) or tissue only (by the object-id mask)."""
-    poses: Annotated[Literal["ground-truth", "predicted"], tyro.conf.Suppress] = "ground-truth"
-    # set by evaluate's --poses; 'ground-truth' as benchmarks/enface_vs_barrel.py fuses, so a depth-only row
-    # and a row with poses are fused alike
-    """Poses that fuse every row's depth: 'ground-truth' or 'predicted' (the method's pose.txt; see PROTOCOL)."""
-
-    def __post_init__(self):
-        if self.poses not in POSE_SOURCES:
-            raise EvaluationError(f"poses: expected one of {', '.join(POSE_SOURCES)}, got {self.poses!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -572,7 +531,7 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     return root
 
 
-def evaluate(
+def run_evaluate(
     data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")],
     folds: Path,
     predictions: tuple[Path, ...] = (),
@@ -589,29 +548,7 @@ def evaluate(
     amp: bool = True,
     device: Literal["auto", "cpu", "cuda"] = "auto",
 ) -> dict:
-    """Evaluate predicted depth (and poses) against ground truth: the paper's Table 1 as Markdown and JSON.
-
-    Every test sequence of every fold is evaluated for every method. Writes OUT/table1.md,
-    OUT/results.json (all numbers and provenance), OUT/report.html (both, the figures and a 3-D view, for a
-    browser), OUT/meshes/ and OUT/figures/. Returns the results.
-
-    Args:
-        data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
-        folds: Folds JSON (colonorm folds); each fold's "test" sequences are evaluated.
-        predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
-        out: Output folder.
-        checkpoints: colonorm train-nd checkpoints, each predicting every test sequence into OUT/predictions/<name>/.
-        refiners: colonorm train-nr models (OUT/model.pt), each run from its training's init with every refiner_iterations.
-        refiner_iterations: NR iterations per refiner row ("n x NR").
-        names: Method names, per prediction folder, checkpoint, then refiner and count (default: the folder names).
-        settings: Metric, fusion, Chamfer and coverage settings.
-        poses: Poses that fuse every row for the Chamfer distance: ground-truth (default) or predicted (the rows' pose.txt).
-        figures: Draw depth/error maps and mesh pictures (--no-figures skips them).
-        figure_frames: Depth/error figures per sequence (evenly spaced frames).
-        progress: Show progress bars.
-        amp: Run checkpoints and refiners with bfloat16 networks where the CPU/GPU has bfloat16 units (--no-amp: float32).
-        device: Device the checkpoints and refiners run on: 'auto' (CUDA when present), 'cpu' or 'cuda'.
-    """
+    """:func:`colonorm.commands.evaluate` (its arguments and help are there)."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -675,8 +612,8 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
              refiner_iterations: tuple[int, ...], names: tuple[str, ...]) -> list[_Method]:
     """The table's rows, checked before anything is written: prediction folders, then checkpoints,
     then each refiner with each iteration count, named by ``names`` or by their folders."""
-    from colonorm.train import load_checkpoint
-    from colonorm.train_nr import load_refiner
+    from colonorm.models.io import load_checkpoint
+    from colonorm.models.io import load_refiner
 
     for c in checkpoints:
         if not c.is_file():

@@ -30,7 +30,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Callable, Literal
+from typing import Annotated, Callable
 
 import numpy as np
 import torch
@@ -44,17 +44,15 @@ from colonorm.files import (
     Interruptible,
     OwnedFolder,
     ignore_interrupts,
-    load_torch_file,
     one_line_errors,
 )
 from colonorm.events import EventLog
 from colonorm.layout.codecs import parse_json
-from colonorm.losses import MONODEPTH2, InitLossWeights, init_loss
-from colonorm.models import ModelConfig, NormDepth, load_torchvision_weights
+from colonorm.losses import InitLossWeights, init_loss
+from colonorm.models import NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
-    Device,
     SeededItems,
     ValidationScore,
     checkpoint_bytes,
@@ -72,216 +70,17 @@ from colonorm.run import (
     validation_batches,
     write_run_config,
 )
+from colonorm.configs import (  # noqa: F401  (defined there, torch-free)
+    _LEGACY_DEFAULTS, _LEGACY_WEIGHTS, CLI_DESCRIPTION, PRESET_DEFAULTS, PRESETS, TrainConfig, _preset_in, config_from_cli,
+    config_from_dict, config_to_dict, preset_config, upgrade_config_dict,
+)
+from colonorm.models.io import load_checkpoint  # noqa: F401  (defined there)
+from colonorm.commands import train_nd  # noqa: F401  (the command; its work is run_train_nd)
 
-PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 TOOL = "colonorm train-nd"
 # fields that may differ between a run and its resumption
 _RESUMABLE_CHANGES = ("steps", "resume", "progress", "num_workers", "log_every", "checkpoint_every", "val_every", "device",
                       "val_data", "val_tuples", "stop_after", "threads", "tensorboard", "image_every")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """NormDepth training; the resolved config is saved as ``config.json`` beside the checkpoint."""
-
-    data: tuple[Path, ...] = ()
-    """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
-    --folds, the one data root holding the sequences."""
-    out: Path = Path("runs/normdepth")
-    """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
-    preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
-    """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
-    folds: Path | None = None
-    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
-    fold: int = 0
-    """Which fold of --folds."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split, or none)."""
-    video_intrinsics: tuple[float, float, float, float] | None = None
-    """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
-    video_every: int = 1
-    """Keep every N-th frame of each video."""
-    width: int = 320
-    """Network input width (a multiple of 32, >= 64)."""
-    height: int = 256
-    """Network input height (a multiple of 32, >= 64)."""
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
-    batch_size: int = 8
-    """Tuples per step and process."""
-    steps: int = 20000
-    """Optimisation steps in total."""
-    lr: float = 1e-4
-    """Adam learning rate (Monodepth2)."""
-    lr_decay_at: float = 0.75
-    """Fraction of the steps after which the learning rate is multiplied by lr_gamma (Monodepth2: 15 of 20 epochs)."""
-    lr_gamma: float = 0.1
-    """Learning-rate decay factor."""
-    weight_decay: float = 0.0
-    """Adam weight decay."""
-    augment: bool = True
-    """Colour augmentation of the network inputs (the losses see the original colours)."""
-    linearize: bool = True
-    """Decode each sequence's colour encoding (meta.json) to linear values before the networks and losses see them."""
-    unknown_encoding: Literal["linear", "srgb", "gamma"] = "linear"
-    """Curve of frames of unknown encoding (real C3VD, clinical video): 'linear' reads them as stored, as the paper does."""
-    gain_normalize: bool = False
-    """Divide each frame by its recorded exposure gain (simlab's sensor_frames.jsonl); off, as in the paper."""
-    model: ModelConfig = ModelConfig()
-    """Networks (default: the preset's)."""
-    weights: InitLossWeights = InitLossWeights()
-    """Loss weights and reading choices (default: the preset's)."""
-    encoder_weights: Path | None = None
-    """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
-    seed: int = 0
-    """Seed of the initialisation, the data order and the augmentation."""
-    device: Device = "auto"
-    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    threads: int | None = None
-    """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
-    amp: bool = True
-    # the losses and the geometry stay float32 either way (colonorm.precision)
-    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
-    compile_loss: bool = False
-    # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
-    # (benchmarks/precision.py); the values differ from eager only by float rounding
-    """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
-    num_workers: int = 2
-    """DataLoader worker processes per training process."""
-    log_every: int = 10
-    """Steps between log.jsonl records."""
-    checkpoint_every: int = 500
-    """Steps between checkpoints (a killed run loses at most this many)."""
-    val_every: int = 1000
-    """Steps between validations (and one at the end); 0 validates only at the end."""
-    val_tuples: int = 64
-    """At most this many validation targets (spread evenly)."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard (every loss term, learning rate, validation metrics)."""
-    image_every: int = 250
-    """Steps between TensorBoard pictures (target, depth, normals, error) of a fixed validation tuple; 0: none."""
-    progress: bool = True
-    """Show a progress bar (main process only)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
-    stop_after: int | None = None
-    """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
-
-    def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset: expected one of {PRESETS}, got {self.preset!r}")
-        if self.preset != "normdepth" and self.model == ModelConfig() and self.weights == InitLossWeights():
-            raise ValueError(f"preset: {self.preset!r} labels exactly the normdepth preset's networks and loss (a preset sets "
-                             f"defaults, it overrides nothing): in Python build it with preset_config({self.preset!r}, ...); "
-                             "on the command line these values are --preset normdepth")
-        if self.width % 32 or self.height % 32 or self.width < 64 or self.height < 64:
-            raise ValueError(f"width, height: expected multiples of 32 and at least 64, got {self.width}x{self.height}")
-        for name in ("batch_size", "steps", "log_every", "checkpoint_every", "val_tuples", "video_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-        if isinstance(self.image_every, bool) or not isinstance(self.image_every, int) or self.image_every < 0:
-            raise ValueError(f"image_every: expected an integer >= 0, got {self.image_every!r}")
-        if not (0.0 < self.lr_decay_at <= 1.0):
-            raise ValueError(f"lr_decay_at: expected a fraction in (0, 1], got {self.lr_decay_at}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda', got {self.device!r}")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads: expected an integer >= 1 or None, got {self.threads}")
-        if self.stop_after is not None and self.stop_after < 1:
-            raise ValueError(f"stop_after: expected an integer >= 1 or None, got {self.stop_after}")
-
-
-PRESET_DEFAULTS: dict[str, tuple[ModelConfig, InitLossWeights]] = {
-    "normdepth": (ModelConfig(normals=True), InitLossWeights()),
-    "normdepth-no-lnorm": (ModelConfig(normals=True), InitLossWeights(normal=0.0)),
-    "monodepth2": (ModelConfig(normals=False), MONODEPTH2),
-}
-"""The networks and the objective each preset starts from: NormDepth's L_init as :class:`InitLossWeights`
-reads it by default, its lambda_1 = 0 ablation, and Monodepth2's objective exactly (no normal decoder)."""
-
-
-def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
-    """A :class:`TrainConfig` that starts from ``preset``'s networks and objective; ``fields`` win. ``model`` and
-    ``weights`` are either whole configs or dicts of changes to the preset's (``weights={"depth": 0.3}``).
-    ``--preset`` on the command line does the same, flag by flag."""
-    if preset not in PRESET_DEFAULTS:
-        raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
-    model, weights = PRESET_DEFAULTS[preset]
-    for name, base in (("model", model), ("weights", weights)):
-        if isinstance(fields.get(name), dict):
-            fields[name] = dataclasses.replace(base, **fields[name])
-    return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
-
-
-def _preset_in(argv: list[str]) -> str:
-    """The value of ``--preset`` in ``argv`` (the last one wins, as in argparse), default "normdepth"."""
-    preset = "normdepth"
-    for i, a in enumerate(argv):
-        if a == "--preset" and i + 1 < len(argv):
-            preset = argv[i + 1]
-        elif a.startswith("--preset="):
-            preset = a.split("=", 1)[1]
-    return preset
-
-
-def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
-    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    default = preset_config(_preset_in(argv))
-    return tyro.cli(TrainConfig, default=default, args=argv, prog=prog, description=CLI_DESCRIPTION)
-
-
-CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 self-supervised on frame tuples. "
-                   "--preset sets the defaults shown (networks and loss); explicit flags win over them.")
-
-
-def config_to_dict(cfg) -> dict:
-    """JSON-ready dict of a (nested) config dataclass (paths as strings)."""
-
-    def conv(x):
-        if dataclasses.is_dataclass(x):
-            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-        if isinstance(x, (tuple, list)):
-            return [conv(v) for v in x]
-        if isinstance(x, Path):
-            return str(x)
-        return x
-
-    return conv(cfg)
-
-
-# fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False,
-                    "linearize": False, "unknown_encoding": "linear", "gain_normalize": False}
-_LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True, "automask_margin": 1e-5,
-                   "invalid_projections": "mask", "photo_mean": "masked", "smoothness_scale": "full",
-                   "smoothness_of": "inverse_depth"}
-
-
-def upgrade_config_dict(d: dict) -> dict:
-    """A saved config dict with the fields it predates filled in as that run behaved."""
-    d = {**_LEGACY_DEFAULTS, **d}
-    d["weights"] = {**_LEGACY_WEIGHTS, **d.get("weights", {})}
-    return d
-
-
-def config_from_dict(d: dict) -> TrainConfig:
-    """Inverse of :func:`config_to_dict` (also reads configs saved before newer fields existed)."""
-    d = upgrade_config_dict(d)
-    d["model"] = ModelConfig(**d["model"])
-    d["weights"] = InitLossWeights(**d["weights"])
-    for k in ("data", "val_data"):
-        d[k] = tuple(Path(p) for p in d[k])
-    for k in ("out", "folds", "encoder_weights"):
-        d[k] = Path(d[k]) if d[k] is not None else None
-    if d.get("video_intrinsics") is not None:
-        d["video_intrinsics"] = tuple(d["video_intrinsics"])
-    return TrainConfig(**d)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -467,15 +266,8 @@ class _Dist:
             dist.destroy_process_group()
 
 
-def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
-    """Train NormDepth, its "- L_norm" ablation or Monodepth2 self-supervised on frame tuples.
-
-    Run it under ``torchrun --nproc_per_node N -m colonorm.train ...`` for DistributedDataParallel
-    (gloo on CPU, nccl on CUDA); --batch-size is per process.
-
-    Args:
-        cfg: The training configuration (see each option).
-    """
+def run_train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> TrainResult:
+    """:func:`colonorm.commands.train_nd` (its arguments and help are there)."""
     t_start = time.perf_counter()
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
@@ -710,27 +502,6 @@ def _train_step(run: _Optimisation, batch: dict, weights: InitLossWeights, offse
     run.opt.step()
     run.sched.step()
     return terms.as_floats()
-
-
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[NormDepth, TrainConfig, int]:
-    """(model in eval mode, its resolved training config, step) from a ``checkpoint.pt`` of :func:`train_nd`.
-
-    Loaded with ``weights_only=True``; a missing, corrupt or foreign file is a :class:`CheckpointError` naming it."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint: {path} does not exist (expected OUT/{CHECKPOINT} of colonorm train-nd)")
-    ck = load_torch_file(path, "checkpoint", map_location=device)
-    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck or "step" not in ck:
-        raise CheckpointError(f"checkpoint: {path} is not a colonorm train-nd checkpoint (expected 'model', 'config' and 'step' entries)")
-    try:
-        cfg = config_from_dict(parse_json(ck["config"], f"{path}: config"))
-        model = NormDepth(cfg.model)
-        model.load_state_dict(ck["model"])
-        step = int(ck["step"])
-    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"checkpoint: {path} does not hold a usable train-nd model ({first[:160]})") from None
-    return model.to(device).eval(), cfg, step
 
 
 def _stop_requested(stop: Interruptible, ctx: "_Dist") -> bool:

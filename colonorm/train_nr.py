@@ -58,27 +58,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Callable
+from typing import Callable
 
 import numpy as np
 import torch
-import tyro
 from torch.utils.data import DataLoader, Dataset
 
-from colonorm.data.dataset import FrameTupleDataset, TupleConfig
+from colonorm.data.dataset import FrameTupleDataset
 from colonorm.files import (
-    CheckpointError,
     Interruptible,
     Interrupted,
     OwnedFolder,
     ignore_interrupts,
-    load_torch_file,
-    torch_bytes,
 )
 from colonorm.events import EventLog
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
@@ -87,8 +82,6 @@ from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
-    CHECKPOINT_VERSION,
-    Device,
     ValidationScore,
     checkpoint_bytes,
     data_record,
@@ -105,110 +98,13 @@ from colonorm.run import (
     validation_batches,
     write_run_config,
 )
+from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig  # noqa: F401  (defined there, torch-free)
+from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
+from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
 PHASES = (1, 2, 3)
 TOOL = "colonorm train-nr"
-DEPTH_UNITS = ("relative", "mm")
-LEGACY_LIGHT_SOURCE = "assumed (saved before train-nr recorded its light: the model config's mu, 2.0 unless set)"
 InitFn = Callable[[dict, bool], tuple]
-
-
-@dataclass(frozen=True)
-class NRLossWeights:
-    """Weights of the refinement losses. The paper does not publish lambda_1 and lambda_2."""
-
-    normal: float = 0.1
-    """lambda_1: L_norm on the refined normals of the target and its first source (0 skips the source pass)."""
-    dfn: float = 0.5
-    """lambda_2: L_dfn in phase 3 (phase 2 trains on L_dfn alone)."""
-    depth_unit: str = "relative"
-    """Depth term of L_gt: 'relative' (ground truth over its masked median) or 'mm'."""
-
-    def __post_init__(self):
-        if self.depth_unit not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit: expected one of {DEPTH_UNITS}, got {self.depth_unit!r}")
-        for name in ("normal", "dfn"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: expected a weight >= 0, got {v}")
-
-
-@dataclass(frozen=True)
-class TrainNRConfig:
-    """One NR training run (three phases)."""
-
-    data: tuple[Path, ...] = ()
-    """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
-    folds: Path | None = None
-    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
-    fold: int = 0
-    """Which fold of --folds."""
-    out: Path = Path("runs/nr")
-    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
-    model: RefineConfig = field(default_factory=RefineConfig)
-    """NR networks and recursion."""
-    tuples: TupleConfig = field(default_factory=TupleConfig)
-    """Frame tuples and the view the networks see (resolution, crop, undistortion)."""
-    weights: NRLossWeights = field(default_factory=NRLossWeights)
-    """Loss weights."""
-    steps: tuple[int, int, int] = (2000, 1000, 1000)
-    """Optimiser steps of phases 1, 2 and 3 (0 skips a phase)."""
-    batch_size: int = 4
-    """Tuples per step."""
-    lr: float = 1e-4
-    """Adam learning rate (a new optimiser per phase)."""
-    init: str = "flat"
-    """Initial depth: 'flat', 'precomputed:DIR' or 'normdepth:CKPT' (see the module docstring)."""
-    light: str = "assumed"
-    # 'assumed': model.mu / profile / light_offset as given; 'sequence': the training sequences' meta.json light
-    """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
-    seed: int = 0
-    """Seed of the weights and the data order."""
-    num_workers: int = 0
-    """DataLoader workers."""
-    device: Device = "auto"
-    """Torch device of the networks (the analytic integrator always solves on the CPU)."""
-    log_every: int = 10
-    """Steps between log lines."""
-    checkpoint_every: int = 200
-    """Steps between checkpoints (and one at each phase end)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
-    checkpoint is refused (as train-nd)."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
-    val_tuples: int = 32
-    """At most this many validation targets (spread evenly)."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard (every loss term, validation metrics, pictures)."""
-    image_every: int = 250
-    """Global steps between TensorBoard pictures (target, depth, normals, error) of a fixed tuple, and at each
-    phase end; 0: none."""
-    amp: bool = True
-    # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)
-    """bfloat16 autocast of the normal net and the neural integrator where the device has bfloat16 units."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format."""
-
-    def __post_init__(self):
-        if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
-            raise ValueError(f"steps: expected three step counts >= 0 (phases 1, 2, 3), got {self.steps}")
-        for name in ("batch_size", "log_every", "checkpoint_every", "val_tuples"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr: expected a positive learning rate, got {self.lr}")
-        if not (self.init == "flat" or self.init.startswith("precomputed:") or self.init.startswith("normdepth:")):
-            raise ValueError(f"init: expected 'flat', 'precomputed:DIR' or 'normdepth:CKPT', got {self.init!r}")
-        if not isinstance(self.light, str) or not self.light.strip():
-            raise ValueError(f"light: expected 'assumed', 'sequence' or the path of a calibration.json, got {self.light!r}")
-        if isinstance(self.image_every, bool) or not isinstance(self.image_every, int) or self.image_every < 0:
-            raise ValueError(f"image_every: expected an integer >= 0, got {self.image_every!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,14 +145,6 @@ def resolve_light(spec: str, dataset, model: RefineConfig) -> LightModel:
                       source=light.source)
 
 
-def recorded_light(config: dict, path) -> LightModel:
-    """The light a saved NR model assumed: its ``light_model`` record, or for a model saved before
-    the record, the light of its model config (the behaviour it had; source :data:`LEGACY_LIGHT_SOURCE`)."""
-    if "light_model" in config:
-        return LightModel.from_dict(config["light_model"], f"model: {path}: light_model")
-    return LightModel.of(config_from_dict(config["model"]), LEGACY_LIGHT_SOURCE)
-
-
 # ----------------------------------------------------------------------------------------------
 # Initialisation
 # ----------------------------------------------------------------------------------------------
@@ -265,7 +153,7 @@ def recorded_light(config: dict, path) -> LightModel:
 def normdepth_init(checkpoint: Path, device: str = "cpu") -> InitFn:
     """"ND init": a ``colonorm train-nd`` checkpoint predicts the initial depth (and normals, when it
     has a normal decoder) of each frame at the tuple's own resolution (frozen, no gradients)."""
-    from colonorm.train import load_checkpoint
+    from colonorm.models.io import load_checkpoint
 
     model, _, _ = load_checkpoint(checkpoint, device)
     model.eval()
@@ -690,8 +578,7 @@ class _NRRun:
                 self.events.close()
         plot_nr_curves(read_log(self.folder.path / "log.jsonl"), folder=self.folder)
         set_phase(self.model, 3)
-        self.folder.write_bytes("model.pt", torch_bytes({"version": CHECKPOINT_VERSION, "model": self.model.state_dict(),
-                                                         "config": self.resolved, "data": self.data}))
+        self.folder.write_bytes("model.pt", refiner_bytes(self.model, self.resolved, self.data))
         return self.summary()
 
     def _phase(self, stop: Interruptible, bar, t0: float) -> None:
@@ -758,41 +645,6 @@ class _NRRun:
             values = {k: v for k, v in record.items() if k not in ("phase", "step", "global_step", "time_s")}
             self.events.scalars(record["global_step"], {f"phase{record['phase']}": values})
             self.events.flush()
-
-
-def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
-    """Train NR (normal-depth refinement) in its three phases on sequences with ground truth.
-
-    Writes config.json, log.jsonl, checkpoint.pt, model.pt and loss_curves.png into the output folder.
-
-    --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
-    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
-    summary = fit_nr(cfg)
-    print(json.dumps(summary, indent=2))
-
-
-def load_refiner_file(path: str | Path, device: str = "cpu") -> dict:
-    """The dict saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`, loaded with
-    ``weights_only=True``; :class:`CheckpointError` naming the file when it is not one."""
-    ckpt = load_torch_file(path, "model", map_location=device)
-    if not isinstance(ckpt, dict) or "model" not in ckpt or not isinstance(ckpt.get("config"), dict) or "model" not in ckpt["config"]:
-        raise CheckpointError(f"model: {path} is not a colonorm train-nr model (expected model.pt of colonorm train-nr)")
-    return ckpt
-
-
-def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
-    """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`fit_nr`,
-    with ``light`` the light it recorded (:func:`recorded_light`); config fields added since it was
-    saved take the values it was trained with (:data:`colonorm.models.refine.LEGACY_FIELDS`)."""
-    ckpt = load_refiner_file(path, device)
-    try:
-        mcfg = config_from_dict(ckpt["config"]["model"])
-        model = NormalDepthRefiner(mcfg, light=recorded_light(ckpt["config"], path)).to(device)
-        model.load_state_dict(ckpt["model"])
-    except (TypeError, ValueError, KeyError, RuntimeError, AttributeError) as e:
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"model: {path} does not hold a usable train-nr model ({first[:160]})") from None
-    return model
 
 
 __all__ = ["LEGACY_LIGHT_SOURCE", "NRLossWeights", "TrainNRConfig", "fit_nr", "load_refiner", "make_init", "phase_losses",

@@ -72,91 +72,9 @@ from torch import nn
 
 from colonorm.geometry import check_depth, check_intrinsics, check_tensor, face_camera, normals_from_depth, rays, resize_intrinsics, unit
 from colonorm.integrate import FactorCache, depth_log_gradients, integrate_normals, log_depth_gradients
-from colonorm.lightfield import PROFILES, LightModel, light_field
+from colonorm.lightfield import LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
-
-INTEGRATORS = ("neural", "analytic")
-NORMAL_INPUTS = ("depth", "previous")
-
-
-@dataclass(frozen=True)
-class RefineConfig:
-    """Hyper-parameters of the NR networks and their multi-scale recursion."""
-
-    iterations: int = 1
-    """n of "n x NR": refinement steps at every scale."""
-    coarsest: int = 64
-    """Smaller image side of the coarsest scale is in [coarsest, 2 coarsest) (whole image if smaller)."""
-    mu: float = 2.0
-    """Angular attenuation exponent of the light field input (the scope's spot light; train-nr --light
-    sets it from a calibration.json or the sequences' meta.json)."""
-    profile: str = "cos"
-    """Angular profile of the light field: 'cos' (cos^mu) or 'exp'."""
-    light_offset: tuple[float, float, float] | None = None
-    """Light position in the camera frame, mm (None: the camera centre)."""
-    integrator: str = "neural"
-    """Depth from the refined normals: 'neural' (the U-net integrator) or 'analytic' (least squares)."""
-    normal_input: str = "depth"
-    """Normal channel and residual base: 'depth' (from the current depth) or 'previous' (last refined normals)."""
-    mask_channel: bool = True
-    """Feed the mask as an 11th input channel (FastNFPS)."""
-    width: int = 32
-    """Channels of the normal net's first level (then 2x and 4x)."""
-    resblocks: int = 2
-    """Residual blocks at each of the normal net's two upper levels (one at the bottom)."""
-    integrator_width: int = 16
-    """Channels of the neural integrator's first level (then 2x and 4x)."""
-    max_log_step: float = 1.0
-    """Bound of one neural log-depth update (tanh times this)."""
-    residual_clip: float = 10.0
-    """Neural integrator inputs: gradient residuals in 1/(image height), clipped to +- this."""
-    flat_depth: float = 1.0
-    """Depth (mm) of the flat init; it sets the scale of the outputs when no initial depth is given."""
-    detach_steps: bool = False
-    """Stop gradients between refinement steps (truncated back-propagation)."""
-    detach_between_scales: bool = False
-    # False lets a later scale's loss reach the earlier scales' outputs
-    """Stop gradients between scales: the upsampled depth and normals start each scale detached (FastNFPS)."""
-    separate_first_scale: bool = False
-    # the first step is the coarsest scale's first iteration, from the initial depth (FastNFPS's 'base'
-    # networks); another pair serves every later step ('rec')
-    """Own normal net and integrator for the first step (FastNFPS's 'base' / 'rec' networks)."""
-    detach_integration: bool = False
-    # False lets the depth terms train the normal net too (phase 1 relies on it)
-    """Integrate detached normals, so depth losses train only the integrator (FastNFPS)."""
-    grazing_eps: float = 0.05
-    # Safeguard (no counterpart in the paper or FastNFPS, whose integrator is a network). A refined normal
-    # almost in its ray's tangent plane (n.r ~ 0) makes the normal-implied log-depth step ~1 / (eps f) per
-    # pixel, so with colonorm.integrate's own 1e-3 one such pixel moved the integrated depth by 10^4-10^5
-    # and, through the mean anchor, the whole map (tests/colonorm/test_refine.py); its huge gradient then
-    # threw the optimiser off for a few steps. 0.05 (87 deg) bounds that step and leaves the integration of
-    # rendered normals as it was (benchmarks/nr_spikes.py, BENCHMARKS.md). Models saved before it: 1e-3.
-    """Analytic integrator's grazing guard: -n.r/|r| of a refined normal counts as at least this (cosine)."""
-
-    def __post_init__(self):
-        for name in ("iterations", "coarsest", "width", "resblocks", "integrator_width"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {self.integrator!r}")
-        if self.normal_input not in NORMAL_INPUTS:
-            raise ValueError(f"normal_input: expected one of {NORMAL_INPUTS}, got {self.normal_input!r}")
-        if self.profile not in PROFILES:
-            raise ValueError(f"profile: expected one of {PROFILES}, got {self.profile!r}")
-        if not (math.isfinite(self.mu) and self.mu >= 0):
-            raise ValueError(f"mu: expected a finite angular attenuation >= 0, got {self.mu}")
-        if not (math.isfinite(self.grazing_eps) and 0 < self.grazing_eps < 1):
-            raise ValueError(f"grazing_eps: expected a cosine in (0, 1), got {self.grazing_eps}")
-        for name in ("max_log_step", "residual_clip", "flat_depth"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: expected a positive number, got {v}")
-        if self.light_offset is not None and len(self.light_offset) != 3:
-            raise ValueError(f"light_offset: expected (x, y, z) in mm, got {self.light_offset}")
-        for name in ("mask_channel", "detach_steps", "detach_between_scales", "separate_first_scale", "detach_integration"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+from colonorm.configs import INTEGRATORS, NORMAL_INPUTS, RefineConfig  # noqa: F401  (defined there, torch-free)
 
 
 # fields added after the first NR models were saved, with the behaviour those models had
@@ -557,7 +475,7 @@ class NormalDepthRefiner(nn.Module):
     """NR: holds the :class:`NormalNet`, the :class:`NeuralIntegrator` (each a :class:`StepNets` pair
     with ``cfg.separate_first_scale``), the analytic integrator's factor cache, the
     :class:`RefineConfig` and ``light``, the :class:`colonorm.lightfield.LightModel` it assumes (from
-    ``cfg``; :func:`colonorm.train_nr.load_refiner` sets the recorded one); ``forward`` is :func:`refine`.
+    ``cfg``; :func:`colonorm.models.io.load_refiner` sets the recorded one); ``forward`` is :func:`refine`.
 
     ``forward(rgb, K, mask=None, depth=None, normals=None, integrator=None, precision=FLOAT32)``;
     ``integrator`` overrides ``cfg.integrator`` ('neural' or 'analytic').
