@@ -48,7 +48,8 @@ def render(
     overwrite: bool = False,
     progress: bool = True,
 ) -> None:
-    """Render a scene preset into a C3VD-layout sequence folder.
+    """Render a scene preset into a C3VD-layout sequence folder, and OUT/strip.png: a few of its frames,
+    RGB | depth (colour bar in mm) | normals (with their key) | occlusion | specular.
 
     PRESET is a registered preset (scenes/<name>.toml) or the path of a TOML preset. Every field of its
     config is a flag (--light.mu 4, --colon.n-bends 3) whose default is the preset's value; the shortcuts
@@ -70,9 +71,22 @@ def render(
 
     cfg = scene_config(load_preset(preset) if config is None else config, frames, resolution, spp, camera_model, mu)
     stats = render_sequence(cfg, out, overwrite=overwrite, progress=progress)
+    strip = write_sequence_strip(out)
     t = stats.times
-    print(f"wrote {out}: {stats.frames_rendered} frames rendered, {stats.frames_resumed} already there; "
+    print(f"wrote {out} and {strip.name}: {stats.frames_rendered} frames rendered, {stats.frames_resumed} already there; "
           f"{t['total']:.1f} s (setup {t['setup']:.1f}, ground truth {t['ground_truth']:.1f}, rgb {t['rgb']:.1f}, write {t['write']:.1f})")
+
+
+def write_sequence_strip(out: Path) -> Path:
+    """OUT/strip.png (:func:`simlab.pictures.sequence_strip`) of a sequence simlab render has just written,
+    recorded in the folder's manifest like its other files."""
+    from colonorm.files import OwnedFolder
+    from simlab.pictures import sequence_strip
+    from simlab.sequence import TOOL
+
+    with OwnedFolder(out, TOOL) as folder:
+        folder.write_bytes("strip.png", sequence_strip(out))
+    return Path(out) / "strip.png"
 
 
 def scene_config(config, frames: int | None = None, resolution: tuple[int, int] | None = None, spp: int | None = None,

@@ -41,7 +41,7 @@ running a spec (serially, with a pool, on Ray) renders the same seeds, byte for 
   (``rendered_by``: simlab, Mitsuba and drjit versions and the variant, from its meta.json) and the
   drjit thread count its bytes depend on (``drjit_threads``, see *Same bytes* below); what depends on
   the run (attempts, threads, frames rendered or kept, timings, the mode) is under the ``run`` keys only;
-* ``contact_sheets/<name>.png``: a few frames of each sequence (RGB | depth | normals | specular).
+* ``contact_sheets/<name>.png``: a few frames of each sequence (RGB | depth with its colour bar in mm | normals with their key | occlusion | specular).
 
 **Ownership, nested.** ``ROOT`` is an :class:`colonorm.files.OwnedFolder` of ``simlab dataset`` (its
 lock is held for the whole run; its manifest lists dataset.json, folds.json, the contact sheets, and
@@ -1184,18 +1184,10 @@ def folds_dict(train: list[str], test: list[str]) -> dict:
 
 
 def contact_sheet(seq: Path, n: int = CONTACT_FRAMES) -> bytes:
-    """PNG of ``n`` evenly spaced frames of a sequence, one row each: RGB | depth | normals | specular."""
-    import numpy as np
+    """PNG of ``n`` evenly spaced frames of a sequence: :func:`simlab.pictures.sequence_strip`."""
+    from simlab.pictures import sequence_strip
 
-    from simlab.c3vd import png_bytes, read_frame
-    from simlab.pictures import frame_strip
-
-    meta = read_json(Path(seq) / "meta.json")
-    frames = int(meta["n_frames"])
-    picks = sorted(set(np.linspace(0, frames - 1, min(n, frames)).round().astype(int).tolist()))
-    views = meta.get("view_type", [])
-    titles = [f"#{i} {views[i] if i < len(views) else ''}".strip() for i in picks]
-    return png_bytes(frame_strip([read_frame(Path(seq), i) for i in picks], titles))
+    return sequence_strip(seq, n)
 
 
 @dataclass(frozen=True)
