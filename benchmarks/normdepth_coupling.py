@@ -20,6 +20,7 @@ predicted camera moves relative to the truth. Writes
 OUT/normdepth_coupling.{md,json} and a plot.
 
     python benchmarks/normdepth_coupling.py --out benchmarks/results [--steps 300]
+    python benchmarks/normdepth_coupling.py --out benchmarks/results --picture-only   # the plot from the JSON
 """
 
 from __future__ import annotations
@@ -115,12 +116,12 @@ def plot(rows: dict, const: float, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = plt.subplots(figsize=(8.5, 4))
     for name, r in rows.items():
         ax.plot([v[0] for v in r["val"]], [v[1] for v in r["val"]], "o-", label=name)
     ax.axhline(const, color="k", ls=":", label="constant depth")
     ax.set(xlabel="training step", ylabel="validation Abs Rel (held-out colons)", title="NormDepth: where the normal terms' gradients go")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # beside the curves, not on them
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -128,7 +129,8 @@ def plot(rows: dict, const: float, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdepth_coupling"), steps: int = 300, threads: int = 2) -> None:
+def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdepth_coupling"), steps: int = 300, threads: int = 2,
+         picture_only: bool = False) -> None:
     """Train every variant (resumable) and write OUT/normdepth_coupling.{md,json,png}.
 
     Args:
@@ -136,7 +138,12 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
         work: Folder for the data and the runs.
         steps: Training steps of every variant.
         threads: torch CPU threads.
+        picture_only: Redraw OUT/normdepth_coupling.png from OUT/normdepth_coupling.json; nothing is trained.
     """
+    if picture_only:
+        result = json.loads((out / "normdepth_coupling.json").read_text())
+        plot(result["rows"], result["constant_depth_abs_rel"], out / "normdepth_coupling.png")
+        return
     size = Size(steps=steps)
     torch.set_num_threads(threads)
     t0 = time.perf_counter()

@@ -1,8 +1,11 @@
 """TensorBoard event files of a training run: ``tensorboard --logdir runs/`` shows it while it trains.
 
-Each invocation of ``train-nd`` / ``train-nr`` writes one event file under ``OUT/tensorboard/`` (scalars:
-every loss term, the learning rate, steps/s and the validation metrics; images: a panel of target, depth,
-normals and depth error for a fixed validation tuple). The records are TensorBoard's own (the
+Each invocation of ``train-nd`` / ``train-nr`` writes one event file under ``OUT/tensorboard/<OUT's name>/``
+(:func:`run_folder`: TensorBoard names the run after its output folder). Scalars: every loss term, the
+learning rate, steps/s and the validation metrics (the number of validation images stays in ``log.jsonl``, it
+is no curve). Images (:func:`prediction_images`, as Monodepth2 logs them): for a fixed validation tuple the
+target, the ground-truth depth, the predicted depth at every scale (NR: every refinement step), the normals
+and the relative depth error, each labelled and with its colour bar. The records are TensorBoard's own (the
 ``tensorboard`` package's record writer and protocol buffers, ``torch.utils.tensorboard``'s summaries); the
 file is opened here rather than by ``SummaryWriter`` so that its name is known before it is written: the run
 folder's manifest records it first (:meth:`colonorm.files.OwnedFolder.claim`), as for every other file of a
@@ -21,6 +24,8 @@ import numpy as np
 import torch
 
 SUBFOLDER = "tensorboard"
+NOT_CURVES = ("n_images",)
+"""Keys of the logged records that are counts, not curves: left out of the scalars."""
 _COUNTER = itertools.count()
 
 
@@ -34,7 +39,7 @@ class EventLog:
 
         self._Event = Event
         while True:
-            name = (f"{SUBFOLDER}/events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}."
+            name = (f"{run_folder(folder.path)}/events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}."
                     f"{next(_COUNTER)}.colonorm")
             if not (folder.path / name).exists():
                 break
@@ -59,6 +64,8 @@ class EventLog:
         def walk(d, pre):
             for k, v in d.items():
                 tag = f"{pre}/{k}" if pre else str(k)
+                if k in NOT_CURVES:
+                    continue
                 if isinstance(v, dict):
                     walk(v, tag)
                 elif isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
@@ -76,6 +83,11 @@ class EventLog:
         summary = image(tag, torch.from_numpy(np.ascontiguousarray(picture)), dataformats="HWC")
         self._write(self._Event(wall_time=time.time(), step=int(step), summary=summary))
 
+    def images(self, step: int, pictures: dict[str, np.ndarray], prefix: str = "val") -> None:
+        """Each ``(H, W, 3)`` uint8 picture of ``pictures`` as the image ``<prefix>/<key>``."""
+        for key, picture in pictures.items():
+            self.image(step, f"{prefix}/{key}", picture)
+
     def flush(self) -> None:
         self._writer.flush()
 
@@ -84,35 +96,70 @@ class EventLog:
             self._writer.close()
 
 
-def _colour(values: np.ndarray, vmin: float, vmax: float, cmap: str, valid: np.ndarray | None = None) -> np.ndarray:
+def run_folder(out) -> str:
+    """Where a run's event files go inside its folder ``out``: ``tensorboard/<out's name>``, so that
+    TensorBoard names the run after its output folder (``tensorboard --logdir OUT/tensorboard``, or
+    ``--logdir runs/`` over many runs)."""
+    from pathlib import Path
+
+    return f"{SUBFOLDER}/{Path(out).resolve().name or 'run'}"
+
+
+def _tables() -> tuple[np.ndarray, np.ndarray]:
     import matplotlib
 
-    x = np.clip((values - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
-    rgb = (matplotlib.colormaps[cmap](x)[..., :3] * 255).astype(np.uint8)
-    if valid is not None:
-        rgb[~valid] = 0
-    return rgb
+    from colonorm.layout import pictures as pic
+
+    return pic.lut(matplotlib.colormaps[pic.DEPTH_CMAP]), pic.lut(matplotlib.colormaps[pic.ERROR_CMAP])
 
 
-def depth_panel(rgb: np.ndarray, depth_mm: np.ndarray, normals: np.ndarray | None = None, gt_mm: np.ndarray | None = None,
-                valid: np.ndarray | None = None, max_rel_error: float = 0.5) -> np.ndarray:
-    """One picture of a prediction, tiles side by side: the target ``(H, W, 3)`` in [0, 1]; the depth ``(H, W)``
-    (turbo, near = red, over its 2-98 % range); the normals ``(H, W, 3)`` as ``(n + 1) / 2`` (camera frame);
-    and with ``gt_mm`` the relative error ``|s D - D_gt| / D_gt`` after median scaling (magma, 0 to
-    ``max_rel_error``; black where the ground truth is invalid)."""
-    tiles = [(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)]
-    lo, hi = np.percentile(depth_mm, [2, 98])
-    tiles.append(_colour(-depth_mm, -hi, -lo, "turbo"))
-    if normals is not None:
-        tiles.append((np.clip((normals + 1.0) / 2.0, 0.0, 1.0) * 255).astype(np.uint8))
+def _full_size(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(a, dtype=np.float32)
+    return a if a.shape[:2] == tuple(shape) else cv2.resize(a, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+def prediction_images(rgb: np.ndarray, depths: list[tuple[str, np.ndarray]], normals: np.ndarray | None = None,
+                      gt_mm: np.ndarray | None = None, valid: np.ndarray | None = None,
+                      max_rel_error: float | None = None, error_of: int = 0) -> dict[str, np.ndarray]:
+    """TensorBoard images ``{tag: (H, W', 3) uint8}`` of one prediction, as Monodepth2 logs its own:
+
+    * ``target``: the target image ``rgb`` ``(H, W, 3)`` in [0, 1];
+    * ``depth_gt``: the ground truth ``gt_mm`` (when given), with its colour bar in mm;
+    * ``depth_<name>`` for each ``(name, depth)`` of ``depths`` (e.g. every scale, every refinement step; a
+      coarser one upsampled to H x W, nearest), median-scaled to the ground truth when there is one, with its
+      colour bar: every depth image on the ground truth's scale (the first depth's without one);
+    * ``normals``: ``(H, W, 3)`` camera-frame normals as ``(n + 1) / 2``, with the key in a corner;
+    * ``error``: ``|s D - D_gt| / D_gt`` of ``depths[error_of]`` after median scaling, 0 to ``max_rel_error``
+      (:data:`colonorm.layout.pictures.ERROR_MAX`), with its colour bar; black where the ground truth is invalid.
+
+    Colours and labels: :mod:`colonorm.layout.pictures`."""
+    from colonorm.layout import pictures as pic
+
+    top_err = pic.ERROR_MAX if max_rel_error is None else max_rel_error
+    depth_table, error_table = _tables()
+    h, w = rgb.shape[:2]
+    images = {"target": pic.label((np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8), "target")}
+    ok = None
     if gt_mm is not None:
         ok = (gt_mm > 0) & np.isfinite(gt_mm) & (valid if valid is not None else True)
-        if ok.any():
-            scale = np.median(gt_mm[ok]) / max(float(np.median(depth_mm[ok])), 1e-12)
-            err = np.where(ok, np.abs(scale * depth_mm - gt_mm) / np.where(ok, gt_mm, 1.0), 0.0)
-            tiles.append(_colour(err, 0.0, max_rel_error, "magma", ok))
-    gap = np.full((tiles[0].shape[0], 2, 3), 255, np.uint8)
-    out = [tiles[0]]
-    for t in tiles[1:]:
-        out += [gap, t]
-    return np.concatenate(out, 1)
+        ok = ok if ok.any() else None
+    full = [(name, _full_size(d, (h, w))) for name, d in depths]
+    scales = [float(np.median(gt_mm[ok]) / max(float(np.median(d[ok])), 1e-12)) if ok is not None else 1.0 for _, d in full]
+    top = pic.depth_top(gt_mm, ok) if ok is not None else pic.depth_top(full[0][1])
+    bar = pic.depth_bar(h, depth_table, top)
+    if ok is not None:
+        images["depth_gt"] = pic.row([pic.label(pic.coloured(pic.depth_unit(gt_mm, top), depth_table, ok), "gt depth"), bar], 0)
+    for (name, d), s in zip(full, scales):
+        text = f"{name}" + (" scaled" if ok is not None else "")
+        images[f"depth_{name}"] = pic.row([pic.label(pic.coloured(pic.depth_unit(s * d, top), depth_table), text), bar], 0)
+    if normals is not None:
+        images["normals"] = pic.label(pic.key_corner(pic.normals_rgb(normals)), "normals")
+    if ok is not None:
+        d = full[error_of][1]
+        err = np.where(ok, np.abs(scales[error_of] * d - gt_mm) / np.where(ok, gt_mm, 1.0), 0.0)
+        tile = pic.coloured(err / top_err, error_table, ok)
+        text = f"rel err {float(err[ok].mean()):.3f}"
+        images["error"] = pic.row([pic.label(tile, text), pic.error_bar(h, error_table, top_err)], 0)
+    return images

@@ -380,19 +380,19 @@ def validate(model: NormDepth, dataset, device: torch.device, max_tuples: int, b
 
 
 @torch.no_grad()
-def prediction_panel(model: NormDepth, item: dict, device: torch.device, precision: Precision = FLOAT32) -> np.ndarray:
-    """:func:`colonorm.events.depth_panel` of the model's scale-0 prediction for one dataset item (with the
-    error against its ground truth when it has one)."""
-    from colonorm.events import depth_panel
+def prediction_images(model: NormDepth, item: dict, device: torch.device, precision: Precision = FLOAT32) -> dict[str, np.ndarray]:
+    """:func:`colonorm.events.prediction_images` of the model's prediction for one dataset item: the depth
+    at every scale (``depth_scale<s>``), the scale-0 normals, and with ground truth the error at scale 0."""
+    from colonorm.events import prediction_images as images
 
     with evaluating(model):
         rgb = item["rgb"][None].to(device)
         with precision.context():
             depth, normals = model.predict_depth(precision.images(rgb), item["K"][None].to(device))
     has_gt = bool(item.get("has_gt", False))
-    return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), depth[0][0, 0].float().cpu().numpy(),
-                       normals[0][0].permute(1, 2, 0).float().cpu().numpy() if normals is not None else None,
-                       item["depth_mm"][0].numpy() if has_gt else None, item["depth_valid"][0].numpy() if has_gt else None)
+    return images(item["rgb"].permute(1, 2, 0).numpy(), [(f"scale{s}", d[0, 0].float().cpu().numpy()) for s, d in enumerate(depth)],
+                  normals[0][0].permute(1, 2, 0).float().cpu().numpy() if normals is not None else None,
+                  item["depth_mm"][0].numpy() if has_gt else None, item["depth_valid"][0].numpy() if has_gt else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -688,8 +688,7 @@ def _steps(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, train_set, val_set,
                 result.val = validate(run.model, val_set, ctx.device, cfg.val_tuples, precision=run.precision)
                 log({"step": step, "val": result.val})
             if panel_item is not None and (step % cfg.image_every == 0 or step == end):
-                events.image(step, "prediction (target | depth | normals | error)",
-                             prediction_panel(run.model, panel_item, ctx.device, run.precision))
+                events.images(step, prediction_images(run.model, panel_item, ctx.device, run.precision))
             interrupted = _stop_requested(stop, ctx)
             if step % cfg.checkpoint_every == 0 or step == end or interrupted:
                 save(step)

@@ -521,18 +521,22 @@ def validate_nr(model: NormalDepthRefiner, dataset: Dataset, init_fn: InitFn, in
 
 
 @torch.no_grad()
-def refinement_panel(model: NormalDepthRefiner, item: dict, init_fn: InitFn, integrator: str, device, precision: Precision = FLOAT32):
-    """:func:`colonorm.events.depth_panel` of the refined depth and normals of one dataset item."""
+def refinement_images(model: NormalDepthRefiner, item: dict, init_fn: InitFn, integrator: str, device,
+                      precision: Precision = FLOAT32) -> dict[str, np.ndarray]:
+    """:func:`colonorm.events.prediction_images` of the refinement of one dataset item: the depth after every
+    refinement step (``depth_scale<s>_step<i>``, coarsest first), the refined normals and the final depth's error."""
     from torch.utils.data import default_collate
 
-    from colonorm.events import depth_panel
+    from colonorm.events import prediction_images
 
     with evaluating(model):
         out = _refine_batch(model, to_device(default_collate([item]), device), init_fn, integrator, device, precision)
     has_gt = bool(item.get("has_gt", True))
-    return depth_panel(item["rgb"].permute(1, 2, 0).numpy(), out.depth[0, 0].float().cpu().numpy(),
-                       out.normal[0].permute(1, 2, 0).float().cpu().numpy(), item["depth_mm"][0].numpy() if has_gt else None,
-                       (item["depth_valid"][0].numpy() & item["normals_valid"][0].numpy()) if has_gt else None)
+    levels = [(f"scale{s}_step{i}", d[0, 0].float().cpu().numpy()) for s, i, d in zip(out.scale, out.iteration, out.depths)]
+    return prediction_images(item["rgb"].permute(1, 2, 0).numpy(), levels, out.normal[0].permute(1, 2, 0).float().cpu().numpy(),
+                             item["depth_mm"][0].numpy() if has_gt else None,
+                             (item["depth_valid"][0].numpy() & item["normals_valid"][0].numpy()) if has_gt else None,
+                             error_of=len(levels) - 1)
 
 
 NR_LOSS_TERMS = ("total", "gt", "norm", "dfn")
@@ -732,9 +736,8 @@ class _NRRun:
                     self._log({"phase": phase, "step": step, "global_step": at.global_step, "val": self.last_val})
                 if self.panel_item is not None and (at.global_step % cfg.image_every == 0 or step == n_steps):
                     with torch.random.fork_rng(devices=[]):
-                        self.events.image(at.global_step, "prediction (target | depth | normals | error)",
-                                          refinement_panel(self.model, self.panel_item, self.init_fn, integrator, self.device,
-                                                           self.precision))
+                        self.events.images(at.global_step, refinement_images(self.model, self.panel_item, self.init_fn,
+                                                                             integrator, self.device, self.precision))
                 if interrupted:  # after the phase-end validation, so a resume redoes nothing
                     raise Interrupted(f"{self.folder.path}: interrupted in phase {phase} at step {step} of {n_steps}; "
                                       f"{self.ckpt_path} holds it, a rerun with resume continues")

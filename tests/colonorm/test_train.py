@@ -151,10 +151,11 @@ def test_tensorboard_shows_what_log_jsonl_holds(full_run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     cfg, res = full_run
-    files = sorted((cfg.out / "tensorboard").glob("events.out.tfevents.*"))
-    assert len(files) == 1
+    folder = cfg.out / "tensorboard" / cfg.out.name  # TensorBoard's run is named after the output folder
+    files = sorted(folder.glob("events.out.tfevents.*"))
+    assert len(files) == 1 and sorted(p.name for p in (cfg.out / "tensorboard").iterdir()) == [cfg.out.name]
     records = [json.loads(line) for line in (cfg.out / "manifest.jsonl").read_text().splitlines()]
-    sealed = [r for r in records if r.get("path") == f"tensorboard/{files[0].name}" and "sha256" in r]
+    sealed = [r for r in records if r.get("path") == f"tensorboard/{cfg.out.name}/{files[0].name}" and "sha256" in r]
     assert sealed and sealed[-1]["size"] == files[0].stat().st_size  # recorded first, hashed when the run closed
     ea = EventAccumulator(str(files[0]), size_guidance={"images": 0, "scalars": 0})
     ea.Reload()
@@ -166,11 +167,30 @@ def test_tensorboard_shows_what_log_jsonl_holds(full_run):
         assert np.allclose([g[1] for g in got], [w[1] for w in want], rtol=1e-6, atol=1e-9)
     assert [e.step for e in ea.Scalars("lr")] == [1, 2, 3, 4, 5]
     assert np.isclose(ea.Scalars("val/abs_rel")[-1].value, res.val["abs_rel"], rtol=1e-6)
-    (tag,) = ea.Tags()["images"]
-    (img,) = ea.Images(tag)
-    picture = cv2.imdecode(np.frombuffer(img.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)
-    # target | depth | normals | error, each W wide with 2-pixel gaps
-    assert img.step == 5 and picture.shape == (H, 4 * W + 6, 3) and picture.std() > 1
+    assert "val/n_images" not in ea.Tags()["scalars"] and res.val["n_images"] == 4  # a count in log.jsonl, not a curve
+
+
+def test_tensorboard_images_are_labelled_with_ground_truth_and_every_scale(full_run):
+    """Oracle: the model's scales (cfg.model.num_scales), the input size H x W and the colour bars' width
+    (colonorm.layout.pictures, drawn at the same height): each image tag with the shape it must have."""
+    import matplotlib
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from colonorm.layout import pictures as pic
+
+    cfg, _ = full_run
+    (f,) = (cfg.out / "tensorboard" / cfg.out.name).glob("events.out.tfevents.*")
+    ea = EventAccumulator(str(f), size_guidance={"images": 0})
+    ea.Reload()
+    bar = pic.depth_bar(H, pic.lut(matplotlib.colormaps[pic.DEPTH_CMAP]), 10.0).shape[1]
+    err_bar = pic.error_bar(H, pic.lut(matplotlib.colormaps[pic.ERROR_CMAP])).shape[1]
+    want = {"val/target": (H, W, 3), "val/depth_gt": (H, W + bar, 3), "val/normals": (H, W, 3), "val/error": (H, W + err_bar, 3),
+            **{f"val/depth_scale{s}": (H, W + bar, 3) for s in range(cfg.model.num_scales)}}
+    assert sorted(ea.Tags()["images"]) == sorted(want)
+    for tag, shape in want.items():
+        (img,) = ea.Images(tag)
+        picture = cv2.imdecode(np.frombuffer(img.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)
+        assert img.step == 5 and picture.shape == shape and picture.std() > 1, tag
 
 
 def test_validation_is_median_scaled(full_run, plane):
@@ -225,8 +245,8 @@ def test_resume_after_kill_is_bit_for_bit(full_run, plane, tmp_path, monkeypatch
     # TensorBoard reads the folder as one run: the resumed file hides the killed run's steps after the checkpoint
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    assert len(list((out / "tensorboard").glob("events.out.tfevents.*"))) == 2
-    ea = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0})
+    assert len(list((out / "tensorboard" / out.name).glob("events.out.tfevents.*"))) == 2
+    ea = EventAccumulator(str(out / "tensorboard" / out.name), size_guidance={"scalars": 0})
     ea.Reload()
     total = ea.Scalars("loss/total")
     assert [e.step for e in total] == [1, 2, 3, 4, 5]

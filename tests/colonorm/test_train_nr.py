@@ -232,7 +232,7 @@ def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
     # TensorBoard: one event file per invocation; the resumed one marks its first step as a restart
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    files = sorted((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    files = sorted((tmp_path / "run" / "tensorboard" / "run").glob("events.out.tfevents.*"))
     assert len(files) == 2
     seen = {}
     for f in files:
@@ -240,10 +240,17 @@ def test_run_writes_config_log_checkpoint_and_resumes(tmp_path):
         ea.Reload()
         for tag in ea.Tags()["scalars"]:
             seen.setdefault(tag, []).extend((e.step, e.value) for e in ea.Scalars(tag))
-        seen.setdefault("images", []).extend(e.step for t in ea.Tags()["images"] for e in ea.Images(t))
+        seen.setdefault("images", []).extend(e.step for e in ea.Images("val/target"))
+        for tag in ea.Tags()["images"]:
+            seen.setdefault("image tags", set()).add(tag)
     assert [st for st, _ in seen["phase1/total"]] == [1, 2] and [st for st, _ in seen["phase3/total"]] == [4, 5]
     assert np.isclose(seen["phase3/total"][-1][1], lines[-1]["total"], rtol=1e-6)  # the log.jsonl record
     assert seen["images"] == [2, 3, 4, 5]  # each phase end (the resumed run's phase 3 ends at 5)
+    # every refinement step's depth (a pyramid from SMALL.coarsest = 24 up to H = 48: two scales), as the error
+    levels = {t for t in seen["image tags"] if t.startswith("val/depth_scale")}
+    assert {"val/target", "val/depth_gt", "val/normals", "val/error"} | levels == seen["image tags"]
+    assert len(levels) >= 2 and all("_step" in t for t in levels)
+    assert not any(t.endswith("n_images") for t in seen)  # a count, kept in log.jsonl, not a curve
     # a different model in the same folder is refused
     cfg3 = TrainNRConfig(**{**cfg.__dict__, "model": RefineConfig(width=4, resblocks=1, integrator_width=4)})
     with pytest.raises(ValueError, match="different model config"):
@@ -333,7 +340,7 @@ def test_integration_spikes_are_counted_per_log_interval(tmp_path, monkeypatch):
     assert [(x["phase"], x["step"], x["integration_spikes"]) for x in lines] == [(1, 2, 2), (1, 3, 1), (2, 2, 2), (3, 1, 1)]
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    (f,) = (tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*")
+    (f,) = (tmp_path / "run" / "tensorboard" / "run").glob("events.out.tfevents.*")
     ea = EventAccumulator(str(f), size_guidance={"scalars": 0})
     ea.Reload()
     assert [(e.step, e.value) for e in ea.Scalars("phase1/integration_spikes")] == [(2, 2.0), (3, 1.0)]
