@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from colonorm.files import atomic_write_bytes
+from colonorm.layout.pictures import DEPTH_CMAP, ERROR_CMAP, ERROR_MAX
 
 
 class PictureError(RuntimeError):
@@ -36,11 +37,12 @@ def _save(fig, path: Path) -> Path:
 
 
 def depth_error_figure(path, gt_mm, pred_mm, title: str = "", rgb=None, max_mm: float | None = None,
-                       max_rel: float = 0.5) -> Path:
+                       max_rel: float = ERROR_MAX) -> Path:
     """Ground-truth depth, (scaled) predicted depth and |pred - gt| / gt side by side.
 
     ``gt_mm``, ``pred_mm``: ``(H, W)`` z-depth in mm (0 = none); ``rgb``: optional ``(H, W, 3)`` float
-    image shown first. Invalid ground truth (outside (0, 100) mm) is drawn blank in the error map.
+    image shown first. Invalid ground truth (outside (0, 100) mm) is drawn blank in the error map. Depth in
+    the lab's depth colour map (near = bright), the error in its error map (:mod:`colonorm.layout.pictures`).
     """
     path = Path(path)
     try:
@@ -52,9 +54,9 @@ def depth_error_figure(path, gt_mm, pred_mm, title: str = "", rgb=None, max_mm: 
         vmax = max_mm if max_mm is not None else float(np.percentile(gt[valid], 98)) if valid.any() else 100.0
         err = np.where(valid, np.abs(pred - gt) / np.where(gt > 0, gt, 1), np.nan)
         panels = ([("image", rgb, None)] if rgb is not None else []) + [
-            ("ground truth depth (mm)", np.where(gt > 0, gt, np.nan), ("viridis", 0, vmax)),
-            ("predicted depth, scaled (mm)", np.where(pred > 0, pred, np.nan), ("viridis", 0, vmax)),
-            (f"abs rel error (mean {np.nanmean(err) if valid.any() else float('nan'):.3f})", err, ("magma", 0, max_rel)),
+            ("ground truth depth (mm)", np.where(gt > 0, gt, np.nan), (f"{DEPTH_CMAP}_r", 0, vmax)),
+            ("predicted depth, scaled (mm)", np.where(pred > 0, pred, np.nan), (f"{DEPTH_CMAP}_r", 0, vmax)),
+            (f"abs rel error (mean {np.nanmean(err) if valid.any() else float('nan'):.3f})", err, (ERROR_CMAP, 0, max_rel)),
         ]
         fig = _figure(3.2 * len(panels), 3.0)
         for k, (name, img, cmap) in enumerate(panels):
@@ -100,6 +102,13 @@ def _side_view(mesh):
     return [tuple(c + 2.2 * max(extent, 1e-3) * Vt[2]), tuple(c), tuple(Vt[1])]
 
 
+def _bounds(meshes) -> list[float]:
+    """(xmin, xmax, ymin, ymax, zmin, zmax) of every vertex of ``meshes``."""
+    v = np.concatenate([np.asarray(m.vertices, dtype=np.float64) for m in meshes])
+    lo, hi = v.min(0), v.max(0)
+    return [lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]
+
+
 def mesh_pair_picture(path, recon_mesh, gt_mesh, title: str = "", camera_centres=None, size=(1200, 600),
                       face_colors=None) -> Path:
     """The reconstruction (left) beside the ground truth (right), same viewpoint, rendered off-screen by pyvista.
@@ -128,8 +137,15 @@ def mesh_pair_picture(path, recon_mesh, gt_mesh, title: str = "", camera_centres
                 if camera_centres is not None and len(camera_centres) > 1:
                     plotter.add_mesh(pv.lines_from_points(np.asarray(camera_centres, dtype=np.float64)), color="red", line_width=3)
                 plotter.add_text(f"{name}" + (f": {title}" if title and col == 0 else ""), font_size=9)
+            # one camera for both views, far enough to hold both meshes, its clipping range fitted to both
+            both = [m for m in (gt_mesh, recon_mesh) if m is not None and len(m.faces)]
+            view = _side_view(both[0]) if both else None
+            for col in range(2):
+                plotter.subplot(0, col)
+                if view is not None:
+                    plotter.camera_position = view
+                    plotter.reset_camera(bounds=_bounds(both))
             plotter.link_views()
-            plotter.camera_position = _side_view(gt_mesh if gt_mesh is not None and len(gt_mesh.faces) else recon_mesh)
             img = plotter.screenshot(None, return_img=True)
         finally:
             plotter.close()

@@ -57,10 +57,13 @@ class PredictResult:
 
 
 def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: list[np.ndarray]) -> np.ndarray:
-    """uint8 RGB picture: one column per frame; rows colour, depth (turbo, near = red, shared range), normals ((n + 1) / 2)."""
+    """uint8 RGB picture: one column per frame; rows colour, depth (the lab's depth colour map, near = bright, over
+    the frames' shared 2-98 % range), normals ((n + 1) / 2)."""
     import matplotlib
 
-    cmap = matplotlib.colormaps["turbo"]
+    from colonorm.layout.pictures import DEPTH_CMAP
+
+    cmap = matplotlib.colormaps[DEPTH_CMAP]
     lo = min(float(np.percentile(d, 2)) for d in depth_mm)
     hi = max(float(np.percentile(d, 98)) for d in depth_mm)
     cols = []

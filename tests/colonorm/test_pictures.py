@@ -28,3 +28,20 @@ def test_depth_error_figure_and_mesh_picture_draw_something(tmp_path):
     assert img.shape == (200, 400, 3)
     left, right = img[:, :200].astype(float), img[:, 200:].astype(float)
     assert left.std() > 5 and right.std() > 5  # both views show the mesh, not a blank canvas
+
+
+def test_mesh_pair_picture_shows_both_meshes_from_one_camera(tmp_path):
+    """Oracle: the same mesh on both sides has the same silhouette in both halves (one camera, nothing clipped:
+    the silhouette keeps off the image border)."""
+    import cv2
+    import trimesh
+
+    tube = trimesh.creation.cylinder(radius=10, height=80, sections=32)
+    tube.apply_translation([5.0, -3.0, 40.0])
+    img = cv2.imread(str(mesh_pair_picture(tmp_path / "m.png", tube, tube, size=(800, 400))))
+    text_rows = 40  # the titles differ
+    left, right = (img[text_rows:, :400] < 235).any(-1), (img[text_rows:, 400:] < 235).any(-1)
+    right[:, :3] = False  # the divider between the views
+    left[:, -3:] = False
+    assert left.sum() > 1000 and np.mean(left != right) < 0.01
+    assert not left[:, :2].any() and not left[-2:].any() and not left[:, -6:-3].any()
