@@ -48,8 +48,10 @@ def render(
     overwrite: bool = False,
     progress: bool = True,
 ) -> None:
-    """Render a scene preset into a C3VD-layout sequence folder, and OUT/strip.png: a few of its frames,
-    RGB | depth (colour bar in mm) | normals (with their key) | occlusion | specular.
+    """Render a scene preset into a C3VD-layout sequence folder and a picture strip of it (OUT/strip.png).
+
+    OUT/strip.png shows a few frames, one row each: RGB, depth with its colour bar in mm, normals with the key
+    of their colours, occlusion and specular.
 
     PRESET is a registered preset (scenes/<name>.toml) or the path of a TOML preset. Every field of its
     config is a flag (--light.mu 4, --colon.n-bends 3) whose default is the preset's value; the shortcuts
