@@ -166,19 +166,45 @@ def test_serial_run_writes_every_sequence_folds_and_contact_sheets(serial):
     assert json.loads((root / NAMES[0] / "manifest.jsonl").read_text().splitlines()[0])["tool"] == "simlab render"
 
 
+def test_render_strip_is_recorded_in_the_sequence_manifest(serial, tmp_path):
+    """Oracle: the contact sheet of the same sequence (one picture function), and the manifest's hash of the file.
+    (tests/simlab/test_sequence.py::test_render_writes_its_strip runs it through ``simlab render``, slow.)"""
+    import hashlib
+    import shutil
+
+    from simlab.cli import write_sequence_strip
+    from simlab.dataset import contact_sheet
+
+    root, _ = serial
+    seq = tmp_path / "barrel_s100"
+    shutil.copytree(root / "barrel_s100", seq)
+    path = write_sequence_strip(seq)
+    assert path == seq / "strip.png" and path.read_bytes() == contact_sheet(root / "barrel_s100")
+    records = [json.loads(line) for line in (seq / "manifest.jsonl").read_text().splitlines()]
+    sealed = [r for r in records if r.get("path") == "strip.png" and "sha256" in r]
+    assert sealed[-1]["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def test_contact_sheet_holds_the_frames(serial):
+    """Oracle: each frame's own files, and the colour bar's width from colonorm.layout.pictures at that height."""
     import cv2
+    from matplotlib import colormaps
+
+    from colonorm.layout import pictures as pic
 
     root, _ = serial
     img = cv2.imread(str(root / "contact_sheets" / "barrel_s100.png"), cv2.IMREAD_COLOR)[..., ::-1]
-    assert img.shape == (4 * 48, 4 * 64, 3)  # 4 frames (rows) x RGB | depth | normals | specular
+    bar = pic.depth_bar(48, pic.lut(colormaps[pic.DEPTH_CMAP]), 10.0).shape[1]
+    # 4 frames (rows) x RGB | depth, its colour bar | normals | occlusion | specular
+    assert img.shape == (4 * 48, 5 * 64 + bar, 3)
     for row, i in enumerate((0, 1, 2, 3)):
         frame = c3vd.read_frame(root / "barrel_s100", i)
-        tile = img[row * 48:(row + 1) * 48, :64]
-        assert (tile[24:] == frame["rgb"][24:]).all()  # below the label, the RGB tile is the frame itself
-        spec = img[row * 48:(row + 1) * 48, 192:256, 0]
+        rows = img[row * 48:(row + 1) * 48]
+        assert (rows[24:, :64] == frame["rgb"][24:]).all()  # below the label, the RGB tile is the frame itself
+        occ = rows[:, 3 * 64 + bar:4 * 64 + bar, 0]
+        assert ((occ[24:] > 0) == frame["occlusion"][24:]).all()
+        spec = rows[:, -64:, 0]
         assert ((spec[24:] > 0) == frame["specular"][24:]).all()
-    assert (root / "contact_sheets" / "barrel_s100.png").read_bytes() == contact_sheet(root / "barrel_s100")
 
 
 def test_folds_are_disjoint_by_view_type_and_colonorm_reads_them(serial):

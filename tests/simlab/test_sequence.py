@@ -109,6 +109,28 @@ def test_never_overwrites_without_flag(tmp_path, capsys):
     assert json.loads((out / "meta.json").read_text())["config"]["render"]["spp"] == 3
 
 
+@pytest.mark.slow
+def test_render_writes_its_strip(tmp_path, capsys):
+    """Oracle: the frames' own files (the RGB tile below its label) and the manifest's record of strip.png;
+    a rerun with --overwrite writes it again."""
+    import hashlib
+
+    import cv2
+
+    out = tmp_path / "s"
+    argv = ["render", str(PRESET), "--out", str(out), "--frames", "2", "--resolution", "64", "48", "--spp", "2", "--no-progress"]
+    for extra in ([], ["--overwrite"]):
+        main(argv + extra)
+        assert "strip.png" in capsys.readouterr().out
+        img = cv2.imread(str(out / "strip.png"), cv2.IMREAD_COLOR)[..., ::-1]
+        assert img.shape[0] == 2 * 48 and img.shape[1] > 5 * 64  # a row per frame: RGB, depth + bar, normals, occlusion, specular
+        for row in range(2):
+            assert (img[row * 48 + 24:(row + 1) * 48, :64] == c3vd.read_frame(out, row)["rgb"][24:]).all()
+        records = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+        sealed = [r for r in records if r.get("path") == "strip.png" and "sha256" in r]
+        assert sealed[-1]["sha256"] == hashlib.sha256((out / "strip.png").read_bytes()).hexdigest()
+
+
 def test_overwrite_refuses_folders_with_foreign_files(tmp_path, capsys):
     out = tmp_path / "mine"
     out.mkdir()
