@@ -137,15 +137,14 @@ def mesh_pair_picture(path, recon_mesh, gt_mesh, title: str = "", camera_centres
                 if camera_centres is not None and len(camera_centres) > 1:
                     plotter.add_mesh(pv.lines_from_points(np.asarray(camera_centres, dtype=np.float64)), color="red", line_width=3)
                 plotter.add_text(f"{name}" + (f": {title}" if title and col == 0 else ""), font_size=9)
-            # one camera for both views, far enough to hold both meshes, its clipping range fitted to both
+            # the same camera in both views (not one shared camera: each view fits its clipping range to what
+            # it shows), looking across the ground truth and far enough back to hold both meshes with a margin
             both = [m for m in (gt_mesh, recon_mesh) if m is not None and len(m.faces)]
-            view = _side_view(both[0]) if both else None
-            for col in range(2):
+            for col in range(2 if both else 0):
                 plotter.subplot(0, col)
-                if view is not None:
-                    plotter.camera_position = view
-                    plotter.reset_camera(bounds=_bounds(both))
-            plotter.link_views()
+                plotter.camera_position = _side_view(both[0])
+                plotter.reset_camera(bounds=_bounds(both))
+                plotter.camera.zoom(0.85)
             img = plotter.screenshot(None, return_img=True)
         finally:
             plotter.close()

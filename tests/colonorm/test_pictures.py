@@ -45,8 +45,10 @@ def test_mesh_pair_picture_shows_both_meshes_from_one_camera(tmp_path):
     left[:, -3:] = False
     assert left.sum() > 1000 and np.mean(left != right) < 0.01
     assert not left[:, :2].any() and not left[-2:].any() and not left[:, -6:-3].any()
-    # a reconstruction that is part of the ground truth lies inside the ground truth's silhouette
-    part = trimesh.Trimesh(tube.vertices, tube.faces[tube.triangles_center[:, 2] < 40.0])
-    img = cv2.imread(str(mesh_pair_picture(tmp_path / "p.png", part, tube, size=(800, 400))))
+    # a reconstruction reaching far beyond the ground truth is drawn whole, on the ground truth's scale
+    long = trimesh.Trimesh(tube.vertices * [1.0, 1.0, 4.0], tube.faces)
+    img = cv2.imread(str(mesh_pair_picture(tmp_path / "p.png", long, tube, size=(800, 400))))
     left, right = (img[text_rows:, :397] < 235).any(-1), (img[text_rows:, 403:] < 235).any(-1)
-    assert left.sum() > 500 and np.mean(left & ~right) < 0.002
+    assert left.sum() > 1000 and not left[:, :2].any() and not left[:, -2:].any() and not left[-2:].any()
+    cols = lambda m: np.flatnonzero(m.any(0))  # noqa: E731
+    assert 3.0 < np.ptp(cols(left)) / np.ptp(cols(right)) < 5.0  # 320 mm beside 80 mm, seen from one camera
