@@ -161,9 +161,9 @@ class TrainConfig:
     val_tuples: int = 64
     """At most this many validation targets (spread evenly)."""
     tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard (every loss term, learning rate, validation metrics)."""
+    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, learning rate, validation metrics)."""
     image_every: int = 250
-    """Steps between TensorBoard pictures (target, depth, normals, error) of a fixed validation tuple; 0: none."""
+    """Steps between TensorBoard images of a fixed validation tuple (target, ground truth, depth per scale, normals, error); 0: none."""
     progress: bool = True
     """Show a progress bar (main process only)."""
     resume: bool = False

@@ -182,9 +182,9 @@ class TrainNRConfig:
     progress: bool = True
     """Show a tqdm progress bar."""
     tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard (every loss term, validation metrics, pictures)."""
+    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, validation metrics, images)."""
     image_every: int = 250
-    """Global steps between TensorBoard pictures (target, depth, normals, error) of a fixed tuple, and at each
+    """Global steps between TensorBoard images (target, ground truth, depth per refinement step, normals, error) of a fixed tuple, and at each
     phase end; 0: none."""
     amp: bool = True
     # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)

@@ -2,8 +2,8 @@
 
 Depth is drawn with matplotlib's **magma** map, near = bright (``DEPTH_CMAP``, :func:`depth_unit`): the
 convention of Monodepth2's disparity pictures, which readers of depth-estimation papers know; magma is
-perceptually uniform, reads in grey scale and to colour-blind eyes, and its dark far end lets the black of
-"no depth" stand out less than a bright one would. Relative depth error is drawn with **viridis**
+perceptually uniform and reads in grey scale and to colour-blind eyes; far is dark, so the black of "no
+depth" (no surface hit, or invalid ground truth) reads as beyond the far end. Relative depth error is drawn with **viridis**
 (``ERROR_CMAP``, 0 to ``ERROR_MAX``), so a depth map and an error map are never mistaken for one another.
 Normals are drawn as ``(n + 1) / 2`` in the camera frame (x right, y down, z forward; a surface facing the
 camera has n_z < 0), keyed by :func:`normals_key`: a disc whose pixel at (x, y) from its centre shows the
