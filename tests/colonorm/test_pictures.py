@@ -52,3 +52,25 @@ def test_mesh_pair_picture_shows_both_meshes_from_one_camera(tmp_path):
     assert left.sum() > 1000 and not left[:, :2].any() and not left[:, -2:].any() and not left[-2:].any()
     cols = lambda m: np.flatnonzero(m.any(0))  # noqa: E731
     assert 3.0 < np.ptp(cols(left)) / np.ptp(cols(right)) < 5.0  # 320 mm beside 80 mm, seen from one camera
+
+
+def test_normals_key_and_depth_colours_follow_the_encoding():
+    """Oracles: the (n + 1) / 2 encoding at the key's centre and edges (a hemisphere facing the camera, x right,
+    y down); near = the colour map's bright end, no depth black; a label's box darkens a white image."""
+    from matplotlib import colormaps
+
+    from colonorm.layout import pictures as pic
+
+    key = pic.normals_key(101).astype(int)
+    assert np.abs(key[50, 50] - [128, 128, 0]).max() <= 3  # facing the camera: (0, 0, -1)
+    assert key[50, 99, 0] > 240 and key[50, 1, 0] < 15  # right edge +x, left edge -x
+    assert key[99, 50, 1] > 240 and key[1, 50, 1] < 15  # bottom edge +y (image rows go down)
+    assert (key[0, 0] == 0).all()  # outside the disc
+    table = pic.lut(colormaps[pic.DEPTH_CMAP])
+    depth = np.array([[0.0, 5.0, 10.0, 20.0]])
+    rgb = pic.coloured(pic.depth_unit(depth, 10.0), table, depth > 0)
+    assert (rgb[0, 0] == 0).all() and (rgb[0, 2] == table[0]).all() and (rgb[0, 3] == table[0]).all()
+    assert (rgb[0, 1] == table[128]).all() and table[255].sum() > table[0].sum() + 400  # near is bright
+    white = np.full((60, 200, 3), 255, np.uint8)
+    out = pic.label(white, "depth")
+    assert out[2:10, 2:20].mean() < 128 and (out[-10:] == 255).all() and (white == 255).all()
