@@ -346,15 +346,15 @@ def compare(scores_a: list[dict], scores_b: list[dict], a: str, b: str, n_boot: 
 
 
 def holds_up_to(gains: list[dict | None], labels: list[str]) -> str:
-    """The plain sentence of a gain across levels: up to which level (in order) its interval stays below 0."""
-    last = None
-    for g, label in zip(gains, labels):
-        if g is None or g["verdict"] != "holds":
-            break
-        last = label
-    if last is None:
-        return "does not hold even at the first level"
-    return "holds at every level" if last == labels[-1] else f"holds up to {last}"
+    """The plain sentence of a gain across levels: up to which level (in order) its interval stays below 0, and the
+    later levels where it holds again (a gain the nuisance creates shows there)."""
+    held = [g is not None and g["verdict"] == "holds" for g in gains]
+    run = next((i for i, h in enumerate(held) if not h), len(held))
+    later = [label for label, h in zip(labels[run:], held[run:]) if h]
+    if run == len(held):
+        return "holds at every level"
+    head = "does not hold at the first level" if run == 0 else f"holds up to {labels[run - 1]}"
+    return head + (f"; holds again at {', '.join(later)}" if later else "")
 
 
 def nuisance_table(nu: Nuisance, scores: list[list[dict]], n_boot: int) -> dict:
@@ -575,6 +575,10 @@ def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, thread
     return rows
 
 
+def _seeds(n: int) -> str:
+    return "seed 0 only" if n == 1 else f"{n} seeds"
+
+
 def _fmt_change(c: dict | None) -> str:
     if c is None:
         return "-"
@@ -615,9 +619,11 @@ def report(result: dict) -> str:
         info = result["test_info"]
         md += ["## (c) Train ideal, test real", ""] + origin("test") + [
                f"Per-frame scores: `assumptions_frames.json` (computed at git {', '.join(result.get('frames_git', [])) or '?'}). "
-               f"The Table 1 networks ({info['seeds']} seeds) on {info['sequences']} held-out colons re-rendered at each level, every "
+               f"The Table 1 networks ({_seeds(info['seeds'])}) on {info['sequences']} held-out colons re-rendered at each level, every "
                f"{info['frame_step']}th frame. Change in Abs Rel against the level the networks were trained on (paired over "
-               f"seed, sequence and frame; 95 % bootstrap interval over seeds x sequences, {result['bootstrap']} replicates).", "",
+               f"seed, sequence and frame; 95 % bootstrap interval over seeds x sequences, {result['bootstrap']} replicates)."
+               + (" With one seed the interval covers the sequences only, not the spread between trainings (about 0.01 Abs "
+                  "Rel in Table 1): `--seeds 3` adds seeds 1 and 2 to the committed scores." if info["seeds"] == 1 else ""), "",
                "| nuisance | level | " + " | ".join(f"{m}: Abs Rel, change" for m in METHODS) + " | NR gain over ND | verdict |",
                "|---|---|" + "---|" * (len(METHODS) + 2)]
         for t in tables:
