@@ -404,27 +404,33 @@ class FrameScores:
     """The per-frame scores of parts (c) and (d), kept in OUT/assumptions_frames.json (committed with the report), so
     that a later run on another machine reuses them and only computes what is missing: another seed, another row.
 
-    An entry is named by what it means, not by a config hash: the part, the nuisance and its level (label and a hash of
-    its overrides and reading), the seed or training arm, the sequence and the frame step. Each records the git revision
-    and the scene-config hash it was computed with; the report lists the revisions that contributed."""
+    An entry is named by what it means, not by a file path: the part, the nuisance and its level (label and a hash of
+    its overrides and reading), the seed or training arm, the sequence, the frame step and the experiment's size (which
+    fixes the renders and the trainings). It records the hash of the scene config it was rendered from and is reused
+    only while that hash is the same (a changed scene generator or Table 1 set is scored again), with the git revision
+    it was computed at; the report lists the revisions that contributed."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, size: Size = SMALL):
         self.path = path
+        self.size = hashlib.sha256(json.dumps(dataclasses.asdict(size), sort_keys=True, default=list).encode()).hexdigest()[:8]
         self.entries: dict[str, dict] = {}
+        self.rescored = 0
         if path.is_file():
             data = json.loads(path.read_text())
             if data.get("format") != FRAMES_FORMAT:
                 raise ValueError(f"{path}: expected format {FRAMES_FORMAT}, got {data.get('format')!r}")
             self.entries = data["entries"]
 
-    @staticmethod
-    def key(part: str, nu: "Nuisance", lv: Level, who: str, sequence: str, frame_step: int) -> str:
+    def key(self, part: str, nu: "Nuisance", lv: Level, who: str, sequence: str, frame_step: int) -> str:
         definition = hashlib.sha256(json.dumps([lv.overrides, lv.reading], default=list).encode()).hexdigest()[:8]
-        return f"{part}|{nu.name}|{lv.label}|{definition}|{who}|{sequence}|step{frame_step}"
+        return f"{part}|{nu.name}|{lv.label}|{definition}|{who}|{sequence}|step{frame_step}|size{self.size}"
 
     def get(self, key: str, config: str, compute: Callable[[], dict]) -> dict:
-        """The scores of ``key``: from the file, else computed (and the file rewritten at once: a killed run keeps them)."""
-        if key not in self.entries:
+        """The scores of ``key``: from the file when it was rendered from the same scene config, else computed (and the
+        file rewritten at once: a killed run keeps them)."""
+        old = self.entries.get(key)
+        if old is None or old["config"] != config:
+            self.rescored += old is not None
             scores = json.loads(json.dumps(compute()))  # as a later run reads it back (frame numbers become strings)
             self.entries[key] = {"scores": scores, "config": config, "git": git_revision()}
             self.save()
@@ -744,8 +750,8 @@ def keep_earlier_parts(result: dict, path: Path) -> None:
         return
     earlier = json.loads(path.read_text())
     for part, keys in (("model", ("model",)), ("test", ("test", "test_info", "frames_git")), ("train", ("train",))):
-        if part in result or part not in earlier:
-            continue
+        if part in result or part not in earlier or (part == "train" and "test" in result):
+            continue  # (d) is chosen by (c): an earlier (d) does not go beside a new (c)
         for k in keys:
             if k in earlier:
                 result[k] = earlier[k]
@@ -791,7 +797,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     if {"lightfield", "calibration"} & set(parts):
         result["model"] = run_model_parts(chosen, data, atlas, parts, calibration_iterations, downscale, model_frames)
     if "test" in parts:
-        store = FrameScores(out / "assumptions_frames.json")
+        store = FrameScores(out / "assumptions_frames.json", size)
         networks = Networks(work, data, size, threads)
         result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
@@ -799,6 +805,8 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
                                              bootstrap, frame_step, store)
         result["frames_git"] = store.revisions()
+        if store.rescored:
+            print(f"{store.rescored} committed scores were rendered from another scene config: scored again", file=sys.stderr)
     result["elapsed_s"] = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     keep_earlier_parts(result, out / "assumptions.json")

@@ -129,8 +129,8 @@ def test_part_d_retrains_on_the_two_nuisances_that_raised_nr_most():
 def test_committed_frame_scores_are_reused_and_name_what_they_mean(tmp_path):
     path = tmp_path / "assumptions_frames.json"
     nu = A.NUISANCES[0]
-    key = A.FrameScores.key("c", nu, nu.levels[1], "seed0", "barrel_s103", 2)
     store = A.FrameScores(path)
+    key = store.key("c", nu, nu.levels[1], "seed0", "barrel_s103", 2)
     assert store.get(key, "cfg", lambda: {"NormDepth": {0: 0.125}}) == {"NormDepth": {"0": 0.125}}
 
     def must_not_run():
@@ -139,10 +139,14 @@ def test_committed_frame_scores_are_reused_and_name_what_they_mean(tmp_path):
     again = A.FrameScores(path)  # as a new machine reads the committed file
     assert again.get(key, "cfg", must_not_run) == {"NormDepth": {"0": 0.125}}
     assert again.entries[key]["config"] == "cfg" and len(again.revisions()) == 1
-    # a level redefined under the same label is a new entry, and so is another seed
+    # rendered from another scene config: scored again, and the new score replaces the old
+    assert again.get(key, "cfg2", lambda: {"NormDepth": {0: 0.5}}) == {"NormDepth": {"0": 0.5}} and again.rescored == 1
+    # a level redefined under the same label is a new entry, and so are another seed and another size
     moved = A.Level(nu.levels[1].label, nu.levels[3].overrides, nu.levels[1].reading)
-    assert A.FrameScores.key("c", nu, moved, "seed0", "barrel_s103", 2) != key
-    assert A.FrameScores.key("c", nu, nu.levels[1], "seed1", "barrel_s103", 2) != key
+    assert store.key("c", nu, moved, "seed0", "barrel_s103", 2) != key
+    assert store.key("c", nu, nu.levels[1], "seed1", "barrel_s103", 2) != key
+    bigger = A.dataclasses.replace(A.SMALL, nd_steps=1000)
+    assert A.FrameScores(tmp_path / "other.json", bigger).key("c", nu, nu.levels[1], "seed0", "barrel_s103", 2) != key
     path.write_text('{"format": "something else", "entries": {}}')
     with pytest.raises(ValueError, match="expected format"):
         A.FrameScores(path)
@@ -157,7 +161,8 @@ def test_part_c_from_committed_scores_alone_needs_no_network_and_no_render(tmp_p
     for k, lv in enumerate(nu.levels):
         for q in tests:
             value = {m: {"0": 0.1 + 0.01 * k, "2": 0.2 + 0.01 * k} for m in A.METHODS}
-            store.entries[store.key("c", nu, lv, "seed0", q, 2)] = {"scores": value, "config": "-", "git": "abc"}
+            cfg = A.config_key(A.apply_level(load_preset(q.split("_")[0]), lv))
+            store.entries[store.key("c", nu, lv, "seed0", q, 2)] = {"scores": value, "config": cfg, "git": "abc"}
 
     def no_network(seed):
         raise AssertionError("a network was loaded although every score was committed")
@@ -177,3 +182,8 @@ def test_a_run_of_some_parts_keeps_the_earlier_parts_with_their_origin(tmp_path)
     A.keep_earlier_parts(result, path)
     assert result["model"] == {"mu": []} and result["earlier"]["model"]["git"] == "old1"
     assert "test" not in result["earlier"]  # computed by this run
+    earlier["train"] = [{"nuisance": "chosen by an older (c)"}]
+    path.write_text(__import__("json").dumps(earlier))
+    result = {"test": [{"name": "t"}], "test_info": {}, "command": "new", "git": "new2"}
+    A.keep_earlier_parts(result, path)
+    assert "train" not in result and "model" in result
