@@ -96,7 +96,7 @@ def test_paired_differences_and_the_verdicts_are_the_hand_computed_ones():
     gains = [A.compare(s, s, "ND init + 1xNR", "NormDepth", 500) for s in (lvl0, lvl0, lvl2, lvl0)]
     assert A.holds_up_to(gains, ["none", "low", "high", "higher"]) == "holds up to low; holds again at higher"
     assert A.holds_up_to(gains[:2], ["none", "low"]) == "holds at every level"
-    assert A.holds_up_to(gains[2:], ["high", "higher"]) == "does not hold at the first level; holds again at higher"
+    assert A.holds_up_to(gains[2:], ["high", "higher"]) == "does not hold at the first level; holds at higher"
     assert A.holds_up_to(gains[1:3], ["low", "high"]) == "holds up to low"
     assert A.holds_up_to(gains[2:3], ["high"]) == "does not hold at the first level"
 
