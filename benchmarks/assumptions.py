@@ -354,7 +354,8 @@ def holds_up_to(gains: list[dict | None], labels: list[str]) -> str:
     if run == len(held):
         return "holds at every level"
     head = "does not hold at the first level" if run == 0 else f"holds up to {labels[run - 1]}"
-    return head + (f"; holds {'again ' if run else ''}at {', '.join(later)}" if later else "")
+    where = ", ".join(f"'{label}'" for label in later)  # labels hold commas of their own
+    return head + (f"; holds {'again ' if run else ''}at {where}" if later else "")
 
 
 def nuisance_table(nu: Nuisance, scores: list[list[dict]], n_boot: int) -> dict:

@@ -94,9 +94,9 @@ def test_paired_differences_and_the_verdicts_are_the_hand_computed_ones():
     lvl2 = [_scores({("s1", "NormDepth"): [0.20, 0.22], ("s1", "ND init + 1xNR"): [0.25, 0.27],
                      ("s2", "NormDepth"): [0.30, 0.30], ("s2", "ND init + 1xNR"): [0.31, 0.33]})]
     gains = [A.compare(s, s, "ND init + 1xNR", "NormDepth", 500) for s in (lvl0, lvl0, lvl2, lvl0)]
-    assert A.holds_up_to(gains, ["none", "low", "high", "higher"]) == "holds up to low; holds again at higher"
+    assert A.holds_up_to(gains, ["none", "low", "high", "higher"]) == "holds up to low; holds again at 'higher'"
     assert A.holds_up_to(gains[:2], ["none", "low"]) == "holds at every level"
-    assert A.holds_up_to(gains[2:], ["high", "higher"]) == "does not hold at the first level; holds at higher"
+    assert A.holds_up_to(gains[2:], ["high", "higher"]) == "does not hold at the first level; holds at 'higher'"
     assert A.holds_up_to(gains[1:3], ["low", "high"]) == "holds up to low"
     assert A.holds_up_to(gains[2:3], ["high"]) == "does not hold at the first level"
 
