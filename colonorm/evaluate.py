@@ -276,7 +276,23 @@ class _Pictures:
         return self
 
     def __exit__(self, *exc):
-        self.pool.shutdown(wait=True, cancel_futures=exc[0] is not None)
+        """Wait for the pictures (those not started yet are cancelled when the block ends by an exception). The
+        picture being drawn is always waited for, through any further Ctrl-C, so that none is written after the
+        caller's output folder is sealed and released; the first Ctrl-C (the one that ended the block, else the first
+        of the wait) is raised once it is over."""
+        from concurrent.futures import wait
+
+        interrupted = None
+        while True:
+            try:  # waits on the futures: a thread's join that a Ctrl-C interrupts takes the thread as ended
+                self.pool.shutdown(wait=False, cancel_futures=exc[0] is not None or interrupted is not None)
+                wait([f for _, f in self.jobs if not f.cancelled()])  # wait() never sees a cancelled one end
+                self.pool.shutdown(wait=True)
+                break
+            except KeyboardInterrupt as e:
+                interrupted = interrupted or e
+        if interrupted is not None and not (exc[0] is not None and issubclass(exc[0], KeyboardInterrupt)):
+            raise interrupted
 
     def draw(self, res: dict, fn) -> None:
         self.jobs.append((res, self.pool.submit(fn)))

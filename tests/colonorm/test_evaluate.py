@@ -402,6 +402,53 @@ def test_a_failed_background_picture_is_recorded_like_one_drawn_in_place(root, m
     assert errors[0] == errors[1] and len(errors[0]) == 1 and "no OpenGL context" in errors[0][0]
 
 
+def test_a_second_ctrl_c_waits_for_the_picture_being_drawn_before_the_folder_is_released(tmp_path, monkeypatch):
+    """Oracle: the order of events. A first Ctrl-C ends the block while a picture is being drawn, a second one
+    (a real SIGINT to the main thread) arrives while it is waited for; the picture is written before the output
+    folder is sealed and released, its manifest record matches it, the picture not started yet is never drawn,
+    and the first Ctrl-C is the one raised."""
+    import signal
+    import threading
+    import time
+
+    from colonorm.evaluate import _Pictures
+    from colonorm.files import OwnedFolder
+
+    events, second = [], threading.Event()
+
+    def on_sigint(signum, frame):
+        events.append("second ctrl-c")
+        second.set()
+        raise KeyboardInterrupt("second")
+
+    release = OwnedFolder.close
+    monkeypatch.setattr(OwnedFolder, "close", lambda self: (events.append("folder released"), release(self))[1])
+    started, main = threading.Event(), threading.main_thread().ident
+
+    def picture(path):
+        started.set()
+        time.sleep(0.5)  # the main thread is waiting for this picture by now
+        signal.pthread_kill(main, signal.SIGINT)
+        assert second.wait(10)
+        time.sleep(0.3)
+        path.write_bytes(b"picture")
+        events.append("written")
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="first"):
+            with OwnedFolder(tmp_path / "out", "colonorm evaluate") as f, _Pictures() as p:
+                p.draw({}, lambda: picture(f.claim("figures/a.png")))
+                p.draw({}, lambda: events.append("not started yet, drawn"))
+                assert started.wait(10)
+                raise KeyboardInterrupt("first")
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert events == ["second ctrl-c", "written", "folder released"]
+    with OwnedFolder(tmp_path / "out", "colonorm evaluate") as g:
+        assert g.verified("figures/a.png")
+
+
 def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
     """Oracle: the key of the folders as written; touched files, a copied folder and a meta.json rewritten with
     another git revision and timing keep it; one changed depth value (same file size) changes it."""
