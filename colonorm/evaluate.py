@@ -689,15 +689,34 @@ class _Cache:
 
     def key(self, gt_dir: Path, pred_dir: Path) -> dict:
         """What a cached result must match: the settings and the content of the ground truth's and the
-        prediction's files (not their times or the code's revision: a copied or touched folder still matches)."""
+        prediction's files (not their times or the code's revision: a copied or touched folder still matches),
+        and of the C3VD calibration file the ground truth's camera is read from when it has no meta.json."""
         def content(d: Path):
             d = Path(d)
             if d not in self._hashes:
                 self._hashes[d] = _content_fingerprint(sorted(d.iterdir())) if d.is_dir() else None
             return self._hashes[d]
 
-        return {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
-                "gt": content(gt_dir), "pred": content(pred_dir)}
+        key = {"version": CACHE_VERSION, "settings": self.settings_d, "figures": self.figures, "figure_frames": self.figure_frames,
+               "gt": content(gt_dir), "pred": content(pred_dir)}
+        calibration = self._calibration(Path(gt_dir))
+        if calibration is not None:
+            key["calibration"] = calibration
+        return key
+
+    def _calibration(self, gt_dir: Path) -> str | None:
+        """SHA-256 of the C3VD calibration file that a sequence without meta.json reads its camera from
+        (:func:`colonorm.data.c3vd.c3vd_calibration_path`, possibly outside its folder); None when it reads none."""
+        from colonorm.data.c3vd import c3vd_calibration_path
+
+        if (gt_dir / "meta.json").is_file() or not gt_dir.is_dir():
+            return None
+        path = c3vd_calibration_path(gt_dir)
+        if path is None:
+            return None
+        if path not in self._hashes:
+            self._hashes[path] = file_sha256(path)
+        return self._hashes[path]
 
     def result(self, name: str, seq: str, gt_dir: Path, pred_dir: Path) -> dict:
         """:func:`evaluate_sequence` of method ``name`` on sequence ``seq`` (its name in the folds file, which
@@ -708,8 +727,8 @@ class _Cache:
         if self.folder.verified(cache_name):
             try:
                 c = read_json(out / cache_name)
-                if c.get("key") == key:
-                    return c["result"]
+                if c.get("key") == key:  # the folders' places are not scores: they are the ones evaluated now
+                    return {**c["result"], "sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir)}
             except (OSError, ValueError, KeyError):
                 pass
         r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(seq),

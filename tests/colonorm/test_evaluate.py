@@ -490,6 +490,58 @@ def test_a_rerun_on_touched_files_is_read_from_the_cache(root, monkeypatch):
     assert again["methods"] == first["methods"]
 
 
+def test_a_result_read_from_the_cache_names_the_folders_evaluated_now(root, monkeypatch):
+    """Oracle: the folders passed. The ground truth and the prediction copied elsewhere and evaluated into the same
+    out: the scores come from the cache, the sequence and prediction folders named are the copies."""
+    import shutil
+
+    import colonorm.evaluate as ev
+
+    first = run(root)
+    shutil.copytree(root / "data", root / "moved" / "data")
+    shutil.copytree(root / "pred", root / "moved" / "pred")
+    (root / "moved" / "folds.json").write_bytes((root / "folds.json").read_bytes())
+    monkeypatch.setattr(ev, "evaluate_sequence", lambda *a, **k: pytest.fail("scored again"))
+    again = evaluate(root / "moved" / "data", root / "moved" / "folds.json", (root / "moved" / "pred",), root / "out",
+                     settings=SETTINGS, progress=False, figures=False)
+    seq = json.loads((root / "out" / "results.json").read_text())["methods"]["pred"]["sequences"]["plane"]
+    assert seq["sequence_dir"] == str(root / "moved" / "data" / "plane")
+    assert seq["prediction_dir"] == str(root / "moved" / "pred" / "plane")
+    assert again["methods"]["pred"]["sequences"]["plane"] == seq
+    old = first["methods"]["pred"]["sequences"]["plane"]
+    assert {k: v for k, v in seq.items() if not k.endswith("_dir")} == {k: v for k, v in old.items() if not k.endswith("_dir")}
+
+
+def test_the_cache_key_holds_the_c3vd_calibration_file_a_sequence_without_meta_json_reads(root):
+    """Oracle: :func:`c3vd_calibration_path` (the file the sequence reader takes the camera from). Without meta.json,
+    the values file beside the sequence's folder is part of the key (another file content, another key; the same
+    content in the other place C3VD's download unpacks to, the same key); with meta.json it is not read, nor keyed."""
+    from colonorm.data.c3vd import C3VD_CALIBRATION_FOLDER, c3vd_calibration_path
+    from colonorm.evaluate import _Cache
+    from colonorm.layout.cameras import C3VD_CALIBRATION_FILE
+
+    def key(gt):
+        return _Cache(None, SETTINGS, False, 0).key(gt, root / "pred" / "plane")
+
+    gt, data = root / "data" / "plane", root / "data"
+    with_meta = key(gt)
+    (data / C3VD_CALIBRATION_FILE).write_text("1350 1080 679.5 544.0 769.2 -0.0008 6.3e-07 -1.2e-09 1.0 0.003 -0.003\n")
+    assert key(gt) == with_meta  # meta.json's camera is the one read
+    (gt / "meta.json").unlink()
+    assert c3vd_calibration_path(gt) == data / C3VD_CALIBRATION_FILE
+    k1 = key(gt)
+    assert "calibration" in k1 and k1["gt"] != with_meta["gt"]
+    (data / C3VD_CALIBRATION_FILE).write_text("1350 1080 679.5 544.0 769.2 -0.0008 6.3e-07 -1.2e-09 1.0 0.003 -0.004\n")
+    k2 = key(gt)
+    assert k2 != k1 and k2["gt"] == k1["gt"]
+    (data / C3VD_CALIBRATION_FOLDER).mkdir()
+    (data / C3VD_CALIBRATION_FILE).rename(data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE)
+    assert c3vd_calibration_path(gt) == data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE
+    assert key(gt) == k2
+    (data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE).unlink()
+    assert c3vd_calibration_path(gt) is None and "calibration" not in key(gt)  # the built-in calibration
+
+
 def test_fusion_gives_the_same_surface_with_any_torch_thread_count():
     """Oracle: the same fusion with 1 and 2 torch threads (evaluate fuses with one); the thread count is restored."""
     import torch
