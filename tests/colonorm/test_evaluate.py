@@ -451,7 +451,8 @@ def test_a_second_ctrl_c_waits_for_the_picture_being_drawn_before_the_folder_is_
 
 def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
     """Oracle: the key of the folders as written; touched files, a copied folder and a meta.json rewritten with
-    another git revision and timing keep it; one changed depth value (same file size) changes it."""
+    another git revision and timing keep it; one changed depth value (same file size) changes it, and so does a
+    changed meta.json entry that is scored."""
     import os
     import shutil
 
@@ -472,9 +473,10 @@ def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
     d = tifffile.imread(pred / "0002_depth.tiff")
     d[3, 4] += 1
     tifffile.imwrite(pred / "0002_depth.tiff", d)
-    assert key(gt, pred) != k0
+    k1 = key(gt, pred)
+    assert k1 != k0
     (gt / "meta.json").write_text(json.dumps({**meta, "view_type": ["barrel"] * N}))  # what is scored changed
-    assert key(gt, root / "copy" / "plane") != k0
+    assert key(gt, pred) != k1
 
 
 def test_a_rerun_on_touched_files_is_read_from_the_cache(root, monkeypatch):
