@@ -158,3 +158,18 @@ def test_predict_nr_on_cuda_gives_the_cpus_depth(nr_model, plane, tmp_path):
     d_cpu = _predict_nr("cpu", nr_model, plane, tmp_path / "cpu")
     assert d_gpu.shape == (6, H, W) and d_gpu.dtype == np.float32 and np.isfinite(d_cpu).all() and (d_cpu > 0).all()
     np.testing.assert_allclose(d_gpu, d_cpu, rtol=DEPTH_RTOL)
+
+
+def test_float32_on_cuda_turns_tf32_off():
+    """Oracle: PyTorch's own switches. With amp off on CUDA, choose_precision turns off the TF32 rounding that
+    cuDNN and cuBLAS may apply to float32 (set on here first, as PyTorch's default for cuDNN has it)."""
+    from colonorm.precision import choose_precision
+
+    conv, matmul = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = True
+        p = choose_precision("cuda", amp=False)
+        assert not torch.backends.cudnn.allow_tf32 and not torch.backends.cuda.matmul.allow_tf32
+        assert not p.autocast
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = conv, matmul
