@@ -402,9 +402,57 @@ def test_a_failed_background_picture_is_recorded_like_one_drawn_in_place(root, m
     assert errors[0] == errors[1] and len(errors[0]) == 1 and "no OpenGL context" in errors[0][0]
 
 
+def test_a_second_ctrl_c_waits_for_the_picture_being_drawn_before_the_folder_is_released(tmp_path, monkeypatch):
+    """Oracle: the order of events. A first Ctrl-C ends the block while a picture is being drawn, a second one
+    (a real SIGINT to the main thread) arrives while it is waited for; the picture is written before the output
+    folder is sealed and released, its manifest record matches it, the picture not started yet is never drawn,
+    and the first Ctrl-C is the one raised."""
+    import signal
+    import threading
+    import time
+
+    from colonorm.evaluate import _Pictures
+    from colonorm.files import OwnedFolder
+
+    events, second = [], threading.Event()
+
+    def on_sigint(signum, frame):
+        events.append("second ctrl-c")
+        second.set()
+        raise KeyboardInterrupt("second")
+
+    release = OwnedFolder.close
+    monkeypatch.setattr(OwnedFolder, "close", lambda self: (events.append("folder released"), release(self))[1])
+    started, main = threading.Event(), threading.main_thread().ident
+
+    def picture(path):
+        started.set()
+        time.sleep(0.5)  # the main thread is waiting for this picture by now
+        signal.pthread_kill(main, signal.SIGINT)
+        assert second.wait(10)
+        time.sleep(0.3)
+        path.write_bytes(b"picture")
+        events.append("written")
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="first"):
+            with OwnedFolder(tmp_path / "out", "colonorm evaluate") as f, _Pictures() as p:
+                p.draw({}, lambda: picture(f.claim("figures/a.png")))
+                p.draw({}, lambda: events.append("not started yet, drawn"))
+                assert started.wait(10)
+                raise KeyboardInterrupt("first")
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert events == ["second ctrl-c", "written", "folder released"]
+    with OwnedFolder(tmp_path / "out", "colonorm evaluate") as g:
+        assert g.verified("figures/a.png")
+
+
 def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
     """Oracle: the key of the folders as written; touched files, a copied folder and a meta.json rewritten with
-    another git revision and timing keep it; one changed depth value (same file size) changes it."""
+    another git revision and timing keep it; one changed depth value (same file size) changes it, and so does a
+    changed meta.json entry that is scored."""
     import os
     import shutil
 
@@ -425,9 +473,10 @@ def test_the_cache_is_keyed_by_content_not_by_times_or_the_revision(root):
     d = tifffile.imread(pred / "0002_depth.tiff")
     d[3, 4] += 1
     tifffile.imwrite(pred / "0002_depth.tiff", d)
-    assert key(gt, pred) != k0
+    k1 = key(gt, pred)
+    assert k1 != k0
     (gt / "meta.json").write_text(json.dumps({**meta, "view_type": ["barrel"] * N}))  # what is scored changed
-    assert key(gt, root / "copy" / "plane") != k0
+    assert key(gt, pred) != k1
 
 
 def test_a_rerun_on_touched_files_is_read_from_the_cache(root, monkeypatch):
@@ -441,6 +490,58 @@ def test_a_rerun_on_touched_files_is_read_from_the_cache(root, monkeypatch):
     monkeypatch.setattr(ev, "evaluate_sequence", lambda *a, **k: pytest.fail("scored again"))
     again = run(root)
     assert again["methods"] == first["methods"]
+
+
+def test_a_result_read_from_the_cache_names_the_folders_evaluated_now(root, monkeypatch):
+    """Oracle: the folders passed. The ground truth and the prediction copied elsewhere and evaluated into the same
+    out: the scores come from the cache, the sequence and prediction folders named are the copies."""
+    import shutil
+
+    import colonorm.evaluate as ev
+
+    first = run(root)
+    shutil.copytree(root / "data", root / "moved" / "data")
+    shutil.copytree(root / "pred", root / "moved" / "pred")
+    (root / "moved" / "folds.json").write_bytes((root / "folds.json").read_bytes())
+    monkeypatch.setattr(ev, "evaluate_sequence", lambda *a, **k: pytest.fail("scored again"))
+    again = evaluate(root / "moved" / "data", root / "moved" / "folds.json", (root / "moved" / "pred",), root / "out",
+                     settings=SETTINGS, progress=False, figures=False)
+    seq = json.loads((root / "out" / "results.json").read_text())["methods"]["pred"]["sequences"]["plane"]
+    assert seq["sequence_dir"] == str(root / "moved" / "data" / "plane")
+    assert seq["prediction_dir"] == str(root / "moved" / "pred" / "plane")
+    assert again["methods"]["pred"]["sequences"]["plane"] == seq
+    old = first["methods"]["pred"]["sequences"]["plane"]
+    assert {k: v for k, v in seq.items() if not k.endswith("_dir")} == {k: v for k, v in old.items() if not k.endswith("_dir")}
+
+
+def test_the_cache_key_holds_the_c3vd_calibration_file_a_sequence_without_meta_json_reads(root):
+    """Oracle: :func:`c3vd_calibration_path` (the file the sequence reader takes the camera from). Without meta.json,
+    the values file beside the sequence's folder is part of the key (another file content, another key; the same
+    content in the other place C3VD's download unpacks to, the same key); with meta.json it is not read, nor keyed."""
+    from colonorm.data.c3vd import C3VD_CALIBRATION_FOLDER, c3vd_calibration_path
+    from colonorm.evaluate import _Cache
+    from colonorm.layout.cameras import C3VD_CALIBRATION_FILE
+
+    def key(gt):
+        return _Cache(None, SETTINGS, False, 0).key(gt, root / "pred" / "plane")
+
+    gt, data = root / "data" / "plane", root / "data"
+    with_meta = key(gt)
+    (data / C3VD_CALIBRATION_FILE).write_text("1350 1080 679.5 544.0 769.2 -0.0008 6.3e-07 -1.2e-09 1.0 0.003 -0.003\n")
+    assert key(gt) == with_meta  # meta.json's camera is the one read
+    (gt / "meta.json").unlink()
+    assert c3vd_calibration_path(gt) == data / C3VD_CALIBRATION_FILE
+    k1 = key(gt)
+    assert "calibration" in k1 and k1["gt"] != with_meta["gt"]
+    (data / C3VD_CALIBRATION_FILE).write_text("1350 1080 679.5 544.0 769.2 -0.0008 6.3e-07 -1.2e-09 1.0 0.003 -0.004\n")
+    k2 = key(gt)
+    assert k2 != k1 and k2["gt"] == k1["gt"]
+    (data / C3VD_CALIBRATION_FOLDER).mkdir()
+    (data / C3VD_CALIBRATION_FILE).rename(data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE)
+    assert c3vd_calibration_path(gt) == data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE
+    assert key(gt) == k2
+    (data / C3VD_CALIBRATION_FOLDER / C3VD_CALIBRATION_FILE).unlink()
+    assert c3vd_calibration_path(gt) is None and "calibration" not in key(gt)  # the built-in calibration
 
 
 def test_fusion_gives_the_same_surface_with_any_torch_thread_count():
