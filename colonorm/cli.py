@@ -85,6 +85,7 @@ def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
     print(report.format())
     if json_out is not None:
         write_report(json_out, report)
+        print(f"wrote {json_out}")
     if not report.ok:
         raise SystemExit(1)
 

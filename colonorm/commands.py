@@ -9,7 +9,6 @@ command under its old name (``colonorm.predict.predict`` is :func:`predict`).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -44,8 +43,7 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
     sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
     from colonorm.train_nr import fit_nr
 
-    summary = fit_nr(cfg)
-    print(json.dumps(summary, indent=2))
+    fit_nr(cfg)  # its last line names what it wrote; the losses and validations are in OUT/log.jsonl
 
 
 def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
@@ -75,7 +73,9 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
     """
     from colonorm.predict import run_predict
 
-    return run_predict(checkpoint, inputs, out, fx, fy, cx, cy, every, count, batch_size, device, strip_frames, overwrite, amp)
+    res = run_predict(checkpoint, inputs, out, fx, fy, cx, cy, every, count, batch_size, device, strip_frames, overwrite, amp)
+    print(f"wrote {res.frames} depth and normal frames ({res.width}x{res.height}), pose.txt, strip.png and predict.json to {res.out}/")
+    return res
 
 
 def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],
@@ -99,7 +99,12 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
     """
     from colonorm.predict import load_nr_predictor
 
-    return load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
+    import json
+
+    written = load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
+    frames = json.loads((written / "predict.json").read_text())["frames"]
+    print(f"wrote {frames} depth frames and predict.json to {written}/")
+    return written
 
 
 def evaluate(
@@ -144,8 +149,12 @@ def evaluate(
     """
     from colonorm.evaluate import run_evaluate
 
-    return run_evaluate(data_root, folds, predictions, out, checkpoints, refiners, refiner_iterations, names, settings, poses,
-                        figures, figure_frames, progress, amp, device)
+    report = run_evaluate(data_root, folds, predictions, out, checkpoints, refiners, refiner_iterations, names, settings, poses,
+                          figures, figure_frames, progress, amp, device)
+    folders = [f"{d}/" for d, made in (("predictions", checkpoints or refiners), ("meshes", settings.surfaces), ("figures", figures))
+               if made]
+    print(f"wrote table1.md, results.json, report.html{''.join(', ' + f for f in folders)} to {out}/")
+    return report
 
 
 def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
@@ -179,5 +188,8 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
     """
     from colonorm.view import run_view
 
-    return run_view(sequence, every, prediction, mesh, screenshot, overwrite, size, points_per_frame, poses, compare_poses,
-                    voxel_mm, frustum_mm, point_size, min_points)
+    res = run_view(sequence, every, prediction, mesh, screenshot, overwrite, size, points_per_frame, poses, compare_poses,
+                   voxel_mm, frustum_mm, point_size, min_points)
+    if screenshot is not None:
+        print(f"wrote {screenshot}")
+    return res

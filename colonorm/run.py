@@ -307,6 +307,15 @@ def validation_batches(dataset, max_tuples: int, batch_size: int) -> Iterator[li
             yield items
 
 
+def describe_validation(val: dict | None) -> str:
+    """One phrase of a validation summary (:meth:`ValidationScore.summary`) for a command's last line:
+    ``"last validation (12 images): abs_rel 0.123, sq_rel ..."``; "no validation" without one."""
+    if not val or not val.get("n_images"):
+        return "no validation"
+    shown = [f"{k} {val[k]:.4g}" for k in (*VAL_METRICS, "normal_deg") if k in val]
+    return f"last validation ({val['n_images']} images): " + ", ".join(shown)
+
+
 class ValidationScore:
     """The mean :data:`VAL_METRICS` (:func:`colonorm.metrics.depth_metrics`: per-image median scaling) of
     the depth images added, and the mean normal angle (degrees) of the normal images added."""

@@ -56,6 +56,7 @@ from colonorm.run import (
     SeededItems,
     ValidationScore,
     checkpoint_bytes,
+    describe_validation,
     data_record,
     epoch_order,
     evaluating,
@@ -416,7 +417,8 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
             events.close()
     result.seconds = time.perf_counter() - t_start
     if ctx.main:
-        print(f"{cfg.preset}: step {result.step}/{cfg.steps}, {out / CHECKPOINT}", file=sys.stderr)
+        print(f"wrote {CHECKPOINT}, config.json, log.jsonl and loss_curves.png to {out}/ (step {result.step}/{cfg.steps}); "
+              f"{describe_validation(result.val)}")
     return result
 
 

@@ -84,6 +84,7 @@ from colonorm.run import (
     CHECKPOINT,
     ValidationScore,
     checkpoint_bytes,
+    describe_validation,
     data_record,
     epoch_order,
     evaluating,
@@ -545,6 +546,11 @@ class _NRRun:
         return {"global_step": self.at.global_step, "last": self.last, "val": self.last_val, "out": str(out),
                 "checkpoint": str(self.ckpt_path), "model": str(out / "model.pt")}
 
+    def ending(self) -> str:
+        """The last line train-nr prints (the numbers behind it are log.jsonl's records)."""
+        return (f"wrote model.pt, {CHECKPOINT}, config.json, log.jsonl and loss_curves.png to {self.folder.path}/ "
+                f"(step {self.at.global_step}/{sum(self.cfg.steps)}); {describe_validation(self.last_val)}")
+
     def train(self, stop: Interruptible) -> dict:
         """Every phase from where the run stands; then ``loss_curves.png`` and ``model.pt``."""
         from tqdm import tqdm
@@ -579,6 +585,7 @@ class _NRRun:
         plot_nr_curves(read_log(self.folder.path / "log.jsonl"), folder=self.folder)
         set_phase(self.model, 3)
         self.folder.write_bytes("model.pt", refiner_bytes(self.model, self.resolved, self.data))
+        print(self.ending())
         return self.summary()
 
     def _phase(self, stop: Interruptible, bar, t0: float) -> None:

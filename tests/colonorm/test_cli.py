@@ -72,6 +72,7 @@ def test_inspect_good_and_bad(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "frames     3 (0000-0002), 135x108" in out and "problems   none" in out and "camera     omni" in out
     assert json.loads((tmp_path / "report.json").read_text())["n_frames"] == 3
+    assert out.strip().splitlines()[-1] == f"wrote {tmp_path / 'report.json'}"  # the last line names what it wrote
     bad = Path(shutil.copytree(seq, tmp_path / "bad"))
     (bad / "0001_normals.tiff").unlink()
     truncate(bad / "0002_depth.tiff")

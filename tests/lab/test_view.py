@@ -91,7 +91,7 @@ def test_prediction_is_median_scaled_and_its_consistency_reported(barrel, tmp_pa
     png = tmp_path / "pair.png"
     main(["view", str(barrel), "--every", "2", "--prediction", str(half), "--screenshot", str(png), "--size", "400", "160"])
     out = capsys.readouterr().out
-    assert "frame-to-frame consistency, prediction half" in out
+    assert "frame-to-frame consistency, prediction half" in out and out.strip().splitlines()[-1] == f"wrote {png}"
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)
     assert img.shape == (160, 400, 3)
     for panel in (img[:, :200], img[:, 200:]):  # both panels hold a drawing
