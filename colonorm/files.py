@@ -857,13 +857,43 @@ class Interruptible:
             self._old = None
 
 
+CLOSED_STDOUT_STATUS = 141
+"""Exit status of a command whose reader closed stdout (``colonorm --help | head``): 128 + SIGPIPE, what
+a shell reports for a tool the closed pipe ended."""
+
+
+def _flush_stdout() -> None:
+    """Flush stdout; a reader that closed it ends the command quietly with :data:`CLOSED_STDOUT_STATUS`."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _end_on_closed_stdout()
+
+
+def _end_on_closed_stdout() -> None:
+    try:  # what is still buffered must not fail again when the interpreter exits
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # stdout is not a file (a test's capture)
+        pass
+    raise SystemExit(CLOSED_STDOUT_STATUS) from None
+
+
 @contextlib.contextmanager
 def one_line_errors(prog: str):
     """Around a command line: bad input (ValueError, OSError, including this module's errors) prints
     ``PROG: error: MESSAGE`` and exits with status 2; Ctrl-C (:class:`Interrupted` at a clean boundary,
-    or a second Ctrl-C) prints ``PROG: interrupted: ...`` and exits with 130. No traceback either way."""
+    or a second Ctrl-C) prints ``PROG: interrupted: ...`` and exits with 130. No traceback either way.
+    A closed stdout (a pipe into ``head``) ends the command quietly with :data:`CLOSED_STDOUT_STATUS`."""
     try:
         yield
+        _flush_stdout()
+    except SystemExit:  # --help and refusals print, then exit: their output is flushed here
+        _flush_stdout()
+        raise
+    except BrokenPipeError:
+        _end_on_closed_stdout()
     except (ValueError, OSError) as e:
         plain = isinstance(e, OSError) and e.errno is not None and e.strerror and e.filename is None
         print(f"{prog}: error: {e.strerror if plain else e}", file=sys.stderr)  # no '[Errno N]' prefix

@@ -14,6 +14,8 @@ from colonorm.cli import main
 from tests.colonorm.test_data_c3vd import truncate, write_c3vd_fixture
 from tests.colonorm.test_data_folds import C3VD_NAMES, make_root
 
+ROOT = Path(__file__).resolve().parents[2]
+
 
 def run_error(argv, capsys) -> str:
     with pytest.raises(SystemExit) as e:
@@ -87,3 +89,26 @@ def test_console_script_runs(tmp_path):
     exe = Path(sys.executable).with_name("colonorm")
     r = subprocess.run([str(exe), "folds", str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.strip() == f"colonorm: error: {tmp_path / 'nowhere'}: no such folder"
+
+
+@pytest.mark.parametrize("argv", [["colonorm", "--help"], ["colonorm", "evaluate", "--help"], ["simlab", "render", "--help"],
+                                  ["colonorm", "inspect", "{tmp}/trans_t1_a", "--no-progress"]])
+def test_a_closed_stdout_ends_quietly(argv, tmp_path):
+    """``colonorm --help | head``: the reader closed the pipe before the command wrote. Oracle: nothing on
+    stderr and the status a shell gives a tool the closed pipe ended (128 + SIGPIPE), not an error line."""
+    import os
+    import sys
+
+    from colonorm.files import CLOSED_STDOUT_STATUS
+
+    write_c3vd_fixture(tmp_path / "trans_t1_a")
+    tool, *args = argv
+    read, write = os.pipe()
+    os.close(read)  # every write to the pipe fails with EPIPE
+    try:
+        r = subprocess.run([sys.executable, "-m", f"{tool}.cli", *(a.format(tmp=tmp_path) for a in args)], stdout=write,
+                           stderr=subprocess.PIPE, text=True, timeout=120, cwd=ROOT,
+                           env={**os.environ, "PYTHONPATH": str(ROOT)})
+    finally:
+        os.close(write)
+    assert (r.returncode, r.stderr) == (CLOSED_STDOUT_STATUS, "")
