@@ -20,7 +20,8 @@ results.json).
 Outputs in ``out``: ``table1.md``, ``results.json`` (every number, per frame to per fold, plus
 provenance: configuration, git revision, versions, and for each NR row the light its model assumed),
 ``meshes/<method>/<sequence>_recon.ply`` (aligned), ``..._coverage.ply`` (ground-truth mesh coloured
-by coverage status), ``figures/<method>/...png``. Per-sequence results are cached under ``out/cache``
+by coverage status), ``figures/<method>/...png`` (folder and file names are the method's and sequence's
+with '/' as '__' and whitespace as '_': ``figures/nr_1xNR/``). Per-sequence results are cached under ``out/cache``
 and reused when nothing changed (a rerun resumes).
 """
 
@@ -30,6 +31,7 @@ import hashlib
 import json
 import math
 import platform
+import re
 import sys
 import time
 from contextlib import contextmanager
@@ -407,7 +409,9 @@ def _fusion_threads(cfg: FusionConfig):
 
 
 def _safe(name: str) -> str:
-    return name.replace("/", "__")
+    """The file or folder name of a method label or sequence name: '/' becomes '__' and whitespace '_'
+    (the method "nr 1xNR" writes ``figures/nr_1xNR/``); the label itself stays as given in the tables."""
+    return re.sub(r"\s", "_", name.replace("/", "__"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -633,8 +637,9 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
     names = tuple(names) if names else tuple(row[3] for row in rows)
     if len(names) != len(rows):
         raise EvaluationError(f"names: expected one per prediction folder, checkpoint and refiner row ({len(rows)}), got {len(names)}")
-    if len(set(names)) != len(names):
-        raise EvaluationError(f"names: expected distinct method names, got {list(names)} (pass --names)")
+    if len(set(names)) != len(names) or len({_safe(n) for n in names}) != len(names):
+        raise EvaluationError(f"names: expected distinct method names (also as folder names: spaces become '_'), "
+                              f"got {list(names)} (pass --names)")
     for p in predictions:
         if not p.is_dir():
             raise EvaluationError(f"{p}: prediction folder does not exist")

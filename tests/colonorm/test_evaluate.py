@@ -226,7 +226,8 @@ def test_refiners_are_run_as_trained_and_evaluated_per_iteration_count(root):
                    refiner_iterations=(1, 2), settings=settings, progress=False, figures=False)
     assert set(rep["methods"]) == {"nr 1xNR", "nr 2xNR"}
     assert rep["provenance"]["checkpoints"]["nr 2xNR"]["iterations"] == 2
-    one = root / "out_nr" / "predictions" / "nr 1xNR"
+    one = root / "out_nr" / "predictions" / "nr_1xNR"  # folder names: whitespace as '_'
+    assert not list((root / "out_nr").rglob("* *"))
     assert (one / "plane" / "0000_depth.tiff").is_file()
     # a model saved without a light record ran with its config's mu (2.0), and says so
     from colonorm.train_nr import LEGACY_LIGHT_SOURCE
@@ -462,3 +463,18 @@ def test_fusion_gives_the_same_surface_with_any_torch_thread_count():
     assert torch.get_num_threads() == 2
     torch.set_num_threads(old)
     assert np.array_equal(meshes[0].vertices, meshes[1].vertices) and np.array_equal(meshes[0].faces, meshes[1].faces)
+
+
+def test_method_labels_become_folder_names_without_spaces(root):
+    """Oracle: the documented rule (whitespace -> '_', '/' -> '__'): the label "my method" keeps its name in
+    the results and writes figures/my_method/; two labels meeting in one folder name are refused."""
+    import dataclasses
+
+    settings = dataclasses.replace(SETTINGS, surfaces=False)
+    rep = evaluate(root / "data", root / "folds.json", (root / "pred",), root / "out", names=("my method",), settings=settings,
+                   progress=False, figure_frames=1)
+    assert set(rep["methods"]) == {"my method"}
+    assert (root / "out" / "figures" / "my_method" / "plane_0000_depth.png").is_file()
+    assert not [p for p in (root / "out").rglob("*") if " " in p.name]
+    with pytest.raises(EvaluationError, match="names: expected distinct method names"):
+        run(root, preds=(root / "pred", root / "pred"), names=("a b", "a_b"))
