@@ -15,6 +15,7 @@ from typing import Annotated
 import tyro
 
 from colonorm.clitools import run_subcommands
+from colonorm.configs import OrNone
 from colonorm.files import one_line_errors
 
 
@@ -26,7 +27,7 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
         raise ValueError(f"{path}: exists; pass --overwrite to replace it")
 
 
-def folds(data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")], k: int = 5, test: int = 3, seed: int = 0, out: Path | None = None,
+def folds(data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")], k: int = 5, test: int = 3, seed: int = 0, out: OrNone[Path] = None,
           overwrite: bool = False) -> None:
     """Write cross-validation folds over the sequences of DATA_ROOT as JSON (the paper: 5 folds x 3 test).
 
@@ -39,7 +40,7 @@ def folds(data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar
         k: Number of folds.
         test: Test sequences per fold.
         seed: Seed of the shuffle.
-        out: Output JSON (default: DATA_ROOT/folds.json).
+        out: Output JSON (default: DATA_ROOT/folds.json; a relative path is relative to the current folder).
         overwrite: Replace an existing OUT.
     """
     from colonorm.data.folds import find_sequences, make_folds, write_folds
@@ -55,7 +56,7 @@ def folds(data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar
     print(f"wrote {out}")
 
 
-def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], decode: bool = True, json_out: Path | None = None, progress: bool = True,
+def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], decode: bool = True, json_out: OrNone[Path] = None, progress: bool = True,
             overwrite: bool = False) -> None:
     """Validate a sequence folder (C3VD layout) and print a summary and every problem found.
 

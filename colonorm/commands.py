@@ -14,7 +14,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from colonorm.configs import Device, EvalSettings, TrainConfig, TrainNRConfig
+from colonorm.configs import Device, EvalSettings, OrNone, TrainConfig, TrainNRConfig
 
 MIN_POINTS = 100
 """Default least number of depth points in each frame of a measured pair (fewer: the pair is skipped)."""
@@ -47,8 +47,8 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
 
 
 def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
-            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
-            fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
+            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: OrNone[float] = None,
+            fy: OrNone[float] = None, cx: OrNone[float] = None, cy: OrNone[float] = None, every: int = 1, count: OrNone[int] = None,
             batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True):
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
@@ -58,7 +58,7 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
     Args:
         checkpoint: OUT/checkpoint.pt of colonorm train-nd.
         inputs: A sequence folder (C3VD layout; only NNNN_color.png is needed with meta.json) or a video file.
-        out: Output folder (created).
+        out: Output folder (created; relative to the current folder).
         fx: Video only: focal length x of the video's pixels.
         fy: Video only: focal length y.
         cx: Video only: principal point x.
@@ -91,7 +91,7 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
     Args:
         model: OUT/model.pt (or checkpoint.pt) of colonorm train-nr.
         sequence: A sequence folder (C3VD layout).
-        out: Output folder (created).
+        out: Output folder (created; relative to the current folder).
         iterations: NR iterations at every scale.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
         amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
@@ -134,7 +134,7 @@ def evaluate(
         data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
         folds: Folds JSON (colonorm folds); each fold's "test" sequences are evaluated.
         predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
-        out: Output folder.
+        out: Output folder (relative to the current folder).
         checkpoints: colonorm train-nd checkpoints, each predicting every test sequence into OUT/predictions/<name>/.
         refiners: colonorm train-nr models (OUT/model.pt), each run from its training's init with every refiner_iterations.
         refiner_iterations: NR iterations per refiner row ("n x NR").
@@ -158,10 +158,10 @@ def evaluate(
 
 
 def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
-         prediction: Path | None = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
-         screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
+         prediction: OrNone[Path] = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
+         screenshot: OrNone[Path] = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
          points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
-         compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
+         compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: OrNone[float] = None,
          point_size: float = 3.0, min_points: int = MIN_POINTS):
     """Show a sequence in 3-D (camera path, frustums, back-projected depth, mesh) and print its frame-to-frame consistency.
 
@@ -182,7 +182,7 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
         poses: Read the poses as-stored, row-major (transposed) or inverted (to see what a wrong reading looks like).
         compare_poses: Also print the consistency under every pose reading.
         voxel_mm: Voxel size of the fused mesh.
-        frustum_mm: Edge length of the frustums in mm; None: a quarter of the median distance to the points.
+        frustum_mm: Edge length of the frustums in mm (default: a quarter of the median distance to the points).
         point_size: Size of the depth points in pixels.
         min_points: Measure a frame pair only when both frames have at least this many depth points (else skip it).
     """

@@ -16,12 +16,17 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, TypeVar, Union
 
 import tyro
 
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
 from colonorm.metrics import AlignConfig, ChamferConfig, CoverageConfig, DepthMetricConfig
+
+
+_T = TypeVar("_T")
+OrNone = Annotated[Union[_T, None], tyro.conf.DisallowNone]
+"""A flag that is off (None) unless given: ``--threads INT`` in the help, not ``--threads {None}|INT``."""
 
 
 Device = Literal["auto", "cpu", "cuda"]
@@ -323,7 +328,7 @@ class FusionConfig:
     """Depth at or beyond this is ignored (C3VD's encoding saturates at 100 mm)."""
     max_weight: float = 64.0
     """Cap on a voxel's accumulated weight (lets late frames still move the surface)."""
-    margin_mm: float | None = None
+    margin_mm: OrNone[float] = None
     """Margin added around the bounds of all back-projected points (None: trunc_mm + 2 voxels)."""
     bounds_stride: int = 4
     """Pixel stride of the pass over all frames that finds the volume's bounds."""
@@ -331,7 +336,7 @@ class FusionConfig:
     """Refuse volumes larger than this (memory: 8 bytes per voxel); raise voxel_mm instead."""
     device: str = "auto"
     """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or any torch device string."""
-    cpu_threads: int | None = None
+    cpu_threads: OrNone[int] = None
     # 1 is much faster on a small, shared machine where the other threads wait for busy cores
     """torch intra-op threads while fusing on the CPU (restored afterwards); None keeps torch's setting."""
 
@@ -439,12 +444,12 @@ class TrainNRConfig:
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
-    folds: Path | None = None
+    folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
     out: Path = Path("runs/nr")
-    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
+    """Output folder (relative to the current folder): config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
     model: RefineConfig = field(default_factory=RefineConfig)
     """NR networks and recursion."""
     tuples: TupleConfig = field(default_factory=TupleConfig)
@@ -522,16 +527,16 @@ class TrainConfig:
     """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
     --folds, the one data root holding the sequences."""
     out: Path = Path("runs/normdepth")
-    """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
+    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
     """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
-    folds: Path | None = None
+    folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
     val_data: tuple[Path, ...] = ()
     """Validation sequences with ground truth (default: the fold's test split, or none)."""
-    video_intrinsics: tuple[float, float, float, float] | None = None
+    video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None
     """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
     video_every: int = 1
     """Keep every N-th frame of each video."""
@@ -565,13 +570,13 @@ class TrainConfig:
     """Networks (default: the preset's)."""
     weights: InitLossWeights = InitLossWeights()
     """Loss weights and reading choices (default: the preset's)."""
-    encoder_weights: Path | None = None
+    encoder_weights: OrNone[Path] = None
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
     seed: int = 0
     """Seed of the initialisation, the data order and the augmentation."""
     device: Device = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    threads: int | None = None
+    threads: OrNone[int] = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
     amp: bool = True
     # the losses and the geometry stay float32 either way (colonorm.precision)
@@ -602,7 +607,7 @@ class TrainConfig:
     """Show a progress bar (main process only)."""
     resume: bool = False
     """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
-    stop_after: int | None = None
+    stop_after: OrNone[int] = None
     """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
 
     def __post_init__(self):

@@ -56,7 +56,7 @@ def render(
 
     Args:
         preset: A registered preset or a TOML preset path.
-        out: Output folder; an interrupted run of the same config resumes, anything else needs --overwrite.
+        out: Output folder (relative to the current folder); an interrupted run of the same config resumes, anything else needs --overwrite.
         config: The scene, starting from the preset's values (None: the preset's config).
         frames: Number of frames (overrides trajectory.n_frames).
         resolution: Image width and height in pixels (overrides camera.width/height).
@@ -215,7 +215,7 @@ def calibrate(
 
     Args:
         sequence: Sequence folder written by `simlab render` (meta.json, pose.txt, NNNN_color.png).
-        out: Output folder for calibration.json (result, history, provenance) and calibration.png (convergence).
+        out: Output folder (relative to the current folder) for calibration.json (result, history, provenance) and calibration.png (convergence).
         frames: Frame indices to fit together.
         iterations: Adam steps.
         lr: Initial learning rate.
@@ -271,7 +271,7 @@ def dataset(
 
     Args:
         spec: Dataset spec TOML file.
-        out: Data set folder (empty, or written by an earlier run of simlab dataset).
+        out: Data set folder (relative to the current folder; empty, or written by an earlier run of simlab dataset).
         workers: Worker processes (default: the number of cores); 1 renders in this process.
         threads: drjit threads per sequence (default: the cores, shared by pool workers; 1 per Ray task or for a spp not a power of 2).
         ray: Run the sequences as Ray tasks: --ray alone (RAY_ADDRESS, a running local cluster or a new one) or --ray ADDRESS.

@@ -144,3 +144,17 @@ def test_every_flag_listed_before_is_still_listed(monkeypatch):
     for argv in SUBCOMMANDS:
         now = flag_helps(help_of(list(argv), monkeypatch))
         assert now == before[" ".join(argv)], argv
+
+
+@pytest.mark.parametrize("argv", SUBCOMMANDS, ids=[" ".join(a) for a in SUBCOMMANDS])
+def test_out_says_relative_to_the_current_folder_and_unset_flags_show_their_type(argv, monkeypatch):
+    """Oracle: the subcommand's --help cut into flags: every --out help says how a relative path is read,
+    and a flag that is off unless given (default None) shows its plain type (``--threads INT``)."""
+    helps = flag_helps(help_of(list(argv), monkeypatch))
+    outs = {f: t for f, t in helps.items() if f.split()[0] == "--out"}
+    assert bool(outs) == (argv[1] not in ("inspect", "view")), outs  # every command that writes a folder or file
+    assert all("relative to the current folder" in t for t in outs.values()), outs
+    unset = ("--folds", "--threads", "--stop-after", "--encoder-weights", "--video-intrinsics", "--fx", "--count", "--json-out",
+             "--prediction", "--screenshot", "--frustum-mm", "--settings.fusion.cpu-threads")
+    shown = [f for f in helps if f.split()[0] in unset or f.split()[0] == "--out"]
+    assert not [f for f in shown if "{None}" in f], shown
