@@ -103,6 +103,10 @@ def commands() -> dict:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     with one_line_errors("colonorm"):  # json.JSONDecodeError is a ValueError
+        if argv[:1]:  # deprecated flag names read as their new ones, one line on stderr each
+            from colonorm.vocabulary import translate
+
+            argv = argv[:1] + translate(argv[0], argv[1:])
         if argv[:1] == ["train-nd"]:  # the --preset gives the defaults of every other flag
             from colonorm.commands import train_nd
             from colonorm.configs import config_from_cli

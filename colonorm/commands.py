@@ -47,9 +47,12 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
 
 
 def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
-            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: OrNone[float] = None,
-            fy: OrNone[float] = None, cx: OrNone[float] = None, cy: OrNone[float] = None, every: int = 1, count: OrNone[int] = None,
-            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True):
+            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path,
+            video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None,
+            every: int = 1, count: OrNone[int] = None,
+            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True,
+            fx: Annotated[OrNone[float], tyro.conf.Suppress] = None, fy: Annotated[OrNone[float], tyro.conf.Suppress] = None,
+            cx: Annotated[OrNone[float], tyro.conf.Suppress] = None, cy: Annotated[OrNone[float], tyro.conf.Suppress] = None):
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
     Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
@@ -59,10 +62,7 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
         checkpoint: OUT/checkpoint.pt of colonorm train-nd.
         inputs: A sequence folder (C3VD layout; only NNNN_color.png is needed with meta.json) or a video file.
         out: Output folder (created; relative to the current folder).
-        fx: Video only: focal length x of the video's pixels.
-        fy: Video only: focal length y.
-        cx: Video only: principal point x.
-        cy: Video only: principal point y.
+        video_intrinsics: Video only: fx, fy, cx, cy (pixels) of the video's pinhole camera.
         every: Video only: keep every N-th frame.
         count: Video only: keep this many frames spread over the video instead.
         batch_size: Frames per network pass.
@@ -70,8 +70,14 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
         strip_frames: Frames shown in strip.png.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
         amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
+        fx: (Python only, as video_intrinsics) focal length x; fy, cx, cy likewise.
     """
     from colonorm.predict import run_predict
+
+    if video_intrinsics is not None:
+        if any(v is not None for v in (fx, fy, cx, cy)):
+            raise ValueError("video_intrinsics: given together with fx, fy, cx, cy; give one of them")
+        fx, fy, cx, cy = video_intrinsics
 
     res = run_predict(checkpoint, inputs, out, fx, fy, cx, cy, every, count, batch_size, device, strip_frames, overwrite, amp)
     print(f"wrote {res.frames} depth and normal frames ({res.width}x{res.height}), pose.txt, strip.png and predict.json to {res.out}/")

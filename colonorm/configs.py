@@ -68,8 +68,8 @@ UNKNOWN_ENCODINGS = ("linear", "srgb", "gamma")
 class TupleConfig:
     """Frame tuples for training and evaluation."""
 
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
+    k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
+    """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
     view: ViewConfig = field(default_factory=ViewConfig)
     """Crop, undistortion and resizing to the pinhole view the networks see."""
     ground_truth: bool = True
@@ -540,12 +540,12 @@ class TrainConfig:
     """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
     video_every: int = 1
     """Keep every N-th frame of each video."""
-    width: int = 320
-    """Network input width (a multiple of 32, >= 64)."""
-    height: int = 256
+    width: Annotated[int, tyro.conf.Suppress] = 320
+    """Network input width (a multiple of 32, >= 64); on the command line --resolution WIDTH HEIGHT."""
+    height: Annotated[int, tyro.conf.Suppress] = 256
     """Network input height (a multiple of 32, >= 64)."""
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
+    k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
+    """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
     batch_size: int = 8
     """Tuples per step and process."""
     steps: int = 20000
@@ -589,7 +589,9 @@ class TrainConfig:
     # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
     # (benchmarks/precision.py); the values differ from eager only by float rounding
     """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
-    num_workers: int = 2
+    num_workers: int = 0
+    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
+    # small run is faster without worker start-up, and a large run says how many cores it has (README)
     """DataLoader worker processes per training process."""
     log_every: int = 10
     """Steps between log.jsonl records."""
@@ -669,10 +671,31 @@ def _preset_in(argv: list[str]) -> str:
 
 
 def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
-    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them
+    (deprecated flag names are read as their new ones, :mod:`colonorm.vocabulary`)."""
+    from colonorm.vocabulary import translate
+
+    argv = translate("train-nd", list(sys.argv[1:] if argv is None else argv), prog.split()[0])
     default = preset_config(_preset_in(argv))
-    return tyro.cli(TrainConfig, default=default, args=argv, prog=prog, description=CLI_DESCRIPTION)
+    return tyro.cli(_cli_of(default), args=argv, prog=prog, description=CLI_DESCRIPTION)
+
+
+def _cli_of(default: TrainConfig):
+    """train-nd's command line over ``default``: every field of :class:`TrainConfig` and --resolution (its
+    width and height, named as in every other command)."""
+
+    def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = default,
+                 resolution: Annotated[tuple[int, int], tyro.conf.arg(metavar="WIDTH HEIGHT")] = (default.width, default.height)
+                 ) -> TrainConfig:
+        """train-nd's options.
+
+        Args:
+            cfg: The training configuration.
+            resolution: Network input width and height in pixels (multiples of 32, >= 64).
+        """
+        return dataclasses.replace(cfg, width=resolution[0], height=resolution[1])
+
+    return train_nd
 
 
 CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 self-supervised on frame tuples. "

@@ -112,3 +112,41 @@ def test_a_closed_stdout_ends_quietly(argv, tmp_path):
     finally:
         os.close(write)
     assert (r.returncode, r.stderr) == (CLOSED_STDOUT_STATUS, "")
+
+
+@pytest.mark.parametrize("old, new", [
+    (["--width", "64", "--height", "96", "--k", "2"], ["--resolution", "64", "96", "--frame-offset", "2"]),
+    (["--height=96", "--width=64", "--k=3"], ["--resolution", "64", "96", "--frame-offset=3"]),
+])
+def test_train_nd_reads_its_old_flag_names_with_a_notice(old, new, capsys):
+    """Oracle: the config the new names give; one stderr line per old name, naming the new one."""
+    from colonorm.configs import config_from_cli
+
+    want = config_from_cli(new, "colonorm train-nd")
+    assert capsys.readouterr().err == ""
+    got = config_from_cli(old, "colonorm train-nd")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert got == want and (got.width, got.height) == (64, 96)
+    assert err == ["colonorm: warning: --k is deprecated and goes in the next release; use --frame-offset",
+                   "colonorm: warning: --width/--height is deprecated and goes in the next release; use --resolution WIDTH HEIGHT"]
+
+
+def test_old_names_of_train_nr_and_predict_are_read_and_a_half_given_one_refused(capsys):
+    """Oracle: the arguments parse_only finds for the new names; a lone --width (or three of predict's
+    four intrinsics) is refused with one line naming the new flag, and nothing runs."""
+    from colonorm.clitools import parse_only
+    from colonorm.cli import commands
+    from colonorm.vocabulary import translate
+
+    nr_old = translate("train-nr", ["--tuples.k", "2"])
+    assert parse_only(commands(), "colonorm", ["train-nr", *nr_old]) == parse_only(commands(), "colonorm", ["train-nr", "--tuples.frame-offset", "2"])
+    assert parse_only(commands(), "colonorm", ["train-nr", *nr_old])[1]["cfg"].tuples.k == 2
+    pr = ["predict", "ck.pt", "v.mp4", "--out", "o"]
+    got = parse_only(commands(), "colonorm", pr[:1] + translate("predict", pr[1:] + ["--fx", "1", "--fy", "2", "--cx", "3", "--cy", "4"]))
+    assert got[1]["video_intrinsics"] == (1.0, 2.0, 3.0, 4.0)
+    assert "use --tuples.frame-offset" in capsys.readouterr().err
+    for argv, new in ((["train-nd", "--width", "64"], "--resolution"), (pr + ["--fx", "1", "--fy", "2", "--cx", "3"], "--video-intrinsics")):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1 and err[0].startswith("colonorm: error: ") and f"use {new}" in err[0]

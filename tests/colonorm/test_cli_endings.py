@@ -32,7 +32,7 @@ def named_files(line: str) -> list[str]:
 
 def test_train_nd_ends_with_its_files_and_last_validation(plane, tmp_path, capsys):
     out = tmp_path / "nd"
-    main(["train-nd", "--data", str(plane), "--val-data", str(plane), "--out", str(out), "--width", "64", "--height", "64",
+    main(["train-nd", "--data", str(plane), "--val-data", str(plane), "--out", str(out), "--resolution", "64", "64",
           "--batch-size", "2", "--steps", "2", "--num-workers", "0", "--no-progress", "--no-tensorboard", "--device", "cpu",
           "--val-every", "0"])
     line = last_line(capsys)

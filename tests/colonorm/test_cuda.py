@@ -51,7 +51,7 @@ def _train_nd(device: str, plane, out):
     """Five train-nd steps on the plane (the size of ``full_run``) through the command line's config: the losses."""
     from colonorm.train import config_from_cli, train_nd
 
-    argv = ["--data", str(plane), "--out", str(out), "--width", str(W), "--height", str(H), "--batch-size", "2", "--steps", "5",
+    argv = ["--data", str(plane), "--out", str(out), "--resolution", str(W), str(H), "--batch-size", "2", "--steps", "5",
             "--lr", "1e-4", "--num-workers", "0", "--no-progress", "--log-every", "1", "--checkpoint-every", "3",
             "--val-every", "0", "--device", device, "--no-amp"]
     return train_nd(config_from_cli(argv, "colonorm train-nd")).losses

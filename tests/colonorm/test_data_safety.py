@@ -211,7 +211,7 @@ def test_corrupt_checkpoints_give_one_line(data, tmp_path, capsys, content):
     bad = run / "checkpoint.pt"
     a = str(root / "data" / "a")
     cases = [
-        ["train-nd", "--data", a, "--out", str(run), "--width", str(W), "--height", str(H), "--resume", "--num-workers", "0", "--batch-size", "2",
+        ["train-nd", "--data", a, "--out", str(run), "--resolution", str(W), str(H), "--resume", "--num-workers", "0", "--batch-size", "2",
          "--no-progress"],
         ["predict", str(bad), a, "--out", str(tmp_path / "p")],
         ["evaluate", str(root / "data"), "--folds", str(root / "folds.json"), "--checkpoints", str(bad), "--out", str(tmp_path / "e")],
@@ -283,8 +283,8 @@ def test_ctrl_c_in_training_checkpoints_and_exits_130(data, tmp_path):
     root, _ = data
     out = tmp_path / "int"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "colonorm.cli", "train-nd", "--data", str(root / "data" / "a"), "--out", str(out), "--width",
-           str(W), "--height", str(H), "--batch-size", "2", "--steps", "500", "--num-workers", "1", "--no-progress",
+    cmd = [sys.executable, "-m", "colonorm.cli", "train-nd", "--data", str(root / "data" / "a"), "--out", str(out), "--resolution",
+           str(W), str(H), "--batch-size", "2", "--steps", "500", "--num-workers", "1", "--no-progress",
            "--log-every", "1", "--checkpoint-every", "400", "--val-every", "0", "--threads", "1"]
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     try:

@@ -270,7 +270,7 @@ def test_ddp_two_gloo_processes(plane, tmp_path):
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "colonorm.train",
-           "--data", str(plane), "--out", str(out), "--width", str(W), "--height", str(H), "--batch-size", "1", "--steps", "2",
+           "--data", str(plane), "--out", str(out), "--resolution", str(W), str(H), "--batch-size", "1", "--steps", "2",
            "--num-workers", "0", "--no-progress", "--log-every", "1", "--device", "cpu"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     try:

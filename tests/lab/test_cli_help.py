@@ -158,3 +158,28 @@ def test_out_says_relative_to_the_current_folder_and_unset_flags_show_their_type
              "--prediction", "--screenshot", "--frustum-mm", "--settings.fusion.cpu-threads")
     shown = [f for f in helps if f.split()[0] in unset or f.split()[0] == "--out"]
     assert not [f for f in shown if "{None}" in f], shown
+
+
+SHARED = {"--resolution": {"colonorm train-nd", "simlab render"}, "--tuples.view.resolution": {"colonorm train-nr"},
+          "--settings.view.resolution": {"colonorm evaluate"}, "--frame-offset": {"colonorm train-nd"},
+          "--tuples.frame-offset": {"colonorm train-nr"}, "--num-workers": {"colonorm train-nd", "colonorm train-nr"},
+          "--video-intrinsics": {"colonorm train-nd", "colonorm predict"}}
+"""Each shared setting's flag and the commands that have it (the README's vocabulary paragraph)."""
+OLD_NAMES = ("--width", "--height", "--k", "--tuples.k", "--fx", "--fy", "--cx", "--cy")
+
+
+@pytest.mark.parametrize("argv", SUBCOMMANDS, ids=[" ".join(a) for a in SUBCOMMANDS])
+def test_shared_settings_have_one_name(argv, monkeypatch):
+    """Oracle: the flags cut from the subcommand's --help (evaluate's view flags from its pinhole-view help)
+    against :data:`SHARED`: a command has a shared flag exactly when the table says so, never an old name
+    (folds keeps --k: its number of folds is another setting)."""
+    command = " ".join(argv)
+    text = help_of(list(argv) + (["pinhole-view"] if argv[1] == "evaluate" else []), monkeypatch)
+    if argv == ("simlab", "render"):
+        text = help_of(["simlab", "render", "barrel"], monkeypatch)
+    flags = {f.split()[0].rstrip(",") for f in flag_helps(text)}
+    assert {f for f in SHARED if f in flags} == {f for f, where in SHARED.items() if command in where}, flags
+    assert not flags & set(OLD_NAMES) - ({"--k"} if command == "colonorm folds" else set()), flags
+    defaults = {re.search(r"--num-workers INT.*?\(default: (\d+)\)", help_of(list(a), monkeypatch), re.S).group(1)
+                for a in SUBCOMMANDS if " ".join(a) in SHARED["--num-workers"]} if "--num-workers" in flags else {"0"}
+    assert defaults == {"0"}
