@@ -113,6 +113,12 @@ def main(argv: list[str] | None = None) -> None:
 
             train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
             return
+        if argv[:1] == ["train-nr"] and any(a == "--config" or a.startswith("--config=") for a in argv):  # its record: the defaults
+            from colonorm.commands import train_nr
+            from colonorm.configs import nr_config_from_cli
+
+            train_nr(nr_config_from_cli(argv[1:], "colonorm train-nr"))
+            return
         run_subcommands(commands(), "colonorm", "Surface-normal based colonoscopy reconstruction.", argv)
 
 

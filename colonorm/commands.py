@@ -34,14 +34,22 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]):
     return run_train_nd(cfg)
 
 
-def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
+def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")], config: OrNone[Path] = None) -> None:
     """Train NR (normal-depth refinement) in its three phases on sequences with ground truth.
 
     Writes config.json, log.jsonl, checkpoint.pt, model.pt and loss_curves.png into the output folder.
 
     --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
-    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
+    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it.
+
+    Args:
+        cfg: The training configuration (see each option).
+        config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
+    """
     from colonorm.train_nr import fit_nr
+
+    if config is not None:  # the command line reads it first (colonorm.configs.nr_config_from_cli)
+        raise ValueError("config: pass a run's config.json on the command line (colonorm train-nr --config ...)")
 
     fit_nr(cfg)  # its last line names what it wrote; the losses and validations are in OUT/log.jsonl
 

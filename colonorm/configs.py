@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal, TypeVar, Union
@@ -659,15 +661,49 @@ def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
     return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
 
 
-def _preset_in(argv: list[str]) -> str:
-    """The value of ``--preset`` in ``argv`` (the last one wins, as in argparse), default "normdepth"."""
-    preset = "normdepth"
+def _flag_in(argv: list[str], flag: str, default: str | None = None) -> str | None:
+    """The value of ``flag`` in ``argv`` (the last one wins, as in argparse), else ``default``."""
+    value = default
     for i, a in enumerate(argv):
-        if a == "--preset" and i + 1 < len(argv):
-            preset = argv[i + 1]
-        elif a.startswith("--preset="):
-            preset = a.split("=", 1)[1]
-    return preset
+        if a == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(flag + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def _preset_in(argv: list[str]) -> str:
+    """The value of ``--preset`` in ``argv``, default "normdepth"."""
+    return _flag_in(argv, "--preset", "normdepth")
+
+
+def recorded_config(path: Path, tool: str) -> dict:
+    """The resolved config a run's ``config.json`` (``{"tool", "config", ...}``) recorded, refused with a
+    line naming the file when another tool wrote it."""
+    import json
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    try:
+        info = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config: {path}: no such file (a run's config.json)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"config: {path}: not JSON ({e})") from None
+    if not isinstance(info, dict) or info.get("tool") != tool or not isinstance(info.get("config"), dict):
+        raise ValueError(f"config: {path}: not the config.json of a {tool} run")
+    return info["config"]
+
+
+def _default_of(argv: list[str]) -> TrainConfig:
+    """train-nd's defaults: the recorded run of ``--config RUN/config.json``, else the ``--preset``'s."""
+    config = _flag_in(argv, "--config")
+    if config is None:
+        return preset_config(_preset_in(argv))
+    if _flag_in(argv, "--preset") is not None:
+        raise ValueError("preset: --config gives every default (the recorded run's networks and loss); drop --preset")
+    return config_from_dict(recorded_config(Path(config), "colonorm train-nd"))
 
 
 def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
@@ -676,8 +712,7 @@ def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
     from colonorm.vocabulary import translate
 
     argv = translate("train-nd", list(sys.argv[1:] if argv is None else argv), prog.split()[0])
-    default = preset_config(_preset_in(argv))
-    return tyro.cli(_cli_of(default), args=argv, prog=prog, description=CLI_DESCRIPTION)
+    return tyro.cli(_cli_of(_default_of(argv)), args=argv, prog=prog, description=CLI_DESCRIPTION)
 
 
 def _cli_of(default: TrainConfig):
@@ -685,13 +720,14 @@ def _cli_of(default: TrainConfig):
     width and height, named as in every other command)."""
 
     def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = default,
-                 resolution: Annotated[tuple[int, int], tyro.conf.arg(metavar="WIDTH HEIGHT")] = (default.width, default.height)
-                 ) -> TrainConfig:
+                 resolution: Annotated[tuple[int, int], tyro.conf.arg(metavar="WIDTH HEIGHT")] = (default.width, default.height),
+                 config: OrNone[Path] = None) -> TrainConfig:
         """train-nd's options.
 
         Args:
             cfg: The training configuration.
             resolution: Network input width and height in pixels (multiples of 32, >= 64).
+            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
         """
         return dataclasses.replace(cfg, width=resolution[0], height=resolution[1])
 
@@ -746,3 +782,55 @@ def config_from_dict(d: dict) -> TrainConfig:
     if d.get("video_intrinsics") is not None:
         d["video_intrinsics"] = tuple(d["video_intrinsics"])
     return TrainConfig(**d)
+
+
+def dataclass_from_dict(cls, d: dict):
+    """The config dataclass ``cls`` of a dict :func:`config_to_dict` wrote (nested dataclasses, tuples and
+    paths restored from their field types); keys that are not fields of ``cls`` are left out."""
+    hints = typing.get_type_hints(cls)
+    return cls(**{f.name: _value_of(hints[f.name], d[f.name]) for f in dataclasses.fields(cls) if f.name in d})
+
+
+def _value_of(tp, v):
+    if v is None:
+        return None
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Union or origin is types.UnionType:
+        kinds = [a for a in args if a is not type(None)]
+        tp = next((a for a in kinds if dataclasses.is_dataclass(a)) if isinstance(v, dict) else iter(kinds), kinds[0])
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return dataclass_from_dict(tp, v)
+    if tp is Path:
+        return Path(v)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_value_of(args[0], x) for x in v)
+        return tuple(_value_of(a, x) for a, x in zip(args, v)) if args else tuple(v)
+    return v
+
+
+def nr_config_from_cli(argv: list[str], prog: str) -> TrainNRConfig:
+    """train-nr's command line with ``--config RUN/config.json``: the recorded run's values as the defaults,
+    every explicit flag winning over them (the recorded networks are read as :mod:`colonorm.models.refine`
+    reads a saved model: fields they predate as those models behaved)."""
+    from colonorm.vocabulary import translate
+
+    argv = translate("train-nr", list(argv), prog.split()[0])
+    recorded = recorded_config(Path(_flag_in(argv, "--config")), "colonorm train-nr")
+    default = dataclass_from_dict(TrainNRConfig, recorded)
+    if isinstance(recorded.get("model"), dict):
+        from colonorm.models.refine import config_from_dict as refine_config_from_dict  # torch: the run trains next
+
+        default = dataclasses.replace(default, model=refine_config_from_dict(recorded["model"]))
+
+    def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")] = default, config: OrNone[Path] = None) -> TrainNRConfig:
+        """Train NR again as a run recorded it.
+
+        Args:
+            cfg: The training configuration.
+            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
+        """
+        return cfg
+
+    return tyro.cli(train_nr, args=argv, prog=prog)
