@@ -9,13 +9,12 @@ command under its old name (``colonorm.predict.predict`` is :func:`predict`).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
-from colonorm.configs import Device, EvalSettings, TrainConfig, TrainNRConfig
+from colonorm.configs import Device, EvalSettings, OrNone, TrainConfig, TrainNRConfig
 
 MIN_POINTS = 100
 """Default least number of depth points in each frame of a measured pair (fewer: the pair is skipped)."""
@@ -35,23 +34,33 @@ def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")]):
     return run_train_nd(cfg)
 
 
-def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")]) -> None:
+def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")], config: OrNone[Path] = None) -> None:
     """Train NR (normal-depth refinement) in its three phases on sequences with ground truth.
 
     Writes config.json, log.jsonl, checkpoint.pt, model.pt and loss_curves.png into the output folder.
 
     --light picks the light NR assumes: 'assumed' (--model.mu, default 2), 'sequence' (the training
-    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it."""
+    sequences' meta.json) or a calibration.json of simlab calibrate; the model records it.
+
+    Args:
+        cfg: The training configuration (see each option).
+        config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
+    """
     from colonorm.train_nr import fit_nr
 
-    summary = fit_nr(cfg)
-    print(json.dumps(summary, indent=2))
+    if config is not None:  # the command line reads it first (colonorm.configs.nr_config_from_cli)
+        raise ValueError("config: pass a run's config.json on the command line (colonorm train-nr --config ...)")
+
+    fit_nr(cfg)  # its last line names what it wrote; the losses and validations are in OUT/log.jsonl
 
 
 def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="CHECKPOINT")],
-            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path, fx: float | None = None,
-            fy: float | None = None, cx: float | None = None, cy: float | None = None, every: int = 1, count: int | None = None,
-            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True):
+            inputs: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE_OR_VIDEO")], out: Path,
+            video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None,
+            every: int = 1, count: OrNone[int] = None,
+            batch_size: int = 8, device: Device = "auto", strip_frames: int = 6, overwrite: bool = False, amp: bool = True,
+            fx: Annotated[OrNone[float], tyro.conf.Suppress] = None, fy: Annotated[OrNone[float], tyro.conf.Suppress] = None,
+            cx: Annotated[OrNone[float], tyro.conf.Suppress] = None, cy: Annotated[OrNone[float], tyro.conf.Suppress] = None):
     """Predict depth, normals and poses of every frame of a sequence folder or a video with a train-nd checkpoint.
 
     Frames are re-gridded to the network's pinhole view (the checkpoint's width x height; an
@@ -60,11 +69,8 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
     Args:
         checkpoint: OUT/checkpoint.pt of colonorm train-nd.
         inputs: A sequence folder (C3VD layout; only NNNN_color.png is needed with meta.json) or a video file.
-        out: Output folder (created).
-        fx: Video only: focal length x of the video's pixels.
-        fy: Video only: focal length y.
-        cx: Video only: principal point x.
-        cy: Video only: principal point y.
+        out: Output folder (created; relative to the current folder).
+        video_intrinsics: Video only: fx, fy, cx, cy (pixels) of the video's pinhole camera.
         every: Video only: keep every N-th frame.
         count: Video only: keep this many frames spread over the video instead.
         batch_size: Frames per network pass.
@@ -72,10 +78,18 @@ def predict(checkpoint: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(meta
         strip_frames: Frames shown in strip.png.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
         amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
+        fx: (Python only, as video_intrinsics) focal length x; fy, cx, cy likewise.
     """
     from colonorm.predict import run_predict
 
-    return run_predict(checkpoint, inputs, out, fx, fy, cx, cy, every, count, batch_size, device, strip_frames, overwrite, amp)
+    if video_intrinsics is not None:
+        if any(v is not None for v in (fx, fy, cx, cy)):
+            raise ValueError("video_intrinsics: given together with fx, fy, cx, cy; give one of them")
+        fx, fy, cx, cy = video_intrinsics
+
+    res = run_predict(checkpoint, inputs, out, fx, fy, cx, cy, every, count, batch_size, device, strip_frames, overwrite, amp)
+    print(f"wrote {res.frames} depth and normal frames ({res.width}x{res.height}), pose.txt, strip.png and predict.json to {res.out}/")
+    return res
 
 
 def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="MODEL")],
@@ -91,7 +105,7 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
     Args:
         model: OUT/model.pt (or checkpoint.pt) of colonorm train-nr.
         sequence: A sequence folder (C3VD layout).
-        out: Output folder (created).
+        out: Output folder (created; relative to the current folder).
         iterations: NR iterations at every scale.
         overwrite: Replace an earlier prediction in OUT (only the files predict wrote there are removed).
         amp: bfloat16 autocast of the networks where the device has bfloat16 units (--no-amp: float32).
@@ -99,7 +113,12 @@ def predict_nr(model: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metava
     """
     from colonorm.predict import load_nr_predictor
 
-    return load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
+    import json
+
+    written = load_nr_predictor(model, iterations, amp, device).predict(sequence, out, overwrite)
+    frames = json.loads((written / "predict.json").read_text())["frames"]
+    print(f"wrote {frames} depth frames and predict.json to {written}/")
+    return written
 
 
 def evaluate(
@@ -129,7 +148,7 @@ def evaluate(
         data_root: Folder with the ground-truth sequences (C3VD layout), as named in the folds file.
         folds: Folds JSON (colonorm folds); each fold's "test" sequences are evaluated.
         predictions: One folder per method, holding <sequence>/NNNN_depth.tiff (C3VD encoding) and optionally <sequence>/pose.txt.
-        out: Output folder.
+        out: Output folder (relative to the current folder).
         checkpoints: colonorm train-nd checkpoints, each predicting every test sequence into OUT/predictions/<name>/.
         refiners: colonorm train-nr models (OUT/model.pt), each run from its training's init with every refiner_iterations.
         refiner_iterations: NR iterations per refiner row ("n x NR").
@@ -144,15 +163,19 @@ def evaluate(
     """
     from colonorm.evaluate import run_evaluate
 
-    return run_evaluate(data_root, folds, predictions, out, checkpoints, refiners, refiner_iterations, names, settings, poses,
-                        figures, figure_frames, progress, amp, device)
+    report = run_evaluate(data_root, folds, predictions, out, checkpoints, refiners, refiner_iterations, names, settings, poses,
+                          figures, figure_frames, progress, amp, device)
+    folders = [f"{d}/" for d, made in (("predictions", checkpoints or refiners), ("meshes", settings.surfaces), ("figures", figures))
+               if made]
+    print(f"wrote table1.md, results.json, report.html{''.join(', ' + f for f in folders)} to {out}/")
+    return report
 
 
 def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SEQUENCE")], every: int = 10,
-         prediction: Path | None = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
-         screenshot: Path | None = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
+         prediction: OrNone[Path] = None, mesh: Literal["auto", "gt", "fused", "none"] = "auto",
+         screenshot: OrNone[Path] = None, overwrite: bool = False, size: tuple[int, int] = (1200, 800),
          points_per_frame: int = 4000, poses: Literal["as-stored", "row-major", "inverted"] = "as-stored",
-         compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: float | None = None,
+         compare_poses: bool = False, voxel_mm: float = 1.0, frustum_mm: OrNone[float] = None,
          point_size: float = 3.0, min_points: int = MIN_POINTS):
     """Show a sequence in 3-D (camera path, frustums, back-projected depth, mesh) and print its frame-to-frame consistency.
 
@@ -173,11 +196,14 @@ def view(sequence: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="
         poses: Read the poses as-stored, row-major (transposed) or inverted (to see what a wrong reading looks like).
         compare_poses: Also print the consistency under every pose reading.
         voxel_mm: Voxel size of the fused mesh.
-        frustum_mm: Edge length of the frustums in mm; None: a quarter of the median distance to the points.
+        frustum_mm: Edge length of the frustums in mm (default: a quarter of the median distance to the points).
         point_size: Size of the depth points in pixels.
         min_points: Measure a frame pair only when both frames have at least this many depth points (else skip it).
     """
     from colonorm.view import run_view
 
-    return run_view(sequence, every, prediction, mesh, screenshot, overwrite, size, points_per_frame, poses, compare_poses,
-                    voxel_mm, frustum_mm, point_size, min_points)
+    res = run_view(sequence, every, prediction, mesh, screenshot, overwrite, size, points_per_frame, poses, compare_poses,
+                   voxel_mm, frustum_mm, point_size, min_points)
+    if screenshot is not None:
+        print(f"wrote {screenshot}")
+    return res

@@ -14,14 +14,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, TypeVar, Union
 
 import tyro
 
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
 from colonorm.metrics import AlignConfig, ChamferConfig, CoverageConfig, DepthMetricConfig
+
+
+_T = TypeVar("_T")
+OrNone = Annotated[Union[_T, None], tyro.conf.DisallowNone]
+"""A flag that is off (None) unless given: ``--threads INT`` in the help, not ``--threads {None}|INT``."""
 
 
 Device = Literal["auto", "cpu", "cuda"]
@@ -63,8 +70,8 @@ UNKNOWN_ENCODINGS = ("linear", "srgb", "gamma")
 class TupleConfig:
     """Frame tuples for training and evaluation."""
 
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
+    k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
+    """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
     view: ViewConfig = field(default_factory=ViewConfig)
     """Crop, undistortion and resizing to the pinhole view the networks see."""
     ground_truth: bool = True
@@ -323,7 +330,7 @@ class FusionConfig:
     """Depth at or beyond this is ignored (C3VD's encoding saturates at 100 mm)."""
     max_weight: float = 64.0
     """Cap on a voxel's accumulated weight (lets late frames still move the surface)."""
-    margin_mm: float | None = None
+    margin_mm: OrNone[float] = None
     """Margin added around the bounds of all back-projected points (None: trunc_mm + 2 voxels)."""
     bounds_stride: int = 4
     """Pixel stride of the pass over all frames that finds the volume's bounds."""
@@ -331,7 +338,7 @@ class FusionConfig:
     """Refuse volumes larger than this (memory: 8 bytes per voxel); raise voxel_mm instead."""
     device: str = "auto"
     """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or any torch device string."""
-    cpu_threads: int | None = None
+    cpu_threads: OrNone[int] = None
     # 1 is much faster on a small, shared machine where the other threads wait for busy cores
     """torch intra-op threads while fusing on the CPU (restored afterwards); None keeps torch's setting."""
 
@@ -439,12 +446,12 @@ class TrainNRConfig:
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
-    folds: Path | None = None
+    folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
     out: Path = Path("runs/nr")
-    """Output folder: config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
+    """Output folder (relative to the current folder): config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
     model: RefineConfig = field(default_factory=RefineConfig)
     """NR networks and recursion."""
     tuples: TupleConfig = field(default_factory=TupleConfig)
@@ -522,25 +529,25 @@ class TrainConfig:
     """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
     --folds, the one data root holding the sequences."""
     out: Path = Path("runs/normdepth")
-    """Output folder (config.json, checkpoint.pt, log.jsonl, loss_curves.png)."""
+    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
     """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
-    folds: Path | None = None
+    folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
     val_data: tuple[Path, ...] = ()
     """Validation sequences with ground truth (default: the fold's test split, or none)."""
-    video_intrinsics: tuple[float, float, float, float] | None = None
+    video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None
     """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
     video_every: int = 1
     """Keep every N-th frame of each video."""
-    width: int = 320
-    """Network input width (a multiple of 32, >= 64)."""
-    height: int = 256
+    width: Annotated[int, tyro.conf.Suppress] = 320
+    """Network input width (a multiple of 32, >= 64); on the command line --resolution WIDTH HEIGHT."""
+    height: Annotated[int, tyro.conf.Suppress] = 256
     """Network input height (a multiple of 32, >= 64)."""
-    k: int = 1
-    """Sources at target offsets -k and +k (frames)."""
+    k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
+    """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
     batch_size: int = 8
     """Tuples per step and process."""
     steps: int = 20000
@@ -565,13 +572,13 @@ class TrainConfig:
     """Networks (default: the preset's)."""
     weights: InitLossWeights = InitLossWeights()
     """Loss weights and reading choices (default: the preset's)."""
-    encoder_weights: Path | None = None
+    encoder_weights: OrNone[Path] = None
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
     seed: int = 0
     """Seed of the initialisation, the data order and the augmentation."""
     device: Device = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
-    threads: int | None = None
+    threads: OrNone[int] = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
     amp: bool = True
     # the losses and the geometry stay float32 either way (colonorm.precision)
@@ -584,7 +591,9 @@ class TrainConfig:
     # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
     # (benchmarks/precision.py); the values differ from eager only by float rounding
     """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
-    num_workers: int = 2
+    num_workers: int = 0
+    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
+    # small run is faster without worker start-up, and a large run says how many cores it has (README)
     """DataLoader worker processes per training process."""
     log_every: int = 10
     """Steps between log.jsonl records."""
@@ -602,7 +611,7 @@ class TrainConfig:
     """Show a progress bar (main process only)."""
     resume: bool = False
     """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
-    stop_after: int | None = None
+    stop_after: OrNone[int] = None
     """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
 
     def __post_init__(self):
@@ -652,22 +661,77 @@ def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
     return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
 
 
-def _preset_in(argv: list[str]) -> str:
-    """The value of ``--preset`` in ``argv`` (the last one wins, as in argparse), default "normdepth"."""
-    preset = "normdepth"
+def _flag_in(argv: list[str], flag: str, default: str | None = None) -> str | None:
+    """The value of ``flag`` in ``argv`` (the last one wins, as in argparse), else ``default``."""
+    value = default
     for i, a in enumerate(argv):
-        if a == "--preset" and i + 1 < len(argv):
-            preset = argv[i + 1]
-        elif a.startswith("--preset="):
-            preset = a.split("=", 1)[1]
-    return preset
+        if a == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(flag + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def _preset_in(argv: list[str]) -> str:
+    """The value of ``--preset`` in ``argv``, default "normdepth"."""
+    return _flag_in(argv, "--preset", "normdepth")
+
+
+def recorded_config(path: Path, tool: str) -> dict:
+    """The resolved config a run's ``config.json`` (``{"tool", "config", ...}``) recorded, refused with a
+    line naming the file when another tool wrote it."""
+    import json
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    try:
+        info = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config: {path}: no such file (a run's config.json)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"config: {path}: not JSON ({e})") from None
+    if not isinstance(info, dict) or info.get("tool") != tool or not isinstance(info.get("config"), dict):
+        raise ValueError(f"config: {path}: not the config.json of a {tool} run")
+    return info["config"]
+
+
+def _default_of(argv: list[str]) -> TrainConfig:
+    """train-nd's defaults: the recorded run of ``--config RUN/config.json``, else the ``--preset``'s."""
+    config = _flag_in(argv, "--config")
+    if config is None:
+        return preset_config(_preset_in(argv))
+    if _flag_in(argv, "--preset") is not None:
+        raise ValueError("preset: --config gives every default (the recorded run's networks and loss); drop --preset")
+    return config_from_dict(recorded_config(Path(config), "colonorm train-nd"))
 
 
 def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
-    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    default = preset_config(_preset_in(argv))
-    return tyro.cli(TrainConfig, default=default, args=argv, prog=prog, description=CLI_DESCRIPTION)
+    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them
+    (deprecated flag names are read as their new ones, :mod:`colonorm.vocabulary`)."""
+    from colonorm.vocabulary import translate
+
+    argv = translate("train-nd", list(sys.argv[1:] if argv is None else argv), prog.split()[0])
+    return tyro.cli(_cli_of(_default_of(argv)), args=argv, prog=prog, description=CLI_DESCRIPTION)
+
+
+def _cli_of(default: TrainConfig):
+    """train-nd's command line over ``default``: every field of :class:`TrainConfig` and --resolution (its
+    width and height, named as in every other command)."""
+
+    def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = default,
+                 resolution: Annotated[tuple[int, int], tyro.conf.arg(metavar="WIDTH HEIGHT")] = (default.width, default.height),
+                 config: OrNone[Path] = None) -> TrainConfig:
+        """train-nd's options.
+
+        Args:
+            cfg: The training configuration.
+            resolution: Network input width and height in pixels (multiples of 32, >= 64).
+            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
+        """
+        return dataclasses.replace(cfg, width=resolution[0], height=resolution[1])
+
+    return train_nd
 
 
 CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 self-supervised on frame tuples. "
@@ -718,3 +782,55 @@ def config_from_dict(d: dict) -> TrainConfig:
     if d.get("video_intrinsics") is not None:
         d["video_intrinsics"] = tuple(d["video_intrinsics"])
     return TrainConfig(**d)
+
+
+def dataclass_from_dict(cls, d: dict):
+    """The config dataclass ``cls`` of a dict :func:`config_to_dict` wrote (nested dataclasses, tuples and
+    paths restored from their field types); keys that are not fields of ``cls`` are left out."""
+    hints = typing.get_type_hints(cls)
+    return cls(**{f.name: _value_of(hints[f.name], d[f.name]) for f in dataclasses.fields(cls) if f.name in d})
+
+
+def _value_of(tp, v):
+    if v is None:
+        return None
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Union or origin is types.UnionType:
+        kinds = [a for a in args if a is not type(None)]
+        tp = next((a for a in kinds if dataclasses.is_dataclass(a)) if isinstance(v, dict) else iter(kinds), kinds[0])
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return dataclass_from_dict(tp, v)
+    if tp is Path:
+        return Path(v)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_value_of(args[0], x) for x in v)
+        return tuple(_value_of(a, x) for a, x in zip(args, v)) if args else tuple(v)
+    return v
+
+
+def nr_config_from_cli(argv: list[str], prog: str) -> TrainNRConfig:
+    """train-nr's command line with ``--config RUN/config.json``: the recorded run's values as the defaults,
+    every explicit flag winning over them (the recorded networks are read as :mod:`colonorm.models.refine`
+    reads a saved model: fields they predate as those models behaved)."""
+    from colonorm.vocabulary import translate
+
+    argv = translate("train-nr", list(argv), prog.split()[0])
+    recorded = recorded_config(Path(_flag_in(argv, "--config")), "colonorm train-nr")
+    default = dataclass_from_dict(TrainNRConfig, recorded)
+    if isinstance(recorded.get("model"), dict):
+        from colonorm.models.refine import config_from_dict as refine_config_from_dict  # torch: the run trains next
+
+        default = dataclasses.replace(default, model=refine_config_from_dict(recorded["model"]))
+
+    def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")] = default, config: OrNone[Path] = None) -> TrainNRConfig:
+        """Train NR again as a run recorded it.
+
+        Args:
+            cfg: The training configuration.
+            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
+        """
+        return cfg
+
+    return tyro.cli(train_nr, args=argv, prog=prog)

@@ -59,7 +59,7 @@ def render(
 
     Args:
         preset: A registered preset or a TOML preset path.
-        out: Output folder; an interrupted run of the same config resumes, anything else needs --overwrite.
+        out: Output folder (relative to the current folder); an interrupted run of the same config resumes, anything else needs --overwrite.
         config: The scene, starting from the preset's values (None: the preset's config).
         frames: Number of frames (overrides trajectory.n_frames).
         resolution: Image width and height in pixels (overrides camera.width/height).
@@ -214,7 +214,7 @@ def calibrate(
     lr: float = 0.1,
     lr_final: float = 0.001,
     init_mu: float = 1.0,
-    init_intensity: float | None = None,
+    init_intensity: Annotated[float | None, tyro.conf.DisallowNone] = None,
     spp: int = 4,
     downscale: int = 1,
     saturation: float = 0.98,
@@ -231,7 +231,7 @@ def calibrate(
 
     Args:
         sequence: Sequence folder written by `simlab render` (meta.json, pose.txt, NNNN_color.png).
-        out: Output folder for calibration.json (result, history, provenance) and calibration.png (convergence).
+        out: Output folder (relative to the current folder) for calibration.json (result, history, provenance) and calibration.png (convergence).
         frames: Frame indices to fit together.
         iterations: Adam steps.
         lr: Initial learning rate.
@@ -269,10 +269,10 @@ def calibrate(
 def dataset(
     spec: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="SPEC")],
     out: Path,
-    workers: int | None = None,
-    threads: int | None = None,
+    workers: Annotated[int | None, tyro.conf.DisallowNone] = None,
+    threads: Annotated[int | None, tyro.conf.DisallowNone] = None,
     ray: str | None = None,
-    gpus_per_task: float | None = None,
+    gpus_per_task: Annotated[float | None, tyro.conf.DisallowNone] = None,
     retries: int = 2,
     prune: bool = False,
     overwrite: bool = False,
@@ -287,7 +287,7 @@ def dataset(
 
     Args:
         spec: Dataset spec TOML file.
-        out: Data set folder (empty, or written by an earlier run of simlab dataset).
+        out: Data set folder (relative to the current folder; empty, or written by an earlier run of simlab dataset).
         workers: Worker processes (default: the number of cores); 1 renders in this process.
         threads: drjit threads per sequence (default: the cores, shared by pool workers; 1 per Ray task or for a spp not a power of 2).
         ray: Run the sequences as Ray tasks: --ray alone (RAY_ADDRESS, a running local cluster or a new one) or --ray ADDRESS.
