@@ -167,7 +167,7 @@ NUISANCES: tuple[Nuisance, ...] = (
     Nuisance("fluid", "every pixel sees tissue",
              (level("none", fluid={"fill_mm": 0.0}), level("pools 2 mm", fluid={"fill_mm": 2.0, "segments": POOLS}),
               level("pools 4 mm", fluid={"fill_mm": 4.0, "segments": POOLS}),
-              level("pools 7 mm", fluid={"fill_mm": 7.0, "segments": POOLS}))),
+              level("pools 5 mm", fluid={"fill_mm": 5.0, "segments": POOLS}))),  # 5.5 mm reaches an en face test colon's camera path
     Nuisance("bubbles", "every pixel sees tissue",
              (level("none", bubbles={"count": 0}), level("100", bubbles={"count": 100, "radius_mm": (0.5, 2.0)}),
               level("500", bubbles={"count": 500, "radius_mm": (0.5, 2.0)}),

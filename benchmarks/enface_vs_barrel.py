@@ -175,18 +175,20 @@ def copy_headline_pictures(figures: Path, out: Path) -> dict[str, str]:
     ground-truth fusion (coverage-coloured) on the barrel test colon, copied to OUT."""
     import shutil
 
+    from colonorm.evaluate import folder_name
+
     picks = {}
     for preset in ("barrel", "enface"):
-        found = sorted((figures / "NormDepth").glob(f"{preset}_*_depth.png"))
+        found = sorted((figures / folder_name("NormDepth")).glob(f"{preset}_*_depth.png"))
         if found:
             picks[f"NormDepth depth and error, {preset}"] = found[len(found) // 2]
     for method in ("NormDepth", "ground truth"):
-        found = sorted((figures / method).glob("barrel_*_mesh.png"))
+        found = sorted((figures / folder_name(method)).glob("barrel_*_mesh.png"))
         if found:
             picks[f"{method} fused mesh beside the coverage-coloured ground truth"] = found[0]
     copied = {}
     for k, src in picks.items():
-        dst = out / ("enface_vs_barrel_" + src.parent.name.replace(" ", "_") + "_" + src.name)
+        dst = out / ("enface_vs_barrel_" + src.parent.name + "_" + src.name)
         shutil.copyfile(src, dst)
         copied[k] = str(dst)
     return copied

@@ -321,7 +321,7 @@ def _depth_picture(fig_dir, label, seq, gtv, i, gt, pred, m, claim):
     except Exception:  # noqa: BLE001 - the picture is still useful without the image
         rgb = None
     scaled = np.where(pred > 0, pred * m.scale, 0)
-    path = claim(fig_dir / f"{_safe(seq.name)}_{i:04d}_depth.png")
+    path = claim(fig_dir / f"{folder_name(seq.name)}_{i:04d}_depth.png")
     title = f"{label} {seq.name} frame {i}: abs rel {m.abs_rel:.3f}, RMSE {m.rmse_mm:.2f} mm"
     return lambda: depth_error_figure(path, gt, scaled, rgb=rgb, title=title)
 
@@ -403,7 +403,7 @@ def _surfaces(res, seq, gtv, files, scales, pred_poses, settings, out_mesh, fig_
         from colonorm.pictures import mesh_pair_picture
 
         shown = full if full is not None else gt_mesh
-        title, path = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm", claim(fig_dir / f"{_safe(seq.name)}_mesh.png")
+        title, path = f"{label} {seq.name}: Chamfer {ac.distance.chamfer_mm:.3f} mm", claim(fig_dir / f"{folder_name(seq.name)}_mesh.png")
         _figure(res, "mesh", lambda: mesh_pair_picture(path, recon, shown, title=title, camera_centres=gt_T[:, :3, 3],
                                                        face_colors=status_colors), pictures)
 
@@ -424,7 +424,7 @@ def _fusion_threads(cfg: FusionConfig):
         torch.set_num_threads(old)
 
 
-def _safe(name: str) -> str:
+def folder_name(name: str) -> str:
     """The file or folder name of a method label or sequence name: '/' becomes '__' and whitespace '_'
     (the method "nr 1xNR" writes ``figures/nr_1xNR/``); the label itself stays as given in the tables."""
     return re.sub(r"\s", "_", name.replace("/", "__"))
@@ -510,10 +510,10 @@ def _predict_checkpoint(checkpoint: Path, name: str, data_root: Path, folds: Pat
     from colonorm.predict import TOOL as PREDICT_TOOL, predict
 
     fold_obj = load_folds(folds)
-    root = folder.path / "predictions" / _safe(name)
+    root = folder.path / "predictions" / folder_name(name)
     stamp = {"checkpoint": str(checkpoint), "fingerprint": _fingerprint([checkpoint]), "amp": amp}
     for s in sorted({s for f in range(fold_obj.k) for s in fold_obj.test[f]}):
-        rel = f"predictions/{_safe(name)}/{s}"
+        rel = f"predictions/{folder_name(name)}/{s}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
         if progress:
@@ -536,11 +536,11 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     except (FileNotFoundError, ValueError) as e:
         raise EvaluationError(str(e)) from None
     fold_obj = load_folds(folds)
-    root = folder.path / "predictions" / _safe(name)
+    root = folder.path / "predictions" / folder_name(name)
     stamp = {"model": str(model_path), "iterations": iterations, "fingerprint": _fingerprint([model_path]),
              "precision": predictor.precision.name}
     for sname in sorted({x for f in range(fold_obj.k) for x in fold_obj.test[f]}):
-        rel = f"predictions/{_safe(name)}/{sname}"
+        rel = f"predictions/{folder_name(name)}/{sname}"
         if _stamp_matches(folder, rel + ".source.json", stamp):
             continue
         if progress:
@@ -653,7 +653,7 @@ def _methods(predictions: tuple[Path, ...], checkpoints: tuple[Path, ...], refin
     names = tuple(names) if names else tuple(row[3] for row in rows)
     if len(names) != len(rows):
         raise EvaluationError(f"names: expected one per prediction folder, checkpoint and refiner row ({len(rows)}), got {len(names)}")
-    if len(set(names)) != len(names) or len({_safe(n) for n in names}) != len(names):
+    if len(set(names)) != len(names) or len({folder_name(n) for n in names}) != len(names):
         raise EvaluationError(f"names: expected distinct method names (also as folder names: spaces become '_'), "
                               f"got {list(names)} (pass --names)")
     for p in predictions:
@@ -727,7 +727,7 @@ class _Cache:
         """:func:`evaluate_sequence` of method ``name`` on sequence ``seq`` (its name in the folds file, which
         may hold folders: ``patient1/seq``), from the cache when its key matches."""
         out = self.folder.path
-        cache_name = f"cache/{_safe(name)}/{_safe(seq)}.json"
+        cache_name = f"cache/{folder_name(name)}/{folder_name(seq)}.json"
         key = self.key(gt_dir, pred_dir)
         if self.folder.verified(cache_name):
             try:
@@ -736,8 +736,8 @@ class _Cache:
                     return {**c["result"], "sequence_dir": str(gt_dir), "prediction_dir": str(pred_dir)}
             except (OSError, ValueError, KeyError):
                 pass
-        r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / _safe(name) / _safe(seq),
-                              fig_dir=(out / "figures" / _safe(name)) if self.figures else None,
+        r = evaluate_sequence(gt_dir, pred_dir, self.settings, out_mesh=out / "meshes" / folder_name(name) / folder_name(seq),
+                              fig_dir=(out / "figures" / folder_name(name)) if self.figures else None,
                               figure_frames=self.figure_frames, progress=False, label=name, claim=self.folder.claim,
                               pictures=self.pictures)
         rj = _jsonable(r)

@@ -136,9 +136,9 @@ def _points(path: Path, limit: int = POINTS) -> dict | None:
 def mesh_pair(folder: Path, methods: list[str] = ()) -> dict | None:
     """The first fused surface of the first of ``methods`` (the table's order) that has one, and its sequence's
     coverage-coloured ground truth, from ``meshes/``."""
-    from colonorm.evaluate import _safe  # the folder name evaluate gives a method
+    from colonorm.evaluate import folder_name  # the folder name evaluate gives a method
 
-    order = {_safe(m): i for i, m in enumerate(methods)}
+    order = {folder_name(m): i for i, m in enumerate(methods)}
     recons = sorted((folder / "meshes").glob("*/*_recon.ply"), key=lambda p: (order.get(p.parent.name, len(order)), str(p)))
     for recon in recons:
         cov = recon.with_name(recon.name.replace("_recon.ply", "_coverage.ply"))

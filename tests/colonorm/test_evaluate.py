@@ -272,7 +272,7 @@ def test_evaluate_records_the_light_each_refiner_assumed(root):
     rep = evaluate(root / "data", root / "folds.json", (), root / "out_cal", refiners=(run_dir / "model.pt",), settings=settings,
                    progress=False, figures=False, amp=False)
     assert rep["provenance"]["checkpoints"]["calibrated 1xNR"]["light"] == light.to_dict()
-    pred = root / "out_cal" / "predictions" / "calibrated 1xNR" / "plane"
+    pred = root / "out_cal" / "predictions" / "calibrated_1xNR" / "plane"
     assert json.loads((pred / "predict.json").read_text())["light"] == light.to_dict()
     table = (root / "out_cal" / "table1.md").read_text()
     assert "- calibrated 1xNR: NR assumed the light mu 3.5, profile cos, offset [0.0, 0.0, 0.0] mm (calibration cal/calibration.json)" in table
