@@ -183,6 +183,7 @@ def test_render_from_python_renders_the_named_preset(tmp_path, monkeypatch):
         times = {k: 0.0 for k in ("total", "setup", "ground_truth", "rgb", "write")}
 
     monkeypatch.setattr(simlab.sequence, "render_sequence", lambda cfg, out, **kw: seen.append(cfg) or Stats())
+    monkeypatch.setattr("simlab.cli.write_sequence_strip", lambda out: out / "strip.png")  # nothing was rendered to draw
     render("enface", tmp_path / "o", frames=3)
     want = load_preset("enface")
     assert seen == [dataclasses.replace(want, trajectory=dataclasses.replace(want.trajectory, n_frames=3))]
