@@ -36,11 +36,9 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
-from typing import Annotated, Literal
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 from colonorm.files import MANIFEST, OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
@@ -551,24 +549,10 @@ def _predict_refiner(model_path: Path, iterations: int, name: str, data_root: Pa
     return root
 
 
-def run_evaluate(
-    data_root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DATA_ROOT")],
-    folds: Path,
-    predictions: tuple[Path, ...] = (),
-    out: Path = Path("eval"),
-    checkpoints: tuple[Path, ...] = (),
-    refiners: tuple[Path, ...] = (),
-    refiner_iterations: tuple[int, ...] = (1,),
-    names: tuple[str, ...] = (),
-    settings: EvalSettings = EvalSettings(),
-    poses: Literal["ground-truth", "predicted"] = "ground-truth",
-    figures: bool = True,
-    figure_frames: int = 3,
-    progress: bool = True,
-    amp: bool = True,
-    device: Literal["auto", "cpu", "cuda"] = "auto",
-) -> dict:
-    """:func:`colonorm.commands.evaluate` (its arguments and help are there)."""
+def run_evaluate(data_root: Path, folds: Path, predictions: tuple[Path, ...], out: Path, checkpoints: tuple[Path, ...],
+                 refiners: tuple[Path, ...], refiner_iterations: tuple[int, ...], names: tuple[str, ...], settings: EvalSettings,
+                 poses: str, figures: bool, figure_frames: int, progress: bool, amp: bool, device: str) -> dict:
+    """:func:`colonorm.commands.evaluate`'s work (its arguments, defaults and help are there only)."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()

@@ -99,7 +99,7 @@ from colonorm.run import (
     validation_batches,
     write_run_config,
 )
-from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig  # noqa: F401  (defined there, torch-free)
+from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig, config_to_dict  # noqa: F401  (defined there, torch-free)
 from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
 from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
@@ -116,7 +116,7 @@ InitFn = Callable[[dict, bool], tuple]
 def run_config(cfg: TrainNRConfig, light: LightModel) -> dict:
     """The resolved config that config.json, checkpoint.pt and model.pt record: every field of ``cfg``
     (JSON types) and the light the networks assumed (``light_model``, :meth:`LightModel.to_dict`)."""
-    return {**_jsonable(cfg), "light_model": light.to_dict()}
+    return {**config_to_dict(cfg), "light_model": light.to_dict()}
 
 
 def resolve_light(spec: str, dataset, model: RefineConfig) -> LightModel:
@@ -313,16 +313,6 @@ def train_step(model: NormalDepthRefiner, optimizer: torch.optim.Optimizer, batc
 # ----------------------------------------------------------------------------------------------
 
 
-def _jsonable(x):
-    if dataclasses.is_dataclass(x):
-        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 def _dataset(cfg: TrainNRConfig) -> Dataset:
     if not cfg.data:
         raise ValueError("data: expected at least one sequence folder (or, with --folds, the data root), got none")
@@ -358,7 +348,7 @@ def _upgrade_run_config(saved: dict) -> dict:
             model = config_from_dict(saved["model"])
         except (TypeError, ValueError):
             return out
-        out["model"] = _jsonable(model)
+        out["model"] = config_to_dict(model)
         if "light_model" not in saved:
             out["light_model"] = LightModel.of(model, "assumed").to_dict()
     return out
