@@ -35,7 +35,7 @@ from colonorm.files import atomic_write_text
 from colonorm.lightfield import lambertian_shading, light_field
 from colonorm.losses import InitLossWeights, init_loss, specular_mask
 from simlab.backend import versions
-from simlab.cameras import CameraConfig
+from simlab.camera_config import CameraConfig
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
 from simlab.render import Renderer
 from simlab.scene import Surface

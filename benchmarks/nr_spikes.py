@@ -38,7 +38,7 @@ from colonorm.files import atomic_write_text
 from colonorm.integrate import integrate_normals
 from colonorm.losses import gt_loss, median_scale
 from colonorm.models.refine import SPIKE_FACTOR, NormalDepthRefiner, RefineConfig
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.colon import ColonConfig, build_colon
 from simlab.config import LightConfig, MaterialConfig, RenderConfig
 from simlab.render import Renderer

@@ -4,7 +4,7 @@ One picture (pyvista; interactive where a display exists, ``--screenshot FILE.pn
 
 * the camera path and, every ``every``-th frame, the camera's frustum;
 * the depth of every ``every``-th frame back-projected through the sequence's own camera model
-  (:meth:`colonorm.cameras.PinholeCamera.rays` / :meth:`OmniCamera.rays`, so real C3VD's
+  (:meth:`colonorm.layout.cameras.PinholeCamera.rays` / :meth:`OmniCamera.rays`, so real C3VD's
   omnidirectional frames need no undistortion) and placed with its pose, coloured by frame index;
 * a surface: the ground-truth mesh (simlab's ``colon.ply``, cut to the faces some frame saw within
   100 mm, or C3VD's ``coverage_mesh.obj``) or, without one, the TSDF fusion of the shown frames'
@@ -286,7 +286,7 @@ def prediction_camera(pred_dir: Path, seq, size: tuple[int, int], notes: list):
     the sequence's camera when the sizes agree, else the default network view of the sequence's camera."""
     from colonorm.layout.codecs import read_json
 
-    from colonorm.cameras import CameraError, camera_from_meta
+    from colonorm.layout.cameras import CameraError, camera_from_meta
     from colonorm.data.regrid import View, ViewConfig
 
     info = pred_dir / "predict.json"

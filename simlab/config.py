@@ -7,7 +7,7 @@ A preset (``scenes/*.toml``) has one table per section::
     [colon]        # simlab.colon.ColonConfig
     [material]     # MaterialConfig
     [light]        # LightConfig
-    [camera]       # simlab.cameras.CameraConfig
+    [camera]       # simlab.camera_config.CameraConfig
     [trajectory]   # simlab.trajectory.TrajectoryConfig
     [render]       # RenderConfig
     [fluid]        # FluidConfig (optional: pools of liquid)
@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 from colonorm.layout import COLOR_ENCODINGS, LIGHT_PROFILES, QUANTIZERS  # noqa: F401  (the format's vocabularies)
-from simlab.cameras import CameraConfig
+from simlab.camera_config import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from simlab.backend import mitsuba
-from simlab.cameras import Camera
+from simlab.camera_config import Camera
 from simlab.config import DENOISE_QUALITIES, DENOISERS, ConfigError, LightConfig, MaterialConfig, RenderConfig
 from simlab.scene import Shape, Surface, light_profile, scene_dict, tissue_shape
 
@@ -35,7 +35,7 @@ SENSOR_PLUGIN = "simlab_camera"
 
 
 def _define_sensor(mi):
-    """The ``simlab_camera`` Mitsuba sensor: rays from a :class:`simlab.cameras.Camera`.
+    """The ``simlab_camera`` Mitsuba sensor: rays from a :class:`simlab.camera_config.Camera`.
 
     Its pose is the OpenCV ``world_T_cam`` itself (no axis flip: the camera model already works in
     OpenCV axes); rays outside the camera's field of view get weight 0 (black, as C3VD's corners).
@@ -114,7 +114,7 @@ class Renderer:
     and coverage are its faces), or a single :class:`simlab.scene.Surface`, which becomes that tissue
     shape with ``material`` (textured from ``seed``). ``material`` also says whether the specular ground
     truth is computed (the 'mucus' model). Other parameters mirror the config sections; ``camera``
-    comes from :func:`simlab.cameras.make_camera`.
+    comes from :func:`simlab.camera_config.make_camera`.
     """
 
     def __init__(self, shapes: Surface | list[Shape], camera: Camera, material: MaterialConfig, light: LightConfig,

@@ -94,10 +94,8 @@ def vignette_map(cfg: SensorConfig, camera) -> np.ndarray | None:
 
 
 def principal_point(camera) -> tuple[float, float]:
-    """The pixel the optical axis goes through: a pinhole's ``K``, an omni camera's centre."""
-    if hasattr(camera, "K"):
-        return float(camera.K[0, 2]), float(camera.K[1, 2])
-    return float(camera.cx), float(camera.cy)
+    """The pixel the optical axis goes through (:attr:`colonorm.layout.cameras.Camera.principal_point`)."""
+    return camera.principal_point
 
 
 def brightness(x: np.ndarray, fov: np.ndarray, cfg: SensorConfig) -> float:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from simlab.cameras import Camera, make_camera
+from simlab.camera_config import Camera, make_camera
 from simlab.colon import ColonMesh, build_colon
 from simlab.config import CameraConfig, SceneConfig
 from simlab.objects import scene_shapes

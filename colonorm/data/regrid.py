@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from colonorm.cameras import Camera, OmniCamera, PinholeCamera
+from colonorm.layout.cameras import CAMERA_MODELS, Camera, PinholeCamera
 from colonorm.data.c3vd import DataError, Frame
 from colonorm.configs import DEPTH_MODES, ViewConfig  # noqa: F401  (defined there, torch-free)
 
@@ -167,12 +167,9 @@ class View:
                 raise DataError(f"crop: ({x0}, {y0}, {w}, {h}) does not fit in the {camera.width}x{camera.height} image")
             src = camera.cropped(x0, y0, w, h)
         size = tuple(cfg.resolution) if cfg.resolution is not None else (src.width, src.height)
-        if isinstance(src, PinholeCamera):
-            self.camera = src.resized(*size) if size != (src.width, src.height) else src
-        elif isinstance(src, OmniCamera):
-            self.camera = PinholeCamera.from_fov(size[0], size[1], cfg.fov_deg)
-        else:
-            raise DataError(f"camera: expected a PinholeCamera or OmniCamera, got {type(src).__name__}")
+        if not isinstance(src, Camera):
+            raise DataError(f"camera: expected a camera model ({', '.join(CAMERA_MODELS)}), got {type(src).__name__}")
+        self.camera = src.network_view(size[0], size[1], cfg.fov_deg)
         self.regrid = None if self.camera == src else Regrid(src, self.camera, cfg.depth_mode)
         if self.regrid is not None and self.regrid.coverage < 0.5:
             raise DataError(f"fov_deg: only {100 * self.regrid.coverage:.0f} % of the {size[0]}x{size[1]} pinhole view "

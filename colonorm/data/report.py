@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonorm.cameras import Camera
+from colonorm.layout.cameras import CAMERA_CLASSES, Camera
 from colonorm.data.c3vd import (
     DEPTH_RANGE_MM,
     SENSOR_FRAMES_FILE,
@@ -165,11 +165,7 @@ def _sensor_summary(scan, rep: "SequenceReport") -> None:
 def _camera_text(c: dict | None) -> str:
     if not c:
         return ""
-    if c["model"] == "pinhole":
-        K = c["K"]
-        return f"fx {K[0][0]:.2f}, fy {K[1][1]:.2f}, cx {K[0][2]:.2f}, cy {K[1][2]:.2f}"
-    return (f"centre ({c['center'][0]:.2f}, {c['center'][1]:.2f}), a0 {c['poly'][0]:.3f}, "
-            f"{len(c['poly'])} coefficients, max half angle {c['max_half_angle_deg']:.1f} deg")
+    return CAMERA_CLASSES[c["model"]].meta_text(c)
 
 
 def inspect_sequence(root: str | Path, camera: Camera | None = None, decode: bool = True, progress: bool = False,

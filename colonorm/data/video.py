@@ -5,7 +5,7 @@ per-pixel maximum of the grey level (luma) over the sampled frames (threshold, h
 text overlays in the border do not count), crops to its bounding box and optionally resizes. The
 user gives the pinhole intrinsics at the video's own resolution; the crop moves the principal point
 (``cx -> cx - x0``) and resizing scales them with the pixel-centre convention of
-:mod:`colonorm.cameras`. The result serves :class:`colonorm.data.FrameTupleDataset` like a sequence.
+:mod:`colonorm.layout.cameras`. The result serves :class:`colonorm.data.FrameTupleDataset` like a sequence.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colonorm.cameras import PinholeCamera
+from colonorm.layout.cameras import PinholeCamera
 from colonorm.data.c3vd import DataError, Frame, open_sequence
 
 

@@ -26,7 +26,7 @@ Why here. The top level is fixed (two packages), so the layer belongs to one of 
   the byte codecs and readers when first called). ``tests/colonorm/test_layout.py`` proves it in a
   fresh interpreter: neither torch nor mitsuba/drjit (nor cv2/tifffile) is loaded.
 
-:mod:`colonorm.data.c3vd`, :mod:`colonorm.cameras`, :mod:`simlab.c3vd` and :mod:`simlab.cameras`
+:mod:`colonorm.data.c3vd`, :mod:`simlab.c3vd` and :mod:`simlab.camera_config`
 re-export these names where their users import them; they add only what is their own (colonorm's
 :class:`~colonorm.data.c3vd.Sequence` reader, simlab's frame writer and camera config).
 
@@ -44,6 +44,7 @@ from colonorm.layout.cameras import (
     C3VD_PINHOLE_FIT,
     C3VD_POLY,
     C3VD_SIZE,
+    CAMERA_CLASSES,
     CAMERA_MODELS,
     LEGACY_AFFINE_CONVENTION,
     AffineConvention,
@@ -133,7 +134,7 @@ from colonorm.layout.predictions import decode_prediction, prediction_frames, re
 
 __all__ = [
     "A1_READINGS", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CALIBRATION_FILE", "C3VD_CENTER", "DEPTH_READINGS", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
-    "C3VD_SIZE", "CAMERA_FRAME", "COLON_OBJECT_ID", "CAMERA_MODELS", "COLOR_ENCODINGS", "COLOR_READINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
+    "C3VD_SIZE", "CAMERA_CLASSES", "CAMERA_FRAME", "COLON_OBJECT_ID", "CAMERA_MODELS", "COLOR_ENCODINGS", "COLOR_READINGS", "DEPTH_RANGE_MM", "FOLDS_FORMAT", "FRAME_KINDS",
     "FRAME_RE", "KIND_EXT", "KNOWN_VIEW_TYPES", "LEGACY_AFFINE_CONVENTION", "LIGHT_FORMULAS", "LIGHT_PROFILES",
     "META_FILE", "OPTIONAL_KINDS", "POSE_FILE", "POSE_FORMAT", "QUANTIZERS", "REQUIRED_KINDS", "RESPONSE_CURVES", "SENSOR_FRAMES_FILE", "UNITS", "VIEW_TYPES",
     "AffineConvention", "Camera", "CameraError", "DataError", "OmniCamera", "PinholeCamera", "affine_matrix",

@@ -56,6 +56,25 @@ Calibration precision: the constants below are the published values to their las
 significant digits); a 5-digit rounding of them moves rays by up to 4.6e-4 degrees inside the 80-degree
 field of view (6.6e-4 at the image's corners).
 
+Camera models by registry: :data:`CAMERA_CLASSES` maps each model's name to its class, and every
+reader and writer chooses through it (``meta.json`` via :func:`camera_from_meta`, simlab's config via
+``CAMERA_MODELS``, colonorm's re-gridding via :meth:`Camera.network_view`, its report via
+:meth:`Camera.meta_text`). Adding a model takes:
+
+1. one frozen dataclass subclass of :class:`Camera` with its ``model`` name (a field with that default),
+   ``META_KEYS`` (the ``intrinsics`` entries it needs), :meth:`~Camera.from_meta` / :meth:`~Camera.to_meta`,
+   :meth:`~Camera.rays`, :meth:`~Camera.in_fov`, :meth:`~Camera.project`, :meth:`~Camera.resized`,
+   :meth:`~Camera.cropped`, :meth:`~Camera.network_view` (the pinhole the networks see) and
+   :meth:`~Camera.meta_text` (the report's one line);
+2. its entry in :data:`CAMERA_CLASSES`;
+3. its test (pixel -> ray -> pixel round trips, ``to_meta`` / ``camera_from_meta`` round trip);
+4. for simlab to render it: its parameters as a section of ``simlab.camera_config.CameraConfig``
+   (``[camera.<model>]``), which builds the camera (``make_camera``).
+
+The torch geometry of colonorm (warping, integration, fusion: :mod:`colonorm.integrate`,
+:mod:`colonorm.recon`) takes a pinhole ``K`` only: another model reaches it through
+:meth:`Camera.network_view`, the pinhole its frames are re-gridded to.
+
 numpy only at import; ``rays`` takes any array module with ``sqrt``.
 """
 
@@ -69,12 +88,11 @@ import numpy as np
 
 __all__ = [
     "A1_READINGS", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "C3VD_CALIBRATION_FILE", "C3VD_CENTER", "C3VD_MAX_HALF_ANGLE_DEG", "C3VD_PINHOLE_FIT", "C3VD_POLY",
-    "C3VD_SIZE", "CAMERA_MODELS", "LEGACY_AFFINE_CONVENTION", "AffineConvention", "Camera", "CameraError", "OmniCamera",
+    "C3VD_SIZE", "CAMERA_CLASSES", "CAMERA_MODELS", "LEGACY_AFFINE_CONVENTION", "AffineConvention", "Camera", "CameraError", "OmniCamera",
     "PinholeCamera", "affine_matrix", "affine_values", "c3vd_camera", "camera_from_meta", "camera_to_meta", "focal_from_fov",
     "parse_c3vd_calibration",
 ]
 
-CAMERA_MODELS = ("pinhole", "omni")
 AFFINE_CONVENTIONS = ("c3vd-renderer", "c3vd-python-loader")
 """Readings of the omni calibration's ``(c, d, e)`` as the stretch matrix ``A`` (module docstring):
 ``'c3vd-renderer'``: ``A = [[c, e], [d, 1]]``; ``'c3vd-python-loader'``: ``A = [[c, d], [e, 1]]``."""
@@ -157,6 +175,37 @@ class Camera:
     model: str
     width: int
     height: int
+    META_KEYS: tuple[str, ...] = ("width", "height")
+    """The entries of a ``meta.json`` ``intrinsics`` object this model needs (:func:`camera_from_meta`)."""
+
+    @classmethod
+    def from_meta(cls, intr: dict) -> "Camera":
+        """The camera of an ``intrinsics`` entry holding :attr:`META_KEYS` (size already checked);
+        raises :class:`CameraError`, ``TypeError`` or ``ValueError`` (:func:`camera_from_meta` names the source)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def meta_text(intr: dict) -> str:
+        """The intrinsics of an ``intrinsics`` entry in one line (colonorm's data report)."""
+        raise NotImplementedError
+
+    def network_view(self, width: int, height: int, fov_deg: float) -> "PinholeCamera":
+        """The pinhole camera, ``width x height``, that this camera's frames are re-gridded to for the
+        networks; ``fov_deg``: the horizontal field of view of a camera that is not a pinhole."""
+        raise NotImplementedError
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        """The pixel the optical axis goes through."""
+        raise NotImplementedError
+
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera for the image resized to ``width x height``."""
+        raise NotImplementedError
+
+    def cropped(self, x0: int, y0: int, width: int, height: int) -> "Camera":
+        """The same camera for the crop ``[x0, x0 + width) x [y0, y0 + height)`` of its image."""
+        raise NotImplementedError
 
     def rays(self, u, v, xp=np):
         """Unit ray directions ``(x, y, z)`` (three arrays shaped like ``u``) through pixels ``u, v``;
@@ -203,6 +252,7 @@ class PinholeCamera(Camera):
     cy: float
     """Principal point y in pixels."""
     model: str = field(default="pinhole", init=False)
+    META_KEYS = ("width", "height", "K")
 
     def __post_init__(self):
         _check_size(self.width, self.height, "pinhole camera")
@@ -275,6 +325,23 @@ class PinholeCamera(Camera):
     def to_meta(self) -> dict:
         return {"model": "pinhole", "width": self.width, "height": self.height, "K": self.K.tolist()}
 
+    @classmethod
+    def from_meta(cls, intr: dict) -> "PinholeCamera":
+        return cls.from_K(intr["K"], intr["width"], intr["height"])
+
+    @staticmethod
+    def meta_text(intr: dict) -> str:
+        K = intr["K"]
+        return f"fx {K[0][0]:.2f}, fy {K[1][1]:.2f}, cx {K[0][2]:.2f}, cy {K[1][2]:.2f}"
+
+    def network_view(self, width: int, height: int, fov_deg: float) -> "PinholeCamera":
+        """Itself, resized to ``width x height`` (``fov_deg`` is not used: a pinhole keeps its own)."""
+        return self.resized(width, height) if (width, height) != (self.width, self.height) else self
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        return float(self.cx), float(self.cy)
+
 
 @dataclass(frozen=True)
 class OmniCamera(Camera):
@@ -298,6 +365,7 @@ class OmniCamera(Camera):
     """How (c, d, e) form A: 'c3vd-renderer' ``[[c, e], [d, 1]]`` (C3VD's ground-truth renderer, GLM's
     column-major ``mat2(c, d, e, 1)``) or 'c3vd-python-loader' ``[[c, d], [e, 1]]`` (C3VD's example loader)."""
     model: str = field(default="omni", init=False)
+    META_KEYS = ("width", "height", "center", "poly", "affine")
 
     def __post_init__(self):
         _check_size(self.width, self.height, "omni camera")
@@ -407,6 +475,38 @@ class OmniCamera(Camera):
                 "max_half_angle_deg": math.degrees(self.max_half_angle),
                 "formula": f"ray = (x', y', sum_k poly[k] rho^k), (x', y') = A^-1 (u - cx, v - cy), A = {A}"}
 
+    @classmethod
+    def from_meta(cls, intr: dict) -> "OmniCamera":
+        """An entry without ``affine_convention`` reads as :data:`LEGACY_AFFINE_CONVENTION` (:func:`camera_from_meta`)."""
+        center = [float(c) for c in intr["center"]]
+        affine = tuple(float(a) for a in intr["affine"])
+        if len(center) != 2:
+            raise CameraError(f"center: expected [cx, cy], got {intr['center']}")
+        convention = intr.get("affine_convention", LEGACY_AFFINE_CONVENTION)
+        if convention not in AFFINE_CONVENTIONS:
+            raise CameraError(f"affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
+        return cls(int(intr["width"]), int(intr["height"]), center[0], center[1], tuple(float(a) for a in intr["poly"]),
+                   affine, math.radians(float(intr.get("max_half_angle_deg", C3VD_MAX_HALF_ANGLE_DEG))), convention)
+
+    @staticmethod
+    def meta_text(intr: dict) -> str:
+        return (f"centre ({intr['center'][0]:.2f}, {intr['center'][1]:.2f}), a0 {intr['poly'][0]:.3f}, "
+                f"{len(intr['poly'])} coefficients, max half angle {intr['max_half_angle_deg']:.1f} deg")
+
+    def network_view(self, width: int, height: int, fov_deg: float) -> "PinholeCamera":
+        """The pinhole of horizontal field of view ``fov_deg``, principal point at the image centre (undistortion)."""
+        return PinholeCamera.from_fov(width, height, fov_deg)
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        return float(self.cx), float(self.cy)
+
+
+CAMERA_CLASSES: dict[str, type[Camera]] = {cls.model: cls for cls in (PinholeCamera, OmniCamera)}
+"""The camera models: name (``meta.json``'s ``intrinsics.model``, simlab's ``camera.model``) -> class."""
+CAMERA_MODELS = tuple(CAMERA_CLASSES)
+"""The names of the camera models, in :data:`CAMERA_CLASSES`'s order."""
+
 
 def c3vd_camera(width: int = C3VD_SIZE[0], height: int = C3VD_SIZE[1],
                 max_half_angle_deg: float = C3VD_MAX_HALF_ANGLE_DEG,
@@ -477,26 +577,16 @@ def camera_from_meta(intr, source: str = "meta.json") -> Camera:
     if not isinstance(intr, dict):
         raise CameraError(f"{source}: intrinsics: expected an object, got {type(intr).__name__}")
     model = intr.get("model")
-    if model not in CAMERA_MODELS:
-        raise CameraError(f"{source}: unknown camera model {model!r} (expected 'pinhole' or 'omni')")
-    need = ("width", "height", "K") if model == "pinhole" else ("width", "height", "center", "poly", "affine")
-    missing = [k for k in need if k not in intr]
+    cls = CAMERA_CLASSES.get(model) if isinstance(model, str) else None
+    if cls is None:
+        names = [repr(m) for m in CAMERA_MODELS]
+        raise CameraError(f"{source}: unknown camera model {model!r} (expected {', '.join(names[:-1])} or {names[-1]})")
+    missing = [k for k in cls.META_KEYS if k not in intr]
     if missing:
         raise CameraError(f"{source}: intrinsics of a {model} camera lack {', '.join(missing)}")
     _check_size(intr["width"], intr["height"], f"{source}: intrinsics")
     try:
-        if model == "pinhole":
-            return PinholeCamera.from_K(intr["K"], intr["width"], intr["height"])
-        center = [float(c) for c in intr["center"]]
-        affine = tuple(float(a) for a in intr["affine"])
-        if len(center) != 2:
-            raise CameraError(f"center: expected [cx, cy], got {intr['center']}")
-        convention = intr.get("affine_convention", LEGACY_AFFINE_CONVENTION)
-        if convention not in AFFINE_CONVENTIONS:
-            raise CameraError(f"affine_convention: expected one of {AFFINE_CONVENTIONS}, got {convention!r}")
-        return OmniCamera(int(intr["width"]), int(intr["height"]), center[0], center[1],
-                          tuple(float(a) for a in intr["poly"]), affine,
-                          math.radians(float(intr.get("max_half_angle_deg", C3VD_MAX_HALF_ANGLE_DEG))), convention)
+        return cls.from_meta(intr)
     except CameraError as e:
         raise CameraError(f"{source}: {e}") from None
     except (TypeError, ValueError) as e:

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from colonorm.cameras import CameraError, c3vd_camera, parse_c3vd_calibration
+from colonorm.layout.cameras import CameraError, c3vd_camera, parse_c3vd_calibration
 from colonorm.cli import main
 from colonorm.data import DataError, open_sequence
 from colonorm.layout.codecs import decode_depth

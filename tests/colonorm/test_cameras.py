@@ -1,4 +1,4 @@
-"""colonorm's camera models (:mod:`colonorm.cameras`, the format layer's :mod:`colonorm.layout.cameras`) against hand-computed cases.
+"""The camera models of the format layer (:mod:`colonorm.layout.cameras`) against hand-computed cases.
 
 Oracles: the Scaramuzza formula written out for one pixel, in both readings of C3VD's affine;
 project(rays(p)) == p; the rays of a resized omni camera are the original's at the scaled pixel
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from colonorm.cameras import CameraError, OmniCamera, PinholeCamera, c3vd_camera, camera_from_meta
+from colonorm.layout.cameras import CameraError, OmniCamera, PinholeCamera, c3vd_camera, camera_from_meta
 from colonorm.data import Regrid
 
 

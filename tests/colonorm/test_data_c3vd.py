@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from colonorm.cameras import C3VD_CENTER, C3VD_POLY, OmniCamera, c3vd_camera
+from colonorm.layout.cameras import C3VD_CENTER, C3VD_POLY, OmniCamera, c3vd_camera
 from colonorm.data import (
     DataError,
     decode_color,

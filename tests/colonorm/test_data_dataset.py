@@ -16,7 +16,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from colonorm.cameras import PinholeCamera
+from colonorm.layout.cameras import PinholeCamera
 from colonorm.data import (
     VIEW_TYPES,
     DataError,

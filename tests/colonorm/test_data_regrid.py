@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from colonorm.cameras import PinholeCamera, c3vd_camera
+from colonorm.layout.cameras import PinholeCamera, c3vd_camera
 from colonorm.data import DataError, Frame, View, ViewConfig, undistort
 
 PLANE_POINT = np.array([0.0, 0.0, 40.0])

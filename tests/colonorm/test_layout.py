@@ -54,18 +54,18 @@ def test_importing_the_layer_loads_neither_torch_nor_mitsuba():
 
 
 def test_simlab_side_loads_no_torch_and_colonorm_side_no_mitsuba():
-    simlab_side = "import simlab.c3vd, simlab.cameras, simlab.config, simlab.sequence, simlab.calibrate"
+    simlab_side = "import simlab.c3vd, simlab.camera_config, simlab.config, simlab.sequence, simlab.calibrate"
     assert loaded_after(simlab_side, ("torch", "kornia", "colonorm.data")) == []
-    colonorm_side = "import colonorm.cameras, colonorm.data, colonorm.evaluate, colonorm.predict"
+    colonorm_side = "import colonorm.layout.cameras, colonorm.data, colonorm.evaluate, colonorm.predict"
     assert loaded_after(colonorm_side, ("mitsuba", "drjit", "simlab")) == []
 
 
 def test_both_packages_export_the_one_implementation():
-    import colonorm.cameras
+    import colonorm.layout.cameras
     import colonorm.data.c3vd as cdata
     import colonorm.files
     import simlab.c3vd as sdata
-    import simlab.cameras
+    import simlab.camera_config
     import simlab.config
     import simlab.trajectory
 
@@ -73,7 +73,7 @@ def test_both_packages_export_the_one_implementation():
                  "parse_poses", "frame_name"):
         assert getattr(sdata, name) is getattr(cdata, name) is getattr(layout, name), name
     for name in ("Camera", "PinholeCamera", "OmniCamera", "AFFINE_CONVENTIONS", "C3VD_AFFINE", "affine_matrix"):
-        assert getattr(simlab.cameras, name) is getattr(colonorm.cameras, name) is getattr(layout, name), name
+        assert getattr(simlab.camera_config, name) is getattr(colonorm.layout.cameras, name) is getattr(layout, name), name
     assert sdata.png_bytes is layout.png_bytes and sdata.tiff_bytes is colonorm.files.tiff_bytes is layout.tiff_bytes
     assert simlab.config.QUANTIZERS is sdata.QUANTIZERS is layout.QUANTIZERS
     assert simlab.config.COLOR_ENCODINGS is layout.COLOR_ENCODINGS and simlab.config.LIGHT_PROFILES is layout.LIGHT_PROFILES

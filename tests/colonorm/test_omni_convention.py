@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from colonorm.cameras import (
+from colonorm.layout.cameras import (
     AFFINE_CONVENTIONS, C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, CameraError, OmniCamera, affine_matrix, c3vd_camera,
     camera_from_meta,
 )

@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from tests.strategies import Seeds, mutations
 
-from colonorm.cameras import PinholeCamera
+from colonorm.layout.cameras import PinholeCamera
 from colonorm.data.c3vd import (
     DataError,
     Frame,

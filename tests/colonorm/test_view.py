@@ -39,7 +39,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from colonorm.cameras import C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, C3VD_SIZE, PinholeCamera
+from colonorm.layout.cameras import C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, C3VD_SIZE, PinholeCamera
 from colonorm.cli import main
 from colonorm.data import open_sequence, write_sequence
 from colonorm.view import EGL_WINDOW, POSE_READINGS, _egl_window, build_view, read_prediction_depth
@@ -65,7 +65,7 @@ def tilted_poses(n: int = 4) -> np.ndarray:
 
 
 def hand_rays(u, v) -> np.ndarray:
-    """Rays ``K^-1 (u, v, 1)`` of TCAM (z = 1), written out here rather than taken from colonorm.cameras."""
+    """Rays ``K^-1 (u, v, 1)`` of TCAM (z = 1), written out here rather than taken from colonorm.layout.cameras."""
     u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
     return np.stack([(u - (TW - 1) / 2) / TF, (v - (TH - 1) / 2) / TF, np.ones_like(u)], -1)
 

@@ -19,11 +19,11 @@ import pytest
 import tifffile
 import trimesh
 
-from simlab.cameras import AFFINE_CONVENTIONS, CameraConfig, make_camera
+from simlab.camera_config import AFFINE_CONVENTIONS, CameraConfig, make_camera
 from simlab.config import apply_overrides, load_scene, override
 from simlab.simulation import Simulation
 
-from colonorm.cameras import OmniCamera, c3vd_camera, camera_from_meta
+from colonorm.layout.cameras import OmniCamera, c3vd_camera, camera_from_meta
 from colonorm.data import open_sequence
 
 ROOT = Path(__file__).resolve().parents[2]

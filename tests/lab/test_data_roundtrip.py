@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from simlab.cameras import make_camera
+from simlab.camera_config import make_camera
 from simlab.config import apply_overrides, load_scene
 from simlab.sequence import render_sequence
 from simlab.simulation import Simulation
 
-from colonorm.cameras import OmniCamera, PinholeCamera
+from colonorm.layout.cameras import OmniCamera, PinholeCamera
 from colonorm.data import FrameTupleDataset, TupleConfig, ViewConfig, inspect_sequence, open_sequence
 
 ROOT = Path(__file__).resolve().parents[2]

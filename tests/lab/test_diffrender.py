@@ -17,7 +17,7 @@ import torch
 import trimesh
 
 from colonorm.lightfield import lambertian_shading, light_field
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.colon import ColonConfig, build_colon
 from simlab.config import LightConfig, MaterialConfig, RenderConfig
 from simlab.diffrender import DiffRenderer

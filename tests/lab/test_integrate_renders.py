@@ -19,7 +19,7 @@ from colonorm.geometry import normals_from_depth
 from colonorm.integrate import integrate_normals
 from colonorm.losses import gt_loss, median_scale
 from colonorm.models.refine import NormalDepthRefiner, RefineConfig
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.colon import ColonConfig, build_colon
 from simlab.config import LightConfig, MaterialConfig, RenderConfig
 from simlab.render import Renderer

@@ -20,7 +20,7 @@ import torch
 from colonorm import geometry as G
 from colonorm import losses as L
 from colonorm.lightfield import lambertian_shading, light_field
-from simlab.cameras import CameraConfig
+from simlab.camera_config import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, SceneConfig, load_preset
 from simlab.render import Renderer

@@ -14,7 +14,7 @@ import pytest
 import trimesh
 
 from simlab.calibrate import CalibrationConfig, CalibrationError, calibrate_light, saturation_weight, scaled_camera_config
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.cli import main
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
 from simlab.render import Renderer

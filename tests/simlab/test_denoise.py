@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.config import ConfigError, LightConfig, MaterialConfig, RenderConfig, apply_overrides, load_scene, override
 from simlab.render import Renderer, denoise_oidn
 from simlab.scene import Surface

@@ -16,7 +16,7 @@ import tifffile
 import trimesh
 
 from simlab import c3vd
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.config import ConfigError, LightConfig, MaterialConfig, RenderConfig, override, scene_from_dict
 from simlab.render import Renderer
 from simlab.shapes import sphere

@@ -9,7 +9,7 @@ import drjit as dr
 import numpy as np
 import trimesh
 
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.config import LightConfig, MaterialConfig, RenderConfig
 from simlab.render import Renderer
 from simlab.shapes import cylinder

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simlab.cameras import AFFINE_CONVENTIONS, C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, CameraConfig, make_camera
+from simlab.camera_config import AFFINE_CONVENTIONS, C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, CameraConfig, make_camera
 from simlab.config import ConfigError, load_scene, scene_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]

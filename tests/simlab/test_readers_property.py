@@ -205,7 +205,7 @@ def sequence(tmp_path_factory):
     """meta.json (config of a tiny scene), pose.txt and two colour frames, written with simlab.c3vd."""
     import dataclasses
 
-    from simlab.cameras import CameraConfig
+    from simlab.camera_config import CameraConfig
 
     root = tmp_path_factory.mktemp("calib") / "seq"
     root.mkdir()

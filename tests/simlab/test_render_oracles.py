@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.config import LightConfig, MaterialConfig, RenderConfig
 from simlab.render import Renderer
 from simlab.scene import light_profile

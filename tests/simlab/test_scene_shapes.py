@@ -16,7 +16,7 @@ import platform
 import numpy as np
 import pytest
 
-from simlab.cameras import CameraConfig, make_camera
+from simlab.camera_config import CameraConfig, make_camera
 from simlab.config import LightConfig, MaterialConfig, RenderConfig, apply_overrides, load_preset, override
 from simlab.objects import OBJECT_IDS, gravity
 from simlab.render import Renderer

@@ -18,7 +18,7 @@ import pytest
 
 from colonorm.layout import encode_color, frame_files, linearize_color, read_color, response_decode, response_encode
 from simlab import c3vd
-from simlab.cameras import make_camera
+from simlab.camera_config import make_camera
 from simlab.config import SceneConfig, apply_overrides, load_scene, override
 from simlab.sensor import Sensor, agc_step, brightness, is_identity
 from simlab.sequence import frame_seed, pose_at, same_config, subframe_poses, subframe_seed, subframe_times

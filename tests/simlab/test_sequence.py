@@ -11,7 +11,7 @@ import trimesh
 from simlab import c3vd
 from simlab.cli import main
 from simlab.config import apply_overrides, load_scene
-from simlab.cameras import make_camera
+from simlab.camera_config import make_camera
 from simlab.sequence import render_sequence
 from simlab.simulation import Simulation
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
-from simlab.cameras import make_camera
+from simlab.camera_config import make_camera
 from simlab.colon import ColonConfig, build_colon
 from simlab.config import apply_overrides, load_scene, override
 from simlab.simulation import Simulation, planning_error
