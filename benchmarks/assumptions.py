@@ -69,6 +69,7 @@ from colonorm.files import atomic_write_text  # noqa: E402
 from colonorm.lightfield import LightModel, lambertian_shading, light_field  # noqa: E402
 from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
 from simlab.calibrate import CalibrationConfig, calibrate_sequence  # noqa: E402
+from simlab.camera_config import legacy_camera_dict  # noqa: E402
 from simlab.config import override, scene_from_dict, to_dict  # noqa: E402
 from simlab.sequence import git_revision, render_sequence  # noqa: E402
 
@@ -189,8 +190,12 @@ def apply_level(cfg, lv: Level):
 
 
 def config_key(cfg) -> str:
-    """A short name for a scene config: the SHA-256 of its resolved dict (equal configs share renders)."""
-    return hashlib.sha256(json.dumps(to_dict(cfg), sort_keys=True, default=list).encode()).hexdigest()[:12]
+    """A short name for a scene config: the SHA-256 of its resolved dict (equal configs share renders), the
+    camera section in its flat layout (:func:`simlab.camera_config.legacy_camera_dict`: the keys the
+    committed scores were first made with)."""
+    d = to_dict(cfg)
+    d["camera"] = legacy_camera_dict(d["camera"])
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
 def reading_key(lv: Level) -> str:

@@ -7,7 +7,7 @@ A preset (``scenes/*.toml``) has one table per section::
     [colon]        # simlab.colon.ColonConfig
     [material]     # MaterialConfig
     [light]        # LightConfig
-    [camera]       # simlab.camera_config.CameraConfig
+    [camera]       # simlab.camera_config.CameraConfig ([camera.omni]: its omni model's calibration)
     [trajectory]   # simlab.trajectory.TrajectoryConfig
     [render]       # RenderConfig
     [fluid]        # FluidConfig (optional: pools of liquid)
@@ -386,7 +386,13 @@ def _section_types() -> dict[str, type]:
 
 
 def _coerce(value, hint, where: str):
-    """Turn TOML values into the field's type (lists -> tuples, ints -> floats); reject wrong types."""
+    """Turn TOML values into the field's type (lists -> tuples, ints -> floats, tables -> sub-sections); reject wrong types."""
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return build_section(hint, value, where)
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(hint)
@@ -435,7 +441,13 @@ def _shown(key) -> str:
 
 
 def build_section(cls, values: dict, section: str):
-    """Instantiate a section dataclass from a dict, naming ``section.field`` in every error."""
+    """Instantiate a section dataclass from a dict, naming ``section.field`` in every error (a section's
+    ``upgrade_keys`` reads the keys of older configs first)."""
+    if hasattr(cls, "upgrade_keys"):
+        try:
+            values = cls.upgrade_keys(values)
+        except ValueError as e:
+            raise ConfigError(f"{section}.{e}") from None
     hints = typing.get_type_hints(cls)
     known = [f.name for f in dataclasses.fields(cls) if f.init]
     kwargs = {}

@@ -37,6 +37,7 @@ from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from colonorm.layout.codecs import read_json
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
+from simlab.camera_config import LEGACY_CAMERA_KEYS, MODEL_SECTIONS, upgrade_camera_dict
 from simlab.config import SceneConfig, SensorConfig, to_dict
 from simlab.objects import has_extras, object_table
 from simlab.sensor import SENSOR_FRAMES_FILE, Sensor, effective_response
@@ -76,33 +77,49 @@ def _config_json(cfg: SceneConfig) -> dict:
 
 
 # config fields added after sequences were first rendered, with the value those renders had
-_LEGACY_CONFIG = {"camera": {"omni_affine_convention": "c3vd-python-loader"},
-                  "render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high",
+_LEGACY_CONFIG = {"render": {"normals": "shading", "quantize": "round", "denoise": "off", "denoise_quality": "high",
                              "no_hit_normals": "zero-vector"}}
+# camera fields added while the camera section was flat (simlab.camera_config.LEGACY_CAMERA_KEYS), with that value
+_LEGACY_FLAT_CAMERA = {"omni_affine_convention": "c3vd-python-loader"}
 # config sections added after sequences were first rendered: absent, they had their defaults (off)
 _LEGACY_SECTIONS = ("fluid", "bubbles", "mucus", "sensor")
 
 
+def _upgraded_camera(camera):
+    """A meta.json ``config.camera`` in today's layout (flat legacy keys into their sub-section); one that
+    cannot be read so comes back as it is (and so differs from any config)."""
+    try:
+        return upgrade_camera_dict(camera)
+    except ValueError:
+        return camera
+
+
 def with_legacy_sections(saved):
-    """A meta.json ``config`` with the sections it predates (:data:`_LEGACY_SECTIONS`) at their defaults
-    (anything but a dict comes back as it is)."""
+    """A meta.json ``config`` in today's layout: with the sections it predates (:data:`_LEGACY_SECTIONS`) at
+    their defaults and a flat camera section's keys in their sub-sections (anything but a dict comes back as it is)."""
     if not isinstance(saved, dict):
         return saved
     defaults = _config_json(SceneConfig())
-    return {**{k: defaults[k] for k in _LEGACY_SECTIONS}, **saved}
+    out = {**{k: defaults[k] for k in _LEGACY_SECTIONS}, **saved}
+    if "camera" in out:
+        out["camera"] = _upgraded_camera(out["camera"])
+    return out
 
 
 def same_config(saved, cfg: SceneConfig) -> bool:
     """True when a meta.json's ``config`` renders what ``cfg`` renders: fields it predates count with the value
-    they had then, and a pinhole camera's omni parameters are ignored."""
+    they had then, and a pinhole camera's parameters of other models are ignored."""
     if not isinstance(saved, dict):
         return False
     now = _config_json(cfg)
+    camera = saved.get("camera")
+    if isinstance(camera, dict) and any(k in LEGACY_CAMERA_KEYS for k in camera):
+        saved = {**saved, "camera": {**_LEGACY_FLAT_CAMERA, **camera}}
     saved = with_legacy_sections(saved)
     saved = {k: ({**_LEGACY_CONFIG[k], **v} if k in _LEGACY_CONFIG and isinstance(v, dict) else v) for k, v in saved.items()}
     if now["camera"].get("model") == "pinhole" and isinstance(saved.get("camera"), dict):
-        saved["camera"] = {k: v for k, v in saved["camera"].items() if not k.startswith("omni_")}
-        now["camera"] = {k: v for k, v in now["camera"].items() if not k.startswith("omni_")}
+        saved["camera"] = {k: v for k, v in saved["camera"].items() if k not in MODEL_SECTIONS.values()}
+        now["camera"] = {k: v for k, v in now["camera"].items() if k not in MODEL_SECTIONS.values()}
     return saved == now
 
 

@@ -187,3 +187,11 @@ def test_a_run_of_some_parts_keeps_the_earlier_parts_with_their_origin(tmp_path)
     result = {"test": [{"name": "t"}], "test_info": {}, "command": "new", "git": "new2"}
     A.keep_earlier_parts(result, path)
     assert "train" not in result and "model" in result
+
+
+def test_config_keys_of_the_presets_are_the_ones_the_committed_scores_were_made_with():
+    """Oracle: the keys computed before the camera section was nested ([camera.omni]); the committed scores
+    and renders are found under them."""
+    before = {"barrel": "90c59ea18562", "c3vd_like": "66c4a394ad41", "clinical_like": "81fce3a5198b",
+              "enface": "d0de26d36042", "transition": "28d8a9363a19"}
+    assert {name: A.config_key(load_preset(name)) for name in before} == before

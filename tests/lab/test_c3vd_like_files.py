@@ -19,7 +19,7 @@ import pytest
 import tifffile
 import trimesh
 
-from simlab.camera_config import AFFINE_CONVENTIONS, CameraConfig, make_camera
+from simlab.camera_config import AFFINE_CONVENTIONS, CameraConfig, OmniConfig, make_camera
 from simlab.config import apply_overrides, load_scene, override
 from simlab.simulation import Simulation
 
@@ -31,12 +31,12 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def c3vd_like(convention: str):
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=1, resolution=(135, 108), spp=1)
-    return override(cfg, "camera", omni_affine_convention=convention)
+    return override(cfg, "camera", omni=OmniConfig(affine_convention=convention))
 
 
 @pytest.mark.parametrize("convention", AFFINE_CONVENTIONS)
 def test_simlab_and_colonorm_omni_cameras_agree_through_meta(convention):
-    sim = make_camera(CameraConfig(model="omni", width=270, height=216, omni_affine_convention=convention))
+    sim = make_camera(CameraConfig(model="omni", width=270, height=216, omni=OmniConfig(affine_convention=convention)))
     cam = camera_from_meta(json.loads(json.dumps(sim.to_meta())))
     assert isinstance(cam, OmniCamera) and cam.affine_convention == convention
     d_sim, in_sim = sim.pixel_rays()
@@ -49,7 +49,7 @@ def test_simlab_and_colonorm_omni_cameras_agree_through_meta(convention):
 
 def test_old_simlab_meta_reads_as_the_python_loader():
     """Renders from before the choice existed used [[c, d], [e, 1]] and wrote no affine_convention."""
-    sim = make_camera(CameraConfig(model="omni", width=270, height=216, omni_affine_convention="c3vd-python-loader"))
+    sim = make_camera(CameraConfig(model="omni", width=270, height=216, omni=OmniConfig(affine_convention="c3vd-python-loader")))
     old = sim.to_meta()
     del old["affine_convention"]
     assert np.max(np.abs(camera_from_meta(old).pixel_rays()[0] - sim.pixel_rays()[0])) < 1e-12

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import tifffile
 
+from simlab.camera_config import OmniConfig
 from simlab.config import ConfigError, apply_overrides, load_preset as preset, override
 
 from colonorm.data import open_sequence
@@ -21,7 +22,7 @@ from colonorm.data import open_sequence
 def omni_barrel(**render):
     cfg = apply_overrides(preset("barrel"), frames=1, resolution=(40, 32), spp=1, camera_model="omni")
     cfg = override(cfg, "render", denoise="off", **render)
-    return override(cfg, "camera", max_half_angle_deg=60.0)
+    return override(cfg, "camera", omni=OmniConfig(max_half_angle_deg=60.0))
 
 
 @pytest.mark.parametrize("quantize, zero_code", [("round", 32768), ("truncate", 32767)])

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simlab.camera_config import AFFINE_CONVENTIONS, C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, CameraConfig, make_camera
+from simlab.camera_config import AFFINE_CONVENTIONS, C3VD_AFFINE, C3VD_CENTER, C3VD_POLY, CameraConfig, OmniConfig, make_camera
 from simlab.config import ConfigError, load_scene, scene_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,14 +45,14 @@ def test_rays_of_both_readings_by_hand(px):
     default = make_camera(CameraConfig(model="omni", width=1350, height=1080))
     assert default.affine_convention == "c3vd-renderer"
     assert np.allclose(np.ravel(default.rays(*px)), renderer_ray(px), atol=1e-12)
-    loader = make_camera(CameraConfig(model="omni", width=1350, height=1080, omni_affine_convention="c3vd-python-loader"))
+    loader = make_camera(CameraConfig(model="omni", width=1350, height=1080, omni=OmniConfig(affine_convention="c3vd-python-loader")))
     assert np.allclose(np.ravel(loader.rays(*px)), loader_ray(px), atol=1e-12)
     assert np.degrees(np.arccos(np.clip(renderer_ray(px) @ loader_ray(px), -1, 1))) < 0.34
 
 
 @pytest.mark.parametrize("convention", AFFINE_CONVENTIONS)
 def test_project_inverts_rays(convention):
-    cam = make_camera(CameraConfig(model="omni", width=270, height=216, omni_affine_convention=convention))
+    cam = make_camera(CameraConfig(model="omni", width=270, height=216, omni=OmniConfig(affine_convention=convention)))
     d, inside = cam.pixel_rays()
     v, u = np.mgrid[0:cam.height, 0:cam.width].astype(float)
     pu, pv, ok = cam.project(d * 9.0)
@@ -69,7 +69,7 @@ def test_drjit_rays_equal_numpy_rays(convention):
     mi = mitsuba()
     import drjit as dr
 
-    cam = make_camera(CameraConfig(model="omni", width=1350, height=1080, omni_affine_convention=convention))
+    cam = make_camera(CameraConfig(model="omni", width=1350, height=1080, omni=OmniConfig(affine_convention=convention)))
     u, v = np.array([10.0, 700.0, 1300.0]), np.array([540.0, 20.0, 1000.0])
     x, y, z = cam.rays(mi.Float(u), mi.Float(v), xp=dr)
     got = np.stack([np.array(x), np.array(y), np.array(z)], -1)
@@ -83,7 +83,7 @@ def test_meta_records_the_reading():
 
 def test_c3vd_like_preset_reads_like_c3vds_renderer():
     cfg = load_scene(ROOT / "scenes" / "c3vd_like.toml")
-    assert cfg.camera.omni_affine_convention == "c3vd-renderer"
+    assert cfg.camera.omni.affine_convention == "c3vd-renderer"
     assert cfg.render.normals == "face" and cfg.render.quantize == "truncate"
     for preset in ("barrel.toml", "enface.toml", "transition.toml"):
         other = load_scene(ROOT / "scenes" / preset)
@@ -91,5 +91,7 @@ def test_c3vd_like_preset_reads_like_c3vds_renderer():
 
 
 def test_bad_convention_names_the_field():
-    with pytest.raises(ConfigError, match=r"camera.omni_affine_convention: expected one of .*got 'rows'"):
+    with pytest.raises(ConfigError, match=r"camera.omni.affine_convention: expected one of .*got 'rows'"):
+        scene_from_dict({"camera": {"model": "omni", "width": 270, "height": 216, "omni": {"affine_convention": "rows"}}})
+    with pytest.raises(ConfigError, match=r"camera.omni.affine_convention: expected one of .*got 'rows'"):  # the old flat key
         scene_from_dict({"camera": {"model": "omni", "width": 270, "height": 216, "omni_affine_convention": "rows"}})

@@ -47,14 +47,14 @@ def test_one_flag_replaces_one_field():
 
 def test_flags_of_every_kind():
     got = render_config(["render", "barrel", "--out", "o", "--colon.n-bends", "3", "--colon.radius-mm", "20",
-                         "--light.offset-mm", "3.5", "0", "0", "--camera.omni-poly", "700", "0", "-0.0008",
+                         "--light.offset-mm", "3.5", "0", "0", "--camera.omni.poly", "700", "0", "-0.0008",
                          "--trajectory.no-enface-between-folds", "--render.denoise", "off", "--seed", "7", "--name", "mine"])
     base = barrel()
     want = dataclasses.replace(
         base, seed=7, name="mine",
         colon=dataclasses.replace(base.colon, n_bends=3, radius_mm=20.0),
         light=dataclasses.replace(base.light, offset_mm=(3.5, 0.0, 0.0)),
-        camera=dataclasses.replace(base.camera, omni_poly=(700.0, 0.0, -0.0008)),
+        camera=dataclasses.replace(base.camera, omni=dataclasses.replace(base.camera.omni, poly=(700.0, 0.0, -0.0008))),
         trajectory=dataclasses.replace(base.trajectory, enface_between_folds=False),
         render=dataclasses.replace(base.render, denoise="off"))
     assert got == want

@@ -169,10 +169,13 @@ def test_a_render_made_before_newer_fields_resumes_as_what_it_was():
     omni affine); a field that changes what is rendered still refuses the resume."""
     import dataclasses
 
+    from simlab.camera_config import legacy_camera_dict
     from simlab.sequence import _config_json, same_config
 
     def older(cfg, **drop):
+        """The config as meta.json held it then: the camera section flat, the fields it predates absent."""
         d = _config_json(cfg)
+        d["camera"] = legacy_camera_dict(d["camera"])
         for section, fields in drop.items():
             for f in fields:
                 d[section].pop(f)
@@ -186,10 +189,15 @@ def test_a_render_made_before_newer_fields_resumes_as_what_it_was():
     assert not same_config(older(barrel, **new), face)
     # a pinhole camera ignores the omni parameters
     saved = _config_json(barrel)
-    saved["camera"]["omni_affine"] = [1.0, 0.0, 0.0]
-    assert same_config(saved, barrel)
+    saved["camera"]["omni"]["affine"] = [1.0, 0.0, 0.0]
+    assert same_config(saved, barrel) and same_config(older(barrel), barrel)
+    flat = older(barrel)
+    flat["camera"]["omni_affine"] = [1.0, 0.0, 0.0]
+    assert same_config(flat, barrel)
     omni = small(ROOT / "scenes" / "c3vd_like.toml", resolution=(135, 108))
     assert not same_config(older(omni, camera=("omni_affine_convention",)), omni)  # the renderer reading now
-    as_loader = dataclasses.replace(omni, camera=dataclasses.replace(omni.camera, omni_affine_convention="c3vd-python-loader"))
+    assert same_config(older(omni), omni) and same_config(_config_json(omni), omni)  # flat and nested: the same config
+    as_loader = dataclasses.replace(omni, camera=dataclasses.replace(
+        omni.camera, omni=dataclasses.replace(omni.camera.omni, affine_convention="c3vd-python-loader")))
     assert same_config(older(as_loader, camera=("omni_affine_convention",)), as_loader)
     assert not same_config(None, barrel)
