@@ -102,7 +102,7 @@ class CameraConfig:
     """Intrinsics of the rendered camera (extrinsics come from the trajectory)."""
 
     model: str = "pinhole"
-    """'pinhole' or 'omni' (Scaramuzza omnidirectional model, C3VD calibration by default: camera.omni)."""
+    """'pinhole' or 'omni' (Scaramuzza omnidirectional model, C3VD calibration by default)."""
     width: int = 320
     """Image width in pixels."""
     height: int = 256
@@ -118,6 +118,7 @@ class CameraConfig:
     cy: float | None = None
     """Pinhole: principal point y in pixels (default: (height - 1) / 2)."""
     omni: OmniConfig = field(default_factory=OmniConfig)
+    """Omni: the calibration ([camera.omni]; a pinhole camera ignores it)."""
 
     def __post_init__(self):
         if self.model not in CAMERA_MODELS:

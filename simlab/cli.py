@@ -4,9 +4,14 @@
 
 ``simlab render`` starts from the preset's :class:`~simlab.config.SceneConfig` (a registered name such
 as ``barrel``, or a TOML path): every field of it is a flag (``--light.mu 4 --colon.n-bends 3``) whose
-default is the preset's value, so an explicit flag always wins. The command line is read twice: once
-to find PRESET, once with that preset's values as the defaults (the flags are the same for every
-preset; only their defaults differ).
+default is the preset's value, so an explicit flag always wins. The command line is parsed once, with
+that preset's values as the defaults (the flags are the same for every preset; only their defaults,
+and so the help, differ). tyro builds its parser, help included, from the defaults before it reads a
+word, so PRESET is found first by a scan that only counts each flag's values (:func:`render_preset`);
+the parsed flags are then validated once, with the shortcuts in place (:func:`scene_config`).
+
+Flags renamed when the camera's model parameters moved to their own section (``--camera.omni-poly`` is
+now ``--camera.omni.poly``, :data:`RENAMED_FLAGS`) are still read for this release, with one line on stderr.
 
 Errors in the preset, the options or the output folder print one line naming the field
 (``simlab: error: light.mu: expected a finite value >= 0, got -1.0``) and exit with status 2
@@ -21,6 +26,7 @@ import inspect
 import re
 import sys
 import textwrap
+import types
 import typing
 from pathlib import Path
 from typing import Annotated, Callable, Literal
@@ -30,7 +36,8 @@ import tyro
 from colonorm.clitools import parse_only, run_subcommands
 from colonorm.files import one_line_errors
 from simlab.backend import BackendError
-from simlab.config import ConfigError, SceneConfig, apply_overrides, load_preset, preset_names, scene_from_dict, to_dict
+from simlab.camera_config import CAMERA_MODELS, LEGACY_CAMERA_KEYS
+from simlab.config import ConfigError, SceneConfig, load_preset, preset_names, scene_from_dict, to_dict
 
 HELP_WIDTH = 90
 """Longest help line of a scene flag (characters): see :func:`help_line`."""
@@ -43,7 +50,7 @@ def render(
     frames: int | None = None,
     resolution: tuple[int, int] | None = None,
     spp: int | None = None,
-    camera_model: Literal["pinhole", "omni"] | None = None,
+    camera_model: Literal[CAMERA_MODELS] | None = None,
     mu: float | None = None,
     overwrite: bool = False,
     progress: bool = True,
@@ -91,17 +98,30 @@ def write_sequence_strip(out: Path) -> Path:
     return Path(out) / "strip.png"
 
 
+SHORTCUTS = {"frames": (("trajectory", "n_frames"),), "resolution": (("camera", "width"), ("camera", "height")),
+             "spp": (("render", "spp"),), "camera_model": (("camera", "model"),), "mu": (("light", "mu"),)}
+""":func:`render`'s shortcut flags -> the ``(section, field)`` each of their values sets."""
+
+
 def scene_config(config, frames: int | None = None, resolution: tuple[int, int] | None = None, spp: int | None = None,
                  camera_model: str | None = None, mu: float | None = None) -> SceneConfig:
     """The validated :class:`SceneConfig` of :func:`render`'s scene flags (``config``, as parsed) with its
-    shortcuts applied; a bad value is a one-line :class:`~simlab.config.ConfigError` naming ``section.field``."""
-    return apply_overrides(scene_from_dict(to_dict(config)), frames, resolution, spp, None, camera_model, mu)
+    shortcuts set in place: one validation (:func:`~simlab.config.scene_from_dict`), a bad value a one-line
+    :class:`~simlab.config.ConfigError` naming ``section.field``."""
+    data = to_dict(config)
+    given = {"frames": frames, "resolution": resolution, "spp": spp, "camera_model": camera_model, "mu": mu}
+    for name, value in given.items():
+        if value is not None:
+            for (section, key), v in zip(SHORTCUTS[name], value if len(SHORTCUTS[name]) > 1 else (value,)):
+                data[section][key] = v
+    return scene_from_dict(data)
 
 
 def render_config(argv: list[str]) -> SceneConfig:
     """The config that ``simlab render ...`` (``argv`` without ``simlab``) would render, rendering nothing."""
+    argv = renamed_flags(argv)
     _, args = parse_only(commands(argv), "simlab", argv)
-    return scene_config(**{k: args[k] for k in ("config", "frames", "resolution", "spp", "camera_model", "mu")})
+    return scene_config(**{k: args[k] for k in ("config", *SHORTCUTS)})
 
 
 def _field_docs(cls) -> dict[str, str]:
@@ -191,9 +211,44 @@ def render_command(defaults: SceneConfig, preset: str | None = None) -> Callable
     return command
 
 
+def _value_counts(cls, prefix: str = "--") -> dict[str, int | None]:
+    """Flag -> how many values it takes (None: any number) of the fields of ``cls`` (a config dataclass or
+    :func:`render`), as tyro names them: ``--section.field-name``, booleans also ``--section.no-field-name``."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)] if dataclasses.is_dataclass(cls) else list(inspect.signature(cls).parameters)
+    out: dict[str, int | None] = {}
+    for name in names:
+        hint, flag = hints[name], prefix + name.replace("_", "-")
+        args = [a for a in typing.get_args(hint) if a is not type(None)] if typing.get_origin(hint) in (typing.Union, types.UnionType) else [hint]
+        hint = args[0]
+        if dataclasses.is_dataclass(hint):
+            out.update(_value_counts(hint, flag + "."))
+        elif hint is bool:
+            out[flag] = out[f"{prefix}no-{name.replace('_', '-')}"] = 0
+        elif typing.get_origin(hint) is tuple:
+            targs = typing.get_args(hint)
+            out[flag] = None if len(targs) == 2 and targs[1] is Ellipsis else len(targs)
+        else:
+            out[flag] = 1
+    return out
+
+
+def _is_flag(word: str) -> bool:
+    if not word.startswith("-"):
+        return False
+    try:
+        float(word)
+        return False  # a negative number: a value
+    except ValueError:
+        return True
+
+
 def render_preset(argv: list[str] | None) -> str | None:
-    """PRESET of ``simlab ARGV`` when it is ``render PRESET ...`` (None for another command, or for
-    ``render --help`` without one)."""
+    """PRESET of ``simlab ARGV`` when it is ``render PRESET ...`` (None for another command, for
+    ``render --help`` without one, or when a flag before it is unknown: the parse then names it).
+
+    A scan, not a parse: PRESET is the first word that is neither a flag nor one of a flag's values,
+    each flag taking the number of values its type says (every preset has the same flags)."""
     args = list(argv or [])
     if args[:1] != ["render"]:
         return None
@@ -202,8 +257,41 @@ def render_preset(argv: list[str] | None) -> str | None:
         return args[0]
     if "-h" in args or "--help" in args:
         return None
-    # options before PRESET: a parse with simlab's own defaults finds it (every preset has the same flags)
-    return parse_only({"render": render_command(SceneConfig())}, "simlab", ["render", *args])[1]["preset"]
+    counts = {**_value_counts(render), **_value_counts(SceneConfig)}
+    i = 0
+    while i < len(args):
+        if not _is_flag(args[i]):
+            return args[i]
+        flag, inline = args[i].split("=", 1)[0].replace("_", "-"), "=" in args[i]
+        if flag not in counts:
+            return None
+        i += 1
+        left = 0 if inline else counts[flag]
+        while i < len(args) and (left is None or left > 0) and not _is_flag(args[i]):
+            i, left = i + 1, None if left is None else left - 1
+    return None
+
+
+RENAMED_FLAGS = {f"--camera.{old.replace('_', '-')}": f"--camera.{section}.{name.replace('_', '-')}"
+                 for old, (section, name) in LEGACY_CAMERA_KEYS.items()}
+"""``simlab render``'s flags of the flat camera section -> their names in its model sub-sections; read for
+this release (:func:`renamed_flags`)."""
+
+
+def renamed_flags(argv: list[str] | None) -> list[str] | None:
+    """``argv`` with ``render``'s old flag names (:data:`RENAMED_FLAGS`, hyphens or underscores) replaced
+    by the new ones, one line on stderr for each."""
+    if argv is None or argv[:1] != ["render"]:
+        return argv
+    out = []
+    for arg in argv:
+        flag, eq, value = arg.partition("=")
+        new = RENAMED_FLAGS.get(flag.replace("_", "-")) if arg.startswith("--") else None
+        if new is not None:
+            print(f"simlab: warning: {flag} is deprecated and goes in the next release; use {new}", file=sys.stderr)
+            arg = new + eq + value
+        out.append(arg)
+    return out
 
 
 def calibrate(
@@ -332,7 +420,7 @@ def commands(argv: list[str] | None = None) -> dict:
 def main(argv: list[str] | None = None) -> None:
     try:
         with one_line_errors("simlab"):
-            argv = _bare_ray_flag(argv)
+            argv = renamed_flags(_bare_ray_flag(argv))
             run_subcommands(commands(argv), "simlab", "Synthetic colonoscopy sequences with exact ground truth.", argv)
     except BackendError as e:  # not a ValueError: no usable libLLVM / Mitsuba variant
         print(f"simlab: error: {e}", file=sys.stderr)

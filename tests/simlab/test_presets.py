@@ -72,6 +72,37 @@ def test_a_name_and_its_paths_give_the_same_config(tmp_path):
         want, trajectory=dataclasses.replace(want.trajectory, n_frames=2))
 
 
+def test_preset_after_flags_of_every_arity_is_found_and_parsed_once(monkeypatch):
+    """Oracle: the configs with the fields set by hand; tyro's parser is built and run once per command line."""
+    import tyro
+
+    calls = []
+    real = tyro.cli
+    monkeypatch.setattr(tyro, "cli", lambda *a, **k: calls.append(1) or real(*a, **k))
+    got = render_config(["render", "--out", "o", "--camera.omni.poly", "700", "0", "-0.0008", "--no-progress",
+                         "--resolution", "270", "216", "--render.spp=3", "c3vd_like"])
+    base = load_scene(ROOT / "scenes" / "c3vd_like.toml")
+    assert got == dataclasses.replace(base, render=dataclasses.replace(base.render, spp=3), camera=dataclasses.replace(
+        base.camera, width=270, height=216, omni=dataclasses.replace(base.camera.omni, poly=(700.0, 0.0, -0.0008))))
+    assert len(calls) == 1
+
+
+def test_the_flat_camera_flags_are_read_with_a_notice(capsys):
+    """Oracle: the same command line with the new names; one stderr line per old name."""
+    old = render_config(["render", "c3vd_like", "--out", "o", "--camera.omni-poly", "700", "0", "-0.0008",
+                         "--camera.max_half_angle_deg=70", "--camera.omni-affine-convention", "c3vd-python-loader"])
+    err = capsys.readouterr().err.splitlines()
+    new = render_config(["render", "c3vd_like", "--out", "o", "--camera.omni.poly", "700", "0", "-0.0008",
+                         "--camera.omni.max-half-angle-deg", "70", "--camera.omni.affine-convention", "c3vd-python-loader"])
+    assert old == new and new.camera.omni.max_half_angle_deg == 70.0 and new.camera.omni.affine_convention == "c3vd-python-loader"
+    assert err == ["simlab: warning: --camera.omni-poly is deprecated and goes in the next release; use --camera.omni.poly",
+                   "simlab: warning: --camera.max_half_angle_deg is deprecated and goes in the next release; use "
+                   "--camera.omni.max-half-angle-deg",
+                   "simlab: warning: --camera.omni-affine-convention is deprecated and goes in the next release; use "
+                   "--camera.omni.affine-convention"]
+    assert capsys.readouterr().err == ""
+
+
 def test_an_explicit_flag_equal_to_simlabs_default_still_wins():
     """c3vd_like's mu is 2.8; ``--light.mu 2.0`` is LightConfig's own default, and must give 2.0 all the same."""
     base = load_scene(ROOT / "scenes" / "c3vd_like.toml")
@@ -142,7 +173,9 @@ def test_help_shows_the_presets_values_grouped_by_section(capsys, monkeypatch):
 
 
 def test_every_flags_help_is_one_short_line():
-    for section in (t for t in typing.get_type_hints(SceneConfig).values() if dataclasses.is_dataclass(t)):
+    sections = [t for t in typing.get_type_hints(SceneConfig).values() if dataclasses.is_dataclass(t)]
+    sections += [t for s in sections for t in typing.get_type_hints(s).values() if dataclasses.is_dataclass(t)]  # [camera.omni]
+    for section in sections:
         docs = _field_docs(section)
         assert set(docs) == {f.name for f in dataclasses.fields(section)}, section  # every field has its docstring
         for doc in docs.values():
