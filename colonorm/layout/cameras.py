@@ -579,7 +579,7 @@ def camera_from_meta(intr, source: str = "meta.json") -> Camera:
     model = intr.get("model")
     cls = CAMERA_CLASSES.get(model) if isinstance(model, str) else None
     if cls is None:
-        names = [repr(m) for m in CAMERA_MODELS]
+        names = [repr(m) for m in CAMERA_CLASSES]
         raise CameraError(f"{source}: unknown camera model {model!r} (expected {', '.join(names[:-1])} or {names[-1]})")
     missing = [k for k in cls.META_KEYS if k not in intr]
     if missing:

@@ -74,3 +74,73 @@ def test_camera_from_meta_errors_name_the_field():
         camera_from_meta({"model": "pinhole", "width": 10, "height": 8, "K": [[-1, 0, 5], [0, 1, 4], [0, 0, 1]]})
     cam = c3vd_camera(135, 108)
     assert camera_from_meta(cam.to_meta()) == cam
+
+
+def test_a_new_model_is_one_class_in_the_registry(monkeypatch):
+    """Oracle: an equidistant fisheye (``r = f theta``) written as one class and one registry entry reads
+    back from its meta.json entry, projects its own rays to their pixels, is described by the data report and
+    re-gridded to the networks' pinhole view, with nothing else changed; the pinhole's rays through the
+    view's pixels, projected by hand with ``r = f theta``."""
+    from dataclasses import dataclass, field
+
+    from colonorm.configs import ViewConfig
+    from colonorm.data.regrid import View
+    from colonorm.data.report import _camera_text
+    from colonorm.layout import cameras as layout_cameras
+
+    @dataclass(frozen=True)
+    class EquidistantCamera(layout_cameras.Camera):
+        width: int
+        height: int
+        f: float
+        model: str = field(default="equidistant", init=False)
+        META_KEYS = ("width", "height", "f")
+
+        @classmethod
+        def from_meta(cls, intr):
+            return cls(int(intr["width"]), int(intr["height"]), float(intr["f"]))
+
+        def to_meta(self):
+            return {"model": self.model, "width": self.width, "height": self.height, "f": self.f}
+
+        @staticmethod
+        def meta_text(intr):
+            return f"f {intr['f']:.1f}"
+
+        @property
+        def principal_point(self):
+            return (self.width - 1) / 2, (self.height - 1) / 2
+
+        def rays(self, u, v, xp=np):
+            cx, cy = self.principal_point
+            du, dv = (np.asarray(u, float) - cx) / self.f, (np.asarray(v, float) - cy) / self.f
+            theta = np.hypot(du, dv)
+            s = np.where(theta > 0, np.sin(theta) / np.where(theta > 0, theta, 1), 1.0)
+            return du * s, dv * s, np.cos(theta)
+
+        def in_fov(self, z):
+            return z > 0
+
+        def project(self, points_cam):
+            p = np.asarray(points_cam, float)
+            r = np.hypot(p[..., 0], p[..., 1])
+            scale = self.f * np.arctan2(r, p[..., 2]) / np.where(r > 0, r, 1)
+            cx, cy = self.principal_point
+            return p[..., 0] * scale + cx, p[..., 1] * scale + cy, p[..., 2] > 0
+
+        def network_view(self, width, height, fov_deg):
+            return PinholeCamera.from_fov(width, height, fov_deg)
+
+    monkeypatch.setitem(layout_cameras.CAMERA_CLASSES, "equidistant", EquidistantCamera)
+    cam = EquidistantCamera(64, 48, 30.0)
+    assert camera_from_meta(cam.to_meta()) == cam and _camera_text(cam.to_meta()) == "f 30.0"
+    v, u = np.mgrid[0:48, 0:64].astype(float)
+    pu, pv, ok = cam.project(np.stack(cam.rays(u, v), axis=-1))
+    assert ok.all() and np.allclose(pu, u, atol=1e-9) and np.allclose(pv, v, atol=1e-9)
+    view = View(cam, ViewConfig(resolution=(32, 24), fov_deg=90.0))
+    assert view.camera == PinholeCamera.from_fov(32, 24, 90.0)
+    d = view.camera.pixel_rays()[0]
+    theta = np.arccos(d[..., 2])
+    phi = np.arctan2(d[..., 1], d[..., 0])
+    by_hand = 30.0 * theta * np.cos(phi) + 31.5, 30.0 * theta * np.sin(phi) + 23.5
+    assert np.allclose(view.regrid.map_x, by_hand[0], atol=1e-4) and np.allclose(view.regrid.map_y, by_hand[1], atol=1e-4)
