@@ -71,3 +71,19 @@ def test_the_omni_section_builds_the_calibrated_camera():
 def test_bad_omni_sections_name_the_field(camera, message):
     with pytest.raises(ConfigError, match=message):
         scene_from_dict({"camera": camera})
+
+
+@pytest.mark.parametrize("name", ["barrel", "c3vd_like"])
+def test_an_old_sequences_config_is_the_same_config_for_resume_and_the_dataset(name):
+    """Oracle: the config as meta.json recorded it before the nesting (camera flat) compares equal to the
+    config now, for ``simlab render``'s resume and ``simlab dataset``'s keep-or-render decision."""
+    from simlab.dataset import config_json
+    from simlab.sequence import same_config, with_legacy_sections
+
+    cfg = load_preset(name)
+    old = config_json(cfg)
+    old["camera"] = legacy_camera_dict(old["camera"])
+    assert "omni" not in old["camera"] and old["camera"]["omni_poly"] == list(cfg.camera.omni.poly)
+    assert with_legacy_sections(old) == config_json(cfg) and same_config(old, cfg)
+    changed = {**old, "camera": {**old["camera"], "omni_affine_convention": "c3vd-python-loader"}}
+    assert same_config(changed, cfg) == (cfg.camera.model == "pinhole")  # a pinhole camera ignores the omni section
