@@ -282,7 +282,7 @@ def dataset(
     and OUT/contact_sheets/<name>.png.
 
     The spec names presets, seeds (and how many are held out for testing), frames, resolution, spp, and
-    optional sweeps (mu, light_offset_mm, camera_model); see simlab/dataset.py. A rerun finishes what is
+    optional sweeps (mu, light_offset_mm, camera_model); see simlab/dataset/. A rerun finishes what is
     missing: complete, verified sequences are kept as they are, others resume per frame.
 
     Args:

@@ -719,7 +719,7 @@ def test_a_worker_refuses_a_job_for_another_renderer(tmp_path):
 
 
 def test_folds_json_matches_dataset_json_from_the_start_of_a_run(serial, tmp_path, monkeypatch):
-    import simlab.dataset as dataset
+    from simlab.dataset import runners
 
     root = tmp_path / "more"
     shutil.copytree(serial[0], root)
@@ -731,7 +731,7 @@ def test_folds_json_matches_dataset_json_from_the_start_of_a_run(serial, tmp_pat
         seen.append((json.loads((root / "folds.json").read_text()), _dataset_json(root)))
         return {"name": job.name, "status": "interrupted", "error": "stopped for the test"}
 
-    monkeypatch.setattr(dataset, "run_job", stop_at_once)
+    monkeypatch.setattr(runners, "run_job", stop_at_once)  # what the serial runner calls
     with pytest.raises(Interrupted):
         build_dataset(load_spec(spec_path), root, workers=1, progress=False)
     seen.append((json.loads((root / "folds.json").read_text()), _dataset_json(root)))
@@ -780,7 +780,7 @@ def test_ray_missing_leaves_no_folder(spec_file, tmp_path, monkeypatch, capsys):
 
 
 def test_a_worker_that_does_not_exit_is_killed():
-    from simlab.dataset import _PoolRunner
+    from simlab.dataset.runners import _PoolRunner
 
     runner = _PoolRunner(1)
     runner.join_s = 0.5
@@ -898,7 +898,7 @@ def test_a_workers_progress_bars_create_no_named_semaphore():
     set-up it does (the check can fail)."""
     code = ("import sys, multiprocessing, multiprocessing.resource_tracker as rt\n"
             "multiprocessing.set_start_method('spawn')\n"  # as in a pool worker
-            "from simlab.dataset import _no_process_locks\n"
+            "from simlab.dataset.runners import _no_process_locks\n"
             "if sys.argv[1] == 'worker':\n    _no_process_locks()\n"
             "from tqdm import tqdm\n"
             "with tqdm(total=2, disable=False, file=open('/dev/null', 'w')) as bar:\n    bar.update(1)\n"
@@ -934,7 +934,7 @@ def test_a_group_sigterm_while_a_worker_starts_does_not_kill_it(tmp_path):
     in its own process group, SIGTERM not yet ignored) was killed by the group's SIGTERM and its job came back as a
     crash. Oracle: the worker, signalled at once after its start, still ends normally (exit status 0) when told to."""
     code = ("import os, signal, sys\n"
-            "from simlab.dataset import _PoolRunner\n"
+            "from simlab.dataset.runners import _PoolRunner\n"
             "signal.signal(signal.SIGTERM, lambda *a: None)\n"  # this process survives it (a handler is not inherited by exec)
             "runner = _PoolRunner(1)\n"
             "slot = runner._start(0)\n"
