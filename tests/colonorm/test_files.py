@@ -131,20 +131,20 @@ def test_manifest_records_outside_the_folder_are_refused(tmp_path):
 def test_a_failed_replace_keeps_the_earlier_record(tmp_path, monkeypatch):
     import errno
 
-    import colonorm.files as files
+    import colonorm.files.owned as owned  # where OwnedFolder finds atomic_write_bytes
 
     out = tmp_path / "run"
     with OwnedFolder(out, "t") as f:
         f.write_text("meta.json", "old")
-        real = files.atomic_write_bytes
+        real = owned.atomic_write_bytes
 
         def full(path, data):
             raise OSError(errno.ENOSPC, "No space left on device")
 
-        monkeypatch.setattr(files, "atomic_write_bytes", full)
+        monkeypatch.setattr(owned, "atomic_write_bytes", full)
         with pytest.raises(OSError):
             f.write_text("meta.json", "new")
-        monkeypatch.setattr(files, "atomic_write_bytes", real)
+        monkeypatch.setattr(owned, "atomic_write_bytes", real)
         assert f.verified("meta.json")
     with OwnedFolder(out, "t") as f:
         assert f.verified("meta.json") and (out / "meta.json").read_text() == "old"

@@ -1,217 +1,31 @@
-"""Safe writing shared by every command that writes files (simlab and colonorm alike).
-
-* **Atomic writes.** Every file goes to a temporary name beside its target, is flushed to disk, and
-  is renamed into place, so a killed run leaves either the old file or the new one (the project's
-  style rule: writes are atomic). The file gets the permissions a plain ``open()`` would give (``0666 & ~umask``).
-* **Owned folders** (:class:`OwnedFolder`). A command that writes into a folder locks it for its
-  lifetime (an advisory ``flock`` on ``.colonorm.lock``; the kernel drops it when the process dies, so
-  a stale lock never blocks) and records every file it writes, before writing it, in the folder's
-  ``manifest.jsonl`` (path, size, SHA-256). Only files listed there are ever replaced or removed; a
-  folder holding anything else is refused.
-* **Interrupts** (:class:`Interruptible`): Ctrl-C asks a long loop to stop at its next clean
-  boundary (a checkpoint, a frame) instead of raising in the middle of a write.
-
-Torch-free and Mitsuba-free: simlab imports this module as well (``torch`` only inside
-:func:`atomic_torch_save` and :func:`load_torch_file`).
+"""Owned output folders (:class:`OwnedFolder`): locked for a command's lifetime, every file recorded in
+``manifest.jsonl`` before it is written, and only what is recorded there replaced or removed.
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import errno
 import hashlib
 import json
 import os
 import platform
-import re
-import secrets
-import signal
 import stat
-import subprocess
-import sys
-import tempfile
 import threading
 from pathlib import Path
 
-from colonorm.layout.codecs import loads_json, tiff_bytes  # noqa: F401  (tiff_bytes re-exported: the TIFF codec is the format layer's)
+from colonorm.layout.codecs import loads_json
+from colonorm.files.atomic import TEMP_TOKEN, _TMP, _os_error, atomic_write_bytes, file_mode
+
 
 MANIFEST = "manifest.jsonl"
 LOCK = ".colonorm.lock"
 MANIFEST_FORMAT = "colonorm-lab manifest"
 MANIFEST_VERSION = 1
-TEMP_TOKEN = secrets.token_hex(8)
-"""This process's mark on the temporaries of its atomic writes (``.NAME.<token>XXXXXXXX.tmp``). An owned folder
-records it in its manifest before the first file is written, so a later run removes only temporaries that a
-recorded run made, never a user's file that merely looks like one."""
-_TMP = re.compile(r"^\.(?P<target>.+)\.(?P<token>[0-9a-f]{16})[a-z0-9_]{8}\.tmp$")
 
 
 class FolderError(ValueError):
     """An output folder cannot be used as asked (in use, holds files the command did not write, is an input)."""
-
-
-class Interrupted(Exception):
-    """Ctrl-C stopped a long command at a clean boundary (its outputs are consistent; a rerun resumes)."""
-
-
-def file_mode() -> int:
-    """The permission bits a plain ``open(path, 'w')`` gives a new file: ``0o666 & ~umask``."""
-    try:  # Linux: read the umask without changing it (os.umask would race with other threads)
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def _mount_point(path: Path) -> Path:
-    """The mount point of the file system that holds ``path`` (or its nearest existing parent)."""
-    p = Path(os.path.abspath(path))
-    while not os.path.lexists(p) and p != p.parent:
-        p = p.parent
-    try:
-        dev = os.lstat(p).st_dev
-        while p != p.parent and os.lstat(p.parent).st_dev == dev:
-            p = p.parent
-    except OSError:
-        pass
-    return p
-
-
-def _os_error(path: Path, e: OSError) -> OSError:
-    """``e`` with a message that names ``path`` (disk full, read-only folder, ...)."""
-    if e.errno == errno.ENOSPC:
-        message = f"no space left on {_mount_point(path)} writing {path}"
-    else:
-        message = f"{path}: cannot write ({e.strerror or e})"
-    return type(e)(e.errno, message) if e.errno is not None else OSError(message)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes, exclusive: bool = False) -> None:
-    """Write ``data`` to a temporary file beside ``path``, flush it to disk, then rename it into place.
-
-    ``exclusive``: take the name only if nothing holds it at that instant (a hard link of the flushed temporary,
-    which fails on an existing name; where the file system has no hard links, the name is claimed with
-    ``O_EXCL`` first), so a file that appeared after the caller's check is never replaced: FileExistsError.
-    Raises OSError naming ``path`` (a folder in its place, disk full, no permission)."""
-    path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(errno.EISDIR, f"{path}: is a folder, expected a file name")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{TEMP_TOKEN}", suffix=".tmp", dir=path.parent)
-    except OSError as e:
-        raise _os_error(path, e) from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), file_mode())
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        if exclusive:
-            _link_exclusive(tmp, path)
-            if os.path.lexists(tmp):  # the hard link's other name
-                os.unlink(tmp)
-        else:
-            os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        if isinstance(e, FileExistsError):
-            raise FileExistsError(errno.EEXIST, f"{path}: exists") from None
-        if isinstance(e, OSError):
-            raise _os_error(path, e) from None
-        raise
-
-
-def _link_exclusive(tmp: str, path: Path) -> None:
-    try:
-        os.link(tmp, path)
-    except FileExistsError:
-        raise
-    except OSError as e:
-        if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.ENOSYS, errno.EXDEV):
-            raise
-        # no hard links on this file system: claim the name exclusively, then move the temporary onto it
-        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, file_mode()))
-        try:
-            os.replace(tmp, path)
-        except OSError:
-            os.unlink(path)  # the empty file this call just claimed
-            raise
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """:func:`atomic_write_bytes` of UTF-8 text."""
-    atomic_write_bytes(path, text.encode())
-
-
-def torch_bytes(obj) -> bytes:
-    """``torch.save`` of ``obj`` into memory."""
-    import io
-
-    import torch
-
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return buf.getvalue()
-
-
-def atomic_torch_save(obj, path: str | Path) -> None:
-    """``torch.save`` to memory, then :func:`atomic_write_bytes`."""
-    atomic_write_bytes(path, torch_bytes(obj))
-
-
-def atomic_write_tiff(path: str | Path, array) -> None:
-    """:func:`colonorm.layout.tiff_bytes`, then :func:`atomic_write_bytes`."""
-    atomic_write_bytes(path, tiff_bytes(array))
-
-
-class CheckpointError(ValueError):
-    """A checkpoint or model file cannot be read (missing, truncated, not a torch file, or carrying code)."""
-
-
-def load_torch_file(path: str | Path, what: str = "checkpoint", map_location="cpu"):
-    """``torch.load(path, weights_only=True)``: plain tensors, numbers, strings, lists and dicts only.
-
-    A file that carries pickled code (a callable, a class) is refused, never run. Every failure is a
-    :class:`CheckpointError` naming the file."""
-    import pickle
-
-    import torch
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{what}: {path} does not exist")
-    if not path.is_file():
-        raise CheckpointError(f"{what}: {path} is not a file")
-    if path.stat().st_size == 0:
-        raise CheckpointError(f"{what}: {path} is empty")
-    import warnings
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # torch warns about pickle protocols of foreign files; the error below says more
-            return torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as e:
-        text = str(e)
-        m = re.search(r"(unsupported GLOBAL \S+|Unsupported global: \S+ \S+)", text)
-        if m:
-            raise CheckpointError(f"{what}: {path} holds pickled objects other than tensors and plain data ({m.group(1)}); "
-                                  "refusing to load it: unpickling it could run code") from None
-        reason = next((ln.strip() for ln in text.splitlines() if ln.strip().startswith("Unsupported")), "not a torch file")
-        raise CheckpointError(f"{what}: {path} is not a readable torch file ({reason[:160]})") from None
-    except Exception as e:  # noqa: BLE001 - torch and pickle raise many types on corrupt files
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise CheckpointError(f"{what}: {path} is not a readable torch file (truncated or corrupt: {first[:160]})") from None
-
-
-# ----------------------------------------------------------------------------------------------
-# Owned output folders
-# ----------------------------------------------------------------------------------------------
 
 
 def sha256(data: bytes) -> str:
@@ -819,123 +633,3 @@ class OwnedFolder:
             except FileNotFoundError:
                 pass
         self._stale = []
-
-
-# ----------------------------------------------------------------------------------------------
-# Ctrl-C at clean boundaries
-# ----------------------------------------------------------------------------------------------
-
-
-class Interruptible:
-    """``with Interruptible() as stop:`` a first Ctrl-C (SIGINT) or SIGTERM (what ``torchrun`` sends its
-    workers) sets ``stop.requested`` for the loop to check at its next clean boundary; a second one
-    interrupts at once. Outside the main thread it does nothing (Python delivers signals only there)."""
-
-    def __init__(self):
-        self.requested = False
-        self._old = None
-        self._pid = os.getpid()
-
-    def _handler(self, signum, frame):
-        if os.getpid() != self._pid:
-            return  # a forked child (a DataLoader worker before its worker_init_fn): the parent stops the run
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupt: stopping at the next clean boundary (Ctrl-C again to stop at once)", file=sys.stderr)
-
-    def __enter__(self) -> "Interruptible":
-        self._pid = os.getpid()
-        if threading.current_thread() is threading.main_thread():
-            self._old = {sig: signal.signal(sig, self._handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            for sig, old in self._old.items():
-                signal.signal(sig, old)
-            self._old = None
-
-
-CLOSED_STDOUT_STATUS = 141
-"""Exit status of a command whose reader closed stdout (``colonorm --help | head``): 128 + SIGPIPE, what
-a shell reports for a tool the closed pipe ended."""
-
-
-def _flush_stdout() -> None:
-    """Flush stdout; a reader that closed it ends the command quietly with :data:`CLOSED_STDOUT_STATUS`."""
-    try:
-        sys.stdout.flush()
-    except BrokenPipeError:
-        _end_on_closed_stdout()
-
-
-def _end_on_closed_stdout() -> None:
-    try:  # what is still buffered must not fail again when the interpreter exits
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
-    except (OSError, ValueError, AttributeError):  # stdout is not a file (a test's capture)
-        pass
-    raise SystemExit(CLOSED_STDOUT_STATUS) from None
-
-
-@contextlib.contextmanager
-def one_line_errors(prog: str):
-    """Around a command line: bad input (ValueError, OSError, including this module's errors) prints
-    ``PROG: error: MESSAGE`` and exits with status 2; Ctrl-C (:class:`Interrupted` at a clean boundary,
-    or a second Ctrl-C) prints ``PROG: interrupted: ...`` and exits with 130. No traceback either way.
-    A closed stdout (a pipe into ``head``) ends the command quietly with :data:`CLOSED_STDOUT_STATUS`."""
-    try:
-        yield
-        _flush_stdout()
-    except SystemExit:  # --help and refusals print, then exit: their output is flushed here
-        _flush_stdout()
-        raise
-    except BrokenPipeError:
-        _end_on_closed_stdout()
-    except (ValueError, OSError) as e:
-        plain = isinstance(e, OSError) and e.errno is not None and e.strerror and e.filename is None
-        print(f"{prog}: error: {e.strerror if plain else e}", file=sys.stderr)  # no '[Errno N]' prefix
-        raise SystemExit(2) from None
-    except Interrupted as e:
-        print(f"{prog}: interrupted: {e}", file=sys.stderr)
-        raise SystemExit(130) from None
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted (every file written so far is complete; running the command again resumes)", file=sys.stderr)
-        raise SystemExit(130) from None
-
-
-def ignore_interrupts(*_) -> None:
-    """``worker_init_fn`` of DataLoader workers: Ctrl-C (sent to the whole process group) is the main
-    process's to handle, at its next clean boundary. (Until this runs, the :class:`Interruptible` handler a
-    forked worker inherits does nothing in it; SIGTERM stays torch's worker handler, which ends the worker
-    quietly when the DataLoader itself sends it.)"""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def git_revision() -> str | None:
-    """Short revision of the checkout colonorm runs from (``+dirty`` with uncommitted changes under
-    colonorm/), or None outside a git checkout."""
-    here = Path(__file__).parent
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
-        return (rev + ("+dirty" if dirty else "")) or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-def versions() -> dict:
-    """Versions of Python, colonorm and the libraries its numbers depend on (None: not installed)."""
-    import importlib.metadata as md
-
-    from colonorm import __version__
-
-    out = {"colonorm": __version__, "python": platform.python_version()}
-    for pkg in ("numpy", "scipy", "torch", "kornia", "trimesh", "scikit-image", "tifffile", "matplotlib", "pyvista"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
