@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from colonorm.files import atomic_write_bytes  # noqa: E402
 from colonorm.layout import encode_color, png_bytes  # noqa: E402
 from simlab.config import apply_overrides, load_preset, override  # noqa: E402
-from simlab.pictures import colorize_depth  # noqa: E402
+from simlab.strips import colorize_depth  # noqa: E402
 from simlab.sequence import frame_seed  # noqa: E402
 from simlab.simulation import Simulation  # noqa: E402
 

@@ -68,7 +68,7 @@ def inspect(directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metav
         overwrite: Replace an existing JSON_OUT.
     """
     from colonorm.data.folds import find_sequences, is_sequence_folder
-    from colonorm.data.report import inspect_sequence, write_report
+    from colonorm.data.inspection import inspect_sequence, write_report
 
     if not directory.is_dir():
         raise ValueError(f"{directory}: no such folder" if not directory.exists() else f"{directory}: not a folder")

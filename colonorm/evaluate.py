@@ -55,7 +55,7 @@ from colonorm.metrics import (
     summarize,
 )
 from colonorm.recon import ReconError, coloured_coverage_mesh, fuse, write_ply
-from colonorm.report import EvaluationError, markdown, summaries
+from colonorm.eval_summary import EvaluationError, markdown, summaries
 from colonorm.configs import EvalSettings, POSE_SOURCES  # noqa: F401  (defined there, torch-free)
 from colonorm.commands import evaluate  # noqa: F401  (the command; its work is run_evaluate)
 

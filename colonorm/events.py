@@ -108,7 +108,7 @@ def run_folder(out) -> str:
 def _tables() -> tuple[np.ndarray, np.ndarray]:
     import matplotlib
 
-    from colonorm.layout import pictures as pic
+    from colonorm.layout import drawing as pic
 
     return pic.lut(matplotlib.colormaps[pic.DEPTH_CMAP]), pic.lut(matplotlib.colormaps[pic.ERROR_CMAP])
 
@@ -132,10 +132,10 @@ def prediction_images(rgb: np.ndarray, depths: list[tuple[str, np.ndarray]], nor
       colour bar: every depth image on the ground truth's scale (the first depth's without one);
     * ``normals``: ``(H, W, 3)`` camera-frame normals as ``(n + 1) / 2``, with the key in a corner;
     * ``error``: ``|s D - D_gt| / D_gt`` of ``depths[error_of]`` after median scaling, 0 to ``max_rel_error``
-      (:data:`colonorm.layout.pictures.ERROR_MAX`), with its colour bar; black where the ground truth is invalid.
+      (:data:`colonorm.layout.drawing.ERROR_MAX`), with its colour bar; black where the ground truth is invalid.
 
-    Colours and labels: :mod:`colonorm.layout.pictures`."""
-    from colonorm.layout import pictures as pic
+    Colours and labels: :mod:`colonorm.layout.drawing`."""
+    from colonorm.layout import drawing as pic
 
     top_err = pic.ERROR_MAX if max_rel_error is None else max_rel_error
     depth_table, error_table = _tables()

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from colonorm.files import atomic_write_bytes
-from colonorm.layout.pictures import DEPTH_CMAP, ERROR_CMAP, ERROR_MAX
+from colonorm.layout.drawing import DEPTH_CMAP, ERROR_CMAP, ERROR_MAX
 
 
 class PictureError(RuntimeError):
@@ -42,7 +42,7 @@ def depth_error_figure(path, gt_mm, pred_mm, title: str = "", rgb=None, max_mm: 
 
     ``gt_mm``, ``pred_mm``: ``(H, W)`` z-depth in mm (0 = none); ``rgb``: optional ``(H, W, 3)`` float
     image shown first. Invalid ground truth (outside (0, 100) mm) is drawn blank in the error map. Depth in
-    the lab's depth colour map (near = bright), the error in its error map (:mod:`colonorm.layout.pictures`).
+    the lab's depth colour map (near = bright), the error in its error map (:mod:`colonorm.layout.drawing`).
     """
     path = Path(path)
     try:

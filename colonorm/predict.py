@@ -62,7 +62,7 @@ def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: li
     the frames' shared 2-98 % range), normals ((n + 1) / 2)."""
     import matplotlib
 
-    from colonorm.layout.pictures import DEPTH_CMAP
+    from colonorm.layout.drawing import DEPTH_CMAP
 
     cmap = matplotlib.colormaps[DEPTH_CMAP]
     lo = min(float(np.percentile(d, 2)) for d in depth_mm)

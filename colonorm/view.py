@@ -429,7 +429,7 @@ def _fused_mesh(seq, gt: _DepthSource, frames, poses, voxel_mm: float, notes: li
 
 def _refuse_broken_depth(seq) -> None:
     """:class:`ViewError` naming the first depth frame ``colonorm inspect`` reports (a frame not shown is checked too)."""
-    from colonorm.data.report import depth_frame_problems
+    from colonorm.data.inspection import depth_frame_problems
 
     problems = depth_frame_problems(seq.root)
     if problems:

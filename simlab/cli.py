@@ -80,10 +80,10 @@ def render(
 
 
 def write_sequence_strip(out: Path) -> Path:
-    """OUT/strip.png (:func:`simlab.pictures.sequence_strip`) of a sequence simlab render has just written,
+    """OUT/strip.png (:func:`simlab.strips.sequence_strip`) of a sequence simlab render has just written,
     recorded in the folder's manifest like its other files."""
     from colonorm.files import OwnedFolder
-    from simlab.pictures import sequence_strip
+    from simlab.strips import sequence_strip
     from simlab.sequence import TOOL
 
     with OwnedFolder(out, TOOL) as folder:

@@ -15,7 +15,7 @@ from colonorm.files import OwnedFolder
 from colonorm.layout.codecs import read_json
 from simlab.c3vd import read_frame
 from simlab.config import SCENES, apply_overrides, load_scene, override
-from simlab.pictures import write_strip
+from simlab.strips import write_strip
 from simlab.sequence import render_sequence
 
 

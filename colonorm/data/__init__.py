@@ -5,7 +5,7 @@
 * :mod:`colonorm.data.dataset`: :class:`FrameTupleDataset` (target + sources at -k, +k);
 * :mod:`colonorm.data.video`: :func:`read_video` for ground-truth-free clinical video;
 * :mod:`colonorm.data.folds`: the cross-validation folds (:func:`make_folds`);
-* :mod:`colonorm.data.report`: ``colonorm inspect`` (:func:`inspect_sequence`).
+* :mod:`colonorm.data.inspection`: ``colonorm inspect`` (:func:`inspect_sequence`).
 
 Conventions: mm, OpenCV camera frame, pixel centres at integers, z-depth, unit camera-frame normals
 facing the camera, ``world_T_cam`` poses; tensors ``(B, C, H, W)``, ``K`` ``(B, 3, 3)``.
@@ -33,7 +33,7 @@ from colonorm.data.c3vd import (
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig, color_jitter, relative_pose
 from colonorm.data.folds import Folds, find_sequences, load_folds, make_folds, write_folds
 from colonorm.data.regrid import Regrid, View, ViewConfig, crop_frame, undistort
-from colonorm.data.report import SequenceReport, inspect_sequence
+from colonorm.data.inspection import SequenceReport, inspect_sequence
 from colonorm.data.video import VideoConfig, VideoSequence, detect_border, read_video
 
 __all__ = [

@@ -104,8 +104,8 @@ def folds_dict(train: list[str], test: list[str]) -> dict:
 
 
 def contact_sheet(seq: Path, n: int = CONTACT_FRAMES) -> bytes:
-    """PNG of ``n`` evenly spaced frames of a sequence: :func:`simlab.pictures.sequence_strip`."""
-    from simlab.pictures import sequence_strip
+    """PNG of ``n`` evenly spaced frames of a sequence: :func:`simlab.strips.sequence_strip`."""
+    from simlab.strips import sequence_strip
 
     return sequence_strip(seq, n)
 

@@ -59,7 +59,7 @@ def test_normals_key_and_depth_colours_follow_the_encoding():
     y down); near = the colour map's bright end, no depth black; a label's box darkens a white image."""
     from matplotlib import colormaps
 
-    from colonorm.layout import pictures as pic
+    from colonorm.layout import drawing as pic
 
     key = pic.normals_key(101).astype(int)
     assert np.abs(key[50, 50] - [128, 128, 0]).max() <= 3  # facing the camera: (0, 0, -1)

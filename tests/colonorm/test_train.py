@@ -172,11 +172,11 @@ def test_tensorboard_shows_what_log_jsonl_holds(full_run):
 
 def test_tensorboard_images_are_labelled_with_ground_truth_and_every_scale(full_run):
     """Oracle: the model's scales (cfg.model.num_scales), the input size H x W and the colour bars' width
-    (colonorm.layout.pictures, drawn at the same height): each image tag with the shape it must have."""
+    (colonorm.layout.drawing, drawn at the same height): each image tag with the shape it must have."""
     import matplotlib
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from colonorm.layout import pictures as pic
+    from colonorm.layout import drawing as pic
 
     cfg, _ = full_run
     (f,) = (cfg.out / "tensorboard" / cfg.out.name).glob("events.out.tfevents.*")

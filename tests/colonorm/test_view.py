@@ -442,7 +442,7 @@ def test_a_broken_depth_frame_is_refused_as_inspect_reports_it(tmp_path, capsys,
 
     import tifffile
 
-    from colonorm.data.report import inspect_sequence
+    from colonorm.data.inspection import inspect_sequence
 
     seq = write_tilted(tmp_path / "tilted")
     f = seq / "0001_depth.tiff"

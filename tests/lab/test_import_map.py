@@ -27,7 +27,7 @@ MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonor
          "colonorm.recon")
 MODELS_DATA = ("colonorm.models", "colonorm.data")
 RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.predict", "colonorm.evaluate",
-             "colonorm.report", "colonorm.view", "colonorm.cli", "colonorm.commands")
+             "colonorm.eval_summary", "colonorm.view", "colonorm.cli", "colonorm.commands")
 TRAINING = ("colonorm.train", "colonorm.train_nr")
 INFERENCE = ("colonorm.predict", "colonorm.evaluate", "colonorm.view")
 TORCH_FREE = ("colonorm.configs", "colonorm.commands", "colonorm.cli")  # what --help of every command loads

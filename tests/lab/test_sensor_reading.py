@@ -17,7 +17,7 @@ import pytest
 from colonorm.data.c3vd import open_sequence
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig
 from colonorm.data.regrid import ViewConfig
-from colonorm.data.report import inspect_sequence
+from colonorm.data.inspection import inspect_sequence
 from colonorm.layout import DataError, linearize_color, meta_response, read_sensor_frames
 from simlab.config import apply_overrides, load_scene, override
 

@@ -186,11 +186,11 @@ def test_render_strip_is_recorded_in_the_sequence_manifest(serial, tmp_path):
 
 
 def test_contact_sheet_holds_the_frames(serial):
-    """Oracle: each frame's own files, and the colour bar's width from colonorm.layout.pictures at that height."""
+    """Oracle: each frame's own files, and the colour bar's width from colonorm.layout.drawing at that height."""
     import cv2
     from matplotlib import colormaps
 
-    from colonorm.layout import pictures as pic
+    from colonorm.layout import drawing as pic
 
     root, _ = serial
     img = cv2.imread(str(root / "contact_sheets" / "barrel_s100.png"), cv2.IMREAD_COLOR)[..., ::-1]

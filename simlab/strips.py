@@ -1,5 +1,5 @@
 """Picture strips of rendered frames: RGB | depth (with its colour bar in mm) | normals (with their key) |
-occlusion | specular, one row per frame; colours and labels as :mod:`colonorm.layout.pictures` draws them."""
+occlusion | specular, one row per frame; colours and labels as :mod:`colonorm.layout.drawing` draws them."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonorm.layout import pictures as pic
+from colonorm.layout import drawing as pic
 from simlab.c3vd import DEPTH_RANGE_MM, atomic_write_bytes, png_bytes
 
 
