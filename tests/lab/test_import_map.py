@@ -2,16 +2,19 @@
 
 Every ``import`` and ``from ... import`` of every ``.py`` file under ``simlab/`` and ``colonorm/`` is read
 with :mod:`ast`, those inside functions (lazy imports) included, relative imports resolved, and each
-rule of the table is checked against them; a failure names the file, the line and the import.
+rule of the table is checked against them; a failure names the file, the line and the import. Every
+module of both packages is in a row of the map, and some rule of that row binds it (:data:`ROW_RULES`).
 
 Oracles: hand-written sources that break (and keep) each kind of rule, which the checker must flag
 (and pass); the number of modules read and of modules each rule applies to (a rule whose scope is
-misspelled applies to none and would pass for nothing).
+misspelled applies to none and would pass for nothing); a hand-made map and module list with a module no row
+covers, a row no rule checks, and a rule that binds none of its row's modules.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +26,11 @@ ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("simlab", "colonorm")
 
 SHARED = ("colonorm.layout", "colonorm.files", "colonorm.clitools")  # the rows simlab may import
+LAYOUT = ("colonorm.layout", "colonorm.cameras")  # the format layer, and colonorm's re-export of its cameras
+FILES = ("colonorm.files", "colonorm.clitools")
 MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonorm.integrate", "colonorm.metrics",
-         "colonorm.recon")
+         "colonorm.recon", "colonorm.precision")
+DRAWING = ("colonorm.events", "colonorm.pictures")  # what the runs draw: TensorBoard events, evaluation figures
 MODELS_DATA = ("colonorm.models", "colonorm.data")
 RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.predict", "colonorm.evaluate",
              "colonorm.eval_summary", "colonorm.view", "colonorm.cli", "colonorm.commands")
@@ -114,29 +120,34 @@ RULES = {
                                 lambda m: under(m, "colonorm"), lambda n: under(n, *MITSUBA, "simlab")),
     "layout-numpy-only": Rule("colonorm/layout/ imports numpy and the standard library, and in the functions that read and "
                               "write image and mesh files cv2, tifffile and trimesh, only",
-                              lambda m: under(m, "colonorm.layout"),
+                              lambda m: under(m, *LAYOUT),
                               lambda n: not (n.split(".")[0] in STDLIB or under(n, "numpy", "colonorm.layout", *FILE_CODECS))),
     "layout-numpy-only-on-import": Rule("colonorm/layout/ imports numpy and the standard library only (what importing it loads)",
-                                        lambda m: under(m, "colonorm.layout"),
+                                        lambda m: under(m, *LAYOUT),
                                         lambda n: not (n.split(".")[0] in STDLIB or under(n, "numpy", "colonorm.layout")),
                                         lazy_too=False),
     "layout-no-torch": Rule("colonorm/layout/ never imports torch, kornia or another part of colonorm",
-                            lambda m: under(m, "colonorm.layout"),
+                            lambda m: under(m, *LAYOUT),
                             lambda n: under(n, "torch", "kornia") or (under(n, "colonorm") and n != "colonorm" and not under(n, "colonorm.layout"))),
-    "files-no-mitsuba": Rule("colonorm/files.py and colonorm/clitools.py never import mitsuba/drjit or kornia (torch only "
+    "files-no-mitsuba": Rule("colonorm/files/ and colonorm/clitools.py never import mitsuba/drjit or kornia (torch only "
                              "inside the torch-file helpers, see the rule below)",
-                             lambda m: m in ("colonorm.files", "colonorm.clitools"), lambda n: under(n, "kornia", *MITSUBA)),
-    "files-no-torch-on-import": Rule("colonorm/files.py and colonorm/clitools.py import neither torch nor mitsuba/drjit "
+                             lambda m: under(m, *FILES), lambda n: under(n, "kornia", *MITSUBA)),
+    "files-no-torch-on-import": Rule("colonorm/files/ and colonorm/clitools.py import neither torch nor mitsuba/drjit "
                                      "(what importing them loads)",
-                                     lambda m: m in ("colonorm.files", "colonorm.clitools"), lambda n: under(n, "torch", "kornia", *MITSUBA),
+                                     lambda m: under(m, *FILES), lambda n: under(n, "torch", "kornia", *MITSUBA),
                                      lazy_too=False),
-    "files-colonorm": Rule("colonorm/files.py and colonorm/clitools.py import of colonorm only the rows simlab may import "
+    "files-colonorm": Rule("colonorm/files/ and colonorm/clitools.py import of colonorm only the rows simlab may import "
                            "(what they import, simlab imports)",
-                           lambda m: m in ("colonorm.files", "colonorm.clitools"),
+                           lambda m: under(m, *FILES),
                            lambda n: under(n, "colonorm") and n != "colonorm" and not under(n, *SHARED)),
-    "maths-below-models": Rule("the maths modules (geometry, lightfield, losses, integrate, metrics, recon) never import "
+    "maths-below-models": Rule("the maths modules (geometry, lightfield, losses, integrate, metrics, recon, precision) never import "
                                "colonorm.models, colonorm.data or the run layer",
                                lambda m: under(m, *MATHS), lambda n: under(n, *MODELS_DATA, *RUN_LAYER)),
+    "drawing-colonorm": Rule("colonorm/events.py and pictures.py import of colonorm only colonorm.layout and colonorm.files",
+                             lambda m: m in DRAWING,
+                             lambda n: under(n, "colonorm") and n != "colonorm" and not under(n, "colonorm.layout", "colonorm.files")),
+    "vocabulary-stdlib-only": Rule("colonorm/vocabulary.py imports the standard library only",
+                                   lambda m: m == "colonorm.vocabulary", lambda n: n.split(".")[0] not in STDLIB),
     "inference-no-training": Rule("colonorm/predict.py, evaluate.py and view.py never import the training modules "
                                   "(train, train_nr): models are read through colonorm.models.io",
                                   lambda m: m in INFERENCE, lambda n: under(n, *TRAINING)),
@@ -225,7 +236,8 @@ def test_the_tree_is_read_whole(tree):
         bound = [m for m in modules.values() if rule.applies(m)]
         assert bound, f"{key}: applies to no module"
     counts = {key: sum(rule.applies(m) for m in modules.values()) for key, rule in RULES.items()}
-    assert counts["maths-below-models"] == len(MATHS) and counts["files-colonorm"] == 2 and counts["colonorm-package"] == 1
+    assert counts["maths-below-models"] == len(MATHS) and counts["files-colonorm"] == 7 and counts["colonorm-package"] == 1
+    assert counts["drawing-colonorm"] == len(DRAWING) and counts["vocabulary-stdlib-only"] == 1
     assert counts["inference-no-training"] == len(INFERENCE) and counts["cli-torch-free-on-import"] == len(TORCH_FREE)
     assert counts["simlab-no-torch"] >= 15 and counts["models-data-below-run"] >= 8 and counts["layout-no-torch"] >= 5
 
@@ -235,3 +247,92 @@ def test_the_tree_keeps_the_import_map(tree, key):
     found, modules = tree
     bad = RULES[key].violations(found, modules)
     assert not bad, "\n".join(bad)
+
+
+# -- every module in a row of the map ------------------------------------------------------------
+
+MAP_HEADER = "| where | what | imports |"
+ROW_RULES = {
+    "colonorm/__init__.py": ("colonorm-package",),
+    "colonorm/layout/": ("layout-numpy-only", "layout-numpy-only-on-import", "layout-no-torch"),
+    "colonorm/files/": ("files-no-mitsuba", "files-no-torch-on-import", "files-colonorm"),
+    "colonorm/configs.py": ("configs-below-everything", "cli-torch-free-on-import", "vocabulary-stdlib-only"),
+    "simlab/": ("simlab-no-torch", "simlab-colonorm"),
+    "colonorm/geometry.py": ("maths-below-models",),
+    "colonorm/events.py": ("drawing-colonorm",),
+    "colonorm/models/": ("models-data-below-run",),
+    "colonorm/run.py": ("colonorm-no-mitsuba", "inference-no-training", "cli-torch-free-on-import"),
+}
+"""Each row of the README's map, by the first path of its "where" cell: the rules that check its "imports" cell."""
+
+
+def map_rows(text: str) -> list[tuple[str, ...]]:
+    """The paths of each row's "where" cell in the README's map; a bare file name (`losses.py`) is beside the
+    row's first path (`colonorm/geometry.py`, `losses.py`: colonorm/losses.py)."""
+    lines = text.splitlines()
+    rows = []
+    for line in lines[lines.index(MAP_HEADER) + 2:]:
+        if not line.startswith("|"):
+            break
+        paths = re.findall(r"`([^`]+)`", line.split("|")[1])
+        first = paths[0].rstrip("/")
+        base = first.rsplit("/", 1)[0] + "/" if "/" in first else ""
+        rows.append(tuple(p if "/" in p else base + p for p in paths))
+    return rows
+
+
+def covers(path: str, file: str) -> bool:
+    """A map path (a file, or a folder ending in /) covers ``file`` (relative to the repository)."""
+    return file.startswith(path) if path.endswith("/") else file == path
+
+
+def uncovered(files, rows: list[tuple[str, ...]]) -> list[str]:
+    """The files that no row of the map names (itself or a folder above it)."""
+    return [f"{f}: no row of the README's map covers it (add it to a row of 'Where things are')"
+            for f in files if not any(covers(p, f) for row in rows for p in row)]
+
+
+def unchecked(modules: dict[str, str], rows: list[tuple[str, ...]], row_rules: dict) -> list[str]:
+    """A row that no rule checks, a module that no rule of its row binds, a rule of a row that binds none of its
+    modules (``modules``: file -> module name)."""
+    out = []
+    for row in rows:
+        keys = row_rules.get(row[0])
+        if keys is None:
+            out.append(f"README map row {', '.join(row)}: no rule checks it (add it to ROW_RULES)")
+            continue
+        in_row = {f: m for f, m in modules.items() if any(covers(p, f) for p in row)}
+        out += [f"{f}: no rule of its README row ({', '.join(keys)}) binds {m}"
+                for f, m in in_row.items() if not any(RULES[k].applies(m) for k in keys)]
+        out += [f"rule {k}: binds no module of its README row {row[0]}"
+                for k in keys if not any(RULES[k].applies(m) for m in in_row.values())]
+    return out
+
+
+def test_the_map_check_flags_a_module_no_row_covers():
+    text = ("intro\n\n| where | what | imports |\n|---|---|---|\n| `colonorm/layout/`, `colonorm/cameras.py` | a | b |\n"
+            "| `colonorm/geometry.py`, `losses.py` | the `maths.py` of c | d |\n\nafter, `colonorm/other.py`\n")
+    rows = map_rows(text)
+    assert rows == [("colonorm/layout/", "colonorm/cameras.py"), ("colonorm/geometry.py", "colonorm/losses.py")]
+    modules = {"colonorm/layout/codecs.py": "colonorm.layout.codecs", "colonorm/cameras.py": "colonorm.cameras",
+               "colonorm/geometry.py": "colonorm.geometry", "colonorm/losses.py": "colonorm.losses",
+               "colonorm/newthing.py": "colonorm.newthing", "colonorm/layouts.py": "colonorm.layouts"}
+    assert uncovered(modules, rows) == ["colonorm/newthing.py: no row of the README's map covers it (add it to a row of "
+                                        "'Where things are')", "colonorm/layouts.py: no row of the README's map covers it "
+                                        "(add it to a row of 'Where things are')"]
+    rules = {"colonorm/layout/": ("layout-no-torch",), "colonorm/geometry.py": ("maths-below-models",)}
+    assert unchecked(modules, rows, rules) == []
+    assert unchecked(modules, rows, {"colonorm/layout/": ("layout-no-torch",)}) == [
+        "README map row colonorm/geometry.py, colonorm/losses.py: no rule checks it (add it to ROW_RULES)"]
+    assert unchecked(modules, rows, {**rules, "colonorm/geometry.py": ("maths-below-models", "drawing-colonorm")}) == [
+        "rule drawing-colonorm: binds no module of its README row colonorm/geometry.py"]
+    assert unchecked(modules, [("colonorm/geometry.py", "colonorm/newthing.py")], rules) == [
+        "colonorm/newthing.py: no rule of its README row (maths-below-models) binds colonorm.newthing"]
+
+
+def test_every_module_is_in_a_row_of_the_readme_map_under_its_rules(tree):
+    _, modules = tree
+    rows = map_rows((ROOT / "README.md").read_text())
+    assert len(rows) == len(ROW_RULES) and all(r[0] in ROW_RULES for r in rows), [r[0] for r in rows]
+    problems = uncovered(sorted(modules), rows) + unchecked(modules, rows, ROW_RULES)
+    assert not problems, "\n".join(problems)
