@@ -66,11 +66,12 @@ def test_a_full_disk_names_the_file_and_leaves_no_temporary(tmp_path, monkeypatc
     import errno
 
     import colonorm.files as files
+    import colonorm.files.atomic as atomic  # where the atomic writes call os.fsync
 
     def full(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(files.os, "fsync", full)
+    monkeypatch.setattr(atomic.os, "fsync", full)
     with pytest.raises(OSError, match=r"^\[Errno 28\] no space left on /\S* writing \S+/full.txt$"):
         atomic_write_bytes(tmp_path / "full.txt", b"x" * 100000)
     assert list(tmp_path.iterdir()) == []
