@@ -20,6 +20,8 @@ SKIP_DIRS = {".git", ".venv", "__pycache__", ".pytest_cache", ".hypothesis", "ou
 NOT_REFERENCES = {
     ("tests/lab/test_file_references.py", None): "this file: its examples and the names it looks for",
     ("tests/lab/test_import_map.py", "simlab/fake.py"): "the expected message about a module the test writes in a temporary tree",
+    **{("tests/lab/test_import_map.py", f"colonorm/{name}.py"): "a module of the hand-made map that checks the map check"
+       for name in ("newthing", "layouts", "other")},
     **{(f, "benchmarks/results/enface_vs_barrel_frames.json"): "the per-frame Table 1 file the next run of "
        "benchmarks/enface_vs_barrel.py writes (the committed Table 1 predates it; the text says so)"
        for f in ("README.md", "BENCHMARKS.md", "benchmarks/enface_vs_barrel.py")},
