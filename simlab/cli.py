@@ -87,10 +87,10 @@ def render(
 
 
 def write_sequence_strip(out: Path) -> Path:
-    """OUT/strip.png (:func:`simlab.pictures.sequence_strip`) of a sequence simlab render has just written,
+    """OUT/strip.png (:func:`simlab.strips.sequence_strip`) of a sequence simlab render has just written,
     recorded in the folder's manifest like its other files."""
     from colonorm.files import OwnedFolder
-    from simlab.pictures import sequence_strip
+    from simlab.strips import sequence_strip
     from simlab.sequence import TOOL
 
     with OwnedFolder(out, TOOL) as folder:
@@ -370,7 +370,7 @@ def dataset(
     and OUT/contact_sheets/<name>.png.
 
     The spec names presets, seeds (and how many are held out for testing), frames, resolution, spp, and
-    optional sweeps (mu, light_offset_mm, camera_model); see simlab/dataset.py. A rerun finishes what is
+    optional sweeps (mu, light_offset_mm, camera_model); see simlab/dataset/. A rerun finishes what is
     missing: complete, verified sequences are kept as they are, others resume per frame.
 
     Args:
