@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("simlab", "colonorm")
 
 SHARED = ("colonorm.layout", "colonorm.files", "colonorm.clitools")  # the rows simlab may import
-LAYOUT = ("colonorm.layout", "colonorm.cameras")  # the format layer, and colonorm's re-export of its cameras
+LAYOUT = ("colonorm.layout",)  # the format layer
 FILES = ("colonorm.files", "colonorm.clitools")
 MATHS = ("colonorm.geometry", "colonorm.lightfield", "colonorm.losses", "colonorm.integrate", "colonorm.metrics",
          "colonorm.recon", "colonorm.precision")
@@ -310,19 +310,19 @@ def unchecked(modules: dict[str, str], rows: list[tuple[str, ...]], row_rules: d
 
 
 def test_the_map_check_flags_a_module_no_row_covers():
-    text = ("intro\n\n| where | what | imports |\n|---|---|---|\n| `colonorm/layout/`, `colonorm/cameras.py` | a | b |\n"
+    text = ("intro\n\n| where | what | imports |\n|---|---|---|\n| `colonorm/layout/`, `colonorm/files/` | a | b |\n"
             "| `colonorm/geometry.py`, `losses.py` | the `maths.py` of c | d |\n\nafter, `colonorm/other.py`\n")
     rows = map_rows(text)
-    assert rows == [("colonorm/layout/", "colonorm/cameras.py"), ("colonorm/geometry.py", "colonorm/losses.py")]
-    modules = {"colonorm/layout/codecs.py": "colonorm.layout.codecs", "colonorm/cameras.py": "colonorm.cameras",
+    assert rows == [("colonorm/layout/", "colonorm/files/"), ("colonorm/geometry.py", "colonorm/losses.py")]
+    modules = {"colonorm/layout/codecs.py": "colonorm.layout.codecs", "colonorm/files/atomic.py": "colonorm.files.atomic",
                "colonorm/geometry.py": "colonorm.geometry", "colonorm/losses.py": "colonorm.losses",
                "colonorm/newthing.py": "colonorm.newthing", "colonorm/layouts.py": "colonorm.layouts"}
     assert uncovered(modules, rows) == ["colonorm/newthing.py: no row of the README's map covers it (add it to a row of "
                                         "'Where things are')", "colonorm/layouts.py: no row of the README's map covers it "
                                         "(add it to a row of 'Where things are')"]
-    rules = {"colonorm/layout/": ("layout-no-torch",), "colonorm/geometry.py": ("maths-below-models",)}
+    rules = {"colonorm/layout/": ("layout-no-torch", "files-no-mitsuba"), "colonorm/geometry.py": ("maths-below-models",)}
     assert unchecked(modules, rows, rules) == []
-    assert unchecked(modules, rows, {"colonorm/layout/": ("layout-no-torch",)}) == [
+    assert unchecked(modules, rows, {"colonorm/layout/": rules["colonorm/layout/"]}) == [
         "README map row colonorm/geometry.py, colonorm/losses.py: no rule checks it (add it to ROW_RULES)"]
     assert unchecked(modules, rows, {**rules, "colonorm/geometry.py": ("maths-below-models", "drawing-colonorm")}) == [
         "rule drawing-colonorm: binds no module of its README row colonorm/geometry.py"]
