@@ -34,6 +34,13 @@ networks are those of enface_vs_barrel's work folder; when a seed's networks are
 needed, they are trained first (resumable; the time is printed before it starts). A run of some parts keeps the
 other parts of an earlier OUT/assumptions.json, with that run's command and revision.
 
+Seeds: the atlas keeps seed scheme 1 (:mod:`colonorm.layout.seeds`), the scheme its committed scores were rendered
+and trained with: the Table 1 set and networks are built with ``Size.sim.seed_scheme`` (1, see
+``benchmarks/enface_vs_barrel.py``; :func:`size_key` leaves scheme 1 out, so the committed entries keep their keys), every level's render takes the scheme of the held-out colon's meta.json (1:
+no ``seed_scheme`` there), so :func:`config_key` hashes the dict it always hashed (:func:`simlab.config.to_dict`
+leaves scheme 1 out), and (b)'s calibration renders with the scheme of the sequence it calibrates (its
+``CalibrationConfig.seed_scheme``).
+
     python benchmarks/assumptions.py --out benchmarks/results [--work out/enface_vs_barrel] [--parts lightfield calibration test]
 """
 
@@ -66,6 +73,7 @@ from colonorm.data.dataset import ColourReading  # noqa: E402
 from colonorm.data.folds import load_folds, write_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
 from colonorm.files import atomic_write_text  # noqa: E402
+from colonorm.layout.seeds import scheme_of  # noqa: E402
 from colonorm.lightfield import LightModel, lambertian_shading, light_field  # noqa: E402
 from colonorm.metrics import MetricError, depth_metrics  # noqa: E402
 from simlab.calibrate import CalibrationConfig, calibrate_sequence  # noqa: E402
@@ -266,7 +274,8 @@ def calibration_error(folder: Path, iterations: int, downscale: int) -> dict:
     true_mu, true_i = float(meta["light"]["mu"]), float(meta["light"]["intensity"])
     t = time.perf_counter()
     res, _ = calibrate_sequence(folder, frames=(0, 1), downscale=downscale,
-                                config=CalibrationConfig(init_mu=true_mu + 1.0, iterations=iterations))
+                                config=CalibrationConfig(init_mu=true_mu + 1.0, iterations=iterations,
+                                                         seed_scheme=scheme_of(meta["config"])))
     return {"true_mu": true_mu, "recovered_mu": res.mu, "mu_error": res.mu - true_mu,
             "intensity_rel_error": res.intensity / true_i - 1.0, "seconds": time.perf_counter() - t}
 
@@ -401,6 +410,15 @@ class Cache:
 FRAMES_FORMAT = "colonorm-atlas-frames/1"
 
 
+def size_key(size: Size) -> str:
+    """A short name for the Table 1 experiment's size (the renders and trainings it fixes): the SHA-256 of its dict,
+    without the set's ``seed_scheme`` when it is 1 (the dict of the sizes from before the field)."""
+    d = dataclasses.asdict(size)
+    if d["sim"].get("seed_scheme") == 1:
+        del d["sim"]["seed_scheme"]
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:8]
+
+
 class FrameScores:
     """The per-frame scores of parts (c) and (d), kept in OUT/assumptions_frames.json (committed with the report), so
     that a later run on another machine reuses them and only computes what is missing: another seed, another row.
@@ -413,7 +431,7 @@ class FrameScores:
 
     def __init__(self, path: Path, size: Size = SMALL):
         self.path = path
-        self.size = hashlib.sha256(json.dumps(dataclasses.asdict(size), sort_keys=True, default=list).encode()).hexdigest()[:8]
+        self.size = size_key(size)
         self.entries: dict[str, dict] = {}
         self.rescored = 0
         if path.is_file():

@@ -151,7 +151,7 @@ def _frames(preset: Path, n: int, width: int, height: int, view: str | None) -> 
     traj, r = sim.trajectory, sim.renderer
     pool = [i for i, v in enumerate(traj.view_type) if view is None or v == view] or list(range(len(traj.view_type)))
     picks = sorted({pool[int(round(k))] for k in np.linspace(0, len(pool) - 1, n + 2)[1:-1]}) if n > 0 else []
-    return cfg, [Frame(cfg.name, i, r, traj.world_T_cam[i], frame_seed(cfg.seed, i)) for i in picks]
+    return cfg, [Frame(cfg.name, i, r, traj.world_T_cam[i], frame_seed(cfg.seed, i, cfg.seed_scheme)) for i in picks]
 
 
 def main(out: Path = Path("benchmarks/results"), frames: int = 6, enface_frames: int = 1, repeats: int = 2,

@@ -21,6 +21,11 @@ WORK/seed<k>/eval/ (meshes; figures for seed 0). The default size fits 2 CPU cor
 minutes: per seed ~4 minutes of Monodepth2, ~7 per NormDepth network, ~6 of NR); ``--full`` is the size
 for a GPU. A run cut short continues where it stopped with the same command (add ``--resume``).
 
+Seeds: ``Size.sim.seed_scheme`` (:data:`TABLE1_SEED_SCHEME`) pins seed scheme 1 (:mod:`colonorm.layout.seeds`) for
+the renders of the set and every training: the committed numbers (and the networks the atlas reuses) were rendered and trained with it, and
+an existing work folder resumes only with the scheme it began with. Scheme 2 would render other colons and
+camera paths and draw other data orders, i.e. another experiment.
+
 The report is rebuilt from committed numbers alone: a run also writes OUT/enface_vs_barrel_frames.json
 (:func:`frame_records`: the Abs Rel of every test frame per method x seed x sequence, each sequence's Chamfer
 distance, each evaluation's overall RMSE and Chamfer, the run's settings and seed 0's table), and the report
@@ -69,12 +74,17 @@ ND_PRESETS = ("monodepth2", "normdepth-no-lnorm", "normdepth")
 ROWS = ("Monodepth2", "NormDepth - L_norm", "NormDepth", "ND init + 1xNR", "ND init + 4xNR", "flat init + 4xNR")
 
 
+TABLE1_SEED_SCHEME = 1
+"""The seed scheme of Table 1's renders and trainings (``Size.sim.seed_scheme``): 1, see the module docstring."""
+
+
 @dataclass(frozen=True)
 class Size:
     """How big the experiment is."""
 
-    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=2, frames=24, width=160, height=128, spp=8)
-    """The simulated set (the networks see it at its render resolution)."""
+    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=2, frames=24, width=160, height=128, spp=8,
+                                     seed_scheme=TABLE1_SEED_SCHEME)
+    """The simulated set (the networks see it at its render resolution); its ``seed_scheme`` is the trainings' too."""
     nd_steps: int = 500
     """Training steps of each NormDepth / Monodepth2 run (3 seeds x 500 steps: seeds matter more than steps
     for a verdict, since one seed's spread, ~0.01 Abs Rel, was larger than the differences)."""
@@ -87,7 +97,7 @@ class Size:
 
 
 SMALL = Size()
-FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320, height=256, spp=32),
+FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320, height=256, spp=32, seed_scheme=TABLE1_SEED_SCHEME),
             nd_steps=20000, nr_steps=(4000, 2000, 2000), batch_size=8, lr=1e-4)
 
 
@@ -109,7 +119,7 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
         cfg = preset_config(preset, data=(data,), folds=folds, out=out, width=size.sim.width, height=size.sim.height,
                             batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,
                             val_every=max(size.nd_steps // 4, 1), val_tuples=16, checkpoint_every=100, threads=threads, seed=seed,
-                            resume=(out / "checkpoint.pt").is_file())
+                            seed_scheme=size.sim.seed_scheme, resume=(out / "checkpoint.pt").is_file())
         t = time.perf_counter()
         train_nd(cfg)
         secs[preset] = time.perf_counter() - t
@@ -122,7 +132,7 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
     view = ViewConfig(resolution=(size.sim.width, size.sim.height))
     nr = TrainNRConfig(folds=folds, data=(data,), out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
                        batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50, seed=seed,
-                       resume=True)
+                       seed_scheme=size.sim.seed_scheme, resume=True)
     t = time.perf_counter()
     fit_nr(nr)
     secs["nr"] = time.perf_counter() - t

@@ -84,10 +84,10 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
     cpu: dict = {}
     for i in range(frames):
         r.set_pose(poses[i])
-        rgb, t_rgb = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i)), cpu, "rgb")
+        rgb, t_rgb = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i, cfg.seed_scheme)), cpu, "rgb")
         _, t_enc = _clock(lambda: encode_color(rgb, "linear"), cpu, "encode")
-        (y, _), t_basic = _clock(lambda: s_basic.process(rgb, frame_seed(cfg.seed, i), 1.0), cpu, "response_noise_vignetting")
-        (y2, rec), t_agc = _clock(lambda: s_agc.process(rgb, frame_seed(cfg.seed, i), gain), cpu, "with_auto_exposure")
+        (y, _), t_basic = _clock(lambda: s_basic.process(rgb, frame_seed(cfg.seed, i, cfg.seed_scheme), 1.0), cpu, "response_noise_vignetting")
+        (y2, rec), t_agc = _clock(lambda: s_agc.process(rgb, frame_seed(cfg.seed, i, cfg.seed_scheme), gain), cpu, "with_auto_exposure")
         gain = rec["gain"]
         rows["rgb_encode"].append(t_rgb + t_enc)
         rows["response_noise_vignetting"].append(t_basic)
@@ -95,8 +95,8 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 20, blur_frames: 
     blur_rows = {"one_render": [], "blur_k3": []}
     for i in range(blur_frames):
         r.set_pose(poses[i])
-        _, t1 = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i)))
-        _, t3 = _clock(lambda: frame_rgb(r, poses, i, cfg.seed, blur.sensor))
+        _, t1 = _clock(lambda: r.rgb(seed=frame_seed(cfg.seed, i, cfg.seed_scheme)))
+        _, t3 = _clock(lambda: frame_rgb(r, poses, i, cfg.seed, blur.sensor, cfg.seed_scheme))
         blur_rows["one_render"].append(t1)
         blur_rows["blur_k3"].append(t3)
 

@@ -49,7 +49,7 @@ def main(out: Path, frame: int = 30, resolution: tuple[int, int] = (320, 256), o
         r = sim.renderer
         r.set_pose(sim.trajectory.world_T_cam[frame])
         gt = r.ground_truth(extras=False)
-        tiles.append(encode_color(r.rgb(seed=frame_seed(cfg.seed, frame)), cfg.render.color_encoding))
+        tiles.append(encode_color(r.rgb(seed=frame_seed(cfg.seed, frame, cfg.seed_scheme)), cfg.render.color_encoding))
     tiles += [OBJECT_COLOURS[np.minimum(gt.object_id, 3)], colorize_depth(gt.depth_mm)]
     names = ["barrel", "+ fluid, bubbles, film", "object ids", "depth (first hit)"]
     for t, n in zip(tiles, names):

@@ -69,7 +69,7 @@ def main(out: Path = Path("benchmarks/results"), frames: int = 9, width: int = 3
             r.set_pose(pose)
             r.ground_truth()
             t1 = time.perf_counter()
-            r.rgb(seed=frame_seed(sim.cfg.seed, i))
+            r.rgb(seed=frame_seed(sim.cfg.seed, i, sim.cfg.seed_scheme))
             t2 = time.perf_counter()
             times[name]["ground_truth"].append(t1 - t0)
             times[name]["rgb"].append(t2 - t1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ from pathlib import Path
 import tyro
 
 from colonorm.data.folds import Folds, write_folds
+from colonorm.layout.seeds import SEED_SCHEME
 from simlab.config import apply_overrides, load_scene, override
 from simlab.simulation import planning_error
 from simlab.sequence import render_sequence
@@ -47,6 +49,8 @@ class SimSetConfig:
     """Override the presets' light attenuation (None: the presets' mu = 2)."""
     first_seed: int = 100
     """Seeds are first_seed, first_seed + 1, ...; the last test_seeds of each preset are held out."""
+    seed_scheme: int = SEED_SCHEME
+    """Seed scheme of the renders (colonorm.layout.seeds; 1: the formulas before the registry)."""
 
 
 def sequence_name(preset: str, seed: int, mu: float | None) -> str:
@@ -69,6 +73,7 @@ def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True)
             if preset == "transition":  # keep the change of view a third of the sequence at any length
                 scene = override(scene, "trajectory", n_frames=cfg.frames, transition_frames=max(1, cfg.frames // 3))
             scene = apply_overrides(scene, frames=cfg.frames, resolution=(cfg.width, cfg.height), spp=cfg.spp, seed=seed, mu=cfg.mu)
+            scene = dataclasses.replace(scene, seed_scheme=cfg.seed_scheme)
             name = sequence_name(preset, seed, cfg.mu)
             # only a colon the trajectory cannot be planned in moves on to the next seed; any other error (a
             # folder locked by a concurrent run, a changed config) stops, or the set would silently change

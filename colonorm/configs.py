@@ -23,6 +23,7 @@ from typing import Annotated, Literal, TypeVar, Union
 import tyro
 
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME
 from colonorm.metrics import AlignConfig, ChamferConfig, CoverageConfig, DepthMetricConfig
 
 
@@ -471,6 +472,9 @@ class TrainNRConfig:
     """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
     seed: int = 0
     """Seed of the weights and the data order."""
+    seed_scheme: Annotated[int, tyro.conf.Suppress] = SEED_SCHEME
+    # not a flag: a new run takes the current scheme, a resumed one the scheme its checkpoint recorded
+    """How the seed becomes the data order and the item draws: 2 the seed registry, 1 the formulas before it (colonorm.layout.seeds)."""
     num_workers: int = 0
     """DataLoader workers."""
     device: Device = "auto"
@@ -576,6 +580,9 @@ class TrainConfig:
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
     seed: int = 0
     """Seed of the initialisation, the data order and the augmentation."""
+    seed_scheme: Annotated[int, tyro.conf.Suppress] = SEED_SCHEME
+    # not a flag: a new run takes the current scheme, a resumed one the scheme its checkpoint recorded
+    """How the seed becomes the data order and the item draws: 2 the seed registry, 1 the formulas before it (colonorm.layout.seeds)."""
     device: Device = "auto"
     """'auto' (CUDA when present), 'cpu' or 'cuda'."""
     threads: OrNone[int] = None
@@ -755,7 +762,7 @@ def config_to_dict(cfg) -> dict:
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
 _LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False,
-                    "linearize": False, "unknown_encoding": "linear", "gain_normalize": False}
+                    "linearize": False, "unknown_encoding": "linear", "gain_normalize": False, "seed_scheme": LEGACY_SEED_SCHEME}
 
 
 _LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True, "automask_margin": 1e-5,
@@ -818,7 +825,7 @@ def nr_config_from_cli(argv: list[str], prog: str) -> TrainNRConfig:
 
     argv = translate("train-nr", list(argv), prog.split()[0])
     recorded = recorded_config(Path(_flag_in(argv, "--config")), "colonorm train-nr")
-    default = dataclass_from_dict(TrainNRConfig, recorded)
+    default = dataclass_from_dict(TrainNRConfig, {"seed_scheme": LEGACY_SEED_SCHEME, **recorded})  # a run before the field: scheme 1
     if isinstance(recorded.get("model"), dict):
         from colonorm.models.refine import config_from_dict as refine_config_from_dict  # torch: the run trains next
 

@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import Dataset
 
 from colonorm.layout.codecs import parse_json
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, scheme_of, seed_int
 from colonorm.files import CheckpointError, FolderError, OwnedFolder, file_sha256, git_revision, load_torch_file, torch_bytes, versions
 from colonorm.configs import Device  # noqa: F401  (defined there, torch-free)
 from colonorm.models.io import CHECKPOINT, CHECKPOINT_VERSION  # noqa: F401  (defined there)
@@ -49,29 +50,41 @@ def pick_device(pref: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def item_seed(seed: int, epoch: int, index: int) -> int:
-    """Seed of one tuple's augmentation in one epoch."""
-    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
+def item_seed(seed: int, epoch: int, index: int, seed_scheme: int = SEED_SCHEME) -> int:
+    """Seed of one tuple's augmentation in one epoch: the ``train.sample_draw`` component at ``(epoch, index)``
+    (:mod:`colonorm.layout.seeds`); seed scheme 1: ``SeedSequence([seed, epoch, index])``."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1)[0])
+    return seed_int(seed, "train.sample_draw", epoch, index)
 
 
-def epoch_order(n: int, seed: int, epoch: int) -> torch.Tensor:
-    """The permutation of the ``n`` tuples in ``epoch``."""
-    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+def epoch_order(n: int, seed: int, epoch: int, seed_scheme: int = SEED_SCHEME) -> torch.Tensor:
+    """The permutation of the ``n`` tuples in ``epoch``: torch's ``randperm`` seeded by the ``train.epoch_order``
+    component at ``epoch``; seed scheme 1: by ``seed * 1_000_003 + epoch``."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch))
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed_int(seed, "train.epoch_order", epoch, bits=64)))
+
+
+def resumed_seed_scheme(saved_config: dict) -> int:
+    """The seed scheme a resumed run goes on with: the one its checkpoint's config recorded (scheme 1 for a
+    run from before the field), whatever the scheme of a new run is now, so a run continues as it began."""
+    return scheme_of(saved_config)
 
 
 class SeededItems(Dataset):
     """A dataset whose items draw their random augmentation from a seed of ``(seed, epoch, index)``
-    (the caller's RNG is left untouched), so augmentation does not depend on workers or resumption."""
+    (:func:`item_seed`; the caller's RNG is left untouched), so augmentation does not depend on workers or resumption."""
 
-    def __init__(self, dataset: Dataset, seed: int, epoch: int):
-        self.dataset, self.seed, self.epoch = dataset, seed, epoch
+    def __init__(self, dataset: Dataset, seed: int, epoch: int, seed_scheme: int = SEED_SCHEME):
+        self.dataset, self.seed, self.epoch, self.seed_scheme = dataset, seed, epoch, seed_scheme
 
     def __len__(self):
         return len(self.dataset)
 
     def __getitem__(self, i):
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(item_seed(self.seed, self.epoch, int(i)))
+            torch.manual_seed(item_seed(self.seed, self.epoch, int(i), self.seed_scheme))
             return self.dataset[int(i)]
 
 

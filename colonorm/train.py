@@ -66,6 +66,7 @@ from colonorm.run import (
     plot_curves,
     read_log,
     resume_guard,
+    resumed_seed_scheme,
     set_rng_state,
     to_device,
     validation_batches,
@@ -352,26 +353,28 @@ def _wrap(cfg: TrainConfig, ctx: _Dist, run: _Optimisation) -> None:
         run.loss_fn = torch.compile(init_loss, dynamic=False)
 
 
-def _resume(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, data: dict) -> int:
+def _resume(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, data: dict) -> tuple[int, TrainConfig]:
     """The step of ``OUT/checkpoint.pt`` with the model, optimiser, schedule and RNGs restored from it
-    (0 without ``--resume`` or without a checkpoint)."""
+    (0 without ``--resume`` or without a checkpoint), and ``cfg`` with the seed scheme the run began with."""
     path = Path(cfg.out) / CHECKPOINT
     if not (cfg.resume and path.exists()):
-        return 0
+        return 0, cfg
     ck = load_train_checkpoint(path, ctx.device)
-    resume_guard(ck, path, upgrade_config_dict(parse_json(ck["config"], f"{path}: config")), config_to_dict(cfg), _RESUMABLE_CHANGES, data, ctx.main)
+    saved = upgrade_config_dict(parse_json(ck["config"], f"{path}: config"))
+    cfg = dataclasses.replace(cfg, seed_scheme=resumed_seed_scheme(saved))
+    resume_guard(ck, path, saved, config_to_dict(cfg), _RESUMABLE_CHANGES, data, ctx.main)
     run.model.load_state_dict(ck["model"])
     run.opt.load_state_dict(ck["optimizer"])
     run.sched.load_state_dict(ck["scheduler"])
     set_rng_state(ck["rng"])
-    return int(ck["step"])
+    return int(ck["step"]), cfg
 
 
 def _epoch_batches(cfg: TrainConfig, ctx: _Dist, n: int, step: int, end: int, steps_per_epoch: int) -> tuple[int, list[list[int]]]:
     """(epoch, this process's index batches) from ``step`` to the end of its epoch (or ``end``): the
     epoch's permutation of the ``n`` tuples, cut into global batches split over the processes."""
     epoch, offset = divmod(step, steps_per_epoch)
-    perm = epoch_order(n, cfg.seed, epoch)
+    perm = epoch_order(n, cfg.seed, epoch, cfg.seed_scheme)
     global_batch = cfg.batch_size * ctx.world
     batches = []
     for j in range(offset, steps_per_epoch):
@@ -390,7 +393,7 @@ def _train_in(cfg: TrainConfig, ctx: _Dist, t_start: float, train_set, val_set, 
                          "process(es); lower --batch-size or add data")
     run = _optimisation(cfg, ctx)
     data = data_record(train_set, val_set, cfg.folds)
-    start = _resume(cfg, ctx, run, data)
+    start, cfg = _resume(cfg, ctx, run, data)
     end = cfg.steps if cfg.stop_after is None else min(cfg.steps, start + cfg.stop_after)
     result = TrainResult(out=out, step=start, resumed_from=start)
     if start >= end:  # nothing to do: the run is as its checkpoint left it
@@ -458,7 +461,7 @@ def _steps(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, train_set, val_set,
     sums: dict[str, float] = {}
     while step < end:
         epoch, batches = _epoch_batches(cfg, ctx, len(train_set), step, end, steps_per_epoch)
-        loader = DataLoader(SeededItems(train_set, cfg.seed, epoch), batch_sampler=batches, num_workers=cfg.num_workers,
+        loader = DataLoader(SeededItems(train_set, cfg.seed, epoch, cfg.seed_scheme), batch_sampler=batches, num_workers=cfg.num_workers,
                             pin_memory=ctx.device.type == "cuda", generator=torch.Generator().manual_seed(cfg.seed),
                             persistent_workers=False, worker_init_fn=ignore_interrupts)
         for batch in loader:

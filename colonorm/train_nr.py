@@ -94,12 +94,14 @@ from colonorm.run import (
     plot_curves,
     read_log,
     resume_guard,
+    resumed_seed_scheme,
     set_rng_state,
     to_device,
     validation_batches,
     write_run_config,
 )
 from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig, config_to_dict  # noqa: F401  (defined there, torch-free)
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, seed_int
 from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
 from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
@@ -330,7 +332,7 @@ def _data_root(cfg: TrainNRConfig) -> Path:
 
 # config fields a resumed run may change
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False, "light": "assumed"}
+_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False, "light": "assumed", "seed_scheme": LEGACY_SEED_SCHEME}
 
 
 def _upgrade_run_config(saved: dict) -> dict:
@@ -486,6 +488,8 @@ class _Progress:
     global_step: int = 0
     phase_idx: int = 0
     opt_state: dict | None = None
+    seed_scheme: int | None = None
+    """The seed scheme recorded in the checkpoint resumed (None: a fresh start)."""
 
 
 _NR_CHECKPOINT_ENTRIES = ("model", "optimizer", "done", "global_step", "config")
@@ -500,13 +504,22 @@ def _resume_nr(cfg: TrainNRConfig, path: Path, model: NormalDepthRefiner, resolv
     saved = _upgrade_run_config(ckpt["config"])
     if saved.get("model") != resolved["model"]:
         raise ValueError(f"resume: {path} holds a different model config; use another --out or the same settings")
-    resume_guard(ckpt, path, saved, resolved, _RESUMABLE_CHANGES, data)
+    scheme = resumed_seed_scheme(saved)  # the run goes on with the seed scheme it began with
+    resume_guard(ckpt, path, saved, {**resolved, "seed_scheme": scheme}, _RESUMABLE_CHANGES, data)
     model.load_state_dict(ckpt["model"])
     if "rng" in ckpt:
         set_rng_state(ckpt["rng"])
     done = list(ckpt["done"])
     # continue in the last phase that made progress (it may have been given more steps), then the later ones
-    return _Progress(done, ckpt["global_step"], max([i for i in range(3) if done[i] > 0], default=0), ckpt["optimizer"])
+    return _Progress(done, ckpt["global_step"], max([i for i in range(3) if done[i] > 0], default=0), ckpt["optimizer"], scheme)
+
+
+def phase_order(n: int, seed: int, phase: int, epoch: int, seed_scheme: int = SEED_SCHEME):
+    """The permutation of the ``n`` tuples in ``epoch`` of ``phase``: seeded by the ``nr.phase_order`` component at
+    ``(phase, epoch)`` (:mod:`colonorm.layout.seeds`); seed scheme 1: train-nd's epoch order of ``seed * 7919 + phase``."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return epoch_order(n, seed * 7919 + phase, epoch, LEGACY_SEED_SCHEME)
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed_int(seed, "nr.phase_order", phase, epoch, bits=64)))
 
 
 class _NRRun:
@@ -523,6 +536,9 @@ class _NRRun:
         self.precision.model(self.model)
         self.ckpt_path = folder.path / CHECKPOINT
         self.at = _resume_nr(cfg, self.ckpt_path, self.model, resolved, data, self.device)
+        if self.at.seed_scheme is not None:  # a resumed run keeps its seed scheme (config.json records it)
+            self.cfg = dataclasses.replace(cfg, seed_scheme=self.at.seed_scheme)
+            self.resolved = {**resolved, "seed_scheme": self.at.seed_scheme}
         self.last: dict = {}
         self.spikes = 0
         """Integration spikes since the last log line (module docstring)."""
@@ -629,7 +645,7 @@ class _NRRun:
     def _batches(self, phase: int, step: int, n_steps: int) -> list[list[int]]:
         """Index batches of ``phase`` from its step ``step`` to the end of that step's epoch (or ``n_steps``)."""
         epoch, offset = divmod(step, self.steps_per_epoch)
-        perm = epoch_order(len(self.dataset), self.cfg.seed * 7919 + phase, epoch).tolist()
+        perm = phase_order(len(self.dataset), self.cfg.seed, phase, epoch, self.cfg.seed_scheme).tolist()
         b = self.cfg.batch_size
         return [perm[j * b:(j + 1) * b] for j in range(offset, self.steps_per_epoch)][:n_steps - step]
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, SEED_SCHEMES, seed_int
 from colonorm.layout import DataError, frame_name, linearize_color, meta_response, parse_poses, read_color, read_meta, read_text
 
 
@@ -56,7 +57,9 @@ class CalibrationConfig:
     saturation: float = 0.98
     """Target pixels with any linear channel at or above this are left out (clipped highlights)."""
     seed: int = 0
-    """Seed of the first render (iteration i of frame k uses seed + i * n_frames + k)."""
+    """Seed of the renders: iteration i of frame k renders with the ``calibration`` component at (i, k) (:func:`render_seed`)."""
+    seed_scheme: int = SEED_SCHEME
+    """2: the seed registry (colonorm.layout.seeds); 1: the scheme before it, seed + i * n_frames + k."""
     decorrelate: bool = True
     """Step on (mu, log I0 + c mu) instead of (mu, log I0) (see the module docstring)."""
 
@@ -74,6 +77,8 @@ class CalibrationConfig:
         check(isinstance(self.spp, int) and self.spp >= 1, "spp", "an integer >= 1", self.spp)
         check(fin(self.saturation) and 0 < self.saturation <= 1, "saturation", "a value in (0, 1]", self.saturation)
         check(isinstance(self.seed, int) and self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        check(type(self.seed_scheme) is int and self.seed_scheme in SEED_SCHEMES, "seed_scheme",
+              f"one of {', '.join(map(str, SEED_SCHEMES))}", self.seed_scheme)
 
 
 @dataclass
@@ -129,13 +134,21 @@ def _pixel_weights(renderer, poses: np.ndarray, targets: np.ndarray, valid, thre
     return weights, n_sat, n_pixels
 
 
+def render_seed(config: CalibrationConfig, it: int, k: int, n: int) -> int:
+    """Seed of iteration ``it``'s render of frame ``k`` of ``n`` (iteration 0 also seeds the starting intensity and
+    the coupling): the ``calibration`` component at ``(it, k)``; seed scheme 1: ``seed + it * n + k``."""
+    if config.seed_scheme == LEGACY_SEED_SCHEME:
+        return config.seed + it * n + k
+    return seed_int(config.seed, "calibration", it, k)
+
+
 def _least_squares_intensity(renderer, diff, poses, targets, weights, config: CalibrationConfig) -> float:
     """The intensity that scales the renders at ``init_mu`` onto the targets (weighted least squares)."""
     ref = renderer.light.intensity
     num = den = 0.0
     for k, pose in enumerate(poses):
         renderer.set_pose(pose)
-        img = diff.render(config.init_mu, ref, seed=config.seed + k, spp=config.spp)
+        img = diff.render(config.init_mu, ref, seed=render_seed(config, 0, k, len(poses)), spp=config.spp)
         w = weights[k][..., None]
         num += float(np.sum(w * img * targets[k]))
         den += float(np.sum(w * img * img))
@@ -150,7 +163,7 @@ def _coupling(renderer, diff, poses, weights, config: CalibrationConfig, intensi
     num = den = 0.0
     for k, pose in enumerate(poses):
         renderer.set_pose(pose)
-        g = diff.render_with_gradients(config.init_mu, intensity, seed=config.seed + k, spp=config.spp)
+        g = diff.render_with_gradients(config.init_mu, intensity, seed=render_seed(config, 0, k, len(poses)), spp=config.spp)
         w = weights[k][..., None]
         num += float(np.sum(w * g.image * g.d_mu))
         den += float(np.sum(w * g.image * g.image))
@@ -189,7 +202,7 @@ def _adam(renderer, diff, poses, targets, weights, config: CalibrationConfig, in
                 renderer.set_pose(pose)
                 log_i = opt["log_brightness"] - coupling * opt["mu"]
                 lg = diff.loss_gradients(opt["mu"], log_i, targets[k], weights[k],
-                                         seed=config.seed + it * n + k, spp=config.spp)
+                                         seed=render_seed(config, it, k, n), spp=config.spp)
                 loss += lg.loss / n
             opt.step()
             opt["mu"] = dr.maximum(opt["mu"], 0.0)

@@ -21,8 +21,8 @@ Conventions: millimetres, radians in code (``*_deg`` config fields are degrees).
 that their normals point into the lumen, towards the centreline (for the polyp sub-meshes: out of
 the polyp, which is also into the lumen). ``build_colon`` is deterministic: the same config and seed
 give bit-identical arrays; independent parts (centreline, radius, taeniae, folds, each polyp kind)
-draw from their own sub-streams of ``np.random.SeedSequence(seed)``, so e.g. changing the polyp count
-does not move the folds.
+draw from their own streams of the seed (:mod:`colonorm.layout.seeds`, ``colon.*``; seed scheme 1:
+the sub-streams of ``np.random.SeedSequence(seed)``), so e.g. changing the polyp count does not move the folds.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, stream
 from simlab.validation import fail, is_int, is_real
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -880,12 +881,13 @@ def _pedunculated_polyp(cfg: ColonConfig, rng: np.random.Generator, anchor: tupl
     return pv, pf, uv, Polyp(kind="pedunculated", s_mm=float(s), phi=float(ph), radius_mm=head, height_mm=stalk, tip=tip)
 
 
-def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
+def build_colon(cfg: ColonConfig, seed: int, seed_scheme: int = SEED_SCHEME) -> ColonMesh:
     """Build a procedural colon lumen mesh.
 
     Args:
         cfg: shape parameters (segment defaults are resolved here).
-        seed: non-negative int; the same (cfg, seed) gives bit-identical arrays.
+        seed: non-negative int; the same (cfg, seed, seed_scheme) gives bit-identical arrays.
+        seed_scheme: 2: the parts' streams of :mod:`colonorm.layout.seeds`; 1: the scheme before it.
 
     Returns:
         The mesh, its centreline with a rotation-minimising frame, fold positions, polyps and the
@@ -897,7 +899,11 @@ def build_colon(cfg: ColonConfig, seed: int) -> ColonMesh:
     if not (is_int(seed) and seed >= 0):
         fail("seed", "an int >= 0", seed)
     cfg = cfg.resolved()
-    streams = [np.random.default_rng(child) for child in np.random.SeedSequence(int(seed)).spawn(6)]
+    if seed_scheme == LEGACY_SEED_SCHEME:  # scheme 1: six children of SeedSequence(seed)
+        streams = [np.random.default_rng(child) for child in np.random.SeedSequence(int(seed)).spawn(6)]
+    else:
+        streams = [stream(seed, f"colon.{part}") for part in
+                   ("centreline", "radius", "taeniae", "folds", "sessile_polyps", "pedunculated_polyps")]
     rng_centre, rng_radius, rng_taenia, rng_folds, rng_sessile, rng_pedunculated = streams
 
     n_rings = max(int(round(cfg.length_mm / cfg.ring_spacing_mm)) + 1, 2)

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 from colonorm.layout import COLOR_ENCODINGS, LIGHT_PROFILES, QUANTIZERS  # noqa: F401  (the format's vocabularies)
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, SEED_SCHEMES
 from simlab.cameras import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
@@ -362,6 +363,8 @@ class SceneConfig:
     """Preset name, recorded in meta.json."""
     seed: int = 0
     """Seed of every random choice (colon shape, texture, trajectory jitter)."""
+    seed_scheme: int = SEED_SCHEME
+    """How the seed becomes each part's random stream: 2 the seed registry, 1 the formulas used before it (colonorm.layout.seeds)."""
     colon: ColonConfig = field(default_factory=ColonConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)
     light: LightConfig = field(default_factory=LightConfig)
@@ -375,6 +378,8 @@ class SceneConfig:
 
     def __post_init__(self):
         _check(isinstance(self.seed, int) and self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        _check(type(self.seed_scheme) is int and self.seed_scheme in SEED_SCHEMES, "seed_scheme",
+               f"one of {', '.join(map(str, SEED_SCHEMES))}", self.seed_scheme)
         _check(self.render.color_encoding == "linear" or self.sensor.response in ("linear", "srgb"), "sensor.response",
                f"'linear' or 'srgb' while render.color_encoding is {self.render.color_encoding!r} (set the curve in one place)",
                self.sensor.response)
@@ -451,10 +456,13 @@ def build_section(cls, values: dict, section: str):
         raise ConfigError(f"{section}.{e}" if section else str(e)) from None
 
 
-def scene_from_dict(data: dict) -> SceneConfig:
-    """A :class:`SceneConfig` from nested plain data (as read from TOML or meta.json)."""
+def scene_from_dict(data: dict, seed_scheme: int = LEGACY_SEED_SCHEME) -> SceneConfig:
+    """A :class:`SceneConfig` from nested plain data (as read from TOML or meta.json). Data without
+    ``seed_scheme`` get ``seed_scheme``: scheme 1 for the dict form of :func:`to_dict` (which leaves
+    scheme 1 out) and a meta.json written before the seed registry; :func:`load_scene` passes the
+    current scheme for a TOML preset."""
     sections = _section_types()
-    top = {}
+    top = {"seed_scheme": seed_scheme}
     parts = {}
     for key, value in data.items():
         if key in sections:
@@ -505,7 +513,7 @@ def load_scene(path: str | Path) -> SceneConfig:
         raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
     data = parse_toml(raw, str(path), "TOML preset", ConfigError)
     try:
-        return scene_from_dict(data)
+        return scene_from_dict(data, SEED_SCHEME)  # a preset without seed_scheme renders with the current scheme
     except ConfigError as e:
         raise ConfigError(f"{path.name}: {e}") from None
 
@@ -543,7 +551,9 @@ def load_preset(spec: str | Path) -> SceneConfig:
 
 
 def to_dict(cfg) -> dict:
-    """Plain nested data (tuples as lists) for JSON."""
+    """Plain nested data (tuples as lists) for JSON. A ``seed_scheme`` of 1 is left out: the dict (meta.json's
+    ``config``, the hashes and comparisons of configs) of a scheme-1 scene is the one it was before the
+    field existed, and :func:`scene_from_dict` reads a dict without it as scheme 1."""
     def conv(x):
         if isinstance(x, tuple):
             return [conv(v) for v in x]
@@ -551,7 +561,10 @@ def to_dict(cfg) -> dict:
             return {k: conv(v) for k, v in x.items()}
         return x
 
-    return conv(dataclasses.asdict(cfg))
+    out = conv(dataclasses.asdict(cfg))
+    if out.get("seed_scheme") == LEGACY_SEED_SCHEME:
+        del out["seed_scheme"]
+    return out
 
 
 def override(cfg, section: str, **changes):

@@ -16,6 +16,7 @@ every sequence, and optional sweeps; each combination is one sequence::
     mu = [1.0, 2.8]                                 # light.mu
     light_offset_mm = [[0, 0, 0], [3.5, 0, 0]]      # light.offset_mm (camera frame, mm)
     camera_model = ["pinhole", "omni"]              # camera.model
+    # seed_scheme = 1                               # optional: the seed scheme (default: ROOT's, 2 for a new ROOT)
 
 With ``frames``, a transition preset turns over a third of the frames (``transition_frames =
 frames // 3``, as ``benchmarks/simset.py`` and the demo do). Sequences are named
@@ -110,6 +111,7 @@ from pathlib import Path
 from colonorm.files import MANIFEST, FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import FOLDS_FORMAT
 from colonorm.layout.codecs import read_json
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, check_scheme
 from simlab.config import SPP_MAX, ConfigError, preset_names, preset_path
 from simlab.validation import check_fits, is_int
 
@@ -118,7 +120,7 @@ FORMAT = "simlab-dataset"
 FORMAT_VERSION = 1
 MAX_REPLACEMENTS = 10
 CONTACT_FRAMES = 4
-SPEC_KEYS = ("name", "presets", "seeds", "frames", "resolution", "spp", "override", "sweep")
+SPEC_KEYS = ("name", "presets", "seeds", "frames", "resolution", "spp", "override", "sweep", "seed_scheme")
 SWEEP_KEYS = ("mu", "light_offset_mm", "camera_model")
 SECTIONS = ("colon", "material", "light", "camera", "trajectory", "render", "fluid", "bubbles", "mucus", "sensor")
 # fields that a top-level key or a sweep sets; the override table may not set them as well
@@ -176,6 +178,10 @@ class DatasetSpec:
     """``(section, ((field, value), ...))`` applied to every preset, before the keys above."""
     sweep: tuple[tuple[str, tuple[object, ...]], ...] = ()
     """``(key, values)`` in :data:`SWEEP_KEYS` order: one sequence per combination of values."""
+    seed_scheme: int | None = None
+    """The seed scheme of every sequence (:mod:`colonorm.layout.seeds`); None (the spec does not say): the scheme of
+    the data set ROOT holds (scheme 1 when its dataset.json predates the field), the current one for a new ROOT
+    (:func:`with_root_scheme`)."""
     source: str | None = field(default=None, compare=False)
     """The spec file (named in errors)."""
     sha256: str | None = field(default=None, compare=False)
@@ -209,6 +215,8 @@ class DatasetSpec:
             "spp": self.spp,
             "override": {s: {k: plain(v) for k, v in fields} for s, fields in self.override},
             "sweep": {k: plain(v) for k, v in self.sweep},
+            # scheme 1 is left out: the resolved spec (and its SHA-256) of a data set rendered before the field is unchanged
+            **({"seed_scheme": self.seed_scheme} if self.seed_scheme not in (None, LEGACY_SEED_SCHEME) else {}),
         }
 
 
@@ -395,6 +403,12 @@ def parse_spec(data: dict, base: Path = Path("."), default_name: str = "dataset"
     keys_set = {"frames": frames is not None, "resolution": res is not None, "spp": spp is not None,
                 **{k: True for k, _ in sweep}}
     override = _parse_override(data.get("override"), keys_set)
+    scheme = data.get("seed_scheme")
+    if scheme is not None:
+        try:
+            scheme = check_scheme(scheme)
+        except ValueError as e:
+            raise SpecError(str(e)) from None
     from simlab.config import load_scene
 
     bases = []
@@ -403,7 +417,7 @@ def parse_spec(data: dict, base: Path = Path("."), default_name: str = "dataset"
             bases.append(load_scene(preset.path))
         except ValueError as e:
             raise SpecError(f"presets[{k}]: {e}") from None
-    spec = DatasetSpec(name.strip(), presets, train, test, frames, res, spp, override, sweep, bases=tuple(bases))
+    spec = DatasetSpec(name.strip(), presets, train, test, frames, res, spp, override, sweep, scheme, bases=tuple(bases))
     for k, preset in enumerate(presets):  # every config a sequence can get, validated now: nothing is written on bad input
         for variant in spec.variants():
             try:
@@ -471,7 +485,25 @@ def sequence_config(spec: DatasetSpec, preset_index: int, seed: int, variant=())
                           camera_model=v.get("camera_model"), mu=v.get("mu"))
     if "light_offset_mm" in v:
         cfg = override(cfg, "light", offset_mm=tuple(v["light_offset_mm"]))
+    if spec.seed_scheme is not None:
+        cfg = dataclasses.replace(cfg, seed_scheme=spec.seed_scheme)
     return cfg
+
+
+def with_root_scheme(spec: DatasetSpec, root: Path) -> DatasetSpec:
+    """``spec`` with its seed scheme resolved: the spec's own; else that of the data set in ``root`` (its
+    dataset.json's spec; scheme 1 when it has none, the data set predating the field), so a data set resumes with
+    the scheme it was rendered with; else (no dataset.json) :data:`colonorm.layout.seeds.SEED_SCHEME`."""
+    if spec.seed_scheme is not None:
+        return spec
+    scheme = SEED_SCHEME
+    if (Path(root) / "dataset.json").is_file():
+        try:
+            recorded = read_json(Path(root) / "dataset.json").get("spec")
+            scheme = check_scheme(recorded.get("seed_scheme", LEGACY_SEED_SCHEME))
+        except (OSError, ValueError, AttributeError):
+            scheme = SEED_SCHEME
+    return dataclasses.replace(spec, seed_scheme=scheme)
 
 
 @dataclass(frozen=True)
@@ -1274,6 +1306,7 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     variant = render_variant()
     mode, n_workers, mode_threads, gpus = _dispatch(variant, workers, ray, gpus_per_task)
     root = Path(root).absolute()
+    spec = with_root_scheme(spec, root)
     renderer = renderer_here(variant)
     jobs = [with_run(j, threads, mode_threads, renderer) for j in plan_jobs(spec, root)]
     try:  # before anything is written: a spec this machine cannot render leaves no ROOT behind

@@ -9,18 +9,20 @@ dicts.
 Gravity points along the first camera's +y axis (the image's "down" at frame 0): the patient lies so
 that the liquid collects at the bottom of the first view.
 
-Adding a class of shape is one builder here (a function ``(section, colon, n_around, world_T_cam, seed)
--> list[Shape]``, added to :data:`BUILDERS` with its id in :data:`OBJECT_IDS`) and its config section
+Adding a class of shape is one builder here (a function ``(section, colon, n_around, world_T_cam, seed,
+seed_scheme) -> list[Shape]``, added to :data:`BUILDERS` with its id in :data:`OBJECT_IDS`) and its config section
 (a frozen dataclass in :mod:`simlab.config` with an ``enabled`` property, a field of ``SceneConfig``,
 off by default; listed in ``simlab.sequence._LEGACY_SECTIONS`` and ``simlab.dataset.SECTIONS``).
-Random draws use their own stream of the seed (``default_rng([seed, <class constant>])``), so adding a
-class changes no other shape.
+Random draws use their own stream of the seed (a component of :mod:`colonorm.layout.seeds`, e.g.
+``objects.bubbles``; seed scheme 1: ``default_rng([seed, <class constant>])``), so adding a class changes
+no other shape.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, stream
 from simlab.config import BubblesConfig, FluidConfig, SceneConfig
 from simlab.scene import COLON_ID, Shape, Sphere, Surface, tissue_shape
 
@@ -86,7 +88,8 @@ def _pool(colon, n_around: int, r0: int, r1: int, down: np.ndarray, fill_mm: flo
     return v, f
 
 
-def fluid_shapes(cfg: FluidConfig, colon, n_around: int, world_T_cam: np.ndarray, seed: int) -> list[Shape]:
+def fluid_shapes(cfg: FluidConfig, colon, n_around: int, world_T_cam: np.ndarray, seed: int,
+                 seed_scheme: int = SEED_SCHEME) -> list[Shape]:
     """The pools of ``cfg``: one flat mesh (every vertex at the pool's level along :func:`gravity`) per stretch of
     ``cfg.segments``, whose level lies ``fill_mm`` above the stretch's lowest wall point; each ring of the
     wall it crosses twice gives a chord from wall to wall, consecutive chords a strip of two triangles.
@@ -114,14 +117,15 @@ def fluid_shapes(cfg: FluidConfig, colon, n_around: int, world_T_cam: np.ndarray
     return [Shape("fluid", Surface(v, f, None, (100.0, 100.0), normals), bsdf, OBJECT_IDS["fluid"], False)]
 
 
-def bubble_shapes(cfg: BubblesConfig, colon, n_around: int, world_T_cam: np.ndarray, seed: int) -> list[Shape]:
+def bubble_shapes(cfg: BubblesConfig, colon, n_around: int, world_T_cam: np.ndarray, seed: int,
+                  seed_scheme: int = SEED_SCHEME) -> list[Shape]:
     """``cfg.count`` bubbles drawn uniformly by area over the wall (polyps excluded), each a sphere centred
     on the wall (so half of it stands in the lumen) with a radius uniform in ``cfg.radius_mm``; a bubble
     within its radius + 1 mm of a camera position is left out. Drawn from their own stream of ``seed``."""
     if not cfg.enabled:
         return []
     cams = np.asarray(world_T_cam, dtype=np.float64)[:, :3, 3]
-    rng = np.random.default_rng([seed, 0xB0B1E5])
+    rng = np.random.default_rng([seed, 0xB0B1E5]) if seed_scheme == LEGACY_SEED_SCHEME else stream(seed, "objects.bubbles")
     n_wall = 2 * (len(colon.arclength) - 1) * n_around
     tri = colon.vertices[colon.faces[:n_wall]]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -144,7 +148,7 @@ def bubble_shapes(cfg: BubblesConfig, colon, n_around: int, world_T_cam: np.ndar
 
 
 BUILDERS = {"fluid": fluid_shapes, "bubbles": bubble_shapes}
-"""Config section name -> its builder ``(section, colon, n_around, world_T_cam, seed) -> list[Shape]``, in scene order."""
+"""Config section name -> its builder ``(section, colon, n_around, world_T_cam, seed, seed_scheme) -> list[Shape]``, in scene order."""
 
 
 def has_extras(cfg: SceneConfig) -> bool:
@@ -154,9 +158,9 @@ def has_extras(cfg: SceneConfig) -> bool:
 
 def scene_shapes(cfg: SceneConfig, colon, world_T_cam: np.ndarray) -> list[Shape]:
     """The shapes of ``cfg``'s scene: the colon (tissue, with the material and mucus film), then each of :data:`BUILDERS`."""
-    shapes = [tissue_shape(Surface.from_mesh(colon), cfg.material, cfg.seed, cfg.mucus)]
+    shapes = [tissue_shape(Surface.from_mesh(colon), cfg.material, cfg.seed, cfg.mucus, seed_scheme=cfg.seed_scheme)]
     for name, build in BUILDERS.items():
-        shapes += build(getattr(cfg, name), colon, cfg.colon.n_around, world_T_cam, cfg.seed)
+        shapes += build(getattr(cfg, name), colon, cfg.colon.n_around, world_T_cam, cfg.seed, cfg.seed_scheme)
     return shapes
 
 

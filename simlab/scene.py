@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, stream
 from simlab.config import LightConfig, MaterialConfig, MucusConfig, RenderConfig
 
 
@@ -142,7 +143,8 @@ def _band_noise(rng: np.random.Generator, shape: tuple[int, int], wavelength_px:
     return field / (field.std() + 1e-12)
 
 
-def vessel_texture(material: MaterialConfig, uv_scale_mm: tuple[float, float], seed: int) -> np.ndarray:
+def vessel_texture(material: MaterialConfig, uv_scale_mm: tuple[float, float], seed: int,
+                   seed_scheme: int = SEED_SCHEME) -> np.ndarray:
     """Linear RGB albedo texture ``(H, W, 3)`` float32: tissue with a two-scale vessel network.
 
     Vessels are the thin zero-level sets of band-limited random fields (they branch and meander
@@ -154,7 +156,7 @@ def vessel_texture(material: MaterialConfig, uv_scale_mm: tuple[float, float], s
     w = int(np.clip(round(uv_scale_mm[0] / material.texel_mm), 16, 2048))
     h = int(np.clip(round(uv_scale_mm[1] / material.texel_mm), 16, 2048))
     px_mm = 0.5 * (uv_scale_mm[0] / w + uv_scale_mm[1] / h)
-    rng = np.random.default_rng([seed, 0x7E55E1])
+    rng = np.random.default_rng([seed, 0x7E55E1]) if seed_scheme == LEGACY_SEED_SCHEME else stream(seed, "scene.vessel_texture")
     strength = np.zeros((h, w))
     for scale_mm, width_mm, weight in ((14.0, material.vessel_width_mm, 1.0), (5.0, 0.5 * material.vessel_width_mm, 0.5)):
         f = _band_noise(rng, (h, w), scale_mm / px_mm)
@@ -276,7 +278,8 @@ def tissue_bsdf(material: MaterialConfig, albedo_texture: np.ndarray, film: np.n
     return out
 
 
-def film_texture(mucus: MucusConfig, uv_scale_mm: tuple[float, float], seed: int) -> np.ndarray | None:
+def film_texture(mucus: MucusConfig, uv_scale_mm: tuple[float, float], seed: int,
+                 seed_scheme: int = SEED_SCHEME) -> np.ndarray | None:
     """The mucus film's specular weight over the wall's uv square, ``(H, W, 3)`` float32 in [0, 1], or
     None when ``mucus.film_variation`` is 0 (a uniform film: the BSDF is then exactly as without it).
 
@@ -288,19 +291,19 @@ def film_texture(mucus: MucusConfig, uv_scale_mm: tuple[float, float], seed: int
     w = int(np.clip(round(uv_scale_mm[0] / px_mm), 16, 1024))
     h = int(np.clip(round(uv_scale_mm[1] / px_mm), 16, 1024))
     px = 0.5 * (uv_scale_mm[0] / w + uv_scale_mm[1] / h)
-    rng = np.random.default_rng([seed, 0x3C0C05])
+    rng = np.random.default_rng([seed, 0x3C0C05]) if seed_scheme == LEGACY_SEED_SCHEME else stream(seed, "scene.mucus_film")
     s = np.clip(0.5 + 0.3 * _band_noise(rng, (h, w), mucus.scale_mm / px), 0.0, 1.0)
     weight = 1.0 - mucus.film_variation * s
     return np.repeat(weight[..., None], 3, axis=-1).astype(np.float32)
 
 
 def tissue_shape(surface: Surface, material: MaterialConfig, seed: int, mucus: MucusConfig | None = None,
-                 name: str = "surface", object_id: int = COLON_ID) -> Shape:
+                 name: str = "surface", object_id: int = COLON_ID, seed_scheme: int = SEED_SCHEME) -> Shape:
     """The colon wall (or a test surface) as a tissue :class:`Shape` with the material's BSDF: the vessel
     texture when it has uvs, the mucus film of ``mucus`` (None: uniform), an emitter for 'emissive'."""
-    albedo = vessel_texture(material, surface.uv_scale_mm, seed) if surface.uv is not None else np.broadcast_to(
+    albedo = vessel_texture(material, surface.uv_scale_mm, seed, seed_scheme) if surface.uv is not None else np.broadcast_to(
         np.asarray(material.albedo, dtype=np.float32), (4, 4, 3)).copy()
-    film = film_texture(mucus, surface.uv_scale_mm, seed) if (mucus is not None and surface.uv is not None
+    film = film_texture(mucus, surface.uv_scale_mm, seed, seed_scheme) if (mucus is not None and surface.uv is not None
                                                               and material.model == "mucus") else None
     emitter = {"type": "area", "radiance": _texture(albedo)} if material.model == "emissive" else None
     return Shape(name, surface, tissue_bsdf(material, albedo, film), object_id, True, emitter)

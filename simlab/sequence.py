@@ -36,6 +36,7 @@ from simlab import __version__
 from colonorm.files import FolderError, Interruptible, Interrupted, OwnedFolder
 from colonorm.layout import light_entry, meta_entries
 from colonorm.layout.codecs import read_json
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, seed_int
 from simlab.c3vd import DEPTH_RANGE_MM, FRAME_FILES, format_poses, frame_name, write_frame
 from simlab.config import SceneConfig, SensorConfig, to_dict
 from simlab.objects import has_extras, object_table
@@ -143,9 +144,21 @@ def frame_verified(folder: OwnedFolder, index: int, kinds: tuple[str, ...] = FRA
     return all(folder.verified(frame_name(index, k)) for k in kinds)
 
 
-def frame_seed(seed: int, index: int) -> int:
-    """Seed of frame ``index``'s RGB render (the sampler takes it modulo 2^32, see :func:`simlab.render.sampler_seed`)."""
-    return seed * 100003 + index
+def frame_seed(seed: int, index: int, seed_scheme: int = SEED_SCHEME) -> int:
+    """Seed of frame ``index``'s RGB render (the sampler takes it modulo 2^32, see :func:`simlab.render.sampler_seed`):
+    the ``frame`` component of :mod:`colonorm.layout.seeds`; seed scheme 1: ``seed * 100003 + index``, which is
+    also that scheme's sensor noise seed (:func:`noise_seed`)."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return seed * 100003 + index
+    return seed_int(seed, "frame", index)
+
+
+def noise_seed(seed: int, index: int, seed_scheme: int = SEED_SCHEME) -> int:
+    """Seed of frame ``index``'s sensor noise and flicker (:meth:`simlab.sensor.Sensor.process`): the ``sensor.noise``
+    component; seed scheme 1: the frame's render seed (:func:`frame_seed`)."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return frame_seed(seed, index, seed_scheme)
+    return seed_int(seed, "sensor.noise", index)
 
 
 def build_meta(cfg: SceneConfig, camera, trajectory, versions: dict, complete: bool, stats: SequenceStats | None = None) -> dict:
@@ -293,13 +306,13 @@ def _render_frame(folder: OwnedFolder, cfg: SceneConfig, renderer, i: int, poses
     if resume and frame_verified(folder, i, frame_kinds(cfg)) and log.kept(i):
         stats.frames_resumed += 1
         return
-    rgb = frame_rgb(renderer, poses, i, cfg.seed, cfg.sensor)
+    rgb = frame_rgb(renderer, poses, i, cfg.seed, cfg.sensor, cfg.seed_scheme)
     t2 = time.perf_counter()
     stats.times["rgb"] += t2 - t1
     normals = gt.normals_cam
     if cfg.render.no_hit_normals == "c3vd":  # C3VD's renderer writes vec3(-1) where a ray misses: 0 on all channels
         normals = np.where(gt.valid[..., None], normals, np.float32(-1.0))
-    rgb, encoding = log.process(rgb, i, frame_seed(cfg.seed, i), cfg.render.color_encoding)
+    rgb, encoding = log.process(rgb, i, noise_seed(cfg.seed, i, cfg.seed_scheme), cfg.render.color_encoding)
     writer.write(folder, i, rgb, gt.depth_mm, normals, gt.occlusion, gt.specular > cfg.render.specular_threshold,
                  encoding, cfg.render.quantize, gt.object_id if extras else None)
     stats.times["write"] += time.perf_counter() - t2
@@ -336,22 +349,25 @@ def subframe_poses(poses: np.ndarray, i: int, shutter: float, k: int) -> list[np
     return [pose_at(poses, t) for t in subframe_times(i, shutter, k)]
 
 
-def subframe_seed(seed: int, i: int, j: int, k: int) -> int:
-    """Seed of sub-frame ``j`` of ``k`` of frame ``i``'s motion-blurred RGB."""
-    return frame_seed(seed, i) * k + j
+def subframe_seed(seed: int, i: int, j: int, k: int, seed_scheme: int = SEED_SCHEME) -> int:
+    """Seed of sub-frame ``j`` of ``k`` of frame ``i``'s motion-blurred RGB: the ``subframe`` component at
+    ``(i, j)``; seed scheme 1: ``frame_seed(seed, i) * k + j``."""
+    if seed_scheme == LEGACY_SEED_SCHEME:
+        return frame_seed(seed, i, seed_scheme) * k + j
+    return seed_int(seed, "subframe", i, j)
 
 
-def frame_rgb(renderer, poses: np.ndarray, i: int, seed: int, sensor: SensorConfig) -> np.ndarray:
+def frame_rgb(renderer, poses: np.ndarray, i: int, seed: int, sensor: SensorConfig, seed_scheme: int = SEED_SCHEME) -> np.ndarray:
     """Frame ``i``'s linear radiance: one render at ``poses[i]`` (the current pose), or with an open shutter
     (``sensor.shutter`` > 0) the mean of ``sensor.blur_samples`` renders at the sub-frame poses (k renders'
     cost); the renderer is left at ``poses[i]``."""
     if sensor.shutter == 0:
-        return renderer.rgb(seed=frame_seed(seed, i))
+        return renderer.rgb(seed=frame_seed(seed, i, seed_scheme))
     k = sensor.blur_samples
     total = None
     for j, pose in enumerate(subframe_poses(poses, i, sensor.shutter, k)):
         renderer.set_pose(pose)
-        img = renderer.rgb(seed=subframe_seed(seed, i, j, k)).astype(np.float64)
+        img = renderer.rgb(seed=subframe_seed(seed, i, j, k, seed_scheme)).astype(np.float64)
         total = img if total is None else total + img
     renderer.set_pose(poses[i])
     return (total / k).astype(np.float32)

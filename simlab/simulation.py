@@ -45,8 +45,8 @@ class Simulation:
         """Build the colon, trajectory and shapes of ``cfg`` (``ValueError`` when the trajectory cannot be planned
         in the colon, or a pool of fluid would reach it) and its camera (``camera`` replaces ``cfg.camera``,
         e.g. a downscaled one)."""
-        colon = build_colon(cfg.colon, cfg.seed)
-        trajectory = make_trajectory(cfg.trajectory, colon, cfg.seed)
+        colon = build_colon(cfg.colon, cfg.seed, cfg.seed_scheme)
+        trajectory = make_trajectory(cfg.trajectory, colon, cfg.seed, cfg.seed_scheme)
         return cls(cfg, colon, trajectory, make_camera(camera or cfg.camera), scene_shapes(cfg, colon, trajectory.world_T_cam))
 
     @property

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from colonorm.layout import KNOWN_VIEW_TYPES
+from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, stream
 from simlab.colon import ColonMesh
 from simlab.validation import fail, is_int, is_range, is_real
 
@@ -496,13 +497,14 @@ def _blend(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
     return _poses(rot, (1 - w[:, None]) * a[:, :3, 3] + w[:, None] * b[:, :3, 3])
 
 
-def make_trajectory(cfg: TrajectoryConfig, colon: ColonMesh, seed: int) -> Trajectory:
+def make_trajectory(cfg: TrajectoryConfig, colon: ColonMesh, seed: int, seed_scheme: int = SEED_SCHEME) -> Trajectory:
     """Camera poses for one sequence through ``colon``.
 
     Args:
         cfg: the trajectory kind and its parameters.
         colon: the mesh the camera moves in (its surface, folds and polyps are kept clear).
-        seed: non-negative int; same (cfg, colon, seed) -> bit-identical poses.
+        seed: non-negative int; same (cfg, colon, seed, seed_scheme) -> bit-identical poses.
+        seed_scheme: 2: the ``trajectory.*`` streams of :mod:`colonorm.layout.seeds`; 1: the scheme before it.
 
     Returns:
         ``Trajectory`` with (N, 4, 4) ``world_T_cam`` and per-frame ``view_type``.
@@ -513,7 +515,10 @@ def make_trajectory(cfg: TrajectoryConfig, colon: ColonMesh, seed: int) -> Traje
     """
     if not (is_int(seed) and seed >= 0):
         fail("seed", "an int >= 0", seed)
-    rng_barrel, rng_enface = (np.random.default_rng(c) for c in np.random.SeedSequence(int(seed)).spawn(2))
+    if seed_scheme == LEGACY_SEED_SCHEME:  # scheme 1: the colon's first two streams (its centreline and radius)
+        rng_barrel, rng_enface = (np.random.default_rng(c) for c in np.random.SeedSequence(int(seed)).spawn(2))
+    else:
+        rng_barrel, rng_enface = stream(seed, "trajectory.barrel"), stream(seed, "trajectory.enface")
     n = cfg.n_frames
     mesh = _MeshQuery(colon.vertices, colon.faces, cfg.clearance_mm)
 
