@@ -364,7 +364,7 @@ class SceneConfig:
     seed: int = 0
     """Seed of every random choice (colon shape, texture, trajectory jitter)."""
     seed_scheme: int = SEED_SCHEME
-    """How the seed becomes each part's random stream: 2 the seed registry, 1 the formulas used before it (colonorm.layout.seeds)."""
+    """Seed scheme: 2 the seed registry, 1 the formulas of sequences rendered before it (colonorm.layout.seeds)."""
     colon: ColonConfig = field(default_factory=ColonConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)
     light: LightConfig = field(default_factory=LightConfig)

@@ -340,3 +340,26 @@ def test_configs_saved_before_newer_fields_load_as_they_ran():
     assert cfg.weights.orthogonality_to_depth and cfg.weights.consistency_to_pose
     assert cfg.video_intrinsics is None and cfg.video_every == 1
     assert not TrainConfig().weights.orthogonality_to_depth and not TrainConfig().weights.consistency_to_pose
+
+
+@pytest.mark.slow
+def test_a_run_from_before_the_seed_scheme_resumes_with_scheme_1(plane, tmp_path):
+    """Oracle: a straight 5-step run at seed scheme 1. A 3-step run at scheme 1 whose checkpoint's config is
+    stripped of ``seed_scheme`` (as written before the field) resumes with the default config (scheme 2) to the
+    same weights: the guard does not see it as changed, and it goes on with the scheme it began with."""
+    from colonorm.files import OwnedFolder, torch_bytes
+
+    straight = train_nd(config(plane, tmp_path / "straight", seed_scheme=1, tensorboard=False))
+    old = config(plane, tmp_path / "old", stop_after=3, seed_scheme=1, tensorboard=False)
+    train_nd(old)
+    ck = torch.load(old.out / "checkpoint.pt", weights_only=True)
+    recorded = json.loads(ck["config"])
+    assert recorded["seed_scheme"] == 1
+    del recorded["seed_scheme"]
+    with OwnedFolder(old.out, train_mod.TOOL) as folder:  # rewritten through the folder's manifest, as that run wrote it
+        folder.write_bytes("checkpoint.pt", torch_bytes({**ck, "config": json.dumps(recorded)}))
+    res = train_nd(config(plane, tmp_path / "old", tensorboard=False, resume=True))  # seed_scheme: the default, 2
+    assert res.resumed_from == 3 and res.step == 5
+    assert json.loads((old.out / "config.json").read_text())["config"]["seed_scheme"] == 1
+    a, b = params(load_checkpoint(straight.out / "checkpoint.pt")[0]), params(load_checkpoint(old.out / "checkpoint.pt")[0])
+    assert not [k for k in a if not torch.equal(a[k], b[k])]

@@ -9,6 +9,7 @@ before shapes existed (same bytes with the new sections off); the one-line error
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import platform
@@ -121,7 +122,8 @@ def test_a_varying_film_only_weakens_the_specular():
 
 
 # SHA-256 of frame 0 of `simlab render barrel --frames 1 --resolution 32 24 --spp 1 --render.denoise off`,
-# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64, AMD EPYC with AVX2).
+# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64, AMD EPYC with AVX2), and before
+# the seed registry: seed scheme 1 (`--seed-scheme 1`) renders the same bytes.
 BEFORE_SHAPES = {
     "color": "e5752b6788d7c25641625e82280baac6beaf21e752812751a647964c12bac63c",
     "depth": "b212e2fc362f89a9ef11641e98e5e991f01301088ea1ba0acf6c44f4e0ec81bc",
@@ -132,11 +134,12 @@ BEFORE_SHAPES = {
 
 
 def test_with_the_new_sections_off_a_preset_renders_the_same_bytes(tmp_path):
+    """Oracle: the stored hashes of a render made before the new sections and the seed registry (at seed scheme 1)."""
     from simlab.backend import mitsuba
     from simlab.sequence import render_sequence
 
     off = override(override(override(tiny(), "fluid", fill_mm=0.0), "bubbles", count=0), "mucus", film_variation=0.0)
-    cfg = apply_overrides(off, frames=1)
+    cfg = dataclasses.replace(apply_overrides(off, frames=1), seed_scheme=1)
     render_sequence(cfg, tmp_path / "seq", progress=False)
     names = sorted(p.name for p in (tmp_path / "seq").iterdir() if p.name.startswith("0000_"))
     assert names == [f"0000_{k}.{'tiff' if k in ('depth', 'normals') else 'png'}" for k in sorted(BEFORE_SHAPES)]
