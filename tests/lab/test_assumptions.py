@@ -187,3 +187,37 @@ def test_a_run_of_some_parts_keeps_the_earlier_parts_with_their_origin(tmp_path)
     result = {"test": [{"name": "t"}], "test_info": {}, "command": "new", "git": "new2"}
     A.keep_earlier_parts(result, path)
     assert "train" not in result and "model" in result
+
+
+@pytest.mark.parametrize("preset, seed", [("barrel", 103), ("transition", 104)])
+def test_the_committed_scores_keep_their_config_and_size_keys_at_seed_scheme_1(preset, seed, tmp_path):
+    """Oracle: the "config" value and the size suffix of every committed (c) entry of a held-out colon
+    (benchmarks/results/assumptions_frames.json), made before the seed registry. The colon's meta.json config is
+    built as the Table 1 set builds it (benchmarks/simset.py at enface_vs_barrel's size, seed scheme 1), read back
+    by the atlas (``_configs``), each level applied and hashed (``config_key``): the same hashes as then."""
+    import dataclasses
+    import json
+
+    from enface_vs_barrel import SMALL
+
+    from simlab.config import apply_overrides, to_dict
+
+    sim = SMALL.sim
+    assert sim.seed_scheme == 1
+    scene = load_preset(preset)  # simset.build reads scenes/<preset>.toml
+    if preset == "transition":  # as simset.build does
+        scene = override(scene, "trajectory", n_frames=sim.frames, transition_frames=max(1, sim.frames // 3))
+    scene = apply_overrides(scene, frames=sim.frames, resolution=(sim.width, sim.height), spp=sim.spp, seed=seed, mu=sim.mu)
+    scene = dataclasses.replace(scene, seed_scheme=sim.seed_scheme)
+    name = f"{preset}_s{seed}"
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "meta.json").write_text(json.dumps({"config": to_dict(scene)}))  # what render_sequence records
+    cfg = A._configs(tmp_path, [name])[name]
+    entries = json.loads((Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "assumptions_frames.json").read_text())["entries"]
+    levels = {(nu.name, lv.label): lv for nu in A.NUISANCES for lv in nu.levels}
+    mine = [(k.split("|"), e["config"]) for k, e in entries.items() if k.startswith("c|") and k.split("|")[5] == name]
+    assert len(mine) >= 40
+    for (_, nu, label, _, _, _, _, size), committed in mine:
+        assert A.config_key(A.apply_level(cfg, levels[(nu, label)])) == committed, (nu, label)
+        assert size == f"size{A.size_key(SMALL)}"
+    assert A.config_key(dataclasses.replace(cfg, seed_scheme=2)) != A.config_key(cfg)  # scheme 2 is another scene
