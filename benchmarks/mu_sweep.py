@@ -154,7 +154,7 @@ def light_paths(work: Path, size: Size, ckpts: dict, true_mu: float, calibration
         t = time.perf_counter()
         fit_nr(TrainNRConfig(folds=root / "folds.json", data=(root,), out=out, tuples=TupleConfig(k=1, view=view),
                              steps=size.nr_steps, batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}",
-                             checkpoint_every=50, seed=0, light=light, resume=True))
+                             checkpoint_every=50, seed=0, seed_scheme=size.sim.seed_scheme, light=light, resume=True))
         seconds[arm] = time.perf_counter() - t
         refiners[arm] = load_refiner(out / "model.pt").eval()
     per, by_view = score_tests(root, tests, load_checkpoint(ckpts["normdepth"])[0], refiners)
