@@ -234,9 +234,10 @@ def test_enface_faces_the_wall(which: str, seed: int, request: pytest.FixtureReq
 
 
 def test_enface_distance_clamped_in_narrow_lumen(narrow_colon: ColonMesh, surfaces: dict) -> None:
-    # The far end of the range lies beyond the opposite wall of a 14.5 mm radius lumen.
+    # The far end of the range lies beyond the opposite wall of a 14.5 mm radius lumen; seed 3 of seed scheme 1
+    # (the draws the seed was chosen with) is a path on which the clamp binds.
     cfg = TrajectoryConfig(kind="enface", n_frames=30, start_mm=100.0, enface_distance_mm=(14.0, 40.0))
-    traj = make_trajectory(cfg, narrow_colon, seed=3)
+    traj = make_trajectory(cfg, narrow_colon, seed=3, seed_scheme=1)
     assert_inside_with_clearance(traj, narrow_colon, surfaces[id(narrow_colon)], cfg.clearance_mm)
     triangles = narrow_colon.vertices[narrow_colon.faces]
     far = [wall_hit(narrow_colon, p[:3, 3], p[:3, 2], triangles)[0] for p in traj.world_T_cam]
