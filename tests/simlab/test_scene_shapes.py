@@ -32,8 +32,10 @@ CAMERA = make_camera(CameraConfig(model="pinhole", width=32, height=24, fov_deg=
 
 
 def tiny(preset: str = "barrel", **sections) -> object:
-    """The preset at 32x24, 1 spp, 2 frames, no denoiser, with ``sections`` ({name: {field: value}}) overridden."""
+    """The preset at 32x24, 1 spp, 2 frames, no denoiser, with ``sections`` ({name: {field: value}}) overridden; at
+    seed scheme 1, the colons and camera paths these checks were written for (a pool and bubbles in view)."""
     cfg = override(apply_overrides(load_preset(preset), frames=2, resolution=(32, 24), spp=1), "render", denoise="off")
+    cfg = dataclasses.replace(cfg, seed_scheme=1)
     for name, fields in sections.items():
         cfg = override(cfg, name, **fields)
     return cfg
@@ -188,7 +190,7 @@ def test_a_scene_with_extras_writes_the_object_mask_and_names_its_ids(tmp_path):
     (["--bubbles.ior", "3"], "bubbles.ior: expected a value in (1, 3), got 3.0"),
     (["--mucus.film-variation", "1.5"], "mucus.film_variation: expected a value in [0, 1], got 1.5"),
     (["--mucus.scale-mm", "0"], "mucus.scale_mm: expected > 0, got 0.0"),
-    (["--fluid.fill-mm", "60"], "fluid.fill_mm: 60 mm of liquid in the stretch (0, 1) reaches the camera's path; "
+    (["--fluid.fill-mm", "60", "--seed-scheme", "1"], "fluid.fill_mm: 60 mm of liquid in the stretch (0, 1) reaches the camera's path; "
                                 "lower it or choose other fluid.segments"),
 ])
 def test_a_bad_value_of_a_new_field_is_one_line_naming_it(tmp_path, capsys, args, message):
