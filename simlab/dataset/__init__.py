@@ -16,6 +16,7 @@ every sequence, and optional sweeps; each combination is one sequence::
     mu = [1.0, 2.8]                                 # light.mu
     light_offset_mm = [[0, 0, 0], [3.5, 0, 0]]      # light.offset_mm (camera frame, mm)
     camera_model = ["pinhole", "omni"]              # camera.model
+    # seed_scheme = 1                               # optional: the seed scheme (default: ROOT's, 2 for a new ROOT)
 
 With ``frames``, a transition preset turns over a third of the frames (``transition_frames =
 frames // 3``, as ``benchmarks/simset.py`` and the demo do). Sequences are named
@@ -114,6 +115,7 @@ from simlab.dataset.spec import (
     load_spec,
     parse_spec,
     sequence_config,
+    with_root_scheme,
     sequence_name,
 )
 from simlab.dataset.jobs import (
@@ -162,6 +164,7 @@ __all__ = [
     "replacement",
     "run_job",
     "sequence_config",
+    "with_root_scheme",
     "sequence_name",
     "sequence_problems",
     "set_threads",

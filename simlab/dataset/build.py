@@ -13,7 +13,7 @@ from simlab.dataset.reconcile import _reconcile
 from simlab.dataset.records import DatasetResult, _RunSettings, cores, render_variant
 from simlab.dataset.rendering import _build
 from simlab.dataset.runners import _PoolRunner, _RayRunner, _SerialRunner
-from simlab.dataset.spec import TOOL, DatasetSpec, SpecError
+from simlab.dataset.spec import TOOL, DatasetSpec, SpecError, with_root_scheme
 from simlab.dataset.worker import renderer_here
 
 
@@ -79,6 +79,7 @@ def build_dataset(spec: DatasetSpec, root: str | Path, workers: int | None = Non
     variant = render_variant()
     mode, n_workers, mode_threads, gpus = _dispatch(variant, workers, ray, gpus_per_task)
     root = Path(root).absolute()
+    spec = with_root_scheme(spec, root)
     renderer = renderer_here(variant)
     jobs = [with_run(j, threads, mode_threads, renderer) for j in plan_jobs(spec, root)]
     try:  # before anything is written: a spec this machine cannot render leaves no ROOT behind

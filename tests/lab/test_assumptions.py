@@ -190,8 +190,45 @@ def test_a_run_of_some_parts_keeps_the_earlier_parts_with_their_origin(tmp_path)
 
 
 def test_config_keys_of_the_presets_are_the_ones_the_committed_scores_were_made_with():
-    """Oracle: the keys computed before the camera section was nested ([camera.omni]); the committed scores
-    and renders are found under them."""
+    """Oracle: the keys computed before the camera section was nested ([camera.omni]), at the seed scheme the
+    committed scores were rendered with (1); the committed scores and renders are found under them."""
+    import dataclasses
+
     before = {"barrel": "90c59ea18562", "c3vd_like": "66c4a394ad41", "clinical_like": "81fce3a5198b",
               "enface": "d0de26d36042", "transition": "28d8a9363a19"}
-    assert {name: A.config_key(load_preset(name)) for name in before} == before
+    keys = {name: A.config_key(dataclasses.replace(load_preset(name), seed_scheme=1)) for name in before}
+    assert keys == before
+
+
+@pytest.mark.parametrize("preset, seed", [("barrel", 103), ("transition", 104)])
+def test_the_committed_scores_keep_their_config_and_size_keys_at_seed_scheme_1(preset, seed, tmp_path):
+    """Oracle: the "config" value and the size suffix of every committed (c) entry of a held-out colon
+    (benchmarks/results/assumptions_frames.json), made before the seed registry. The colon's meta.json config is
+    built as the Table 1 set builds it (benchmarks/simset.py at enface_vs_barrel's size, seed scheme 1), read back
+    by the atlas (``_configs``), each level applied and hashed (``config_key``): the same hashes as then."""
+    import dataclasses
+    import json
+
+    from enface_vs_barrel import SMALL
+
+    from simlab.config import apply_overrides, to_dict
+
+    sim = SMALL.sim
+    assert sim.seed_scheme == 1
+    scene = load_preset(preset)  # simset.build reads scenes/<preset>.toml
+    if preset == "transition":  # as simset.build does
+        scene = override(scene, "trajectory", n_frames=sim.frames, transition_frames=max(1, sim.frames // 3))
+    scene = apply_overrides(scene, frames=sim.frames, resolution=(sim.width, sim.height), spp=sim.spp, seed=seed, mu=sim.mu)
+    scene = dataclasses.replace(scene, seed_scheme=sim.seed_scheme)
+    name = f"{preset}_s{seed}"
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "meta.json").write_text(json.dumps({"config": to_dict(scene)}))  # what render_sequence records
+    cfg = A._configs(tmp_path, [name])[name]
+    entries = json.loads((Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "assumptions_frames.json").read_text())["entries"]
+    levels = {(nu.name, lv.label): lv for nu in A.NUISANCES for lv in nu.levels}
+    mine = [(k.split("|"), e["config"]) for k, e in entries.items() if k.startswith("c|") and k.split("|")[5] == name]
+    assert len(mine) >= 40
+    for (_, nu, label, _, _, _, _, size), committed in mine:
+        assert A.config_key(A.apply_level(cfg, levels[(nu, label)])) == committed, (nu, label)
+        assert size == f"size{A.size_key(SMALL)}"
+    assert A.config_key(dataclasses.replace(cfg, seed_scheme=2)) != A.config_key(cfg)  # scheme 2 is another scene

@@ -9,6 +9,7 @@ before shapes existed (same bytes with the new sections off); the one-line error
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import platform
@@ -31,8 +32,10 @@ CAMERA = make_camera(CameraConfig(model="pinhole", width=32, height=24, fov_deg=
 
 
 def tiny(preset: str = "barrel", **sections) -> object:
-    """The preset at 32x24, 1 spp, 2 frames, no denoiser, with ``sections`` ({name: {field: value}}) overridden."""
+    """The preset at 32x24, 1 spp, 2 frames, no denoiser, with ``sections`` ({name: {field: value}}) overridden; at
+    seed scheme 1, the colons and camera paths these checks were written for (a pool and bubbles in view)."""
     cfg = override(apply_overrides(load_preset(preset), frames=2, resolution=(32, 24), spp=1), "render", denoise="off")
+    cfg = dataclasses.replace(cfg, seed_scheme=1)
     for name, fields in sections.items():
         cfg = override(cfg, name, **fields)
     return cfg
@@ -121,7 +124,8 @@ def test_a_varying_film_only_weakens_the_specular():
 
 
 # SHA-256 of frame 0 of `simlab render barrel --frames 1 --resolution 32 24 --spp 1 --render.denoise off`,
-# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64, AMD EPYC with AVX2).
+# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64, AMD EPYC with AVX2), and before
+# the seed registry: seed scheme 1 (`--seed-scheme 1`) renders the same bytes.
 BEFORE_SHAPES = {
     "color": "e5752b6788d7c25641625e82280baac6beaf21e752812751a647964c12bac63c",
     "depth": "b212e2fc362f89a9ef11641e98e5e991f01301088ea1ba0acf6c44f4e0ec81bc",
@@ -132,11 +136,12 @@ BEFORE_SHAPES = {
 
 
 def test_with_the_new_sections_off_a_preset_renders_the_same_bytes(tmp_path):
+    """Oracle: the stored hashes of a render made before the new sections and the seed registry (at seed scheme 1)."""
     from simlab.backend import mitsuba
     from simlab.sequence import render_sequence
 
     off = override(override(override(tiny(), "fluid", fill_mm=0.0), "bubbles", count=0), "mucus", film_variation=0.0)
-    cfg = apply_overrides(off, frames=1)
+    cfg = dataclasses.replace(apply_overrides(off, frames=1), seed_scheme=1)
     render_sequence(cfg, tmp_path / "seq", progress=False)
     names = sorted(p.name for p in (tmp_path / "seq").iterdir() if p.name.startswith("0000_"))
     assert names == [f"0000_{k}.{'tiff' if k in ('depth', 'normals') else 'png'}" for k in sorted(BEFORE_SHAPES)]
@@ -185,7 +190,7 @@ def test_a_scene_with_extras_writes_the_object_mask_and_names_its_ids(tmp_path):
     (["--bubbles.ior", "3"], "bubbles.ior: expected a value in (1, 3), got 3.0"),
     (["--mucus.film-variation", "1.5"], "mucus.film_variation: expected a value in [0, 1], got 1.5"),
     (["--mucus.scale-mm", "0"], "mucus.scale_mm: expected > 0, got 0.0"),
-    (["--fluid.fill-mm", "60"], "fluid.fill_mm: 60 mm of liquid in the stretch (0, 1) reaches the camera's path; "
+    (["--fluid.fill-mm", "60", "--seed-scheme", "1"], "fluid.fill_mm: 60 mm of liquid in the stretch (0, 1) reaches the camera's path; "
                                 "lower it or choose other fluid.segments"),
 ])
 def test_a_bad_value_of_a_new_field_is_one_line_naming_it(tmp_path, capsys, args, message):
