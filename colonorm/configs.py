@@ -144,6 +144,18 @@ class ModelConfig:
             raise ValueError(f"pose_translation_mm: expected > 0, got {self.pose_translation_mm}")
 
 
+class _TermWeight:
+    """The mark of a lambda of L_init: a field of :class:`InitLossWeights` typed :data:`TermWeight`."""
+
+    def __repr__(self) -> str:
+        return "TermWeight"
+
+
+TermWeight = Annotated[float, _TermWeight()]
+"""The type of an :class:`InitLossWeights` field that weighs a term of L_init (the term of the same name in
+:data:`colonorm.losses.TERMS`); :data:`TERM_WEIGHTS` lists them."""
+
+
 @dataclass(frozen=True)
 class InitLossWeights:
     """Weights and reading choices of L_init (Eq. 6). The paper does not publish its lambdas: these are
@@ -154,13 +166,13 @@ class InitLossWeights:
     choice where neither says (the gradient routing). :data:`MONODEPTH2` is Monodepth2's objective exactly.
     """
 
-    normal: float = 0.2
+    normal: TermWeight = 0.2
     """lambda_1: normal consistency L_norm (0 gives the 'NormDepth - L_norm' ablation)."""
-    depth: float = 0.5
+    depth: TermWeight = 0.5
     """lambda_2: depth consistency L_depth (SC-SfMLearner's geometry-consistency weight)."""
-    orthogonality: float = 0.1
+    orthogonality: TermWeight = 0.1
     """lambda_3: normal-depth orthogonality L_orth."""
-    smoothness: float = 1e-3
+    smoothness: TermWeight = 1e-3
     """lambda_4: edge-aware smoothness, divided by 2^scale at each scale (Monodepth2)."""
     automask: bool = True
     """Mask stationary pixels (Monodepth2's auto-masking: the minimum also runs over the un-warped sources)."""
@@ -208,18 +220,24 @@ class InitLossWeights:
                               ("smoothness_scale", ("native", "full")), ("smoothness_of", ("disparity", "inverse_depth"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("normal", "depth", "orthogonality", "smoothness", "automask_margin"):
+        for name in (*TERM_WEIGHTS, "automask_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name}: expected a finite weight >= 0, got {v!r}")
 
 
-MONODEPTH2 = InitLossWeights(normal=0.0, depth=0.0, orthogonality=0.0, smoothness=1e-3, automask=True, specular=False,
+_HINTS = typing.get_type_hints(InitLossWeights, include_extras=True)
+TERM_WEIGHTS = tuple(f.name for f in dataclasses.fields(InitLossWeights)
+                     if any(isinstance(m, _TermWeight) for m in getattr(_HINTS[f.name], "__metadata__", ())))
+"""The lambdas of L_init: the :data:`TermWeight` fields of :class:`InitLossWeights`, in their order."""
+
+
+MONODEPTH2 = InitLossWeights(**{**dict.fromkeys(TERM_WEIGHTS, 0.0), "smoothness": 1e-3}, automask=True, specular=False,
                              invalid_projections="border", photo_mean="all", smoothness_scale="native",
                              smoothness_of="disparity")
 """Monodepth2's training objective (its ``trainer.py`` ``compute_losses`` with default options): photometric
 minimum with auto-masking averaged over all pixels, border-padded warps, smoothness of each scale's own
-disparity. What remains different, each below float noise in the loss or a documented field above:
+disparity; every other term of L_init off. What remains different, each below float noise in the loss or a documented field above:
 ``automask_margin`` (a constant for its random tie-break, the value moves by < 1e-5); the image at scale s for
 the smoothness weight (area average of the float target; Monodepth2 resizes the uint8 frame with PIL's
 antialiasing filter); the projection divides by z (Monodepth2 by z + 1e-7). The warp samples with

@@ -28,7 +28,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from colonorm.geometry import backproject, check_depth, check_intrinsics, check_tensor
 from colonorm.layout.codecs import loads_json
@@ -83,20 +82,6 @@ def lambertian_shading(normals: torch.Tensor, Fdir: torch.Tensor, A: torch.Tenso
     check_tensor("A", A, channels=1)
     cos_i = (normals * Fdir).sum(1, keepdim=True).clamp(min=0.0)
     return intensity * albedo / math.pi * A * cos_i
-
-
-class LightField(nn.Module):
-    """Holds the light model (mu, profile, offset) and computes :func:`light_field`."""
-
-    def __init__(self, mu: float = 2.0, profile: str = "cos", light_offset=None):
-        super().__init__()
-        _check_mu(mu)
-        if profile not in PROFILES:
-            raise ValueError(f"profile: expected one of {PROFILES}, got {profile!r}")
-        self.mu, self.profile, self.light_offset = mu, profile, light_offset
-
-    def forward(self, depth: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return light_field(depth, K, self.mu, self.light_offset, self.profile)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,18 +1,35 @@
 """Self-supervised losses of NormDepth (Eq. 2-6) and the supervised losses of the refinement stage.
 
 Every loss is a pure function returning a per-pixel map ``(B, 1, H, W)`` (or a scalar where the
-paper's loss is a scalar); :func:`init_loss` weighs and masks them as in Eq. 6. Thin ``nn.Module``
-wrappers hold only the weights. Shapes follow :mod:`colonorm.geometry`.
+paper's loss is a scalar); :func:`init_loss` weighs and masks them as in Eq. 6. Shapes follow
+:mod:`colonorm.geometry`.
+
+The terms of L_init are the table :data:`TERMS`: :func:`init_loss` computes, sums and reports each of them
+from it, :class:`InitLossTerms` and train-nd's log.jsonl, TensorBoard scalars, loss curves and progress bar
+name them by it, and train-nd asks the networks for the source maps (:func:`needed_inputs`) the terms that
+are on read. Adding a term takes three things:
+
+1. its function ``fn(s: ScaleInputs) -> scalar`` here (one scale; :meth:`ScaleInputs.at_best` reduces
+   per-source maps as the masked terms of Eq. 6), and its :class:`InitTerm` row in :data:`TERMS` (its
+   name, the optional ``init_loss`` inputs it needs, whether it is computed at lambda 0, its progress label);
+2. its lambda: a field of :class:`colonorm.configs.InitLossWeights` of type ``TermWeight`` named as the term
+   (it becomes ``--weights.<name>`` with its docstring as the help, the input check covers it,
+   :data:`MONODEPTH2` has it at 0 and a config.json written before it existed reads it as 0: that run's loss
+   had no such term);
+3. its test (a closed form or an independent computation of its value, as tests/colonorm/test_loss_values.py).
+
+``tests/colonorm/test_losses.py`` checks that every ``TermWeight`` field has its row and every weighted row
+its field. (The refinement losses of train-nr are combined per phase in :func:`colonorm.train_nr.phase_losses`.)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import kornia
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from colonorm.geometry import (
     check_depth,
@@ -193,19 +210,25 @@ def refined_normal_consistency(normals_tgt: list[torch.Tensor], normals_src: lis
 
 @dataclass
 class InitLossTerms:
-    """L_init and its parts (scalars, averaged over scales), for logging."""
+    """L_init and its parts (scalars, averaged over scales), for logging: ``total``, one part per term of
+    :data:`TERMS` (``terms.photo``, ``terms.normal``, ... read ``parts``) and the fraction of pixels M keeps."""
 
     total: torch.Tensor
-    photo: torch.Tensor
-    normal: torch.Tensor
-    depth: torch.Tensor
-    orthogonality: torch.Tensor
-    smoothness: torch.Tensor
+    parts: dict[str, torch.Tensor]
+    """Each term's unweighted value, in :data:`TERMS`' order."""
     mask_fraction: torch.Tensor
     extras: dict = field(default_factory=dict)
 
+    def __getattr__(self, name: str) -> torch.Tensor:
+        parts = self.__dict__.get("parts", {})
+        if name in parts:
+            return parts[name]
+        raise AttributeError(f"{type(self).__name__} has no term {name!r}")
+
     def as_floats(self) -> dict[str, float]:
-        return {k: float(v.detach()) for k, v in vars(self).items() if isinstance(v, torch.Tensor)}
+        """``total``, every term and ``mask_fraction`` as floats (the keys of a log.jsonl ``loss`` record)."""
+        values = {"total": self.total, **self.parts, "mask_fraction": self.mask_fraction}
+        return {k: float(v.detach()) for k, v in values.items()}
 
 
 def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -262,30 +285,24 @@ def _check_init_loss_inputs(target, sources, depths_tgt, src_T_tgt, K, normals_t
         raise ValueError(f"depth_range_mm: expected 0 < min < max, got {depth_range_mm}")
 
 
-def _warp_sources(target, sources, src_T_tgt, depth, K, weights: InitLossWeights, normals_tgt, depths_src, normals_src,
-                  use_norm: bool, use_depth: bool):
-    """Per-source maps of one scale, each a list with one ``(B, 1, H, W)`` map per source: the photometric error of
-    the source warped into the target by ``depth`` ``(B, 1, H, W)`` mm, its valid-projection mask (empty unless
-    ``weights.invalid_projections == 'mask'``), Eq. 2's L_norm (empty unless ``use_norm``) and Eq. 5's L_depth
-    (empty unless ``use_depth``). The consistency terms reproject with a detached pose unless
-    ``weights.consistency_to_pose``."""
-    errors, valids, norm_terms, depth_terms = [], [], [], []
-    for i, (src, T) in enumerate(zip(sources, src_T_tgt)):
+def _warp_sources(target, sources, src_T_tgt, depth, K, weights: InitLossWeights, consistency: bool):
+    """Per-source maps of one scale, each a list with one entry per source: the photometric error ``(B, 1, H, W)``
+    of the source warped into the target by ``depth`` ``(B, 1, H, W)`` mm, its valid-projection mask (empty unless
+    ``weights.invalid_projections == 'mask'``) and, when ``consistency``, the warp the consistency terms sample
+    with: ``(pixels, computed depth, pose)``, reprojected with a detached pose unless ``weights.consistency_to_pose``."""
+    errors, valids, warps = [], [], []
+    for src, T in zip(sources, src_T_tgt):
         pix, computed = reproject(depth, K, T)
         warped, inside = sample(src, pix)
         errors.append(photometric_error(warped, target, weights.ssim_alpha))
         if weights.invalid_projections == "mask":
             valids.append(projection_mask(inside, computed))
-        if (use_norm or use_depth) and not weights.consistency_to_pose:
-            pix, computed = reproject(depth, K, T.detach())
-        if use_norm:
-            n_s, _ = sample(normals_src[i], pix)
-            norm_terms.append(normal_consistency(unit(n_s), normals_tgt,
-                                                 T if weights.consistency_to_pose else T.detach()))
-        if use_depth:
-            d_s, _ = sample(depths_src[i], pix)
-            depth_terms.append(depth_consistency(d_s, computed.clamp(min=1e-6)))
-    return errors, valids, norm_terms, depth_terms
+        if consistency:
+            T_c = T if weights.consistency_to_pose else T.detach()
+            if not weights.consistency_to_pose:
+                pix, computed = reproject(depth, K, T_c)
+            warps.append((pix, computed, T_c))
+    return errors, valids, warps
 
 
 def _photo_minimum(errors: list[torch.Tensor], valids: list[torch.Tensor], spec: torch.Tensor | None,
@@ -323,13 +340,121 @@ def _reduce(x: torch.Tensor, m: torch.Tensor, photo_mean: str) -> torch.Tensor:
     return (x * m).mean() if photo_mean == "all" else (x * m).sum() / m.sum().clamp(min=1.0)
 
 
-def _smoothness_term(depth_native: torch.Tensor, depth: torch.Tensor, target: torch.Tensor, weights: InitLossWeights,
-                     depth_range_mm: tuple[float, float]) -> torch.Tensor:
-    """L_sm of one scale: of its own output ``depth_native`` against the target area-resized to it, or of ``depth``
-    (upsampled to the target's size) against the target (``weights.smoothness_scale``, ``weights.smoothness_of``)."""
-    d_sm, img = (depth_native, F.interpolate(target, size=depth_native.shape[-2:], mode="area")) \
-        if weights.smoothness_scale == "native" else (depth, target)
-    return smoothness(d_sm, img, depth_range_mm if weights.smoothness_of == "disparity" else None)
+@dataclass
+class ScaleInputs:
+    """What every term of L_init sees at one scale: :func:`init_loss`'s arguments, the scale's depth and the
+    photometric minimum's masks (``(B, 1, H, W)`` at the target's size unless said)."""
+
+    target: torch.Tensor
+    sources: list[torch.Tensor]
+    src_T_tgt: list[torch.Tensor]
+    K: torch.Tensor
+    normals_tgt: torch.Tensor | None
+    depths_src: list[torch.Tensor] | None
+    normals_src: list[torch.Tensor] | None
+    weights: InitLossWeights
+    depth_range_mm: tuple[float, float]
+    scale: int
+    depth_native: torch.Tensor
+    """The scale's own output ``(B, 1, H/2^s, W/2^s)``."""
+    depth: torch.Tensor
+    """``depth_native`` upsampled to the target's size (:func:`upsample_depth`)."""
+    warps: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+    """Per source (pixels, computed depth, pose) of the consistency terms' warp (empty when none is on)."""
+    photo: torch.Tensor
+    best: torch.Tensor
+    keep: torch.Tensor
+    mask: torch.Tensor
+    photo_value: torch.Tensor
+    """:func:`_photo_minimum`'s outputs."""
+
+    def at_best(self, maps: list[torch.Tensor]) -> torch.Tensor:
+        """Per-source maps reduced as the masked terms of Eq. 6: the source attaining the photometric minimum, (.) M."""
+        return _reduce(torch.cat(maps, 1).gather(1, self.best), self.mask, self.weights.photo_mean)
+
+
+def _photo_term(s: ScaleInputs) -> torch.Tensor:
+    """L_photo (.) M: the per-pixel minimum photometric error (:func:`_photo_minimum`)."""
+    how = s.weights.photo_mean
+    return _reduce(s.photo_value, s.keep, how) if how == "all" else _reduce(s.photo, s.mask, how)
+
+
+def _normal_term(s: ScaleInputs) -> torch.Tensor:
+    """Eq. 2's L_norm (.) M."""
+    return s.at_best([normal_consistency(unit(sample(n_s, pix)[0]), s.normals_tgt, T)
+                      for n_s, (pix, _, T) in zip(s.normals_src, s.warps)])
+
+
+def _depth_term(s: ScaleInputs) -> torch.Tensor:
+    """Eq. 5's L_depth (.) M."""
+    return s.at_best([depth_consistency(sample(d_s, pix)[0], computed.clamp(min=1e-6))
+                      for d_s, (pix, computed, _) in zip(s.depths_src, s.warps)])
+
+
+def _orthogonality_term(s: ScaleInputs) -> torch.Tensor:
+    """Eq. 3-4's L_orth, the mean over all pixels, against the detached depth unless ``orthogonality_to_depth``."""
+    return orthogonality(s.normals_tgt, s.depth if s.weights.orthogonality_to_depth else s.depth.detach(), s.K).mean()
+
+
+def _smoothness_term(s: ScaleInputs) -> torch.Tensor:
+    """L_sm of one scale: of its own output against the target area-resized to it, or of the upsampled depth
+    against the target (``weights.smoothness_scale``, ``weights.smoothness_of``)."""
+    w = s.weights
+    d_sm, img = (s.depth_native, F.interpolate(s.target, size=s.depth_native.shape[-2:], mode="area")) \
+        if w.smoothness_scale == "native" else (s.depth, s.target)
+    return smoothness(d_sm, img, s.depth_range_mm if w.smoothness_of == "disparity" else None)
+
+
+@dataclass(frozen=True)
+class InitTerm:
+    """One term of L_init (Eq. 6) in :data:`TERMS`."""
+
+    name: str
+    """Its key in :class:`InitLossTerms`, log.jsonl and TensorBoard, and the :class:`InitLossWeights` field of
+    its lambda (a ``TermWeight`` field) unless ``weighted`` is off."""
+    fn: Callable[[ScaleInputs], torch.Tensor]
+    """The term at one scale, a scalar."""
+    needs: tuple[str, ...] = ()
+    """The optional arguments of :func:`init_loss` it reads (``normals_tgt``, ``depths_src``, ``normals_src``);
+    it is zero when one is None, and train-nd computes the source maps only for the terms that are on."""
+    weighted: bool = True
+    """Off: the term enters L_init as it is (L_photo)."""
+    always: bool = False
+    """Computed (and logged) even where its lambda is 0; else a term with lambda 0 is not computed (logged 0)."""
+    per_scale: bool = False
+    """Its lambda is divided by 2^scale at each scale (Monodepth2's smoothness)."""
+    progress: str = ""
+    """Its label on train-nd's progress bar ("": not shown there)."""
+    digits: int = 3
+    """Decimals of its value there."""
+
+    def weight(self, weights: InitLossWeights, scale: int) -> float | None:
+        """Its factor in L_init at ``scale`` (None: unweighted)."""
+        if not self.weighted:
+            return None
+        w = getattr(weights, self.name)
+        return w / (2**scale) if self.per_scale else w
+
+    def on(self, weights: InitLossWeights) -> bool:
+        """Whether it is computed under ``weights`` (given its inputs)."""
+        return self.always or getattr(weights, self.name) > 0
+
+
+TERMS: tuple[InitTerm, ...] = (
+    InitTerm("photo", _photo_term, weighted=False, always=True, progress="photo", digits=4),
+    InitTerm("normal", _normal_term, ("normals_tgt", "normals_src"), progress="norm"),
+    InitTerm("depth", _depth_term, ("depths_src",), progress="depth"),
+    InitTerm("orthogonality", _orthogonality_term, ("normals_tgt",), progress="orth"),
+    InitTerm("smoothness", _smoothness_term, always=True, per_scale=True),
+)
+"""The terms of L_init in the order they are summed and logged."""
+
+TERM_NAMES = tuple(t.name for t in TERMS)
+
+
+def needed_inputs(weights: InitLossWeights) -> frozenset[str]:
+    """The optional arguments of :func:`init_loss` that its terms read under ``weights``."""
+    return frozenset(n for t in TERMS if t.on(weights) for n in t.needs)
 
 
 def init_loss(
@@ -361,87 +486,34 @@ def init_loss(
 
     M = valid projection (for the source that attains the minimum photometric error; see
     ``weights.invalid_projections``) x auto-mask x (1 - specular mask); ``weights.photo_mean`` says how the
-    masked terms are averaged.
+    masked terms are averaged. The terms are those of :data:`TERMS`.
     """
     _check_init_loss_inputs(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, weights, depth_range_mm)
-    use_norm = weights.normal > 0 and normals_tgt is not None and normals_src is not None
-    use_depth = weights.depth > 0 and depths_src is not None
+    given = {"normals_tgt": normals_tgt, "depths_src": depths_src, "normals_src": normals_src}
+    active = [t for t in TERMS if t.on(weights) and all(given[n] is not None for n in t.needs)]
+    consistency = any({"depths_src", "normals_src"} & set(t.needs) for t in active)  # terms that sample the sources' maps
     H, W = target.shape[-2:]
     identity = None
     if weights.automask:
         identity = torch.cat([photometric_error(s, target, weights.ssim_alpha) for s in sources], 1).min(1, keepdim=True).values
     spec = 1.0 - specular_mask(target) if weights.specular else None
     zero = target.new_zeros(())
-    acc = {k: zero for k in ("total", "photo", "normal", "depth", "orthogonality", "smoothness", "mask_fraction")}
+    acc = {k: zero for k in ("total", *TERM_NAMES, "mask_fraction")}
     for scale, depth_native in enumerate(depths_tgt):
         check_depth(f"depths_tgt[{scale}]", depth_native)
         depth = upsample_depth(depth_native, (H, W))
-        errors, valids, norm_terms, depth_terms = _warp_sources(target, sources, src_T_tgt, depth, K, weights, normals_tgt,
-                                                                depths_src, normals_src, use_norm, use_depth)
-        photo, best, keep, mask, photo_value = _photo_minimum(errors, valids, spec, identity, weights)
-        how = weights.photo_mean
-        l_photo = _reduce(photo_value, keep, how) if how == "all" else _reduce(photo, mask, how)
-        l_norm = _reduce(torch.cat(norm_terms, 1).gather(1, best), mask, how) if use_norm else zero
-        l_depth = _reduce(torch.cat(depth_terms, 1).gather(1, best), mask, how) if use_depth else zero
-        d_orth = depth if weights.orthogonality_to_depth else depth.detach()
-        l_orth = orthogonality(normals_tgt, d_orth, K).mean() if (normals_tgt is not None and weights.orthogonality > 0) else zero
-        l_sm = _smoothness_term(depth_native, depth, target, weights, depth_range_mm)
-        total = l_photo + weights.normal * l_norm + weights.depth * l_depth + weights.orthogonality * l_orth + weights.smoothness / (2**scale) * l_sm
-        for k, v in (("total", total), ("photo", l_photo), ("normal", l_norm), ("depth", l_depth), ("orthogonality", l_orth),
-                     ("smoothness", l_sm), ("mask_fraction", mask.mean().detach())):
+        errors, valids, warps = _warp_sources(target, sources, src_T_tgt, depth, K, weights, consistency)
+        s = ScaleInputs(target, sources, src_T_tgt, K, normals_tgt, depths_src, normals_src, weights, depth_range_mm, scale,
+                        depth_native, depth, warps, *_photo_minimum(errors, valids, spec, identity, weights))
+        values = {t.name: (t.fn(s) if t in active else zero) for t in TERMS}
+        total = None
+        for t in TERMS:
+            w = t.weight(weights, scale)
+            part = values[t.name] if w is None else w * values[t.name]
+            total = part if total is None else total + part
+        for k, v in (("total", total), *values.items(), ("mask_fraction", s.mask.mean().detach())):
             acc[k] = acc[k] + v / len(depths_tgt)
-    return InitLossTerms(**acc)
-
-
-class InitLoss(nn.Module):
-    """Holds :class:`InitLossWeights`; ``forward`` is :func:`init_loss`."""
-
-    def __init__(self, weights: InitLossWeights = InitLossWeights()):
-        super().__init__()
-        self.weights = weights
-
-    def forward(self, target, sources, depths_tgt, src_T_tgt, K, normals_tgt=None, depths_src=None, normals_src=None,
-                depth_range_mm: tuple[float, float] = (1.0, 100.0)) -> InitLossTerms:
-        return init_loss(target, sources, depths_tgt, src_T_tgt, K, normals_tgt, depths_src, normals_src, self.weights, depth_range_mm)
-
-
-class PhotometricLoss(nn.Module):
-    """Holds ``alpha``; ``forward`` is :func:`photometric_error`."""
-
-    def __init__(self, alpha: float = 0.85):
-        super().__init__()
-        self.alpha = alpha
-
-    def forward(self, pred, target):
-        return photometric_error(pred, target, self.alpha)
-
-
-class SmoothnessLoss(nn.Module):
-    """``forward`` is :func:`smoothness`."""
-
-    def forward(self, depth, image, depth_range_mm=None):
-        return smoothness(depth, image, depth_range_mm)
-
-
-class NormalConsistencyLoss(nn.Module):
-    """``forward`` is :func:`normal_consistency` (Eq. 2)."""
-
-    def forward(self, normals_src_at_p, normals_tgt, src_T_tgt):
-        return normal_consistency(normals_src_at_p, normals_tgt, src_T_tgt)
-
-
-class OrthogonalityLoss(nn.Module):
-    """``forward`` is :func:`orthogonality` (Eq. 3-4)."""
-
-    def forward(self, normals, depth, K):
-        return orthogonality(normals, depth, K)
-
-
-class DepthConsistencyLoss(nn.Module):
-    """``forward`` is :func:`depth_consistency` (Eq. 5)."""
-
-    def forward(self, depth_src_at_p, computed_depth):
-        return depth_consistency(depth_src_at_p, computed_depth)
+    return InitLossTerms(acc.pop("total"), {k: acc[k] for k in TERM_NAMES}, acc["mask_fraction"])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -485,21 +557,3 @@ def dfn_loss(depths: list[torch.Tensor], normals: list[torch.Tensor], K_per_scal
         m = F.interpolate(mask.float(), size=d_i.shape[-2:], mode="nearest") if mask is not None else torch.ones_like(d_i)
         total = total + ((n_from_d - n_i).abs().sum(1, keepdim=True) * m).sum() / m.sum().clamp(min=1.0)
     return total
-
-
-class GTLoss(nn.Module):
-    """Holds ``detach_scale``; ``forward`` is :func:`gt_loss`."""
-
-    def __init__(self, detach_scale: bool = True):
-        super().__init__()
-        self.detach_scale = detach_scale
-
-    def forward(self, normals_pred, depths_pred, normals_gt, depth_gt, mask=None):
-        return gt_loss(normals_pred, depths_pred, normals_gt, depth_gt, mask, self.detach_scale)
-
-
-class DFNLoss(nn.Module):
-    """``forward`` is :func:`dfn_loss`."""
-
-    def forward(self, depths, normals, K_per_scale, mask=None):
-        return dfn_loss(depths, normals, K_per_scale, mask)

@@ -48,7 +48,7 @@ from colonorm.files import (
 )
 from colonorm.events import EventLog
 from colonorm.layout.codecs import parse_json
-from colonorm.losses import InitLossWeights, init_loss
+from colonorm.losses import TERM_NAMES, TERMS, InitLossWeights, init_loss, needed_inputs
 from colonorm.models import NormDepth, load_torchvision_weights
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
@@ -136,7 +136,8 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     with every scale's depth at its own resolution (init_loss upsamples it for the warps).
     """
     normals = getattr(model, "module", model).has_normals
-    need_src = (weights.depth > 0) or (normals and weights.normal > 0)
+    needs = needed_inputs(weights)  # the source maps only the terms that are on read
+    need_src = "depths_src" in needs or (normals and "normals_src" in needs)
     K = batch["K"]
     if isinstance(precision, bool):
         precision = Precision(precision, False, K.device.type, "bfloat16 autocast" if precision else "float32")
@@ -146,8 +147,8 @@ def batch_loss(model, batch: dict, weights: InitLossWeights, offsets: tuple[int,
     m = getattr(model, "module", model).cfg
     terms = loss_fn(target, [src[:, i] for i in range(src.shape[1])], list(out.depth_mm), out.src_T_tgt, K,
                       normals_tgt=out.normals_cam[0] if out.normals_cam is not None else None,
-                      depths_src=out.source_depth_mm if weights.depth > 0 else None,
-                      normals_src=out.source_normals_cam if weights.normal > 0 else None, weights=weights,
+                      depths_src=out.source_depth_mm if "depths_src" in needs else None,
+                      normals_src=out.source_normals_cam if "normals_src" in needs else None, weights=weights,
                       depth_range_mm=(m.min_depth_mm, m.max_depth_mm))
     return terms, out
 
@@ -200,7 +201,7 @@ def prediction_images(model: NormDepth, item: dict, device: torch.device, precis
 # ----------------------------------------------------------------------------------------------
 
 
-LOSS_TERMS = ("total", "photo", "normal", "depth", "orthogonality", "smoothness")
+LOSS_TERMS = ("total", *TERM_NAMES)
 
 
 def plot_loss_curves(records: list[dict], path: Path | None = None, folder: OwnedFolder | None = None) -> bytes:
@@ -475,8 +476,7 @@ def _steps(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, train_set, val_set,
                 mean = ctx.mean({k: v / n_log for k, v in sums.items()})
                 log({"step": step, "epoch": epoch, "lr": run.sched.get_last_lr()[0], "steps_per_s": rate,
                      "precision": run.precision.name, "loss": mean})
-                bar.set_postfix({"L": f"{mean['total']:.4f}", "photo": f"{mean['photo']:.4f}", "norm": f"{mean['normal']:.3f}",
-                                 "depth": f"{mean['depth']:.3f}", "orth": f"{mean['orthogonality']:.3f}", "steps/s": f"{rate:.2f}"})
+                bar.set_postfix({**_progress(mean), "steps/s": f"{rate:.2f}"})
                 sums, n_log, t_log = {}, 0, now
             if val_set is not None and ctx.main and ((cfg.val_every and step % cfg.val_every == 0) or step == cfg.steps):
                 result.val = validate(run.model, val_set, ctx.device, cfg.val_tuples, precision=run.precision)
@@ -491,6 +491,11 @@ def _steps(cfg: TrainConfig, ctx: _Dist, run: _Optimisation, train_set, val_set,
                 raise Interrupted(f"{cfg.out}: interrupted at step {step} of {cfg.steps}; {ckpt_path} holds it, --resume continues")
     bar.close()
     return step
+
+
+def _progress(mean: dict[str, float]) -> dict[str, str]:
+    """The loss on the progress bar: L_init and every term of :data:`colonorm.losses.TERMS` that has a label."""
+    return {"L": f"{mean['total']:.4f}", **{t.progress: f"{mean[t.name]:.{t.digits}f}" for t in TERMS if t.progress}}
 
 
 def _train_step(run: _Optimisation, batch: dict, weights: InitLossWeights, offsets: tuple[int, ...], step: int) -> dict[str, float]:

@@ -264,20 +264,3 @@ def test_init_loss_errors_name_the_argument():
         init_loss(t, [t], [d], [T], K, normals_tgt=d)
     with pytest.raises(ValueError, match=r"depths_src: expected one map per source \(1\), got 2"):
         init_loss(t, [t], [d], [T], K, depths_src=[d, d])
-
-
-def test_thin_modules_call_their_functions():
-    from colonorm import losses as L
-
-    a, b = torch.rand(1, 3, 8, 10), torch.rand(1, 3, 8, 10)
-    d = 10 + torch.rand(1, 1, 8, 10)
-    n = unit(torch.randn(1, 3, 8, 10))
-    K = K_of(H=8, W=10, dtype=torch.float32)
-    T = torch.eye(4)[None]
-    assert torch.equal(L.PhotometricLoss(0.5)(a, b), L.photometric_error(a, b, 0.5))
-    assert torch.equal(L.SmoothnessLoss()(d, a), L.smoothness(d, a))
-    assert torch.equal(L.NormalConsistencyLoss()(n, n, T), L.normal_consistency(n, n, T))
-    assert torch.equal(L.DepthConsistencyLoss()(d, d * 1.1), L.depth_consistency(d, d * 1.1))
-    assert torch.equal(L.GTLoss()([n], [d], n, d), L.gt_loss([n], [d], n, d))
-    assert torch.equal(L.OrthogonalityLoss()(n, d, K), L.orthogonality(n, d, K))
-    assert torch.equal(L.DFNLoss()([d], [n], [K]), L.dfn_loss([d], [n], [K]))
