@@ -23,6 +23,7 @@ from typing import Annotated, Literal, TypeVar, Union
 import tyro
 
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
+from colonorm.layout import to_jsonable
 from colonorm.metrics import AlignConfig, ChamferConfig, CoverageConfig, DepthMetricConfig
 
 
@@ -757,18 +758,8 @@ CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 sel
 
 
 def config_to_dict(cfg) -> dict:
-    """JSON-ready dict of a (nested) config dataclass (paths as strings)."""
-
-    def conv(x):
-        if dataclasses.is_dataclass(x):
-            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-        if isinstance(x, (tuple, list)):
-            return [conv(v) for v in x]
-        if isinstance(x, Path):
-            return str(x)
-        return x
-
-    return conv(cfg)
+    """JSON-ready dict of a (nested) config dataclass (:func:`colonorm.layout.to_jsonable`: paths as strings)."""
+    return to_jsonable(cfg)
 
 
 # fields added after the first checkpoints were written, with the behaviour those checkpoints had

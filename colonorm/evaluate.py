@@ -43,7 +43,7 @@ import numpy as np
 from colonorm.files import MANIFEST, OwnedFolder, file_sha256, git_revision, versions
 from colonorm.html_report import report_html
 from colonorm.layout import DataError, predictions, read_mesh
-from colonorm.layout.codecs import read_json
+from colonorm.layout.codecs import read_json, to_jsonable
 from colonorm.metrics import (
     DEPTH_METRICS,
     MetricError,
@@ -434,17 +434,8 @@ def folder_name(name: str) -> str:
 
 
 def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+    """``x`` as JSON data for results.json, non-finite numbers as null (:func:`colonorm.layout.to_jsonable`)."""
+    return to_jsonable(x, finite=True)
 
 
 META_PROVENANCE = ("git_revision", "timing_s", "versions")

@@ -35,6 +35,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from colonorm.layout.codecs import to_jsonable
+
 VALID_RANGE_MM = (0.0, 100.0)
 """Ground-truth depth counts as valid strictly inside this range (C3VD's depth encoding stops at 100 mm)."""
 
@@ -49,21 +51,11 @@ class MetricError(ValueError):
 
 
 class _Named:
-    """Mixin: ``to_dict`` with numpy scalars turned into plain floats / ints."""
+    """Mixin: ``to_dict`` of the public fields with numpy scalars turned into plain floats / ints
+    (:func:`colonorm.layout.to_jsonable`)."""
 
     def to_dict(self) -> dict:
-        def conv(x):
-            if isinstance(x, (np.floating, np.integer)):
-                return x.item()
-            if isinstance(x, np.ndarray):
-                return x.tolist()
-            if isinstance(x, dict):
-                return {str(k): conv(v) for k, v in x.items()}
-            if isinstance(x, (list, tuple)):
-                return [conv(v) for v in x]
-            return x
-
-        return {f.name: conv(getattr(self, f.name)) for f in fields(self) if not f.name.startswith("_")}
+        return {f.name: to_jsonable(getattr(self, f.name)) for f in fields(self) if not f.name.startswith("_")}
 
 
 def _array(name: str, x, ndim: int | None = None, shape_text: str = "") -> np.ndarray:

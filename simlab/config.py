@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 from colonorm.layout import COLOR_ENCODINGS, LIGHT_PROFILES, QUANTIZERS  # noqa: F401  (the format's vocabularies)
+from colonorm.layout import to_jsonable
 from simlab.cameras import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
@@ -543,15 +544,8 @@ def load_preset(spec: str | Path) -> SceneConfig:
 
 
 def to_dict(cfg) -> dict:
-    """Plain nested data (tuples as lists) for JSON."""
-    def conv(x):
-        if isinstance(x, tuple):
-            return [conv(v) for v in x]
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-
-    return conv(dataclasses.asdict(cfg))
+    """Plain nested data (tuples as lists) for JSON (:func:`colonorm.layout.to_jsonable`)."""
+    return to_jsonable(cfg)
 
 
 def override(cfg, section: str, **changes):

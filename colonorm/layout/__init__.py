@@ -102,6 +102,7 @@ from colonorm.layout.codecs import (
     srgb_decode,
     srgb_encode,
     tiff_bytes,
+    to_jsonable,
 )
 from colonorm.layout.meta import (
     CAMERA_FRAME,
@@ -143,5 +144,5 @@ __all__ = [
     "meta_tissue_ids", "meta_view_types", "read_sensor_frames",
     "one_line", "parse_c3vd_calibration", "parse_frame_name", "parse_poses", "png_bytes", "prediction_frames", "predictions", "png_size", "raw_depth_mm", "read_bytes", "read_color",
     "read_depth", "read_mask", "read_meta", "read_mesh", "read_normals", "read_objects", "read_png", "read_pose_lines", "read_prediction", "read_text", "read_tiff", "relative_pose",
-    "response_decode", "response_encode", "srgb_decode", "srgb_encode", "tiff_bytes",
+    "response_decode", "response_encode", "srgb_decode", "srgb_encode", "tiff_bytes", "to_jsonable",
 ]

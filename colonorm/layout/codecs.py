@@ -387,6 +387,31 @@ def read_json(path: str | Path, source: str | None = None):
     return parse_json(read_text(Path(path), source), source)
 
 
+def to_jsonable(x, finite: bool = False):
+    """``x`` as plain JSON data, the one converter every JSON file the project writes goes through: a
+    dataclass as the dict of its fields, dict keys as strings, tuples and lists as lists, paths as strings,
+    numpy scalars as Python numbers and arrays as nested lists; with ``finite``, a non-finite Python float
+    is None (JSON has no NaN). Everything else is returned as it is."""
+    import dataclasses
+    import math
+
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: to_jsonable(getattr(x, f.name), finite) for f in dataclasses.fields(x)}
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v, finite) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v, finite) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if finite and isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def png_size(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's header, without decoding it.
 

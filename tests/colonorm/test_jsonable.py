@@ -1,0 +1,85 @@
+"""colonorm.layout.to_jsonable, the one converter of configs, metrics and reports to JSON.
+
+Oracle: the JSON text (``json.dumps``) each former converter wrote for a representative input, recorded
+before they were replaced by this one (``jsonable_recorded.json`` beside this file): a training config and
+a preset's, a train-nr config, evaluation settings, depth, pose and surface metrics, a report row with
+numpy scalars, paths and non-finite numbers, a simlab scene config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+RECORDED = Path(__file__).with_name("jsonable_recorded.json")
+
+
+def _metrics():
+    from colonorm.metrics import depth_metrics, pose_metrics, summarize
+
+    rng = np.random.default_rng(0)
+    gt = 10 + 40 * rng.random((12, 16))
+    pred = gt * (1.3 + 0.05 * rng.standard_normal(gt.shape))
+    poses = np.repeat(np.eye(4)[None], 5, 0)
+    poses[:, :3, 3] = np.cumsum(rng.standard_normal((5, 3)), 0)
+    moved = poses.copy()
+    moved[:, :3, 3] += 0.1 * rng.standard_normal((5, 3))
+    return {"depth": depth_metrics(pred, gt), "summary": summarize([1.0, 2.5, np.float32(3.25)]),
+            "pose": pose_metrics(moved, poses)}
+
+
+def _report_row():
+    return {"sequence": Path("data/seq_01"), "abs_rel": np.float64(0.125), "frames": np.int64(12), "nan": float("nan"),
+            "inf": -math.inf, "np_nan": np.float64("nan"), "per_frame": [np.float32(0.5), 1.0, (2, Path("x"))],
+            3: {"nested": (np.int32(7), None, True)}}
+
+
+def cases() -> dict:
+    """name -> (converter's former owner, the value it converted)."""
+    from colonorm.configs import EvalSettings, TrainNRConfig, preset_config
+    from simlab.config import load_preset
+
+    return {"train_nd_config": ("configs", preset_config("normdepth", data=(Path("a"), Path("b")), out=Path("runs/x"),
+                                                         video_intrinsics=(1.0, 2.0, 3.0, 4.0))),
+            "monodepth2_config": ("configs", preset_config("monodepth2", threads=2)),
+            "train_nr_config": ("configs", TrainNRConfig(data=(Path("r"),), steps=(3, 2, 1))),
+            "eval_settings": ("evaluate", EvalSettings()),
+            **{f"metrics_{k}": ("metrics", v) for k, v in _metrics().items()},
+            "report_row": ("evaluate", _report_row()),
+            "simlab_scene": ("simlab", load_preset("c3vd_like"))}
+
+
+def converted(owner: str, value) -> str:
+    """The JSON text the converter of ``owner`` writes for ``value`` today."""
+    from colonorm.configs import config_to_dict
+    from colonorm.evaluate import _jsonable
+    from simlab.config import to_dict
+
+    if owner == "configs":
+        d = config_to_dict(value)
+    elif owner == "metrics":
+        d = value.to_dict()
+    elif owner == "evaluate":
+        d = _jsonable(value)
+    else:
+        d = to_dict(value)
+    return json.dumps(d)
+
+
+@pytest.mark.parametrize("name", sorted(json.loads(RECORDED.read_text()) if RECORDED.exists() else {}))
+def test_each_former_converter_writes_the_recorded_bytes(name):
+    owner, value = cases()[name]
+    assert converted(owner, value) == json.loads(RECORDED.read_text())[name]
+
+
+def test_every_case_is_recorded():
+    assert sorted(json.loads(RECORDED.read_text())) == sorted(cases())
+
+
+if __name__ == "__main__":  # records the texts (run once, before a converter changes)
+    RECORDED.write_text(json.dumps({k: converted(*v) for k, v in cases().items()}, indent=1) + "\n")
