@@ -109,13 +109,13 @@ def main(argv: list[str] | None = None) -> None:
             argv = argv[:1] + translate(argv[0], argv[1:])
         if argv[:1] == ["train-nd"]:  # the --preset gives the defaults of every other flag
             from colonorm.commands import train_nd
-            from colonorm.configs import config_from_cli
+            from colonorm.config_io import config_from_cli
 
             train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
             return
         if argv[:1] == ["train-nr"] and any(a == "--config" or a.startswith("--config=") for a in argv):  # its record: the defaults
             from colonorm.commands import train_nr
-            from colonorm.configs import nr_config_from_cli
+            from colonorm.config_io import nr_config_from_cli
 
             train_nr(nr_config_from_cli(argv[1:], "colonorm train-nr"))
             return

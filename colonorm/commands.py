@@ -48,7 +48,7 @@ def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")], config: OrNo
     """
     from colonorm.train_nr import fit_nr
 
-    if config is not None:  # the command line reads it first (colonorm.configs.nr_config_from_cli)
+    if config is not None:  # the command line reads it first (colonorm.config_io.nr_config_from_cli)
         raise ValueError("config: pass a run's config.json on the command line (colonorm train-nr --config ...)")
 
     fit_nr(cfg)  # its last line names what it wrote; the losses and validations are in OUT/log.jsonl

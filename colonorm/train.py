@@ -71,9 +71,9 @@ from colonorm.run import (
     validation_batches,
     write_run_config,
 )
-from colonorm.configs import (  # noqa: F401  (defined there, torch-free)
-    _LEGACY_DEFAULTS, _LEGACY_WEIGHTS, CLI_DESCRIPTION, PRESET_DEFAULTS, PRESETS, TrainConfig, _preset_in, config_from_cli,
-    config_from_dict, config_to_dict, preset_config, upgrade_config_dict,
+from colonorm.configs import PRESET_DEFAULTS, PRESETS, TrainConfig, config_to_dict, preset_config  # noqa: F401  (defined there, torch-free)
+from colonorm.config_io import (  # noqa: F401  (defined there, torch-free)
+    CLI_DESCRIPTION, TRAIN_ND_CONFIG_LEGACY, config_from_cli, config_from_dict, upgrade_config_dict,
 )
 from colonorm.models.io import load_checkpoint  # noqa: F401  (defined there)
 from colonorm.commands import train_nd  # noqa: F401  (the command; its work is run_train_nd)

@@ -100,6 +100,7 @@ from colonorm.run import (
     write_run_config,
 )
 from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig, config_to_dict  # noqa: F401  (defined there, torch-free)
+from colonorm.config_io import TRAIN_NR_CONFIG_LEGACY, upgrade
 from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
 from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
@@ -328,17 +329,10 @@ def _data_root(cfg: TrainNRConfig) -> Path:
     return Path(cfg.data[0])
 
 
-# config fields a resumed run may change
-# fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY = {"amp": False, "amp_cpu": False, "channels_last": False, "light": "assumed"}
-
-
 def _upgrade_run_config(saved: dict) -> dict:
-    """A saved run config with the fields it predates filled in as that run behaved (the model's new
-    fields, the light it assumed), for comparison with a resolved config."""
-    out = {**_LEGACY, **saved}
-    if isinstance(out.get("tuples"), dict):  # runs from before the colour reading: the values as stored
-        out["tuples"] = {"linearize": False, "unknown_encoding": "linear", "gain_normalize": False, **out["tuples"]}
+    """A saved run config with the fields it predates filled in as that run behaved (:data:`TRAIN_NR_CONFIG_LEGACY`,
+    the model's new fields, the light it assumed), for comparison with a resolved config."""
+    out = upgrade(saved, TRAIN_NR_CONFIG_LEGACY)
     if "data_root" in out:  # runs from before --data named the data root of --folds, as train-nd's does
         root = out.pop("data_root")
         if root is not None and out.get("folds") is not None:
@@ -353,6 +347,7 @@ def _upgrade_run_config(saved: dict) -> dict:
             out["light_model"] = LightModel.of(model, "assumed").to_dict()
     return out
 
+# config fields a resumed run may change
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out",
                       "tensorboard", "image_every"}
 

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import torch
 
-from colonorm.configs import TrainConfig, config_from_dict
+from colonorm.configs import TrainConfig
+from colonorm.config_io import config_from_dict
 from colonorm.files import CheckpointError, load_torch_file, torch_bytes
 from colonorm.layout.codecs import parse_json
 from colonorm.lightfield import LightModel

@@ -75,11 +75,10 @@ from colonorm.integrate import FactorCache, depth_log_gradients, integrate_norma
 from colonorm.lightfield import LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
 from colonorm.configs import INTEGRATORS, NORMAL_INPUTS, RefineConfig  # noqa: F401  (defined there, torch-free)
+from colonorm.config_io import REFINER_MODEL_LEGACY, refine_config_from_dict, upgrade
 
 
-# fields added after the first NR models were saved, with the behaviour those models had
-LEGACY_FIELDS = {"detach_between_scales": False, "separate_first_scale": False, "detach_integration": False,
-                 "grazing_eps": 1e-3}
+LEGACY_FIELDS = REFINER_MODEL_LEGACY  # the fields added after the first NR models were saved (colonorm.config_io)
 
 SPIKE_FACTOR = 10.0
 """A refinement step whose depth leaves its input depth by more than this factor at some masked pixel
@@ -89,12 +88,11 @@ well under 3x (the neural integrator cannot move it by more than ``exp(max_log_s
 
 def upgrade_config_dict(d: dict) -> dict:
     """A saved RefineConfig dict with the fields it predates filled in as those models behaved (lists as tuples)."""
-    return {**LEGACY_FIELDS, **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}}
+    return upgrade({k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, REFINER_MODEL_LEGACY)
 
 
-def config_from_dict(d: dict) -> "RefineConfig":
-    """The :class:`RefineConfig` of a saved dict (:func:`upgrade_config_dict` first)."""
-    return RefineConfig(**upgrade_config_dict(d))
+config_from_dict = refine_config_from_dict
+"""The :class:`RefineConfig` of a saved dict (:func:`upgrade_config_dict` first)."""
 
 
 @dataclass

@@ -120,7 +120,7 @@ def test_a_closed_stdout_ends_quietly(argv, tmp_path):
 ])
 def test_train_nd_reads_its_old_flag_names_with_a_notice(old, new, capsys):
     """Oracle: the config the new names give; one stderr line per old name, naming the new one."""
-    from colonorm.configs import config_from_cli
+    from colonorm.config_io import config_from_cli
 
     want = config_from_cli(new, "colonorm train-nd")
     assert capsys.readouterr().err == ""

@@ -264,3 +264,50 @@ def test_init_loss_errors_name_the_argument():
         init_loss(t, [t], [d], [T], K, normals_tgt=d)
     with pytest.raises(ValueError, match=r"depths_src: expected one map per source \(1\), got 2"):
         init_loss(t, [t], [d], [T], K, depths_src=[d, d])
+
+
+def test_every_lambda_has_its_term_and_every_weighted_term_its_lambda():
+    """The table of L_init (losses.TERMS) and the TermWeight fields of InitLossWeights name the same terms,
+    MONODEPTH2 has all of them off but smoothness, and the help lists each lambda once."""
+    from colonorm.configs import MONODEPTH2, TERM_WEIGHTS
+    from colonorm.losses import TERM_NAMES, TERMS
+
+    assert {t.name for t in TERMS if t.weighted} == set(TERM_WEIGHTS)
+    assert len(set(TERM_NAMES)) == len(TERM_NAMES) and TERM_NAMES[0] == "photo"
+    assert {n: getattr(MONODEPTH2, n) for n in TERM_WEIGHTS} == {**dict.fromkeys(TERM_WEIGHTS, 0.0), "smoothness": 1e-3}
+    with pytest.raises(ValueError, match="orthogonality: expected a finite weight"):
+        InitLossWeights(orthogonality=-1.0)
+
+
+def test_the_sources_maps_are_asked_for_only_by_terms_that_are_on():
+    """Oracle: each term's inputs (L_norm: target and source normals; L_depth: source depth; L_orth: target normals)."""
+    from colonorm.configs import MONODEPTH2
+    from colonorm.losses import needed_inputs
+
+    assert needed_inputs(InitLossWeights()) == {"normals_tgt", "normals_src", "depths_src"}
+    assert needed_inputs(InitLossWeights(normal=0.0)) == {"normals_tgt", "depths_src"}
+    assert needed_inputs(InitLossWeights(normal=0.0, orthogonality=0.0)) == {"depths_src"}
+    assert needed_inputs(MONODEPTH2) == set()
+
+
+def test_a_term_added_to_the_table_is_summed_and_reported(monkeypatch):
+    """A row added to TERMS (an unweighted constant 0.25 at every scale) enters L_init, its parts and
+    as_floats with no other change. Oracle: the total without it plus 0.25; the other parts unchanged."""
+    from colonorm import losses as L
+
+    t = torch.rand(1, 3, 16, 24)
+    src = [torch.rand(1, 3, 16, 24)]
+    depths = [10 + torch.rand(1, 1, 16 // 2**s, 24 // 2**s) for s in range(2)]
+    T = torch.eye(4)[None].clone()
+    T[:, 0, 3] = 0.3
+    K = K_of(H=16, W=24, dtype=torch.float32)
+    w = InitLossWeights()
+    before = L.init_loss(t, src, depths, [T], K, weights=w)
+    extra = L.InitTerm("constant", lambda s: s.target.new_tensor(0.25), weighted=False, always=True)
+    monkeypatch.setattr(L, "TERMS", (*L.TERMS, extra))
+    monkeypatch.setattr(L, "TERM_NAMES", (*L.TERM_NAMES, "constant"))
+    after = L.init_loss(t, src, depths, [T], K, weights=w)
+    assert float(after.constant) == 0.25 and list(after.as_floats())[-2:] == ["constant", "mask_fraction"]
+    assert torch.allclose(after.total, before.total + 0.25, atol=1e-6, rtol=0)
+    assert {k: v for k, v in after.as_floats().items() if k not in ("total", "constant")} == \
+        {k: v for k, v in before.as_floats().items() if k != "total"}

@@ -44,7 +44,7 @@ def test_a_replayed_run_records_the_same_config_and_losses(tool, flags, plane, t
 
 
 def test_flags_after_config_win_and_a_preset_is_refused(plane, tmp_path, capsys):
-    from colonorm.configs import config_from_cli
+    from colonorm.config_io import config_from_cli
 
     first = tmp_path / "first"
     main(["train-nd", "--data", str(plane), "--out", str(first), *ND])
@@ -63,8 +63,8 @@ def test_a_config_dict_reads_back_as_the_config():
     """Oracle: the config itself, written by config_to_dict and read back (nested, tuples, paths, a union)."""
     from pathlib import Path
 
-    from colonorm.configs import (EvalSettings, RefineConfig, TrainNRConfig, TupleConfig, ViewConfig, config_to_dict,
-                                  dataclass_from_dict)
+    from colonorm.config_io import dataclass_from_dict
+    from colonorm.configs import EvalSettings, RefineConfig, TrainNRConfig, TupleConfig, ViewConfig, config_to_dict
 
     cfg = TrainNRConfig(data=(Path("a"), Path("b")), folds=Path("f.json"), model=RefineConfig(light_offset=(1.0, 2.0, 3.0), mu=3.0),
                         tuples=TupleConfig(k=2, view=ViewConfig(resolution=(64, 32), crop=(1, 2, 30, 20))), steps=(3, 2, 1))

@@ -340,3 +340,19 @@ def test_configs_saved_before_newer_fields_load_as_they_ran():
     assert cfg.weights.orthogonality_to_depth and cfg.weights.consistency_to_pose
     assert cfg.video_intrinsics is None and cfg.video_every == 1
     assert not TrainConfig().weights.orthogonality_to_depth and not TrainConfig().weights.consistency_to_pose
+
+
+def test_a_config_saved_before_a_loss_term_reads_that_term_as_off(monkeypatch):
+    """A lambda of L_init missing from a saved config (its run had no such term) reads as 0, whatever the
+    field's default; the fields the table names keep their recorded values. Oracle: the table's rule."""
+    from colonorm.config_io import TRAIN_ND_CONFIG_LEGACY
+    from colonorm.configs import TERM_WEIGHTS
+    from colonorm.train import config_from_dict, config_to_dict
+
+    assert {k: TRAIN_ND_CONFIG_LEGACY["weights"][k] for k in TERM_WEIGHTS} == dict.fromkeys(TERM_WEIGHTS, 0.0)
+    d = config_to_dict(TrainConfig())
+    del d["weights"]["orthogonality"]
+    cfg = config_from_dict(d)
+    assert cfg.weights.orthogonality == 0.0 and TrainConfig().weights.orthogonality == 0.1
+    assert dataclasses.replace(cfg.weights, orthogonality=0.1) == TrainConfig().weights
+    assert config_from_dict(config_to_dict(TrainConfig())) == TrainConfig()

@@ -30,7 +30,7 @@ RUN_LAYER = ("colonorm.run", "colonorm.train", "colonorm.train_nr", "colonorm.pr
              "colonorm.report", "colonorm.view", "colonorm.cli", "colonorm.commands")
 TRAINING = ("colonorm.train", "colonorm.train_nr")
 INFERENCE = ("colonorm.predict", "colonorm.evaluate", "colonorm.view")
-TORCH_FREE = ("colonorm.configs", "colonorm.commands", "colonorm.cli")  # what --help of every command loads
+TORCH_FREE = ("colonorm.configs", "colonorm.config_io", "colonorm.commands", "colonorm.cli")  # what --help of every command loads
 MITSUBA = ("mitsuba", "drjit")
 FILE_CODECS = ("cv2", "tifffile", "trimesh")  # what the layout's PNG, TIFF and mesh codecs load when called
 STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
@@ -145,7 +145,7 @@ RULES = {
                                      lambda m: m == "colonorm.configs",
                                      lambda n: not (n.split(".")[0] in STDLIB or under(n, "tyro", "colonorm.layout", "colonorm.metrics")),
                                      lazy_too=False),
-    "cli-torch-free-on-import": Rule("colonorm/configs.py, commands.py and cli.py import neither torch nor the modules "
+    "cli-torch-free-on-import": Rule("colonorm/configs.py, config_io.py, commands.py and cli.py import neither torch nor the modules "
                                      "that compute with it (what importing them loads: --help stays instant)",
                                      lambda m: m in TORCH_FREE,
                                      lambda n: under(n, "torch", "kornia", "scipy", *MITSUBA, *MODELS_DATA, *TRAINING, *INFERENCE,
