@@ -113,12 +113,14 @@ def main(argv: list[str] | None = None) -> None:
 
             train_nd(config_from_cli(argv[1:], "colonorm train-nd"))
             return
-        if argv[:1] == ["train-nr"] and any(a == "--config" or a.startswith("--config=") for a in argv):  # its record: the defaults
-            from colonorm.commands import train_nr
-            from colonorm.config_io import nr_config_from_cli
+        if argv[:1] == ["train-nr"]:
+            from colonorm.config_io import defaults_in, nr_config_from_cli
 
-            train_nr(nr_config_from_cli(argv[1:], "colonorm train-nr"))
-            return
+            if defaults_in(argv[1:], "colonorm train-nr").config is not None:  # its record: the defaults
+                from colonorm.commands import train_nr
+
+                train_nr(nr_config_from_cli(argv[1:], "colonorm train-nr"))
+                return
         run_subcommands(commands(), "colonorm", "Surface-normal based colonoscopy reconstruction.", argv)
 
 

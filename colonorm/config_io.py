@@ -20,6 +20,7 @@ import dataclasses
 import sys
 import types
 import typing
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Union
 
@@ -73,20 +74,19 @@ def refine_config_from_dict(d: dict) -> RefineConfig:
     return RefineConfig(**upgrade({k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, REFINER_MODEL_LEGACY))
 
 
-def _flag_in(argv: list[str], flag: str, default: str | None = None) -> str | None:
-    """The value of ``flag`` in ``argv`` (the last one wins, as in argparse), else ``default``."""
-    value = default
-    for i, a in enumerate(argv):
-        if a == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif a.startswith(flag + "="):
-            value = a.split("=", 1)[1]
-    return value
+@dataclass(frozen=True)
+class _Defaults:
+    """The flags whose value gives the defaults of every other flag; tyro reads them first and leaves the
+    rest of the command line to the full parse (which declares them too, for the help)."""
+
+    preset: OrNone[str] = None
+    config: OrNone[Path] = None
 
 
-def _preset_in(argv: list[str]) -> str:
-    """The value of ``--preset`` in ``argv``, default "normdepth"."""
-    return _flag_in(argv, "--preset", "normdepth")
+def defaults_in(argv: list[str], prog: str) -> _Defaults:
+    """``--preset`` and ``--config`` of ``argv`` (the last one wins, as in argparse), None where not given."""
+    found, _ = tyro.cli(_Defaults, args=argv, prog=prog, add_help=False, return_unknown_args=True)
+    return found
 
 
 def recorded_config(path: Path, tool: str) -> dict:
@@ -108,14 +108,14 @@ def recorded_config(path: Path, tool: str) -> dict:
     return info["config"]
 
 
-def _default_of(argv: list[str]) -> TrainConfig:
-    """train-nd's defaults: the recorded run of ``--config RUN/config.json``, else the ``--preset``'s."""
-    config = _flag_in(argv, "--config")
-    if config is None:
-        return preset_config(_preset_in(argv))
-    if _flag_in(argv, "--preset") is not None:
+def _default_of(argv: list[str], prog: str) -> TrainConfig:
+    """train-nd's defaults: the recorded run of ``--config RUN/config.json``, else the ``--preset``'s (normdepth)."""
+    chosen = defaults_in(argv, prog)
+    if chosen.config is None:
+        return preset_config(chosen.preset or "normdepth")
+    if chosen.preset is not None:
         raise ValueError("preset: --config gives every default (the recorded run's networks and loss); drop --preset")
-    return config_from_dict(recorded_config(Path(config), "colonorm train-nd"))
+    return config_from_dict(recorded_config(chosen.config, "colonorm train-nd"))
 
 
 def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
@@ -124,7 +124,7 @@ def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
     from colonorm.vocabulary import translate
 
     argv = translate("train-nd", list(sys.argv[1:] if argv is None else argv), prog.split()[0])
-    return tyro.cli(_cli_of(_default_of(argv)), args=argv, prog=prog, description=CLI_DESCRIPTION)
+    return tyro.cli(_cli_of(_default_of(argv, prog)), args=argv, prog=prog, description=CLI_DESCRIPTION)
 
 
 def _cli_of(default: TrainConfig):
@@ -203,7 +203,7 @@ def nr_config_from_cli(argv: list[str], prog: str) -> TrainNRConfig:
     from colonorm.vocabulary import translate
 
     argv = translate("train-nr", list(argv), prog.split()[0])
-    recorded = recorded_config(Path(_flag_in(argv, "--config")), "colonorm train-nr")
+    recorded = recorded_config(defaults_in(argv, prog).config, "colonorm train-nr")
     default = dataclass_from_dict(TrainNRConfig, recorded)
     if isinstance(recorded.get("model"), dict):
         default = dataclasses.replace(default, model=refine_config_from_dict(recorded["model"]))

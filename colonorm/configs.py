@@ -458,15 +458,61 @@ class NRLossWeights:
 
 
 @dataclass(frozen=True)
-class TrainNRConfig:
-    """One NR training run (three phases)."""
+class RunConfig:
+    """What the two trainings (train-nd, train-nr) share: the data, the output folder, the optimiser's
+    batch and rate, the seed, the device and precision, logging, checkpoints and resumption. Each training's
+    own fields follow; a field a training redeclares keeps its place here with that training's default and help."""
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
+    out: Path = Path("runs/normdepth")
+    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
+    val_data: tuple[Path, ...] = ()
+    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
+    batch_size: int = 8
+    """Tuples per step and process."""
+    lr: float = 1e-4
+    """Adam learning rate (Monodepth2)."""
+    seed: int = 0
+    """Seed of the initialisation, the data order and the augmentation (where there is one)."""
+    device: Device = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    amp: bool = True
+    # the losses and the geometry stay float32 either way (colonorm.precision)
+    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
+    amp_cpu: bool = True
+    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
+    channels_last: bool = True
+    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
+    num_workers: int = 0
+    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
+    # small run is faster without worker start-up, and a large run says how many cores it has (README)
+    """DataLoader worker processes per training process."""
+    log_every: int = 10
+    """Steps between log.jsonl records."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (a killed run loses at most this many)."""
+    val_tuples: int = 64
+    """At most this many validation targets (spread evenly)."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, validation metrics, images)."""
+    image_every: int = 250
+    """Steps between TensorBoard images of a fixed validation tuple (target, ground truth, depth per scale, normals, error); 0: none."""
+    progress: bool = True
+    """Show a progress bar (main process only)."""
+    resume: bool = False
+    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
+    checkpoint is refused."""
+
+
+@dataclass(frozen=True)
+class TrainNRConfig(RunConfig):
+    """One NR training run (three phases)."""
+
     out: Path = Path("runs/nr")
     """Output folder (relative to the current folder): config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
     model: RefineConfig = field(default_factory=RefineConfig)
@@ -486,37 +532,15 @@ class TrainNRConfig:
     light: str = "assumed"
     # 'assumed': model.mu / profile / light_offset as given; 'sequence': the training sequences' meta.json light
     """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
-    seed: int = 0
-    """Seed of the weights and the data order."""
-    num_workers: int = 0
-    """DataLoader workers."""
     device: Device = "auto"
     """Torch device of the networks (the analytic integrator always solves on the CPU)."""
-    log_every: int = 10
-    """Steps between log lines."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and one at each phase end)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
-    checkpoint is refused (as train-nd)."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
     val_tuples: int = 32
     """At most this many validation targets (spread evenly)."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, validation metrics, images)."""
     image_every: int = 250
     """Global steps between TensorBoard images (target, ground truth, depth per refinement step, normals, error) of a fixed tuple, and at each
     phase end; 0: none."""
-    amp: bool = True
-    # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)
-    """bfloat16 autocast of the normal net and the neural integrator where the device has bfloat16 units."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format."""
 
     def __post_init__(self):
         if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
@@ -539,22 +563,14 @@ PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(RunConfig):
     """NormDepth training; the resolved config is saved as ``config.json`` beside the checkpoint."""
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
     --folds, the one data root holding the sequences."""
-    out: Path = Path("runs/normdepth")
-    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
     """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
-    folds: OrNone[Path] = None
-    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
-    fold: int = 0
-    """Which fold of --folds."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split, or none)."""
     video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None
     """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
     video_every: int = 1
@@ -565,12 +581,8 @@ class TrainConfig:
     """Network input height (a multiple of 32, >= 64)."""
     k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
     """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
-    batch_size: int = 8
-    """Tuples per step and process."""
     steps: int = 20000
     """Optimisation steps in total."""
-    lr: float = 1e-4
-    """Adam learning rate (Monodepth2)."""
     lr_decay_at: float = 0.75
     """Fraction of the steps after which the learning rate is multiplied by lr_gamma (Monodepth2: 15 of 20 epochs)."""
     lr_gamma: float = 0.1
@@ -591,43 +603,14 @@ class TrainConfig:
     """Loss weights and reading choices (default: the preset's)."""
     encoder_weights: OrNone[Path] = None
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
-    seed: int = 0
-    """Seed of the initialisation, the data order and the augmentation."""
-    device: Device = "auto"
-    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
     threads: OrNone[int] = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
-    amp: bool = True
-    # the losses and the geometry stay float32 either way (colonorm.precision)
-    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
     compile_loss: bool = False
     # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
     # (benchmarks/precision.py); the values differ from eager only by float rounding
     """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
-    num_workers: int = 0
-    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
-    # small run is faster without worker start-up, and a large run says how many cores it has (README)
-    """DataLoader worker processes per training process."""
-    log_every: int = 10
-    """Steps between log.jsonl records."""
-    checkpoint_every: int = 500
-    """Steps between checkpoints (a killed run loses at most this many)."""
     val_every: int = 1000
     """Steps between validations (and one at the end); 0 validates only at the end."""
-    val_tuples: int = 64
-    """At most this many validation targets (spread evenly)."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, learning rate, validation metrics)."""
-    image_every: int = 250
-    """Steps between TensorBoard images of a fixed validation tuple (target, ground truth, depth per scale, normals, error); 0: none."""
-    progress: bool = True
-    """Show a progress bar (main process only)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
     stop_after: OrNone[int] = None
     """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
 

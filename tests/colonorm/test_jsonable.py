@@ -71,10 +71,24 @@ def converted(owner: str, value) -> str:
     return json.dumps(d)
 
 
+CONFIGS = ("train_nd_config", "monodepth2_config", "train_nr_config")
+"""The two trainings' configs: since they share colonorm.configs.RunConfig, its fields lead their config.json
+(the same keys and values, in another order); a config.json in the former order reads back as the config."""
+
+
 @pytest.mark.parametrize("name", sorted(json.loads(RECORDED.read_text()) if RECORDED.exists() else {}))
 def test_each_former_converter_writes_the_recorded_bytes(name):
     owner, value = cases()[name]
-    assert converted(owner, value) == json.loads(RECORDED.read_text())[name]
+    recorded = json.loads(RECORDED.read_text())[name]
+    if name not in CONFIGS:
+        assert converted(owner, value) == recorded
+        return
+    from colonorm.config_io import config_from_dict, dataclass_from_dict
+
+    assert json.loads(converted(owner, value)) == json.loads(recorded)
+    assert converted(owner, value) != recorded  # the order: RunConfig's fields first
+    read = config_from_dict if name != "train_nr_config" else lambda d: dataclass_from_dict(type(value), d)
+    assert read(json.loads(recorded)) == value
 
 
 def test_every_case_is_recorded():
