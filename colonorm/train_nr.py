@@ -347,6 +347,7 @@ def _upgrade_run_config(saved: dict) -> dict:
             out["light_model"] = LightModel.of(model, "assumed").to_dict()
     return out
 
+
 # config fields a resumed run may change
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "num_workers", "device", "log_every", "checkpoint_every", "val_data", "val_tuples", "out",
                       "tensorboard", "image_every"}
