@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ import tyro
 
 from colonorm.layout import LIGHT_PROFILES as PROFILES  # the profiles meta.json's light.profile names
 from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME
+from colonorm.layout import to_jsonable
 from colonorm.metrics import AlignConfig, ChamferConfig, CoverageConfig, DepthMetricConfig
 
 
@@ -145,6 +144,18 @@ class ModelConfig:
             raise ValueError(f"pose_translation_mm: expected > 0, got {self.pose_translation_mm}")
 
 
+class _TermWeight:
+    """The mark of a lambda of L_init: a field of :class:`InitLossWeights` typed :data:`TermWeight`."""
+
+    def __repr__(self) -> str:
+        return "TermWeight"
+
+
+TermWeight = Annotated[float, _TermWeight()]
+"""The type of an :class:`InitLossWeights` field that weighs a term of L_init (the term of the same name in
+:data:`colonorm.losses.TERMS`); :data:`TERM_WEIGHTS` lists them."""
+
+
 @dataclass(frozen=True)
 class InitLossWeights:
     """Weights and reading choices of L_init (Eq. 6). The paper does not publish its lambdas: these are
@@ -155,13 +166,13 @@ class InitLossWeights:
     choice where neither says (the gradient routing). :data:`MONODEPTH2` is Monodepth2's objective exactly.
     """
 
-    normal: float = 0.2
+    normal: TermWeight = 0.2
     """lambda_1: normal consistency L_norm (0 gives the 'NormDepth - L_norm' ablation)."""
-    depth: float = 0.5
+    depth: TermWeight = 0.5
     """lambda_2: depth consistency L_depth (SC-SfMLearner's geometry-consistency weight)."""
-    orthogonality: float = 0.1
+    orthogonality: TermWeight = 0.1
     """lambda_3: normal-depth orthogonality L_orth."""
-    smoothness: float = 1e-3
+    smoothness: TermWeight = 1e-3
     """lambda_4: edge-aware smoothness, divided by 2^scale at each scale (Monodepth2)."""
     automask: bool = True
     """Mask stationary pixels (Monodepth2's auto-masking: the minimum also runs over the un-warped sources)."""
@@ -209,18 +220,24 @@ class InitLossWeights:
                               ("smoothness_scale", ("native", "full")), ("smoothness_of", ("disparity", "inverse_depth"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("normal", "depth", "orthogonality", "smoothness", "automask_margin"):
+        for name in (*TERM_WEIGHTS, "automask_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name}: expected a finite weight >= 0, got {v!r}")
 
 
-MONODEPTH2 = InitLossWeights(normal=0.0, depth=0.0, orthogonality=0.0, smoothness=1e-3, automask=True, specular=False,
+_HINTS = typing.get_type_hints(InitLossWeights, include_extras=True)
+TERM_WEIGHTS = tuple(f.name for f in dataclasses.fields(InitLossWeights)
+                     if any(isinstance(m, _TermWeight) for m in getattr(_HINTS[f.name], "__metadata__", ())))
+"""The lambdas of L_init: the :data:`TermWeight` fields of :class:`InitLossWeights`, in their order."""
+
+
+MONODEPTH2 = InitLossWeights(**{**dict.fromkeys(TERM_WEIGHTS, 0.0), "smoothness": 1e-3}, automask=True, specular=False,
                              invalid_projections="border", photo_mean="all", smoothness_scale="native",
                              smoothness_of="disparity")
 """Monodepth2's training objective (its ``trainer.py`` ``compute_losses`` with default options): photometric
 minimum with auto-masking averaged over all pixels, border-padded warps, smoothness of each scale's own
-disparity. What remains different, each below float noise in the loss or a documented field above:
+disparity; every other term of L_init off. What remains different, each below float noise in the loss or a documented field above:
 ``automask_margin`` (a constant for its random tie-break, the value moves by < 1e-5); the image at scale s for
 the smoothness weight (area average of the float target; Monodepth2 resizes the uint8 frame with PIL's
 antialiasing filter); the projection divides by z (Monodepth2 by z + 1e-7). The warp samples with
@@ -442,15 +459,64 @@ class NRLossWeights:
 
 
 @dataclass(frozen=True)
-class TrainNRConfig:
-    """One NR training run (three phases)."""
+class RunConfig:
+    """What the two trainings (train-nd, train-nr) share: the data, the output folder, the optimiser's
+    batch and rate, the seed, the device and precision, logging, checkpoints and resumption. Each training's
+    own fields follow; a field a training redeclares keeps its place here with that training's default and help."""
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout) to train on; with --folds, the one data root holding the sequences."""
+    out: Path = Path("runs/normdepth")
+    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     folds: OrNone[Path] = None
     """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
     fold: int = 0
     """Which fold of --folds."""
+    val_data: tuple[Path, ...] = ()
+    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
+    batch_size: int = 8
+    """Tuples per step and process."""
+    lr: float = 1e-4
+    """Adam learning rate (Monodepth2)."""
+    seed: int = 0
+    """Seed of the initialisation, the data order and the augmentation (where there is one)."""
+    seed_scheme: Annotated[int, tyro.conf.Suppress] = SEED_SCHEME
+    # not a flag: a new run takes the current scheme, a resumed one the scheme its checkpoint recorded
+    """How the seed becomes the data order and the item draws: 2 the seed registry, 1 the formulas before it (colonorm.layout.seeds)."""
+    device: Device = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    amp: bool = True
+    # the losses and the geometry stay float32 either way (colonorm.precision)
+    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
+    amp_cpu: bool = True
+    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
+    channels_last: bool = True
+    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
+    num_workers: int = 0
+    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
+    # small run is faster without worker start-up, and a large run says how many cores it has (README)
+    """DataLoader worker processes per training process."""
+    log_every: int = 10
+    """Steps between log.jsonl records."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (a killed run loses at most this many)."""
+    val_tuples: int = 64
+    """At most this many validation targets (spread evenly)."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, validation metrics, images)."""
+    image_every: int = 250
+    """Steps between TensorBoard images of a fixed validation tuple (target, ground truth, depth per scale, normals, error); 0: none."""
+    progress: bool = True
+    """Show a progress bar (main process only)."""
+    resume: bool = False
+    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
+    checkpoint is refused."""
+
+
+@dataclass(frozen=True)
+class TrainNRConfig(RunConfig):
+    """One NR training run (three phases)."""
+
     out: Path = Path("runs/nr")
     """Output folder (relative to the current folder): config.json, log.jsonl, checkpoint.pt, model.pt, loss_curves.png."""
     model: RefineConfig = field(default_factory=RefineConfig)
@@ -470,40 +536,15 @@ class TrainNRConfig:
     light: str = "assumed"
     # 'assumed': model.mu / profile / light_offset as given; 'sequence': the training sequences' meta.json light
     """The light NR assumes: 'assumed', 'sequence' or the path of simlab calibrate's calibration.json."""
-    seed: int = 0
-    """Seed of the weights and the data order."""
-    seed_scheme: Annotated[int, tyro.conf.Suppress] = SEED_SCHEME
-    # not a flag: a new run takes the current scheme, a resumed one the scheme its checkpoint recorded
-    """How the seed becomes the data order and the item draws: 2 the seed registry, 1 the formulas before it (colonorm.layout.seeds)."""
-    num_workers: int = 0
-    """DataLoader workers."""
     device: Device = "auto"
     """Torch device of the networks (the analytic integrator always solves on the CPU)."""
-    log_every: int = 10
-    """Steps between log lines."""
     checkpoint_every: int = 200
     """Steps between checkpoints (and one at each phase end)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none); without it a folder holding a
-    checkpoint is refused (as train-nd)."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split with folds, else none)."""
     val_tuples: int = 32
     """At most this many validation targets (spread evenly)."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, validation metrics, images)."""
     image_every: int = 250
     """Global steps between TensorBoard images (target, ground truth, depth per refinement step, normals, error) of a fixed tuple, and at each
     phase end; 0: none."""
-    amp: bool = True
-    # light field, rays, losses and the analytic solve stay float32 (colonorm.precision)
-    """bfloat16 autocast of the normal net and the neural integrator where the device has bfloat16 units."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format."""
 
     def __post_init__(self):
         if len(self.steps) != 3 or any(int(s) != s or s < 0 for s in self.steps):
@@ -526,22 +567,14 @@ PRESETS = ("normdepth", "normdepth-no-lnorm", "monodepth2")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(RunConfig):
     """NormDepth training; the resolved config is saved as ``config.json`` beside the checkpoint."""
 
     data: tuple[Path, ...] = ()
     """Sequence folders (C3VD layout, simulated or real) or clinical video files (see video_intrinsics); with
     --folds, the one data root holding the sequences."""
-    out: Path = Path("runs/normdepth")
-    """Output folder (relative to the current folder): config.json, checkpoint.pt, log.jsonl, loss_curves.png."""
     preset: Literal["normdepth", "normdepth-no-lnorm", "monodepth2"] = "normdepth"
     """Defaults of the networks and loss (explicit flags win): L_init, L_init with lambda_1 = 0, or Monodepth2's objective."""
-    folds: OrNone[Path] = None
-    """Fold file (colonorm folds): train on the fold's training split of the data root, validate on its test split."""
-    fold: int = 0
-    """Which fold of --folds."""
-    val_data: tuple[Path, ...] = ()
-    """Validation sequences with ground truth (default: the fold's test split, or none)."""
     video_intrinsics: Annotated[OrNone[tuple[float, float, float, float]], tyro.conf.arg(metavar="FX FY CX CY")] = None
     """fx, fy, cx, cy (pixels) of the video files among --data (clinical video: no ground truth, no folds)."""
     video_every: int = 1
@@ -552,12 +585,8 @@ class TrainConfig:
     """Network input height (a multiple of 32, >= 64)."""
     k: Annotated[int, tyro.conf.arg(name="frame_offset")] = 1
     """Sources at frame offsets -N and +N from the target (the frame offset N; this field is k in config.json)."""
-    batch_size: int = 8
-    """Tuples per step and process."""
     steps: int = 20000
     """Optimisation steps in total."""
-    lr: float = 1e-4
-    """Adam learning rate (Monodepth2)."""
     lr_decay_at: float = 0.75
     """Fraction of the steps after which the learning rate is multiplied by lr_gamma (Monodepth2: 15 of 20 epochs)."""
     lr_gamma: float = 0.1
@@ -578,46 +607,14 @@ class TrainConfig:
     """Loss weights and reading choices (default: the preset's)."""
     encoder_weights: OrNone[Path] = None
     """A local torchvision ResNet-18 ImageNet state dict for both encoders (default: from scratch; nothing is downloaded)."""
-    seed: int = 0
-    """Seed of the initialisation, the data order and the augmentation."""
-    seed_scheme: Annotated[int, tyro.conf.Suppress] = SEED_SCHEME
-    # not a flag: a new run takes the current scheme, a resumed one the scheme its checkpoint recorded
-    """How the seed becomes the data order and the item draws: 2 the seed registry, 1 the formulas before it (colonorm.layout.seeds)."""
-    device: Device = "auto"
-    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
     threads: OrNone[int] = None
     """torch CPU threads of each process (default: torch's choice; on a shared CPU 1 avoids oversubscription)."""
-    amp: bool = True
-    # the losses and the geometry stay float32 either way (colonorm.precision)
-    """bfloat16 autocast of the networks where the device has bfloat16 units; --no-amp: float32 everywhere."""
-    amp_cpu: bool = True
-    """Mixed precision on the CPU too (only where it has AVX-512 BF16 / AMX units; otherwise float32)."""
-    channels_last: bool = True
-    """Networks and images in channels_last (NHWC) memory format (the fast layout of oneDNN and cuDNN)."""
     compile_loss: bool = False
     # ~1.9x faster at 320x256 on the CPU after ~25 s of compiling, little gain at 160x128
     # (benchmarks/precision.py); the values differ from eager only by float rounding
     """torch.compile L_init (inductor): the same loss, faster at large sizes after ~25 s of compiling."""
-    num_workers: int = 0
-    # 0 in both trainings: the numbers do not depend on it (train-nd's augmentation is seeded per item), a
-    # small run is faster without worker start-up, and a large run says how many cores it has (README)
-    """DataLoader worker processes per training process."""
-    log_every: int = 10
-    """Steps between log.jsonl records."""
-    checkpoint_every: int = 500
-    """Steps between checkpoints (a killed run loses at most this many)."""
     val_every: int = 1000
     """Steps between validations (and one at the end); 0 validates only at the end."""
-    val_tuples: int = 64
-    """At most this many validation targets (spread evenly)."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under OUT/tensorboard/<OUT name> (every loss term, learning rate, validation metrics)."""
-    image_every: int = 250
-    """Steps between TensorBoard images of a fixed validation tuple (target, ground truth, depth per scale, normals, error); 0: none."""
-    progress: bool = True
-    """Show a progress bar (main process only)."""
-    resume: bool = False
-    """Continue from OUT/checkpoint.pt (starts afresh when there is none)."""
     stop_after: OrNone[int] = None
     """Stop after this many steps of this invocation (checkpointing first), e.g. to split a run into jobs."""
 
@@ -668,176 +665,6 @@ def preset_config(preset: str = "normdepth", **fields) -> TrainConfig:
     return TrainConfig(**{"preset": preset, "model": model, "weights": weights, **fields})
 
 
-def _flag_in(argv: list[str], flag: str, default: str | None = None) -> str | None:
-    """The value of ``flag`` in ``argv`` (the last one wins, as in argparse), else ``default``."""
-    value = default
-    for i, a in enumerate(argv):
-        if a == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif a.startswith(flag + "="):
-            value = a.split("=", 1)[1]
-    return value
-
-
-def _preset_in(argv: list[str]) -> str:
-    """The value of ``--preset`` in ``argv``, default "normdepth"."""
-    return _flag_in(argv, "--preset", "normdepth")
-
-
-def recorded_config(path: Path, tool: str) -> dict:
-    """The resolved config a run's ``config.json`` (``{"tool", "config", ...}``) recorded, refused with a
-    line naming the file when another tool wrote it."""
-    import json
-
-    path = Path(path)
-    if path.is_dir():
-        path = path / "config.json"
-    try:
-        info = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"config: {path}: no such file (a run's config.json)") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"config: {path}: not JSON ({e})") from None
-    if not isinstance(info, dict) or info.get("tool") != tool or not isinstance(info.get("config"), dict):
-        raise ValueError(f"config: {path}: not the config.json of a {tool} run")
-    return info["config"]
-
-
-def _default_of(argv: list[str]) -> TrainConfig:
-    """train-nd's defaults: the recorded run of ``--config RUN/config.json``, else the ``--preset``'s."""
-    config = _flag_in(argv, "--config")
-    if config is None:
-        return preset_config(_preset_in(argv))
-    if _flag_in(argv, "--preset") is not None:
-        raise ValueError("preset: --config gives every default (the recorded run's networks and loss); drop --preset")
-    return config_from_dict(recorded_config(Path(config), "colonorm train-nd"))
-
-
-def config_from_cli(argv: list[str] | None, prog: str) -> TrainConfig:
-    """The command line's config: the ``--preset``'s defaults, every explicit flag winning over them
-    (deprecated flag names are read as their new ones, :mod:`colonorm.vocabulary`)."""
-    from colonorm.vocabulary import translate
-
-    argv = translate("train-nd", list(sys.argv[1:] if argv is None else argv), prog.split()[0])
-    return tyro.cli(_cli_of(_default_of(argv)), args=argv, prog=prog, description=CLI_DESCRIPTION)
-
-
-def _cli_of(default: TrainConfig):
-    """train-nd's command line over ``default``: every field of :class:`TrainConfig` and --resolution (its
-    width and height, named as in every other command)."""
-
-    def train_nd(cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = default,
-                 resolution: Annotated[tuple[int, int], tyro.conf.arg(metavar="WIDTH HEIGHT")] = (default.width, default.height),
-                 config: OrNone[Path] = None) -> TrainConfig:
-        """train-nd's options.
-
-        Args:
-            cfg: The training configuration.
-            resolution: Network input width and height in pixels (multiples of 32, >= 64).
-            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
-        """
-        return dataclasses.replace(cfg, width=resolution[0], height=resolution[1])
-
-    return train_nd
-
-
-CLI_DESCRIPTION = ("Train NormDepth, its \"- L_norm\" ablation or Monodepth2 self-supervised on frame tuples. "
-                   "--preset sets the defaults shown (networks and loss); explicit flags win over them.")
-
-
 def config_to_dict(cfg) -> dict:
-    """JSON-ready dict of a (nested) config dataclass (paths as strings)."""
-
-    def conv(x):
-        if dataclasses.is_dataclass(x):
-            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-        if isinstance(x, (tuple, list)):
-            return [conv(v) for v in x]
-        if isinstance(x, Path):
-            return str(x)
-        return x
-
-    return conv(cfg)
-
-
-# fields added after the first checkpoints were written, with the behaviour those checkpoints had
-_LEGACY_DEFAULTS = {"video_intrinsics": None, "video_every": 1, "amp_cpu": False, "channels_last": False, "compile_loss": False,
-                    "linearize": False, "unknown_encoding": "linear", "gain_normalize": False, "seed_scheme": LEGACY_SEED_SCHEME}
-
-
-_LEGACY_WEIGHTS = {"orthogonality_to_depth": True, "consistency_to_pose": True, "automask_margin": 1e-5,
-                   "invalid_projections": "mask", "photo_mean": "masked", "smoothness_scale": "full",
-                   "smoothness_of": "inverse_depth"}
-
-
-def upgrade_config_dict(d: dict) -> dict:
-    """A saved config dict with the fields it predates filled in as that run behaved."""
-    d = {**_LEGACY_DEFAULTS, **d}
-    d["weights"] = {**_LEGACY_WEIGHTS, **d.get("weights", {})}
-    return d
-
-
-def config_from_dict(d: dict) -> TrainConfig:
-    """Inverse of :func:`config_to_dict` (also reads configs saved before newer fields existed)."""
-    d = upgrade_config_dict(d)
-    d["model"] = ModelConfig(**d["model"])
-    d["weights"] = InitLossWeights(**d["weights"])
-    for k in ("data", "val_data"):
-        d[k] = tuple(Path(p) for p in d[k])
-    for k in ("out", "folds", "encoder_weights"):
-        d[k] = Path(d[k]) if d[k] is not None else None
-    if d.get("video_intrinsics") is not None:
-        d["video_intrinsics"] = tuple(d["video_intrinsics"])
-    return TrainConfig(**d)
-
-
-def dataclass_from_dict(cls, d: dict):
-    """The config dataclass ``cls`` of a dict :func:`config_to_dict` wrote (nested dataclasses, tuples and
-    paths restored from their field types); keys that are not fields of ``cls`` are left out."""
-    hints = typing.get_type_hints(cls)
-    return cls(**{f.name: _value_of(hints[f.name], d[f.name]) for f in dataclasses.fields(cls) if f.name in d})
-
-
-def _value_of(tp, v):
-    if v is None:
-        return None
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin is Union or origin is types.UnionType:
-        kinds = [a for a in args if a is not type(None)]
-        tp = next((a for a in kinds if dataclasses.is_dataclass(a)) if isinstance(v, dict) else iter(kinds), kinds[0])
-        origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if dataclasses.is_dataclass(tp):
-        return dataclass_from_dict(tp, v)
-    if tp is Path:
-        return Path(v)
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_value_of(args[0], x) for x in v)
-        return tuple(_value_of(a, x) for a, x in zip(args, v)) if args else tuple(v)
-    return v
-
-
-def nr_config_from_cli(argv: list[str], prog: str) -> TrainNRConfig:
-    """train-nr's command line with ``--config RUN/config.json``: the recorded run's values as the defaults,
-    every explicit flag winning over them (the recorded networks are read as :mod:`colonorm.models.refine`
-    reads a saved model: fields they predate as those models behaved)."""
-    from colonorm.vocabulary import translate
-
-    argv = translate("train-nr", list(argv), prog.split()[0])
-    recorded = recorded_config(Path(_flag_in(argv, "--config")), "colonorm train-nr")
-    default = dataclass_from_dict(TrainNRConfig, {"seed_scheme": LEGACY_SEED_SCHEME, **recorded})  # a run before the field: scheme 1
-    if isinstance(recorded.get("model"), dict):
-        from colonorm.models.refine import config_from_dict as refine_config_from_dict  # torch: the run trains next
-
-        default = dataclasses.replace(default, model=refine_config_from_dict(recorded["model"]))
-
-    def train_nr(cfg: Annotated[TrainNRConfig, tyro.conf.arg(name="")] = default, config: OrNone[Path] = None) -> TrainNRConfig:
-        """Train NR again as a run recorded it.
-
-        Args:
-            cfg: The training configuration.
-            config: A run's config.json: train again as it was recorded (its values the defaults, flags win; give a new --out).
-        """
-        return cfg
-
-    return tyro.cli(train_nr, args=argv, prog=prog)
+    """JSON-ready dict of a (nested) config dataclass (:func:`colonorm.layout.to_jsonable`: paths as strings)."""
+    return to_jsonable(cfg)

@@ -36,6 +36,7 @@ from typing import Literal
 
 from colonorm.layout import COLOR_ENCODINGS, LIGHT_PROFILES, QUANTIZERS  # noqa: F401  (the format's vocabularies)
 from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, SEED_SCHEMES
+from colonorm.layout import to_jsonable
 from simlab.camera_config import CameraConfig
 from simlab.colon import ColonConfig
 from simlab.trajectory import TrajectoryConfig
@@ -563,17 +564,10 @@ def load_preset(spec: str | Path) -> SceneConfig:
 
 
 def to_dict(cfg) -> dict:
-    """Plain nested data (tuples as lists) for JSON. A ``seed_scheme`` of 1 is left out: the dict (meta.json's
-    ``config``, the hashes and comparisons of configs) of a scheme-1 scene is the one it was before the
-    field existed, and :func:`scene_from_dict` reads a dict without it as scheme 1."""
-    def conv(x):
-        if isinstance(x, tuple):
-            return [conv(v) for v in x]
-        if isinstance(x, dict):
-            return {k: conv(v) for k, v in x.items()}
-        return x
-
-    out = conv(dataclasses.asdict(cfg))
+    """Plain nested data (tuples as lists) for JSON (:func:`colonorm.layout.to_jsonable`). A ``seed_scheme`` of 1 is
+    left out: the dict (meta.json's ``config``, the hashes and comparisons of configs) of a scheme-1 scene is the one it
+    was before the field existed, and :func:`scene_from_dict` reads a dict without it as scheme 1."""
+    out = to_jsonable(cfg)
     if out.get("seed_scheme") == LEGACY_SEED_SCHEME:
         del out["seed_scheme"]
     return out

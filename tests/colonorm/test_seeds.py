@@ -71,7 +71,8 @@ def test_the_training_streams_at_scheme_1_are_the_formulas_before_the_registry()
 
 
 def test_an_old_training_config_reads_as_scheme_1_and_a_new_one_as_scheme_2():
-    from colonorm.configs import TrainConfig, TrainNRConfig, config_from_dict, config_to_dict
+    from colonorm.config_io import config_from_dict
+    from colonorm.configs import TrainConfig, TrainNRConfig, config_to_dict
     from colonorm.run import resumed_seed_scheme
     from colonorm.train_nr import _upgrade_run_config
 

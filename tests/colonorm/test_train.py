@@ -363,3 +363,19 @@ def test_a_run_from_before_the_seed_scheme_resumes_with_scheme_1(plane, tmp_path
     assert json.loads((old.out / "config.json").read_text())["config"]["seed_scheme"] == 1
     a, b = params(load_checkpoint(straight.out / "checkpoint.pt")[0]), params(load_checkpoint(old.out / "checkpoint.pt")[0])
     assert not [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def test_a_config_saved_before_a_loss_term_reads_that_term_as_off(monkeypatch):
+    """A lambda of L_init missing from a saved config (its run had no such term) reads as 0, whatever the
+    field's default; the fields the table names keep their recorded values. Oracle: the table's rule."""
+    from colonorm.config_io import TRAIN_ND_CONFIG_LEGACY
+    from colonorm.configs import TERM_WEIGHTS
+    from colonorm.train import config_from_dict, config_to_dict
+
+    assert {k: TRAIN_ND_CONFIG_LEGACY["weights"][k] for k in TERM_WEIGHTS} == dict.fromkeys(TERM_WEIGHTS, 0.0)
+    d = config_to_dict(TrainConfig())
+    del d["weights"]["orthogonality"]
+    cfg = config_from_dict(d)
+    assert cfg.weights.orthogonality == 0.0 and TrainConfig().weights.orthogonality == 0.1
+    assert dataclasses.replace(cfg.weights, orthogonality=0.1) == TrainConfig().weights
+    assert config_from_dict(config_to_dict(TrainConfig())) == TrainConfig()

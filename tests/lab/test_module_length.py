@@ -11,9 +11,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 MAX_LINES = 800
-EXEMPT = {
-    "colonorm/configs.py": "the commands' option dataclasses, split by job in its own change",
-}
+EXEMPT: dict[str, str] = {}
 """Modules allowed over the limit for now (path -> why); each must still be over it."""
 
 
