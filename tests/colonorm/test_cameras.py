@@ -85,7 +85,7 @@ def test_a_new_model_is_one_class_in_the_registry(monkeypatch):
 
     from colonorm.configs import ViewConfig
     from colonorm.data.regrid import View
-    from colonorm.data.report import _camera_text
+    from colonorm.data.inspection import _camera_text
     from colonorm.layout import cameras as layout_cameras
 
     @dataclass(frozen=True)

@@ -32,6 +32,7 @@ PIN_W, PIN_H, PIN_FOV, VOXEL = 128, 96, 90.0, 1.0
 
 def test_omni_sequence_is_evaluated_in_the_undistorted_view(tmp_path):
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "c3vd_like.toml"), frames=6, resolution=(270, 216), spp=1)
+    cfg = dataclasses.replace(cfg, seed_scheme=1)  # the colon and camera path the bounds below were measured on
     render_sequence(cfg, tmp_path / "data" / "omni", progress=False)
     pin_cfg = override(cfg, "camera", model="pinhole", width=PIN_W, height=PIN_H, fov_deg=PIN_FOV)
     pinhole = Simulation.from_config(cfg, camera=pin_cfg.camera).renderer

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import simlab  # noqa: F401  (before any drjit/mitsuba import: chooses libLLVM)
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -40,6 +41,7 @@ N = 6
 def barrel(tmp_path_factory) -> Path:
     cfg = apply_overrides(load_scene(ROOT / "scenes" / "barrel.toml"), frames=N, resolution=(160, 128), spp=1)
     cfg = override(cfg, "render", denoise="off")  # only the depth is used here
+    cfg = dataclasses.replace(cfg, seed_scheme=1)  # the colon and camera path the measured ratios below come from
     out = tmp_path_factory.mktemp("view") / "barrel"
     render_sequence(cfg, out, progress=False)
     return out

@@ -97,12 +97,14 @@ def test_a_locked_folder_is_refused_before_anything_is_written(tmp_path, capsys)
 
 @pytest.mark.parametrize("seed", [0, 1, 42948, 42949, 2**32 // 100003 + 1, 2**32 - 1, 2**40 + 3])
 def test_sampler_seed_covers_every_seed(seed):
-    """Reproduction: ``seed * 100003 + i`` overflowed Mitsuba's uint32 from seed 42949 on."""
+    """Reproduction: seed scheme 1's ``seed * 100003 + i`` overflowed Mitsuba's uint32 from seed 42949 on; the
+    registry's 64-bit frame seeds (scheme 2) are folded into the same range."""
     for i in (0, 1, 10_000):
-        s = sampler_seed(frame_seed(seed, i))
+        s = sampler_seed(frame_seed(seed, i, seed_scheme=1))
         assert 0 <= s < 2**32 and s == (seed * 100003 + i) % 2**32
         if seed * 100003 + i < 2**32:
             assert s == seed * 100003 + i  # renders of seeds that always worked are unchanged
+        assert 0 <= sampler_seed(frame_seed(seed, i)) < 2**32
     with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
         sampler_seed(-1)
 
