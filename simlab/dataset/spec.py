@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from colonorm.layout.codecs import read_json
+from colonorm.layout.codecs import read_json, to_jsonable
 from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, check_scheme
 from simlab.config import SPP_MAX, ConfigError, preset_names, preset_path
 from simlab.validation import is_int
@@ -100,18 +100,15 @@ class DatasetSpec:
         return out
 
     def to_dict(self) -> dict:
-        def plain(x):
-            return [plain(v) for v in x] if isinstance(x, (tuple, list)) else x
-
         return {
             "name": self.name,
             "presets": [dataclasses.asdict(p) for p in self.presets],
             "seeds": {"train": list(self.train_seeds), "test": list(self.test_seeds), "replacement_stride": self.seed_stride},
             "frames": self.frames,
-            "resolution": plain(self.resolution),
+            "resolution": to_jsonable(self.resolution),
             "spp": self.spp,
-            "override": {s: {k: plain(v) for k, v in fields} for s, fields in self.override},
-            "sweep": {k: plain(v) for k, v in self.sweep},
+            "override": {s: {k: to_jsonable(v) for k, v in fields} for s, fields in self.override},
+            "sweep": {k: to_jsonable(v) for k, v in self.sweep},
             # scheme 1 is left out: the resolved spec (and its SHA-256) of a data set rendered before the field is unchanged
             **({"seed_scheme": self.seed_scheme} if self.seed_scheme not in (None, LEGACY_SEED_SCHEME) else {}),
         }
