@@ -25,7 +25,8 @@ en face frame; the fastest such spp is chosen.
 
     python benchmarks/denoise.py --out benchmarks/results [--frames 6] [--repeats 2]
 
-Writes ``OUT/denoise.json`` and ``OUT/denoise.md``.
+Writes ``OUT/denoise.json`` and ``OUT/denoise.md``. Seeds: the scenes are built at ``simset.COMMITTED_SEED_SCHEME``, the
+committed results' seed scheme.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,12 +45,15 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from colonorm.files import atomic_write_bytes, atomic_write_text
-from simlab.backend import versions
-from simlab.config import SceneConfig, apply_overrides, load_scene, to_dict
-from simlab.render import Renderer, denoise_oidn
-from simlab.sequence import frame_seed, git_revision
-from simlab.simulation import Simulation
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import committed  # noqa: E402
+
+from colonorm.files import atomic_write_bytes, atomic_write_text  # noqa: E402
+from simlab.backend import versions  # noqa: E402
+from simlab.config import SceneConfig, apply_overrides, load_scene, to_dict  # noqa: E402
+from simlab.render import Renderer, denoise_oidn  # noqa: E402
+from simlab.sequence import frame_seed, git_revision  # noqa: E402
+from simlab.simulation import Simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_FPS = 2.0
@@ -146,7 +151,7 @@ def quality(img: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def _frames(preset: Path, n: int, width: int, height: int, view: str | None) -> tuple[SceneConfig, list[Frame]]:
-    cfg = apply_overrides(load_scene(preset), resolution=(width, height))
+    cfg = committed(apply_overrides(load_scene(preset), resolution=(width, height)))
     sim = Simulation.from_config(cfg)
     traj, r = sim.trajectory, sim.renderer
     pool = [i for i, v in enumerate(traj.view_type) if view is None or v == view] or list(range(len(traj.view_type)))

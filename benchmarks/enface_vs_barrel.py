@@ -56,7 +56,7 @@ import tyro
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from simset import SimSetConfig, build  # noqa: E402
+from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
 
 from colonorm.files import atomic_write_text, atomic_write_tiff  # noqa: E402
 from colonorm.data import open_sequence  # noqa: E402
@@ -74,8 +74,9 @@ ND_PRESETS = ("monodepth2", "normdepth-no-lnorm", "normdepth")
 ROWS = ("Monodepth2", "NormDepth - L_norm", "NormDepth", "ND init + 1xNR", "ND init + 4xNR", "flat init + 4xNR")
 
 
-TABLE1_SEED_SCHEME = 1
-"""The seed scheme of Table 1's renders and trainings (``Size.sim.seed_scheme``): 1, see the module docstring."""
+TABLE1_SEED_SCHEME = COMMITTED_SEED_SCHEME
+"""The seed scheme of Table 1's renders and trainings (``Size.sim.seed_scheme``): 1, the committed results' scheme
+(:data:`simset.COMMITTED_SEED_SCHEME`), see the module docstring."""
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,8 @@
 Renders three short held-out-style sequences (barrel, en face, transition; 8 frames at 160x128), makes two
 "methods" from their ground-truth depth with 5 % and 15 % log-normal noise (a stand-in for two networks, so
 the page has numbers to compare without hours of training), evaluates them with ``colonorm evaluate`` and
-photographs the page in Debian's headless chromium.
+photographs the page in Debian's headless chromium. Seeds: the sequences are rendered at
+``simset.COMMITTED_SEED_SCHEME``, the committed picture's seed scheme.
 
     python benchmarks/evaluation_page.py --out benchmarks/results [--work out/evaluation_page]
 """
@@ -15,16 +16,20 @@ import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import tifffile
 import tyro
 
-from colonorm.data import encode_depth, open_sequence
-from colonorm.evaluate import evaluate
-from simlab.config import apply_overrides, load_preset, override
-from simlab.sequence import render_sequence
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import committed  # noqa: E402
+
+from colonorm.data import encode_depth, open_sequence  # noqa: E402
+from colonorm.evaluate import evaluate  # noqa: E402
+from simlab.config import apply_overrides, load_preset, override  # noqa: E402
+from simlab.sequence import render_sequence  # noqa: E402
 
 
 def make_data(work: Path) -> tuple[Path, tuple[Path, Path]]:
@@ -34,7 +39,8 @@ def make_data(work: Path) -> tuple[Path, tuple[Path, Path]]:
         base = load_preset(preset)
         if preset == "transition":
             base = override(base, "trajectory", transition_frames=2, n_frames=8)
-        render_sequence(apply_overrides(base, frames=8, resolution=(160, 128), spp=4, seed=104), data / f"{preset}_s104", progress=False)
+        scene = committed(apply_overrides(base, frames=8, resolution=(160, 128), spp=4, seed=104))
+        render_sequence(scene, data / f"{preset}_s104", progress=False)
         names.append(f"{preset}_s104")
     folds = {"format": "colonorm-folds", "seed": 0, "test_per_fold": 3, "sequences": names,
              "folds": [{"fold": 0, "train": [], "test": names}]}

@@ -11,6 +11,9 @@
 3. Time of the light field and of L_init forward + backward at 256x320, B=4, 2 sources, 4 scales
    (median of repeated runs, torch on the CPU threads given).
 
+Seeds: the colons, camera paths and vessel textures are built at ``simset.COMMITTED_SEED_SCHEME``, the committed
+results' seed scheme.
+
 Writes OUT/lightfield.json, OUT/lightfield.md and OUT/lightfield_mu_mismatch.png.
 
     python benchmarks/lightfield.py --out benchmarks/results
@@ -24,6 +27,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -31,16 +35,19 @@ import numpy as np
 import torch
 import tyro
 
-from colonorm.files import atomic_write_text
-from colonorm.lightfield import lambertian_shading, light_field
-from colonorm.losses import InitLossWeights, init_loss, specular_mask
-from simlab.backend import versions
-from simlab.camera_config import CameraConfig
-from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene
-from simlab.render import Renderer
-from simlab.scene import Surface
-from simlab.sequence import git_revision
-from simlab.simulation import Simulation
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import committed  # noqa: E402
+
+from colonorm.files import atomic_write_text  # noqa: E402
+from colonorm.lightfield import lambertian_shading, light_field  # noqa: E402
+from colonorm.losses import InitLossWeights, init_loss, specular_mask  # noqa: E402
+from simlab.backend import versions  # noqa: E402
+from simlab.camera_config import CameraConfig  # noqa: E402
+from simlab.config import LightConfig, MaterialConfig, RenderConfig, load_scene  # noqa: E402
+from simlab.render import Renderer  # noqa: E402
+from simlab.scene import Surface, tissue_shape  # noqa: E402
+from simlab.sequence import git_revision  # noqa: E402
+from simlab.simulation import Simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MU_TRUE = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
@@ -54,7 +61,7 @@ def _torch(x, dtype=torch.float64):
 
 
 def shading_sweep(preset: str, frames: tuple[int, ...], size: tuple[int, int], spp: int) -> dict:
-    cfg = load_scene(ROOT / "scenes" / f"{preset}.toml")
+    cfg = committed(load_scene(ROOT / "scenes" / f"{preset}.toml"))
     sim = Simulation.from_config(cfg, camera=CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
     colon, traj, cam = sim.colon, sim.trajectory, sim.camera
     K = torch.tensor(cam.K, dtype=torch.float64)[None]
@@ -85,10 +92,11 @@ def shading_sweep(preset: str, frames: tuple[int, ...], size: tuple[int, int], s
 
 
 def specular_detection(preset: str, frames: tuple[int, ...], size: tuple[int, int], spp: int) -> dict:
-    cfg = load_scene(ROOT / "scenes" / f"{preset}.toml")
+    cfg = committed(load_scene(ROOT / "scenes" / f"{preset}.toml"))
     sim = Simulation.from_config(cfg, camera=CameraConfig(width=size[0], height=size[1], fov_deg=100.0))
     colon, traj, cam = sim.colon, sim.trajectory, sim.camera
-    r = Renderer(Surface.from_mesh(colon), cam, cfg.material, cfg.light, RenderConfig(spp=spp, max_depth=cfg.render.max_depth))
+    tissue = tissue_shape(Surface.from_mesh(colon), cfg.material, 0, seed_scheme=cfg.seed_scheme)  # Renderer's texture of seed 0
+    r = Renderer([tissue], cam, cfg.material, cfg.light, RenderConfig(spp=spp, max_depth=cfg.render.max_depth))
     tp = pos = fp = neg = 0
     frames = tuple(i for i in frames if i < len(traj.world_T_cam))
     for i in frames:

@@ -16,7 +16,9 @@ The same held-out colons and trajectories rendered with the light's mu in MU (0,
       held-out colons at that mu (NormDepth alone and ND init + 1xNR, mean Abs Rel over frames).
 Writes OUT/mu_sweep.{md,json} and OUT/mu_sweep.png. ``--parts`` runs a subset; the data set and the
 networks come from ``benchmarks/enface_vs_barrel.py``'s work folder (rendered and trained here when
-missing, at ``--size``).
+missing, at ``--size``). Seeds: renders, calibrations and trainings at ``simset.COMMITTED_SEED_SCHEME`` (the
+committed results' scheme; a re-rendered sequence keeps the scheme its meta.json records); (d)'s calibration is
+``simlab calibrate``'s (:func:`simlab.calibrate.calibrate_folder`, its default start) at that scheme.
 
     python benchmarks/mu_sweep.py --out benchmarks/results [--work out/enface_vs_barrel] [--light-mu 4]
 """
@@ -41,7 +43,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from enface_vs_barrel import SMALL, Size, train_all  # noqa: E402
 from lightfield import shading_sweep  # noqa: E402
-from simset import build  # noqa: E402
+from simset import build, committed  # noqa: E402
 
 from colonorm.files import atomic_write_text  # noqa: E402
 from colonorm.data import open_sequence  # noqa: E402
@@ -52,8 +54,7 @@ from colonorm.models.refine import refine  # noqa: E402
 from colonorm.train import load_checkpoint  # noqa: E402
 from colonorm.train_nr import TrainNRConfig, fit_nr, load_refiner  # noqa: E402
 from colonorm.data.folds import load_folds, write_folds  # noqa: E402
-from simlab.calibrate import CalibrationConfig, calibrate_sequence  # noqa: E402
-from simlab.cli import calibrate as simlab_calibrate  # noqa: E402
+from simlab.calibrate import CalibrationConfig, calibrate_folder, calibrate_sequence  # noqa: E402
 from simlab.config import override, scene_from_dict  # noqa: E402
 from simlab.sequence import render_sequence  # noqa: E402
 from simlab.sequence import git_revision  # noqa: E402
@@ -143,7 +144,7 @@ def light_paths(work: Path, size: Size, ckpts: dict, true_mu: float, calibration
     cal_dir = root / "calibration"
     t = time.perf_counter()
     if not (cal_dir / "calibration.json").is_file():  # `simlab calibrate SEQUENCE --out DIR --frames 0 1`, its default start
-        simlab_calibrate(root / barrel, cal_dir, frames=(0, 1), iterations=calibration_iterations, progress=False)
+        calibrate_folder(root / barrel, cal_dir, frames=(0, 1), config=committed(CalibrationConfig(iterations=calibration_iterations)))
     calibrate_s = time.perf_counter() - t
     cal = json.loads((cal_dir / "calibration.json").read_text())
     view = ViewConfig(resolution=(size.sim.width, size.sim.height))
@@ -180,7 +181,7 @@ def calibration_across_mu(work: Path, iterations: int) -> list[dict]:
     for mu in MU:
         seq = rerender(work, [barrel], mu) / barrel
         meta = json.loads((seq / "meta.json").read_text())
-        cfg = CalibrationConfig(init_mu=mu + 1.0, iterations=iterations)
+        cfg = committed(CalibrationConfig(init_mu=mu + 1.0, iterations=iterations))
         t = time.perf_counter()
         res, _ = calibrate_sequence(seq, frames=(0, 1), config=cfg)
         true_i = meta["light"]["intensity"]

@@ -10,7 +10,8 @@ encoder; ``'shared'`` is one 3x3 convolution on the depth decoder's full-resolut
     code on the held-out colons: Abs Rel (median-scaled) and the mean normal angle. The decoder's runs
     are precision.py's (run it first, with the same ``--work``, ``--steps`` and ``--seeds``).
 
-Writes OUT/normal_head.{json,md}. Resumable like precision.py.
+Writes OUT/normal_head.{json,md}. Resumable like precision.py. Seeds: the set is rendered and the networks trained at
+``simset.COMMITTED_SEED_SCHEME``, the committed results' scheme (as precision.py's).
 
     python benchmarks/normal_head.py --out benchmarks/results [--steps 300 --seeds 3]
 """
@@ -32,7 +33,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from precision import inference, interleaved  # noqa: E402
-from simset import SimSetConfig, build  # noqa: E402
+from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
 from colonorm.data.regrid import ViewConfig  # noqa: E402
@@ -71,7 +72,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/precisio
     """
     t0 = time.perf_counter()
     speed = inference_speed(rounds, per_round, threads)
-    sim = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=width, height=height, spp=8)
+    sim = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=width, height=height, spp=8, seed_scheme=COMMITTED_SEED_SCHEME)
     data = work / "data"
     build(data, sim, progress=False)
     folds = data / "folds.json"
@@ -84,7 +85,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/precisio
             if head == "shared":
                 cfg = preset_config("normdepth", data=(data,), folds=folds, out=run, width=width, height=height, batch_size=4,
                                   steps=steps, lr=2e-4, num_workers=0, val_every=steps, val_tuples=32, checkpoint_every=100,
-                                  threads=threads, seed=seed, model=ModelConfig(normal_head="shared"),
+                                  threads=threads, seed=seed, seed_scheme=sim.seed_scheme, model=ModelConfig(normal_head="shared"),
                                   resume=(run / "checkpoint.pt").is_file(), progress=False)
                 train_nd(cfg)
             elif not (run / "checkpoint.pt").is_file():

@@ -17,7 +17,8 @@ and L_init as InitLossWeights reads it) and changes only the fields listed.
 Reports the validation Abs Rel (held-out colons, median-scaled) during training, beside the score of a
 constant depth (what a collapsed network gets), the spread of the predicted depth and how far the
 predicted camera moves relative to the truth. Writes
-OUT/normdepth_coupling.{md,json} and a plot.
+OUT/normdepth_coupling.{md,json} and a plot. Seeds: the set is rendered and the networks trained at
+``simset.COMMITTED_SEED_SCHEME``, the committed results' scheme.
 
     python benchmarks/normdepth_coupling.py --out benchmarks/results [--steps 300]
     python benchmarks/normdepth_coupling.py --out benchmarks/results --picture-only   # the plot from the JSON
@@ -41,7 +42,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from simset import SimSetConfig, build  # noqa: E402
+from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
 
 from colonorm.data.dataset import FrameTupleDataset, TupleConfig  # noqa: E402
 from colonorm.data.regrid import ViewConfig  # noqa: E402
@@ -63,7 +64,7 @@ VARIANTS = {
 
 @dataclass(frozen=True)
 class Size:
-    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=128, height=96, spp=8)
+    sim: SimSetConfig = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=128, height=96, spp=8, seed_scheme=COMMITTED_SEED_SCHEME)
     steps: int = 300
     batch_size: int = 4
     lr: float = 2e-4
@@ -158,7 +159,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/normdept
         run = work / name.replace(" ", "_").replace(",", "").replace(">", "")
         cfg = preset_config(preset, data=(data,), folds=folds, out=run, width=size.sim.width, height=size.sim.height,
                             batch_size=size.batch_size, steps=size.steps, lr=size.lr, num_workers=0, val_every=max(size.steps // 6, 1),
-                            val_tuples=16, checkpoint_every=100, threads=threads,
+                            val_tuples=16, checkpoint_every=100, threads=threads, seed_scheme=size.sim.seed_scheme,
                             weights=dataclasses.replace(PRESET_DEFAULTS[preset][1], **flags), resume=(run / "checkpoint.pt").is_file())
         t = time.perf_counter()
         train_nd(cfg)

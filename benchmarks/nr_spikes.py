@@ -12,6 +12,9 @@ one refinement step) and that forward's Abs Rel; a step with a jump above
 each guard (median relative error after one scale factor, the lab test's oracle), so the guard's cost
 on correct normals is beside its effect.
 
+Seeds: the colon and its camera path are built at ``simset.COMMITTED_SEED_SCHEME``, the committed results' seed
+scheme (the lab test builds them at the default scheme, so its frame is another colon's).
+
 Writes ``OUT/nr_spikes.json`` (every step of every run) and ``OUT/nr_spikes.md``.
 
     python benchmarks/nr_spikes.py --out benchmarks/results [--seeds 0 1 2 3] [--eps 1e-3 0.05] [--steps 100]
@@ -24,6 +27,7 @@ import json
 import math
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -34,16 +38,19 @@ import scipy.ndimage as ndi
 import torch
 import tyro
 
-from colonorm.files import atomic_write_text
-from colonorm.integrate import integrate_normals
-from colonorm.losses import gt_loss, median_scale
-from colonorm.models.refine import SPIKE_FACTOR, NormalDepthRefiner, RefineConfig
-from simlab.camera_config import CameraConfig, make_camera
-from simlab.colon import ColonConfig, build_colon
-from simlab.config import LightConfig, MaterialConfig, RenderConfig
-from simlab.render import Renderer
-from simlab.scene import Surface
-from simlab.trajectory import TrajectoryConfig, make_trajectory
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import COMMITTED_SEED_SCHEME  # noqa: E402
+
+from colonorm.files import atomic_write_text  # noqa: E402
+from colonorm.integrate import integrate_normals  # noqa: E402
+from colonorm.losses import gt_loss, median_scale  # noqa: E402
+from colonorm.models.refine import SPIKE_FACTOR, NormalDepthRefiner, RefineConfig  # noqa: E402
+from simlab.camera_config import CameraConfig, make_camera  # noqa: E402
+from simlab.colon import ColonConfig, build_colon  # noqa: E402
+from simlab.config import LightConfig, MaterialConfig, RenderConfig  # noqa: E402
+from simlab.render import Renderer  # noqa: E402
+from simlab.scene import Surface  # noqa: E402
+from simlab.trajectory import TrajectoryConfig, make_trajectory  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -68,8 +75,9 @@ def to_torch(x, dtype=torch.float32):
 def colon_frame():
     """The lab test's rendered frame: ground truth, image and camera."""
     cam = make_camera(CameraConfig(width=96, height=80, fov_deg=90.0))
-    colon = build_colon(ColonConfig(length_mm=120.0, n_bends=1), seed=3)
-    traj = make_trajectory(TrajectoryConfig(kind="barrel", n_frames=8, start_mm=20.0, speed_mm_per_frame=2.0), colon, seed=3)
+    colon = build_colon(ColonConfig(length_mm=120.0, n_bends=1), seed=3, seed_scheme=COMMITTED_SEED_SCHEME)
+    traj = make_trajectory(TrajectoryConfig(kind="barrel", n_frames=8, start_mm=20.0, speed_mm_per_frame=2.0), colon, seed=3,
+                           seed_scheme=COMMITTED_SEED_SCHEME)
     material = MaterialConfig(model="diffuse", albedo=(0.7, 0.4, 0.35), vessel_density=0.0)
     r = Renderer(Surface.from_mesh(colon), cam, material, LightConfig(mu=2.0, intensity=1000.0), RenderConfig(spp=16, max_depth=2))
     r.set_pose(traj.world_T_cam[2])

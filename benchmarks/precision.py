@@ -12,6 +12,8 @@
     difference (bfloat16 - float32, same seed) beside the seed std. Runs are resumable: rerun the same
     command (``--skip-speed`` to go straight to the training) and finished runs are reused.
 
+Seeds: the set is rendered and the networks trained at ``simset.COMMITTED_SEED_SCHEME``, the committed results' scheme.
+
 Writes OUT/precision.{json,md}.
 
     python benchmarks/precision.py --out benchmarks/results [--steps 300 --seeds 3 --threads 2]
@@ -35,7 +37,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from simset import SimSetConfig, build  # noqa: E402
+from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
 
 from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E402
 from colonorm.losses import InitLossWeights  # noqa: E402
@@ -205,7 +207,7 @@ def speed(rounds: int, per_round: int, threads: int) -> dict:
 
 
 def learning(work: Path, steps: int, seeds: int, threads: int, width: int, height: int) -> dict:
-    sim = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=width, height=height, spp=8)
+    sim = SimSetConfig(train_seeds=3, test_seeds=1, frames=24, width=width, height=height, spp=8, seed_scheme=COMMITTED_SEED_SCHEME)
     data = work / "data"
     build(data, sim, progress=True)
     folds = data / "folds.json"
@@ -217,7 +219,7 @@ def learning(work: Path, steps: int, seeds: int, threads: int, width: int, heigh
                 run = work / "runs" / name
                 cfg = preset_config(preset, data=(data,), folds=folds, out=run, width=width, height=height, batch_size=4,
                                   steps=steps, lr=2e-4, num_workers=0, val_every=steps, val_tuples=32, checkpoint_every=100,
-                                  threads=threads, seed=seed, amp=amp, amp_cpu=amp, channels_last=amp,
+                                  threads=threads, seed=seed, seed_scheme=sim.seed_scheme, amp=amp, amp_cpu=amp, channels_last=amp,
                                   resume=(run / "checkpoint.pt").is_file(), progress=False)
                 t = time.perf_counter()
                 train_nd(cfg)

@@ -13,6 +13,7 @@ writes it, rounded through the C3VD uint16 encoding) and the true poses are fuse
 
 Fusion timing is repeated with torch's default intra-op threads and with one thread (a small shared
 machine is faster with one), interleaved, ``repeats`` times each; frame times are medians over all runs. Writes ``OUT/recon.json`` and ``OUT/recon.md``.
+Seeds: the scenes are built at ``simset.COMMITTED_SEED_SCHEME``, the committed results' seed scheme (:func:`scene`).
 
     python benchmarks/recon.py --out benchmarks/results [--frames 60] [--voxels 0.5 1 2]
 """
@@ -25,6 +26,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -32,21 +34,29 @@ import numpy as np
 import torch
 import tyro
 
-from colonorm.files import atomic_write_text
-from simlab.backend import versions as simlab_versions
-from simlab.config import apply_overrides, load_scene, to_dict
-from simlab.sequence import git_revision
-from simlab.simulation import Simulation
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import committed  # noqa: E402
 
-from colonorm.evaluate import versions as colonorm_versions
-from colonorm.metrics import ChamferConfig, CoverageConfig, align_and_chamfer, coverage, surface_distance
-from colonorm.recon import FusionConfig, fuse
+from colonorm.files import atomic_write_text  # noqa: E402
+from simlab.backend import versions as simlab_versions  # noqa: E402
+from simlab.config import apply_overrides, load_scene, to_dict  # noqa: E402
+from simlab.sequence import git_revision  # noqa: E402
+from simlab.simulation import Simulation  # noqa: E402
+
+from colonorm.evaluate import versions as colonorm_versions  # noqa: E402
+from colonorm.metrics import ChamferConfig, CoverageConfig, align_and_chamfer, coverage, surface_distance  # noqa: E402
+from colonorm.recon import FusionConfig, fuse  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def scene(preset: Path, frames: int, width: int, height: int):
+    """The scene config of ``preset`` at ``frames`` frames and ``width`` x ``height``, at the committed seed scheme."""
+    return committed(apply_overrides(load_scene(preset), frames=frames, resolution=(width, height)))
+
+
 def ground_truth(preset: Path, frames: int, width: int, height: int):
-    cfg = apply_overrides(load_scene(preset), frames=frames, resolution=(width, height))
+    cfg = scene(preset, frames, width, height)
     sim = Simulation.from_config(cfg)
     colon, traj, cam, r = sim.colon, sim.trajectory, sim.camera, sim.renderer
     depths, seen = [], np.zeros(len(colon.faces), dtype=np.int64)
@@ -133,8 +143,7 @@ def main(out: Path = Path("benchmarks/results"), presets: tuple[str, ...] = ("ba
                     "torch_threads_default": default_threads, "gpu": gpu},
         "versions": {**simlab_versions(), **colonorm_versions()},
         "git_revision": git_revision(),
-        "config": {p: to_dict(apply_overrides(load_scene(ROOT / "scenes" / f"{p}.toml"), frames=frames, resolution=(width, height)))
-                   for p in presets},
+        "config": {p: to_dict(scene(ROOT / "scenes" / f"{p}.toml", frames, width, height)) for p in presets},
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "recon.json", json.dumps(report, indent=2))

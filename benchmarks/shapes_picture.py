@@ -3,7 +3,8 @@
 Renders one frame of ``barrel`` twice at the same pose and seed (the preset as it is, then with
 ``--fluid.fill-mm 6 --bubbles.count 60 --mucus.film-variation 0.6``) and writes, side by side: the two
 RGB frames (as the 8-bit PNG stores them), the object-id mask of the second (colon, fluid, bubbles)
-and its ground-truth depth (the first surface hit).
+and its ground-truth depth (the first surface hit). Seeds: the scenes are built at ``simset.COMMITTED_SEED_SCHEME``, the
+committed picture's seed scheme.
 
     python benchmarks/shapes_picture.py --out benchmarks/results/shapes_barrel.png
 """
@@ -17,6 +18,8 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from simset import committed  # noqa: E402
 from colonorm.files import atomic_write_bytes  # noqa: E402
 from colonorm.layout import encode_color, png_bytes  # noqa: E402
 from simlab.config import apply_overrides, load_preset, override  # noqa: E402
@@ -41,7 +44,7 @@ def main(out: Path, frame: int = 30, resolution: tuple[int, int] = (320, 256), o
 
     if out.exists() and not overwrite:
         raise SystemExit(f"shapes_picture: error: {out}: exists; pass --overwrite to replace it")
-    base = apply_overrides(load_preset("barrel"), resolution=resolution)
+    base = committed(apply_overrides(load_preset("barrel"), resolution=resolution))
     extra = override(override(override(base, "fluid", fill_mm=6.0), "bubbles", count=60), "mucus", film_variation=0.6)
     tiles = []
     for cfg in (base, extra):

@@ -28,6 +28,17 @@ from simlab.sequence import render_sequence
 ROOT = Path(__file__).resolve().parent.parent
 PRESETS = ("barrel", "enface", "transition")
 
+COMMITTED_SEED_SCHEME = 1
+"""The seed scheme (:mod:`colonorm.layout.seeds`) the committed results of benchmarks/results/ were rendered and
+trained with: every benchmark whose numbers come from renders or trainings builds its scenes, calibrations and
+trainings at it (:func:`committed`), so that a rerun reproduces its committed numbers and resumes its work folder.
+A benchmark moves to scheme 2 when its results are rerun at scheme 2 and committed."""
+
+
+def committed(cfg):
+    """``cfg`` (a scene, calibration or training config) at :data:`COMMITTED_SEED_SCHEME`."""
+    return dataclasses.replace(cfg, seed_scheme=COMMITTED_SEED_SCHEME)
+
 
 @dataclass(frozen=True)
 class SimSetConfig:

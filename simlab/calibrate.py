@@ -540,3 +540,17 @@ def write_outputs(out, result: CalibrationResult, config: CalibrationConfig, sou
     return data
 
 
+def calibrate_folder(sequence: str | Path, out: str | Path, frames=(0,), downscale: int = 1,
+                     config: CalibrationConfig = CalibrationConfig(), overwrite: bool = False,
+                     progress: bool = False) -> tuple[CalibrationResult, dict]:
+    """``simlab calibrate``: :func:`calibrate_sequence` on ``frames`` of the sequence folder ``sequence``, then
+    OUT/calibration.json and OUT/calibration.png (:func:`write_outputs`) in the locked folder of :func:`open_output`,
+    the source recording the sequence, its frames and resolution and its meta.json light; (result, the JSON data)."""
+    with open_output(out, overwrite) as folder:
+        result, seq = calibrate_sequence(sequence, frames, downscale, config, progress=progress)
+        light = seq.meta.get("light", {})
+        source = {"sequence": str(sequence), "frames": list(seq.frames), "downscale": downscale,
+                  "resolution": [seq.renderer.camera.width, seq.renderer.camera.height]}
+        if "mu" in light and "intensity" in light:
+            source["true_light"] = {"mu": light["mu"], "intensity": light["intensity"], "profile": light.get("profile")}
+        return result, write_outputs(folder, result, config, source)

@@ -334,18 +334,11 @@ def calibrate(
         overwrite: Replace an existing OUT/calibration.json.
         progress: Show a progress bar.
     """
-    from simlab.calibrate import CalibrationConfig, calibrate_sequence, open_output, write_outputs
+    from simlab.calibrate import CalibrationConfig, calibrate_folder
 
     cfg = CalibrationConfig(iterations=iterations, lr=lr, lr_final=lr_final, init_mu=init_mu, init_intensity=init_intensity,
                             spp=spp, saturation=saturation, seed=seed, decorrelate=not plain_adam)
-    with open_output(out, overwrite) as folder:
-        result, seq = calibrate_sequence(sequence, frames, downscale, cfg, progress=progress)
-        light = seq.meta.get("light", {})
-        source = {"sequence": str(sequence), "frames": list(seq.frames), "downscale": downscale,
-                  "resolution": [seq.renderer.camera.width, seq.renderer.camera.height]}
-        if "mu" in light and "intensity" in light:
-            source["true_light"] = {"mu": light["mu"], "intensity": light["intensity"], "profile": light.get("profile")}
-        data = write_outputs(folder, result, cfg, source)
+    result, data = calibrate_folder(sequence, out, frames, downscale, cfg, overwrite, progress)
     line = (f"mu = {result.mu:.4f}, intensity = {result.intensity:.5g} (from mu {result.init_mu:g}, intensity {result.init_intensity:.5g}); "
             f"{iterations} iterations in {result.seconds:.1f} s ({1000 * result.seconds_per_iteration:.0f} ms each)")
     if "error" in data:
