@@ -78,7 +78,7 @@ from colonorm.files import (
 from colonorm.events import EventLog
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light
 from colonorm.losses import dfn_loss, gt_loss, median_scale, refined_normal_consistency
-from colonorm.models.refine import NormalDepthRefiner, RefineConfig, config_from_dict
+from colonorm.models.refine import NormalDepthRefiner, RefineConfig
 from colonorm.precision import FLOAT32, Precision, choose_precision
 from colonorm.run import (
     CHECKPOINT,
@@ -102,7 +102,7 @@ from colonorm.run import (
 )
 from colonorm.configs import DEPTH_UNITS, NRLossWeights, TrainNRConfig, config_to_dict  # noqa: F401  (defined there, torch-free)
 from colonorm.layout.seeds import LEGACY_SEED_SCHEME, SEED_SCHEME, seed_int
-from colonorm.config_io import TRAIN_NR_CONFIG_LEGACY, upgrade
+from colonorm.config_io import TRAIN_NR_CONFIG_LEGACY, refine_config_from_dict, upgrade
 from colonorm.models.io import LEGACY_LIGHT_SOURCE, load_refiner, load_refiner_file, recorded_light, refiner_bytes  # noqa: F401  (defined there)
 from colonorm.commands import train_nr  # noqa: F401  (the command; its work is fit_nr)
 
@@ -341,7 +341,7 @@ def _upgrade_run_config(saved: dict) -> dict:
             out["data"] = [root]
     if isinstance(saved.get("model"), dict):
         try:
-            model = config_from_dict(saved["model"])
+            model = refine_config_from_dict(saved["model"])
         except (TypeError, ValueError):
             return out
         out["model"] = config_to_dict(model)

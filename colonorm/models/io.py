@@ -15,13 +15,12 @@ from pathlib import Path
 import torch
 
 from colonorm.configs import TrainConfig
-from colonorm.config_io import config_from_dict
+from colonorm.config_io import config_from_dict, refine_config_from_dict
 from colonorm.files import CheckpointError, load_torch_file, torch_bytes
 from colonorm.layout.codecs import parse_json
 from colonorm.lightfield import LightModel
 from colonorm.models.normdepth import NormDepth
 from colonorm.models.refine import NormalDepthRefiner
-from colonorm.models.refine import config_from_dict as refine_config_from_dict
 
 
 CHECKPOINT = "checkpoint.pt"
@@ -75,7 +74,7 @@ def load_refiner_file(path: str | Path, device: str = "cpu") -> dict:
 def load_refiner(path: str | Path, device: str = "cpu") -> NormalDepthRefiner:
     """The :class:`NormalDepthRefiner` saved in ``model.pt`` (or ``checkpoint.pt``) by :func:`colonorm.train_nr.fit_nr`,
     with ``light`` the light it recorded (:func:`recorded_light`); config fields added since it was
-    saved take the values it was trained with (:data:`colonorm.models.refine.LEGACY_FIELDS`)."""
+    saved take the values it was trained with (:data:`colonorm.config_io.REFINER_MODEL_LEGACY`)."""
     ckpt = load_refiner_file(path, device)
     try:
         mcfg = refine_config_from_dict(ckpt["config"]["model"])

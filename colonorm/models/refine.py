@@ -75,10 +75,6 @@ from colonorm.integrate import FactorCache, depth_log_gradients, integrate_norma
 from colonorm.lightfield import LightModel, light_field
 from colonorm.precision import FLOAT32, Precision
 from colonorm.configs import INTEGRATORS, NORMAL_INPUTS, RefineConfig  # noqa: F401  (defined there, torch-free)
-from colonorm.config_io import REFINER_MODEL_LEGACY, refine_config_from_dict, upgrade
-
-
-LEGACY_FIELDS = REFINER_MODEL_LEGACY  # the fields added after the first NR models were saved (colonorm.config_io)
 
 SPIKE_FACTOR = 10.0
 """A refinement step whose depth leaves its input depth by more than this factor at some masked pixel
@@ -86,13 +82,6 @@ is an integration spike (:attr:`Refinement.jumps`; counted by train-nr). A healt
 well under 3x (the neural integrator cannot move it by more than ``exp(max_log_step)``)."""
 
 
-def upgrade_config_dict(d: dict) -> dict:
-    """A saved RefineConfig dict with the fields it predates filled in as those models behaved (lists as tuples)."""
-    return upgrade({k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, REFINER_MODEL_LEGACY)
-
-
-config_from_dict = refine_config_from_dict
-"""The :class:`RefineConfig` of a saved dict (:func:`upgrade_config_dict` first)."""
 
 
 @dataclass
@@ -510,5 +499,5 @@ class NormalDepthRefiner(nn.Module):
                       mask, depth, normals, self.cache, precision)
 
 
-__all__ = ["INTEGRATORS", "LEGACY_FIELDS", "SPIKE_FACTOR", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig",
-           "Refinement", "StepNets", "config_from_dict", "masked_mean", "refine", "scale_sizes", "upgrade_config_dict"]
+__all__ = ["INTEGRATORS", "SPIKE_FACTOR", "NeuralIntegrator", "NormalDepthRefiner", "NormalNet", "RefineConfig",
+           "Refinement", "StepNets", "masked_mean", "refine", "scale_sizes"]

@@ -22,7 +22,8 @@ from colonorm.data.regrid import ViewConfig
 from colonorm.files import CheckpointError
 from colonorm.geometry import resize_intrinsics
 from colonorm.lightfield import LightModel, LightModelError, calibration_fields, common_light, light_field, read_calibration
-from colonorm.models.refine import LEGACY_FIELDS, NormalDepthRefiner, RefineConfig
+from colonorm.config_io import REFINER_MODEL_LEGACY
+from colonorm.models.refine import NormalDepthRefiner, RefineConfig
 from colonorm.run import config_changes
 from colonorm.train_nr import (
     LEGACY_LIGHT_SOURCE,
@@ -279,8 +280,8 @@ def test_models_saved_before_the_record_load_with_the_light_they_had(tmp_path):
     its model config - mu 2.0 by default, or the mu it was given - and the same outputs as its networks."""
     torch.manual_seed(0)
     for mu in (2.0, 3.0):
-        net = NormalDepthRefiner(dataclasses.replace(SMALL, mu=mu, grazing_eps=LEGACY_FIELDS["grazing_eps"]))  # as they were
-        model_cfg = {k: v for k, v in dataclasses.asdict(net.cfg).items() if k not in LEGACY_FIELDS}
+        net = NormalDepthRefiner(dataclasses.replace(SMALL, mu=mu, grazing_eps=REFINER_MODEL_LEGACY["grazing_eps"]))  # as they were
+        model_cfg = {k: v for k, v in dataclasses.asdict(net.cfg).items() if k not in REFINER_MODEL_LEGACY}
         path = tmp_path / f"old{mu:g}" / "model.pt"
         path.parent.mkdir()
         torch.save({"version": 1, "model": net.state_dict(), "config": {"model": model_cfg, "init": "flat"}}, path)
@@ -309,10 +310,10 @@ def test_a_run_from_before_the_record_resumes_as_it_was(tmp_path):
     """Oracle: a saved config stripped of the light fields and the FastNFPS fields, upgraded, shows no
     change against the config of the same run today (so a resume goes on), while another light does."""
     # a run of before had the legacy value of every later model field (a run of today with another one is refused)
-    fit_nr(short_run(tmp_path, model=dataclasses.replace(SMALL, grazing_eps=LEGACY_FIELDS["grazing_eps"])), dataset=[item()])
+    fit_nr(short_run(tmp_path, model=dataclasses.replace(SMALL, grazing_eps=REFINER_MODEL_LEGACY["grazing_eps"])), dataset=[item()])
     now = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     old = {k: v for k, v in now.items() if k not in ("light", "light_model")}
-    old["model"] = {k: v for k, v in now["model"].items() if k not in LEGACY_FIELDS}
+    old["model"] = {k: v for k, v in now["model"].items() if k not in REFINER_MODEL_LEGACY}
     up = _upgrade_run_config(old)
     assert up["model"] == now["model"] and up["light_model"] == now["light_model"]
     assert config_changes(up, now, _RESUMABLE_CHANGES) == ""

@@ -18,14 +18,14 @@ import torch
 
 from colonorm.geometry import normals_from_depth, rays
 from colonorm.losses import dfn_loss
+from colonorm.config_io import REFINER_MODEL_LEGACY
+from colonorm.config_io import refine_config_from_dict as config_from_dict
 from colonorm.models.refine import (
-    LEGACY_FIELDS,
     NeuralIntegrator,
     NormalDepthRefiner,
     NormalNet,
     RefineConfig,
     StepNets,
-    config_from_dict,
     masked_mean,
     refine,
     scale_sizes,
@@ -347,11 +347,11 @@ def test_config_saved_before_the_fastnfps_fields_loads_as_it_behaved():
     import dataclasses
 
     old = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(RefineConfig(light_offset=(1.0, 0.0, 0.5))).items()
-           if k not in LEGACY_FIELDS}
+           if k not in REFINER_MODEL_LEGACY}
     cfg = config_from_dict(old)
     assert cfg == RefineConfig(light_offset=(1.0, 0.0, 0.5), grazing_eps=1e-3)
     assert not (cfg.detach_between_scales or cfg.separate_first_scale or cfg.detach_integration)
-    assert set(LEGACY_FIELDS) == {"detach_between_scales", "separate_first_scale", "detach_integration", "grazing_eps"}
+    assert set(REFINER_MODEL_LEGACY) == {"detach_between_scales", "separate_first_scale", "detach_integration", "grazing_eps"}
     assert cfg.grazing_eps == 1e-3  # the analytic integrator's guard those models were trained with
 
 
