@@ -102,6 +102,24 @@ FULL = Size(sim=SimSetConfig(train_seeds=12, test_seeds=3, frames=80, width=320,
             nd_steps=20000, nr_steps=(4000, 2000, 2000), batch_size=8, lr=1e-4)
 
 
+def nd_config(preset: str, data: Path, out: Path, size: Size, threads: int, seed: int):
+    """Table 1's training config of ``preset`` (a ``colonorm train-nd`` preset) for one seed, into OUT (resuming a
+    checkpoint there)."""
+    return preset_config(preset, data=(data,), folds=data / "folds.json", out=out, width=size.sim.width,
+                         height=size.sim.height, batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,
+                         val_every=max(size.nd_steps // 4, 1), val_tuples=16, checkpoint_every=100, threads=threads, seed=seed,
+                         seed_scheme=size.sim.seed_scheme, resume=(out / "checkpoint.pt").is_file())
+
+
+def nr_config(data: Path, out: Path, size: Size, normdepth: Path, seed: int, steps: tuple[int, int, int] | None = None):
+    """Table 1's NR training config (three phases of ``size.nr_steps``, or ``steps``) on the NormDepth checkpoint
+    ``normdepth``, into OUT (resuming)."""
+    view = ViewConfig(resolution=(size.sim.width, size.sim.height))
+    return TrainNRConfig(folds=data / "folds.json", data=(data,), out=out, tuples=TupleConfig(k=1, view=view),
+                         steps=size.nr_steps if steps is None else steps, batch_size=size.batch_size,
+                         init=f"normdepth:{normdepth}", checkpoint_every=50, seed=seed, seed_scheme=size.sim.seed_scheme, resume=True)
+
+
 def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
               presets: tuple[str, ...] = ND_PRESETS) -> tuple[dict[str, Path], dict[str, float]]:
     """Train the networks of ``presets`` (the three of Table 1; "normdepth" among them) and NR on NormDepth for
@@ -111,18 +129,13 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
     if "normdepth" not in presets:
         raise ValueError(f"presets: NR refines NormDepth, so 'normdepth' must be one of them, got {list(presets)}")
     ckpts, secs = {}, {}
-    folds = data / "folds.json"
     for preset in presets:
         out = work / "train" / preset
         if (out / "checkpoint.pt").is_file() and load_checkpoint(out / "checkpoint.pt")[2] >= size.nd_steps:
             ckpts[preset], secs[preset] = out / "checkpoint.pt", 0.0
             continue
-        cfg = preset_config(preset, data=(data,), folds=folds, out=out, width=size.sim.width, height=size.sim.height,
-                            batch_size=size.batch_size, steps=size.nd_steps, lr=size.lr, num_workers=0,
-                            val_every=max(size.nd_steps // 4, 1), val_tuples=16, checkpoint_every=100, threads=threads, seed=seed,
-                            seed_scheme=size.sim.seed_scheme, resume=(out / "checkpoint.pt").is_file())
         t = time.perf_counter()
-        train_nd(cfg)
+        train_nd(nd_config(preset, data, out, size, threads, seed))
         secs[preset] = time.perf_counter() - t
         print(f"seed {seed}, {preset}: trained in {secs[preset]:.0f} s", file=sys.stderr)
         ckpts[preset] = out / "checkpoint.pt"
@@ -130,12 +143,8 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
     if (out / "model.pt").is_file():  # written once, when the last phase is done
         ckpts["nr"], secs["nr"] = out / "model.pt", 0.0
         return ckpts, secs
-    view = ViewConfig(resolution=(size.sim.width, size.sim.height))
-    nr = TrainNRConfig(folds=folds, data=(data,), out=out, tuples=TupleConfig(k=1, view=view), steps=size.nr_steps,
-                       batch_size=size.batch_size, init=f"normdepth:{ckpts['normdepth']}", checkpoint_every=50, seed=seed,
-                       seed_scheme=size.sim.seed_scheme, resume=True)
     t = time.perf_counter()
-    fit_nr(nr)
+    fit_nr(nr_config(data, out, size, ckpts["normdepth"], seed))
     secs["nr"] = time.perf_counter() - t
     print(f"seed {seed}, NR: trained in {secs['nr']:.0f} s", file=sys.stderr)
     ckpts["nr"] = out / "model.pt"
@@ -143,15 +152,20 @@ def train_all(work: Path, data: Path, size: Size, threads: int, seed: int,
 
 
 @torch.no_grad()
-def predict_all(work: Path, data: Path, ckpts: dict[str, Path]) -> dict[str, Path]:
-    """Every method's depth for every test frame, as PRED/<sequence>/NNNN_depth.tiff (float32)."""
+def predict_all(work: Path, data: Path, ckpts: dict[str, Path], rows: tuple[str, ...] = (*ROWS, "ground truth")) -> dict[str, Path]:
+    """The depth of every method of ``rows`` (default: all of Table 1's and the ground truth) for every test frame,
+    as WORK/pred/<method>/<sequence>/NNNN_depth.tiff (float32); ``ckpts`` holds the networks they need."""
+    if unknown := [r for r in rows if r not in (*ROWS, "ground truth")]:
+        raise ValueError(f"rows: expected rows of {(*ROWS, 'ground truth')}, got {unknown}")
     folds = load_folds(data / "folds.json")
     tests = [s for f in range(folds.k) for s in folds.split(f, "test")]
-    nets = {p: load_checkpoint(ckpts[p])[0] for p in ND_PRESETS}
-    refiner = load_refiner(ckpts["nr"]).eval()
-    cfg = refiner.cfg
     variants = {"ND init + 1xNR": ("normdepth", 1), "ND init + 4xNR": ("normdepth", 4), "flat init + 4xNR": (None, 4)}
-    dirs = {name: work / "pred" / name.replace(" ", "_").replace("+", "plus") for name in (*ROWS, "ground truth")}
+    refined = [r for r in variants if r in rows]
+    needed = {p for p, r in zip(ND_PRESETS, ROWS[:3]) if r in rows} | {variants[r][0] for r in refined if variants[r][0]}
+    nets = {p: load_checkpoint(ckpts[p])[0] for p in ND_PRESETS if p in needed}
+    refiner = load_refiner(ckpts["nr"]).eval() if refined else None
+    cfg = refiner.cfg if refiner is not None else None
+    dirs = {name: work / "pred" / name.replace(" ", "_").replace("+", "plus") for name in rows}
     for seq_name in tests:
         seq = open_sequence(data / seq_name)
         view = View(seq.camera, ViewConfig(resolution=(seq.camera.width, seq.camera.height)))
@@ -165,13 +179,17 @@ def predict_all(work: Path, data: Path, ckpts: dict[str, Path]) -> dict[str, Pat
             frame = view.apply(seq.read_frame(i, gt=True))
             rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None]
             mask = torch.from_numpy(np.ascontiguousarray(frame.fov_mask))[None, None] if frame.fov_mask is not None else None
-            out = {"ground truth": frame.depth_mm}
+            out = {"ground truth": frame.depth_mm} if "ground truth" in rows else {}
             nd = {}
             for preset, row in zip(ND_PRESETS, ROWS[:3]):
+                if preset not in nets:
+                    continue
                 depth, normals = nets[preset].predict_depth(rgb, K)
                 nd[preset] = (depth[0], normals[0] if normals else None)
-                out[row] = depth[0][0, 0].numpy()
-            for row, (init, n) in variants.items():
+                if row in rows:
+                    out[row] = depth[0][0, 0].numpy()
+            for row in refined:
+                init, n = variants[row]
                 d0, n0 = nd[init] if init else (None, None)
                 r = refine(rgb, K, refiner.normal_net, refiner.integrator, dataclasses.replace(cfg, iterations=n),
                            mask=mask, depth=d0, normals=n0)
@@ -237,12 +255,13 @@ def verdict(ci: tuple[float, float]) -> str:
     return "holds" if ci[1] < 0 else "reversed" if ci[0] > 0 else "not resolved at this budget"
 
 
-def judge_claims(results: list[dict], n_boot: int, seed: int = 0) -> list[dict]:
-    """Every claim in every group: mean paired difference (A - B, Abs Rel), its bootstrap intervals and verdicts.
-    Frames that either method failed (no usable prediction) are left out of the pair and counted."""
+def judge_claims(results: list[dict], n_boot: int, seed: int = 0, claims: tuple = CLAIMS) -> list[dict]:
+    """Every claim of ``claims`` (default: Table 1's) in every group: mean paired difference (A - B, Abs Rel), its
+    bootstrap intervals and verdicts. Frames that either method failed (no usable prediction) are left out of the
+    pair and counted."""
     rng = np.random.default_rng(seed)
     out = []
-    for name, a, b in CLAIMS:
+    for name, a, b in claims:
         for group in GROUPS:
             diffs, keys = [], None
             for res in results:

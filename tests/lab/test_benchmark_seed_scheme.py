@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 import denoise  # noqa: E402
 import enface_vs_barrel  # noqa: E402
 import evaluation_page  # noqa: E402
+import learning_curve  # noqa: E402
 import lightfield  # noqa: E402
 import mu_sweep  # noqa: E402
 import normal_head  # noqa: E402
@@ -167,6 +168,16 @@ def test_table1_set_and_trainings_are_pinned(rec, tmp_path, monkeypatch):
     stub(monkeypatch, enface_vs_barrel, load_checkpoint=lambda path: (None, None, 10**9))
     rec.watch(enface_vs_barrel, "fit_nr")
     rec.run(enface_vs_barrel.train_all, tmp_path / "w", tmp_path / "data", enface_vs_barrel.SMALL, 1, seed=0)
+    assert [n for n, _ in rec.seen] == ["train_nd", "fit_nr"] and rec.unpinned() == []
+
+
+def test_learning_curve_trainings_are_pinned(rec, tmp_path, monkeypatch):
+    args = (tmp_path / "w", tmp_path / "data", enface_vs_barrel.SMALL, (250,), 1, 0)
+    rec.watch(learning_curve, "train_nd")
+    rec.run(learning_curve.run_seed, *args)
+    stub(monkeypatch, learning_curve, advance=lambda cfg, budget, snapshot: snapshot)  # the trajectory is done: on to NR
+    rec.watch(learning_curve, "fit_nr")
+    rec.run(learning_curve.run_seed, *args)
     assert [n for n, _ in rec.seen] == ["train_nd", "fit_nr"] and rec.unpinned() == []
 
 

@@ -25,6 +25,8 @@ NOT_REFERENCES = {
     **{(f, "benchmarks/results/enface_vs_barrel_frames.json"): "the per-frame Table 1 file the next run of "
        "benchmarks/enface_vs_barrel.py writes (the committed Table 1 predates it; the text says so)"
        for f in ("README.md", "BENCHMARKS.md", "benchmarks/enface_vs_barrel.py")},
+    **{(f, "benchmarks/results/learning_curve_frames.json"): "the per-frame learning-curve file the first run of "
+       "benchmarks/learning_curve.py writes (BENCHMARKS.md says it has not run yet)" for f in ("BENCHMARKS.md", "benchmarks/learning_curve.py")},
 }
 """(file, reference) pairs that name no file on purpose (None: every reference of that file), with the reason."""
 REFERENCE = re.compile(
