@@ -15,7 +15,9 @@ steps (torch.profiler) gives the operators that take the time, and the convoluti
 The convolutions' achieved rate: the floating-point operations of every convolution of one step (counted from
 the layers' shapes: 2 Cout Cin/groups kh kw Hout Wout per image forward, twice that backward for the input and
 the weight gradients) over the time the profile puts in the convolution operators, against this CPU's own
-float32 matrix-multiply rate (torch.mm of 2048 x 2048 matrices, same threads, same run).
+float32 matrix-multiply rate (torch.mm of 2048 x 2048 matrices, same threads, same run). Last, the inference
+work (convolution GFLOP) and time in float32 at 320x256 of Monodepth2, NormDepth and 1xNR alone, as
+``benchmarks/speed.py`` times them.
 
     python benchmarks/step_profile.py --out benchmarks/results [--preset normdepth] [--rounds 5] [--threads 2]
 """
@@ -37,7 +39,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import machine  # noqa: E402
-from precision import _K, interleaved  # noqa: E402
+from precision import _K, inference, interleaved  # noqa: E402
 from simset import committed  # noqa: E402
 
 from colonorm.files import atomic_write_text, git_revision, versions  # noqa: E402
@@ -96,8 +98,9 @@ def inference_flops(h: int = 256, w: int = 320) -> dict[str, float]:
     return out
 
 
-def matmul_rate(threads: int, n: int = 2048, repeats: int = 5) -> float:
-    """This CPU's float32 matrix-multiply rate, GFLOP/s (median of ``repeats`` products of two n x n matrices)."""
+def matmul_rate(threads: int, n: int = 2048, repeats: int = 10) -> tuple[float, float]:
+    """This CPU's float32 matrix-multiply rate, GFLOP/s: (median, best) of ``repeats`` products of two n x n matrices
+    (the best is the nearer estimate of the limit on a machine that others share)."""
     torch.set_num_threads(threads)
     a, b = torch.rand(n, n), torch.rand(n, n)
     torch.mm(a, b)
@@ -106,7 +109,7 @@ def matmul_rate(threads: int, n: int = 2048, repeats: int = 5) -> float:
         t = time.perf_counter()
         torch.mm(a, b)
         times.append(time.perf_counter() - t)
-    return 2.0 * n**3 / statistics.median(times) / 1e9
+    return 2.0 * n**3 / statistics.median(times) / 1e9, 2.0 * n**3 / min(times) / 1e9
 
 
 def _leaves(t):
@@ -183,7 +186,7 @@ def _loader(root: Path):
     return lambda: default_collate([ds[i] for i in range(1, 5)])
 
 
-def profile_step(step, steps: int = 3) -> tuple[list[dict], float]:
+def profile_step(step, steps: int = 5) -> tuple[list[dict], float]:
     """Operators of ``steps`` whole steps by self CPU time (the top 12), and the time in convolution operators (s per step)."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -220,13 +223,18 @@ def main(out: Path = Path("benchmarks/results"), preset: str = "normdepth", roun
         top, conv_s = profile_step(stages["whole step"])
         weights = preset_config(preset).weights
         fwd = conv_flops(model, lambda: batch_loss(model, batch, weights, (-1, 1), FLOAT32)[0].total.backward())
-    rate = matmul_rate(threads)
+    rate, best = matmul_rate(threads)
     inf = inference_flops()
+    runs = {kind: inference(kind, FLOAT32, 256, 320) for kind in ("Monodepth2", "NormDepth", "ND + 1xNR")}
+    for fn in runs.values():
+        fn()
+    inf_s, _ = interleaved(runs, 2 * rounds, 5)
     conv_gflop = 3.0 * sum(fwd.values()) / 1e9  # forward, and twice that backward (input and weight gradients)
     res = {"preset": preset, "size": {"width": W, "height": H, "batch": B, "sources": S}, "threads": threads, "rounds": rounds,
            "per_round": per_round, "median_s": med, "all_s": allt, "profile_top": top, "conv_s_per_step": conv_s,
            "conv_gflop_per_step": conv_gflop, "conv_forward_gflop_by_part": {k: v / 1e9 for k, v in fwd.items()},
-           "conv_gflops_achieved": conv_gflop / conv_s if conv_s else None, "matmul_gflops": rate, "inference_conv_gflop_256x320": inf,
+           "conv_gflops_achieved": conv_gflop / conv_s if conv_s else None, "matmul_gflops": rate, "matmul_gflops_best": best, "inference_conv_gflop_256x320": inf,
+           "inference_s_256x320": inf_s,
            "machine": machine.describe(), "versions": versions(), "git": git_revision()}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / f"step_profile_{preset}.json", json.dumps(res, indent=2))
@@ -244,11 +252,16 @@ def markdown(res: dict) -> str:
           f"`python benchmarks/step_profile.py --preset {res['preset']} --threads {res['threads']}`. Machine: "
           f"{machine.one_line(res['machine'])}; float32, {res['threads']} threads, {res['size']['width']}x{res['size']['height']}, "
           f"batch {res['size']['batch']}, {res['size']['sources']} sources; medians of {res['rounds']} interleaved rounds of "
-          f"{res['per_round']} calls.", "", "| part | ms | share of the whole step |", "|---|---|---|",
-          f"| whole step | {whole * 1e3:.0f} | 100 % |"]
+          f"{res['per_round']} calls. GFLOP/s: the part's convolution work (forward, and twice that backward) over its "
+          "whole time, every operator included.", "", "| part | ms | share of the whole step | GFLOP/s |", "|---|---|---|---|",
+          f"| whole step | {whole * 1e3:.0f} | 100 % | {res['conv_gflop_per_step'] / whole:.0f} |"]
+    fwd = res["conv_forward_gflop_by_part"]
+    nets = {"depth encoder": ("encoder",), "depth decoder": ("depth_decoder",), "normal decoder": ("normal_decoder",),
+            "pose encoder": ("pose_encoder", "pose_decoder")}
     for k in alone:
-        md.append(f"| {k} | {med[k] * 1e3:.0f} | {med[k] / whole:.0%} |")
-    md.append(f"| sum of the parts above | {sum(med[k] for k in alone) * 1e3:.0f} | {sum(med[k] for k in alone) / whole:.0%} |")
+        work = next((3.0 * sum(fwd.get(n, 0.0) for n in v) for key, v in nets.items() if k.startswith(key)), None)
+        md.append(f"| {k} | {med[k] * 1e3:.0f} | {med[k] / whole:.0%} | {f'{work / med[k]:.0f}' if work else '-'} |")
+    md.append(f"| sum of the parts above | {sum(med[k] for k in alone) * 1e3:.0f} | {sum(med[k] for k in alone) / whole:.0%} | - |")
     lo = med["L_init (every term on)"]
     md += ["", "Marginal cost of each L_init term (L_init minus L_init without it, forward + backward):", "",
            "| term | ms |", "|---|---|"]
@@ -261,13 +274,22 @@ def markdown(res: dict) -> str:
            + ", ".join(f"{k} {v:.2f}" for k, v in res["conv_forward_gflop_by_part"].items())
            + f"), {res['conv_s_per_step'] * 1e3:.0f} ms per step in the convolution operators: "
            + (f"{ach:.0f} GFLOP/s achieved" if ach else "no convolution time recorded")
-           + f", against {res['matmul_gflops']:.0f} GFLOP/s for a float32 2048 x 2048 matrix product on the same threads"
-           + (f" ({ach / res['matmul_gflops']:.0%} of it)." if ach else ".")]
+           + f", against {res['matmul_gflops']:.0f} GFLOP/s (median; best {res['matmul_gflops_best']:.0f}) for a float32 "
+           "2048 x 2048 matrix product on the same threads"
+           + (f" ({ach / res['matmul_gflops']:.0%} of the median, {ach / res['matmul_gflops_best']:.0%} of the best)." if ach else "."),
+           "", f"At the best matrix-product rate for all of its convolution work and nothing else, the step would take "
+           f"{res['conv_gflop_per_step'] / res['matmul_gflops_best'] * 1e3:.0f} ms "
+           f"({whole / (res['conv_gflop_per_step'] / res['matmul_gflops_best']):.2f}x less than now)."]
     inf = res["inference_conv_gflop_256x320"]
     md += ["", f"Inference at 320x256, batch 1, convolution GFLOP per frame: Monodepth2 {inf['Monodepth2']:.2f}, NormDepth "
            f"{inf['NormDepth']:.2f} (ratio {inf['NormDepth'] / inf['Monodepth2']:.2f}), 1xNR alone {inf['1xNR']:.2f} "
            f"(1xNR / NormDepth {inf['1xNR'] / inf['NormDepth']:.2f}): at an equal rate for every convolution, these are the "
            "time ratios the networks' work sets."]
+    t = res["inference_s_256x320"]
+    nr = t["ND + 1xNR"] - t["NormDepth"]
+    md += [f"Measured in float32 in the same run (medians of {2 * res['rounds']} interleaved rounds of 5 frames): Monodepth2 "
+           f"{t['Monodepth2'] * 1e3:.0f} ms, NormDepth {t['NormDepth'] * 1e3:.0f} ms (ratio {t['NormDepth'] / t['Monodepth2']:.2f}), "
+           f"1xNR alone {nr * 1e3:.0f} ms (ND + 1xNR minus NormDepth; 1xNR / NormDepth {nr / t['NormDepth']:.2f})."]
     return "\n".join(md)
 
 
