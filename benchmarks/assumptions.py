@@ -519,9 +519,10 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
 
 
 def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], Predictor], seeds: int, frame_step: int,
-                  n_boot: int, store: FrameScores) -> list[dict]:
+                  n_boot: int, store: FrameScores, raw: dict | None = None) -> list[dict]:
     """Part (c): every level's re-rendered test colons scored with every seed's networks (scores already in ``store``
-    are reused; the networks are loaded only for a missing one)."""
+    are reused; the networks are loaded only for a missing one). ``raw``, when given, receives each nuisance's
+    scores as ``raw[name][level][seed][sequence][method][frame]`` (part (d) reads seed 0's)."""
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
@@ -541,6 +542,8 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
                 per_seed.append(per_seq)
             scores.append(per_seed)
         tables.append(nuisance_table(nu, scores, n_boot))
+        if raw is not None:
+            raw[nu.name] = scores
     return tables
 
 
@@ -554,10 +557,12 @@ def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
 
 
 def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, threads: int, ideal: Callable[[], Predictor],
-                   n_boot: int, frame_step: int, store: FrameScores) -> list[dict]:
+                   n_boot: int, frame_step: int, store: FrameScores, tested: dict | None = None) -> list[dict]:
     """Part (d): for each nuisance in ``names``, NormDepth and NR (seed 0) trained on the training colons rendered at
     its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal renders
-    (``ideal()`` loads those); the renders and the training happen only for scores missing from ``store``."""
+    (``ideal()`` loads those); the renders and the training happen only for scores missing from ``store``.
+    ``tested`` (part (c)'s ``raw`` scores) adds the loss to recover: seed 0 trained ideal, at the level against
+    the trained level, and the share of it that training with the nuisance takes back (:func:`recovered_share`)."""
     by_name = {nu.name: nu for nu in NUISANCES}
     train, tests = _test_split(data, "train"), _test_split(data)
     configs = _configs(data, train + tests)
@@ -594,15 +599,33 @@ def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, thread
                 compute = lambda: cache.get(local, lambda: score_folder(rendered() / q, predictor(), frame_step))  # noqa: E731
                 per_seq[q] = store.get(store.key("d", by_name[name], lv, arm, q, frame_step), key, compute)
             scores[arm] = [per_seq]
-        row = {"nuisance": name, "level": lv.label, "train_s": trained.get("secs"), "abs_rel": {}, "recovered": {}}
+        row = {"nuisance": name, "level": lv.label, "train_s": trained.get("secs"), "abs_rel": {}, "recovered": {},
+               "loss": {}, "recovered_share": {}}
+        if tested is not None:
+            nu = by_name[name]
+            scores["tested ideal"] = [tested[name][nu.trained][0]]
+            at_level = [tested[name][nu.levels.index(lv)][0]]
         for m in METHODS:
             for arm in scores:
                 vals = [x for q in scores[arm][0].values() for x in q.get(m, {}).values()]
-                row["abs_rel"][f"{m}, trained {arm}"] = float(np.mean(vals)) if vals else None
+                row["abs_rel"][f"{m}, trained {arm}" if arm != "tested ideal" else f"{m}, trained ideal, tested ideal"] = (
+                    float(np.mean(vals)) if vals else None)
             row["recovered"][m] = compare(scores["with it"], scores["ideal"], m, m, n_boot)
+            if tested is not None:
+                row["loss"][m] = compare(at_level, scores["tested ideal"], m, m, n_boot)
+                row["recovered_share"][m] = recovered_share(row["loss"][m], row["recovered"][m])
         rows.append(row)
         print(f"(d) {name}: {row['abs_rel']}", file=sys.stderr)
     return rows
+
+
+def recovered_share(loss: dict | None, recovered: dict | None) -> float | None:
+    """The share of a test-time loss (``loss``: Abs Rel at the nuisance minus at the trained level, trained ideal) that
+    training with the nuisance takes back (``recovered``: trained with it minus trained ideal, both at the nuisance):
+    1 all of it, 0 none, above 1 better than without the nuisance. None unless the loss is resolved (interval above 0)."""
+    if loss is None or recovered is None or loss["ci95"][0] <= 0:
+        return None
+    return -recovered["mean_diff"] / loss["mean_diff"]
 
 
 def _seeds(n: int) -> str:
@@ -669,14 +692,23 @@ def report(result: dict) -> str:
         md += ["", "![change in Abs Rel per nuisance, level and method](assumptions.png)", ""]
     train = result.get("train")
     if train:
-        md += ["## (d) Train with it", "", "NormDepth and NR (seed 0) trained on the training colons rendered at the nuisance's "
-               "strongest level, tested on its test renders beside the seed-0 networks trained on the ideal renders "
-               "(change: trained with it minus trained ideal).", "",
-               "| nuisance | level | method | trained ideal | trained with it | change |", "|---|---|---|---|---|---|"]
+        md += ["## (d) Train with it", "", "Monodepth2, NormDepth and NR (seed 0) trained on the training colons rendered at the "
+               "nuisance's strongest level, tested on its test renders beside the seed-0 networks trained on the ideal renders. "
+               "Loss: seed 0 trained ideal, Abs Rel at the level minus at the trained level (part (c)'s seed 0). Change: trained "
+               "with it minus trained ideal, both at the level, with its 95 % interval over sequences. Recovered: the share of "
+               "the loss the change takes back (1: all of it; shown where the loss is resolved).", "",
+               "| nuisance | level | method | trained ideal, tested ideal | trained ideal | trained with it | loss | change | recovered |",
+               "|---|---|---|---|---|---|---|---|---|"]
+
+        def num(v):
+            return "-" if v is None else f"{v:.4f}"
         for r in train:
             for m in METHODS:
-                md.append(f"| {r['nuisance']} | {r['level']} | {m} | {r['abs_rel'].get(f'{m}, trained ideal') or float('nan'):.4f} | "
-                          f"{r['abs_rel'].get(f'{m}, trained with it') or float('nan'):.4f} | {_fmt_change(r['recovered'][m])} |")
+                share = r.get("recovered_share", {}).get(m)
+                md.append(f"| {r['nuisance']} | {r['level']} | {m} | {num(r['abs_rel'].get(f'{m}, trained ideal, tested ideal'))} | "
+                          f"{num(r['abs_rel'].get(f'{m}, trained ideal'))} | {num(r['abs_rel'].get(f'{m}, trained with it'))} | "
+                          f"{_fmt_change(r.get('loss', {}).get(m))} | {_fmt_change(r['recovered'][m])} | "
+                          f"{'-' if share is None else f'{share:.0%}'} |")
         md.append("")
     return "\n".join(md)
 
@@ -823,11 +855,12 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     if "test" in parts:
         store = FrameScores(out / "assumptions_frames.json", size)
         networks = Networks(work, data, size, threads)
-        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store)
+        raw: dict = {}
+        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store, raw)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
         if "train" in parts:
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
-                                             bootstrap, frame_step, store)
+                                             bootstrap, frame_step, store, raw)
         result["frames_git"] = store.revisions()
         if store.rescored:
             print(f"{store.rescored} committed scores were rendered from another scene config: scored again", file=sys.stderr)
