@@ -33,8 +33,6 @@ import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
 import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -45,6 +43,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import enface_vs_barrel as evb  # noqa: E402
+import machine  # noqa: E402
 from simset import build  # noqa: E402
 
 from colonorm.configs import EvalSettings  # noqa: E402
@@ -227,8 +226,8 @@ def report(records: dict, n_boot: int) -> tuple[dict, str]:
     nr_steps = ", ".join(f"{b}: {info['nr_steps'][str(b)]}" for b in bs)
     md = ["# Learning curve: Table 1's main rows over training budgets", "",
           f"Command: `python benchmarks/learning_curve.py --out {info.get('out', 'benchmarks/results')} --budgets "
-          f"{' '.join(map(str, bs))} --seeds {records['seeds']}{' --full' if info.get('full') else ''}`. Machine: {info['machine']['cpu']}, {info['machine']['cpu_count']} "
-          f"CPUs, torch {info['threads']} threads, CUDA {info['machine']['cuda']}.", "",
+          f"{' '.join(map(str, bs))} --seeds {records['seeds']}{' --full' if info.get('full') else ''}`. Machine: {machine.one_line(info['machine'])}, "
+          f"torch {info['threads']} threads, CUDA {info['machine']['cuda']}.", "",
           f"Budgets are the steps of Monodepth2 and NormDepth: Table 1's run ({info['table1_steps']} steps, rate x"
           f"{info['lr_gamma']} at {info['lr_decay_at']:g} of them) stopped at each budget up to {info['table1_steps']} and extended "
           "by resume beyond, at the rate it ended with. NR is trained on each budget's NormDepth with Table 1's phase steps "
@@ -324,16 +323,6 @@ def write_report(out: Path, records: dict, bootstrap: int | None = None) -> str:
     return md
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), budgets: tuple[int, ...] = BUDGETS,
          seeds: int = 3, threads: int = 2, bootstrap: int = 5000, only_seeds: tuple[int, ...] = (),
          report_from: Path | None = None, full: bool = False, size: evb.Size = evb.SMALL) -> None:
@@ -387,7 +376,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
             "nr_steps": {str(b): list(nr_steps_at(b, size)) for b in budgets}, "seeds": seeds, "threads": threads,
             "bootstrap": bootstrap, "simset": sim_info, "same_as_table1": {k: n["same_as_table1"] for k, n in notes.items() if n["same_as_table1"]},
             "seconds": {k: n["seconds"] for k, n in notes.items()}, "total_s": time.perf_counter() - t0, "out": str(out),
-            "machine": {"cpu": cpu_name(), "cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()}}
+            "machine": {**machine.describe(), "cuda": torch.cuda.is_available()}}
     records = write_records(out, curve_records(per_seed, budgets, json.loads(json.dumps(info, default=str))))
     print(write_report(out, records))
 

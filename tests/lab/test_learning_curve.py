@@ -96,7 +96,7 @@ def _results(budget: int, seeds: int = 2) -> list[dict]:
 def _info() -> dict:
     return {"table1_steps": 500, "lr_decay_at": 0.75, "lr_gamma": 0.1, "nr_steps": {"250": [75, 38, 38], "1000": [300, 150, 150]},
             "threads": 1, "bootstrap": 100, "out": "benchmarks/results", "same_as_table1": {},
-            "machine": {"cpu": "test CPU", "cpu_count": 2, "platform": "test", "cuda": False}}
+            "machine": {"model": "test CPU", "units": ["AVX2"], "cpu_count": 2, "platform": "test", "cuda": False}}
 
 
 def test_the_report_judges_each_budget_and_says_which_verdicts_change(tmp_path):
