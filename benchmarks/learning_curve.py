@@ -89,8 +89,11 @@ def advance(cfg, budget: int, snapshot: Path) -> Path:
     if at > budget:
         raise ValueError(f"{cfg.out}: the run is at step {at}, past the budget {budget} whose snapshot {snapshot} is missing; "
                          f"budgets are reached in ascending order (remove {cfg.out} to train the curve afresh)")
+    base = cfg.steps
+    if at < base < budget:  # Table 1's run first, so that the extension keeps its schedule
+        train_nd(dataclasses.replace(cfg, resume=ckpt.is_file()))
+        at = base
     if at < budget:
-        base = cfg.steps
         train_nd(dataclasses.replace(cfg, steps=max(base, budget), stop_after=budget - at if budget < base else None,
                                      resume=ckpt.is_file()))
     snapshot.parent.mkdir(parents=True, exist_ok=True)
@@ -225,15 +228,14 @@ def report(records: dict, n_boot: int) -> tuple[dict, str]:
     head = " | ".join(str(b) for b in bs)
     nr_steps = ", ".join(f"{b}: {info['nr_steps'][str(b)]}" for b in bs)
     md = ["# Learning curve: Table 1's main rows over training budgets", "",
-          f"Command: `python benchmarks/learning_curve.py --out {info.get('out', 'benchmarks/results')} --budgets "
+          f"Command: `python benchmarks/learning_curve.py --out {info.get('out', 'benchmarks/results')} --threads {info['threads']} --budgets "
           f"{' '.join(map(str, bs))} --seeds {records['seeds']}{' --full' if info.get('full') else ''}`. Machine: {machine.one_line(info['machine'])}, "
           f"torch {info['threads']} threads, CUDA {info['machine']['cuda']}.", "",
           f"Budgets are the steps of Monodepth2 and NormDepth: Table 1's run ({info['table1_steps']} steps, rate x"
           f"{info['lr_gamma']} at {info['lr_decay_at']:g} of them) stopped at each budget up to {info['table1_steps']} and extended "
           "by resume beyond, at the rate it ended with. NR is trained on each budget's NormDepth with Table 1's phase steps "
           f"scaled by the budget ({nr_steps}). Held-out test colons, Abs Rel "
-          "after median scaling, no fusion. The Table 1-sized networks are Table 1's, bit for bit: "
-          f"{info.get('same_as_table1') or 'not checked (no Table 1 run in the work folder)'}.", "",
+          f"after median scaling, no fusion. {table1_check(info)}", "",
           "## Abs Rel per method (mean +- standard deviation over seeds)", "",
           f"| method | frames | {head} |", "|---|---|" + "---|" * len(bs)]
     for m in records["methods"]:
@@ -262,6 +264,19 @@ def report(records: dict, n_boot: int) -> tuple[dict, str]:
             "claims": {str(b): claims[b] for b in bs}, "verdict_changes": verdict_changes(claims),
             "verdict_changes_sequences": seq_changes}
     return data, "\n".join(md)
+
+
+def table1_check(info: dict) -> str:
+    """The report's sentence on whether the curve's networks at Table 1's budget are Table 1's own, bit for bit."""
+    checks = info.get("same_as_table1") or {}
+    if not checks:
+        return (f"Whether the {info['table1_steps']}-step networks are Table 1's was not checked (no Table 1 run in the work "
+                "folder, or Table 1's budget is not among the budgets).")
+    pairs = [f"seed {k} {preset}" for k, per in sorted(checks.items()) for preset, same in sorted(per.items()) if not same]
+    if not pairs:
+        return f"The {info['table1_steps']}-step networks are Table 1's, bit for bit (checked for seeds {', '.join(sorted(checks))})."
+    return (f"The {info['table1_steps']}-step networks differ from Table 1's for {', '.join(pairs)} (another thread count "
+            "or library build rounds differently; the schedule and data are Table 1's).")
 
 
 def plot(data: dict, path: Path) -> None:

@@ -15,7 +15,9 @@ steps (torch.profiler) gives the operators that take the time, and the convoluti
 The convolutions' achieved rate: the floating-point operations of every convolution of one step (counted from
 the layers' shapes: 2 Cout Cin/groups kh kw Hout Wout per image forward, twice that backward for the input and
 the weight gradients) over the time the profile puts in the convolution operators, against this CPU's own
-float32 matrix-multiply rate (torch.mm of 2048 x 2048 matrices, same threads, same run). Last, the inference
+float32 matrix-multiply rate (torch.mm of 2048 x 2048 matrices, same threads, same run). Two small errors, both
+under 2 %: SSIM's box filter (a depthwise ``F.conv2d``, no module) adds its time but not its work, and the first
+layers' backward is counted with an input gradient they do not need. Last, the inference
 work (convolution GFLOP) and time in float32 at 320x256 of Monodepth2, NormDepth and 1xNR alone, as
 ``benchmarks/speed.py`` times them.
 

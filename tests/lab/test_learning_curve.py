@@ -66,6 +66,10 @@ def test_budgets_are_snapshots_of_one_run_that_keeps_its_schedule(tmp_path):
     lr = {r["step"]: r["lr"] for r in read_log(cfg.out / "log.jsonl") if "lr" in r}
     assert sorted(lr) == list(range(1, 7))
     assert lr[1] == cfg.lr and all(lr[s] == pytest.approx(cfg.lr * cfg.lr_gamma, rel=1e-12) for s in range(2, 7))
+    # a first budget above Table 1's trains Table 1's run first: the same trajectory as through 1 and 3, bit for bit
+    direct = lc.advance(config(plane, tmp_path / "direct", **kw), 6, tmp_path / "direct_6.pt")
+    assert lc.same_weights(direct, snaps[6])
+    assert [r["lr"] for r in read_log(tmp_path / "direct" / "log.jsonl") if "lr" in r] == [lr[s] for s in range(1, 7)]
     # a kept snapshot is returned as it is; a budget the run is past, without its snapshot, is refused
     mtime = snaps[1].stat().st_mtime_ns
     assert lc.advance(cfg, 1, snaps[1]) == snaps[1] and snaps[1].stat().st_mtime_ns == mtime
@@ -130,6 +134,15 @@ def test_the_report_judges_each_budget_and_says_which_verdicts_change(tmp_path):
     assert "| NormDepth | all | 0.210 +- 0.071 | 0.250 +- 0.071 |" in md and "transition" not in md
 
 
+def test_the_table1_check_is_worded_from_its_result():
+    info = {"table1_steps": 500, "same_as_table1": {}}
+    assert lc.table1_check(info).startswith("Whether the 500-step networks are Table 1's was not checked")
+    info["same_as_table1"] = {"0": {"monodepth2": True, "normdepth": True}, "1": {"monodepth2": True, "normdepth": False}}
+    assert lc.table1_check(info).startswith("The 500-step networks differ from Table 1's for seed 1 normdepth (")
+    info["same_as_table1"]["1"]["normdepth"] = True
+    assert lc.table1_check(info) == "The 500-step networks are Table 1's, bit for bit (checked for seeds 0, 1)."
+
+
 def test_a_curve_that_agrees_everywhere_says_so():
     same = {b: [{"claim": "NormDepth < Monodepth2", "group": "all", "verdict": "not resolved at this budget"}] for b in (250, 500)}
     assert lc.verdict_changes(same) == []
@@ -152,7 +165,7 @@ def test_predict_all_refuses_a_row_it_does_not_know(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_tiny_curve_runs_end_to_end_and_resumes(tmp_path):
+def test_a_tiny_curve_runs_end_to_end_and_resumes(tmp_path, monkeypatch):
     """Render, train, predict, score and report at a tiny size; a second run finds everything done and trains nothing."""
     from simset import SimSetConfig
 
@@ -166,6 +179,8 @@ def test_a_tiny_curve_runs_end_to_end_and_resumes(tmp_path):
     assert snaps == ["monodepth2.pt"] * 3 + ["normdepth.pt"] * 3
     assert lc.training_to_go(tmp_path / "work", size, range(1), (1, 2, 3)) == {"monodepth2": 0, "normdepth": 0, "nr": 0, "evaluations": 0}
     before = json.loads((tmp_path / "out" / "learning_curve_frames.json").read_text())
-    lc.main(**args)  # the same scores: nothing retrained (the trajectory's checkpoints are where they were)
+    for name in ("train_nd", "fit_nr"):  # a second run finds everything done: it must train nothing
+        monkeypatch.setattr(lc, name, lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained again")))
+    lc.main(**args)
     again = json.loads((tmp_path / "out" / "learning_curve_frames.json").read_text())
     assert again["frames"] == before["frames"] and len(before["frames"]) == 3 * 3 * 3 * 8
