@@ -21,8 +21,9 @@ For every level:
       paired (same seed, sequence and frame), with a bootstrap 95 % interval that resamples seeds and whole
       sequences; and per level whether NR's gain over NormDepth (and NormDepth's over Monodepth2) holds;
   (d) ``train`` (train with it): for the two nuisances whose strongest level raised ND init + 1xNR's Abs Rel
-      most in (c), NormDepth and NR trained again (seed 0) on the training colons rendered at that level,
-      then tested as in (c) beside the seed-0 networks trained on the ideal renders.
+      most in (c), Monodepth2, NormDepth and NR trained again (seed 0) on the training colons rendered at that
+      level, then tested as in (c) beside the seed-0 networks trained on the ideal renders, which are also scored
+      at the trained level: the loss to recover and the share taken back come from one set of networks.
 
 Writes OUT/assumptions.{json,md}, OUT/assumptions.png ((c): nuisance x level x method, the change in Abs Rel
 with its interval) and OUT/assumptions_model.png ((a) and (b)). Everything is cached under WORK/atlas/
@@ -519,10 +520,9 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
 
 
 def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], Predictor], seeds: int, frame_step: int,
-                  n_boot: int, store: FrameScores, raw: dict | None = None) -> list[dict]:
+                  n_boot: int, store: FrameScores) -> list[dict]:
     """Part (c): every level's re-rendered test colons scored with every seed's networks (scores already in ``store``
-    are reused; the networks are loaded only for a missing one). ``raw``, when given, receives each nuisance's
-    scores as ``raw[name][level][seed][sequence][method][frame]`` (part (d) reads seed 0's)."""
+    are reused; the networks are loaded only for a missing one)."""
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
@@ -542,8 +542,6 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
                 per_seed.append(per_seq)
             scores.append(per_seed)
         tables.append(nuisance_table(nu, scores, n_boot))
-        if raw is not None:
-            raw[nu.name] = scores
     return tables
 
 
@@ -557,20 +555,23 @@ def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
 
 
 def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, threads: int, ideal: Callable[[], Predictor],
-                   n_boot: int, frame_step: int, store: FrameScores, tested: dict | None = None) -> list[dict]:
-    """Part (d): for each nuisance in ``names``, NormDepth and NR (seed 0) trained on the training colons rendered at
-    its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal renders
-    (``ideal()`` loads those); the renders and the training happen only for scores missing from ``store``.
-    ``tested`` (part (c)'s ``raw`` scores) adds the loss to recover: seed 0 trained ideal, at the level against
-    the trained level, and the share of it that training with the nuisance takes back (:func:`recovered_share`)."""
+                   n_boot: int, frame_step: int, store: FrameScores) -> list[dict]:
+    """Part (d): for each nuisance in ``names``, Monodepth2, NormDepth and NR (seed 0) trained on the training colons
+    rendered at its strongest level, and tested on its test renders beside the seed-0 networks trained on the ideal
+    renders (``ideal()`` loads those). The same ideal networks are also scored at the trained level, so the loss to
+    recover (at the level minus at the trained level) and the share that training with the nuisance takes back
+    (:func:`recovered_share`) come from one set of networks: part (c)'s committed scores may come from an earlier
+    training of the same configuration. Renders and trainings happen only for scores missing from ``store``."""
     by_name = {nu.name: nu for nu in NUISANCES}
     train, tests = _test_split(data, "train"), _test_split(data)
     configs = _configs(data, train + tests)
     cache = Cache(atlas / "cache")
     rows = []
     for name in names:
+        nu = by_name[name]
         # the strongest level that training reads as it always does (a level read otherwise is a test-time reading)
-        lv = [lv for lv in by_name[name].levels if not lv.reading][-1]
+        lv = [lv for lv in nu.levels if not lv.reading][-1]
+        base = nu.levels[nu.trained]
         key = config_key(apply_level(configs[train[0]], lv))
         root = atlas / "train" / key
         trained: dict[str, object] = {}
@@ -592,28 +593,30 @@ def run_train_part(names: list[str], data: Path, atlas: Path, size: Size, thread
             return trained["predict"]
 
         scores = {}
-        for arm, predictor in (("ideal", ideal), ("with it", with_it)):
+        # (arm, networks, level, the scene config an entry is kept under, the test folder)
+        arms = (("ideal", ideal, lv, lambda q: key, lambda q: rendered() / q),
+                ("with it", with_it, lv, lambda q: key, lambda q: rendered() / q),
+                ("tested ideal", ideal, base, lambda q: config_key(apply_level(configs[q], base)),
+                 lambda q: render_level(apply_level(configs[q], base), atlas / "renders", q)))
+        for arm, predictor, at, config, folder in arms:
             per_seq = {}
             for q in tests:
-                local = f"d_{key}_{arm}_{q}_step{frame_step}"
-                compute = lambda: cache.get(local, lambda: score_folder(rendered() / q, predictor(), frame_step))  # noqa: E731
-                per_seq[q] = store.get(store.key("d", by_name[name], lv, arm, q, frame_step), key, compute)
+                local = f"d_{key}_{arm}_{q}_step{frame_step}" if at is lv else f"d_{key}_{arm}_{config(q)}_step{frame_step}"
+                compute = lambda: cache.get(local, lambda: score_folder(folder(q), predictor(), frame_step,  # noqa: E731
+                                                                        dict(at.reading)))
+                who = "ideal" if arm == "tested ideal" else arm  # the ideal networks at the trained level
+                per_seq[q] = store.get(store.key("d", nu, at, who, q, frame_step), config(q), compute)
             scores[arm] = [per_seq]
         row = {"nuisance": name, "level": lv.label, "train_s": trained.get("secs"), "abs_rel": {}, "recovered": {},
                "loss": {}, "recovered_share": {}}
-        if tested is not None:
-            nu = by_name[name]
-            scores["tested ideal"] = [tested[name][nu.trained][0]]
-            at_level = [tested[name][nu.levels.index(lv)][0]]
         for m in METHODS:
             for arm in scores:
                 vals = [x for q in scores[arm][0].values() for x in q.get(m, {}).values()]
                 row["abs_rel"][f"{m}, trained {arm}" if arm != "tested ideal" else f"{m}, trained ideal, tested ideal"] = (
                     float(np.mean(vals)) if vals else None)
             row["recovered"][m] = compare(scores["with it"], scores["ideal"], m, m, n_boot)
-            if tested is not None:
-                row["loss"][m] = compare(at_level, scores["tested ideal"], m, m, n_boot)
-                row["recovered_share"][m] = recovered_share(row["loss"][m], row["recovered"][m])
+            row["loss"][m] = compare(scores["ideal"], scores["tested ideal"], m, m, n_boot)
+            row["recovered_share"][m] = recovered_share(row["loss"][m], row["recovered"][m])
         rows.append(row)
         print(f"(d) {name}: {row['abs_rel']}", file=sys.stderr)
     return rows
@@ -694,7 +697,8 @@ def report(result: dict) -> str:
     if train:
         md += ["## (d) Train with it", "", "Monodepth2, NormDepth and NR (seed 0) trained on the training colons rendered at the "
                "nuisance's strongest level, tested on its test renders beside the seed-0 networks trained on the ideal renders. "
-               "Loss: seed 0 trained ideal, Abs Rel at the level minus at the trained level (part (c)'s seed 0). Change: trained "
+               "Loss: the same ideal networks, Abs Rel at the level minus at the trained level (scored here, not read from (c), whose "
+               "committed scores may come from an earlier training of the same configuration). Change: trained "
                "with it minus trained ideal, both at the level, with its 95 % interval over sequences. Recovered: the share of "
                "the loss the change takes back (1: all of it; shown where the loss is resolved).", "",
                "| nuisance | level | method | trained ideal, tested ideal | trained ideal | trained with it | loss | change | recovered |",
@@ -855,12 +859,11 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     if "test" in parts:
         store = FrameScores(out / "assumptions_frames.json", size)
         networks = Networks(work, data, size, threads)
-        raw: dict = {}
-        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store, raw)
+        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
         if "train" in parts:
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
-                                             bootstrap, frame_step, store, raw)
+                                             bootstrap, frame_step, store)
         result["frames_git"] = store.revisions()
         if store.rescored:
             print(f"{store.rescored} committed scores were rendered from another scene config: scored again", file=sys.stderr)

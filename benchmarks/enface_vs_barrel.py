@@ -26,11 +26,13 @@ the renders of the set and every training: the committed numbers (and the networ
 an existing work folder resumes only with the scheme it began with. Scheme 2 would render other colons and
 camera paths and draw other data orders, i.e. another experiment.
 
-The report is rebuilt from committed numbers alone: a run also writes OUT/enface_vs_barrel_frames.json
+The report is rebuilt from committed numbers alone: every seed adds its rows to OUT/enface_vs_barrel_frames.json
 (:func:`frame_records`: the Abs Rel of every test frame per method x seed x sequence, each sequence's Chamfer
 distance, each evaluation's overall RMSE and Chamfer, the run's settings and seed 0's table), and the report
 of a run is the one ``--report-from`` builds from that file (:func:`report_from_records`), so the two are the
-same text and numbers. Each row carries the training budget (``nd_steps``), so files of several budgets can
+same text and numbers. A seed whose rows the file holds is not run again, so seeds can be run on different days
+and machines (``--only-seeds``, committing the file between); the report names each seed's machine, threads and
+training precision. Each row carries the training budget (``nd_steps``), so files of several budgets can
 be judged one budget at a time (``--budget``).
 
     python benchmarks/enface_vs_barrel.py --out benchmarks/results [--work out/enface_vs_barrel] [--seeds 3] [--full]
@@ -42,9 +44,9 @@ from __future__ import annotations
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
 import dataclasses
+import fcntl
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -56,9 +58,11 @@ import tyro
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import machine  # noqa: E402
 from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
 
 from colonorm.files import atomic_write_text, atomic_write_tiff  # noqa: E402
+from colonorm.files.provenance import git_revision  # noqa: E402
 from colonorm.data import open_sequence  # noqa: E402
 from colonorm.data.folds import load_folds  # noqa: E402
 from colonorm.data.regrid import View, ViewConfig  # noqa: E402
@@ -319,12 +323,16 @@ FRAME_COLUMNS = ("budget", "method", "seed", "sequence", "frame", "view_type", "
 """Columns of a per-frame record (``abs_rel`` None for a failed frame; frames without usable ground truth are left out)."""
 
 
-def frame_records(results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str) -> dict:
+def frame_records(results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str,
+                  seeds: list[int] | None = None) -> dict:
     """The compact, committed form of a run: every scored or failed test frame of every method in every seed's
-    evaluation (``results[k]`` is seed k's), each sequence's Chamfer distance, each evaluation's overall RMSE and
-    Chamfer (the table's columns), the run's ``info`` and seed 0's table1.md. JSON-able."""
+    evaluation (``results[i]`` is seed ``seeds[i]``'s; default seed i), each sequence's Chamfer distance, each
+    evaluation's overall RMSE and Chamfer (the table's columns), the run's ``info`` and seed 0's table1.md. JSON-able."""
     rows, sequences, overall = [], [], []
-    for k, res in enumerate(results):
+    seeds = list(range(len(results))) if seeds is None else list(seeds)
+    if len(seeds) != len(results):
+        raise ValueError(f"seeds: expected one seed index per result, got {seeds} for {len(results)} results")
+    for k, res in zip(seeds, results):
         for m in names:
             meth = res["methods"][m]
             for seq, r in sorted(meth["sequences"].items()):
@@ -335,7 +343,7 @@ def frame_records(results: list[dict], names: tuple[str, ...], budget: int, info
                                      None if f.get("failed") else float(d["abs_rel"]), bool(f.get("failed"))])
                 sequences.append([budget, m, k, seq, r.get("fold"), r.get("chamfer_mm")])
             overall.append([budget, m, k, meth["overall"]["depth"]["rmse_mm"]["mean"], meth["overall"]["chamfer_mm"]["mean"]])
-    return {"format": FRAMES_FORMAT, "version": 1, "methods": list(names), "seeds": len(results), "columns": list(FRAME_COLUMNS),
+    return {"format": FRAMES_FORMAT, "version": 1, "methods": list(names), "seeds": len(set(seeds)), "columns": list(FRAME_COLUMNS),
             "frames": rows, "sequence_columns": ["budget", "method", "seed", "sequence", "fold", "chamfer_mm"], "sequences": sequences,
             "overall_columns": ["budget", "method", "seed", "rmse_mm", "chamfer_mm"], "overall": overall,
             "info": info, "table1_seed0": table1_seed0}
@@ -364,6 +372,68 @@ def budgets(records: dict) -> list[int]:
     return sorted({r[0] for r in records["frames"]})
 
 
+def seeds_in(records: dict) -> list[int]:
+    """The seeds whose rows a file of :func:`frame_records` holds."""
+    return sorted({int(r[2]) for r in records["frames"]} | {int(r[2]) for r in records["overall"]})
+
+
+def write_frame_records(path: Path, records: dict) -> dict:
+    """``records`` to ``path``, one frame per line; the records as read back."""
+    head = json.dumps({k: v for k, v in records.items() if k != "frames"}, separators=(",", ":"), default=str)
+    text = head[:-1] + ',"frames":[\n' + ",\n".join(json.dumps(r, separators=(",", ":")) for r in records["frames"]) + "\n]}\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, text)
+    return json.loads(text)
+
+
+SEED_KEYED_INFO = ("runs", "checkpoints", "seconds", "same_as_table1")
+"""Keys of a file's ``info`` that hold one entry per seed (str(seed) -> value), merged seed by seed (as are
+``times.train_s`` and ``times.evaluate_s``)."""
+
+
+def same_experiment(path: Path, old: dict, new: dict) -> None:
+    """Refuse to merge ``new`` rows into the file ``path`` (holding ``old``) when they are of another experiment."""
+    for field, a, b in (("methods", old["methods"], new["methods"]), ("info.size", old["info"].get("size"), new["info"].get("size")),
+                        ("info.full", old["info"].get("full"), new["info"].get("full"))):
+        if json.dumps(a, sort_keys=True, default=str) != json.dumps(b, sort_keys=True, default=str):
+            raise ValueError(f"{path}: {field}: the file holds another experiment ({a} here, {b} in this run); "
+                             "choose another --out or move the file")
+
+
+def merge_frame_records(path: Path, records: dict) -> dict:
+    """Add the rows of ``records`` (one or more seeds' :func:`frame_records`) to the per-frame file ``path``, replacing
+    the rows of those seeds and creating the file when absent; returns the merged records as read back. This is how
+    seeds run in several processes, or on several machines with the file committed between, make one file. Locked
+    (``flock`` on the folder) for the read-modify-write, so processes of several seeds can share it; a file of
+    another experiment (:func:`same_experiment`) is refused, not replaced."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        if not path.is_file():
+            return write_frame_records(path, records)
+        old = read_frame_records(path)
+        same_experiment(path, old, records)
+        new_seeds = set(seeds_in(records))
+        merged = {**old, **{k: v for k, v in records.items() if k not in ("frames", "sequences", "overall", "info", "table1_seed0")}}
+        for key in ("frames", "sequences", "overall"):
+            merged[key] = [r for r in old[key] if int(r[2]) not in new_seeds] + records[key]
+        info = {**old["info"], **records["info"]}
+        for key in SEED_KEYED_INFO:
+            if key in old["info"] or key in records["info"]:
+                info[key] = {**old["info"].get(key, {}), **records["info"].get(key, {})}
+        old_t, new_t = old["info"].get("times", {}), records["info"].get("times", {})
+        info["times"] = {**old_t, **new_t, **{k: {**old_t.get(k, {}), **new_t.get(k, {})} for k in ("train_s", "evaluate_s")}}
+        if 0 not in new_seeds:  # seed 0's pictures and table stay those of the run that scored seed 0
+            info["pictures"] = old["info"].get("pictures", {})
+        merged["info"] = info
+        merged["table1_seed0"] = records["table1_seed0"] if 0 in new_seeds else old["table1_seed0"]
+        merged["seeds"] = len(seeds_in(merged))
+        return write_frame_records(path, merged)
+    finally:
+        os.close(fd)
+
+
 def results_from_records(records: dict, budget: int | None = None) -> list[dict]:
     """Per seed, the part of an evaluation result that :func:`judge_claims` and :func:`summarise` read, rebuilt from
     :func:`frame_records` (``budget``: that budget's rows; None: the file's only budget)."""
@@ -374,7 +444,12 @@ def results_from_records(records: dict, budget: int | None = None) -> list[dict]
         budget = have[0]
     elif budget not in have:
         raise ValueError(f"budget: {budget} is not in the file (it holds {have})")
-    results = [{"methods": {m: {"sequences": {}, "overall": {}} for m in records["methods"]}} for _ in range(records["seeds"])]
+    present = seeds_in(records)
+    if present != list(range(len(present))):
+        want = list(range(max(present) + 1))
+        raise ValueError(f"seeds: the file holds seeds {present}; a report needs seeds {want[0]}..{want[-1]}: run the "
+                         f"missing ones with --only-seeds {' '.join(str(k) for k in want if k not in present)}")
+    results = [{"methods": {m: {"sequences": {}, "overall": {}} for m in records["methods"]}} for _ in present]
     for b, m, k, seq, fold, ch in records["sequences"]:
         if b == budget:
             results[k]["methods"][m]["sequences"][seq] = {"fold": fold, "chamfer_mm": ch, "frames": []}
@@ -412,16 +487,19 @@ def write_report(out: Path, records: dict, bootstrap: int | None = None, budget:
     return md
 
 
-def finish(out: Path, results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str) -> str:
-    """A run's last stage: OUT/enface_vs_barrel_frames.json (:func:`frame_records`, one frame per line), then the
-    report built from that file's content as read back (so ``--report-from`` rebuilds it exactly); the Markdown."""
-    records = frame_records(results, names, budget, json.loads(json.dumps(info, default=str)), table1_seed0)
-    rows = records.pop("frames")
-    head = json.dumps(records, separators=(",", ":"), default=str)
-    text = head[:-1] + ',"frames":[\n' + ",\n".join(json.dumps(r, separators=(",", ":")) for r in rows) + "\n]}\n"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "enface_vs_barrel_frames.json", text)
-    return write_report(out, json.loads(text))
+FRAMES_FILE = "enface_vs_barrel_frames.json"
+
+
+def finish(out: Path, results: list[dict], names: tuple[str, ...], budget: int, info: dict, table1_seed0: str,
+           seeds: list[int] | None = None) -> str | None:
+    """Seeds' last stage: their rows added to OUT/enface_vs_barrel_frames.json (:func:`frame_records`,
+    :func:`merge_frame_records`); once the file holds every seed of ``info["seeds"]``, the report built from its content
+    as read back (so ``--report-from`` rebuilds it exactly), whose Markdown is returned (None before)."""
+    records = frame_records(results, names, budget, json.loads(json.dumps(info, default=str)), table1_seed0, seeds)
+    merged = merge_frame_records(out / FRAMES_FILE, records)
+    if seeds_in(merged) != list(range(int(info["seeds"]))):
+        return None
+    return write_report(out, merged)
 
 
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), full: bool = False,
@@ -437,9 +515,11 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         seeds: Training seeds per row (0, 1, ...).
         threads: torch CPU threads.
         bootstrap: Bootstrap replicates of each interval.
-        resume: Continue what WORK holds (every stage skips what is complete); --no-resume refuses a WORK that holds runs.
-        only_seeds: Train, predict and evaluate only these seeds, and write no report: one process per seed runs
-            seeds in parallel (each with --threads 1); a last run without it (everything done) writes the report.
+        resume: Continue what WORK and OUT hold (every stage skips what is complete; a seed whose scores are in
+            OUT/enface_vs_barrel_frames.json is not run again); --no-resume refuses a WORK or OUT that holds runs.
+        only_seeds: Train, predict and evaluate only these seeds: each adds its scores to OUT/enface_vs_barrel_frames.json,
+            so one process per seed runs seeds in parallel (each with --threads 1), or one machine after another with
+            the file committed between; the run that completes the seeds writes the report.
         report_from: Rebuild the report from this per-frame file (OUT/enface_vs_barrel_frames.json of a run) alone, into OUT.
         budget: With --report-from, the training budget (ND steps) to report when the file holds several.
     """
@@ -449,46 +529,101 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         return
     if seeds < 1:
         raise ValueError(f"seeds: expected >= 1, got {seeds}")
-    if not resume and (work / "seed0").exists():
-        raise ValueError(f"{work}: holds earlier runs; pass --resume to continue them or choose another --work")
+    if any(k < 0 or k >= seeds for k in only_seeds):
+        raise ValueError(f"only_seeds: expected seeds in 0..{seeds - 1}, got {list(only_seeds)}")
+    if not resume and ((work / "seed0").exists() or (out / FRAMES_FILE).exists()):
+        raise ValueError(f"{work} or {out / FRAMES_FILE}: holds earlier runs; pass --resume to continue them or choose "
+                         "another --work and --out")
     size = FULL if full else size
+    frames_file = out / FRAMES_FILE
+    done = []
+    if frames_file.is_file():  # seeds scored earlier, perhaps on another machine (the file is committed)
+        earlier = read_frame_records(frames_file)
+        same_experiment(frames_file, earlier, {"methods": [*ROWS, "ground truth"], "info": {"size": dataclasses.asdict(size), "full": full}})
+        done = seeds_in(earlier)
+    todo = [k for k in (sorted(set(only_seeds)) or range(seeds)) if k not in done]
+    for k in sorted(set(only_seeds) or range(seeds)):
+        if k in done:
+            print(f"seed {k}: its scores are in {frames_file} (kept; move the file to score it again)", file=sys.stderr)
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    times = {"train_s": {}, "evaluate_s": {}}
     data = work / "data"
-    sim_info = build(data, size.sim, progress=True)
-    times["render_s"] = time.perf_counter() - t0
+    sim_info = build(data, size.sim, progress=True) if todo else None
+    render_s = time.perf_counter() - t0
     names = (*ROWS, "ground truth")
     # sparser surface samples than the library's defaults: the poorly trained small-size networks fuse large,
     # noisy surfaces whose nearest-neighbour queries dominate otherwise (the floor moves by < 0.05 mm)
     chamfer = ChamferConfig() if full else ChamferConfig(gt_points=30_000, density_per_mm2=4.0, max_target_points=300_000)
-    results, ckpts_all = [], {}
-    if any(k < 0 or k >= seeds for k in only_seeds):
-        raise ValueError(f"only_seeds: expected seeds in 0..{seeds - 1}, got {list(only_seeds)}")
-    for k in (sorted(set(only_seeds)) or range(seeds)):
+    md = None
+    for k in todo:
         run = work / f"seed{k}"
-        ckpts, secs = train_all(run, data, size, threads, seed=k)
-        times["train_s"][k] = secs
-        ckpts_all[k] = {n: str(v) for n, v in ckpts.items()}
-        dirs = predict_all(run, data, ckpts)
         t1 = time.perf_counter()
+        ckpts, secs = train_all(run, data, size, threads, seed=k)
+        dirs = predict_all(run, data, ckpts)
+        t2 = time.perf_counter()
         res = evaluate(data, data / "folds.json", tuple(dirs[n] for n in names), run / "eval", names=names,
                        settings=EvalSettings(chamfer=chamfer), poses="ground-truth", figures=(k == 0), progress=True)
-        times["evaluate_s"][k] = time.perf_counter() - t1
-        results.append(res)
-    times["total_s"] = time.perf_counter() - t0
-    if only_seeds:
-        print(f"seeds {sorted(set(only_seeds))} done in {times['total_s'] / 60:.1f} min; the same command without "
-              "--only-seeds writes the report once every seed is done", file=sys.stderr)
+        evaluate_s = time.perf_counter() - t2
+        pictures = copy_headline_pictures(run / "eval" / "figures", out) if k == 0 else {}
+        info = {"size": dataclasses.asdict(size), "full": full, "seeds": seeds, "threads": threads, "bootstrap": bootstrap,
+                "simset": sim_info, "machine": {**machine.describe(), "cuda": torch.cuda.is_available()},
+                "times": {"train_s": {str(k): secs}, "evaluate_s": {str(k): evaluate_s}, "render_s": render_s,
+                          "total_s": time.perf_counter() - t0},
+                "runs": {str(k): {"machine": {**machine.describe(), "cuda": torch.cuda.is_available()}, "threads": threads,
+                                  "precision": training_precision(run), "git": git_revision(),
+                                  "minutes": (time.perf_counter() - t1) / 60}},
+                "checkpoints": {str(k): {n: str(v) for n, v in ckpts.items()}}, "pictures": pictures, "out": str(out)}
+        table1_seed0 = (run / "eval" / "table1.md").read_text() if k == 0 else ""
+        md = finish(out, [res], names, size.nd_steps, info, table1_seed0, seeds=[k])
+        print(f"seed {k}: scores added to {frames_file}", file=sys.stderr)
+    present = seeds_in(read_frame_records(frames_file)) if frames_file.is_file() else []
+    missing = [k for k in range(seeds) if k not in present]
+    if missing:
+        print(f"{frames_file} holds seeds {present}; the report is written once seeds {missing} are scored too "
+              f"(--only-seeds {' '.join(map(str, missing))}, here or on another machine with the file)", file=sys.stderr)
         return
-    out.mkdir(parents=True, exist_ok=True)
-    pictures = copy_headline_pictures(work / "seed0" / "eval" / "figures", out)
-    info = {"size": dataclasses.asdict(size), "full": full, "seeds": seeds, "threads": threads, "bootstrap": bootstrap,
-            "simset": sim_info, "times": times, "checkpoints": ckpts_all,
-            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "cuda": torch.cuda.is_available()},
-            "evaluations": [str(work / f"seed{k}" / "eval" / "results.json") for k in range(seeds)], "pictures": pictures,
-            "out": str(out)}
-    print(finish(out, results, names, size.nd_steps, info, (work / "seed0" / "eval" / "table1.md").read_text()))
+    if md is None:  # every seed was scored earlier: the report from the file
+        md = write_report(out, read_frame_records(frames_file))
+    print(md)
+
+
+def training_precision(run: Path) -> dict[str, str]:
+    """``{network: its precision}`` of one seed's trainings (RUN/train/<network>/config.json, as each recorded it:
+    bfloat16 autocast on a CPU with bfloat16 units, float32 elsewhere or with --no-amp): the same experiment in
+    another precision is another set of networks, so the report names it."""
+    found = {}
+    for cfg in sorted((run / "train").glob("*/config.json")):
+        prec = json.loads(cfg.read_text()).get("precision") or {}
+        found[cfg.parent.name] = prec.get("networks", "not recorded")
+    return found
+
+
+def precision_line(precision: dict[str, str] | None) -> str:
+    """``networks trained in bfloat16`` (or each precision with its runs) for the report; older files record none."""
+    if not precision:
+        return "training precision not recorded"
+    kinds = sorted(set(precision.values()))
+    if len(kinds) == 1:
+        return f"networks trained in {kinds[0]}"
+    return "networks trained in " + "; ".join(f"{p} ({', '.join(r for r, q in precision.items() if q == p)})" for p in kinds)
+
+
+def runs_line(info: dict) -> str:
+    """Where each seed ran: its machine, threads and training precision (one line when every seed shares them)."""
+    runs = info.get("runs") or {"all": {"machine": info["machine"], "threads": info["threads"], "precision": info.get("precision")}}
+    texts: dict[str, list[str]] = {}
+    for k, r in sorted(runs.items()):
+        m = r["machine"]
+        texts.setdefault(f"{machine_line(m)}, {m['platform']}, CUDA {m['cuda']}, torch {r['threads']} threads; "
+                         f"{precision_line(r.get('precision'))}", []).append(k)
+    if len(texts) == 1:
+        return "Machine: " + next(iter(texts))
+    return "Machines: " + "; ".join(f"seed {', '.join(ks)}: {text}" for text, ks in texts.items())
+
+
+def machine_line(m: dict) -> str:
+    """The CPU model and vector units (:func:`machine.one_line`); older files name the CPU count only."""
+    return machine.one_line(m) if "model" in m else f"{m['cpu_count']} CPUs"
 
 
 def report(out: Path, info: dict, table: dict, claims: list[dict], pictures: dict, table1_seed0: str) -> str:
@@ -496,11 +631,11 @@ def report(out: Path, info: dict, table: dict, claims: list[dict], pictures: dic
     size = info["size"]
     t = info["times"]
     train_min = sum(sum(v.values()) for v in t["train_s"].values()) / 60
+    score_min = sum(t.get("evaluate_s", {}).values()) / 60
     md = ["# En face vs down-the-barrel (simulated, held-out colons)", "",
           f"Command: `python benchmarks/enface_vs_barrel.py --out {out} --seeds {info['seeds']}{' --full' if info['full'] else ''}`. "
-          f"Machine: {info['machine']['cpu_count']} CPUs, {info['machine']['platform']}, CUDA {info['machine']['cuda']}, torch "
-          f"{info['threads']} threads. Total {t['total_s'] / 60:.1f} min of this invocation (render {t['render_s'] / 60:.1f}; "
-          f"training of all seeds {train_min:.1f}, counted when it ran).", "",
+          f"{runs_line(info)}. Training {train_min:.1f} min and scoring {score_min:.1f} min over all seeds, counted when "
+          "they ran (a stage found done counts 0).", "",
           f"Data: {len(info['simset']['train'])} training and {len(info['simset']['test'])} test sequences "
           f"({size['sim']['frames']} frames, {size['sim']['width']}x{size['sim']['height']}, {size['sim']['spp']} spp; test colons "
           f"never seen in training). NormDepth / Monodepth2: {size['nd_steps']} steps, batch {size['batch_size']}, lr {size['lr']}, "

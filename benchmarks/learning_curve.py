@@ -44,6 +44,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import enface_vs_barrel as evb  # noqa: E402
 import machine  # noqa: E402
+from colonorm.files.provenance import git_revision  # noqa: E402
 from simset import build  # noqa: E402
 
 from colonorm.configs import EvalSettings  # noqa: E402
@@ -161,29 +162,40 @@ def run_seed(work: Path, data: Path, size: evb.Size, budgets: tuple[int, ...], t
     return results, notes
 
 
-def curve_records(per_seed: list[list[dict]], budgets: tuple[int, ...], info: dict) -> dict:
-    """The per-frame file of every budget (``per_seed[k][i]``: seed k's evaluation at ``budgets[i]``), in the format of
-    ``enface_vs_barrel.frame_records`` (one row per test frame, each carrying its budget)."""
+FRAMES_FILE = "learning_curve_frames.json"
+
+
+def seeds_done(path: Path, size: evb.Size, full: bool, budgets: tuple[int, ...]) -> list[int]:
+    """The seeds whose rows at every one of ``budgets`` the per-frame file ``path`` holds (perhaps from another
+    machine: the file is committed), so they are not run again. A file of another experiment is refused, and so is a
+    request that leaves out budgets the file holds for a seed still to run (its rows are replaced as a whole)."""
+    if not path.is_file():
+        return []
+    rec = evb.read_frame_records(path)
+    evb.same_experiment(path, rec, {"methods": list(ROWS), "info": {"size": dataclasses.asdict(size), "full": full}})
+    have: dict[int, set[int]] = {}
+    for r in rec["frames"]:
+        have.setdefault(int(r[2]), set()).add(int(r[0]))
+    done = [k for k, bs in sorted(have.items()) if set(budgets) <= bs]
+    for k, bs in sorted(have.items()):
+        if k not in done and bs - set(budgets):
+            raise ValueError(f"budgets: {path} holds budgets {sorted(bs)} for seed {k}; ask for them too "
+                             f"(--budgets {' '.join(map(str, sorted(bs | set(budgets))))}) so its rows are not lost")
+    return done
+
+
+def curve_records(per_seed: list[list[dict]], budgets: tuple[int, ...], info: dict, seeds: list[int] | None = None) -> dict:
+    """The per-frame file of every budget (``per_seed[j][i]``: seed ``seeds[j]``'s evaluation at ``budgets[i]``; default
+    seed j), in the format of ``enface_vs_barrel.frame_records`` (one row per test frame, each carrying its budget)."""
     merged = None
     for i, b in enumerate(sorted(budgets)):
-        rec = evb.frame_records([r[i] for r in per_seed], ROWS, b, info, "")
+        rec = evb.frame_records([r[i] for r in per_seed], ROWS, b, info, "", seeds)
         if merged is None:
             merged = rec
         else:
             for key in ("frames", "sequences", "overall"):
                 merged[key] += rec[key]
     return merged
-
-
-def write_records(out: Path, records: dict) -> dict:
-    """OUT/learning_curve_frames.json, one frame per line; the records as read back."""
-    rows = records.pop("frames")
-    head = json.dumps(records, separators=(",", ":"), default=str)
-    records["frames"] = rows
-    text = head[:-1] + ',"frames":[\n' + ",\n".join(json.dumps(r, separators=(",", ":")) for r in rows) + "\n]}\n"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "learning_curve_frames.json", text)
-    return json.loads(text)
 
 
 def judge_budgets(records: dict, n_boot: int) -> tuple[dict[int, dict], dict[int, list[dict]]]:
@@ -229,8 +241,7 @@ def report(records: dict, n_boot: int) -> tuple[dict, str]:
     nr_steps = ", ".join(f"{b}: {info['nr_steps'][str(b)]}" for b in bs)
     md = ["# Learning curve: Table 1's main rows over training budgets", "",
           f"Command: `python benchmarks/learning_curve.py --out {info.get('out', 'benchmarks/results')} --threads {info['threads']} --budgets "
-          f"{' '.join(map(str, bs))} --seeds {records['seeds']}{' --full' if info.get('full') else ''}`. Machine: {machine.one_line(info['machine'])}, "
-          f"torch {info['threads']} threads, CUDA {info['machine']['cuda']}.", "",
+          f"{' '.join(map(str, bs))} --seeds {records['seeds']}{' --full' if info.get('full') else ''}`. {evb.runs_line(info)}.", "",
           f"Budgets are the steps of Monodepth2 and NormDepth: Table 1's run ({info['table1_steps']} steps, rate x"
           f"{info['lr_gamma']} at {info['lr_decay_at']:g} of them) stopped at each budget up to {info['table1_steps']} and extended "
           "by resume beyond, at the rate it ended with. NR is trained on each budget's NormDepth with Table 1's phase steps "
@@ -351,8 +362,10 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         seeds: Training seeds (0, 1, ...).
         threads: torch CPU threads.
         bootstrap: Bootstrap replicates of each interval.
-        only_seeds: Run only these seeds and write no report (one process per seed, each with --threads 1); a last run
-            without it writes the report.
+        only_seeds: Run only these seeds: each adds its scores to OUT/learning_curve_frames.json, so one process per
+            seed runs seeds in parallel (each with --threads 1), or one machine after another with the file committed
+            between (a seed whose rows at every budget the file holds is not run again); the run that completes the
+            seeds writes the report.
         report_from: Rebuild the report from this per-frame file (OUT/learning_curve_frames.json of a run) alone, into OUT.
         full: Table 1's GPU size (its --full; replaces --size): give budgets around its 20000 steps.
         size: Table 1's size (its --size); the budgets replace only its steps.
@@ -368,32 +381,44 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         raise ValueError(f"only_seeds: expected seeds in 0..{seeds - 1}, got {list(only_seeds)}")
     budgets = tuple(sorted(budgets))
     size = evb.FULL if full else size
+    done = seeds_done(out / FRAMES_FILE, size, full, budgets)
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     data = work / "data"
-    sim_info = build(data, size.sim, progress=True)
-    run = sorted(set(only_seeds)) or range(seeds)
-    go = training_to_go(work, size, run, budgets)
+    run = [k for k in (sorted(set(only_seeds)) or range(seeds))]
+    sim_info = build(data, size.sim, progress=True) if any(k not in done for k in run) else None
+    go = training_to_go(work, size, [k for k in run if k not in done], budgets)
     print(f"learning curve: to train {go['monodepth2']} Monodepth2, {go['normdepth']} NormDepth and {go['nr']} NR steps and to "
           f"run {go['evaluations']} evaluations: about {expected_minutes(go):.0f} min with 2 cores to itself (at "
           f"{SECONDS_PER_STEP['monodepth2']} / {SECONDS_PER_STEP['normdepth']} / {SECONDS_PER_STEP['nr']} s per step, an AMD EPYC "
           "with AVX2 only); a run cut short continues where it stopped with the same command", file=sys.stderr)
-    per_seed, notes = [], {}
+    frames_file = out / FRAMES_FILE
     for k in run:
-        res, notes[k] = run_seed(work, data, size, budgets, threads, k)
-        per_seed.append(res)
-    if only_seeds:
-        print(f"seeds {list(run)} done in {(time.perf_counter() - t0) / 60:.1f} min; the same command without --only-seeds "
-              "writes the report once every seed is done", file=sys.stderr)
+        if k in done:
+            print(f"seed {k}: its scores at budgets {list(budgets)} are in {frames_file} (kept)", file=sys.stderr)
+            continue
+        t1 = time.perf_counter()
+        res, notes = run_seed(work, data, size, budgets, threads, k)
+        table1 = evb.nd_config("normdepth", data, work / f"seed{k}" / "train" / "normdepth", size, threads, k)
+        info = {"size": dataclasses.asdict(size), "full": full, "table1_steps": size.nd_steps, "lr_decay_at": table1.lr_decay_at,
+                "lr_gamma": table1.lr_gamma, "nr_steps": {str(b): list(nr_steps_at(b, size)) for b in budgets}, "seeds": seeds,
+                "threads": threads, "bootstrap": bootstrap, "simset": sim_info, "out": str(out),
+                "same_as_table1": {str(k): notes["same_as_table1"]} if notes["same_as_table1"] else {},
+                "seconds": {str(k): notes["seconds"]}, "total_s": time.perf_counter() - t0,
+                "machine": {**machine.describe(), "cuda": torch.cuda.is_available()},
+                "runs": {str(k): {"machine": {**machine.describe(), "cuda": torch.cuda.is_available()}, "threads": threads,
+                                  "precision": evb.training_precision(work / f"seed{k}" / "curve"), "git": git_revision(),
+                                  "minutes": (time.perf_counter() - t1) / 60}}}
+        rec = curve_records([res], budgets, json.loads(json.dumps(info, default=str)), seeds=[k])
+        evb.merge_frame_records(frames_file, rec)
+        print(f"seed {k}: scores added to {frames_file}", file=sys.stderr)
+    present = evb.seeds_in(evb.read_frame_records(frames_file)) if frames_file.is_file() else []
+    missing = [k for k in range(seeds) if k not in present]
+    if missing:
+        print(f"{frames_file} holds seeds {present}; the report is written once seeds {missing} are scored too "
+              f"(--only-seeds {' '.join(map(str, missing))}, here or on another machine with the file)", file=sys.stderr)
         return
-    table1 = evb.nd_config("normdepth", data, work / "seed0" / "train" / "normdepth", size, threads, 0)
-    info = {"size": dataclasses.asdict(size), "full": full, "table1_steps": size.nd_steps, "lr_decay_at": table1.lr_decay_at, "lr_gamma": table1.lr_gamma,
-            "nr_steps": {str(b): list(nr_steps_at(b, size)) for b in budgets}, "seeds": seeds, "threads": threads,
-            "bootstrap": bootstrap, "simset": sim_info, "same_as_table1": {k: n["same_as_table1"] for k, n in notes.items() if n["same_as_table1"]},
-            "seconds": {k: n["seconds"] for k, n in notes.items()}, "total_s": time.perf_counter() - t0, "out": str(out),
-            "machine": {**machine.describe(), "cuda": torch.cuda.is_available()}}
-    records = write_records(out, curve_records(per_seed, budgets, json.loads(json.dumps(info, default=str))))
-    print(write_report(out, records))
+    print(write_report(out, evb.read_frame_records(frames_file)))
 
 
 if __name__ == "__main__":

@@ -242,28 +242,31 @@ def test_recovered_share_is_the_part_of_a_resolved_loss_that_training_takes_back
     assert A.recovered_share(None, loss) is None
 
 
-def test_part_d_from_committed_scores_reads_the_loss_from_part_c_and_trains_nothing(tmp_path, monkeypatch):
-    """Hand-made scores: trained ideal 0.10 at the trained level and 0.14 at the strongest, trained with it 0.11 there:
-    a loss of 0.04 of which 0.03 comes back (75 %)."""
+def test_part_d_from_committed_scores_takes_the_loss_from_its_own_ideal_networks_and_trains_nothing(tmp_path, monkeypatch):
+    """Hand-made scores: the ideal networks 0.10 at the trained level and 0.14 at the strongest, trained with it 0.11
+    there: a loss of 0.04 of which 0.03 comes back (75 %). All three arms are read from the store, so nothing is
+    rendered or trained."""
     nu = next(n for n in A.NUISANCES if n.name == "mu mismatch")
     lv = [lv for lv in nu.levels if not lv.reading][-1]
+    base = nu.levels[nu.trained]
     tests = ["barrel_s103", "enface_s103"]
     monkeypatch.setattr(A, "_test_split", lambda data, which="test": tests if which == "test" else ["barrel_s100"])
     monkeypatch.setattr(A, "_configs", lambda data, names: {n: load_preset(n.split("_")[0]) for n in names})
     monkeypatch.setattr(A, "train_all", lambda *a, **k: (_ for _ in ()).throw(AssertionError("trained")))
+    monkeypatch.setattr(A, "render_sequence", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
+    monkeypatch.setattr(A, "render_level", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rendered")))
     store = A.FrameScores(tmp_path / "frames.json")
-    for arm, x in (("ideal", 0.14), ("with it", 0.11)):
-        for q in tests:  # the config a (d) score is kept under is that of the training colons' level
-            store.entries[store.key("d", nu, lv, arm, q, 2)] = {"scores": {m: {"0": x, "2": x} for m in A.METHODS},
-                                                                "config": A.config_key(A.apply_level(load_preset("barrel"), lv)),
-                                                                "git": "abc"}
-    tested = {nu.name: [[{q: {m: {"0": 0.10 if k == nu.trained else 0.14, "2": 0.10 if k == nu.trained else 0.14}
-                              for m in A.METHODS} for q in tests}] for k in range(len(nu.levels))]}
-    (row,) = A.run_train_part([nu.name], tmp_path, tmp_path / "atlas", A.SMALL, 1, lambda: None, 200, 2, store, tested)
+    for who, at, x in (("ideal", lv, 0.14), ("with it", lv, 0.11), ("ideal", base, 0.10)):
+        for q in tests:  # a score at the strongest level is kept under the training colons' config, at the trained level under its own
+            config = A.config_key(A.apply_level(load_preset("barrel"), lv)) if at is lv else A.config_key(A.apply_level(load_preset(q.split("_")[0]), at))
+            store.entries[store.key("d", nu, at, who, q, 2)] = {"scores": {m: {"0": x, "2": x} for m in A.METHODS},
+                                                                "config": config, "git": "abc"}
+    (row,) = A.run_train_part([nu.name], tmp_path, tmp_path / "atlas", A.SMALL, 1, lambda: None, 200, 2, store)
     for m in A.METHODS:
         assert row["abs_rel"][f"{m}, trained ideal, tested ideal"] == pytest.approx(0.10)
         assert row["loss"][m]["mean_diff"] == pytest.approx(0.04) and row["recovered"][m]["mean_diff"] == pytest.approx(-0.03)
         assert row["recovered_share"][m] == pytest.approx(0.75)
+    assert store.rescored == 0
     md = A.report({"train": [row], "command": "python benchmarks/assumptions.py", "elapsed_s": 60.0, "git": "abc",
                    "machine": {"model": "CPU", "units": ["AVX2"], "cpu_count": 2, "platform": "test"}})
     assert f"| mu mismatch | {lv.label} | NormDepth | 0.1000 | 0.1400 | 0.1100 | +0.0400 [+0.0400, +0.0400] | -0.0300 [-0.0300, -0.0300] | 75% |" in md

@@ -9,6 +9,7 @@ differences are constants (each interval is that constant, so each verdict is kn
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -104,7 +105,7 @@ def _info() -> dict:
 
 
 def test_the_report_judges_each_budget_and_says_which_verdicts_change(tmp_path):
-    records = lc.write_records(tmp_path / "run", lc.curve_records([[r250, r1000] for r250, r1000 in zip(_results(250), _results(1000))],
+    records = evb.write_frame_records(tmp_path / "run" / lc.FRAMES_FILE, lc.curve_records([[r250, r1000] for r250, r1000 in zip(_results(250), _results(1000))],
                                                                    (250, 1000), _info()))
     md_run = lc.write_report(tmp_path / "run", records)
     lc.main(out=tmp_path / "again", report_from=tmp_path / "run" / "learning_curve_frames.json")
@@ -184,3 +185,21 @@ def test_a_tiny_curve_runs_end_to_end_and_resumes(tmp_path, monkeypatch):
     lc.main(**args)
     again = json.loads((tmp_path / "out" / "learning_curve_frames.json").read_text())
     assert again["frames"] == before["frames"] and len(before["frames"]) == 3 * 3 * 3 * 8
+    # without the file (another --out), the work folder is found done: scored again, trained not
+    lc.main(**{**args, "out": tmp_path / "out2"})
+    assert json.loads((tmp_path / "out2" / "learning_curve_frames.json").read_text())["frames"] == before["frames"]
+
+
+def test_seeds_in_the_file_at_every_budget_are_not_run_again(tmp_path):
+    size = evb.SMALL
+    info = {**_info(), "size": dataclasses.asdict(size), "full": False}
+    res = [[r250, r1000] for r250, r1000 in zip(_results(250), _results(1000))]
+    path = tmp_path / lc.FRAMES_FILE
+    evb.merge_frame_records(path, lc.curve_records(res[:1], (250, 1000), info, seeds=[0]))
+    assert lc.seeds_done(path, size, False, (250, 1000)) == [0] and lc.seeds_done(path, size, False, (250,)) == [0]
+    assert lc.seeds_done(tmp_path / "absent.json", size, False, (250,)) == []
+    # a seed still to run whose budgets the request leaves out would lose rows: refused, naming the budgets to ask for
+    with pytest.raises(ValueError, match=r"holds budgets \[250, 1000\] for seed 0; ask for them too \(--budgets 250 500 1000\)"):
+        lc.seeds_done(path, size, False, (250, 500))
+    with pytest.raises(ValueError, match=r"info.size: the file holds another experiment"):
+        lc.seeds_done(path, dataclasses.replace(size, nd_steps=1000), False, (250,))

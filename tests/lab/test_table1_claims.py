@@ -8,6 +8,7 @@ per-frame file against hand-computed means, intervals and verdicts, and against 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -157,3 +158,63 @@ def test_a_file_of_several_budgets_reports_one_budget_at_a_time(tmp_path):
         evb.results_from_records(rec)
     one = evb.results_from_records(rec, 1000)
     assert len(one) == 2 and len(one[0]["methods"]["NormDepth"]["sequences"]["barrel_s1"]["frames"]) == 4
+
+
+def _seed_info(info: dict, k: int, model: str) -> dict:
+    """``info`` as the run of seed k alone records it, on a machine named ``model``."""
+    return {**info, "times": {"train_s": {str(k): {"nr": 60.0 + k}}, "evaluate_s": {str(k): 10.0 * (k + 1)}, "render_s": 6.0, "total_s": 1.0},
+            "runs": {str(k): {"machine": {"model": model, "units": ["AVX2"], "cpu_count": 2, "platform": "test", "cuda": False},
+                              "threads": 1, "precision": {"normdepth": "float32"}, "git": "abc"}},
+            "checkpoints": {str(k): {"nr": f"seed{k}/nr"}}}
+
+
+def test_seeds_scored_apart_make_the_report_of_one_run(tmp_path):
+    """Seed 1 scored first on one machine, seed 0 later on another (the file committed between): the claims and the
+    table are those of one run of both seeds, the report names both machines, and scoring a seed again replaces its
+    rows instead of adding them."""
+    names, results = tuple(OFFSETS), _run_results()
+    info = _info(2, 100)
+    out = tmp_path / "apart"
+    assert evb.finish(out, [results[1]], names, 500, _seed_info(info, 1, "CPU B"), "", seeds=[1]) is None
+    assert not (out / "enface_vs_barrel.md").exists()  # seed 0 is missing: no report yet
+    with pytest.raises(ValueError, match=r"the file holds seeds \[1\]; a report needs seeds 0..1: run the missing ones with --only-seeds 0"):
+        evb.main(out=tmp_path / "nowhere", report_from=out / evb.FRAMES_FILE)
+    md = evb.finish(out, [results[0]], names, 500, _seed_info(info, 0, "CPU A"), "# seed 0 table\n", seeds=[0])
+    assert md is not None and "seed 0: CPU A (AVX2), 2 CPUs" in md and "seed 1: CPU B (AVX2), 2 CPUs" in md
+    data = json.loads((out / "enface_vs_barrel.json").read_text())
+    assert data["claims"] == judge_claims(results, 100)
+    assert data["table"]["Monodepth2"]["abs_rel_all"] == pytest.approx([0.315, 0.415])
+    assert md.rstrip().endswith("# seed 0 table") and data["times"]["evaluate_s"] == {"0": 10.0, "1": 20.0}
+    rows = len(json.loads((out / evb.FRAMES_FILE).read_text())["frames"])
+    evb.finish(out, [results[1]], names, 500, _seed_info(info, 1, "CPU B"), "", seeds=[1])  # seed 1 again
+    again = json.loads((out / evb.FRAMES_FILE).read_text())
+    assert len(again["frames"]) == rows and again["seeds"] == 2 and again["table1_seed0"] == "# seed 0 table\n"
+    # the same rows from one run of both seeds: the same claims and table
+    one = tmp_path / "one"
+    evb.finish(one, results, names, 500, info, "# seed 0 table\n")
+    both = json.loads((one / "enface_vs_barrel.json").read_text())
+    assert both["claims"] == data["claims"] and both["table"] == data["table"]
+
+
+def test_rows_of_another_experiment_are_refused_and_the_file_is_kept(tmp_path):
+    names, results = tuple(OFFSETS), _run_results()
+    evb.finish(tmp_path, [results[0]], names, 500, _info(2, 100), "", seeds=[0])
+    before = (tmp_path / evb.FRAMES_FILE).read_bytes()
+    other = _info(2, 100)
+    other["size"] = {**other["size"], "nd_steps": 1000}
+    with pytest.raises(ValueError, match=r"enface_vs_barrel_frames.json: info.size: the file holds another experiment"):
+        evb.finish(tmp_path, [results[1]], names, 500, other, "", seeds=[1])
+    assert (tmp_path / evb.FRAMES_FILE).read_bytes() == before
+
+
+def test_a_run_whose_seeds_are_all_in_the_file_renders_and_trains_nothing(tmp_path, monkeypatch):
+    names, results = tuple(OFFSETS), _run_results()
+    info = {**_info(2, 100), "size": dataclasses.asdict(evb.SMALL), "full": False}
+    evb.finish(tmp_path / "res", results, names, 500, info, "# seed 0 table\n")
+    want = (tmp_path / "res" / "enface_vs_barrel.md").read_text()
+    (tmp_path / "res" / "enface_vs_barrel.md").unlink()
+    for name in ("build", "train_all", "predict_all", "evaluate"):
+        monkeypatch.setattr(evb, name, lambda *a, _n=name, **k: (_ for _ in ()).throw(AssertionError(f"{_n} ran")))
+    evb.main(out=tmp_path / "res", work=tmp_path / "work", seeds=2)
+    assert (tmp_path / "res" / "enface_vs_barrel.md").read_text() == want
+    assert not (tmp_path / "work").exists()
