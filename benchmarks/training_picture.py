@@ -70,8 +70,10 @@ def main(run: tyro.conf.Positional[Path], out: Path, overwrite: bool = False, ti
         tiles = [cv2.imdecode(np.frombuffer(e.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)[..., ::-1] for e in last]
         gap = np.full((tiles[0].shape[0], 4, 3), 255, np.uint8)
         panel = np.concatenate([x for t in tiles for x in (t, gap)][:-1], 1)
-    fig, axes = plt.subplots(2 if panel is not None else 1, 1, figsize=(9, 7 if panel is not None else 3.5),
-                             gridspec_kw={"height_ratios": [1, 1.2]} if panel is not None else None)
+    # the panel's row as tall as the panel is at the figure's width (no empty band below a wide strip)
+    panel_h = 8.0 * panel.shape[0] / panel.shape[1] + 0.5 if panel is not None else 0.0
+    fig, axes = plt.subplots(2 if panel is not None else 1, 1, figsize=(9, 3.8 + panel_h),
+                             gridspec_kw={"height_ratios": [3.8, panel_h]} if panel is not None else None)
     ax = axes[0] if panel is not None else axes
     for t in tags:
         ev = ea.Scalars(t)
@@ -86,7 +88,7 @@ def main(run: tyro.conf.Positional[Path], out: Path, overwrite: bool = False, ti
         axes[1].set_title(f"{' | '.join(images)}, step {last[0].step}", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
     atomic_write_bytes(out, buf.getvalue())
     print(f"wrote {out}")

@@ -46,7 +46,7 @@ class ViewConfig:
     """Output (width, height) in pixels; None keeps the (cropped) native size."""
     fov_deg: float = 100.0
     """Horizontal field of view (degrees) of the pinhole an omnidirectional camera is undistorted to; a pinhole camera keeps its own."""
-    crop: tuple[int, int, int, int] | None = None
+    crop: OrNone[tuple[int, int, int, int]] = None
     """(x0, y0, width, height) crop of the native image, applied before undistortion or resizing."""
     depth_mode: str = "tangent"
     """Depth re-gridding: 'tangent' (nearest pixel moved along its tangent plane onto the new ray) or 'nearest' (nearest pixel's z as is)."""
@@ -265,7 +265,7 @@ class RefineConfig:
     sets it from a calibration.json or the sequences' meta.json)."""
     profile: str = "cos"
     """Angular profile of the light field: 'cos' (cos^mu) or 'exp'."""
-    light_offset: tuple[float, float, float] | None = None
+    light_offset: OrNone[tuple[float, float, float]] = None
     """Light position in the camera frame, mm (None: the camera centre)."""
     integrator: str = "neural"
     """Depth from the refined normals: 'neural' (the U-net integrator) or 'analytic' (least squares)."""

@@ -47,11 +47,11 @@ def render(
     preset: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="PRESET")],
     out: Path,
     config: SceneConfig | None = None,
-    frames: int | None = None,
-    resolution: tuple[int, int] | None = None,
-    spp: int | None = None,
+    frames: Annotated[int | None, tyro.conf.DisallowNone] = None,
+    resolution: Annotated[tuple[int, int] | None, tyro.conf.DisallowNone] = None,
+    spp: Annotated[int | None, tyro.conf.DisallowNone] = None,
     camera_model: Literal[CAMERA_MODELS] | None = None,
-    mu: float | None = None,
+    mu: Annotated[float | None, tyro.conf.DisallowNone] = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> None:
@@ -181,7 +181,10 @@ def flags_type(cls, defaults):
             section = flags_type(hint, value)
             fields.append((f.name, section, dataclasses.field(default=section())))
         else:
-            fields.append((f.name, Annotated[hint, tyro.conf.arg(help=help_line(docs.get(f.name, "")))], dataclasses.field(default=value)))
+            # a field left at None unless given shows its plain type (--camera.fx FLOAT, not {None}|FLOAT)
+            extra = (tyro.conf.DisallowNone,) if value is None and type(None) in typing.get_args(hint) else ()
+            fields.append((f.name, Annotated[(hint, tyro.conf.arg(help=help_line(docs.get(f.name, ""))), *extra)],
+                           dataclasses.field(default=value)))
     doc = help_line(inspect.getdoc(cls) or cls.__name__)
     return dataclasses.make_dataclass(cls.__name__, fields, frozen=True, namespace={"__doc__": doc})
 
@@ -352,7 +355,7 @@ def dataset(
     out: Path,
     workers: Annotated[int | None, tyro.conf.DisallowNone] = None,
     threads: Annotated[int | None, tyro.conf.DisallowNone] = None,
-    ray: str | None = None,
+    ray: Annotated[str | None, tyro.conf.DisallowNone] = None,
     gpus_per_task: Annotated[float | None, tyro.conf.DisallowNone] = None,
     retries: int = 2,
     prune: bool = False,

@@ -20,6 +20,8 @@ MAX_HELP = 160
 MARKUP = re.compile(r"``|:func:|:class:|:data:|:mod:|:meth:|\*\*")
 SUBCOMMANDS = [("colonorm", s) for s in ("train-nd", "train-nr", "evaluate", "predict", "predict-nr", "folds", "inspect", "view")] + \
               [("simlab", s) for s in ("render", "calibrate", "dataset")]
+HELP_ONLY = [("simlab", "render", "barrel"), ("colonorm", "evaluate", "pinhole-view")]
+"""Command lines whose help shows more flags (a preset's scene, evaluate's view) than the bare subcommand's."""
 
 
 def flag_helps(text: str) -> dict[str, str]:
@@ -154,10 +156,37 @@ def test_out_says_relative_to_the_current_folder_and_unset_flags_show_their_type
     outs = {f: t for f, t in helps.items() if f.split()[0] == "--out"}
     assert bool(outs) == (argv[1] not in ("inspect", "view")), outs  # every command that writes a folder or file
     assert all("relative to the current folder" in t for t in outs.values()), outs
-    unset = ("--folds", "--threads", "--stop-after", "--encoder-weights", "--video-intrinsics", "--fx", "--count", "--json-out",
-             "--prediction", "--screenshot", "--frustum-mm", "--settings.fusion.cpu-threads")
-    shown = [f for f in helps if f.split()[0] in unset or f.split()[0] == "--out"]
-    assert not [f for f in shown if "{None}" in f], shown
+
+
+@pytest.mark.parametrize("argv", SUBCOMMANDS + HELP_ONLY, ids=[" ".join(a) for a in SUBCOMMANDS + HELP_ONLY])
+def test_a_flag_off_unless_given_shows_its_plain_type(argv, monkeypatch):
+    """Oracle: the help cut into flags and their defaults. A flag whose default is None is off unless given and shows
+    its plain type (``--threads INT``, not ``--threads {None}|INT``); a flag whose default is a value and for which
+    None is a choice of its own (``--settings.coverage.roi-mm``: no region) keeps tyro's ``{None}|FLOAT``."""
+    defaults = flag_defaults(help_of(list(argv), monkeypatch))
+    assert defaults, argv  # the cutter found the flags
+    unset = [f for f, default in defaults.items() if default == "None"]
+    assert not [f for f in unset if "{None}" in f], unset
+
+
+def flag_defaults(text: str) -> dict[str, str]:
+    """Flag (as shown, with its type) -> the value of its "(default: ...)" ("" when none) in a tyro help printed to a pipe."""
+    entries, cur = {}, None
+    for line in text.splitlines():
+        if re.match(r"^  -", line):
+            cur, _, rest = line.strip().partition("  ")
+            entries[cur] = rest.strip()
+        elif cur is not None and re.match(r"^\s{4,}\S", line):
+            entries[cur] += " " + line.strip()
+        else:
+            cur = None
+    return {f: (m.group(1) if (m := re.search(r"\(default: (.*?)\)$", h.strip())) else "") for f, h in entries.items()}
+
+
+def test_the_default_cutter_on_a_hand_written_help():
+    text = ("  --a INT   Off unless given. (default: None)\n  --b {None}|FLOAT\n"
+            "            None: no region. (default: 50.0)\n  --c        A flag with none.\n")
+    assert flag_defaults(text) == {"--a INT": "None", "--b {None}|FLOAT": "50.0", "--c": ""}
 
 
 SHARED = {"--resolution": {"colonorm train-nd", "simlab render"}, "--tuples.view.resolution": {"colonorm train-nr"},
