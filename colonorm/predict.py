@@ -58,20 +58,26 @@ class PredictResult:
 
 
 def picture_strip(rgb: list[np.ndarray], depth_mm: list[np.ndarray], normals: list[np.ndarray]) -> np.ndarray:
-    """uint8 RGB picture: one column per frame; rows colour, depth (the lab's depth colour map, near = bright, over
-    the frames' shared 2-98 % range), normals ((n + 1) / 2)."""
+    """uint8 RGB picture drawn as every picture of the lab is (:mod:`colonorm.layout.drawing`): one column per frame,
+    rows colour, predicted depth (near = bright, over the frames' shared scale, its colour bar in mm on the right)
+    and normals (with the key of their colours in the last frame's corner), each row labelled."""
     import matplotlib
 
-    from colonorm.layout.drawing import DEPTH_CMAP
+    from colonorm.layout import drawing
 
-    cmap = matplotlib.colormaps[DEPTH_CMAP]
-    lo = min(float(np.percentile(d, 2)) for d in depth_mm)
-    hi = max(float(np.percentile(d, 98)) for d in depth_mm)
-    cols = []
-    for c, d, n in zip(rgb, depth_mm, normals):
-        dv = cmap(1.0 - np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1))[..., :3]
-        cols.append(np.concatenate([c, dv, (n + 1) / 2], 0))
-    return (np.clip(np.concatenate(cols, 1), 0, 1) * 255 + 0.5).astype(np.uint8)
+    table = drawing.lut(matplotlib.colormaps[drawing.DEPTH_CMAP])
+    top = drawing.depth_top(np.concatenate([np.ravel(d) for d in depth_mm]))
+    colour = [np.round(255 * np.clip(np.asarray(c, dtype=np.float64), 0, 1)).astype(np.uint8) for c in rgb]
+    depth = [drawing.coloured(drawing.depth_unit(d, top), table, valid=np.isfinite(d) & (d > 0)) for d in depth_mm]
+    normal = [drawing.normals_rgb(n) for n in normals]
+    normal[-1] = drawing.key_corner(normal[-1])
+    rows = [drawing.row([drawing.label(colour[0], "colour"), *colour[1:]]),
+            drawing.row([drawing.label(depth[0], "predicted depth"), *depth[1:]]),
+            drawing.row([drawing.label(normal[0], "normals"), *normal[1:]])]
+    h = rows[0].shape[0]
+    bar = drawing.depth_bar(h, table, top)
+    pad = np.zeros_like(bar)
+    return np.concatenate([np.concatenate([r, b], 1) for r, b in zip(rows, (pad, bar, pad))], 0)
 
 
 def open_output(out: Path, inputs: Path, overwrite: bool) -> OwnedFolder:

@@ -254,7 +254,7 @@ def plot_curves(losses: dict[str, list[tuple[int, float]]], val: list[tuple[int,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4))
     for k, pts in losses.items():
         pts = [(x, y) for x, y in pts if y > 0]
         if pts:
@@ -272,7 +272,7 @@ def plot_curves(losses: dict[str, list[tuple[int, float]]], val: list[tuple[int,
     if batch_abs_rel or val:
         axes[1].set_xlabel(xlabel)
         axes[1].set_title("depth, median-scaled")
-        axes[1].legend(fontsize=8, loc="best")
+        axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)  # beside the points
     else:
         axes[1].set_axis_off()
         axes[1].text(0.5, 0.5, "no validation data with ground truth", ha="center", va="center")

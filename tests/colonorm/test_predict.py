@@ -49,8 +49,13 @@ def test_predict_writes_c3vd_outputs(full_run, plane, tmp_path):
     with torch.no_grad():
         prev_T_cur = model.predict_pose(imgs[1], imgs[0], -1)[0].double().numpy()
     assert np.allclose(poses[3], poses[2] @ prev_T_cur, atol=1e-5)
-    strip = cv2.imread(str(out / "strip.png"))
-    assert strip.shape == (3 * H, 3 * W, 3)
+    strip = cv2.imread(str(out / "strip.png"))[..., ::-1]
+    # three rows (colour, depth, normals) of the three shown frames, 2-pixel gaps, and the depth colour bar
+    assert strip.shape[0] == 3 * H and strip.shape[1] > 3 * W + 4
+    frame0 = view.apply(seq.read_frame(0, gt=False)).rgb
+    assert np.abs(strip[H // 2:H, :W].astype(float) - np.round(255 * frame0[H // 2:H])).max() <= 1  # below the label
+    bar = strip[H:2 * H, 3 * W + 4:]
+    assert bar.max() > 0 and not strip[:H, 3 * W + 4:].any()  # the bar beside the depth row only
     info = json.loads((out / "predict.json").read_text())
     assert info["frames"] == 6 and info["normals"] == "predicted" and info["precision"]["networks"] == "float32"
 
