@@ -532,7 +532,7 @@ def _frustum_lines(frustums: np.ndarray, frames) -> "object":
     return poly
 
 
-def _add_panel(plotter, geo: ViewGeometry, cloud: Cloud, clim, point_size: float, first: bool, cut) -> None:
+def _add_panel(plotter, geo: ViewGeometry, cloud: Cloud, clim, point_size: float, first: bool, cut, view=None) -> None:
     import pyvista as pv
 
     from colonorm.pictures import _polydata
@@ -547,7 +547,7 @@ def _add_panel(plotter, geo: ViewGeometry, cloud: Cloud, clim, point_size: float
     pts, idx = cloud.stacked()
     last = int(clim[1])
     labels = next((k for k in range(6, 2, -1) if last % (k - 1) == 0 and k <= last + 1), min(5, last + 1))  # integer labels
-    bar = {"title": "frame", "n_labels": labels, "fmt": "%.0f"}
+    bar = {"title": "frame", "n_labels": labels, "fmt": "%.0f", "title_font_size": TEXT_SIZE + 4, "label_font_size": TEXT_SIZE + 2}
     if len(pts):
         poly = pv.PolyData(pts)
         poly.point_data["frame"] = idx
@@ -564,7 +564,43 @@ def _add_panel(plotter, geo: ViewGeometry, cloud: Cloud, clim, point_size: float
         text += f", {c.skipped} skipped"
     if first:
         text = f"{Path(geo.name).name}: {len(geo.frames)} of {geo.n_frames} frames, mesh {geo.mesh_source}\n" + text
-    plotter.add_text(text, font_size=9, position="upper_left")
+    plotter.add_text(text, font_size=TEXT_SIZE, position="upper_left")
+    ends = scale_bar(np.concatenate([pts, centres]) if len(pts) else centres, view)
+    if ends is not None:
+        plotter.add_ruler(ends[0], ends[1], number_labels=2, title="mm", label_format="%.0f", font_size_factor=1.0,
+                          label_size_factor=1.0, label_color="black", tick_color="black")
+
+
+TEXT_SIZE = 12
+"""Point size of the view's text, read at the default 1200x800 window."""
+
+
+def scale_bar(points: np.ndarray, view=None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ends of the view's scale bar in world mm, from left to right on screen just below the points: a round
+    length (1, 2 or 5 times a power of ten mm) of at most 40 % of their extent across the screen. ``view`` is the
+    camera (position, focal point, up) of :func:`_view_camera`; None: the points' longest axis as the screen's
+    horizontal and their second as its vertical. None for fewer than two distinct points."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 2:
+        return None
+    c = pts.mean(0)
+    if view is None:
+        _, _, Vt = np.linalg.svd(pts - c, full_matrices=False)
+        right, up = Vt[0], Vt[1]
+    else:
+        eye, focus, up = (np.asarray(v, dtype=np.float64) for v in view)
+        right = np.cross(focus - eye, up)
+        right /= np.linalg.norm(right)
+        up = np.cross(right, focus - eye)
+        up /= np.linalg.norm(up)
+    across, height = (pts - c) @ right, (pts - c) @ up
+    side = float(np.ptp(across))
+    if not side > 1e-9:
+        return None
+    power = 10.0 ** np.floor(np.log10(0.4 * side))
+    length = max(m * power for m in (1.0, 2.0, 5.0) if m * power <= 0.4 * side)
+    start = c + across.min() * right + (height.min() - 0.05 * side) * up
+    return start, start + length * right
 
 
 def _view_camera(geo: ViewGeometry):
@@ -682,7 +718,7 @@ def _render(geo: ViewGeometry, screenshot, size, point_size, cut_mesh) -> bytes 
             for k, cloud in enumerate(geo.clouds):
                 plotter.subplot(0, k)
                 plotter.set_background("white")
-                _add_panel(plotter, geo, cloud, clim, point_size, k == 0, cut)
+                _add_panel(plotter, geo, cloud, clim, point_size, k == 0, cut, position)
             if panels > 1:
                 plotter.link_views()
             plotter.camera_position = position

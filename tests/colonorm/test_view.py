@@ -458,3 +458,25 @@ def test_a_broken_depth_frame_is_refused_as_inspect_reports_it(tmp_path, capsys,
     assert e.value.code == 2 and err == f"colonorm: error: tilted/{expected[0]}"
     assert not (tmp_path / "v.png").exists()
     shutil.rmtree(seq)
+
+
+def test_the_scale_bar_is_a_round_length_along_the_longest_axis_below_the_points():
+    """Oracle: hand-made point sets. A 100 x 30 mm grid in the xy plane gets 20 mm along x (40 % is 40: the largest
+    of 1, 2, 5 x 10^k below it is 20), outside the grid's y range (below it on screen); 130 mm along y gets 50 mm."""
+    from colonorm.view import scale_bar
+
+    x, y = np.meshgrid(np.linspace(0, 100, 21), np.linspace(0, 30, 7))
+    grid = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
+    a, b = scale_bar(grid)
+    d = b - a
+    assert np.isclose(np.linalg.norm(d), 20) and np.allclose(np.abs(d), [20, 0, 0], atol=1e-9)
+    assert (a[1] < 0 or a[1] > 30) and np.isclose(a[2], 0, atol=1e-9) and np.isclose(a[1], b[1])
+    a, b = scale_bar(np.array([[0.0, 0, 0], [0, 130, 0], [0, 65, 1]]))
+    assert np.isclose(np.linalg.norm(b - a), 50) and np.isclose(abs((b - a)[1]), 50)
+    assert scale_bar(np.zeros((1, 3))) is None and scale_bar(np.zeros((4, 3))) is None
+    # seen from +z with y up, the screen's right is +x (the view direction -z cross up +y): the bar runs from the
+    # grid's left edge (x = 0) to the right, 5 % of the width below it; seen from -z, right is -x and it starts at x = 100
+    a, b = scale_bar(grid, view=((50, 15, 200), (50, 15, 0), (0, 1, 0)))
+    assert np.allclose(a, [0, -5, 0]) and np.allclose(b, [20, -5, 0])
+    a, b = scale_bar(grid, view=((50, 15, -200), (50, 15, 0), (0, 1, 0)))
+    assert np.allclose(a, [100, -5, 0]) and np.allclose(b, [80, -5, 0])
