@@ -78,6 +78,16 @@ def test_evaluate_writes_the_page_with_every_cell_of_table1(evaluation):
     assert "<h3>Per sequence</h3>" in text and "good better" in text and "id='view'" in text
 
 
+def test_the_console_check_sees_a_console_error(tmp_path):
+    """Oracle: a page that writes console.error, loaded the way the test below loads the report: the check fails on it."""
+    exe = _chromium()
+    page = tmp_path / "noisy.html"
+    page.write_text("<html><body><script>console.error('boom')</script></body></html>")
+    r = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
+                        "--enable-logging=stderr", "--v=0", "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert any(":CONSOLE" in line and "boom" in line for line in r.stderr.splitlines()), r.stderr[-2000:]
+
+
 def _chromium() -> str:
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     assert exe, "Debian's chromium is needed for the browser test (make test installs it: apt-get install chromium)"
@@ -90,8 +100,15 @@ def test_a_headless_browser_loads_the_page_without_errors_and_draws_it(evaluatio
              "--allow-file-access-from-files", "--window-size=1200,1600", "--virtual-time-budget=3000",
              f"--user-data-dir={tmp_path / 'profile'}"]
     url = (evaluation / "report.html").resolve().as_uri()
-    dom = subprocess.run([exe, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120)
+    # --enable-logging=stderr: chromium writes every console message of the page (error, warning or log) as a
+    # ":CONSOLE" line; the page must write none, and must record no script error or failed load (data-errors)
+    dom = subprocess.run([exe, *flags, "--enable-logging=stderr", "--v=0", "--dump-dom", url], capture_output=True, text=True,
+                         timeout=120)
     assert dom.returncode == 0, dom.stderr[-2000:]
+    # except the GL driver's performance notes of the software rasteriser (SwiftShader reads the canvas back to
+    # composite it headless: "GPU stall due to ReadPixels"); they are not the page's (it never reads pixels)
+    console = [line for line in dom.stderr.splitlines() if ":CONSOLE" in line and "GL Driver Message (OpenGL, Performance" not in line]
+    assert not console, console
     head = dom.stdout[:dom.stdout.find(">") + 1]
     assert "data-errors" not in head, head
     assert "<table" in dom.stdout and "Per sequence" in dom.stdout
