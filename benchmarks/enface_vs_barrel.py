@@ -17,9 +17,10 @@ repeated for each of ``--seeds`` seeds (initialisation, data order, augmentation
      verdict: holds, reversed, or not resolved at this budget.
 Depth is fused with the ground-truth poses for every method **(choice)**, so the Chamfer distance
 measures depth, not pose drift. Writes OUT/enface_vs_barrel.{md,json} and the evaluation of seed k under
-WORK/seed<k>/eval/ (meshes; figures for seed 0). The default size fits 2 CPU cores (3 seeds, about 80
-minutes: per seed ~4 minutes of Monodepth2, ~7 per NormDepth network, ~6 of NR); ``--full`` is the size
-for a GPU. A run cut short continues where it stopped with the same command (add ``--resume``).
+WORK/seed<k>/eval/ (meshes; figures for seed 0). The default size fits 2 CPU cores: one seed takes about
+41 min in bfloat16 on a CPU with AVX-512 BF16 at 1 thread (Monodepth2 ~6, each NormDepth network ~13, NR
+~6, scoring ~5; two seeds run side by side with ``--only-seeds k --threads 1``), about 70 min in float32 on
+an AVX2-only CPU at 2 threads; ``--full`` is the size for a GPU. A run cut short continues where it stopped with the same command (add ``--resume``).
 
 Seeds: ``Size.sim.seed_scheme`` (:data:`TABLE1_SEED_SCHEME`) pins seed scheme 1 (:mod:`colonorm.layout.seeds`) for
 the renders of the set and every training: the committed numbers (and the networks the atlas reuses) were rendered and trained with it, and

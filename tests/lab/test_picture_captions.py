@@ -35,9 +35,9 @@ def _enface(seed_index=None, std=False):
 CAPTIONS = {
     # picture -> [(the caption's text, results JSON, the value there, decimals shown)]
     "benchmarks/results/enface_vs_barrel_NormDepth_enface_s104_0000_depth.png": [
-        ("Abs Rel 0.174", "benchmarks/results/enface_vs_barrel.json", _enface(0), 3),  # the picture is seed 0's
-        ("0.192 +- 0.082", "benchmarks/results/enface_vs_barrel.json", _enface(), 3),
-        ("0.192 +- 0.082", "benchmarks/results/enface_vs_barrel.json", _enface(std=True), 3),
+        ("Abs Rel 0.179", "benchmarks/results/enface_vs_barrel.json", _enface(0), 3),  # the picture is seed 0's
+        ("0.178 +- 0.063", "benchmarks/results/enface_vs_barrel.json", _enface(), 3),
+        ("0.178 +- 0.063", "benchmarks/results/enface_vs_barrel.json", _enface(std=True), 3),
         ("500 training steps", "benchmarks/results/enface_vs_barrel.json", lambda d: d["size"]["nd_steps"], 0),
     ],
 }
