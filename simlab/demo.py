@@ -24,9 +24,9 @@ def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: i
     """Render every preset in SCENES small and write OUT/<preset>/ plus OUT/<preset>_strip.png.
 
     Args:
-        out: Output folder.
+        out: Output folder (relative to the current folder).
         frames: Frames per preset.
-        width: Image width in pixels (height keeps each preset's aspect ratio).
+        width: Image width in pixels; each preset keeps its own aspect ratio, so this is not a --resolution.
         spp: Samples per pixel.
         scenes: Folder of scene presets.
         overwrite: Replace earlier demo output.
@@ -37,6 +37,7 @@ def main(out: Path = Path("out/demo"), frames: int = 8, width: int = 270, spp: i
     with OwnedFolder(out, "simlab demo") as folder:
         folder.refuse_foreign("the demo writes only into an empty folder or its own earlier output")
         _render_presets(folder, presets, frames, width, spp, overwrite)
+    print(f"wrote the sequence and strip (<preset>_strip.png) of {len(presets)} preset{'s' if len(presets) != 1 else ''} to {out}/")
 
 
 def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width: int, spp: int, overwrite: bool) -> None:
@@ -56,7 +57,7 @@ def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width
                             [f"#{i} {meta['view_type'][i]}" for i in picks])
         summary[cfg.name] = round(time.perf_counter() - t0, 1)
         print(f"{cfg.name}: {frames} frames {width}x{height} in {summary[cfg.name]} s -> {strip}")
-    print("demo done:", ", ".join(f"{k} {v} s" for k, v in summary.items()))
+    print("rendered in", ", ".join(f"{k} {v} s" for k, v in summary.items()))
 
 
 def cli(argv: list[str] | None = None) -> None:
