@@ -21,7 +21,7 @@ import tyro
 
 from colonorm.data.folds import Folds, write_folds
 from colonorm.layout.seeds import SEED_SCHEME
-from simlab.config import apply_overrides, load_scene, override
+from simlab.config import apply_overrides, load_scene, override, short_transition
 from simlab.simulation import planning_error
 from simlab.sequence import render_sequence
 
@@ -82,7 +82,7 @@ def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True)
         while len(made) < cfg.train_seeds + cfg.test_seeds:
             scene = base
             if preset == "transition":  # keep the change of view a third of the sequence at any length
-                scene = override(scene, "trajectory", n_frames=cfg.frames, transition_frames=max(1, cfg.frames // 3))
+                scene = override(scene, "trajectory", n_frames=cfg.frames, transition_frames=short_transition(cfg.frames))
             scene = apply_overrides(scene, frames=cfg.frames, resolution=(cfg.width, cfg.height), spp=cfg.spp, seed=seed, mu=cfg.mu)
             scene = dataclasses.replace(scene, seed_scheme=cfg.seed_scheme)
             name = sequence_name(preset, seed, cfg.mu)

@@ -37,7 +37,7 @@ from colonorm.clitools import parse_only, run_subcommands
 from colonorm.files import one_line_errors
 from simlab.backend import BackendError
 from simlab.camera_config import CAMERA_MODELS, LEGACY_CAMERA_KEYS
-from simlab.config import ConfigError, SceneConfig, load_preset, preset_names, scene_from_dict, to_dict
+from simlab.config import ConfigError, SceneConfig, load_preset, preset_names, scene_from_dict, short_transition, to_dict
 
 HELP_WIDTH = 90
 """Longest help line of a scene flag (characters): see :func:`help_line`."""
@@ -78,7 +78,9 @@ def render(
     """
     from simlab.sequence import render_sequence
 
-    cfg = scene_config(load_preset(preset) if config is None else config, frames, resolution, spp, camera_model, mu)
+    base = load_preset(preset)
+    cfg = scene_config(base if config is None else config, frames, resolution, spp, camera_model, mu,
+                       preset_turn=base.trajectory.transition_frames)
     stats = render_sequence(cfg, out, overwrite=overwrite, progress=progress)
     strip = write_sequence_strip(out)
     t = stats.times
@@ -104,16 +106,27 @@ SHORTCUTS = {"frames": (("trajectory", "n_frames"),), "resolution": (("camera", 
 
 
 def scene_config(config, frames: int | None = None, resolution: tuple[int, int] | None = None, spp: int | None = None,
-                 camera_model: str | None = None, mu: float | None = None) -> SceneConfig:
+                 camera_model: str | None = None, mu: float | None = None, preset_turn: int | None = None) -> SceneConfig:
     """The validated :class:`SceneConfig` of :func:`render`'s scene flags (``config``, as parsed) with its
     shortcuts set in place: one validation (:func:`~simlab.config.scene_from_dict`), a bad value a one-line
-    :class:`~simlab.config.ConfigError` naming ``section.field``."""
+    :class:`~simlab.config.ConfigError` naming ``section.field``. A transition preset's turn that ``frames`` leaves no
+    room for (``preset_turn``, the preset's transition_frames, not changed by a flag) is shortened to a third of the
+    frames, as simlab dataset does, with a notice; a turn set by --trajectory.transition-frames is kept (and refused
+    naming the flag when it does not fit)."""
     data = to_dict(config)
     given = {"frames": frames, "resolution": resolution, "spp": spp, "camera_model": camera_model, "mu": mu}
     for name, value in given.items():
         if value is not None:
             for (section, key), v in zip(SHORTCUTS[name], value if len(SHORTCUTS[name]) > 1 else (value,)):
                 data[section][key] = v
+    traj = data.get("trajectory", {})
+    if frames is not None and traj.get("kind") == "transition" and traj.get("transition_frames") == preset_turn and \
+            isinstance(frames, int) and frames < int(preset_turn) + 2:
+        # the preset's turn does not fit: shorten it as simlab dataset and the demo do (a third of the frames)
+        short = short_transition(frames)
+        print(f"simlab: --frames {frames}: the turn of {traj['transition_frames']} frames does not fit; it takes {short} "
+              "(a third, as simlab dataset does; --trajectory.transition-frames sets it)", file=sys.stderr)
+        traj["transition_frames"] = short
     return scene_from_dict(data)
 
 
@@ -121,7 +134,8 @@ def render_config(argv: list[str]) -> SceneConfig:
     """The config that ``simlab render ...`` (``argv`` without ``simlab``) would render, rendering nothing."""
     argv = renamed_flags(argv)
     _, args = parse_only(commands(argv), "simlab", argv)
-    return scene_config(**{k: args[k] for k in ("config", *SHORTCUTS)})
+    turn = load_preset(args["preset"]).trajectory.transition_frames if args.get("preset") else None
+    return scene_config(**{k: args[k] for k in ("config", *SHORTCUTS)}, preset_turn=turn)
 
 
 def _field_docs(cls) -> dict[str, str]:

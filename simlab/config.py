@@ -580,6 +580,13 @@ def override(cfg, section: str, **changes):
     return dataclasses.replace(cfg, **{section: build_section(type(current), merged, section)})
 
 
+def short_transition(frames: int) -> int:
+    """The turn of a transition trajectory of ``frames`` frames when the frame count is set for a short sequence
+    (``simlab dataset --frames``, the demo, the benchmarks' sets, and ``simlab render transition --frames N`` when
+    the preset's turn would not fit): a third of the frames, at least 1."""
+    return max(1, int(frames) // 3)
+
+
 def apply_overrides(cfg: SceneConfig, frames: int | None = None, resolution: tuple[int, int] | None = None,
                     spp: int | None = None, seed: int | None = None, camera_model: str | None = None,
                     mu: float | None = None) -> SceneConfig:

@@ -14,7 +14,7 @@ import tyro
 from colonorm.files import OwnedFolder
 from colonorm.layout.codecs import read_json
 from simlab.c3vd import read_frame
-from simlab.config import SCENES, apply_overrides, load_scene, override
+from simlab.config import SCENES, apply_overrides, load_scene, override, short_transition
 from simlab.strips import write_strip
 from simlab.sequence import render_sequence
 
@@ -46,7 +46,7 @@ def _render_presets(folder: OwnedFolder, presets: list[Path], frames: int, width
         cfg = load_scene(preset)
         height = int(round(width * cfg.camera.height / cfg.camera.width))
         if cfg.trajectory.kind == "transition":  # keep the turn inside the short sequence
-            cfg = override(cfg, "trajectory", n_frames=frames, transition_frames=max(1, frames // 3))
+            cfg = override(cfg, "trajectory", n_frames=frames, transition_frames=short_transition(frames))
         cfg = apply_overrides(cfg, frames=frames, resolution=(width, height), spp=spp)
         t0 = time.perf_counter()
         seq = folder.own_subfolder(cfg.name, "simlab render")

@@ -18,8 +18,8 @@ every sequence, and optional sweeps; each combination is one sequence::
     camera_model = ["pinhole", "omni"]              # camera.model
     # seed_scheme = 1                               # optional: the seed scheme (default: ROOT's, 2 for a new ROOT)
 
-With ``frames``, a transition preset turns over a third of the frames (``transition_frames =
-frames // 3``, as ``benchmarks/simset.py`` and the demo do). Sequences are named
+With ``frames``, a transition preset turns over a third of the frames (``simlab.config.short_transition``,
+as ``benchmarks/simset.py``, the demo and ``simlab render --frames`` with too few frames for the preset's turn do). Sequences are named
 ``<preset>_s<seed>[_mu<mu>][_off<x>_<y>_<z>][_<camera model>]`` (a sweep's -0.0 is read as 0) and rendered into ``ROOT/<name>/`` by
 :func:`simlab.sequence.render_sequence` (the C3VD layout of ``simlab render``).
 

@@ -361,14 +361,14 @@ def sequence_config(spec: DatasetSpec, preset_index: int, seed: int, variant=())
     """The :class:`simlab.config.SceneConfig` of one sequence: the preset, then ``override``, then
     frames / resolution / spp, then the sweep values, with ``seed``."""
     from simlab.config import apply_overrides
-    from simlab.config import load_scene, override
+    from simlab.config import load_scene, override, short_transition
 
     cfg = spec.bases[preset_index] if spec.bases else load_scene(spec.presets[preset_index].path)
     for section, fields in spec.override:
         cfg = override(cfg, section, **dict(fields))
     own = dict(dict(spec.override).get("trajectory", ()))
     if spec.frames is not None and cfg.trajectory.kind == "transition" and "transition_frames" not in own:
-        cfg = override(cfg, "trajectory", n_frames=spec.frames, transition_frames=max(1, spec.frames // 3))
+        cfg = override(cfg, "trajectory", n_frames=spec.frames, transition_frames=short_transition(spec.frames))
     v = dict(variant)
     cfg = apply_overrides(cfg, frames=spec.frames, resolution=spec.resolution, spp=spec.spp, seed=seed,
                           camera_model=v.get("camera_model"), mu=v.get("mu"))

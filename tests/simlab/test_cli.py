@@ -83,11 +83,24 @@ def test_missing_preset(tmp_path, capsys):
     assert "nope.toml" in err and "does not exist" in err
 
 
-def test_too_few_frames_for_a_transition_names_the_flag_that_fixes_it(tmp_path, capsys):
-    """Oracle: the transition preset's 20 transition frames need at least 22 frames; the one-line refusal of
-    --frames 6 names --trajectory.transition-frames and the largest value that fits (4), and nothing is written."""
+def test_too_few_frames_for_a_transition_shorten_its_turn_as_dataset_does(capsys):
+    """Oracle: the transition preset turns over 20 frames, which needs at least 22. --frames 6 alone shortens the turn
+    to a third of the frames (2), the value simlab dataset and the demo give a 6-frame transition
+    (``short_transition``), with a notice naming the flag; --frames 30 keeps the preset's 20."""
+    from simlab.cli import render_config
+    from simlab.config import short_transition
+
+    cfg = render_config(["render", "transition", "--out", "x", "--frames", "6"])
+    assert cfg.trajectory.n_frames == 6 and cfg.trajectory.transition_frames == short_transition(6) == 2
+    assert "--trajectory.transition-frames sets it" in capsys.readouterr().err
+    assert render_config(["render", "transition", "--out", "x", "--frames", "30"]).trajectory.transition_frames == 20
+
+
+def test_a_turn_set_by_its_flag_that_does_not_fit_is_refused_naming_the_flag(tmp_path, capsys):
+    """Oracle: --trajectory.transition-frames 5 needs 7 frames; the one-line refusal of --frames 6 names the flag and
+    the largest value that fits (4), and nothing is written."""
     out = tmp_path / "out"
-    err = run_error(["render", "transition", "--out", str(out), "--frames", "6"], capsys)
-    assert "trajectory.n_frames: expected an int >= transition_frames + 2 = 22" in err
+    err = run_error(["render", "transition", "--out", str(out), "--frames", "6", "--trajectory.transition-frames", "5"], capsys)
+    assert "trajectory.n_frames: expected an int >= transition_frames + 2 = 7" in err
     assert "--trajectory.transition-frames, at most 4" in err and err.endswith("got 6")
     assert not out.exists()
