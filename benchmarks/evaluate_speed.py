@@ -199,7 +199,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/evaluate
 
 def markdown(report: dict) -> str:
     names = list(report["median"])
-    head = "| stage | " + " | ".join(names) + (" | ratio |" if len(names) > 1 else "")
+    head = "| stage | " + " | ".join(names) + (" | ratio |" if len(names) > 1 else " |")
     md = ["# colonorm evaluate: time end to end and per stage", "",
           f"{report['evaluation']}. Machine: {report['machine_line']}; load average {report['load_before']} before, "
           f"{report['load_after']} after. Medians of {report['repeats']} runs per tree, the trees alternating. Stages are "
