@@ -547,6 +547,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         if k in done:
             print(f"seed {k}: its scores are in {frames_file} (kept; move the file to score it again)", file=sys.stderr)
     torch.set_num_threads(threads)
+    revision = git_revision()  # the code this process runs, read before it runs for hours
     t0 = time.perf_counter()
     data = work / "data"
     sim_info = build(data, size.sim, progress=True) if todo else None
@@ -571,7 +572,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
                 "times": {"train_s": {str(k): secs}, "evaluate_s": {str(k): evaluate_s}, "render_s": render_s,
                           "total_s": time.perf_counter() - t0},
                 "runs": {str(k): {"machine": {**machine.describe(), "cuda": torch.cuda.is_available()}, "threads": threads,
-                                  "precision": training_precision(run), "git": git_revision(),
+                                  "precision": training_precision(run), "git": revision,
                                   "minutes": (time.perf_counter() - t1) / 60}},
                 "checkpoints": {str(k): {n: str(v) for n, v in ckpts.items()}}, "pictures": pictures, "out": str(out)}
         table1_seed0 = (run / "eval" / "table1.md").read_text() if k == 0 else ""

@@ -383,6 +383,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     size = evb.FULL if full else size
     done = seeds_done(out / FRAMES_FILE, size, full, budgets)
     torch.set_num_threads(threads)
+    revision = git_revision()  # the code this process runs, read before it runs for hours
     t0 = time.perf_counter()
     data = work / "data"
     run = [k for k in (sorted(set(only_seeds)) or range(seeds))]
@@ -407,7 +408,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
                 "seconds": {str(k): notes["seconds"]}, "total_s": time.perf_counter() - t0,
                 "machine": {**machine.describe(), "cuda": torch.cuda.is_available()},
                 "runs": {str(k): {"machine": {**machine.describe(), "cuda": torch.cuda.is_available()}, "threads": threads,
-                                  "precision": evb.training_precision(work / f"seed{k}" / "curve"), "git": git_revision(),
+                                  "precision": evb.training_precision(work / f"seed{k}" / "curve"), "git": revision,
                                   "minutes": (time.perf_counter() - t1) / 60}}}
         rec = curve_records([res], budgets, json.loads(json.dumps(info, default=str)), seeds=[k])
         evb.merge_frame_records(frames_file, rec)
