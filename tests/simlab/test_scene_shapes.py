@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import json
 import platform
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,15 +125,25 @@ def test_a_varying_film_only_weakens_the_specular():
 
 
 # SHA-256 of frame 0 of `simlab render barrel --frames 1 --resolution 32 24 --spp 1 --render.denoise off`,
-# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64, AMD EPYC with AVX2), and before
-# the seed registry: seed scheme 1 (`--seed-scheme 1`) renders the same bytes.
+# rendered by simlab before scenes held more than one shape (llvm_ad_rgb on x86-64), and before the seed registry:
+# seed scheme 1 (`--seed-scheme 1`) renders the same bytes. drjit's LLVM backend compiles for the host's vector
+# units, and the normals' last bits (so their uint16 file) depend on them: the normals hash is per vector ISA, each
+# recorded from the code before the shapes (d21e2bd) on that CPU (AMD EPYC with AVX2; AMD EPYC with AVX-512).
 BEFORE_SHAPES = {
     "color": "e5752b6788d7c25641625e82280baac6beaf21e752812751a647964c12bac63c",
     "depth": "b212e2fc362f89a9ef11641e98e5e991f01301088ea1ba0acf6c44f4e0ec81bc",
-    "normals": "fc1647e2ed06a7028d3d9b0fbfa95a5ab017cce0ab1eaa41356fce6e0c83de61",
+    "normals": {"AVX2": "fc1647e2ed06a7028d3d9b0fbfa95a5ab017cce0ab1eaa41356fce6e0c83de61",
+                "AVX-512": "28d44b540a516df7c304b216345be0ad3d362c548b27e1e998c96b0b21e07cff"},
     "occlusion": "4af1d72e01b3f8d94c7c732b370e7f5d28546e3c528cff6f5f0ea2e66fcc34c8",
     "specular": "b5970aa042beaa0313bd42b2c233281f6f0a3275f5a720973cff03499a64f056",
 }
+
+
+def vector_isa() -> str:
+    """'AVX-512' where the CPU has AVX-512F (the widest vectors drjit's LLVM backend then uses), else 'AVX2'."""
+    flags = next((line.split(":", 1)[1].split() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("flags")), []) if Path("/proc/cpuinfo").is_file() else []
+    return "AVX-512" if "avx512f" in flags else "AVX2"
 
 
 def test_with_the_new_sections_off_a_preset_renders_the_same_bytes(tmp_path):
@@ -149,7 +160,7 @@ def test_with_the_new_sections_off_a_preset_renders_the_same_bytes(tmp_path):
     if mitsuba().variant() != "llvm_ad_rgb" or platform.machine() != "x86_64":
         pytest.skip("the stored hashes are of the llvm_ad_rgb variant on x86-64")
     got = {n.split("_")[1].split(".")[0]: hashlib.sha256((tmp_path / "seq" / n).read_bytes()).hexdigest() for n in names}
-    assert got == BEFORE_SHAPES
+    assert got == {k: v[vector_isa()] if isinstance(v, dict) else v for k, v in BEFORE_SHAPES.items()}
 
 
 @pytest.mark.slow
