@@ -395,7 +395,8 @@ SEED_KEYED_INFO = ("runs", "checkpoints", "seconds", "same_as_table1")
 def same_experiment(path: Path, old: dict, new: dict) -> None:
     """Refuse to merge ``new`` rows into the file ``path`` (holding ``old``) when they are of another experiment."""
     for field, a, b in (("methods", old["methods"], new["methods"]), ("info.size", old["info"].get("size"), new["info"].get("size")),
-                        ("info.full", old["info"].get("full"), new["info"].get("full"))):
+                        ("info.full", old["info"].get("full"), new["info"].get("full")),
+                        *((("info.bootstrap", old["info"].get("bootstrap"), new["info"]["bootstrap"]),) if "bootstrap" in new["info"] else ())):
         if json.dumps(a, sort_keys=True, default=str) != json.dumps(b, sort_keys=True, default=str):
             raise ValueError(f"{path}: {field}: the file holds another experiment ({a} here, {b} in this run); "
                              "choose another --out or move the file")
@@ -540,8 +541,12 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     done = []
     if frames_file.is_file():  # seeds scored earlier, perhaps on another machine (the file is committed)
         earlier = read_frame_records(frames_file)
-        same_experiment(frames_file, earlier, {"methods": [*ROWS, "ground truth"], "info": {"size": dataclasses.asdict(size), "full": full}})
+        same_experiment(frames_file, earlier, {"methods": [*ROWS, "ground truth"],
+                                               "info": {"size": dataclasses.asdict(size), "full": full, "bootstrap": bootstrap}})
         done = seeds_in(earlier)
+        if extra := [k for k in done if k >= seeds]:
+            raise ValueError(f"seeds: {frames_file} holds seeds {done}, more than --seeds {seeds} ({extra}); pass --seeds "
+                             f"{max(done) + 1} or choose another --out")
     todo = [k for k in (sorted(set(only_seeds)) or range(seeds)) if k not in done]
     for k in sorted(set(only_seeds) or range(seeds)):
         if k in done:

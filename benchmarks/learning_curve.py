@@ -168,7 +168,8 @@ FRAMES_FILE = "learning_curve_frames.json"
 def seeds_done(path: Path, size: evb.Size, full: bool, budgets: tuple[int, ...]) -> list[int]:
     """The seeds whose rows at every one of ``budgets`` the per-frame file ``path`` holds (perhaps from another
     machine: the file is committed), so they are not run again. A file of another experiment is refused, and so is a
-    request that leaves out budgets the file holds for a seed still to run (its rows are replaced as a whole)."""
+    request that leaves out budgets the file holds for any seed (every seed of one report has the same budgets, and a
+    seed's rows are replaced as a whole)."""
     if not path.is_file():
         return []
     rec = evb.read_frame_records(path)
@@ -176,12 +177,11 @@ def seeds_done(path: Path, size: evb.Size, full: bool, budgets: tuple[int, ...])
     have: dict[int, set[int]] = {}
     for r in rec["frames"]:
         have.setdefault(int(r[2]), set()).add(int(r[0]))
-    done = [k for k, bs in sorted(have.items()) if set(budgets) <= bs]
     for k, bs in sorted(have.items()):
-        if k not in done and bs - set(budgets):
+        if bs - set(budgets):  # every seed of one report has the same budgets; a seed's rows are replaced whole
             raise ValueError(f"budgets: {path} holds budgets {sorted(bs)} for seed {k}; ask for them too "
                              f"(--budgets {' '.join(map(str, sorted(bs | set(budgets))))}) so its rows are not lost")
-    return done
+    return [k for k, bs in sorted(have.items()) if bs == set(budgets)]
 
 
 def curve_records(per_seed: list[list[dict]], budgets: tuple[int, ...], info: dict, seeds: list[int] | None = None) -> dict:

@@ -196,10 +196,14 @@ def test_seeds_in_the_file_at_every_budget_are_not_run_again(tmp_path):
     res = [[r250, r1000] for r250, r1000 in zip(_results(250), _results(1000))]
     path = tmp_path / lc.FRAMES_FILE
     evb.merge_frame_records(path, lc.curve_records(res[:1], (250, 1000), info, seeds=[0]))
-    assert lc.seeds_done(path, size, False, (250, 1000)) == [0] and lc.seeds_done(path, size, False, (250,)) == [0]
+    assert lc.seeds_done(path, size, False, (250, 1000)) == [0]
+    assert lc.seeds_done(path, size, False, (250, 500, 1000)) == []  # a budget more: seed 0 is run again, whole
     assert lc.seeds_done(tmp_path / "absent.json", size, False, (250,)) == []
-    # a seed still to run whose budgets the request leaves out would lose rows: refused, naming the budgets to ask for
+    # a request that leaves out budgets the file holds would mix budgets between seeds or lose rows: refused, naming
+    # the budgets to ask for
     with pytest.raises(ValueError, match=r"holds budgets \[250, 1000\] for seed 0; ask for them too \(--budgets 250 500 1000\)"):
         lc.seeds_done(path, size, False, (250, 500))
+    with pytest.raises(ValueError, match=r"holds budgets \[250, 1000\] for seed 0; ask for them too \(--budgets 250 1000\)"):
+        lc.seeds_done(path, size, False, (250,))
     with pytest.raises(ValueError, match=r"info.size: the file holds another experiment"):
         lc.seeds_done(path, dataclasses.replace(size, nd_steps=1000), False, (250,))

@@ -215,6 +215,10 @@ def test_a_run_whose_seeds_are_all_in_the_file_renders_and_trains_nothing(tmp_pa
     (tmp_path / "res" / "enface_vs_barrel.md").unlink()
     for name in ("build", "train_all", "predict_all", "evaluate"):
         monkeypatch.setattr(evb, name, lambda *a, _n=name, **k: (_ for _ in ()).throw(AssertionError(f"{_n} ran")))
-    evb.main(out=tmp_path / "res", work=tmp_path / "work", seeds=2)
+    with pytest.raises(ValueError, match=r"info.bootstrap: the file holds another experiment"):
+        evb.main(out=tmp_path / "res", work=tmp_path / "work", seeds=2)  # 5000 replicates against the file's 100
+    with pytest.raises(ValueError, match=r"holds seeds \[0, 1\], more than --seeds 1"):
+        evb.main(out=tmp_path / "res", work=tmp_path / "work", seeds=1, bootstrap=100)
+    evb.main(out=tmp_path / "res", work=tmp_path / "work", seeds=2, bootstrap=100)
     assert (tmp_path / "res" / "enface_vs_barrel.md").read_text() == want
     assert not (tmp_path / "work").exists()
