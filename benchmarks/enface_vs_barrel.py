@@ -436,6 +436,17 @@ def merge_frame_records(path: Path, records: dict) -> dict:
         os.close(fd)
 
 
+def missing_seeds(path: Path, seeds: int) -> list[int]:
+    """The seeds of 0..``seeds``-1 the per-frame file ``path`` does not hold yet, said on stderr when there are any
+    (a run of some seeds writes no report until the others are in)."""
+    present = seeds_in(read_frame_records(path)) if path.is_file() else []
+    missing = [k for k in range(seeds) if k not in present]
+    if missing:
+        print(f"{path} holds seeds {present}; the report is written once seeds {missing} are scored too "
+              f"(--only-seeds {' '.join(map(str, missing))}, here or on another machine with the file)", file=sys.stderr)
+    return missing
+
+
 def results_from_records(records: dict, budget: int | None = None) -> list[dict]:
     """Per seed, the part of an evaluation result that :func:`judge_claims` and :func:`summarise` read, rebuilt from
     :func:`frame_records` (``budget``: that budget's rows; None: the file's only budget)."""
@@ -583,11 +594,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         table1_seed0 = (run / "eval" / "table1.md").read_text() if k == 0 else ""
         md = finish(out, [res], names, size.nd_steps, info, table1_seed0, seeds=[k])
         print(f"seed {k}: scores added to {frames_file}", file=sys.stderr)
-    present = seeds_in(read_frame_records(frames_file)) if frames_file.is_file() else []
-    missing = [k for k in range(seeds) if k not in present]
-    if missing:
-        print(f"{frames_file} holds seeds {present}; the report is written once seeds {missing} are scored too "
-              f"(--only-seeds {' '.join(map(str, missing))}, here or on another machine with the file)", file=sys.stderr)
+    if missing_seeds(frames_file, seeds):
         return
     if md is None:  # every seed was scored earlier: the report from the file
         md = write_report(out, read_frame_records(frames_file))

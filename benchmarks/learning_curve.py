@@ -413,11 +413,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         rec = curve_records([res], budgets, json.loads(json.dumps(info, default=str)), seeds=[k])
         evb.merge_frame_records(frames_file, rec)
         print(f"seed {k}: scores added to {frames_file}", file=sys.stderr)
-    present = evb.seeds_in(evb.read_frame_records(frames_file)) if frames_file.is_file() else []
-    missing = [k for k in range(seeds) if k not in present]
-    if missing:
-        print(f"{frames_file} holds seeds {present}; the report is written once seeds {missing} are scored too "
-              f"(--only-seeds {' '.join(map(str, missing))}, here or on another machine with the file)", file=sys.stderr)
+    if evb.missing_seeds(frames_file, seeds):
         return
     print(write_report(out, evb.read_frame_records(frames_file)))
 
