@@ -12,8 +12,12 @@ from __future__ import annotations
 
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
+import contextlib
 import dataclasses
+import fcntl
 import json
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,13 +72,36 @@ def sequence_name(preset: str, seed: int, mu: float | None) -> str:
     return f"{preset}_s{seed}" + (f"_mu{mu:g}" if mu is not None else "")
 
 
+@contextlib.contextmanager
+def building(root: Path):
+    """Hold the set's folder while it is built (``flock`` on ``root``), waiting for a process that holds it: processes
+    of several seeds of one benchmark, started side by side, share one set; the first renders it, the others wait and
+    then find it complete."""
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"{root}: another process is building this set; waiting for it", file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True) -> dict:
     """Render every sequence of the set into ``root`` (resuming) and write ``root/folds.json``.
 
     A seed whose trajectory cannot be planned in its colon (simlab refuses it with a clearance
-    error) is replaced by the next seed; the replacements are listed in the result.
+    error) is replaced by the next seed; the replacements are listed in the result. A process that finds another
+    one building the same folder waits for it (:func:`building`).
     """
-    root.mkdir(parents=True, exist_ok=True)
+    with building(root):
+        return _build(root, cfg, progress)
+
+
+def _build(root: Path, cfg: SimSetConfig, progress: bool) -> dict:
     train, test, skipped = [], [], []
     for preset in PRESETS:
         base = load_scene(ROOT / "scenes" / f"{preset}.toml")
