@@ -68,6 +68,7 @@ from enface_vs_barrel import SMALL, Size, paired_bootstrap, train_all, verdict  
 from lightfield import _torch  # noqa: E402  ((H, W[, C]) numpy -> (1, C, H, W) float64)
 from simset import build  # noqa: E402
 from machine import describe, one_line  # noqa: E402
+from render_pool import render_many  # noqa: E402
 
 from colonorm.data import open_sequence  # noqa: E402
 from colonorm.data.dataset import ColourReading  # noqa: E402
@@ -291,7 +292,12 @@ def calibration_error(folder: Path, iterations: int, downscale: int) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], dict]
-"""``(rgb (1, 3, H, W), K (1, 3, 3), fov mask (1, 1, H, W) or None) -> {method: (H, W) depth}``."""
+"""``(rgb (B, 3, H, W), K (B, 3, 3), fov mask (B, 1, H, W) or None) -> {method: (B, H, W) depth}``: each frame's
+depth depends on that frame alone (the networks are in eval mode), so frames may be scored in batches."""
+
+SCORE_BATCH = 12
+"""Frames per network call when scoring: a batch keeps 2 cores busier than one frame at a time (the default
+frame_step 2 scores 12 of a sequence's 24 frames in one call)."""
 
 
 def network_predictor(ckpts: dict[str, Path]) -> Predictor:
@@ -308,30 +314,37 @@ def network_predictor(ckpts: dict[str, Path]) -> Predictor:
     def predict(rgb, K, mask):
         d, n = nd.predict_depth(rgb, K)
         r = refine(rgb, K, refiner.normal_net, refiner.integrator, cfg1, mask=mask, depth=d[0], normals=n[0] if n else None)
-        return {"Monodepth2": md2.predict_depth(rgb, K)[0][0][0, 0].numpy(), "NormDepth": d[0][0, 0].numpy(),
-                "ND init + 1xNR": r.depth[0, 0].numpy()}
+        return {"Monodepth2": md2.predict_depth(rgb, K)[0][0][:, 0].numpy(), "NormDepth": d[0][:, 0].numpy(),
+                "ND init + 1xNR": r.depth[:, 0].numpy()}
 
     return predict
 
 
-def score_folder(folder: Path, predict: Predictor, frame_step: int, reading: dict | None = None) -> dict:
+def score_folder(folder: Path, predict: Predictor, frame_step: int, reading: dict | None = None,
+                 batch: int = SCORE_BATCH) -> dict:
     """``{method: {frame: Abs Rel}}`` (median scaling, the evaluation's depth metric) of every ``frame_step``-th
-    frame of ``folder``; a frame a method cannot be scored on (no valid pixel) is left out."""
+    frame of ``folder``, ``batch`` frames per call of ``predict``; a frame a method cannot be scored on (no valid
+    pixel) is left out."""
     seq = open_sequence(folder)
     colour = ColourReading(seq, **(reading or {}))
     view = View(seq.camera, ViewConfig(resolution=(seq.camera.width, seq.camera.height)))
     K = torch.from_numpy(view.camera.K.astype(np.float32))[None]
     out: dict[str, dict[int, float]] = {}
-    for i in range(0, len(seq), frame_step):
-        f = view.apply(colour.apply(seq.read_frame(i, gt=True), i))
-        rgb = torch.from_numpy(np.ascontiguousarray(f.rgb, dtype=np.float32)).permute(2, 0, 1)[None]
-        mask = torch.from_numpy(np.ascontiguousarray(f.fov_mask))[None, None] if f.fov_mask is not None else None
-        tissue = getattr(f, "tissue", None)
-        for method, depth in predict(rgb, K, mask).items():
-            try:
-                out.setdefault(method, {})[i] = depth_metrics(depth, f.depth_mm, mask=tissue).abs_rel
-            except MetricError:
-                continue
+    wanted = list(range(0, len(seq), frame_step))
+    for start in range(0, len(wanted), batch):
+        index = wanted[start:start + batch]
+        frames = [view.apply(colour.apply(seq.read_frame(i, gt=True), i)) for i in index]
+        rgb = torch.stack([torch.from_numpy(np.ascontiguousarray(f.rgb, dtype=np.float32)).permute(2, 0, 1) for f in frames])
+        masks = [f.fov_mask for f in frames]
+        mask = None if masks[0] is None else torch.stack([torch.from_numpy(np.ascontiguousarray(m))[None] for m in masks])
+        depths = predict(rgb, K.expand(len(index), 3, 3), mask)
+        for j, (i, f) in enumerate(zip(index, frames)):
+            tissue = getattr(f, "tissue", None)
+            for method, depth in depths.items():
+                try:
+                    out.setdefault(method, {})[i] = depth_metrics(depth[j], f.depth_mm, mask=tissue).abs_rel
+                except MetricError:
+                    continue
     return out
 
 
@@ -404,6 +417,9 @@ class Cache:
         self.root = root
         root.mkdir(parents=True, exist_ok=True)
 
+    def has(self, key: str) -> bool:
+        return (self.root / f"{key}.json").is_file()
+
     def get(self, key: str, compute: Callable[[], object]):
         path = self.root / f"{key}.json"
         if path.is_file():
@@ -449,6 +465,10 @@ class FrameScores:
     def key(self, part: str, nu: "Nuisance", lv: Level, who: str, sequence: str, frame_step: int) -> str:
         definition = hashlib.sha256(json.dumps([lv.overrides, lv.reading], default=list).encode()).hexdigest()[:8]
         return f"{part}|{nu.name}|{lv.label}|{definition}|{who}|{sequence}|step{frame_step}|size{self.size}"
+
+    def has(self, key: str, config: str) -> bool:
+        """Whether the file holds the scores of ``key`` rendered from the scene config ``config``."""
+        return self.entries.get(key, {}).get("config") == config
 
     def get(self, key: str, config: str, compute: Callable[[], dict]) -> dict:
         """The scores of ``key``: from the file when it was rendered from the same scene config, else computed (and the
@@ -520,29 +540,34 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
 
 
 def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], Predictor], seeds: int, frame_step: int,
-                  n_boot: int, store: FrameScores) -> list[dict]:
+                  n_boot: int, store: FrameScores, workers: int = 2) -> list[dict]:
     """Part (c): every level's re-rendered test colons scored with every seed's networks (scores already in ``store``
-    are reused; the networks are loaded only for a missing one)."""
+    are reused; the networks are loaded only for a missing one). The renders a missing score needs are made first,
+    ``workers`` processes side by side (:func:`render_pool.render_many`), then scored here."""
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
-    tables = []
-    for nu in tqdm(nuisances, desc="(c) train ideal, test real", file=sys.stderr):
-        scores = []
-        for lv in nu.levels:
-            per_seed = []
-            for seed in range(seeds):
-                per_seq = {}
-                for name in tests:
-                    cfg = apply_level(configs[name], lv)
-                    local = f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
-                    compute = lambda: cache.get(local, lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
-                                                                           networks(seed), frame_step, dict(lv.reading)))
-                    per_seq[name] = store.get(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg), compute)
-                per_seed.append(per_seq)
-            scores.append(per_seed)
-        tables.append(nuisance_table(nu, scores, n_boot))
-    return tables
+    plan = [(nu, lv, seed, name, apply_level(configs[name], lv)) for nu in nuisances for lv in nu.levels
+            for seed in range(seeds) for name in tests]
+
+    def local(cfg, lv, seed):
+        return f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
+
+    def folder(cfg, name):
+        return atlas / "renders" / config_key(cfg) / name
+
+    missing = {folder(cfg, name): cfg for nu, lv, seed, name, cfg in plan
+               if not store.has(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg))
+               and not cache.has(local(cfg, lv, seed))}
+    render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(c) rendering the levels")
+    scores = {}
+    for nu, lv, seed, name, cfg in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
+        compute = lambda: cache.get(local(cfg, lv, seed), lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
+                                                                               networks(seed), frame_step, dict(lv.reading)))
+        key = store.key("c", nu, lv, f"seed{seed}", name, frame_step)
+        scores.setdefault(nu.name, {}).setdefault(lv.label, [{} for _ in range(seeds)])[seed][name] = store.get(
+            key, config_key(cfg), compute)
+    return [nuisance_table(nu, [scores[nu.name][lv.label] for lv in nu.levels], n_boot) for nu in nuisances]
 
 
 def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
@@ -821,7 +846,7 @@ def keep_earlier_parts(result: dict, path: Path) -> None:
 
 def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_vs_barrel"), parts: tuple[str, ...] = PARTS[:3],
          nuisances: tuple[str, ...] = (), seeds: int = 3, frame_step: int = 2, model_frames: int = 6,
-         calibration_iterations: int = 60, downscale: int = 2, bootstrap: int = 2000, threads: int = 2, size: Size = SMALL) -> None:
+         calibration_iterations: int = 60, downscale: int = 2, bootstrap: int = 2000, threads: int = 2, render_workers: int = 2, size: Size = SMALL) -> None:
     """Run the parts of the atlas and write OUT/assumptions.{md,json,png} and OUT/assumptions_model.png.
 
     Args:
@@ -836,8 +861,11 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         downscale: Part (b) calibrates on frames downscaled by this factor.
         bootstrap: Bootstrap replicates of each interval.
         threads: torch CPU threads.
+        render_workers: Processes rendering part (c)'s levels side by side (1: in this process, one at a time).
         size: Size of the Table 1 experiment (must match the enface_vs_barrel run whose networks are reused).
     """
+    if render_workers < 1:
+        raise ValueError(f"render_workers: expected >= 1, got {render_workers}")
     bad = [p for p in parts if p not in PARTS]
     if bad or not parts:
         raise ValueError(f"parts: expected some of {PARTS}, got {list(parts)}")
@@ -859,7 +887,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     if "test" in parts:
         store = FrameScores(out / "assumptions_frames.json", size)
         networks = Networks(work, data, size, threads)
-        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store)
+        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store, render_workers)
         result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
         if "train" in parts:
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),

@@ -66,12 +66,44 @@ def test_scoring_the_ground_truth_gives_zero_abs_rel(model_renders):
     frames = iter(range(len(seq)))
 
     def truth_times_three(rgb, K, mask):
-        f = seq.read_frame(next(frames), gt=True)
-        return {"truth": 3.0 * f.depth_mm}
+        assert rgb.shape[0] == K.shape[0] <= 2  # batches of at most 2 frames
+        return {"truth": np.stack([3.0 * seq.read_frame(next(frames), gt=True).depth_mm for _ in range(rgb.shape[0])])}
 
-    scores = A.score_folder(folder, truth_times_three, frame_step=1)
+    scores = A.score_folder(folder, truth_times_three, frame_step=1, batch=2)
     assert sorted(scores["truth"]) == [0, 1, 2]
     assert max(scores["truth"].values()) < 1e-6
+
+
+def test_scores_of_frames_in_batches_are_those_of_frames_one_at_a_time(tmp_path):
+    """Oracle: the same networks called one frame at a time. A NormDepth and an NR of the Table 1 architecture,
+    randomly initialised (eval mode), give every frame the same Abs Rel in batches of 3 and of 1, up to float
+    rounding."""
+    import torch
+
+    from colonorm.configs import preset_config
+    from colonorm.models.normdepth import NormDepth
+    from colonorm.models.refine import NormalNet, RefineConfig, refine
+
+    torch.manual_seed(0)
+    nd = NormDepth(preset_config("normdepth").model).eval()
+    net = NormalNet(in_channels=11).eval()
+    one_step = RefineConfig(iterations=1)
+
+    @torch.no_grad()
+    def predict(rgb, K, mask):
+        d, n = nd.predict_depth(rgb, K)
+        r = refine(rgb, K, net, "analytic", one_step, mask=mask, depth=d[0], normals=n[0])
+        return {"NormDepth": d[0][:, 0].numpy(), "NR": r.depth[:, 0].numpy()}
+
+    scene = override(override(load_preset("barrel"), "camera", width=96, height=64), "trajectory", n_frames=3)
+    folder = A.render_level(A.model_base(scene, spp=4), tmp_path, "barrel")
+    one = A.score_folder(folder, predict, frame_step=1, batch=1)
+    three = A.score_folder(folder, predict, frame_step=1, batch=3)
+    assert list(one) == list(three) == ["NormDepth", "NR"]
+    for m in one:
+        assert list(one[m]) == list(three[m]) == [0, 1, 2]
+        assert np.allclose(list(one[m].values()), list(three[m].values()), rtol=1e-5, atol=1e-7), (m, one[m], three[m])
+        assert max(one[m].values()) > 0.01  # random networks: not the truth, so the comparison is not of zeros
 
 
 def _scores(values: dict) -> dict:
