@@ -516,11 +516,22 @@ def _configs(data: Path, names: list[str]) -> dict:
     return {n: scene_from_dict(json.loads((data / n / "meta.json").read_text())["config"]) for n in names}
 
 
-def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_iterations: int, downscale: int, frames: int) -> dict:
-    """Parts (a) and (b) for every level of ``nuisances``, on the first held-out barrel colon."""
+def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_iterations: int, downscale: int, frames: int,
+                    workers: int = 2) -> dict:
+    """Parts (a) and (b) for every level of ``nuisances``, on the first held-out barrel colon (the renders a missing
+    result needs made first, ``workers`` processes side by side)."""
     barrel = next(n for n in _test_split(data) if n.startswith("barrel"))
     base = model_base(override(_configs(data, [barrel])[barrel], "trajectory", n_frames=frames))
     cache = Cache(atlas / "cache")
+
+    def keys(cfg, lv) -> dict:
+        return {part: key for part, key in (("lightfield", f"a3_{config_key(cfg)}{reading_key(lv)}"),
+                                            ("calibration", f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}"))
+                if part in parts}
+
+    missing = {atlas / "renders" / config_key(cfg) / barrel: cfg for nu in nuisances for lv in nu.levels
+               for cfg in [apply_level(base, lv)] if not all(cache.has(k) for k in keys(cfg, lv).values())}
+    render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(a, b) rendering the levels")
     out = {}
     for nu in tqdm(nuisances, desc="(a, b) light model", file=sys.stderr):
         rows = []
@@ -528,22 +539,23 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
             cfg = apply_level(base, lv)
             folder = render_level(cfg, atlas / "renders", barrel)
             row = {"level": lv.label, "config": config_key(cfg)}
+            key = keys(cfg, lv)
             if "lightfield" in parts:
-                row["lightfield"] = cache.get(f"a3_{config_key(cfg)}{reading_key(lv)}",
+                row["lightfield"] = cache.get(key["lightfield"],
                                               lambda: lightfield_error(folder, cfg.light.intensity, reading=dict(lv.reading)))
             if "calibration" in parts:
-                row["calibration"] = cache.get(f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}",
-                                               lambda: calibration_error(folder, calibration_iterations, downscale))
+                row["calibration"] = cache.get(key["calibration"], lambda: calibration_error(folder, calibration_iterations, downscale))
             rows.append(row)
         out[nu.name] = rows
     return out
 
 
 def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], Predictor], seeds: int, frame_step: int,
-                  n_boot: int, store: FrameScores, workers: int = 2) -> list[dict]:
+                  n_boot: int, store: FrameScores, workers: int = 2, times: dict | None = None) -> list[dict]:
     """Part (c): every level's re-rendered test colons scored with every seed's networks (scores already in ``store``
     are reused; the networks are loaded only for a missing one). The renders a missing score needs are made first,
-    ``workers`` processes side by side (:func:`render_pool.render_many`), then scored here."""
+    ``workers`` processes side by side (:func:`render_pool.render_many`), then scored here. ``times`` (when given)
+    receives the seconds of each stage, ``render`` and ``score``."""
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
@@ -559,7 +571,9 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
     missing = {folder(cfg, name): cfg for nu, lv, seed, name, cfg in plan
                if not store.has(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg))
                and not cache.has(local(cfg, lv, seed))}
+    t0 = time.perf_counter()
     render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(c) rendering the levels")
+    t1 = time.perf_counter()
     scores = {}
     for nu, lv, seed, name, cfg in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
         compute = lambda: cache.get(local(cfg, lv, seed), lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
@@ -567,6 +581,8 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
         key = store.key("c", nu, lv, f"seed{seed}", name, frame_step)
         scores.setdefault(nu.name, {}).setdefault(lv.label, [{} for _ in range(seeds)])[seed][name] = store.get(
             key, config_key(cfg), compute)
+    if times is not None:
+        times.update(render=t1 - t0, score=time.perf_counter() - t1, renders=len(missing))
     return [nuisance_table(nu, [scores[nu.name][lv.label] for lv in nu.levels], n_boot) for nu in nuisances]
 
 
@@ -667,11 +683,17 @@ def _fmt_change(c: dict | None) -> str:
     return f"{c['mean_diff']:+.4f} [{lo:+.4f}, {hi:+.4f}]"
 
 
+def _stage_minutes(result: dict) -> str:
+    """``" (setup 0.1, ... min)"``: the invocation's minutes by stage, when recorded."""
+    t = result.get("times_s")
+    return f" ({', '.join(f'{k} {v / 60:.1f}' for k, v in t.items())} min)" if t else ""
+
+
 def report(result: dict) -> str:
     """The Markdown report of whatever parts ran."""
     md = ["# The atlas of the light model's assumptions", "",
           f"Command: `{result['command']}`. Machine: {one_line(result['machine'])}, {result['machine']['platform']}; "
-          f"{result['elapsed_s'] / 60:.1f} min for this invocation; git {result['git']}.", ""]
+          f"{result['elapsed_s'] / 60:.1f} min for this invocation{_stage_minutes(result)}; git {result['git']}.", ""]
 
     def origin(part: str) -> list[str]:
         e = result.get("earlier", {}).get(part)
@@ -861,7 +883,7 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
         downscale: Part (b) calibrates on frames downscaled by this factor.
         bootstrap: Bootstrap replicates of each interval.
         threads: torch CPU threads.
-        render_workers: Processes rendering part (c)'s levels side by side (1: in this process, one at a time).
+        render_workers: Processes rendering the levels of parts (a)-(c) side by side (1: in this process, one at a time).
         size: Size of the Table 1 experiment (must match the enface_vs_barrel run whose networks are reused).
     """
     if render_workers < 1:
@@ -882,13 +904,20 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
     result = {"parts": list(parts), "nuisances": [dataclasses.asdict(nu) for nu in chosen], "bootstrap": bootstrap,
               "size": dataclasses.asdict(size), "machine": describe(), "git": git_revision(),
               "command": "python benchmarks/assumptions.py " + " ".join(sys.argv[1:])}
+    times = result["times_s"] = {"setup": time.perf_counter() - t0}
     if {"lightfield", "calibration"} & set(parts):
-        result["model"] = run_model_parts(chosen, data, atlas, parts, calibration_iterations, downscale, model_frames)
+        t = time.perf_counter()
+        result["model"] = run_model_parts(chosen, data, atlas, parts, calibration_iterations, downscale, model_frames,
+                                          render_workers)
+        times["lightfield and calibration"] = time.perf_counter() - t
     if "test" in parts:
         store = FrameScores(out / "assumptions_frames.json", size)
         networks = Networks(work, data, size, threads)
-        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store, render_workers)
-        result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step}
+        test_times: dict = {}
+        result["test"] = run_test_part(chosen, data, atlas, networks, seeds, frame_step, bootstrap, store, render_workers, test_times)
+        result["test_info"] = {"seeds": seeds, "sequences": len(_test_split(data)), "frame_step": frame_step,
+                               "renders_made": test_times["renders"]}
+        times["test: rendering"], times["test: scoring"] = test_times["render"], test_times["score"]
         if "train" in parts:
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
                                              bootstrap, frame_step, store)
