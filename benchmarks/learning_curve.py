@@ -326,6 +326,7 @@ def plot(data: dict, path: Path) -> None:
         ax.axhline(0, color="k", lw=0.8)
         ax.set_xscale("log")
         ax.set_xticks(bs, [str(b) for b in bs])
+        ax.set_xticks([], minor=True)  # a log axis labels its minor ticks (3x10^2, ...) over the budgets' own
         ax.set_xlabel("training steps (Monodepth2, NormDepth)")
         ax.set_ylabel("A - B, Abs Rel")
         ax.grid(alpha=0.3)
