@@ -302,12 +302,18 @@ frame_step 2 scores 12 of a sequence's 24 frames in one call)."""
 
 def network_predictor(ckpts: dict[str, Path]) -> Predictor:
     """Monodepth2, NormDepth and ND init + 1xNR of one Table 1 seed (checkpoints as ``train_all`` returns them)."""
-    from colonorm.models.refine import refine
     from colonorm.train import load_checkpoint
     from colonorm.train_nr import load_refiner
 
-    md2, nd = load_checkpoint(ckpts["monodepth2"])[0], load_checkpoint(ckpts["normdepth"])[0]
-    refiner = load_refiner(ckpts["nr"]).eval()
+    return predictor_of(load_checkpoint(ckpts["monodepth2"])[0], load_checkpoint(ckpts["normdepth"])[0],
+                        load_refiner(ckpts["nr"]).eval())
+
+
+def predictor_of(md2, nd, refiner) -> Predictor:
+    """The :data:`Predictor` of a Monodepth2, a NormDepth and an NR (in eval mode): NR refines NormDepth's depth and
+    normals once per scale (ND init + 1xNR) with NR's own integrator."""
+    from colonorm.models.refine import refine
+
     cfg1 = dataclasses.replace(refiner.cfg, iterations=1)
 
     @torch.no_grad()
@@ -537,14 +543,14 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
         rows = []
         for lv in nu.levels:
             cfg = apply_level(base, lv)
-            folder = render_level(cfg, atlas / "renders", barrel)
             row = {"level": lv.label, "config": config_key(cfg)}
             key = keys(cfg, lv)
+            folder = lambda: render_level(cfg, atlas / "renders", barrel)  # noqa: E731  (only for a missing result)
             if "lightfield" in parts:
                 row["lightfield"] = cache.get(key["lightfield"],
-                                              lambda: lightfield_error(folder, cfg.light.intensity, reading=dict(lv.reading)))
+                                              lambda: lightfield_error(folder(), cfg.light.intensity, reading=dict(lv.reading)))
             if "calibration" in parts:
-                row["calibration"] = cache.get(key["calibration"], lambda: calibration_error(folder, calibration_iterations, downscale))
+                row["calibration"] = cache.get(key["calibration"], lambda: calibration_error(folder(), calibration_iterations, downscale))
             rows.append(row)
         out[nu.name] = rows
     return out
@@ -559,8 +565,8 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
-    plan = [(nu, lv, seed, name, apply_level(configs[name], lv)) for nu in nuisances for lv in nu.levels
-            for seed in range(seeds) for name in tests]
+    plan = [((i, j), nu, lv, seed, name, apply_level(configs[name], lv)) for i, nu in enumerate(nuisances)
+            for j, lv in enumerate(nu.levels) for seed in range(seeds) for name in tests]
 
     def local(cfg, lv, seed):
         return f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
@@ -568,22 +574,22 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
     def folder(cfg, name):
         return atlas / "renders" / config_key(cfg) / name
 
-    missing = {folder(cfg, name): cfg for nu, lv, seed, name, cfg in plan
+    missing = {folder(cfg, name): cfg for _, nu, lv, seed, name, cfg in plan
                if not store.has(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg))
                and not cache.has(local(cfg, lv, seed))}
     t0 = time.perf_counter()
     render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(c) rendering the levels")
     t1 = time.perf_counter()
     scores = {}
-    for nu, lv, seed, name, cfg in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
+    for where, nu, lv, seed, name, cfg in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
         compute = lambda: cache.get(local(cfg, lv, seed), lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
                                                                                networks(seed), frame_step, dict(lv.reading)))
         key = store.key("c", nu, lv, f"seed{seed}", name, frame_step)
-        scores.setdefault(nu.name, {}).setdefault(lv.label, [{} for _ in range(seeds)])[seed][name] = store.get(
-            key, config_key(cfg), compute)
+        scores.setdefault(where, [{} for _ in range(seeds)])[seed][name] = store.get(key, config_key(cfg), compute)
+    tables = [nuisance_table(nu, [scores[i, j] for j in range(len(nu.levels))], n_boot) for i, nu in enumerate(nuisances)]
     if times is not None:
         times.update(render=t1 - t0, score=time.perf_counter() - t1, renders=len(missing))
-    return [nuisance_table(nu, [scores[nu.name][lv.label] for lv in nu.levels], n_boot) for nu in nuisances]
+    return tables
 
 
 def worst_nuisances(tables: list[dict], n: int = 2) -> list[str]:
@@ -919,8 +925,10 @@ def main(out: Path = Path("benchmarks/results"), work: Path = Path("out/enface_v
                                "renders_made": test_times["renders"]}
         times["test: rendering"], times["test: scoring"] = test_times["render"], test_times["score"]
         if "train" in parts:
+            t = time.perf_counter()
             result["train"] = run_train_part(worst_nuisances(result["test"]), data, atlas, size, threads, lambda: networks(0),
                                              bootstrap, frame_step, store)
+            times["train"] = time.perf_counter() - t
         result["frames_git"] = store.revisions()
         if store.rescored:
             print(f"{store.rescored} committed scores were rendered from another scene config: scored again", file=sys.stderr)

@@ -85,6 +85,9 @@ def building(root: Path):
         except BlockingIOError:
             print(f"{root}: another process is building this set; waiting for it", file=sys.stderr, flush=True)
             fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as e:
+            raise OSError(f"{root}: cannot lock the folder ({e.strerror}; a network file system without flock); "
+                          "choose a folder on a local disk") from None
         yield
     finally:
         os.close(fd)

@@ -75,31 +75,27 @@ def test_scoring_the_ground_truth_gives_zero_abs_rel(model_renders):
 
 
 def test_scores_of_frames_in_batches_are_those_of_frames_one_at_a_time(tmp_path):
-    """Oracle: the same networks called one frame at a time. A NormDepth and an NR of the Table 1 architecture,
-    randomly initialised (eval mode), give every frame the same Abs Rel in batches of 3 and of 1, up to float
-    rounding."""
+    """Oracle: the same networks called one frame at a time. The atlas's own predictor (:func:`A.predictor_of`) of a
+    Monodepth2, a NormDepth and an NR of the Table 1 architectures (NR with its neural integrator), randomly
+    initialised and in eval mode, gives every frame the same Abs Rel in batches of 3 and of 1, up to float rounding."""
     import torch
 
     from colonorm.configs import preset_config
     from colonorm.models.normdepth import NormDepth
-    from colonorm.models.refine import NormalNet, RefineConfig, refine
+    from colonorm.models.refine import NormalDepthRefiner, RefineConfig
 
     torch.manual_seed(0)
+    md2 = NormDepth(preset_config("monodepth2").model).eval()
     nd = NormDepth(preset_config("normdepth").model).eval()
-    net = NormalNet(in_channels=11).eval()
-    one_step = RefineConfig(iterations=1)
+    nr = NormalDepthRefiner(RefineConfig()).eval()
+    assert nr.cfg.integrator == "neural"
+    predict = A.predictor_of(md2, nd, nr)
 
-    @torch.no_grad()
-    def predict(rgb, K, mask):
-        d, n = nd.predict_depth(rgb, K)
-        r = refine(rgb, K, net, "analytic", one_step, mask=mask, depth=d[0], normals=n[0])
-        return {"NormDepth": d[0][:, 0].numpy(), "NR": r.depth[:, 0].numpy()}
-
-    scene = override(override(load_preset("barrel"), "camera", width=96, height=64), "trajectory", n_frames=3)
+    scene = override(override(load_preset("barrel"), "camera", width=64, height=64), "trajectory", n_frames=3)
     folder = A.render_level(A.model_base(scene, spp=4), tmp_path, "barrel")
     one = A.score_folder(folder, predict, frame_step=1, batch=1)
     three = A.score_folder(folder, predict, frame_step=1, batch=3)
-    assert list(one) == list(three) == ["NormDepth", "NR"]
+    assert list(one) == list(three) == list(A.METHODS)
     for m in one:
         assert list(one[m]) == list(three[m]) == [0, 1, 2]
         assert np.allclose(list(one[m].values()), list(three[m].values()), rtol=1e-5, atol=1e-7), (m, one[m], three[m])

@@ -22,11 +22,6 @@ NOT_REFERENCES = {
     ("tests/lab/test_import_map.py", "simlab/fake.py"): "the expected message about a module the test writes in a temporary tree",
     **{("tests/lab/test_import_map.py", f"colonorm/{name}.py"): "a module of the hand-made map that checks the map check"
        for name in ("newthing", "layouts", "other")},
-    **{(f, "benchmarks/results/enface_vs_barrel_frames.json"): "the per-frame Table 1 file the next run of "
-       "benchmarks/enface_vs_barrel.py writes (the committed Table 1 predates it; the text says so)"
-       for f in ("README.md", "BENCHMARKS.md", "benchmarks/enface_vs_barrel.py")},
-    **{(f, "benchmarks/results/learning_curve_frames.json"): "the per-frame learning-curve file the first run of "
-       "benchmarks/learning_curve.py writes (BENCHMARKS.md says it has not run yet)" for f in ("BENCHMARKS.md", "benchmarks/learning_curve.py")},
 }
 """(file, reference) pairs that name no file on purpose (None: every reference of that file), with the reason."""
 REFERENCE = re.compile(
