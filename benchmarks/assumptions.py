@@ -219,9 +219,14 @@ def model_base(cfg, spp: int = 16):
     return override(cfg, "render", max_depth=2, spp=spp, denoise="off")
 
 
+def level_folder(cfg, renders: Path, name: str) -> Path:
+    """Where the render of ``cfg`` lives: RENDERS/<config hash>/<name> (equal configs share one render)."""
+    return renders / config_key(cfg) / name
+
+
 def render_level(cfg, renders: Path, name: str) -> Path:
-    """The render of ``cfg`` in RENDERS/<config hash>/<name> (resumes; equal configs are rendered once)."""
-    folder = renders / config_key(cfg) / name
+    """The render of ``cfg`` in :func:`level_folder` (resumes; a complete render of the same config is kept)."""
+    folder = level_folder(cfg, renders, name)
     render_sequence(cfg, folder, progress=False)
     return folder
 
@@ -535,7 +540,7 @@ def run_model_parts(nuisances, data: Path, atlas: Path, parts, calibration_itera
                                             ("calibration", f"b_{config_key(cfg)}_{calibration_iterations}_{downscale}"))
                 if part in parts}
 
-    missing = {atlas / "renders" / config_key(cfg) / barrel: cfg for nu in nuisances for lv in nu.levels
+    missing = {level_folder(cfg, atlas / "renders", barrel): cfg for nu in nuisances for lv in nu.levels
                for cfg in [apply_level(base, lv)] if not all(cache.has(k) for k in keys(cfg, lv).values())}
     render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(a, b) rendering the levels")
     out = {}
@@ -565,27 +570,24 @@ def run_test_part(nuisances, data: Path, atlas: Path, networks: Callable[[int], 
     tests = _test_split(data)
     configs = _configs(data, tests)
     cache = Cache(atlas / "cache")
-    plan = [((i, j), nu, lv, seed, name, apply_level(configs[name], lv)) for i, nu in enumerate(nuisances)
-            for j, lv in enumerate(nu.levels) for seed in range(seeds) for name in tests]
-
-    def local(cfg, lv, seed):
-        return f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"
-
-    def folder(cfg, name):
-        return atlas / "renders" / config_key(cfg) / name
-
-    missing = {folder(cfg, name): cfg for _, nu, lv, seed, name, cfg in plan
-               if not store.has(store.key("c", nu, lv, f"seed{seed}", name, frame_step), config_key(cfg))
-               and not cache.has(local(cfg, lv, seed))}
+    plan = []  # (position (nuisance, level), level, seed, sequence, scene config, its hash, store key, cache key)
+    for i, nu in enumerate(nuisances):
+        for j, lv in enumerate(nu.levels):
+            for seed in range(seeds):
+                for name in tests:
+                    cfg = apply_level(configs[name], lv)
+                    plan.append(((i, j), lv, seed, name, cfg, config_key(cfg), store.key("c", nu, lv, f"seed{seed}", name, frame_step),
+                                 f"c_{config_key(cfg)}{reading_key(lv)}_seed{seed}_step{frame_step}"))
+    missing = {level_folder(cfg, atlas / "renders", name): cfg for _, _, _, name, cfg, config, key, local in plan
+               if not store.has(key, config) and not cache.has(local)}
     t0 = time.perf_counter()
     render_many([(cfg, f) for f, cfg in missing.items()], workers, desc="(c) rendering the levels")
     t1 = time.perf_counter()
     scores = {}
-    for where, nu, lv, seed, name, cfg in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
-        compute = lambda: cache.get(local(cfg, lv, seed), lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
-                                                                               networks(seed), frame_step, dict(lv.reading)))
-        key = store.key("c", nu, lv, f"seed{seed}", name, frame_step)
-        scores.setdefault(where, [{} for _ in range(seeds)])[seed][name] = store.get(key, config_key(cfg), compute)
+    for where, lv, seed, name, cfg, config, key, local in tqdm(plan, desc="(c) train ideal, test real", file=sys.stderr):
+        compute = lambda: cache.get(local, lambda: score_folder(render_level(cfg, atlas / "renders", name),  # noqa: E731
+                                                                networks(seed), frame_step, dict(lv.reading)))
+        scores.setdefault(where, [{} for _ in range(seeds)])[seed][name] = store.get(key, config, compute)
     tables = [nuisance_table(nu, [scores[i, j] for j in range(len(nu.levels))], n_boot) for i, nu in enumerate(nuisances)]
     if times is not None:
         times.update(render=t1 - t0, score=time.perf_counter() - t1, renders=len(missing))

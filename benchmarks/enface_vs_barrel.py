@@ -45,9 +45,7 @@ from __future__ import annotations
 import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
 
 import dataclasses
-import fcntl
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -60,7 +58,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import machine  # noqa: E402
-from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build  # noqa: E402
+from simset import COMMITTED_SEED_SCHEME, SimSetConfig, build, holding  # noqa: E402
 
 from colonorm.files import atomic_write_text, atomic_write_tiff  # noqa: E402
 from colonorm.files.provenance import git_revision  # noqa: E402
@@ -408,10 +406,7 @@ def merge_frame_records(path: Path, records: dict) -> dict:
     seeds run in several processes, or on several machines with the file committed between, make one file. Locked
     (``flock`` on the folder) for the read-modify-write, so processes of several seeds can share it; a file of
     another experiment (:func:`same_experiment`) is refused, not replaced."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+    with holding(path.parent):
         if not path.is_file():
             return write_frame_records(path, records)
         old = read_frame_records(path)
@@ -432,8 +427,6 @@ def merge_frame_records(path: Path, records: dict) -> dict:
         merged["table1_seed0"] = records["table1_seed0"] if 0 in new_seeds else old["table1_seed0"]
         merged["seeds"] = len(seeds_in(merged))
         return write_frame_records(path, merged)
-    finally:
-        os.close(fd)
 
 
 def missing_seeds(path: Path, seeds: int) -> list[int]:

@@ -27,13 +27,6 @@ from tqdm import tqdm
 from colonorm.files import Interrupted
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
-
-
 def _start_worker(parent_pid: int) -> None:
     import simlab  # noqa: F401  (first: it points drjit at a usable libLLVM)
     from simlab.dataset.runners import die_with_parent
@@ -68,12 +61,13 @@ def render_many(jobs: list[tuple[object, Path]], workers: int = 2, desc: str = "
             render_sequence(cfg, folder, progress=False)
         return
     from simlab.dataset.jobs import render_threads
+    from simlab.dataset.records import cores
 
     n = min(workers, len(jobs))
     pool = cf.ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
                                   initializer=_start_worker, initargs=(os.getpid(),))
     try:
-        futures = {pool.submit(_render, cfg, str(folder), render_threads(cfg.render.spp, None, max(1, _cores() // n))[0]): folder
+        futures = {pool.submit(_render, cfg, str(folder), render_threads(cfg.render.spp, None, max(1, cores() // n))[0]): folder
                    for cfg, folder in jobs}
         for f in tqdm(cf.as_completed(futures), total=len(futures), desc=f"{desc} ({n} processes)", unit="sequence",
                       file=sys.stderr):

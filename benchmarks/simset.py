@@ -73,24 +73,31 @@ def sequence_name(preset: str, seed: int, mu: float | None) -> str:
 
 
 @contextlib.contextmanager
-def building(root: Path):
-    """Hold the set's folder while it is built (``flock`` on ``root``), waiting for a process that holds it: processes
-    of several seeds of one benchmark, started side by side, share one set; the first renders it, the others wait and
-    then find it complete."""
-    root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(root, os.O_RDONLY)
+def holding(folder: Path, waiting: str | None = None):
+    """Hold ``folder`` (an advisory ``flock`` on it) for the block, waiting for a process that holds it; ``waiting``,
+    when given, is said on stderr before waiting. Benchmark processes started side by side share their data set and
+    their per-frame result files this way."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"{root}: another process is building this set; waiting for it", file=sys.stderr, flush=True)
+            if waiting:
+                print(f"{folder}: {waiting}", file=sys.stderr, flush=True)
             fcntl.flock(fd, fcntl.LOCK_EX)
         except OSError as e:
-            raise OSError(f"{root}: cannot lock the folder ({e.strerror}; a network file system without flock); "
+            raise OSError(f"{folder}: cannot lock the folder ({e.strerror}; a network file system without flock); "
                           "choose a folder on a local disk") from None
         yield
     finally:
         os.close(fd)
+
+
+def building(root: Path):
+    """Hold the set's folder while it is built (:func:`holding`): processes of several seeds of one benchmark, started
+    side by side, share one set; the first renders it, the others wait and then find it complete."""
+    return holding(root, "another process is building this set; waiting for it")
 
 
 def build(root: Path, cfg: SimSetConfig = SimSetConfig(), progress: bool = True) -> dict:
